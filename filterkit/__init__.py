@@ -1,0 +1,73 @@
+"""filterkit: classical and learned Bayesian filters as interchangeable parts.
+
+A filter is a process model and an update rule acting on a belief; swapping the update rule is one
+argument of :class:`Filter`. See ``docs/concepts.md``.
+"""
+
+from .beliefs import Ensemble, Gaussian, Particles
+from .classical import (
+    FilterpyEnsembleKalmanFilter,
+    FilterpyExtendedKalmanFilter,
+    FilterpyKalmanFilter,
+    FilterpyUnscentedKalmanFilter,
+)
+from .compare import compare
+from .filter import Filter
+from .models import (
+    FunctionMeasurementModel,
+    FunctionProcessModel,
+    LinearMeasurementModel,
+    LinearProcessModel,
+    MeasurementModel,
+    ProcessModel,
+)
+from .models.casadi import CasadiMeasurementModel, CasadiProcessModel
+from .prediction import LinearizedPrediction, PredictionRule, SamplePrediction, UnscentedPrediction
+from .registry import FILTERS, FilterOptions, make_filter
+from .result import FilterResult
+from .sequences import Sequences
+from .sigma_points import MerweScaledSigmaPoints
+from .tasks import TASKS, Task, get_task
+from .updates import EnsembleKalmanUpdate, KalmanUpdate, ParticleUpdate, UnscentedUpdate
+from .updates import UpdateOutput, UpdateRule
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Gaussian",
+    "Ensemble",
+    "Particles",
+    "ProcessModel",
+    "MeasurementModel",
+    "FunctionProcessModel",
+    "FunctionMeasurementModel",
+    "LinearProcessModel",
+    "LinearMeasurementModel",
+    "CasadiProcessModel",
+    "CasadiMeasurementModel",
+    "PredictionRule",
+    "LinearizedPrediction",
+    "UnscentedPrediction",
+    "SamplePrediction",
+    "MerweScaledSigmaPoints",
+    "UpdateRule",
+    "UpdateOutput",
+    "KalmanUpdate",
+    "UnscentedUpdate",
+    "EnsembleKalmanUpdate",
+    "ParticleUpdate",
+    "Filter",
+    "FilterResult",
+    "Sequences",
+    "FilterpyKalmanFilter",
+    "FilterpyExtendedKalmanFilter",
+    "FilterpyUnscentedKalmanFilter",
+    "FilterpyEnsembleKalmanFilter",
+    "Task",
+    "TASKS",
+    "get_task",
+    "FILTERS",
+    "FilterOptions",
+    "make_filter",
+    "compare",
+]

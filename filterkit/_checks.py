@@ -1,0 +1,110 @@
+"""Input validation with errors that say which argument, what was expected and what came.
+
+Checks run at API boundaries (constructors, the sequence call), never inside the per-step hot
+path, so that filtering does not synchronise with the host every step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+
+def _shape_str(shape: Sequence[int | str | None]) -> str:
+    return "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
+
+
+def check_tensor(
+    name: str,
+    value: object,
+    shape: Sequence[int | str | None],
+    *,
+    dtype: torch.dtype | None = None,
+    device: torch.device | None = None,
+    sizes: dict[str, int] | None = None,
+) -> Tensor:
+    """Check that ``value`` is a tensor of the given symbolic shape.
+
+    ``shape`` entries are ints (exact), ``None`` (any) or names such as ``"B"``; a name is bound in
+    ``sizes`` on first sight and must agree afterwards, which catches a wrong batch size across
+    arguments instead of broadcasting it silently.
+    """
+    if not isinstance(value, Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor of shape {_shape_str(shape)}, got {type(value).__name__}")
+    if value.dim() != len(shape):
+        raise ValueError(
+            f"{name}: expected {len(shape)} dimensions {_shape_str(shape)}, got shape {list(value.shape)}"
+        )
+    if sizes is None:
+        sizes = {}
+    for axis, (want, got) in enumerate(zip(shape, value.shape)):
+        if want is None:
+            continue
+        if isinstance(want, str):
+            bound = sizes.setdefault(want, got)
+            if bound != got:
+                raise ValueError(
+                    f"{name}: expected size {want}={bound} on axis {axis} of {_shape_str(shape)}, "
+                    f"got shape {list(value.shape)}"
+                )
+        elif want != got:
+            raise ValueError(f"{name}: expected shape {_shape_str(shape)}, got {list(value.shape)}")
+    if dtype is not None and value.dtype != dtype:
+        raise ValueError(f"{name}: expected dtype {dtype}, got {value.dtype}")
+    if device is not None and value.device != device:
+        raise ValueError(f"{name}: expected device {device}, got {value.device}")
+    return value
+
+
+def check_floating(name: str, value: Tensor) -> None:
+    if not value.is_floating_point():
+        raise ValueError(f"{name}: expected a floating-point tensor (float32 or float64), got {value.dtype}")
+
+
+def check_finite(name: str, value: Tensor, mask: Tensor | None = None) -> None:
+    """Raise if ``value`` holds NaN or inf where ``mask`` (broadcast over trailing axes) is true."""
+    bad = ~torch.isfinite(value)
+    if mask is not None:
+        bad = bad & mask.reshape(mask.shape + (1,) * (value.dim() - mask.dim()))
+    if bool(bad.any()):
+        index = tuple(int(i) for i in bad.nonzero()[0])
+        raise ValueError(
+            f"{name}: expected finite values where the mask is true, got {value[index].item()} at index {index}"
+        )
+
+
+def check_covariance(name: str, value: Tensor, *, atol_scale: float = 1e3) -> None:
+    """Raise unless ``value`` [..., D, D] is symmetric and positive definite."""
+    if value.dim() < 2 or value.shape[-1] != value.shape[-2]:
+        raise ValueError(f"{name}: expected square matrices [..., D, D], got shape {list(value.shape)}")
+    check_finite(name, value)
+    eps = torch.finfo(value.dtype).eps
+    scale = value.abs().amax(dim=(-1, -2), keepdim=True).clamp_min(eps)
+    asym = ((value - value.mT).abs() / scale).amax()
+    if asym > atol_scale * eps:
+        raise ValueError(f"{name}: expected a symmetric matrix, got relative asymmetry {asym.item():.3g}")
+    _, info = torch.linalg.cholesky_ex(value)
+    if bool((info != 0).any()):
+        eigmin = torch.linalg.eigvalsh(0.5 * (value + value.mT)).amin().item()
+        raise ValueError(f"{name}: expected a positive-definite matrix, got smallest eigenvalue {eigmin:.3g}")
+
+
+def check_same_dtype_device(name: str, value: Tensor, reference: Tensor, reference_name: str) -> None:
+    if value.dtype != reference.dtype:
+        raise ValueError(f"{name}: expected dtype {reference.dtype} (that of {reference_name}), got {value.dtype}")
+    if value.device != reference.device:
+        raise ValueError(f"{name}: expected device {reference.device} (that of {reference_name}), got {value.device}")
+
+
+def check_positive_int(name: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ValueError(f"{name}: expected a positive integer, got {value!r}")
+    return value
+
+
+def check_choice(name: str, value: object, choices: Sequence[str]) -> str:
+    if value not in choices:
+        raise ValueError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
+    return value  # type: ignore[return-value]

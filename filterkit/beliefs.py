@@ -1,0 +1,177 @@
+"""Beliefs: batched distributions over the state, batch first.
+
+* :class:`Gaussian` -- mean ``[B, D]`` and covariance ``[B, D, D]`` (EKF, UKF, dEKF).
+* :class:`Ensemble` -- members ``[B, E, D]`` (EnKF, dEnKF, alpha-MDF).
+* :class:`Particles` -- states ``[B, P, D]`` and normalised log-weights ``[B, P]`` (particle filters).
+
+Moments and conversions live here so that every update rule can start from any belief.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Union
+
+import torch
+from torch import Tensor
+
+from ._checks import check_covariance, check_floating, check_positive_int, check_tensor
+
+
+def symmetrize(matrix: Tensor) -> Tensor:
+    """Return ``(M + M^T) / 2`` over the last two axes; keeps covariances exactly symmetric."""
+    return 0.5 * (matrix + matrix.mT)
+
+
+def _batched_where(mask: Tensor, new: Tensor, old: Tensor) -> Tensor:
+    return torch.where(mask.reshape(mask.shape + (1,) * (new.dim() - 1)), new, old)
+
+
+@dataclass(frozen=True)
+class Gaussian:
+    """Gaussian belief: ``mean`` [B, D], ``covariance`` [B, D, D]."""
+
+    mean: Tensor
+    covariance: Tensor
+
+    @classmethod
+    def create(cls, mean: Tensor, covariance: Tensor, *, batch_size: int | None = None) -> "Gaussian":
+        """Validated constructor; ``mean`` [D] or [B, D], ``covariance`` [D, D] or [B, D, D].
+
+        Unbatched or batch-1 inputs are expanded to ``batch_size`` (views, no copies).
+        """
+        check_floating("mean", mean)
+        if mean.dim() == 1 or (batch_size is not None and mean.dim() == 2 and mean.shape[0] == 1):
+            mean = mean.reshape(1, -1).expand(batch_size or 1, -1)
+        if covariance.dim() == 2 or (covariance.dim() == 3 and covariance.shape[0] == 1):
+            covariance = covariance.reshape(1, *covariance.shape[-2:]).expand(mean.shape[0], -1, -1)
+        sizes: dict[str, int] = {}
+        if batch_size is not None:
+            sizes["B"] = batch_size
+        check_tensor("mean", mean, ("B", "D"), sizes=sizes)
+        check_tensor("covariance", covariance, ("B", "D", "D"), dtype=mean.dtype, device=mean.device, sizes=sizes)
+        check_covariance("covariance", covariance)
+        return cls(mean, covariance)
+
+    @property
+    def batch_size(self) -> int:
+        return self.mean.shape[0]
+
+    @property
+    def dim(self) -> int:
+        return self.mean.shape[-1]
+
+    def where(self, mask: Tensor, other: "Gaussian") -> "Gaussian":
+        """Per batch element: ``self`` where ``mask`` [B] is true, else ``other``."""
+        return Gaussian(_batched_where(mask, self.mean, other.mean), _batched_where(mask, self.covariance, other.covariance))
+
+    def sample(self, size: int, *, generator: torch.Generator | None = None) -> Tensor:
+        """Draw ``size`` samples per batch element: [B, size, D]."""
+        check_positive_int("size", size)
+        noise = torch.randn(
+            (self.batch_size, size, self.dim), dtype=self.mean.dtype, device=self.mean.device, generator=generator
+        )
+        chol = torch.linalg.cholesky(self.covariance)
+        return self.mean.unsqueeze(1) + noise @ chol.mT
+
+    def to_ensemble(self, size: int, *, generator: torch.Generator | None = None) -> "Ensemble":
+        return Ensemble(self.sample(size, generator=generator))
+
+    def to_particles(self, size: int, *, generator: torch.Generator | None = None) -> "Particles":
+        return Particles.uniform(self.sample(size, generator=generator))
+
+    def to_gaussian(self) -> "Gaussian":
+        return self
+
+
+@dataclass(frozen=True)
+class Ensemble:
+    """Ensemble belief: ``members`` [B, E, D] (equally weighted samples)."""
+
+    members: Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return self.members.shape[0]
+
+    @property
+    def size(self) -> int:
+        return self.members.shape[1]
+
+    @property
+    def dim(self) -> int:
+        return self.members.shape[-1]
+
+    @property
+    def mean(self) -> Tensor:
+        """Sample mean [B, D]."""
+        return self.members.mean(dim=1)
+
+    @property
+    def covariance(self) -> Tensor:
+        """Unbiased sample covariance [B, D, D] (divides by E - 1)."""
+        centred = self.members - self.mean.unsqueeze(1)
+        return centred.mT @ centred / (self.size - 1)
+
+    def where(self, mask: Tensor, other: "Ensemble") -> "Ensemble":
+        return Ensemble(_batched_where(mask, self.members, other.members))
+
+    def to_gaussian(self) -> Gaussian:
+        return Gaussian(self.mean, self.covariance)
+
+
+@dataclass(frozen=True)
+class Particles:
+    """Weighted particles: ``states`` [B, P, D], normalised ``log_weights`` [B, P]."""
+
+    states: Tensor
+    log_weights: Tensor
+
+    @classmethod
+    def uniform(cls, states: Tensor) -> "Particles":
+        batch, count, _ = states.shape
+        log_w = torch.full((batch, count), -math.log(count), dtype=states.dtype, device=states.device)
+        return cls(states, log_w)
+
+    @property
+    def batch_size(self) -> int:
+        return self.states.shape[0]
+
+    @property
+    def size(self) -> int:
+        return self.states.shape[1]
+
+    @property
+    def dim(self) -> int:
+        return self.states.shape[-1]
+
+    @property
+    def weights(self) -> Tensor:
+        """Normalised weights [B, P]."""
+        return self.log_weights.exp()
+
+    @property
+    def mean(self) -> Tensor:
+        """Weighted mean [B, D]."""
+        return (self.weights.unsqueeze(-1) * self.states).sum(dim=1)
+
+    @property
+    def covariance(self) -> Tensor:
+        """Weighted covariance [B, D, D] (the plug-in estimate, normalised by the weights)."""
+        centred = self.states - self.mean.unsqueeze(1)
+        return (centred * self.weights.unsqueeze(-1)).mT @ centred
+
+    @property
+    def effective_sample_size(self) -> Tensor:
+        """Kish's effective sample size 1 / sum(w^2), [B]."""
+        return torch.exp(-torch.logsumexp(2.0 * self.log_weights, dim=1))
+
+    def where(self, mask: Tensor, other: "Particles") -> "Particles":
+        return Particles(_batched_where(mask, self.states, other.states), _batched_where(mask, self.log_weights, other.log_weights))
+
+    def to_gaussian(self) -> Gaussian:
+        return Gaussian(self.mean, self.covariance)
+
+
+Belief = Union[Gaussian, Ensemble, Particles]

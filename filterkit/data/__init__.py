@@ -1,0 +1,39 @@
+"""Sequence datasets on disk (HDF5, format 1) and their use for training.
+
+* :func:`save_dataset` / :func:`load_dataset` -- write (atomically) and read-and-validate a file;
+  the format is described in :mod:`filterkit.data.format` and ``docs/data-format.md``.
+* :class:`Dataset` -- metadata and per-sequence :class:`SequenceRecord` s; ``to_sequences`` makes a
+  batch :class:`~filterkit.sequences.Sequences`.
+* :class:`NormalizationStats` -- per-feature mean/std from training sequences, JSON round trip.
+* :class:`WindowDataset`, :func:`collate_windows`, :func:`windows_to_sequences` -- fixed-length
+  windows for a ``torch.utils.data.DataLoader``.
+* :func:`kfold_splits`, :func:`train_val_split` -- splits by whole sequence.
+* :func:`fingerprint` -- a content hash to store with a checkpoint.
+"""
+
+from .dataset import Dataset
+from .fingerprint import fingerprint
+from .format import FORMAT_VERSION, DatasetMetadata, ModalityInfo, SequenceRecord
+from .loader import load_dataset
+from .normalization import FeatureStats, NormalizationStats
+from .splits import kfold_splits, train_val_split
+from .windows import WindowDataset, collate_windows, windows_to_sequences
+from .writer import save_dataset
+
+__all__ = [
+    "FORMAT_VERSION",
+    "Dataset",
+    "DatasetMetadata",
+    "FeatureStats",
+    "ModalityInfo",
+    "NormalizationStats",
+    "SequenceRecord",
+    "WindowDataset",
+    "collate_windows",
+    "fingerprint",
+    "kfold_splits",
+    "load_dataset",
+    "save_dataset",
+    "train_val_split",
+    "windows_to_sequences",
+]

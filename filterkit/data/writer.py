@@ -1,0 +1,145 @@
+"""Writing sequences to a format-1 HDF5 file, atomically (see :mod:`filterkit.data.format`)."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import uuid
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..sequences import Sequences
+from .format import (
+    FORMAT_VERSION,
+    MODALITIES_GROUP,
+    SEQUENCES_GROUP,
+    VERSION_ATTR,
+    DatasetMetadata,
+    ModalityInfo,
+    SequenceRecord,
+    kind_of,
+    sequence_name,
+)
+from .layout import sequences_to_records
+from .validation import RecordSpec, check_metadata, check_modality_name, check_record
+
+
+def save_dataset(
+    path: str | os.PathLike[str],
+    sequences: Iterable[SequenceRecord] | Sequences,
+    *,
+    rate_hz: float,
+    state_names: Sequence[str],
+    state_units: Sequence[str] | None = None,
+    action_names: Sequence[str] | None = None,
+    modality_info: Mapping[str, ModalityInfo] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write ``sequences`` to ``path`` as a format-1 HDF5 file and return the path.
+
+    ``sequences`` is a list of :class:`SequenceRecord` (file layout, lengths may differ) or a
+    batch :class:`~filterkit.sequences.Sequences` ``[B, T, ...]`` (images ``[B, T, C, H, W]`` are
+    stored channels last). ``modality_info`` gives kind and vector names/units per modality; a
+    modality without an entry gets its kind from its rank. Every record is validated as it is
+    written, with the same checks as :func:`load_dataset`.
+
+    The file is written under a temporary name in the same folder and renamed over ``path`` only
+    once complete, so an error or interruption leaves either no file or the previous one intact.
+    Raises ``FileExistsError`` if ``path`` exists and ``overwrite`` is false.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"path: {str(path)!r} exists; pass overwrite=True to replace it")
+    records = iter(sequences_to_records(sequences) if isinstance(sequences, Sequences) else sequences)
+    first = next(records, None)
+    if first is None:
+        raise ValueError("sequences: expected at least one sequence, got none")
+    metadata = check_metadata(
+        rate_hz=rate_hz,
+        state_names=state_names,
+        state_units=state_units,
+        action_names=action_names,
+        modalities=_modalities(_as_record(first, 0), modality_info),
+    )
+    spec = RecordSpec.from_metadata(metadata)
+    # Same folder as the target so that os.replace is a rename within one file system (atomic).
+    temporary = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    try:
+        with h5py.File(temporary, "x") as file:
+            _write_metadata(file, metadata)
+            group = file.create_group(SEQUENCES_GROUP)
+            for index, record in enumerate(itertools.chain([first], records)):
+                record = _as_record(record, index)
+                check_record(record, spec, where=f"sequences[{index}]: ")
+                _write_record(group.create_group(sequence_name(index)), record)
+        # Flush to disk before the rename, so the new name never points at data still in flight.
+        with open(temporary, "rb") as handle:
+            os.fsync(handle.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _as_record(record: object, index: int) -> SequenceRecord:
+    if not isinstance(record, SequenceRecord):
+        raise TypeError(f"sequences[{index}]: expected a SequenceRecord, got {type(record).__name__}")
+    return record
+
+
+def _modalities(first: SequenceRecord, info: Mapping[str, ModalityInfo] | None) -> dict[str, ModalityInfo]:
+    """Per-modality metadata, sorted by name as HDF5 lists groups; kinds not given come from ranks."""
+    info = dict(info or {})
+    for name, value in info.items():
+        if name not in first.obs:
+            raise ValueError(f"modality_info: expected keys among the modalities {list(first.obs)}, got {name!r}")
+        if not isinstance(value, ModalityInfo):
+            raise TypeError(f"modality_info[{name!r}]: expected a ModalityInfo, got {type(value).__name__}")
+    modalities = {}
+    for name, obs in sorted(first.obs.items()):
+        check_modality_name(name)
+        kind = kind_of(obs)
+        if name not in info and kind is None:
+            expected = "[T, Dz], [T, H, W] or [T, H, W, C]"
+            raise ValueError(f"sequences[0]: obs/{name}: expected {expected}, got {list(obs.shape)}")
+        modalities[name] = info.get(name, ModalityInfo(kind or "vector"))
+    return modalities
+
+
+def _string_array(values: Sequence[str]) -> np.ndarray:
+    return np.array(list(values), dtype=h5py.string_dtype())
+
+
+def _write_metadata(file: h5py.File, metadata: DatasetMetadata) -> None:
+    file.attrs[VERSION_ATTR] = FORMAT_VERSION
+    file.attrs["rate_hz"] = metadata.rate_hz
+    file.attrs["state_names"] = _string_array(metadata.state_names)
+    if metadata.state_units is not None:
+        file.attrs["state_units"] = _string_array(metadata.state_units)
+    if metadata.action_names is not None:
+        file.attrs["action_names"] = _string_array(metadata.action_names)
+    group = file.create_group(MODALITIES_GROUP)
+    for name, info in metadata.modalities.items():
+        entry = group.create_group(name)
+        entry.attrs["kind"] = info.kind
+        if info.names is not None:
+            entry.attrs["names"] = _string_array(info.names)
+        if info.units is not None:
+            entry.attrs["units"] = _string_array(info.units)
+
+
+def _write_record(group: h5py.Group, record: SequenceRecord) -> None:
+    group.create_dataset("state", data=record.state)
+    if record.action is not None:
+        group.create_dataset("action", data=record.action)
+    obs = group.create_group("obs")
+    for name, value in record.obs.items():
+        obs.create_dataset(name, data=value)
+    if record.mask:
+        masks = group.create_group("mask")
+        for name, value in record.mask.items():
+            masks.create_dataset(name, data=value)

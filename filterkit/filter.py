@@ -1,0 +1,245 @@
+"""A filter: one process model, one set of sensors, one prediction rule and one update rule.
+
+Swapping the update rule is one argument::
+
+    ekf = Filter(process, sensors, update=KalmanUpdate())
+    ukf = Filter(process, sensors, update=UnscentedUpdate(MerweScaledSigmaPoints(4)))
+    enkf = Filter(process, sensors, update=EnsembleKalmanUpdate(ensemble_size=200))
+    pf = Filter(process, sensors, update=ParticleUpdate(num_particles=1000))
+
+The prediction rule defaults to the one that matches the update's belief.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+
+import torch
+from torch import Tensor, nn
+
+from ._checks import check_finite, check_tensor
+from .beliefs import Belief, Ensemble, Gaussian, Particles
+from .models.base import MeasurementModel, ProcessModel
+from .prediction import PredictionRule
+from .result import FilterResult
+from .updates.base import UpdateOutput, UpdateRule
+
+DEFAULT_MODALITY = "y"
+
+
+def as_sensor_dict(sensors: MeasurementModel | Mapping[str, MeasurementModel]) -> dict[str, MeasurementModel]:
+    """One sensor becomes ``{"y": sensor}``; a mapping is kept in its order (the fusion order)."""
+    if isinstance(sensors, MeasurementModel):
+        return {DEFAULT_MODALITY: sensors}
+    if not isinstance(sensors, Mapping) or not sensors:
+        raise TypeError(f"sensors: expected a MeasurementModel or a non-empty mapping of them, got {type(sensors).__name__}")
+    for name, sensor in sensors.items():
+        if not isinstance(sensor, MeasurementModel):
+            raise TypeError(f"sensors[{name!r}]: expected a MeasurementModel, got {type(sensor).__name__}")
+    return dict(sensors)
+
+
+class Filter(nn.Module):
+    """Recursive Bayesian filter over batched sequences.
+
+    Args:
+        process_model: the transition f(x, a) with its process noise.
+        sensors: one measurement model or {modality: model}.
+        update: the gain (:class:`~filterkit.KalmanUpdate`, :class:`~filterkit.UnscentedUpdate`, ...).
+        prediction: overrides the update rule's default prediction.
+    """
+
+    def __init__(
+        self,
+        process_model: ProcessModel,
+        sensors: MeasurementModel | Mapping[str, MeasurementModel],
+        *,
+        update: UpdateRule,
+        prediction: PredictionRule | None = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(process_model, ProcessModel):
+            raise TypeError(f"process_model: expected a ProcessModel, got {type(process_model).__name__}")
+        if not isinstance(update, UpdateRule):
+            raise TypeError(f"update: expected an UpdateRule, got {type(update).__name__}")
+        self.process_model = process_model
+        self.sensors = nn.ModuleDict(as_sensor_dict(sensors))
+        for name, sensor in self.sensors.items():
+            if sensor.state_dim != process_model.state_dim:
+                raise ValueError(
+                    f"sensors[{name!r}]: expected state_dim {process_model.state_dim} (the process model's), "
+                    f"got {sensor.state_dim}"
+                )
+        self.update = update
+        self.prediction = prediction if prediction is not None else update.default_prediction()
+
+    @property
+    def state_dim(self) -> int:
+        return self.process_model.state_dim
+
+    def initial_belief(self, initial: Belief, *, batch_size: int | None = None, generator: torch.Generator | None = None) -> Belief:
+        """Validate ``initial`` and convert a Gaussian into the update rule's belief type."""
+        if isinstance(initial, Gaussian):
+            gaussian = Gaussian.create(initial.mean, initial.covariance, batch_size=batch_size)
+            if gaussian.dim != self.state_dim:
+                raise ValueError(f"initial: expected state dimension {self.state_dim}, got {gaussian.dim}")
+            return self.update.initial_belief(gaussian, generator=generator)
+        if not isinstance(initial, self.update.belief_type):
+            raise TypeError(
+                f"initial: expected a Gaussian or a {self.update.belief_type.__name__}, got {type(initial).__name__}"
+            )
+        if batch_size is not None and initial.batch_size != batch_size:
+            raise ValueError(f"initial: expected batch size {batch_size}, got {initial.batch_size}")
+        return initial
+
+    def step(
+        self,
+        belief: Belief,
+        *,
+        observations: Mapping[str, Tensor],
+        masks: Mapping[str, Tensor] | None = None,
+        action: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[Belief, UpdateOutput]:
+        """One time step: predict with ``action`` [B, Da], then fuse ``observations`` {m: [B, Dz]}.
+
+        Returns ``(prior, update output)``; the posterior is ``output.belief``. Masks {m: [B] bool}
+        default to all true. The per-step call does no validation (it is the hot path); the
+        sequence call validates once.
+        """
+        prior = self.prediction(belief, self.process_model, action, generator=generator)
+        if masks is None:
+            masks = {name: torch.ones(obs.shape[0], dtype=torch.bool, device=obs.device) for name, obs in observations.items()}
+        return prior, self.update(prior, observations, masks, self.sensors, generator=generator)
+
+    def validate_inputs(
+        self,
+        observations: Mapping[str, Tensor],
+        actions: Tensor | None,
+        masks: Mapping[str, Tensor] | None,
+        reference: Tensor,
+    ) -> dict[str, Tensor]:
+        """Check the sequence inputs once; return the masks {m: [B, T] bool}, defaults filled in."""
+        if not isinstance(observations, Mapping) or not observations:
+            raise TypeError("observations: expected a non-empty mapping {modality: [B, T, Dz] tensor}")
+        sizes: dict[str, int] = {}
+        for name, obs in observations.items():
+            if name not in self.sensors:
+                raise ValueError(f"observations: expected modalities among {list(self.sensors)}, got {name!r}")
+            check_tensor(
+                f"observations[{name!r}]",
+                obs,
+                ("B", "T", self.sensors[name].obs_dim),
+                dtype=reference.dtype,
+                device=reference.device,
+                sizes=sizes,
+            )
+        full_masks: dict[str, Tensor] = {}
+        masks = masks or {}
+        for name in masks:
+            if name not in observations:
+                raise ValueError(f"masks: expected modalities among {list(observations)}, got {name!r}")
+        for name, obs in observations.items():
+            if name in masks:
+                mask = check_tensor(f"masks[{name!r}]", masks[name], ("B", "T"), dtype=torch.bool, device=obs.device, sizes=sizes)
+            else:
+                mask = torch.ones(obs.shape[:2], dtype=torch.bool, device=obs.device)
+            check_finite(f"observations[{name!r}]", obs, mask)
+            full_masks[name] = mask
+        action_dim = self.process_model.action_dim
+        if action_dim > 0:
+            if actions is None:
+                raise ValueError(f"actions: the process model takes a {action_dim}-d action, expected [B, T, {action_dim}], got None")
+            check_tensor("actions", actions, ("B", "T", action_dim), dtype=reference.dtype, device=reference.device, sizes=sizes)
+            check_finite("actions", actions)
+        elif actions is not None:
+            raise ValueError(f"actions: the process model takes no action, expected None, got shape {list(actions.shape)}")
+        return full_masks
+
+    def forward(
+        self,
+        observations: Mapping[str, Tensor],
+        *,
+        initial: Belief,
+        actions: Tensor | None = None,
+        masks: Mapping[str, Tensor] | None = None,
+        generator: torch.Generator | None = None,
+        keep_samples: bool = False,
+    ) -> FilterResult:
+        """Filter whole sequences.
+
+        Args:
+            observations: {modality: [B, T, Dz]}; a subset of the sensors (absent ones never update).
+            initial: belief about the state before step 0 (Gaussian mean [B, D] or [1, D]).
+            actions: [B, T, Da]; ``actions[:, t]`` drives the prediction into step t.
+            masks: {modality: [B, T] bool}; false skips that modality's update at that step.
+            generator: randomness for sampling filters (seed it for reproducible runs).
+            keep_samples: also return ensemble members / particles at every step.
+        """
+        from .shared_kalman import can_share_covariance, shared_covariance_filter
+
+        first = next(iter(observations.values())) if isinstance(observations, Mapping) and observations else None
+        if not isinstance(first, Tensor) or first.dim() < 1:
+            raise TypeError("observations: expected a non-empty mapping {modality: [B, T, Dz] tensor}")
+        batch = first.shape[0]
+        belief = self.initial_belief(initial, batch_size=batch, generator=generator)
+        full_masks = self.validate_inputs(observations, actions, masks, _reference(belief))
+        if can_share_covariance(self, belief, full_masks):
+            return shared_covariance_filter(self, belief, observations, actions, full_masks)
+        return self._run_sequence(belief, observations, actions, full_masks, generator=generator, keep_samples=keep_samples)
+
+    def _run_sequence(
+        self,
+        belief: Belief,
+        observations: Mapping[str, Tensor],
+        actions: Tensor | None,
+        masks: dict[str, Tensor],
+        *,
+        generator: torch.Generator | None,
+        keep_samples: bool,
+    ) -> FilterResult:
+        steps = next(iter(observations.values())).shape[1]
+        means, covs, samples, log_weights = [], [], [], []
+        diagnostics: dict[str, list[Tensor]] = {}
+        log_lik = None
+        start = time.perf_counter()
+        for t in range(steps):
+            _, out = self.step(
+                belief,
+                observations={k: v[:, t] for k, v in observations.items()},
+                masks={k: v[:, t] for k, v in masks.items()},
+                action=None if actions is None else actions[:, t],
+                generator=generator,
+            )
+            belief = out.belief
+            means.append(belief.mean)
+            covs.append(belief.covariance)
+            if keep_samples and isinstance(belief, Ensemble):
+                samples.append(belief.members)
+            elif keep_samples and isinstance(belief, Particles):
+                samples.append(belief.states)
+                log_weights.append(belief.log_weights)
+            if out.log_likelihood is not None:
+                log_lik = out.log_likelihood if log_lik is None else log_lik + out.log_likelihood
+            for key, value in out.diagnostics.items():
+                diagnostics.setdefault(key, []).append(value)
+        elapsed = time.perf_counter() - start
+        stacked = torch.stack(samples, dim=1) if samples else None
+        return FilterResult(
+            means=torch.stack(means, dim=1),
+            covariances=torch.stack(covs, dim=1),
+            step_time_s=elapsed / max(steps, 1),
+            log_likelihood=log_lik,
+            members=stacked if isinstance(belief, Ensemble) else None,
+            particles=stacked if isinstance(belief, Particles) else None,
+            log_weights=torch.stack(log_weights, dim=1) if log_weights else None,
+            diagnostics={k: torch.stack(v, dim=1) for k, v in diagnostics.items()},
+            masks=masks,
+        )
+
+
+def _reference(belief: Belief) -> Tensor:
+    if isinstance(belief, Gaussian):
+        return belief.mean
+    return belief.members if isinstance(belief, Ensemble) else belief.states

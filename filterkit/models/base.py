@@ -1,0 +1,204 @@
+"""Process and measurement models: the interfaces every prediction and update rule relies on.
+
+Models act on *rows*: a state tensor ``[N, D]`` (N may be a batch, a batch times an ensemble, or a
+batch times the sigma points) and, for process models, an action ``[N, Da]``. The filter flattens
+ensembles and particles into rows, so a model never sees the difference.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from .._checks import check_covariance, check_positive_int, check_tensor
+
+Array = np.ndarray
+
+
+def autodiff_linearize(
+    fn: Callable[..., Tensor], state: Tensor, *row_inputs: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    """Value and Jacobian of a row-wise function ``fn(state [N, D], *row_inputs [N, ...]) -> [N, Do]``.
+
+    Returns ``(fn(state, ...) [N, Do], d fn / d state [N, Do, D])``. Reverse mode in one backward
+    pass: the rows are repeated once per output dimension and copy k back-propagates output k,
+    which is valid because row n of the output depends on row n of the input only. (Forward-mode
+    AD would need no repetition trick, but in torch it multiplies by Python scalars through a slow
+    decomposition, some 50x slower per op.) When gradients are enabled the Jacobian stays
+    differentiable with respect to the state and the model's parameters (the dEKF trains through it).
+    """
+    rows, dim = state.shape
+    differentiable = torch.is_grad_enabled()
+    value = fn(state, *row_inputs)
+    out_dim = value.shape[-1]
+    with torch.enable_grad():
+        repeated_state = state.repeat(out_dim, 1)
+        if not repeated_state.requires_grad:
+            repeated_state.requires_grad_(True)
+        repeated = [None if x is None else x.repeat(out_dim, *([1] * (x.dim() - 1))) for x in row_inputs]
+        out = fn(repeated_state, *repeated).reshape(out_dim, rows, out_dim)
+        picked = torch.diagonal(out, dim1=0, dim2=2).sum()  # copy k keeps output k
+        (grad,) = torch.autograd.grad(picked, repeated_state, create_graph=differentiable)
+    jac = grad.reshape(out_dim, rows, dim).transpose(0, 1)  # [N, Do, D]
+    return value, jac
+
+
+def autodiff_jacobian(fn: Callable[..., Tensor], state: Tensor, *row_inputs: Tensor | None) -> Tensor:
+    """Jacobian [N, Do, D] of a row-wise ``fn(state [N, D], *row_inputs)`` (see :func:`autodiff_linearize`).
+
+    Per-row inputs (such as actions) must be passed in ``row_inputs``, not captured in a closure,
+    so that they are repeated along with the state rows.
+    """
+    return autodiff_linearize(fn, state, *row_inputs)[1]
+
+
+def _torch_to_numpy_function(module: nn.Module, takes_action: bool) -> Callable[..., Array]:
+    def call(x: Array, a: Array | None = None) -> Array:
+        param = next(iter(module.buffers()), None)
+        dtype = param.dtype if param is not None else torch.float64
+        xt = torch.as_tensor(np.asarray(x), dtype=dtype).reshape(1, -1)
+        with torch.no_grad():
+            if takes_action:
+                at = None if a is None else torch.as_tensor(np.asarray(a), dtype=dtype).reshape(1, -1)
+                out = module(xt, at)
+            else:
+                out = module(xt)
+        return out[0].double().numpy()
+
+    return call
+
+
+class ProcessModel(nn.Module):
+    """State transition ``x_t = f(x_{t-1}, a_t) + w``, ``w ~ N(0, Q)``.
+
+    Subclasses implement :meth:`forward` and :meth:`noise_covariance`; :meth:`jacobian` defaults to
+    autodiff. ``is_linear`` is true only when the Jacobian and Q do not depend on the state, which
+    lets Kalman filters share one covariance recursion over the batch.
+    """
+
+    is_linear: bool = False
+
+    def __init__(self, state_dim: int, action_dim: int = 0) -> None:
+        super().__init__()
+        self.state_dim = check_positive_int("state_dim", state_dim)
+        if isinstance(action_dim, bool) or not isinstance(action_dim, int) or action_dim < 0:
+            raise ValueError(f"action_dim: expected a non-negative integer, got {action_dim!r}")
+        self.action_dim = action_dim
+
+    def forward(self, state: Tensor, action: Tensor | None = None) -> Tensor:  # pragma: no cover - abstract
+        """Mean of the next state: ``state`` [N, D], ``action`` [N, Da] or None -> [N, D]."""
+        raise NotImplementedError
+
+    def noise_covariance(self, state: Tensor, action: Tensor | None = None) -> Tensor:  # pragma: no cover
+        """Process noise Q, [N, D, D] or broadcastable to it (e.g. [D, D])."""
+        raise NotImplementedError
+
+    def jacobian(self, state: Tensor, action: Tensor | None = None) -> Tensor:
+        """d f / d x at ``state`` [N, D]: [N, D, D]."""
+        return self.linearize(state, action)[1]
+
+    def linearize(self, state: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``(f(state, action) [N, D], d f / d x [N, D, D])`` in one pass (autodiff by default)."""
+        return autodiff_linearize(self, state, action)
+
+    def numpy_function(self) -> Callable[[Array, Array | None], Array]:
+        """``f(x [D], a [Da] | None) -> [D]`` on numpy arrays, for the filterpy adapters."""
+        return _torch_to_numpy_function(self, takes_action=True)
+
+
+class MeasurementModel(nn.Module):
+    """Observation ``y_t = h(x_t) + v``, ``v ~ N(0, R)``."""
+
+    is_linear: bool = False
+
+    def __init__(self, state_dim: int, obs_dim: int) -> None:
+        super().__init__()
+        self.state_dim = check_positive_int("state_dim", state_dim)
+        self.obs_dim = check_positive_int("obs_dim", obs_dim)
+
+    def forward(self, state: Tensor) -> Tensor:  # pragma: no cover - abstract
+        """Predicted observation: ``state`` [N, D] -> [N, Dz]."""
+        raise NotImplementedError
+
+    def noise_covariance(self, state: Tensor) -> Tensor:  # pragma: no cover - abstract
+        """Measurement noise R, [N, Dz, Dz] or broadcastable to it."""
+        raise NotImplementedError
+
+    def jacobian(self, state: Tensor) -> Tensor:
+        """d h / d x at ``state`` [N, D]: [N, Dz, D]."""
+        return self.linearize(state)[1]
+
+    def linearize(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        """``(h(state) [N, Dz], d h / d x [N, Dz, D])`` in one pass (autodiff by default)."""
+        return autodiff_linearize(self, state)
+
+    def numpy_function(self) -> Callable[[Array], Array]:
+        """``h(x [D]) -> [Dz]`` on numpy arrays, for the filterpy adapters."""
+        return _torch_to_numpy_function(self, takes_action=False)
+
+
+def _constant_covariance(name: str, value: Tensor, dim: int) -> Tensor:
+    check_tensor(name, value, (dim, dim))
+    check_covariance(name, value)
+    return value
+
+
+class FunctionProcessModel(ProcessModel):
+    """A process model from a torch function ``fn(state [N, D], action [N, Da] | None) -> [N, D]``.
+
+    ``noise_covariance`` is a constant Q [D, D]. ``numpy_fn`` optionally gives the same function on
+    numpy arrays ``(x [D], a [Da] | None) -> [D]`` so the filterpy adapters run at numpy speed.
+    """
+
+    def __init__(
+        self,
+        fn: Callable[[Tensor, Tensor | None], Tensor],
+        *,
+        state_dim: int,
+        noise_covariance: Tensor,
+        action_dim: int = 0,
+        numpy_fn: Callable[[Array, Array | None], Array] | None = None,
+    ) -> None:
+        super().__init__(state_dim, action_dim)
+        self.fn = fn
+        self.numpy_fn = numpy_fn
+        self.register_buffer("Q", _constant_covariance("noise_covariance", noise_covariance, state_dim))
+
+    def forward(self, state: Tensor, action: Tensor | None = None) -> Tensor:
+        return self.fn(state, action)
+
+    def noise_covariance(self, state: Tensor, action: Tensor | None = None) -> Tensor:
+        return self.Q
+
+    def numpy_function(self) -> Callable[[Array, Array | None], Array]:
+        return self.numpy_fn if self.numpy_fn is not None else super().numpy_function()
+
+
+class FunctionMeasurementModel(MeasurementModel):
+    """A measurement model from a torch function ``fn(state [N, D]) -> [N, Dz]`` and constant R."""
+
+    def __init__(
+        self,
+        fn: Callable[[Tensor], Tensor],
+        *,
+        state_dim: int,
+        obs_dim: int,
+        noise_covariance: Tensor,
+        numpy_fn: Callable[[Array], Array] | None = None,
+    ) -> None:
+        super().__init__(state_dim, obs_dim)
+        self.fn = fn
+        self.numpy_fn = numpy_fn
+        self.register_buffer("R", _constant_covariance("noise_covariance", noise_covariance, obs_dim))
+
+    def forward(self, state: Tensor) -> Tensor:
+        return self.fn(state)
+
+    def noise_covariance(self, state: Tensor) -> Tensor:
+        return self.R
+
+    def numpy_function(self) -> Callable[[Array], Array]:
+        return self.numpy_fn if self.numpy_fn is not None else super().numpy_function()

@@ -1,0 +1,78 @@
+"""Prediction rules: push a belief through the process model (the "predict" half of a filter).
+
+Each rule knows which belief it takes: linearisation and sigma points act on Gaussians, sample
+propagation on ensembles and particles.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from .beliefs import Belief, Ensemble, Gaussian, Particles, symmetrize
+from .models.base import ProcessModel
+from .rowwise import apply_rowwise, batched_noise, flatten_rows
+from .sigma_points import MerweScaledSigmaPoints
+
+
+class PredictionRule(nn.Module):
+    """``(belief, process model, action [B, Da] | None) -> predicted belief``."""
+
+    belief_type: type = Gaussian
+
+    def forward(
+        self, belief: Belief, model: ProcessModel, action: Tensor | None, *, generator: torch.Generator | None = None
+    ) -> Belief:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class LinearizedPrediction(PredictionRule):
+    """EKF prediction: ``m' = f(m, a)``, ``P' = F P F^T + Q`` with ``F`` the Jacobian at the mean.
+
+    For linear models this is the Kalman filter's prediction exactly.
+    """
+
+    def forward(self, belief: Gaussian, model: ProcessModel, action: Tensor | None, *, generator=None) -> Gaussian:
+        mean, jac = model.linearize(belief.mean, action)
+        noise = model.noise_covariance(belief.mean, action)
+        cov = jac @ belief.covariance @ jac.mT + noise
+        return Gaussian(mean, symmetrize(cov))
+
+
+class UnscentedPrediction(PredictionRule):
+    """UKF prediction: sigma points through ``f``, then the unscented transform plus Q."""
+
+    def __init__(self, points: MerweScaledSigmaPoints) -> None:
+        super().__init__()
+        self.sigma_points = points
+
+    def forward(self, belief: Gaussian, model: ProcessModel, action: Tensor | None, *, generator=None) -> Gaussian:
+        sigmas = self.sigma_points.points(belief.mean, belief.covariance)
+        propagated = apply_rowwise(model, sigmas, action, with_action=True)
+        noise = batched_noise(model.noise_covariance(belief.mean, action), belief.batch_size)
+        mean, cov, _ = self.sigma_points.transform(propagated, noise=noise)
+        return Gaussian(mean, symmetrize(cov))
+
+
+def propagate_samples(
+    samples: Tensor, model: ProcessModel, action: Tensor | None, *, generator: torch.Generator | None
+) -> Tensor:
+    """Each sample [B, K, D] through ``f`` plus its own draw of process noise: [B, K, D]."""
+    batch, count, dim = samples.shape
+    rows, actions = flatten_rows(samples, action)
+    moved = model(rows, actions)
+    chol = torch.linalg.cholesky(model.noise_covariance(rows, actions))
+    noise = torch.randn(rows.shape, dtype=rows.dtype, device=rows.device, generator=generator)
+    moved = moved + (chol @ noise.unsqueeze(-1)).squeeze(-1)
+    return moved.reshape(batch, count, dim)
+
+
+class SamplePrediction(PredictionRule):
+    """Ensemble and particle prediction: every member drawn through the stochastic transition."""
+
+    belief_type = Ensemble
+
+    def forward(self, belief: Ensemble | Particles, model: ProcessModel, action: Tensor | None, *, generator=None):
+        if isinstance(belief, Particles):
+            return Particles(propagate_samples(belief.states, model, action, generator=generator), belief.log_weights)
+        return Ensemble(propagate_samples(belief.members, model, action, generator=generator))

@@ -1,0 +1,9 @@
+"""Update rules (gains): one call signature, ``rule(prior, observations, masks, sensors)``."""
+
+from .base import UpdateOutput, UpdateRule
+from .ensemble import EnsembleKalmanUpdate
+from .kalman import KalmanUpdate
+from .particle import ParticleUpdate
+from .unscented import UnscentedUpdate
+
+__all__ = ["UpdateOutput", "UpdateRule", "KalmanUpdate", "UnscentedUpdate", "EnsembleKalmanUpdate", "ParticleUpdate"]

@@ -1,0 +1,113 @@
+"""The update-rule interface shared by every gain: Kalman, unscented, ensemble, particle, learned.
+
+One call signature for all of them::
+
+    rule(prior, observations, masks, sensors, generator=None) -> UpdateOutput
+
+* ``prior``: the predicted belief.
+* ``observations``: {modality: [B, Dz]} for this time step.
+* ``masks``: {modality: [B] bool}; where false the modality is absent and has no influence at all.
+* ``sensors``: {modality: MeasurementModel}.
+
+Modalities are fused one after the other in the order of ``sensors``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from ..beliefs import Belief, Gaussian
+from ..models.base import MeasurementModel
+from ..prediction import PredictionRule
+
+
+@dataclass
+class UpdateOutput:
+    """Posterior belief, the step's log-likelihood [B] (None where a rule has none) and diagnostics.
+
+    ``diagnostics`` maps names such as ``"innovation/<modality>"`` to per-batch tensors [B, ...].
+    """
+
+    belief: Belief
+    log_likelihood: Tensor | None = None
+    diagnostics: dict[str, Tensor] = field(default_factory=dict)
+
+
+class UpdateRule(nn.Module):
+    """Base class of the gains. Subclasses set ``belief_type`` and implement :meth:`update_one`."""
+
+    belief_type: type = Gaussian
+
+    def default_prediction(self) -> PredictionRule:  # pragma: no cover - abstract
+        """The prediction rule that matches this update's belief."""
+        raise NotImplementedError
+
+    def initial_belief(self, initial: Gaussian, *, generator: torch.Generator | None = None) -> Belief:
+        """Turn a Gaussian initial belief into this rule's belief type."""
+        return initial
+
+    def update_one(
+        self, prior: Belief, observation: Tensor, sensor: MeasurementModel, *, generator: torch.Generator | None
+    ) -> UpdateOutput:  # pragma: no cover - abstract
+        """Fuse one modality's observation [B, Dz] into ``prior``, for every batch element."""
+        raise NotImplementedError
+
+    def finish(self, posterior: Belief, *, generator: torch.Generator | None) -> tuple[Belief, dict[str, Tensor]]:
+        """Hook after all modalities are fused (particle resampling); default: nothing."""
+        return posterior, {}
+
+    def forward(
+        self,
+        prior: Belief,
+        observations: Mapping[str, Tensor],
+        masks: Mapping[str, Tensor],
+        sensors: Mapping[str, MeasurementModel],
+        *,
+        generator: torch.Generator | None = None,
+    ) -> UpdateOutput:
+        belief = prior
+        log_lik = None
+        diagnostics: dict[str, Tensor] = {}
+        for name, sensor in sensors.items():
+            if name not in observations:
+                continue
+            mask = masks[name]
+            # A masked observation may hold NaN; keep it out of the arithmetic so that neither the
+            # values nor the gradients of the discarded branch can turn into NaN.
+            observation = torch.where(mask.unsqueeze(-1), observations[name], torch.zeros_like(observations[name]))
+            out = self.update_one(belief, observation, sensor, generator=generator)
+            belief = out.belief.where(mask, belief)
+            if out.log_likelihood is not None:
+                step = torch.where(mask, out.log_likelihood, torch.zeros_like(out.log_likelihood))
+                log_lik = step if log_lik is None else log_lik + step
+            for key, value in out.diagnostics.items():
+                diagnostics[f"{key}/{name}"] = value
+        belief, extra = self.finish(belief, generator=generator)
+        diagnostics.update(extra)
+        return UpdateOutput(belief, log_lik, diagnostics)
+
+
+def gaussian_log_density(residual: Tensor, covariance: Tensor) -> Tensor:
+    """log N(residual; 0, covariance) for ``residual`` [..., Dz] and ``covariance`` [..., Dz, Dz].
+
+    Batch axes broadcast (one factor can serve many residuals); returns [...].
+    """
+    chol = torch.linalg.cholesky(covariance)
+    # Invert the (small) factor once and whiten with a broadcast product: a triangular solve
+    # broadcast over many residuals (particles) is several times slower.
+    eye = torch.eye(chol.shape[-1], dtype=chol.dtype, device=chol.device)
+    chol_inv = torch.linalg.solve_triangular(chol, eye, upper=False)
+    white = (chol_inv @ residual.unsqueeze(-1)).squeeze(-1)
+    log_det = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+    return -0.5 * ((white**2).sum(-1) + log_det + residual.shape[-1] * math.log(2.0 * math.pi))
+
+
+def gain_from_cross_covariance(cross: Tensor, innovation_cov: Tensor) -> Tensor:
+    """``K = P_xz S^-1`` [B, D, Dz] via a Cholesky solve (S symmetric positive definite)."""
+    chol = torch.linalg.cholesky(innovation_cov)
+    return torch.cholesky_solve(cross.mT, chol).mT

@@ -1,0 +1,56 @@
+"""The ensemble Kalman update with perturbed observations (EnKF)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .._checks import check_positive_int
+from ..beliefs import Ensemble, Gaussian, symmetrize
+from ..models.base import MeasurementModel
+from ..prediction import SamplePrediction
+from ..rowwise import apply_rowwise, batched_noise
+from .base import UpdateOutput, UpdateRule, gain_from_cross_covariance, gaussian_log_density
+
+
+class EnsembleKalmanUpdate(UpdateRule):
+    """EnKF gain from sample covariances; each member is updated towards its own perturbed observation.
+
+    ``K = P_xz (P_zz + R)^-1`` with ``P_xz = A (HA)^T / (E-1)``, ``P_zz = HA (HA)^T / (E-1)``, and
+    member i moves by ``K (y + e_i - h(x_i))``, ``e_i ~ N(0, R)``.
+    """
+
+    belief_type = Ensemble
+
+    def __init__(self, *, ensemble_size: int = 100) -> None:
+        super().__init__()
+        self.ensemble_size = check_positive_int("ensemble_size", ensemble_size)
+        if ensemble_size < 2:
+            raise ValueError(f"ensemble_size: expected at least 2 members, got {ensemble_size}")
+
+    def default_prediction(self) -> SamplePrediction:
+        return SamplePrediction()
+
+    def initial_belief(self, initial: Gaussian, *, generator=None) -> Ensemble:
+        return initial.to_ensemble(self.ensemble_size, generator=generator)
+
+    def update_one(self, prior: Ensemble, observation: Tensor, sensor: MeasurementModel, *, generator=None) -> UpdateOutput:
+        members = prior.members
+        count = prior.size
+        projected = apply_rowwise(sensor, members, with_action=False)  # [B, E, Dz]
+        noise = batched_noise(sensor.noise_covariance(prior.mean), prior.batch_size)
+        dx = members - members.mean(1, keepdim=True)
+        predicted = projected.mean(1)
+        dz = projected - predicted.unsqueeze(1)
+        innovation_cov = symmetrize(dz.mT @ dz / (count - 1) + noise)
+        gain = gain_from_cross_covariance(dx.mT @ dz / (count - 1), innovation_cov)
+        chol = torch.linalg.cholesky(noise)
+        perturbation = torch.randn(projected.shape, dtype=members.dtype, device=members.device, generator=generator)
+        perturbed = observation.unsqueeze(1) + perturbation @ chol.mT
+        updated = members + (perturbed - projected) @ gain.mT
+        residual = observation - predicted
+        return UpdateOutput(
+            Ensemble(updated),
+            gaussian_log_density(residual, innovation_cov),
+            {"innovation": residual, "innovation_covariance": innovation_cov, "gain": gain},
+        )
