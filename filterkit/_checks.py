@@ -70,9 +70,8 @@ def check_finite(name: str, value: Tensor, mask: Tensor | None = None) -> None:
         bad = bad & mask.reshape(mask.shape + (1,) * (value.dim() - mask.dim()))
     if bool(bad.any()):
         index = tuple(int(i) for i in bad.nonzero()[0])
-        raise ValueError(
-            f"{name}: expected finite values where the mask is true, got {value[index].item()} at index {index}"
-        )
+        where = " where the mask is true" if mask is not None else ""
+        raise ValueError(f"{name}: expected finite values{where}, got {value[index].item()} at index {index}")
 
 
 def check_covariance(name: str, value: Tensor, *, atol_scale: float = 1e3) -> None:

@@ -16,7 +16,7 @@ from typing import Union
 import torch
 from torch import Tensor
 
-from ._checks import check_covariance, check_floating, check_positive_int, check_tensor
+from ._checks import check_covariance, check_finite, check_floating, check_positive_int, check_tensor
 
 
 def symmetrize(matrix: Tensor) -> Tensor:
@@ -36,22 +36,33 @@ class Gaussian:
     covariance: Tensor
 
     @classmethod
-    def create(cls, mean: Tensor, covariance: Tensor, *, batch_size: int | None = None) -> "Gaussian":
+    def create(
+        cls, mean: Tensor, covariance: Tensor, *, batch_size: int | None = None, name: str | None = None
+    ) -> "Gaussian":
         """Validated constructor; ``mean`` [D] or [B, D], ``covariance`` [D, D] or [B, D, D].
 
-        Unbatched or batch-1 inputs are expanded to ``batch_size`` (views, no copies).
+        Unbatched or batch-1 inputs are expanded to ``batch_size`` (views, no copies). ``name``
+        prefixes the argument names in error messages (``"initial"`` gives ``initial.mean``).
         """
-        check_floating("mean", mean)
+        mean_name = "mean" if name is None else f"{name}.mean"
+        cov_name = "covariance" if name is None else f"{name}.covariance"
+        if not isinstance(mean, Tensor):
+            raise TypeError(f"{mean_name}: expected a torch.Tensor [D] or [B, D], got {type(mean).__name__}")
+        if not isinstance(covariance, Tensor):
+            raise TypeError(f"{cov_name}: expected a torch.Tensor [D, D] or [B, D, D], got {type(covariance).__name__}")
+        check_floating(mean_name, mean)
         if mean.dim() == 1 or (batch_size is not None and mean.dim() == 2 and mean.shape[0] == 1):
-            mean = mean.reshape(1, -1).expand(batch_size or 1, -1)
+            mean = mean.reshape(1, -1).expand(1 if batch_size is None else batch_size, -1)
         if covariance.dim() == 2 or (covariance.dim() == 3 and covariance.shape[0] == 1):
             covariance = covariance.reshape(1, *covariance.shape[-2:]).expand(mean.shape[0], -1, -1)
         sizes: dict[str, int] = {}
         if batch_size is not None:
             sizes["B"] = batch_size
-        check_tensor("mean", mean, ("B", "D"), sizes=sizes)
-        check_tensor("covariance", covariance, ("B", "D", "D"), dtype=mean.dtype, device=mean.device, sizes=sizes)
-        check_covariance("covariance", covariance)
+        check_tensor(mean_name, mean, ("B", "D"), sizes=sizes)
+        check_tensor(cov_name, covariance, ("B", "D", "D"), dtype=mean.dtype, device=mean.device, sizes=sizes)
+        # A NaN or inf mean would run through every step unnoticed (the covariance check catches its own).
+        check_finite(mean_name, mean)
+        check_covariance(cov_name, covariance)
         return cls(mean, covariance)
 
     @property

@@ -22,10 +22,12 @@ from filterpy.stats import logpdf
 from torch import Tensor
 
 from .beliefs import Gaussian
-from .filter import Filter, as_sensor_dict
+from .filter import Filter, as_sensor_dict, first_observation
 from .models.base import MeasurementModel, ProcessModel
 from .result import FilterResult
+from .sigma_points import MerweScaledSigmaPoints as _CheckedSigmaPoints
 from .updates.kalman import KalmanUpdate
+from ._checks import check_positive_int
 
 Array = np.ndarray
 
@@ -101,10 +103,11 @@ class FilterpyFilter:
         masks: Mapping[str, Tensor] | None = None,
     ) -> FilterResult:
         """Same arguments and result as :meth:`filterkit.Filter.forward` (float64 numpy inside)."""
-        first = next(iter(observations.values()))
-        batch, steps = first.shape[:2]
+        _, first = first_observation(observations)
+        batch = first.shape[0]
         init = self._checker.initial_belief(initial, batch_size=batch)
         full_masks = self._checker.validate_inputs(observations, actions, masks, init.mean)
+        steps = first.shape[1]
         obs = {k: v.detach().double().cpu().numpy() for k, v in observations.items()}
         present = {k: v.cpu().numpy() for k, v in full_masks.items()}
         acts = None if actions is None else actions.detach().double().cpu().numpy()
@@ -211,6 +214,8 @@ class FilterpyUnscentedKalmanFilter(FilterpyFilter):
 
     def __init__(self, process_model: ProcessModel, sensors, *, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0) -> None:
         super().__init__(process_model, sensors)
+        # filterpy does not check its parameters; filterkit's points raise on the same bad values.
+        _CheckedSigmaPoints(process_model.state_dim, alpha=alpha, beta=beta, kappa=kappa)
         self.alpha, self.beta, self.kappa = alpha, beta, kappa
 
     def _make(self, mean: Array, cov: Array) -> UnscentedKalmanFilter:
@@ -241,6 +246,11 @@ class FilterpyEnsembleKalmanFilter(FilterpyFilter):
 
     def __init__(self, process_model: ProcessModel, sensors, *, ensemble_size: int = 100, seed: int | None = 0) -> None:
         super().__init__(process_model, sensors)
+        check_positive_int("ensemble_size", ensemble_size)
+        if ensemble_size < 2:
+            raise ValueError(f"ensemble_size: expected at least 2 members, got {ensemble_size}")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+            raise ValueError(f"seed: expected an integer or None, got {seed!r}")
         self.ensemble_size, self.seed = ensemble_size, seed
 
     def __call__(self, observations, *, initial, actions=None, masks=None) -> FilterResult:

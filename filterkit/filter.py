@@ -48,6 +48,9 @@ class Filter(nn.Module):
         sensors: one measurement model or {modality: model}.
         update: the gain (:class:`~filterkit.KalmanUpdate`, :class:`~filterkit.UnscentedUpdate`, ...).
         prediction: overrides the update rule's default prediction.
+        compile: run each step through ``torch.compile`` (the first call pays the compilation;
+            it pays off for sigma-point filters over large batches, see docs/performance.md, and
+            not for autodiff linearisation, whose backward pass breaks the compiled graph).
     """
 
     def __init__(
@@ -57,6 +60,7 @@ class Filter(nn.Module):
         *,
         update: UpdateRule,
         prediction: PredictionRule | None = None,
+        compile: bool = False,
     ) -> None:
         super().__init__()
         if not isinstance(process_model, ProcessModel):
@@ -73,6 +77,23 @@ class Filter(nn.Module):
                 )
         self.update = update
         self.prediction = prediction if prediction is not None else update.default_prediction()
+        for owner, rule in (("update", self.update), ("prediction", self.prediction)):
+            points = getattr(rule, "sigma_points", None)
+            if points is not None and getattr(points, "dim", process_model.state_dim) != process_model.state_dim:
+                raise ValueError(
+                    f"{owner}.sigma_points: expected points for state dimension {process_model.state_dim} "
+                    f"(the process model's), got {points.dim}"
+                )
+        self.compile = bool(compile)
+        self._compiled_step = None
+
+    def _stepper(self):
+        """``self.step``, compiled on first use when ``compile=True``."""
+        if not self.compile:
+            return self.step
+        if self._compiled_step is None:
+            self._compiled_step = torch.compile(self.step, dynamic=False)
+        return self._compiled_step
 
     @property
     def state_dim(self) -> int:
@@ -81,14 +102,13 @@ class Filter(nn.Module):
     def initial_belief(self, initial: Belief, *, batch_size: int | None = None, generator: torch.Generator | None = None) -> Belief:
         """Validate ``initial`` and convert a Gaussian into the update rule's belief type."""
         if isinstance(initial, Gaussian):
-            gaussian = Gaussian.create(initial.mean, initial.covariance, batch_size=batch_size)
+            gaussian = Gaussian.create(initial.mean, initial.covariance, batch_size=batch_size, name="initial")
             if gaussian.dim != self.state_dim:
                 raise ValueError(f"initial: expected state dimension {self.state_dim}, got {gaussian.dim}")
             return self.update.initial_belief(gaussian, generator=generator)
         if not isinstance(initial, self.update.belief_type):
-            raise TypeError(
-                f"initial: expected a Gaussian or a {self.update.belief_type.__name__}, got {type(initial).__name__}"
-            )
+            kinds = "a Gaussian" if self.update.belief_type is Gaussian else f"a Gaussian or a {self.update.belief_type.__name__}"
+            raise TypeError(f"initial: expected {kinds}, got {type(initial).__name__}")
         if batch_size is not None and initial.batch_size != batch_size:
             raise ValueError(f"initial: expected batch size {batch_size}, got {initial.batch_size}")
         return initial
@@ -121,8 +141,7 @@ class Filter(nn.Module):
         reference: Tensor,
     ) -> dict[str, Tensor]:
         """Check the sequence inputs once; return the masks {m: [B, T] bool}, defaults filled in."""
-        if not isinstance(observations, Mapping) or not observations:
-            raise TypeError("observations: expected a non-empty mapping {modality: [B, T, Dz] tensor}")
+        first_observation(observations)
         sizes: dict[str, int] = {}
         for name, obs in observations.items():
             if name not in self.sensors:
@@ -157,6 +176,25 @@ class Filter(nn.Module):
             raise ValueError(f"actions: the process model takes no action, expected None, got shape {list(actions.shape)}")
         return full_masks
 
+    def _check_model_tensors(self, reference: Tensor) -> None:
+        """Raise unless the models' floating-point buffers and parameters share the data's dtype and device."""
+        models = [("process_model", self.process_model)] + [(f"sensors[{k!r}]", s) for k, s in self.sensors.items()]
+        for owner, model in models:
+            for kind, named in (("buffer", model.named_buffers()), ("parameter", model.named_parameters())):
+                for name, value in named:
+                    if value is None or not value.is_floating_point():
+                        continue
+                    if value.dtype != reference.dtype:
+                        raise ValueError(
+                            f"{owner}: expected dtype {reference.dtype} (that of initial and observations), "
+                            f"got {kind} {name!r} of dtype {value.dtype}"
+                        )
+                    if value.device != reference.device:
+                        raise ValueError(
+                            f"{owner}: expected device {reference.device} (that of initial and observations), "
+                            f"got {kind} {name!r} on {value.device}"
+                        )
+
     def forward(
         self,
         observations: Mapping[str, Tensor],
@@ -179,12 +217,21 @@ class Filter(nn.Module):
         """
         from .shared_kalman import can_share_covariance, shared_covariance_filter
 
-        first = next(iter(observations.values())) if isinstance(observations, Mapping) and observations else None
-        if not isinstance(first, Tensor) or first.dim() < 1:
-            raise TypeError("observations: expected a non-empty mapping {modality: [B, T, Dz] tensor}")
+        first_name, first = first_observation(observations)
         batch = first.shape[0]
+        if isinstance(initial, Gaussian):
+            # Before the covariance check, which cannot look at values on another device (e.g. 'meta').
+            for part in ("mean", "covariance"):
+                value = getattr(initial, part)
+                if isinstance(value, Tensor) and value.device != first.device:
+                    raise ValueError(
+                        f"initial.{part}: expected device {first.device} (that of observations[{first_name!r}]), "
+                        f"got {value.device}"
+                    )
         belief = self.initial_belief(initial, batch_size=batch, generator=generator)
-        full_masks = self.validate_inputs(observations, actions, masks, _reference(belief))
+        reference = _reference(belief)
+        full_masks = self.validate_inputs(observations, actions, masks, reference)
+        self._check_model_tensors(reference)
         if can_share_covariance(self, belief, full_masks):
             return shared_covariance_filter(self, belief, observations, actions, full_masks)
         return self._run_sequence(belief, observations, actions, full_masks, generator=generator, keep_samples=keep_samples)
@@ -203,9 +250,10 @@ class Filter(nn.Module):
         means, covs, samples, log_weights = [], [], [], []
         diagnostics: dict[str, list[Tensor]] = {}
         log_lik = None
+        step = self._stepper()
         start = time.perf_counter()
         for t in range(steps):
-            _, out = self.step(
+            _, out = step(
                 belief,
                 observations={k: v[:, t] for k, v in observations.items()},
                 masks={k: v[:, t] for k, v in masks.items()},
@@ -237,6 +285,24 @@ class Filter(nn.Module):
             diagnostics={k: torch.stack(v, dim=1) for k, v in diagnostics.items()},
             masks=masks,
         )
+
+
+def first_observation(observations: object) -> tuple[str, Tensor]:
+    """The first modality's name and tensor; raise unless ``observations`` is a non-empty mapping of
+    tensors with at least one sequence and one time step."""
+    if not isinstance(observations, Mapping) or not observations:
+        got = type(observations).__name__ if not isinstance(observations, Mapping) else "an empty mapping"
+        raise TypeError(f"observations: expected a non-empty mapping {{modality: [B, T, Dz] tensor}}, got {got}")
+    name, first = next(iter(observations.items()))
+    if not isinstance(first, Tensor):
+        raise TypeError(f"observations[{name!r}]: expected a torch.Tensor [B, T, Dz], got {type(first).__name__}")
+    if first.dim() >= 1 and first.shape[0] == 0:
+        raise ValueError(f"observations[{name!r}]: expected at least one sequence (B >= 1), got shape {list(first.shape)}")
+    if first.dim() >= 2 and first.shape[1] == 0:
+        raise ValueError(f"observations[{name!r}]: expected at least one time step (T >= 1), got shape {list(first.shape)}")
+    if first.dim() < 1:
+        raise ValueError(f"observations[{name!r}]: expected 3 dimensions [B, T, Dz], got shape {list(first.shape)}")
+    return name, first
 
 
 def _reference(belief: Belief) -> Tensor:

@@ -66,8 +66,9 @@ def _kf(task: Task, opts: FilterOptions) -> Filter:
 
 
 def _ekf(task: Task, opts: FilterOptions) -> Filter:
-    sensors = {name: as_nonlinear(s) for name, s in task.sensors.items()}
-    return Filter(as_nonlinear(task.process_model), sensors, update=KalmanUpdate())
+    # Linearises each model with its own ``linearize``: analytic for linear models (where the EKF
+    # is the KF and shares its covariance recursion), autodiff otherwise.
+    return Filter(task.process_model, task.sensors, update=KalmanUpdate())
 
 
 def _points(task: Task, opts: FilterOptions) -> MerweScaledSigmaPoints:

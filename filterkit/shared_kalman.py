@@ -1,9 +1,16 @@
 """The Kalman filter when the whole batch shares one linear model: one covariance recursion for all.
 
 With linear models, constant noise, one initial covariance and the same mask pattern for every
-sequence, the covariances and gains do not depend on the data. They are computed once (batch of
-one) and only the means are propagated for the whole batch: the same numbers as the general path,
-with a fraction of the kernels per step.
+sequence, the covariances and gains do not depend on the data. So:
+
+1. the covariance recursion runs once, on a batch of one, and stops recomputing once it has
+   reached its steady state (the posterior covariance no longer changes beyond round-off);
+2. each step's posterior mean is an affine map of the previous one,
+   ``m_t = T_t m_{t-1} + sum_m G_t^m y_t^m + L_t B a_t``, whose data terms are computed for all
+   steps in one batched product, leaving one matrix product per step in the recursion;
+3. innovations and the log-likelihood are evaluated for all steps at once afterwards.
+
+The numbers are those of the general path (to round-off), from a small fraction of the kernels.
 """
 
 from __future__ import annotations
@@ -14,16 +21,21 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
-from .beliefs import Gaussian
+from .beliefs import Gaussian, symmetrize
 from .prediction import LinearizedPrediction
 from .result import FilterResult
-from .rowwise import batched_noise
 from .updates.base import gaussian_log_density
 from .updates.kalman import KalmanUpdate, joseph_update
 
+# Relative change of the posterior covariance below which the recursion counts as converged:
+# a few units in the last place, so reusing the steady-state gain changes nothing measurable.
+_STEADY_RTOL = 16.0
+# Convergence is tested every few steps only: each test reads a value back to the host.
+_STEADY_CHECK_EVERY = 8
+
 
 def can_share_covariance(filt, belief, masks: Mapping[str, Tensor]) -> bool:
-    """True when the fast path gives exactly the general path's numbers (checked once, at the boundary)."""
+    """True when the fast path gives the general path's numbers (checked once, at the boundary)."""
     if type(filt.update) is not KalmanUpdate or type(filt.prediction) is not LinearizedPrediction:
         return False
     if not isinstance(belief, Gaussian) or not filt.process_model.is_linear:
@@ -36,64 +48,129 @@ def can_share_covariance(filt, belief, masks: Mapping[str, Tensor]) -> bool:
     return all(bool((mask == mask[:1]).all()) for mask in masks.values())
 
 
+class _SharedRecursion:
+    """The data-independent half: covariances, gains and the affine mean maps of every step."""
+
+    def __init__(self, filt, reference: Tensor, obs_names: list[str], action: Tensor | None) -> None:
+        process = filt.process_model
+        self.dim = process.state_dim
+        zero = torch.zeros(1, self.dim, dtype=reference.dtype, device=reference.device)
+        self.transition = process.jacobian(zero, action)[0]
+        self.process_noise = process.noise_covariance(zero, action).reshape(self.dim, self.dim)
+        self.control = process.B if getattr(process, "B", None) is not None else None
+        self.sensors = {name: filt.sensors[name] for name in obs_names}
+        self.obs_matrix = {name: s.jacobian(zero)[0] for name, s in self.sensors.items()}
+        self.obs_noise = {name: s.noise_covariance(zero).reshape(1, s.obs_dim, s.obs_dim) for name, s in self.sensors.items()}
+        self.eye = torch.eye(self.dim, dtype=reference.dtype, device=reference.device)
+        self.zero = zero
+
+    def step(self, cov: Tensor, present: tuple[bool, ...]) -> dict:
+        """One step from the posterior covariance [1, D, D]; ``present`` says which sensors update."""
+        A = self.transition
+        cov = symmetrize(A @ cov @ A.mT + self.process_noise)
+        mean_map, control_map = A, self.eye
+        obs_maps: dict[str, Tensor] = {}
+        gains: dict[str, Tensor] = {}
+        innovation_covs: dict[str, Tensor] = {}
+        for (name, H), here in zip(self.obs_matrix.items(), present):
+            if not here:
+                continue
+            residual = torch.zeros(1, H.shape[0], dtype=cov.dtype, device=cov.device)
+            post, gain, innovation_cov, _ = joseph_update(Gaussian(self.zero, cov), residual, H.unsqueeze(0), self.obs_noise[name])
+            cov = post.covariance
+            contraction = self.eye - gain[0] @ H
+            mean_map, control_map = contraction @ mean_map, contraction @ control_map
+            obs_maps = {k: contraction @ v for k, v in obs_maps.items()}
+            obs_maps[name] = gain[0]
+            gains[name], innovation_covs[name] = gain[0], innovation_cov[0]
+        return {
+            "cov": cov,
+            "mean_map": mean_map,
+            "control_map": control_map,
+            "obs_maps": obs_maps,
+            "gains": gains,
+            "innovation_covs": innovation_covs,
+        }
+
+
+def _stack_per_sensor(records: list[dict], key: str, name: str, shape: tuple[int, int], like: Tensor, fill: float) -> Tensor:
+    """[T, *shape]: the per-step matrices of ``name`` under ``key``, ``fill`` where it was absent."""
+    blank = torch.full(shape, fill, dtype=like.dtype, device=like.device)
+    return torch.stack([r[key].get(name, blank) for r in records])
+
+
 def shared_covariance_filter(
     filt, belief: Gaussian, observations: Mapping[str, Tensor], actions: Tensor | None, masks: Mapping[str, Tensor]
 ) -> FilterResult:
     """Run the Kalman filter with one covariance recursion shared by the batch (see module docs)."""
-    process = filt.process_model
-    sensors = {name: sensor for name, sensor in filt.sensors.items() if name in observations}
-    steps = next(iter(observations.values())).shape[1]
-    present = {name: masks[name][0].tolist() for name in sensors}  # one host sync, before the loop
+    names = [name for name in filt.sensors if name in observations]
+    steps = observations[names[0]].shape[1]
+    pattern = [tuple(p) for p in zip(*(masks[name][0].tolist() for name in names))]  # one host read
     # Masked observations may hold NaN: zero them so no NaN reaches values or gradients.
-    observations = {name: torch.where(masks[name].unsqueeze(-1), observations[name], 0.0) for name in sensors}
-    zero = belief.mean[:1]
+    obs = {name: torch.where(masks[name].unsqueeze(-1), observations[name], 0.0) for name in names}
     start = time.perf_counter()
+    recursion = _SharedRecursion(filt, belief.mean, names, None if actions is None else actions[:1, 0])
+    records: list[dict] = []
     cov = belief.covariance[:1]
-    mean = belief.mean
-    means, covs = [], []
-    gains: dict[str, list[Tensor]] = {name: [] for name in sensors}
-    innovation_covs: dict[str, list[Tensor]] = {name: [] for name in sensors}
-    innovations: dict[str, list[Tensor]] = {name: [] for name in sensors}
+    steady: dict | None = None
     for t in range(steps):
-        jac = process.jacobian(zero, None if actions is None else actions[:1, t])
-        cov = jac @ cov @ jac.mT + process.noise_covariance(zero)
-        cov = 0.5 * (cov + cov.mT)
-        mean = process(mean, None if actions is None else actions[:, t])
-        for name, sensor in sensors.items():
-            residual = observations[name][:, t] - sensor(mean)
-            if present[name][t]:
-                jac_h = sensor.jacobian(zero)
-                noise = batched_noise(sensor.noise_covariance(zero), 1)
-                shared, gain, innovation_cov = joseph_update(Gaussian(zero, cov), residual[:1], jac_h, noise)
-                cov = shared.covariance
-                mean = mean + residual @ gain[0].mT
-            else:
-                gain = torch.zeros(1, process.state_dim, sensor.obs_dim, dtype=cov.dtype, device=cov.device)
-                innovation_cov = torch.full((1, sensor.obs_dim, sensor.obs_dim), float("nan"), dtype=cov.dtype, device=cov.device)
-            gains[name].append(gain[0])
-            innovation_covs[name].append(innovation_cov[0])
-            innovations[name].append(residual)
+        if steady is not None and pattern[t] == pattern[t - 1]:
+            records.append(steady)
+            continue
+        record = recursion.step(cov, pattern[t])
+        if t % _STEADY_CHECK_EVERY == 0 and t > 0 and pattern[t] == pattern[t - 1]:
+            change = (record["cov"] - cov).abs().max()
+            scale = record["cov"].abs().max() * torch.finfo(cov.dtype).eps * _STEADY_RTOL
+            steady = record if bool(change <= scale) else None
+        else:
+            steady = None
+        cov = record["cov"]
+        records.append(record)
+
+    # The data terms of every step's affine mean map, in one batched product each.
+    dim = recursion.dim
+    offsets = torch.zeros(belief.mean.shape[0], steps, dim, dtype=cov.dtype, device=cov.device)
+    for name in names:
+        sensor = recursion.sensors[name]
+        maps = _stack_per_sensor(records, "obs_maps", name, (dim, sensor.obs_dim), cov, 0.0)
+        offsets = offsets + torch.einsum("tdz,btz->btd", maps, obs[name])
+    if actions is not None and recursion.control is not None:
+        control = torch.stack([r["control_map"] for r in records]) @ recursion.control  # [T, D, Da]
+        offsets = offsets + torch.einsum("tdk,btk->btd", control, actions)
+    mean_maps = torch.stack([r["mean_map"] for r in records])  # [T, D, D]
+    mean = belief.mean
+    means = []
+    for t in range(steps):
+        mean = torch.addmm(offsets[:, t], mean, mean_maps[t].T)
         means.append(mean)
-        covs.append(cov[0])
-    elapsed = time.perf_counter() - start
-    batch = mean.shape[0]
+    means_t = torch.stack(means, dim=1)
+
+    # Innovations of every sensor at every step, from the priors (vectorised over time).
+    batch = means_t.shape[0]
+    previous = torch.cat([belief.mean.unsqueeze(1), means_t[:, :-1]], dim=1).reshape(batch * steps, dim)
+    step_actions = None if actions is None else actions.reshape(batch * steps, -1)
+    running = filt.process_model(previous, step_actions).reshape(batch, steps, dim)
     diagnostics: dict[str, Tensor] = {}
-    log_lik = torch.zeros(batch, dtype=mean.dtype, device=mean.device)
-    for name in sensors:
-        innovation = torch.stack(innovations[name], dim=1)  # [B, T, Dz]
-        s = torch.stack(innovation_covs[name])  # [T, Dz, Dz]
-        mask = masks[name]
+    log_lik = torch.zeros(batch, dtype=cov.dtype, device=cov.device)
+    for name in names:
+        sensor = recursion.sensors[name]
+        innovation = obs[name] - sensor(running.reshape(batch * steps, dim)).reshape(batch, steps, -1)
+        gains = _stack_per_sensor(records, "gains", name, (dim, sensor.obs_dim), cov, 0.0)
+        s = _stack_per_sensor(records, "innovation_covs", name, (sensor.obs_dim, sensor.obs_dim), cov, float("nan"))
+        running = running + torch.einsum("tdz,btz->btd", gains, innovation)
         # Masked steps hold NaN innovation covariances; give the density a harmless identity there.
-        eye = torch.eye(s.shape[-1], dtype=s.dtype, device=s.device)
-        s_safe = torch.where(mask[0].reshape(-1, 1, 1), s, eye)
-        step_ll = gaussian_log_density(innovation, s_safe.unsqueeze(0))
-        log_lik = log_lik + torch.where(mask, step_ll, torch.zeros_like(step_ll)).sum(dim=1)
+        here = torch.tensor([p[names.index(name)] for p in pattern], device=cov.device)
+        eye = torch.eye(sensor.obs_dim, dtype=cov.dtype, device=cov.device)
+        step_ll = gaussian_log_density(innovation, torch.where(here.reshape(-1, 1, 1), s, eye).unsqueeze(0))
+        log_lik = log_lik + torch.where(here, step_ll, torch.zeros_like(step_ll)).sum(dim=1)
         diagnostics[f"innovation/{name}"] = innovation
         diagnostics[f"innovation_covariance/{name}"] = s.unsqueeze(0).expand(batch, -1, -1, -1)
-        diagnostics[f"gain/{name}"] = torch.stack(gains[name]).unsqueeze(0).expand(batch, -1, -1, -1)
+        diagnostics[f"gain/{name}"] = gains.unsqueeze(0).expand(batch, -1, -1, -1)
+    covariances = torch.stack([r["cov"][0] for r in records])
+    elapsed = time.perf_counter() - start
     return FilterResult(
-        means=torch.stack(means, dim=1),
-        covariances=torch.stack(covs).unsqueeze(0).expand(batch, -1, -1, -1),
+        means=means_t,
+        covariances=covariances.unsqueeze(0).expand(batch, -1, -1, -1),
         step_time_s=elapsed / max(steps, 1),
         log_likelihood=log_lik,
         diagnostics=diagnostics,

@@ -53,9 +53,9 @@ class MerweScaledSigmaPoints:
         Returns ``(mean [B, Do], covariance [B, Do, Do] (+ noise), deviations [B, S, Do])``.
         """
         wm, wc = self.weights(points)
-        mean = torch.einsum("s,bsd->bd", wm, points)
+        mean = wm @ points  # [S] @ [B, S, Do] -> [B, Do]
         deviations = points - mean.unsqueeze(1)
-        covariance = torch.einsum("s,bsi,bsj->bij", wc, deviations, deviations)
+        covariance = (deviations * wc[:, None]).mT @ deviations
         if noise is not None:
             covariance = covariance + noise
         return mean, covariance, deviations

@@ -34,6 +34,8 @@ def autodiff_linearize(
     differentiable = torch.is_grad_enabled()
     value = fn(state, *row_inputs)
     out_dim = value.shape[-1]
+    # Keep the Jacobian's graph only where something upstream (state, parameters) needs it.
+    differentiable = differentiable and value.requires_grad
     with torch.enable_grad():
         repeated_state = state.repeat(out_dim, 1)
         if not repeated_state.requires_grad:

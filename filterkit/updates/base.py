@@ -22,6 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from ..beliefs import Belief, Gaussian
+from ..linalg import spd_inverse_logdet
 from ..models.base import MeasurementModel
 from ..prediction import PredictionRule
 
@@ -92,22 +93,22 @@ class UpdateRule(nn.Module):
         return UpdateOutput(belief, log_lik, diagnostics)
 
 
+def log_density_from_inverse(residual: Tensor, inverse: Tensor, log_det: Tensor) -> Tensor:
+    """log N(residual; 0, S) given ``S^-1`` [..., Dz, Dz] and ``log det S`` [...]; batch axes broadcast."""
+    maha = (residual.unsqueeze(-2) @ inverse @ residual.unsqueeze(-1))[..., 0, 0]
+    return -0.5 * (maha + log_det + residual.shape[-1] * math.log(2.0 * math.pi))
+
+
 def gaussian_log_density(residual: Tensor, covariance: Tensor) -> Tensor:
     """log N(residual; 0, covariance) for ``residual`` [..., Dz] and ``covariance`` [..., Dz, Dz].
 
-    Batch axes broadcast (one factor can serve many residuals); returns [...].
+    Batch axes broadcast (one covariance can serve many residuals, e.g. particles); returns [...].
     """
-    chol = torch.linalg.cholesky(covariance)
-    # Invert the (small) factor once and whiten with a broadcast product: a triangular solve
-    # broadcast over many residuals (particles) is several times slower.
-    eye = torch.eye(chol.shape[-1], dtype=chol.dtype, device=chol.device)
-    chol_inv = torch.linalg.solve_triangular(chol, eye, upper=False)
-    white = (chol_inv @ residual.unsqueeze(-1)).squeeze(-1)
-    log_det = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
-    return -0.5 * ((white**2).sum(-1) + log_det + residual.shape[-1] * math.log(2.0 * math.pi))
+    inverse, log_det = spd_inverse_logdet(covariance)
+    return log_density_from_inverse(residual, inverse, log_det)
 
 
-def gain_from_cross_covariance(cross: Tensor, innovation_cov: Tensor) -> Tensor:
-    """``K = P_xz S^-1`` [B, D, Dz] via a Cholesky solve (S symmetric positive definite)."""
-    chol = torch.linalg.cholesky(innovation_cov)
-    return torch.cholesky_solve(cross.mT, chol).mT
+def gain_and_log_density(cross: Tensor, innovation_cov: Tensor, residual: Tensor) -> tuple[Tensor, Tensor]:
+    """Gain ``K = P_xz S^-1`` [B, D, Dz] and log N(residual; 0, S) [B], from one inverse of S."""
+    inverse, log_det = spd_inverse_logdet(innovation_cov)
+    return cross @ inverse, log_density_from_inverse(residual, inverse, log_det)

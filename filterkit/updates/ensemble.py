@@ -10,7 +10,7 @@ from ..beliefs import Ensemble, Gaussian, symmetrize
 from ..models.base import MeasurementModel
 from ..prediction import SamplePrediction
 from ..rowwise import apply_rowwise, batched_noise
-from .base import UpdateOutput, UpdateRule, gain_from_cross_covariance, gaussian_log_density
+from .base import UpdateOutput, UpdateRule, gain_and_log_density
 
 
 class EnsembleKalmanUpdate(UpdateRule):
@@ -43,14 +43,14 @@ class EnsembleKalmanUpdate(UpdateRule):
         predicted = projected.mean(1)
         dz = projected - predicted.unsqueeze(1)
         innovation_cov = symmetrize(dz.mT @ dz / (count - 1) + noise)
-        gain = gain_from_cross_covariance(dx.mT @ dz / (count - 1), innovation_cov)
+        residual = observation - predicted
+        gain, log_density = gain_and_log_density(dx.mT @ dz / (count - 1), innovation_cov, residual)
         chol = torch.linalg.cholesky(noise)
         perturbation = torch.randn(projected.shape, dtype=members.dtype, device=members.device, generator=generator)
         perturbed = observation.unsqueeze(1) + perturbation @ chol.mT
         updated = members + (perturbed - projected) @ gain.mT
-        residual = observation - predicted
         return UpdateOutput(
             Ensemble(updated),
-            gaussian_log_density(residual, innovation_cov),
+            log_density,
             {"innovation": residual, "innovation_covariance": innovation_cov, "gain": gain},
         )

@@ -9,24 +9,27 @@ from ..beliefs import Gaussian, symmetrize
 from ..models.base import MeasurementModel
 from ..prediction import LinearizedPrediction
 from ..rowwise import batched_noise
-from .base import UpdateOutput, UpdateRule, gain_from_cross_covariance, gaussian_log_density
+from .base import UpdateOutput, UpdateRule, gain_and_log_density
 
 
-def joseph_update(prior: Gaussian, residual: Tensor, jac: Tensor, noise: Tensor) -> tuple[Gaussian, Tensor, Tensor]:
+def joseph_update(
+    prior: Gaussian, residual: Tensor, jac: Tensor, noise: Tensor
+) -> tuple[Gaussian, Tensor, Tensor, Tensor]:
     """One Joseph-form update given residual [B, Dz], H [B, Dz, D] and R [B, Dz, Dz].
 
-    Returns the posterior, the gain K [B, D, Dz] and the innovation covariance S [B, Dz, Dz]. The
+    Returns the posterior, the gain K [B, D, Dz], the innovation covariance S [B, Dz, Dz] and the
+    log-density of the residual under S [B]. The
     Joseph form ``(I - K H) P (I - K H)^T + K R K^T`` stays positive definite under round-off,
     unlike ``P - K S K^T``.
     """
     p_ht = prior.covariance @ jac.mT
     innovation_cov = symmetrize(jac @ p_ht + noise)
-    gain = gain_from_cross_covariance(p_ht, innovation_cov)
+    gain, log_density = gain_and_log_density(p_ht, innovation_cov, residual)
     mean = prior.mean + (gain @ residual.unsqueeze(-1)).squeeze(-1)
     eye = torch.eye(prior.dim, dtype=jac.dtype, device=jac.device)
     i_kh = eye - gain @ jac
     cov = i_kh @ prior.covariance @ i_kh.mT + gain @ noise @ gain.mT
-    return Gaussian(mean, symmetrize(cov)), gain, innovation_cov
+    return Gaussian(mean, symmetrize(cov)), gain, innovation_cov, log_density
 
 
 class KalmanUpdate(UpdateRule):
@@ -39,9 +42,9 @@ class KalmanUpdate(UpdateRule):
         predicted, jac = sensor.linearize(prior.mean)
         noise = batched_noise(sensor.noise_covariance(prior.mean), prior.batch_size)
         residual = observation - predicted
-        posterior, gain, innovation_cov = joseph_update(prior, residual, jac, noise)
+        posterior, gain, innovation_cov, log_density = joseph_update(prior, residual, jac, noise)
         return UpdateOutput(
             posterior,
-            gaussian_log_density(residual, innovation_cov),
+            log_density,
             {"innovation": residual, "innovation_covariance": innovation_cov, "gain": gain},
         )

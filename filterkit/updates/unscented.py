@@ -9,7 +9,7 @@ from ..models.base import MeasurementModel
 from ..prediction import UnscentedPrediction
 from ..rowwise import apply_rowwise, batched_noise
 from ..sigma_points import MerweScaledSigmaPoints
-from .base import UpdateOutput, UpdateRule, gain_from_cross_covariance, gaussian_log_density
+from .base import UpdateOutput, UpdateRule, gain_and_log_density
 
 
 class UnscentedUpdate(UpdateRule):
@@ -45,12 +45,12 @@ class UnscentedUpdate(UpdateRule):
         _, wc = points.weights(sigmas)
         dx = sigmas - prior.mean.unsqueeze(1)
         cross = (dx * wc[:, None]).mT @ dz
-        gain = gain_from_cross_covariance(cross, innovation_cov)
         residual = observation - predicted
+        gain, log_density = gain_and_log_density(cross, innovation_cov, residual)
         mean = prior.mean + (gain @ residual.unsqueeze(-1)).squeeze(-1)
         cov = symmetrize(prior.covariance - gain @ innovation_cov @ gain.mT)
         return UpdateOutput(
             Gaussian(mean, cov),
-            gaussian_log_density(residual, innovation_cov),
+            log_density,
             {"innovation": residual, "innovation_covariance": innovation_cov, "gain": gain},
         )
