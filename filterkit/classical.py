@@ -101,8 +101,15 @@ class FilterpyFilter:
         initial: Gaussian,
         actions: Tensor | None = None,
         masks: Mapping[str, Tensor] | None = None,
+        generator: torch.Generator | None = None,
+        keep_samples: bool = False,
     ) -> FilterResult:
-        """Same arguments and result as :meth:`filterkit.Filter.forward` (float64 numpy inside)."""
+        """Same arguments and result as :meth:`filterkit.Filter.forward` (float64 numpy inside).
+
+        ``generator`` and ``keep_samples`` are accepted so that code can call any filter the same
+        way; filterpy draws from numpy's global generator instead (see the EnKF adapter's ``seed``)
+        and keeps no samples.
+        """
         _, first = first_observation(observations)
         batch = first.shape[0]
         init = self._checker.initial_belief(initial, batch_size=batch)
@@ -253,7 +260,7 @@ class FilterpyEnsembleKalmanFilter(FilterpyFilter):
             raise ValueError(f"seed: expected an integer or None, got {seed!r}")
         self.ensemble_size, self.seed = ensemble_size, seed
 
-    def __call__(self, observations, *, initial, actions=None, masks=None) -> FilterResult:
+    def __call__(self, observations, *, initial, actions=None, masks=None, generator=None, keep_samples=False) -> FilterResult:
         if self.seed is not None:
             np.random.seed(self.seed)
         return super().__call__(observations, initial=initial, actions=actions, masks=masks)

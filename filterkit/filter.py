@@ -48,6 +48,9 @@ class Filter(nn.Module):
         sensors: one measurement model or {modality: model}.
         update: the gain (:class:`~filterkit.KalmanUpdate`, :class:`~filterkit.UnscentedUpdate`, ...).
         prediction: overrides the update rule's default prediction.
+        encoders: {modality: module} for learned sensors: each maps raw observations [N, ...]
+            (vectors or images) to ``(z [N, Dz], R [N, Dz, Dz])``, the observation the update
+            fuses through ``sensors[modality]`` and its heteroscedastic noise for that step.
         compile: run each step through ``torch.compile`` (the first call pays the compilation;
             it pays off for sigma-point filters over large batches, see docs/performance.md, and
             not for autodiff linearisation, whose backward pass breaks the compiled graph).
@@ -60,6 +63,7 @@ class Filter(nn.Module):
         *,
         update: UpdateRule,
         prediction: PredictionRule | None = None,
+        encoders: Mapping[str, nn.Module] | None = None,
         compile: bool = False,
     ) -> None:
         super().__init__()
@@ -76,7 +80,10 @@ class Filter(nn.Module):
                     f"got {sensor.state_dim}"
                 )
         self.update = update
-        self.prediction = prediction if prediction is not None else update.default_prediction()
+        if prediction is None:
+            update.prepare(process_model.state_dim)
+            prediction = update.default_prediction()
+        self.prediction = prediction
         for owner, rule in (("update", self.update), ("prediction", self.prediction)):
             points = getattr(rule, "sigma_points", None)
             if points is not None and getattr(points, "dim", process_model.state_dim) != process_model.state_dim:
@@ -84,6 +91,10 @@ class Filter(nn.Module):
                     f"{owner}.sigma_points: expected points for state dimension {process_model.state_dim} "
                     f"(the process model's), got {points.dim}"
                 )
+        self.encoders = nn.ModuleDict(dict(encoders or {}))
+        for name in self.encoders:
+            if name not in self.sensors:
+                raise ValueError(f"encoders: expected modalities among {list(self.sensors)}, got {name!r}")
         self.compile = bool(compile)
         self._compiled_step = None
 
@@ -121,17 +132,45 @@ class Filter(nn.Module):
         masks: Mapping[str, Tensor] | None = None,
         action: Tensor | None = None,
         generator: torch.Generator | None = None,
+        noises: Mapping[str, Tensor] | None = None,
     ) -> tuple[Belief, UpdateOutput]:
         """One time step: predict with ``action`` [B, Da], then fuse ``observations`` {m: [B, Dz]}.
 
         Returns ``(prior, update output)``; the posterior is ``output.belief``. Masks {m: [B] bool}
-        default to all true. The per-step call does no validation (it is the hot path); the
-        sequence call validates once.
+        default to all true; ``noises`` {m: [B, Dz, Dz]} replace the sensors' R for this step.
+        Observations here are already encoded (see :meth:`encode`). The per-step call does no
+        validation (it is the hot path); the sequence call validates once.
         """
         prior = self.prediction(belief, self.process_model, action, generator=generator)
         if masks is None:
             masks = {name: torch.ones(obs.shape[0], dtype=torch.bool, device=obs.device) for name, obs in observations.items()}
-        return prior, self.update(prior, observations, masks, self.sensors, generator=generator)
+        return prior, self.update(prior, observations, masks, self.sensors, generator=generator, noises=noises)
+
+    def encode(
+        self, observations: Mapping[str, Tensor], masks: Mapping[str, Tensor] | None = None
+    ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """Run the learned encoders over whole sequences, all steps in one batched pass.
+
+        ``observations`` {m: [B, T, ...]} -> ``({m: [B, T, Dz]}, {m: [B, T, Dz, Dz]})``; modalities
+        without an encoder pass through and get no noise entry. Masked steps are zeroed first so
+        that NaN placeholders reach neither the encoder's values nor its gradients.
+        """
+        encoded, noises = dict(observations), {}
+        for name, encoder in self.encoders.items():
+            if name not in observations:
+                continue
+            raw = observations[name]
+            if not isinstance(raw, Tensor) or raw.dim() < 3:
+                got = list(raw.shape) if isinstance(raw, Tensor) else type(raw).__name__
+                raise ValueError(f"observations[{name!r}]: expected raw observations [B, T, ...], got {got}")
+            if masks is not None and name in masks:
+                keep = masks[name].reshape(masks[name].shape + (1,) * (raw.dim() - 2))
+                raw = torch.where(keep, raw, torch.zeros((), dtype=raw.dtype, device=raw.device))
+            batch, steps = raw.shape[:2]
+            z, noise = encoder.encode(raw.reshape(batch * steps, *raw.shape[2:]))
+            encoded[name] = z.reshape(batch, steps, z.shape[-1])
+            noises[name] = noise.reshape(batch, steps, *noise.shape[-2:])
+        return encoded, noises
 
     def validate_inputs(
         self,
@@ -230,11 +269,14 @@ class Filter(nn.Module):
                     )
         belief = self.initial_belief(initial, batch_size=batch, generator=generator)
         reference = _reference(belief)
+        observations, noises = self.encode(observations, masks)
         full_masks = self.validate_inputs(observations, actions, masks, reference)
         self._check_model_tensors(reference)
-        if can_share_covariance(self, belief, full_masks):
+        if not noises and can_share_covariance(self, belief, full_masks):
             return shared_covariance_filter(self, belief, observations, actions, full_masks)
-        return self._run_sequence(belief, observations, actions, full_masks, generator=generator, keep_samples=keep_samples)
+        return self._run_sequence(
+            belief, observations, actions, full_masks, noises=noises, generator=generator, keep_samples=keep_samples
+        )
 
     def _run_sequence(
         self,
@@ -243,6 +285,7 @@ class Filter(nn.Module):
         actions: Tensor | None,
         masks: dict[str, Tensor],
         *,
+        noises: Mapping[str, Tensor],
         generator: torch.Generator | None,
         keep_samples: bool,
     ) -> FilterResult:
@@ -259,6 +302,7 @@ class Filter(nn.Module):
                 masks={k: v[:, t] for k, v in masks.items()},
                 action=None if actions is None else actions[:, t],
                 generator=generator,
+                noises={k: v[:, t] for k, v in noises.items()},
             )
             belief = out.belief
             means.append(belief.mean)

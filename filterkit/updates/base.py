@@ -8,6 +8,8 @@ One call signature for all of them::
 * ``observations``: {modality: [B, Dz]} for this time step.
 * ``masks``: {modality: [B] bool}; where false the modality is absent and has no influence at all.
 * ``sensors``: {modality: MeasurementModel}.
+* ``noises`` (optional): {modality: [B, Dz, Dz]} measurement noise for this step, replacing the
+  sensor's own R (learned sensor encoders predict it from the raw observation).
 
 Modalities are fused one after the other in the order of ``sensors``.
 """
@@ -44,6 +46,10 @@ class UpdateRule(nn.Module):
 
     belief_type: type = Gaussian
 
+    def prepare(self, state_dim: int) -> None:
+        """Called by the Filter before :meth:`default_prediction`, with the state dimension, so a
+        rule can build defaults that depend on it (the unscented rule's sigma points)."""
+
     def default_prediction(self) -> PredictionRule:  # pragma: no cover - abstract
         """The prediction rule that matches this update's belief."""
         raise NotImplementedError
@@ -53,9 +59,21 @@ class UpdateRule(nn.Module):
         return initial
 
     def update_one(
-        self, prior: Belief, observation: Tensor, sensor: MeasurementModel, *, generator: torch.Generator | None
+        self,
+        prior: Belief,
+        observation: Tensor,
+        sensor: MeasurementModel,
+        *,
+        generator: torch.Generator | None,
+        noise: Tensor | None = None,
+        modality: str = "",
     ) -> UpdateOutput:  # pragma: no cover - abstract
-        """Fuse one modality's observation [B, Dz] into ``prior``, for every batch element."""
+        """Fuse one modality's observation [B, Dz] into ``prior``, for every batch element.
+
+        ``noise`` [B, Dz, Dz], when given, replaces the sensor's own R for this step (a learned,
+        heteroscedastic R predicted from the raw observation by a sensor encoder). ``modality`` is
+        the sensor's name, for rules that own per-modality parts (learned likelihoods).
+        """
         raise NotImplementedError
 
     def finish(self, posterior: Belief, *, generator: torch.Generator | None) -> tuple[Belief, dict[str, Tensor]]:
@@ -70,7 +88,9 @@ class UpdateRule(nn.Module):
         sensors: Mapping[str, MeasurementModel],
         *,
         generator: torch.Generator | None = None,
+        noises: Mapping[str, Tensor] | None = None,
     ) -> UpdateOutput:
+        noises = noises or {}
         belief = prior
         log_lik = None
         diagnostics: dict[str, Tensor] = {}
@@ -81,7 +101,7 @@ class UpdateRule(nn.Module):
             # A masked observation may hold NaN; keep it out of the arithmetic so that neither the
             # values nor the gradients of the discarded branch can turn into NaN.
             observation = torch.where(mask.unsqueeze(-1), observations[name], torch.zeros_like(observations[name]))
-            out = self.update_one(belief, observation, sensor, generator=generator)
+            out = self.update_one(belief, observation, sensor, generator=generator, noise=noises.get(name), modality=name)
             belief = out.belief.where(mask, belief)
             if out.log_likelihood is not None:
                 step = torch.where(mask, out.log_likelihood, torch.zeros_like(out.log_likelihood))
@@ -112,3 +132,9 @@ def gain_and_log_density(cross: Tensor, innovation_cov: Tensor, residual: Tensor
     """Gain ``K = P_xz S^-1`` [B, D, Dz] and log N(residual; 0, S) [B], from one inverse of S."""
     inverse, log_det = spd_inverse_logdet(innovation_cov)
     return cross @ inverse, log_density_from_inverse(residual, inverse, log_det)
+
+
+def measurement_noise(sensor: MeasurementModel, prior_mean: Tensor, noise: Tensor | None) -> Tensor:
+    """This step's R as [B, Dz, Dz]: the given ``noise`` if any, else the sensor's own at the prior mean."""
+    value = sensor.noise_covariance(prior_mean) if noise is None else noise
+    return value.expand(prior_mean.shape[0], *value.shape[-2:])

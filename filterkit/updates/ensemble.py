@@ -9,8 +9,8 @@ from .._checks import check_positive_int
 from ..beliefs import Ensemble, Gaussian, symmetrize
 from ..models.base import MeasurementModel
 from ..prediction import SamplePrediction
-from ..rowwise import apply_rowwise, batched_noise
-from .base import UpdateOutput, UpdateRule, gain_and_log_density
+from ..rowwise import apply_rowwise
+from .base import UpdateOutput, UpdateRule, gain_and_log_density, measurement_noise
 
 
 class EnsembleKalmanUpdate(UpdateRule):
@@ -34,11 +34,13 @@ class EnsembleKalmanUpdate(UpdateRule):
     def initial_belief(self, initial: Gaussian, *, generator=None) -> Ensemble:
         return initial.to_ensemble(self.ensemble_size, generator=generator)
 
-    def update_one(self, prior: Ensemble, observation: Tensor, sensor: MeasurementModel, *, generator=None) -> UpdateOutput:
+    def update_one(
+        self, prior: Ensemble, observation: Tensor, sensor: MeasurementModel, *, generator=None, noise: Tensor | None = None, modality: str = ""
+    ) -> UpdateOutput:
         members = prior.members
         count = prior.size
         projected = apply_rowwise(sensor, members, with_action=False)  # [B, E, Dz]
-        noise = batched_noise(sensor.noise_covariance(prior.mean), prior.batch_size)
+        noise = measurement_noise(sensor, prior.mean, noise)
         dx = members - members.mean(1, keepdim=True)
         predicted = projected.mean(1)
         dz = projected - predicted.unsqueeze(1)

@@ -8,8 +8,7 @@ from torch import Tensor
 from ..beliefs import Gaussian, symmetrize
 from ..models.base import MeasurementModel
 from ..prediction import LinearizedPrediction
-from ..rowwise import batched_noise
-from .base import UpdateOutput, UpdateRule, gain_and_log_density
+from .base import UpdateOutput, UpdateRule, gain_and_log_density, measurement_noise
 
 
 def joseph_update(
@@ -38,9 +37,11 @@ class KalmanUpdate(UpdateRule):
     def default_prediction(self) -> LinearizedPrediction:
         return LinearizedPrediction()
 
-    def update_one(self, prior: Gaussian, observation: Tensor, sensor: MeasurementModel, *, generator=None) -> UpdateOutput:
+    def update_one(
+        self, prior: Gaussian, observation: Tensor, sensor: MeasurementModel, *, generator=None, noise: Tensor | None = None, modality: str = ""
+    ) -> UpdateOutput:
         predicted, jac = sensor.linearize(prior.mean)
-        noise = batched_noise(sensor.noise_covariance(prior.mean), prior.batch_size)
+        noise = measurement_noise(sensor, prior.mean, noise)
         residual = observation - predicted
         posterior, gain, innovation_cov, log_density = joseph_update(prior, residual, jac, noise)
         return UpdateOutput(

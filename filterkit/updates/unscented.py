@@ -7,9 +7,9 @@ from torch import Tensor
 from ..beliefs import Gaussian, symmetrize
 from ..models.base import MeasurementModel
 from ..prediction import UnscentedPrediction
-from ..rowwise import apply_rowwise, batched_noise
+from ..rowwise import apply_rowwise
 from ..sigma_points import MerweScaledSigmaPoints
-from .base import UpdateOutput, UpdateRule, gain_and_log_density
+from .base import UpdateOutput, UpdateRule, gain_and_log_density, measurement_noise
 
 
 class UnscentedUpdate(UpdateRule):
@@ -30,16 +30,21 @@ class UnscentedUpdate(UpdateRule):
             raise ValueError(f"sigma_points: expected points for state dimension {dim}, got {self.sigma_points.dim}")
         return self.sigma_points
 
+    def prepare(self, state_dim: int) -> None:
+        self._points(state_dim)
+
     def default_prediction(self) -> UnscentedPrediction:
         if self.sigma_points is None:
             raise ValueError("sigma_points: UnscentedUpdate needs sigma points to build its prediction; pass them")
         return UnscentedPrediction(self.sigma_points)
 
-    def update_one(self, prior: Gaussian, observation: Tensor, sensor: MeasurementModel, *, generator=None) -> UpdateOutput:
+    def update_one(
+        self, prior: Gaussian, observation: Tensor, sensor: MeasurementModel, *, generator=None, noise: Tensor | None = None, modality: str = ""
+    ) -> UpdateOutput:
         points = self._points(prior.dim)
         sigmas = points.points(prior.mean, prior.covariance)
         projected = apply_rowwise(sensor, sigmas, with_action=False)
-        noise = batched_noise(sensor.noise_covariance(prior.mean), prior.batch_size)
+        noise = measurement_noise(sensor, prior.mean, noise)
         predicted, innovation_cov, dz = points.transform(projected, noise=noise)
         innovation_cov = symmetrize(innovation_cov)
         _, wc = points.weights(sigmas)

@@ -1,0 +1,237 @@
+"""Differentiable filters over one shared learned process model: dEKF, DPF, dPF-M-lrn, dEnKF.
+
+Each named filter is a :class:`~filterkit.Filter` whose process model is the *same object* for
+all of them (or an exact copy, under the end-to-end protocol), with learned sensor encoders and
+one update rule that differs:
+
+* ``dekf``  -- Kalman gain, autodiff Jacobians of the learned model, learned Q and R, Joseph form.
+* ``denkf`` -- ensemble Kalman gain, learned R from the encoder, reparameterised perturbations.
+* ``dpf``   -- particle reweighting by a learned likelihood l(z, x), soft resampling (alpha 0.05).
+* ``dpf-m-lrn`` -- the DPF with its own learned heteroscedastic process noise, trained with the
+  mixture NLL of the true state under the particle set (Kloss et al.'s "M-lrn").
+
+:class:`DifferentiableFilter` adds what training needs (the initial belief from the first true
+state of a window, the loss) and implements the trainer's ``Trainable`` contract.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from ._checks import check_choice
+from .beliefs import Gaussian
+from .filter import Filter
+from .learned import (
+    LearnedLikelihood,
+    LearnedProcessModel,
+    LearnedSensor,
+    MixtureBandwidth,
+    MLPEncoder,
+    NoiseModel,
+    mixture_nll,
+)
+from .models.base import ProcessModel
+from .result import FilterResult
+from .sequences import Sequences
+from .training.losses import gaussian_nll_loss, mse_loss
+from .updates import EnsembleKalmanUpdate, KalmanUpdate, ParticleUpdate
+
+LOSSES = ("mse", "nll", "mse+nll", "mixture_nll")
+LEARNED_FILTERS = ("dekf", "denkf", "dpf", "dpf-m-lrn")
+
+
+@dataclass
+class LearnedSetup:
+    """Dimensions and sizes of a learned filter family (JSON-serialisable: saved with checkpoints).
+
+    ``modalities`` maps each vector modality to its observation dimension; ``latent_obs_dim`` is
+    the size of each encoder's output z (default: the modality's own dimension).
+    ``architecture`` is the process model's ('mlp', 'residual', 'linear'); ``encoder_hidden`` and
+    ``measurement_hidden`` are the widths of the sensor encoder and of h(x) (``()``: affine).
+    """
+
+    state_dim: int
+    modalities: dict[str, int]
+    action_dim: int = 0
+    hidden: tuple[int, ...] = (64, 64)
+    architecture: str = "residual"
+    encoder_hidden: tuple[int, ...] = (64,)
+    measurement_hidden: tuple[int, ...] = (64,)
+    latent_obs_dim: int | None = None
+    ensemble_size: int = 32
+    num_particles: int = 100
+    soft_alpha: float = 0.05
+    initial_std: float = 0.1
+    extra: dict = field(default_factory=dict)
+
+    def obs_dim(self, modality: str) -> int:
+        return self.latent_obs_dim or self.modalities[modality]
+
+
+class WithProcessNoise(ProcessModel):
+    """A shared process model's mean dynamics with a process noise of one filter's own.
+
+    ``forward`` and ``linearize`` delegate to ``base`` (the shared object, so its parameters stay
+    shared); ``noise_covariance`` comes from ``noise``, fed with ``[x, a]`` when heteroscedastic.
+    """
+
+    def __init__(self, base: ProcessModel, noise: NoiseModel) -> None:
+        super().__init__(base.state_dim, base.action_dim)
+        self.base = base
+        self.noise = noise
+
+    def forward(self, state: Tensor, action: Tensor | None = None) -> Tensor:
+        return self.base(state, action)
+
+    def linearize(self, state: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        return self.base.linearize(state, action)
+
+    def noise_covariance(self, state: Tensor, action: Tensor | None = None) -> Tensor:
+        features = state if action is None else torch.cat([state, action], dim=-1)
+        return self.noise(features)
+
+
+class DifferentiableFilter(nn.Module):
+    """A learnable :class:`Filter` with a training loss (the trainer's ``Trainable``).
+
+    Training windows start from the window's first true state: the filter's initial belief is
+    ``N(x_0, initial_std^2 I)`` and it filters steps 1..W-1, scored against the true states there.
+    """
+
+    def __init__(
+        self,
+        filter: Filter,
+        *,
+        name: str,
+        setup: LearnedSetup,
+        loss: str = "mse",
+        bandwidth: MixtureBandwidth | None = None,
+    ) -> None:
+        super().__init__()
+        self.filter = filter
+        self.name = name
+        self.setup = setup
+        self.loss = check_choice("loss", loss, LOSSES)
+        if loss == "mixture_nll" and bandwidth is None:
+            raise ValueError("bandwidth: the mixture NLL needs a MixtureBandwidth, got None")
+        self.bandwidth = bandwidth
+
+    @property
+    def process_model(self) -> ProcessModel:
+        return self.filter.process_model
+
+    def initial_from_state(self, state: Tensor) -> Gaussian:
+        """``N(state, initial_std^2 I)`` for ``state`` [B, D]."""
+        eye = torch.eye(state.shape[-1], dtype=state.dtype, device=state.device)
+        cov = (self.setup.initial_std**2) * eye
+        return Gaussian(state, cov.expand(state.shape[0], -1, -1))
+
+    def forward(
+        self,
+        observations: Mapping[str, Tensor],
+        *,
+        initial: Gaussian,
+        actions: Tensor | None = None,
+        masks: Mapping[str, Tensor] | None = None,
+        generator: torch.Generator | None = None,
+        keep_samples: bool = False,
+    ) -> FilterResult:
+        """Filter sequences (same call as :meth:`Filter.forward`)."""
+        return self.filter(
+            observations, initial=initial, actions=actions, masks=masks, generator=generator, keep_samples=keep_samples
+        )
+
+    def run_window(self, batch: Sequences, *, generator: torch.Generator | None = None) -> tuple[FilterResult, Tensor]:
+        """Filter steps 1.. of ``batch`` from its first true state; returns the result and the truth."""
+        rest = batch.window(1, batch.steps)
+        result = self(
+            rest.observations,
+            initial=self.initial_from_state(batch.states[:, 0]),
+            actions=rest.actions,
+            masks=rest.masks,
+            generator=generator,
+            keep_samples=self.loss == "mixture_nll",
+        )
+        return result, rest.states
+
+    def training_loss(self, batch: Sequences, *, generator: torch.Generator | None = None) -> Tensor:
+        """The scalar loss on one batch of windows [B, W, ...]."""
+        result, truth = self.run_window(batch, generator=generator)
+        if self.loss == "mixture_nll":
+            return mixture_nll(truth, result.particles, result.log_weights, self.bandwidth()).mean()
+        mse = mse_loss(result.means, truth)
+        if self.loss == "mse":
+            return mse
+        nll = gaussian_nll_loss(result.means, result.covariances, truth)
+        return nll if self.loss == "nll" else mse + nll
+
+    def config(self) -> dict:
+        """What rebuilds this filter: its name, setup and loss (see :func:`build_learned_filter`)."""
+        return {"name": self.name, "loss": self.loss, "setup": asdict(self.setup)}
+
+
+def make_shared_parts(setup: LearnedSetup) -> tuple[LearnedProcessModel, dict[str, LearnedSensor]]:
+    """The process model and the sensor encoders every learned filter of a comparison starts from."""
+    noise = NoiseModel(setup.state_dim, kind="constant", structure="diagonal")
+    process = LearnedProcessModel(
+        setup.state_dim, setup.action_dim, architecture=setup.architecture, hidden=setup.hidden, noise=noise
+    )
+    sensors = {
+        name: LearnedSensor(
+            MLPEncoder(dim, setup.obs_dim(name), hidden=setup.encoder_hidden),
+            setup.state_dim,
+            measurement_hidden=setup.measurement_hidden,
+        )
+        for name, dim in setup.modalities.items()
+    }
+    return process, sensors
+
+
+def build_learned_filter(
+    name: str,
+    setup: LearnedSetup,
+    *,
+    process_model: ProcessModel | None = None,
+    sensors: Mapping[str, LearnedSensor] | None = None,
+    loss: str | None = None,
+) -> DifferentiableFilter:
+    """Build the learned filter ``name`` (one of :data:`LEARNED_FILTERS`) over the given shared parts.
+
+    ``process_model`` is used as is (shared, not copied); missing parts are made fresh by
+    :func:`make_shared_parts`. Sensor encoders are copied per filter, since each filter trains its
+    own sensor side.
+    """
+    check_choice("name", name, LEARNED_FILTERS)
+    fresh_process, fresh_sensors = make_shared_parts(setup)
+    process = process_model if process_model is not None else fresh_process
+    encoders = {k: copy.deepcopy(v) for k, v in (sensors or fresh_sensors).items()}
+    measurement = {k: enc.measurement for k, enc in encoders.items()}
+    bandwidth = None
+    if name == "dekf":
+        update, default_loss = KalmanUpdate(), "mse+nll"
+    elif name == "denkf":
+        update, default_loss = EnsembleKalmanUpdate(ensemble_size=setup.ensemble_size), "mse+nll"
+    else:
+        likelihoods = {k: LearnedLikelihood(setup.obs_dim(k), setup.state_dim, hidden=setup.hidden) for k in encoders}
+        update = ParticleUpdate(
+            num_particles=setup.num_particles,
+            resampling="soft",
+            soft_alpha=setup.soft_alpha,
+            ess_threshold=1.0,
+            likelihoods=likelihoods,
+        )
+        default_loss = "mse"
+        if name == "dpf-m-lrn":
+            noise = NoiseModel(
+                setup.state_dim, kind="heteroscedastic", structure="diagonal", input_dim=setup.state_dim + setup.action_dim
+            )
+            process = WithProcessNoise(process, noise)
+            bandwidth = MixtureBandwidth(setup.state_dim)
+            default_loss = "mixture_nll"
+    flt = Filter(process, measurement, update=update, encoders=encoders)
+    return DifferentiableFilter(flt, name=name, setup=setup, loss=loss or default_loss, bandwidth=bandwidth)

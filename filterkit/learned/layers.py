@@ -1,0 +1,197 @@
+"""Stochastic linear layers (Flipout, MC dropout) and the MLPs built from them.
+
+Learned filters need a network that gives every ensemble member or particle its own sample of the
+weights, at training *and* test time (α-MDF's "stochastic layers"). The filter flattens members
+into rows, so a layer here perturbs every row of its input batch independently:
+
+* ``kind='flipout'``: a Gaussian weight posterior N(mean, softplus(rho)^2) sampled with Flipout
+  (Wen et al. 2018): one weight perturbation per call, decorrelated across rows by random sign
+  flips of the row's inputs and outputs, so a whole batch costs two matrix products, not one weight
+  sample per row.
+* ``kind='dropout'``: MC dropout (Gal & Ghahramani 2016), dropping layer inputs, i.e. weight
+  columns, independently per row.
+* ``kind='none'``: a plain affine layer, so that one layer type serves every configuration.
+
+Stochastic layers ignore ``train()`` / ``eval()``; sampling stops only under :func:`deterministic`
+(or with ``layer.deterministic = True``), which uses the mean weights.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .._checks import check_choice, check_positive_int
+
+LAYER_KINDS = ("flipout", "dropout", "none")
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "relu": nn.ReLU,
+    "tanh": nn.Tanh,
+    "elu": nn.ELU,
+    "gelu": nn.GELU,
+    "silu": nn.SiLU,
+    "leaky_relu": nn.LeakyReLU,
+}
+
+
+def inverse_softplus(value: float) -> float:
+    """``y`` with ``softplus(y) = value`` (for initialising softplus-parameterised scales)."""
+    if value <= 0:
+        raise ValueError(f"value: expected a positive number, got {value!r}")
+    # log(expm1(v)) overflows for large v, where softplus is the identity to double precision.
+    return value if value > 30.0 else math.log(math.expm1(value))
+
+
+def _rademacher(shape: torch.Size, like: Tensor) -> Tensor:
+    return torch.empty(shape, dtype=like.dtype, device=like.device).bernoulli_(0.5).mul_(2.0).sub_(1.0)
+
+
+class StochasticLinear(nn.Module):
+    """Affine layer ``[..., in_features] -> [..., out_features]`` whose weights are sampled per row.
+
+    Every index of the leading axes (a row) gets its own perturbation. ``weight`` [out, in] and
+    ``bias`` [out] are the means for every kind; Flipout adds ``weight_rho`` and ``bias_rho``, the
+    posterior standard deviations through softplus.
+
+    Args:
+        in_features, out_features: layer sizes.
+        kind: 'flipout', 'dropout' or 'none'.
+        prior_std: standard deviation of the zero-mean Gaussian prior in :meth:`kl_divergence`.
+        dropout: drop probability for ``kind='dropout'``.
+        init_std: initial posterior standard deviation for Flipout; ``None`` gives a tenth of the
+            mean's initial scale ``1/sqrt(in_features)``, so an untrained layer is a mild
+            perturbation of a deterministic one rather than noise-dominated.
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        *,
+        kind: str = "flipout",
+        prior_std: float = 1.0,
+        dropout: float = 0.1,
+        init_std: float | None = None,
+    ) -> None:
+        super().__init__()
+        self.in_features = check_positive_int("in_features", in_features)
+        self.out_features = check_positive_int("out_features", out_features)
+        self.kind = check_choice("kind", kind, LAYER_KINDS)
+        if not prior_std > 0:
+            raise ValueError(f"prior_std: expected a positive number, got {prior_std!r}")
+        if not 0.0 <= dropout < 1.0:
+            raise ValueError(f"dropout: expected a probability in [0, 1), got {dropout!r}")
+        if init_std is not None and not init_std > 0:
+            raise ValueError(f"init_std: expected a positive number or None, got {init_std!r}")
+        self.prior_std = float(prior_std)
+        self.dropout = float(dropout)
+        self.deterministic = False
+        self.weight = nn.Parameter(torch.empty(out_features, in_features))
+        self.bias = nn.Parameter(torch.empty(out_features))
+        # The mean's initialisation is nn.Linear's, so kind='none' behaves like nn.Linear.
+        bound = 1.0 / math.sqrt(in_features)
+        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5.0))
+        nn.init.uniform_(self.bias, -bound, bound)
+        if kind == "flipout":
+            std = 0.1 * bound if init_std is None else init_std
+            rho = inverse_softplus(std)
+            self.weight_rho = nn.Parameter(torch.full((out_features, in_features), rho))
+            self.bias_rho = nn.Parameter(torch.full((out_features,), rho))
+
+    @property
+    def stochastic(self) -> bool:
+        """Whether the next call samples (a stochastic kind, not switched to its mean)."""
+        return self.kind != "none" and not self.deterministic
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not self.stochastic:
+            return F.linear(x, self.weight, self.bias)
+        if self.kind == "dropout":
+            return F.linear(F.dropout(x, self.dropout, training=True), self.weight, self.bias)
+        weight_std = F.softplus(self.weight_rho)
+        perturbation = weight_std * torch.randn_like(weight_std)
+        rows = x.shape[:-1]
+        sign_in = _rademacher(rows + (self.in_features,), x)
+        sign_out = _rademacher(rows + (self.out_features,), x)
+        flipped = F.linear(x * sign_in, perturbation) * sign_out
+        # The bias is additive, so an exact independent draw per row is as cheap as a flipped one.
+        bias_noise = F.softplus(self.bias_rho) * torch.randn(rows + (self.out_features,), dtype=x.dtype, device=x.device)
+        return F.linear(x, self.weight, self.bias) + flipped + bias_noise
+
+    def kl_divergence(self) -> Tensor:
+        """KL(posterior || N(0, prior_std^2)) summed over weights and bias; 0 for non-Bayesian kinds."""
+        if self.kind != "flipout":
+            return self.weight.new_zeros(())
+        total = self.weight.new_zeros(())
+        for mean, rho in ((self.weight, self.weight_rho), (self.bias, self.bias_rho)):
+            std = F.softplus(rho)
+            ratio = (std / self.prior_std) ** 2
+            total = total + 0.5 * (ratio + (mean / self.prior_std) ** 2 - 1.0 - torch.log(ratio)).sum()
+        return total
+
+    def extra_repr(self) -> str:
+        extra = f", dropout={self.dropout}" if self.kind == "dropout" else ""
+        return f"in_features={self.in_features}, out_features={self.out_features}, kind={self.kind!r}{extra}"
+
+
+def activation_module(name: str) -> nn.Module:
+    """A fresh activation module by name (see ``ACTIVATIONS``)."""
+    return ACTIVATIONS[check_choice("activation", name, tuple(ACTIVATIONS))]()
+
+
+def mlp(
+    sizes: Sequence[int],
+    *,
+    activation: str = "relu",
+    stochastic: str | None = None,
+    final_activation: bool = False,
+    dropout: float = 0.1,
+    prior_std: float = 1.0,
+    init_std: float | None = None,
+) -> nn.Sequential:
+    """Multilayer perceptron ``[..., sizes[0]] -> [..., sizes[-1]]`` of :class:`StochasticLinear` layers.
+
+    ``stochastic`` (None, 'flipout' or 'dropout') is the kind of every layer; ``final_activation``
+    also puts the activation after the last layer. The other options go to each layer.
+    """
+    sizes = list(sizes)
+    if len(sizes) < 2:
+        raise ValueError(f"sizes: expected at least an input and an output size, got {sizes}")
+    for size in sizes:
+        check_positive_int("sizes", size)
+    kind = "none" if stochastic is None else check_choice("stochastic", stochastic, ("flipout", "dropout"))
+    check_choice("activation", activation, tuple(ACTIVATIONS))
+    layers: list[nn.Module] = []
+    for index, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(StochasticLinear(n_in, n_out, kind=kind, prior_std=prior_std, dropout=dropout, init_std=init_std))
+        if index < len(sizes) - 2 or final_activation:
+            layers.append(activation_module(activation))
+    return nn.Sequential(*layers)
+
+
+def stochastic_layers(module: nn.Module) -> Iterator[StochasticLinear]:
+    """All :class:`StochasticLinear` layers inside ``module`` (itself included)."""
+    return (m for m in module.modules() if isinstance(m, StochasticLinear))
+
+
+@contextmanager
+def deterministic(module: nn.Module, enabled: bool = True) -> Iterator[nn.Module]:
+    """Within the block, every stochastic layer of ``module`` uses its mean weights (no sampling).
+
+    The previous settings are restored on exit, so blocks nest. ``enabled=False`` forces sampling.
+    """
+    layers = list(stochastic_layers(module))
+    saved = [layer.deterministic for layer in layers]
+    for layer in layers:
+        layer.deterministic = enabled
+    try:
+        yield module
+    finally:
+        for layer, value in zip(layers, saved):
+            layer.deterministic = value

@@ -1,0 +1,154 @@
+"""The controlled-comparison protocol for learned filters: same process model, data and budget.
+
+Two ways, chosen by one option (``ProtocolConfig.protocol``):
+
+* ``'frozen-process'`` -- train the shared process model once (one-step Gaussian NLL of
+  ``x_t`` given ``x_{t-1}, a_t``, which learns f and Q), freeze it, then train each filter's
+  sensor side (encoders, R, likelihoods) with the process model as the very same object.
+* ``'end-to-end'`` -- train every filter end to end, each from an exact copy of the same
+  initialised process model and sensors, with the same seed, data splits and step budget.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from ._checks import check_choice
+from .differentiable import LEARNED_FILTERS, DifferentiableFilter, LearnedSetup, build_learned_filter, make_shared_parts
+from .models.base import ProcessModel
+from .sequences import Sequences
+from .training import TrainConfig, Trainer
+from .training.losses import gaussian_nll_loss
+
+PROTOCOLS = ("frozen-process", "end-to-end")
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """Budget and options shared by every learned filter of one comparison.
+
+    ``train_seconds`` and ``train_steps`` bound each filter's training (whichever ends first);
+    ``eval_particles`` is the particle count at evaluation (training uses the setup's, smaller).
+    """
+
+    protocol: str = "frozen-process"
+    train_seconds: float = 150.0
+    train_steps: int = 100_000
+    pretrain_seconds: float = 30.0
+    batch_size: int = 32
+    window: int = 20
+    lr: float = 3e-3
+    seed: int = 0
+    eval_particles: int = 1000
+    progress: bool = False
+
+    def __post_init__(self) -> None:
+        check_choice("protocol", self.protocol, PROTOCOLS)
+
+
+class OneStepObjective(nn.Module):
+    """Pre-training of a process model: Gaussian NLL of ``x_t`` under ``N(f(x_{t-1}, a_t), Q)``."""
+
+    def __init__(self, process_model: ProcessModel) -> None:
+        super().__init__()
+        self.process_model = process_model
+
+    def training_loss(self, batch: Sequences, *, generator: torch.Generator | None = None) -> Tensor:
+        dim = batch.states.shape[-1]
+        previous = batch.states[:, :-1].reshape(-1, dim)
+        target = batch.states[:, 1:].reshape(-1, dim)
+        action = None if batch.actions is None else batch.actions[:, 1:].reshape(previous.shape[0], -1)
+        mean = self.process_model(previous, action)
+        cov = self.process_model.noise_covariance(previous, action).expand(mean.shape[0], dim, dim)
+        return gaussian_nll_loss(mean, cov, target)
+
+    def config(self) -> dict:
+        return {"kind": "one-step-process"}
+
+
+def _train_config(cfg: ProtocolConfig, *, seconds: float, seed_offset: int) -> TrainConfig:
+    return TrainConfig(
+        lr=cfg.lr,
+        max_steps=cfg.train_steps,
+        max_seconds=seconds,
+        batch_size=cfg.batch_size,
+        window=cfg.window,
+        grad_clip=10.0,
+        val_every=50,
+        patience=20,
+        seed=cfg.seed + seed_offset,
+        progress=cfg.progress,
+    )
+
+
+def pretrain_process_model(process: ProcessModel, train: Sequences, val: Sequences, cfg: ProtocolConfig) -> None:
+    """Fit the process model (f and Q) by one-step prediction, in place."""
+    Trainer(OneStepObjective(process), _train_config(cfg, seconds=cfg.pretrain_seconds, seed_offset=1000)).fit(train, val)
+
+
+def train_learned_filters(
+    names: list[str],
+    setup: LearnedSetup,
+    train: Sequences,
+    val: Sequences,
+    cfg: ProtocolConfig,
+    *,
+    checkpoint_root: str | Path | None = None,
+    dtype: torch.dtype | None = None,
+) -> dict[str, DifferentiableFilter]:
+    """Train every learned filter in ``names`` under the protocol; returns them by name.
+
+    Under 'frozen-process' all filters hold the same process-model object (frozen); under
+    'end-to-end' each holds an exact copy of one initialisation. Checkpoints go to
+    ``checkpoint_root/<name>`` when given.
+    """
+    for name in names:
+        check_choice("filters", name, LEARNED_FILTERS)
+    dtype = dtype or train.states.dtype
+    torch.manual_seed(cfg.seed)
+    process, sensors = make_shared_parts(setup)
+    process.to(dtype)
+    for sensor in sensors.values():
+        sensor.to(dtype)
+    if cfg.protocol == "frozen-process":
+        pretrain_process_model(process, train, val, cfg)
+        process.requires_grad_(False)
+    trained: dict[str, DifferentiableFilter] = {}
+    for index, name in enumerate(names):
+        torch.manual_seed(cfg.seed + 1 + index)  # the filter-specific parts (likelihoods, noise)
+        shared = process if cfg.protocol == "frozen-process" else copy.deepcopy(process)
+        model = build_learned_filter(name, setup, process_model=shared, sensors=sensors).to(dtype)
+        directory = None if checkpoint_root is None else Path(checkpoint_root) / name
+        Trainer(model, _train_config(cfg, seconds=cfg.train_seconds, seed_offset=0), checkpoint_dir=directory).fit(train, val)
+        trained[name] = model
+    return trained
+
+
+def evaluation_view(model: DifferentiableFilter, cfg: ProtocolConfig) -> DifferentiableFilter:
+    """The filter as evaluated: particle filters run ``eval_particles`` particles (the learned
+    likelihood does not depend on the count), everything else as trained."""
+    update = model.filter.update
+    if hasattr(update, "num_particles"):
+        update.num_particles = cfg.eval_particles
+    return model
+
+
+def protocol_summary(cfg: ProtocolConfig, setup: LearnedSetup) -> dict:
+    """What a results table must say about how the learned filters were trained."""
+    return {"protocol": asdict(cfg), "setup": asdict(setup)}
+
+
+def mean_and_standard_error(values: list[float]) -> tuple[float, float]:
+    """Mean and standard error (sample std / sqrt(k)) over folds; 0 error for a single fold."""
+    k = len(values)
+    mean = sum(values) / k
+    if k < 2:
+        return mean, 0.0
+    var = sum((v - mean) ** 2 for v in values) / (k - 1)
+    return mean, math.sqrt(var / k)
