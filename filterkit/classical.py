@@ -21,13 +21,13 @@ from filterpy.kalman import UnscentedKalmanFilter
 from filterpy.stats import logpdf
 from torch import Tensor
 
+from ._checks import check_positive_int
 from .beliefs import Gaussian
 from .filter import Filter, as_sensor_dict, first_observation
 from .models.base import MeasurementModel, ProcessModel
 from .result import FilterResult
 from .sigma_points import MerweScaledSigmaPoints as _CheckedSigmaPoints
 from .updates.kalman import KalmanUpdate
-from ._checks import check_positive_int
 
 Array = np.ndarray
 

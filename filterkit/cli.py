@@ -1,24 +1,31 @@
-"""Command line: ``python -m filterkit demo`` and ``python -m filterkit compare ...``."""
+"""Command line: ``python -m filterkit demo | compare | train | generate``."""
 
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
+import tempfile
 from collections.abc import Sequence
+from pathlib import Path
 
-from .compare import compare, write_json_atomic
+from .atomic import write_json_atomic
+from .compare import compare, compare_dataset, dataset_sequences, learned_setup_for
+from .differentiable import LEARNED_FILTERS, LearnedSetup
 from .plotting import plot_trajectories
+from .protocol import PROTOCOLS, ProtocolConfig, train_learned_filters
 from .registry import FILTERS, FilterOptions
 from .tasks import TASKS, get_task
 
 DEMO_FILTERS = ("ekf", "ukf", "enkf", "pf", "filterpy-ekf", "filterpy-ukf")
+ALL_FILTERS = (*FILTERS, *LEARNED_FILTERS)
 
 
-def _filter_list(text: str) -> list[str]:
+def _names(text: str, valid: Sequence[str]) -> list[str]:
     names = [n.strip() for n in text.split(",") if n.strip()]
-    unknown = [n for n in names if n not in FILTERS]
+    unknown = [n for n in names if n not in valid]
     if not names or unknown:
-        raise argparse.ArgumentTypeError(f"expected names among {', '.join(FILTERS)}, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected names among {', '.join(valid)}, got {text!r}")
     return names
 
 
@@ -31,12 +38,30 @@ def _positive(text: str) -> int:
 
 def _add_run_options(parser: argparse.ArgumentParser, *, batch: int, steps: int) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed for the data and the sampling filters")
-    parser.add_argument("--batch", type=_positive, default=batch, help="number of simulated sequences")
+    parser.add_argument("--batch", type=_positive, default=batch, help="number of simulated test sequences")
     parser.add_argument("--steps", type=_positive, default=steps, help="time steps per sequence")
     parser.add_argument("--ensemble-size", type=_positive, default=200)
     parser.add_argument("--particles", type=_positive, default=2000)
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON")
     parser.add_argument("--plot", metavar="PATH", help="write a plot of one sequence (PNG)")
+
+
+def _add_training_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--protocol", choices=PROTOCOLS, default="frozen-process", help="how learned filters are trained")
+    parser.add_argument("--train-seconds", type=float, default=150.0, help="training budget per learned filter")
+    parser.add_argument("--pretrain-seconds", type=float, default=30.0, help="process-model pre-training budget")
+    parser.add_argument("--train-sequences", type=_positive, default=256, help="simulated training sequences")
+    parser.add_argument("--progress", action="store_true", help="show training progress bars")
+
+
+def _protocol(args: argparse.Namespace) -> ProtocolConfig:
+    return ProtocolConfig(
+        protocol=args.protocol,
+        train_seconds=args.train_seconds,
+        pretrain_seconds=args.pretrain_seconds,
+        seed=args.seed,
+        progress=args.progress,
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,24 +70,48 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="compare filters on the nonlinear pendulum; print a table, write a plot")
     _add_run_options(demo, batch=32, steps=200)
     demo.set_defaults(plot="results/demo.png", json="results/demo.json")
-    cmp = sub.add_parser("compare", help="compare named filters on a built-in task")
-    cmp.add_argument("--task", required=True, choices=sorted(TASKS))
-    cmp.add_argument("--filters", required=True, type=_filter_list, help=f"comma-separated, among: {', '.join(FILTERS)}")
+
+    cmp = sub.add_parser("compare", help="compare named filters on a built-in task or a dataset file")
+    source = cmp.add_mutually_exclusive_group(required=True)
+    source.add_argument("--task", choices=sorted(TASKS))
+    source.add_argument("--data", metavar="PATH", help="a dataset in filterkit's HDF5 format (learned filters only)")
+    cmp.add_argument("--filters", required=True, type=lambda t: _names(t, ALL_FILTERS), help=f"comma-separated, among: {', '.join(ALL_FILTERS)}")
+    cmp.add_argument("--modalities", type=lambda t: [m for m in t.split(",") if m], help="with --data: modalities to use")
+    cmp.add_argument("--folds", type=_positive, default=1, help="k folds (dataset: split by sequence; task: independent draws)")
     _add_run_options(cmp, batch=32, steps=200)
+    _add_training_options(cmp)
+
+    train = sub.add_parser("train", help="train one learned filter and save its checkpoint")
+    source = train.add_mutually_exclusive_group(required=True)
+    source.add_argument("--task", choices=sorted(TASKS))
+    source.add_argument("--data", metavar="PATH")
+    train.add_argument("--filter", required=True, choices=LEARNED_FILTERS)
+    train.add_argument("--modalities", type=lambda t: [m for m in t.split(",") if m])
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--steps", type=_positive, default=100, help="steps per simulated training sequence")
+    train.add_argument("--out", metavar="DIR", help="checkpoint folder (default models/<filter>-<task>-seed<S>)")
+    _add_training_options(train)
+
+    gen = sub.add_parser("generate", help="generate a simulated dataset (softrobot)")
+    gen.add_argument("dataset", choices=["softrobot"])
+    gen.add_argument("rest", nargs=argparse.REMAINDER, help="options of the generator (see --help after the name)")
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def _run_compare(args: argparse.Namespace) -> int:
+    if args.data:
+        table = compare_dataset(args.data, args.filters, modalities=args.modalities, folds=max(args.folds, 2), seed=args.seed, protocol=_protocol(args))
+        print(table.to_markdown())
+        if args.json:
+            write_json_atomic(args.json, table.to_dict())
+        return 0
     task_name = "pendulum" if args.command == "demo" else args.task
     filters = list(DEMO_FILTERS) if args.command == "demo" else args.filters
     task = get_task(task_name)
     options = FilterOptions(ensemble_size=args.ensemble_size, num_particles=args.particles, seed=args.seed)
-    try:
-        table, data, outputs = compare(task, filters, batch_size=args.batch, steps=args.steps, seed=args.seed, options=options)
-    except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    protocol = _protocol(args) if args.command == "compare" else None
+    extra = {"folds": args.folds, "protocol": protocol, "train_sequences": args.train_sequences} if protocol else {}
+    table, data, outputs = compare(task, filters, batch_size=args.batch, steps=args.steps, seed=args.seed, options=options, **extra)
     print(table.to_markdown())
     if args.json:
         write_json_atomic(args.json, table.to_dict())
@@ -71,3 +120,51 @@ def main(argv: Sequence[str] | None = None) -> int:
         path = plot_trajectories(data, outputs, args.plot, state_names=task.state_names, dt=task.dt)
         print(f"wrote {path}")
     return 0
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    if args.data:
+        data = dataset_sequences(args.data, modalities=args.modalities)
+        cut = max(1, data.batch_size // 10)
+        train, val = data.select(slice(cut, None)), data.select(slice(0, cut))
+        setup = LearnedSetup(
+            state_dim=data.states.shape[-1],
+            modalities={m: o.shape[-1] for m, o in data.observations.items()},
+            action_dim=0 if data.actions is None else data.actions.shape[-1],
+        )
+        source = Path(args.data).stem
+    else:
+        task = get_task(args.task)
+        train = task.sample(args.train_sequences, args.steps, seed=10_000 + args.seed)
+        val = task.sample(max(args.train_sequences // 10, 2), args.steps, seed=10_001 + args.seed)
+        setup, source = learned_setup_for(task), args.task
+    out = Path(args.out or f"models/{args.filter}-{source}-seed{args.seed}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # Train into a staging folder and move the finished checkpoint into place only at the end,
+    # so an interrupted or failed run leaves nothing half-written under ``out``.
+    staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}-staging-"))
+    try:
+        model = train_learned_filters([args.filter], setup, train, val, _protocol(args), checkpoint_root=staging)[args.filter]
+        out.mkdir(exist_ok=True)
+        for item in (staging / args.filter).iterdir():
+            item.replace(out / item.name)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    with_val = model.training_loss(val).item()
+    print(f"trained {args.filter} on {source}; validation loss {with_val:.4f}; checkpoint in {out}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "generate":
+            from .softrobot import main_generate  # lazy: mujoco only when asked for
+
+            return main_generate(args.rest)
+        if args.command == "train":
+            return _run_train(args)
+        return _run_compare(args)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2

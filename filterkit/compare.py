@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
-from dataclasses import asdict, dataclass
-from pathlib import Path
-
+from dataclasses import asdict, dataclass, replace
 import torch
 
+from .differentiable import LEARNED_FILTERS, LearnedSetup
 from .metrics import chi2_bounds, mae, nees, rmse
-from .registry import SAMPLING_FILTERS, FilterOptions, make_filter
+from .protocol import ProtocolConfig, evaluation_view, mean_and_standard_error, protocol_summary, train_learned_filters
+from .registry import FILTERS, FilterOptions, make_filter
 from .result import FilterResult
 from .sequences import Sequences
 from .tasks import get_task
@@ -21,7 +18,10 @@ from .tasks.base import Task
 
 @dataclass
 class ComparisonRow:
-    """One filter's scores: errors in the state's units, mean NEES against its 95% bounds."""
+    """One filter's scores: errors in the state's units, mean NEES against its 95% bounds.
+
+    With several folds every score is the mean over folds and ``*_se`` its standard error.
+    """
 
     filter: str
     rmse: float
@@ -31,6 +31,10 @@ class ComparisonRow:
     nees_high: float
     log_likelihood: float | None
     step_ms: float
+    rmse_se: float | None = None
+    mae_se: float | None = None
+    nees_se: float | None = None
+    step_ms_se: float | None = None
 
 
 @dataclass
@@ -40,6 +44,8 @@ class Comparison:
     steps: int
     seed: int
     results: list[ComparisonRow]
+    folds: int = 1
+    training: dict | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -47,13 +53,16 @@ class Comparison:
             "batch_size": self.batch_size,
             "steps": self.steps,
             "seed": self.seed,
+            "folds": self.folds,
+            "training": self.training,
             "results": [asdict(r) for r in self.results],
         }
 
     def to_markdown(self) -> str:
         """A markdown table; NEES is marked when outside its 95% consistency interval."""
+        folds = f", mean ± s.e. over {self.folds} folds" if self.folds > 1 else ""
         lines = [
-            f"Task `{self.task}`: {self.batch_size} sequences x {self.steps} steps, seed {self.seed}",
+            f"Task `{self.task}`: {self.batch_size} test sequences x {self.steps} steps, seed {self.seed}{folds}",
             "",
             "| filter | RMSE | MAE | NEES (95% bounds) | log-lik / step | ms / step |",
             "|---|---:|---:|---:|---:|---:|",
@@ -62,20 +71,26 @@ class Comparison:
             flag = "" if r.nees_low <= r.nees <= r.nees_high else " (!)"
             ll = "-" if r.log_likelihood is None else f"{r.log_likelihood:.3f}"
             lines.append(
-                f"| {r.filter} | {r.rmse:.4f} | {r.mae:.4f} | {r.nees:.2f} [{r.nees_low:.2f}, {r.nees_high:.2f}]{flag} "
-                f"| {ll} | {r.step_ms:.3f} |"
+                f"| {r.filter} | {_pm(r.rmse, r.rmse_se, 4)} | {_pm(r.mae, r.mae_se, 4)} "
+                f"| {_pm(r.nees, r.nees_se, 2)} [{r.nees_low:.2f}, {r.nees_high:.2f}]{flag} "
+                f"| {ll} | {_pm(r.step_ms, r.step_ms_se, 3)} |"
             )
         return "\n".join(lines)
 
 
+def _pm(value: float, error: float | None, digits: int) -> str:
+    return f"{value:.{digits}f}" if error is None else f"{value:.{digits}f} ± {error:.{digits}f}"
+
+
 def run_filter(name: str, task: Task, data: Sequences, options: FilterOptions) -> FilterResult:
-    """Run the named filter on ``data``; sampling filters get a generator seeded by ``options.seed``."""
-    flt = make_filter(name, task, options)
-    kwargs = {}
-    if name in SAMPLING_FILTERS:
-        kwargs["generator"] = torch.Generator(device=data.states.device).manual_seed(options.seed)
+    """Run the named classical filter on ``data``; sampling filters get a generator seeded by ``options.seed``."""
+    return _run(make_filter(name, task, options), name, task.initial, data, options.seed)
+
+
+def _run(flt, name: str, initial, data: Sequences, seed: int) -> FilterResult:
+    generator = torch.Generator(device=data.states.device).manual_seed(seed)
     with torch.no_grad():
-        return flt(data.observations, initial=task.initial, actions=data.actions, masks=data.masks, **kwargs)
+        return flt(data.observations, initial=initial, actions=data.actions, masks=data.masks, generator=generator)
 
 
 def score(name: str, result: FilterResult, data: Sequences) -> ComparisonRow:
@@ -101,6 +116,48 @@ def score(name: str, result: FilterResult, data: Sequences) -> ComparisonRow:
     )
 
 
+def aggregate(rows: list[ComparisonRow]) -> ComparisonRow:
+    """One row from the same filter's rows over folds: means and standard errors."""
+    if len(rows) == 1:
+        return rows[0]
+
+    def stat(field: str) -> tuple[float, float]:
+        return mean_and_standard_error([getattr(r, field) for r in rows])
+
+    (r_mean, r_se), (m_mean, m_se), (n_mean, n_se), (t_mean, t_se) = map(stat, ("rmse", "mae", "nees", "step_ms"))
+    lls = [r.log_likelihood for r in rows]
+    return ComparisonRow(
+        filter=rows[0].filter,
+        rmse=r_mean,
+        mae=m_mean,
+        nees=n_mean,
+        nees_low=rows[0].nees_low,
+        nees_high=rows[0].nees_high,
+        log_likelihood=None if any(v is None for v in lls) else sum(lls) / len(lls),
+        step_ms=t_mean,
+        rmse_se=r_se,
+        mae_se=m_se,
+        nees_se=n_se,
+        step_ms_se=t_se,
+    )
+
+
+def learned_setup_for(task: Task, **overrides) -> LearnedSetup:
+    """The learned filters' setup for a built-in task: the learner knows the state, the sensors
+    and the model class (affine for linear tasks, a residual MLP otherwise), not the parameters."""
+    linear = task.is_linear
+    options = dict(
+        state_dim=task.state_dim,
+        modalities={name: s.obs_dim for name, s in task.sensors.items()},
+        action_dim=task.action_dim,
+        architecture="linear" if linear else "residual",
+        encoder_hidden=() if linear else (64,),
+        measurement_hidden=() if linear else (64,),
+    )
+    options.update(overrides)
+    return LearnedSetup(**options)
+
+
 def compare(
     task: str | Task,
     filters: list[str],
@@ -109,25 +166,100 @@ def compare(
     steps: int = 200,
     seed: int = 0,
     options: FilterOptions | None = None,
+    folds: int = 1,
+    protocol: ProtocolConfig | None = None,
+    train_sequences: int = 256,
+    train_steps: int = 100,
 ) -> tuple[Comparison, Sequences, dict[str, FilterResult]]:
-    """Simulate ``batch_size`` sequences of ``task`` and run every filter on the same data."""
+    """Simulate test sequences of ``task`` and run every filter on the same data.
+
+    Learned filters (:data:`~filterkit.differentiable.LEARNED_FILTERS`) are first trained under
+    ``protocol`` on ``train_sequences`` simulated sequences of ``train_steps`` steps (validation:
+    a tenth of that). With ``folds`` > 1 each fold is an independent draw of training and test
+    data (seeds ``seed + fold``), and scores are mean ± standard error over folds. Returns the
+    table, and the test data and outputs of the last fold (for plots).
+    """
     task = get_task(task) if isinstance(task, str) else task
     options = options or FilterOptions(seed=seed)
-    data = task.sample(batch_size, steps, seed=seed)
-    outputs = {name: run_filter(name, task, data, options) for name in filters}
-    rows = [score(name, out, data) for name, out in outputs.items()]
-    return Comparison(task.name, batch_size, steps, seed, rows), data, outputs
+    unknown = [f for f in filters if f not in FILTERS and f not in LEARNED_FILTERS]
+    if unknown:
+        raise ValueError(f"filters: expected names among {', '.join([*FILTERS, *LEARNED_FILTERS])}, got {unknown}")
+    learned = [f for f in filters if f in LEARNED_FILTERS]
+    protocol = protocol or ProtocolConfig(seed=seed)
+    per_filter: dict[str, list[ComparisonRow]] = {name: [] for name in filters}
+    for fold in range(folds):
+        fold_seed = seed + fold
+        data = task.sample(batch_size, steps, seed=fold_seed)
+        models: dict = {}
+        if learned:
+            train = task.sample(train_sequences, train_steps, seed=10_000 + 2 * fold_seed)
+            val = task.sample(max(train_sequences // 10, 2), train_steps, seed=10_001 + 2 * fold_seed)
+            fold_protocol = replace(protocol, seed=protocol.seed + fold)
+            trained = train_learned_filters(learned, learned_setup_for(task), train, val, fold_protocol)
+            models = {name: evaluation_view(model, fold_protocol) for name, model in trained.items()}
+        outputs = {}
+        for name in filters:
+            flt = models[name] if name in models else make_filter(name, task, replace(options, seed=options.seed + fold))
+            outputs[name] = _run(flt, name, task.initial, data, options.seed + fold)
+            per_filter[name].append(score(name, outputs[name], data))
+    rows = [aggregate(per_filter[name]) for name in filters]
+    training = protocol_summary(protocol, learned_setup_for(task)) if learned else None
+    return Comparison(task.name, batch_size, steps, seed, rows, folds=folds, training=training), data, outputs
 
 
-def write_json_atomic(path: str | Path, payload: dict) -> None:
-    """Write JSON through a temporary file and a rename, so a failure leaves no half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(payload, handle, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+def dataset_sequences(path: str, *, modalities: list[str] | None = None, dtype: torch.dtype = torch.float32) -> Sequences:
+    """A dataset file (docs/data-format.md) as one batch, cropped to its shortest sequence."""
+    from .data import load_dataset
+
+    dataset = load_dataset(path)
+    if modalities:
+        missing = [m for m in modalities if m not in dataset.modalities]
+        if missing:
+            raise ValueError(f"modalities: expected names among {list(dataset.modalities)}, got {missing}")
+    return dataset.to_sequences(modalities=modalities, dtype=dtype, crop_to_shortest=True)
+
+
+def compare_dataset(
+    path: str,
+    filters: list[str],
+    *,
+    modalities: list[str] | None = None,
+    folds: int = 5,
+    seed: int = 0,
+    protocol: ProtocolConfig | None = None,
+) -> Comparison:
+    """k-fold comparison of learned filters on a dataset file, split by sequence.
+
+    Each fold trains every filter under ``protocol`` on the other folds (a tenth held out for
+    validation) and scores it on its own sequences, started from their first true state.
+    """
+    from .data import kfold_splits, train_val_split
+
+    not_learned = [f for f in filters if f not in LEARNED_FILTERS]
+    if not_learned:
+        raise ValueError(
+            f"filters: on a dataset only learned filters can run (their models are learned), "
+            f"expected names among {', '.join(LEARNED_FILTERS)}, got {not_learned}"
+        )
+    data = dataset_sequences(path, modalities=modalities)
+    vector = {m: obs.shape[-1] for m, obs in data.observations.items() if obs.dim() == 3}
+    if len(vector) != len(data.observations):
+        images = sorted(set(data.observations) - set(vector))
+        raise ValueError(f"modalities: these learned filters take vector modalities, got images {images}; select others")
+    if folds < 2 or folds > data.batch_size:
+        raise ValueError(f"folds: expected 2 <= folds <= {data.batch_size} (the number of sequences), got {folds}")
+    setup = LearnedSetup(state_dim=data.states.shape[-1], modalities=vector, action_dim=0 if data.actions is None else data.actions.shape[-1])
+    protocol = protocol or ProtocolConfig(seed=seed)
+    per_filter: dict[str, list[ComparisonRow]] = {name: [] for name in filters}
+    for fold, (train_idx, test_idx) in enumerate(kfold_splits(data.batch_size, folds, seed=seed)):
+        fit_idx, val_idx = train_val_split(train_idx, 0.1, seed=seed + fold)
+        index = lambda ids: torch.as_tensor(ids, dtype=torch.long)  # noqa: E731
+        fold_protocol = replace(protocol, seed=protocol.seed + fold)
+        trained = train_learned_filters(filters, setup, data.select(index(fit_idx)), data.select(index(val_idx)), fold_protocol)
+        test = data.select(index(test_idx))
+        for name, model in trained.items():
+            with torch.no_grad():
+                result, _ = evaluation_view(model, fold_protocol).run_window(test)
+            per_filter[name].append(score(name, result, test.window(1, test.steps)))
+    rows = [aggregate(per_filter[name]) for name in filters]
+    return Comparison(str(path), len(test_idx), data.steps - 1, seed, rows, folds=folds, training=protocol_summary(protocol, setup))

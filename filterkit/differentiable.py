@@ -9,6 +9,8 @@ one update rule that differs:
 * ``dpf``   -- particle reweighting by a learned likelihood l(z, x), soft resampling (alpha 0.05).
 * ``dpf-m-lrn`` -- the DPF with its own learned heteroscedastic process noise, trained with the
   mixture NLL of the true state under the particle set (Kloss et al.'s "M-lrn").
+* ``dattn`` -- α-MDF's attention gain in the real state space (d_x = state dimension), over an
+  ensemble: a learned, per-dimension, context-dependent gain in place of the Kalman gain.
 
 :class:`DifferentiableFilter` adds what training needs (the initial belief from the first true
 state of a window, the loss) and implements the trainer's ``Trainable`` contract.
@@ -24,6 +26,7 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import check_choice
+from .amdf.state_space import StateSpaceAttentionGain
 from .beliefs import Gaussian
 from .filter import Filter
 from .learned import (
@@ -42,7 +45,7 @@ from .training.losses import gaussian_nll_loss, mse_loss
 from .updates import EnsembleKalmanUpdate, KalmanUpdate, ParticleUpdate
 
 LOSSES = ("mse", "nll", "mse+nll", "mixture_nll")
-LEARNED_FILTERS = ("dekf", "denkf", "dpf", "dpf-m-lrn")
+LEARNED_FILTERS = ("dekf", "denkf", "dpf", "dpf-m-lrn", "dattn")
 
 
 @dataclass
@@ -216,6 +219,10 @@ def build_learned_filter(
         update, default_loss = KalmanUpdate(), "mse+nll"
     elif name == "denkf":
         update, default_loss = EnsembleKalmanUpdate(ensemble_size=setup.ensemble_size), "mse+nll"
+    elif name == "dattn":
+        obs_dims = {k: setup.obs_dim(k) for k in encoders}
+        update = StateSpaceAttentionGain(setup.state_dim, setup.ensemble_size, obs_dims, sensors=measurement)
+        default_loss = "mse"
     else:
         likelihoods = {k: LearnedLikelihood(setup.obs_dim(k), setup.state_dim, hidden=setup.hidden) for k in encoders}
         update = ParticleUpdate(

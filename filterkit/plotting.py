@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .atomic import atomic_path
 from .result import FilterResult
 from .sequences import Sequences
 
@@ -39,13 +40,9 @@ def plot_trajectories(
     axes[-1, 0].set_xlabel("time [s]" if dt != 1.0 else "step")
     axes[0, 0].legend(loc="upper right", fontsize="small", ncol=3)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
     try:
-        fig.savefig(tmp, dpi=110)
-        tmp.replace(path)
+        with atomic_path(path) as temporary:
+            fig.savefig(temporary, dpi=110)
     finally:
-        tmp.unlink(missing_ok=True)
         plt.close(fig)
-    return path
+    return Path(path)

@@ -74,8 +74,15 @@ MASKS = {"y": torch.tensor([True, True]), "z": torch.tensor([True, False])}
 
 
 def check(fn, *inputs):
+    """gradcheck, and every input must actually matter (a rule that ignored one would pass it)."""
     inputs = tuple(x.detach().clone().requires_grad_(True) for x in inputs)
     assert gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
+    outputs = fn(*inputs)
+    outputs = outputs if isinstance(outputs, tuple) else (outputs,)
+    loss = sum((o * rand(*o.shape, seed=99)).sum() for o in outputs)
+    grads = torch.autograd.grad(loss, inputs, allow_unused=True)
+    for k, g in enumerate(grads):
+        assert g is not None and g.abs().max() > 1e-8, f"input {k} has no influence on the outputs"
 
 
 def test_gradcheck_kalman_update():
@@ -86,6 +93,32 @@ def test_gradcheck_kalman_update():
         return out.belief.mean, out.belief.covariance, out.log_likelihood
 
     check(fn, rand(B, D, seed=1), 0.5 * rand(B, D, D, seed=2), rand(B, DZ, seed=3), 0.4 * rand(DZ, DZ, seed=4))
+
+
+@pytest.mark.parametrize("name", ["kf", "ukf", "enkf", "pf"])
+def test_gradcheck_per_step_noise_override(name):
+    """R given per batch element through ``noises`` (what learned sensor encoders predict)."""
+    rule = {
+        "kf": lambda: KalmanUpdate(),
+        "ukf": lambda: UnscentedUpdate(MerweScaledSigmaPoints(D)),
+        "enkf": lambda: EnsembleKalmanUpdate(ensemble_size=6),
+        "pf": lambda: ParticleUpdate(num_particles=5, ess_threshold=0.0),
+    }[name]()
+    fixed_r = 0.4 * rand(DZ, DZ, seed=64)
+
+    def fn(r_factors, y):
+        generator = torch.Generator().manual_seed(3)
+        if name in ("kf", "ukf"):
+            prior = Gaussian(rand(B, D, seed=61), spd(0.5 * rand(B, D, D, seed=62)))
+        elif name == "enkf":
+            prior = Ensemble(rand(B, 6, D, seed=61))
+        else:
+            prior = Particles(rand(B, 5, D, seed=61), torch.log_softmax(rand(B, 5, seed=62), dim=1))
+        out = rule(prior, {"y": y, "z": Z_OBS}, MASKS, sensors(fixed_r), generator=generator, noises={"y": spd(r_factors)})
+        belief = out.belief
+        return belief.mean, belief.covariance, out.log_likelihood
+
+    check(fn, 0.4 * rand(B, DZ, DZ, seed=63), rand(B, DZ, seed=65))
 
 
 @pytest.mark.parametrize("alpha,beta,kappa", [(1.0, 2.0, 0.0), (0.5, 2.0, 1.0)])

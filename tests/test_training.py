@@ -283,8 +283,8 @@ def test_a_failed_write_keeps_the_previous_checkpoint(tmp_path: Path, monkeypatc
     trainer.fit(train)
     before = (tmp_path / "checkpoint.pt").read_bytes()
 
-    def broken_save(obj: object, handle: object) -> None:
-        handle.write(b"half a checkpoint")  # type: ignore[attr-defined]
+    def broken_save(obj: object, target: object) -> None:
+        Path(target).write_bytes(b"half a checkpoint")  # type: ignore[arg-type]
         raise OSError("disk full")
 
     monkeypatch.setattr(checkpoint_module.torch, "save", broken_save)

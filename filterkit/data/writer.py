@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import itertools
 import os
-import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import h5py
 import numpy as np
 
+from ..atomic import atomic_path
 from ..sequences import Sequences
 from .format import (
     FORMAT_VERSION,
@@ -65,9 +65,7 @@ def save_dataset(
         modalities=_modalities(_as_record(first, 0), modality_info),
     )
     spec = RecordSpec.from_metadata(metadata)
-    # Same folder as the target so that os.replace is a rename within one file system (atomic).
-    temporary = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    try:
+    with atomic_path(path) as temporary:
         with h5py.File(temporary, "x") as file:
             _write_metadata(file, metadata)
             group = file.create_group(SEQUENCES_GROUP)
@@ -75,13 +73,6 @@ def save_dataset(
                 record = _as_record(record, index)
                 check_record(record, spec, where=f"sequences[{index}]: ")
                 _write_record(group.create_group(sequence_name(index)), record)
-        # Flush to disk before the rename, so the new name never points at data still in flight.
-        with open(temporary, "rb") as handle:
-            os.fsync(handle.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
     return path
 
 

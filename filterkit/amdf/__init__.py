@@ -1,0 +1,46 @@
+"""α-MDF (Liu, Zhou, Ikemoto, Ben Amor): attention-gain latent ensemble filtering, and its baselines.
+
+* :class:`AttentionGain` -- the attention that replaces the Kalman gain (latent ensembles).
+* :class:`StateSpaceAttentionGain` / :func:`state_space_attention_filter` -- the same gain in the
+  real state space, inside a normal :class:`~filterkit.Filter` over a shared process model.
+* :class:`TransformerProcessModel` -- the windowed transformer transition; :class:`WindowedEnsemble`.
+* :class:`AlphaMDF` -- the latent filter (``gain='attention'`` or ``'enkf'``); :class:`FusionEnKF`
+  -- the feature / unimodal / crossmodal fusion baselines on the same pipeline.
+* :class:`AlphaMDFConfig` (``.paper(...)``, ``.cpu(...)``), :func:`make_latent_filter`,
+  :func:`build`, :data:`LATENT_FILTERS`.
+"""
+
+from .attention import AttentionGain
+from .config import AUTHORS_CODE_ATTENTION, AlphaMDFConfig
+from .encoders import GaussianEncoder, LatentEnsembleEncoder
+from .enkf import LatentEnKFGain, enkf_update
+from .filter import AlphaMDF
+from .fusion import FUSIONS, FusionEnKF
+from .latent import Encoded, LatentEnsembleFilter
+from .process import PROCESS_PRESETS, TransformerProcessModel
+from .registry import LATENT_FILTERS, build, make_latent_filter
+from .state_space import StateSpaceAttentionGain, state_space_attention_filter
+from .window import WindowedEnsemble
+
+__all__ = [
+    "AttentionGain",
+    "StateSpaceAttentionGain",
+    "state_space_attention_filter",
+    "LatentEnKFGain",
+    "enkf_update",
+    "TransformerProcessModel",
+    "PROCESS_PRESETS",
+    "WindowedEnsemble",
+    "LatentEnsembleEncoder",
+    "GaussianEncoder",
+    "LatentEnsembleFilter",
+    "Encoded",
+    "AlphaMDF",
+    "FusionEnKF",
+    "FUSIONS",
+    "AlphaMDFConfig",
+    "AUTHORS_CODE_ATTENTION",
+    "LATENT_FILTERS",
+    "make_latent_filter",
+    "build",
+]

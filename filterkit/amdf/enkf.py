@@ -1,0 +1,141 @@
+"""The latent ensemble Kalman gain: the controlled alternative to α-MDF's attention gain.
+
+The differentiable EnKF of the same authors, in the latent space where observations are latent
+ensembles too (h is the identity, d_z = d_x)::
+
+    A = X - mean(X),  P = A^T A / (E - 1),  K = P (P + R)^-1,  x_hat_e = x_e + K (y_e - x_e),
+
+member e moving towards the e-th sample of the encoder ensemble (the perturbed observation).
+R = diag(r) is predicted per modality by an MLP from the observation encoding (the mean of the
+latent observation ensemble) unless the caller passes it. Modalities are fused one after the
+other; a masked modality leaves the ensemble untouched for that sample.
+
+With E < d the d x d solve is replaced by the Woodbury identity: with ``C = A / sqrt(E - 1)``
+[E, d], ``K = C^T G^-1 C R^-1`` and ``G = I_E + C R^-1 C^T``, an E x E positive-definite matrix
+(eigenvalues >= 1), so a step costs O(E^2 d) and a Cholesky factorisation that cannot fail.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .._checks import check_positive_int
+from ..beliefs import Ensemble, Gaussian
+from ..learned.noise import NoiseModel
+from ..prediction import SamplePrediction
+from ..updates.base import UpdateOutput, UpdateRule
+
+
+def enkf_update(members: Tensor, observed: Tensor, variances: Tensor) -> tuple[Tensor, Tensor]:
+    """One EnKF step with h = identity and diagonal R.
+
+    ``members`` [B, E, d], ``observed`` [B, E, d] (perturbed observations, or [B, 1, d]),
+    ``variances`` [B, d] (diag R). Returns the updated members [B, E, d] and diag(K) [B, d].
+    """
+    count = members.shape[1]
+    centred = (members - members.mean(dim=1, keepdim=True)) / (count - 1) ** 0.5  # C [B, E, d]
+    scaled = centred / variances.unsqueeze(1)  # C R^-1
+    eye = torch.eye(count, dtype=members.dtype, device=members.device)
+    factor = torch.linalg.cholesky(eye + scaled @ centred.mT)  # G = I + C R^-1 C^T
+    innovation = observed - members  # [B, E, d] (broadcasts [B, 1, d])
+    projected = (innovation / variances.unsqueeze(1)) @ centred.mT  # [B, E_in, E]
+    solved = torch.cholesky_solve(projected.mT, factor)  # G^-1 (...)^T: [B, E, E_in]
+    updated = members + solved.mT @ centred
+    gain_diagonal = (centred * torch.cholesky_solve(centred, factor)).sum(dim=1) / variances
+    return updated, gain_diagonal
+
+
+class LatentEnKFGain(UpdateRule):
+    """Ensemble Kalman gain on latent ensembles [B, E, d] with a learned diagonal R per modality.
+
+    Args:
+        dim: d.
+        modalities: names in fusion order.
+        learned_noise: build an R model per modality (False: R must come in ``noises``).
+        noise_hidden, min_std, init_std: the R models (heteroscedastic :class:`NoiseModel` s).
+
+    Call: as :class:`~filterkit.amdf.attention.AttentionGain`; ``noises`` {m: [B, d] variances
+    or [B, d, d] (diagonal used)} replace the learned R. Diagnostics: ``gain_diagonal/<m>`` [B, d].
+    """
+
+    belief_type = Ensemble
+
+    def __init__(
+        self,
+        dim: int,
+        modalities: Sequence[str],
+        *,
+        learned_noise: bool = True,
+        noise_hidden: int | Sequence[int] = 64,
+        min_std: float = 1e-3,
+        init_std: float = 0.1,
+    ) -> None:
+        super().__init__()
+        self.dim = check_positive_int("dim", dim)
+        self.modalities = tuple(modalities)
+        if not self.modalities or len(set(self.modalities)) != len(self.modalities):
+            raise ValueError(f"modalities: expected distinct names, got {list(self.modalities)}")
+        self.noise = nn.ModuleDict(
+            {
+                name: NoiseModel(
+                    dim, kind="heteroscedastic", input_dim=dim, hidden=noise_hidden, min_std=min_std, init_std=init_std
+                )
+                for name in self.modalities
+            }
+            if learned_noise
+            else {}
+        )
+
+    def default_prediction(self) -> SamplePrediction:
+        return SamplePrediction()
+
+    def initial_belief(self, initial: Gaussian, *, generator: torch.Generator | None = None) -> Ensemble:
+        raise NotImplementedError("LatentEnKFGain works inside a latent filter, which starts its own ensembles")
+
+    def variances(self, name: str, observed: Tensor, noise: Tensor | None) -> Tensor:
+        """diag R [B, d]: ``noise`` if given (variances or a matrix), else the learned model's."""
+        if noise is not None:
+            return torch.diagonal(noise, dim1=-2, dim2=-1) if noise.dim() == 3 else noise
+        if name not in self.noise:
+            raise ValueError(f"noises[{name!r}]: this gain has no learned R for {name!r}; pass its variances")
+        return torch.diagonal(self.noise[name](observed.mean(dim=1)), dim1=-2, dim2=-1)
+
+    def forward(
+        self,
+        prior: Ensemble,
+        observations: Mapping[str, Tensor],
+        masks: Mapping[str, Tensor] | None = None,
+        sensors: object = None,
+        *,
+        generator: torch.Generator | None = None,
+        noises: Mapping[str, Tensor] | None = None,
+    ) -> UpdateOutput:
+        members = prior.members
+        batch = members.shape[0]
+        masks, noises = masks or {}, noises or {}
+        diagnostics: dict[str, Tensor] = {}
+        for name in observations:
+            if name not in self.modalities:
+                raise ValueError(f"observations: expected modalities among {list(self.modalities)}, got {name!r}")
+        for name in self.modalities:
+            if name not in observations:
+                continue
+            obs = observations[name]
+            obs = obs.unsqueeze(1) if obs.dim() == 2 else obs
+            mask = masks.get(name)
+            mask = torch.ones(batch, dtype=torch.bool, device=members.device) if mask is None else mask.reshape(batch)
+            keep = mask.reshape(batch, 1, 1)
+            obs = torch.where(keep, obs, torch.zeros((), dtype=obs.dtype, device=obs.device))
+            variances = self.variances(name, obs, noises.get(name))
+            variances = torch.where(mask.unsqueeze(-1), variances, torch.ones_like(variances))
+            updated, gain_diagonal = enkf_update(members, obs, variances)
+            members = torch.where(keep, updated, members)
+            shown = torch.where(mask.unsqueeze(-1), gain_diagonal, torch.zeros_like(gain_diagonal))
+            diagnostics[f"gain_diagonal/{name}"] = shown
+        return UpdateOutput(Ensemble(members), None, diagnostics)
+
+    def update_one(self, *args, **kwargs):  # pragma: no cover - forward handles ensembles of observations
+        raise NotImplementedError("LatentEnKFGain fuses latent observation ensembles in forward")

@@ -1,0 +1,358 @@
+"""The latent ensemble filter pipeline shared by α-MDF, its latent-EnKF swap and the fusion baselines.
+
+    initial window (A(true states) or the encoders) -> for every step t:
+        prior_t     = f(window, a_t)                       transformer process model, [B, E, d]
+        posterior_t = gain(prior_t, encoder outputs at t)  attention / latent EnKF
+        window      = window.push(posterior_t)
+    estimates = D(posterior members)                        decoder, [B, T, E, D_s]
+
+Subclasses decide what the sensors produce (:meth:`LatentEnsembleFilter.encode`) and which gain
+fuses it; the loop, the decoding, the start, and the training loss (the paper's two-step
+curriculum with modality dropout) live here, so every variant is trained and evaluated the same way.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from .._checks import check_choice, check_finite
+from ..beliefs import Ensemble
+from ..learned.decoder import AuxiliaryEncoder, Decoder
+from ..result import FilterResult
+from ..sequences import Sequences
+from .config import INITS, AlphaMDFConfig
+from .process import TransformerProcessModel
+from .sampling import draw
+from .window import WindowedEnsemble
+
+
+@dataclass
+class Encoded:
+    """What the sensors give the gain over a sequence.
+
+    * ``observations`` {k: [B, T, E, d]} and ``masks`` {k: [B, T] bool}: the gain's inputs (k is
+      a modality, or 'fused' for the fusion baselines); ``noises`` {k: [B, T, d]} diag R if any.
+    * ``latents`` {k: [B, T, E or 1, d]} and ``latent_masks``: the per-modality latent estimates
+      the encoder loss decodes (D(s^m(y^m)) against the true state).
+    """
+
+    observations: dict[str, Tensor]
+    masks: dict[str, Tensor]
+    latents: dict[str, Tensor]
+    latent_masks: dict[str, Tensor]
+    noises: dict[str, Tensor] = field(default_factory=dict)
+
+    def at(self, t: int) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, Tensor]]:
+        return (
+            {k: v[:, t] for k, v in self.observations.items()},
+            {k: v[:, t] for k, v in self.masks.items()},
+            {k: v[:, t] for k, v in self.noises.items()},
+        )
+
+
+def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+    """Mean of ``values`` [B, T] over the entries where ``mask`` [B, T] is true (0 if none)."""
+    weights = mask.to(values.dtype)
+    return (values * weights).sum() / weights.sum().clamp_min(1.0)
+
+
+class LatentEnsembleFilter(nn.Module):
+    """Base of the latent ensemble filters (see the module docstring).
+
+    Args:
+        config: the sizes and options.
+        process_model, decoder, auxiliary: share these parts with another filter (the same
+            objects); built fresh from ``config`` when None.
+
+    Subclasses set ``self.gain`` and implement :meth:`encode` and :meth:`config`.
+    """
+
+    gain: nn.Module
+
+    def __init__(
+        self,
+        config: AlphaMDFConfig,
+        *,
+        process_model: TransformerProcessModel | None = None,
+        decoder: nn.Module | None = None,
+        auxiliary: nn.Module | None = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(config, AlphaMDFConfig):
+            raise TypeError(f"config: expected an AlphaMDFConfig, got {type(config).__name__}")
+        self.cfg = config
+        self.modalities = tuple(config.modalities)
+        d, stochastic = config.latent_dim, config.stochastic
+        if process_model is None:
+            process_model = TransformerProcessModel(
+                d, config.action_dim, window=config.window, stochastic=stochastic, **config.process
+            )
+        if process_model.state_dim != d or process_model.action_dim != config.action_dim:
+            raise ValueError(
+                f"process_model: expected latent_dim {d} and action_dim {config.action_dim}, "
+                f"got {process_model.state_dim} and {process_model.action_dim}"
+            )
+        if getattr(process_model, "window", config.window) < config.window:
+            raise ValueError(f"process_model: expected a window of at least {config.window}, got {process_model.window}")
+        self.process_model = process_model
+        self.decoder = decoder or Decoder(
+            d, config.state_dim, hidden=config.decoder_hidden, stem=config.decoder_stem, stochastic=stochastic
+        )
+        self.auxiliary = auxiliary or AuxiliaryEncoder(
+            config.state_dim, d, hidden=config.auxiliary_hidden, stochastic=stochastic
+        )
+
+    # -- to be provided by subclasses ------------------------------------------------------------
+
+    def encode(  # pragma: no cover - abstract
+        self, observations: Mapping[str, Tensor], masks: Mapping[str, Tensor], *, generator: torch.Generator | None
+    ) -> Encoded:
+        """Sensor outputs for every step; ``observations`` {m: [B, T, ...]}, masked steps already zeroed."""
+        raise NotImplementedError
+
+    def config(self) -> dict:  # pragma: no cover
+        raise NotImplementedError
+
+    # -- shared pipeline ---------------------------------------------------------------------------
+
+    @property
+    def ensemble_size(self) -> int:
+        return self.cfg.ensemble_size
+
+    encoder_prefixes: tuple[str, ...] = ("encoders",)
+    """Parameter-name prefixes of the sensor side (for a curriculum stage that pre-trains the
+    encoders: ``trainable=(*model.encoder_prefixes, "decoder")``, ``loss_options={"encoders_only": True}``)."""
+
+    def prepare(
+        self, observations: Mapping[str, Tensor], masks: Mapping[str, Tensor] | None, actions: Tensor | None
+    ) -> tuple[dict[str, Tensor], dict[str, Tensor], int, int]:
+        """Check the inputs once; zero masked steps. Returns (observations, full masks, B, T)."""
+        if not isinstance(observations, Mapping) or not observations:
+            raise ValueError("observations: expected a non-empty {modality: [B, T, ...]} mapping")
+        masks = dict(masks or {})
+        shape = None
+        clean, full = {}, {}
+        for name, raw in observations.items():
+            if name not in self.modalities:
+                raise ValueError(f"observations: expected modalities among {list(self.modalities)}, got {name!r}")
+            spec = self.cfg.modalities[name]
+            expected = (spec,) if isinstance(spec, int) else tuple(spec)
+            if not isinstance(raw, Tensor) or raw.dim() != 2 + len(expected) or tuple(raw.shape[2:]) != expected:
+                got = list(raw.shape) if isinstance(raw, Tensor) else type(raw).__name__
+                raise ValueError(f"observations[{name!r}]: expected [B, T, {', '.join(map(str, expected))}], got {got}")
+            if shape is None:
+                shape = tuple(raw.shape[:2])
+            elif tuple(raw.shape[:2]) != shape:
+                raise ValueError(f"observations[{name!r}]: expected batch and steps {list(shape)}, got {list(raw.shape[:2])}")
+            mask = masks.get(name)
+            if mask is None:
+                mask = torch.ones(shape, dtype=torch.bool, device=raw.device)
+            elif mask.dtype != torch.bool or tuple(mask.shape) != shape:
+                raise ValueError(f"masks[{name!r}]: expected a bool tensor {list(shape)}, got {mask.dtype} {list(mask.shape)}")
+            check_finite(f"observations[{name!r}]", raw, mask)
+            keep = mask.reshape(shape + (1,) * (raw.dim() - 2))
+            clean[name] = torch.where(keep, raw, torch.zeros((), dtype=raw.dtype, device=raw.device))
+            full[name] = mask
+        for name in masks:
+            if name not in observations:
+                raise ValueError(f"masks: expected modalities among {list(observations)}, got {name!r}")
+        if self.cfg.action_dim:
+            if actions is None or tuple(actions.shape) != shape + (self.cfg.action_dim,):
+                got = None if actions is None else list(actions.shape)
+                raise ValueError(f"actions: expected [B, T, {self.cfg.action_dim}] = {list(shape) + [self.cfg.action_dim]}, got {got}")
+        elif actions is not None:
+            raise ValueError(f"actions: this filter takes no action, expected None, got shape {list(actions.shape)}")
+        return clean, full, shape[0], shape[1]
+
+    def lift_states(self, states: Tensor, *, generator: torch.Generator | None) -> WindowedEnsemble:
+        """The auxiliary model on true states [B, n, D_s] (plus ``init_noise_std`` noise): a window [B, n, E, d]."""
+        batch, length, dim = states.shape
+        states = states.unsqueeze(2).expand(batch, length, self.ensemble_size, dim)
+        if self.cfg.init_noise_std > 0:
+            states = states + self.cfg.init_noise_std * draw("normal", tuple(states.shape), states, generator)
+        return WindowedEnsemble(self.auxiliary(states))
+
+    def encoder_window(self, encoded: Encoded) -> WindowedEnsemble:
+        """A window of N copies of the average of the gain's available inputs at step 0."""
+        total, count = None, None
+        for name, obs in encoded.observations.items():
+            mask = encoded.masks[name][:, 0].to(obs.dtype).reshape(-1, 1, 1)
+            total = obs[:, 0] * mask if total is None else total + obs[:, 0] * mask
+            count = mask if count is None else count + mask
+        if bool((count == 0).any()):
+            raise ValueError("init='encoders': every sequence needs an observation at step 0; some have none")
+        return WindowedEnsemble.repeat(total / count, self.cfg.window)
+
+    def step(
+        self,
+        window: WindowedEnsemble,
+        action: Tensor | None,
+        inputs: tuple[dict, dict, dict],
+        *,
+        generator: torch.Generator | None,
+    ) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        """One step: (prior [B, E, d], posterior [B, E, d], the gain's diagnostics)."""
+        observations, masks, noises = inputs
+        prior = self.process_model.predict(window, action)
+        out = self.gain(Ensemble(prior), observations, masks, None, generator=generator, noises=noises)
+        return prior, out.belief.members, out.diagnostics
+
+    def forward(
+        self,
+        observations: Mapping[str, Tensor],
+        *,
+        actions: Tensor | None = None,
+        masks: Mapping[str, Tensor] | None = None,
+        initial_states: Tensor | None = None,
+        init: str = "auxiliary",
+        generator: torch.Generator | None = None,
+        keep_latent: bool = False,
+    ) -> FilterResult:
+        """Filter sequences; returns decoded estimates as a :class:`~filterkit.FilterResult`.
+
+        Args:
+            observations: {modality: [B, T, ...]} (vectors or images); absent modalities are missing.
+            actions: [B, T, Da]; ``actions[:, t]`` drives the prediction into step t.
+            masks: {modality: [B, T] bool}; false hides the observation (NaN placeholders are fine).
+            initial_states: [B, n, D_s], 1 <= n <= N: the true states of the n steps *before*
+                step 0, lifted by the auxiliary model (``init='auxiliary'``).
+            init: 'auxiliary' or 'encoders' (N copies of the average latent observation ensemble
+                of step 0; no true state needed).
+            keep_latent: also return the posterior latent members as ``diagnostics['latent']``.
+
+        The result: ``means`` [B, T, D_s] (mean of the decoded members), ``covariances`` (their
+        sample covariance), ``members`` [B, T, E, D_s] (decoded members), ``diagnostics`` (the
+        gain's, stacked over time: ``attention`` [B, T, d, M+1] and ``attention_accumulated``
+        [B, T, M+1] for the attention gain), ``step_time_s`` (encoding, filtering and decoding,
+        per step), ``masks``.
+        """
+        check_choice("init", init, INITS)
+        clean, full, batch, steps = self.prepare(observations, masks, actions)
+        if init == "auxiliary":
+            if initial_states is None:
+                raise ValueError("initial_states: init='auxiliary' lifts true states, expected [B, n, D_s], got None")
+            shape = tuple(initial_states.shape)
+            if len(shape) != 3 or shape[0] != batch or shape[-1] != self.cfg.state_dim or not 1 <= shape[1] <= self.cfg.window:
+                raise ValueError(
+                    f"initial_states: expected [B, n, {self.cfg.state_dim}] with B={batch}, 1 <= n <= {self.cfg.window}, "
+                    f"got {list(initial_states.shape)}"
+                )
+        start = time.perf_counter()
+        encoded = self.encode(clean, full, generator=generator)
+        window = self.lift_states(initial_states, generator=generator) if init == "auxiliary" else self.encoder_window(encoded)
+        posteriors, diagnostics = [], {}
+        for t in range(steps):
+            action = None if actions is None else actions[:, t]
+            _, posterior, diag = self.step(window, action, encoded.at(t), generator=generator)
+            window = window.push(posterior)
+            posteriors.append(posterior)
+            for key, value in diag.items():
+                diagnostics.setdefault(key, []).append(value)
+        latent = torch.stack(posteriors, dim=1)  # [B, T, E, d]
+        members = self.decoder(latent)
+        elapsed = time.perf_counter() - start
+        means = members.mean(dim=2)
+        centred = members - means.unsqueeze(2)
+        covariances = centred.mT @ centred / (self.ensemble_size - 1)
+        stacked = {k: torch.stack(v, dim=1) for k, v in diagnostics.items()}
+        if keep_latent:
+            stacked["latent"] = latent
+        return FilterResult(
+            means=means,
+            covariances=covariances,
+            step_time_s=elapsed / steps,
+            members=members,
+            diagnostics=stacked,
+            masks=full,
+        )
+
+    # -- training -------------------------------------------------------------------------------
+
+    def drop_modalities(
+        self, masks: Mapping[str, Tensor], probability: float, generator: torch.Generator | None
+    ) -> dict[str, Tensor]:
+        """Per-sample modality dropout on masks {m: [B, T]}: each modality hidden with ``probability``
+        for the whole window, never all of the available ones at a step (a random one is kept)."""
+        names = list(masks)
+        if probability <= 0 or len(names) < 2:
+            return dict(masks)
+        available = torch.stack([masks[m] for m in names], dim=-1)  # [B, T, M]
+        batch, _, count = available.shape
+        like = torch.empty((), device=available.device)
+        dropped = draw("uniform", (batch, 1, count), like, generator) < probability
+        keep = available & ~dropped
+        emptied = ~keep.any(-1, keepdim=True) & available.any(-1, keepdim=True)
+        scores = draw("uniform", (batch, 1, count), like, generator).expand_as(available).masked_fill(~available, -1.0)
+        chosen = torch.nn.functional.one_hot(scores.argmax(-1), count).bool()
+        keep = keep | (emptied & chosen)
+        return {m: keep[..., i] for i, m in enumerate(names)}
+
+    def decoded_error(self, latent: Tensor, truth: Tensor) -> Tensor:
+        """Squared error [B, T] of the decoded ensemble mean: ``latent`` [B, T, E, d], ``truth`` [B, T, D_s]."""
+        return (self.decoder(latent).mean(dim=2) - truth).square().mean(dim=-1)
+
+    def encoder_loss(self, encoded: Encoded, truth: Tensor) -> Tensor:
+        """``sum_m ||D(s^m(y^m)) - x||^2`` over the available steps."""
+        total = truth.new_zeros(())
+        for name, latent in encoded.latents.items():
+            total = total + _masked_mean(self.decoded_error(latent, truth), encoded.latent_masks[name])
+        return total
+
+    def training_loss(
+        self,
+        batch: Sequences,
+        *,
+        generator: torch.Generator | None = None,
+        encoders_only: bool = False,
+        modality_dropout: float | None = None,
+    ) -> Tensor:
+        """The paper's loss on a random two-step unroll of each window.
+
+        For every window a step t is drawn (N <= t <= W - 2); the N true states before it are
+        lifted by the auxiliary model into the latent window, and the filter runs steps t and
+        t + 1. ``L = sum_{s in t, t+1} ||D(f(X)) - x_s||^2 + ||D(X_hat) - x_s||^2 +
+        sum_m ||D(s^m(y^m_s)) - x_s||^2`` (squared errors averaged over state dimensions and
+        windows; the decoded quantity is the mean of the decoded members; hidden modalities are
+        left out). ``modality_dropout`` (default: the config's) hides modalities per window.
+        ``encoders_only`` returns the encoder term alone (for pre-training the encoders).
+        Windows must hold at least N + 2 steps.
+        """
+        window, length = self.cfg.window, batch.steps
+        if length < window + 2:
+            raise ValueError(f"batch: expected windows of at least N + 2 = {window + 2} steps, got {length}")
+        states = batch.states
+        rows = torch.arange(batch.batch_size, device=states.device).unsqueeze(1)
+        like = torch.empty((), device=states.device)
+        choices = length - window - 1  # t in N .. W - 2
+        uniform = draw("uniform", (batch.batch_size,), like, generator)
+        start = window + (uniform * choices).long().clamp_max(choices - 1)
+        times = start.unsqueeze(1) + torch.arange(-window, 2, device=states.device)  # [B, N + 2]
+        picked = states[rows, times]
+        truth = picked[:, window:]
+        steps = times[:, window:]
+        observations = {m: obs[rows, steps] for m, obs in batch.observations.items()}
+        masks = {m: batch.masks[m][rows, steps] for m in batch.observations}
+        actions = None if batch.actions is None or not self.cfg.action_dim else batch.actions[rows, steps]
+        clean, full, _, _ = self.prepare(observations, masks, actions)
+        probability = self.cfg.modality_dropout if modality_dropout is None else modality_dropout
+        full = self.drop_modalities(full, probability, generator)
+        for name in clean:
+            keep = full[name].reshape(full[name].shape + (1,) * (clean[name].dim() - 2))
+            clean[name] = torch.where(keep, clean[name], torch.zeros((), dtype=clean[name].dtype, device=states.device))
+        encoded = self.encode(clean, full, generator=generator)
+        loss = self.encoder_loss(encoded, truth)
+        if encoders_only:
+            return loss
+        belief = self.lift_states(picked[:, :window], generator=generator)
+        for s in range(2):
+            action = None if actions is None else actions[:, s]
+            prior, posterior, _ = self.step(belief, action, encoded.at(s), generator=generator)
+            both = torch.stack([prior, posterior], dim=1)  # [B, 2, E, d]
+            loss = loss + self.decoded_error(both, truth[:, s : s + 1].expand(-1, 2, -1)).mean(0).sum()
+            belief = belief.push(posterior)
+        return loss

@@ -1,0 +1,288 @@
+"""The BROAD benchmark: tune on training trials, score EKF, UKF and VQF on test trials.
+
+    python -m filterkit.broad.benchmark --data ../shared/data/broad --rate 50 --out broad_results.json
+
+Protocol: all trials are resampled to ``rate_hz``. The noise parameters of the EKF and the UKF are
+tuned by :func:`filterkit.broad.filters.tune_noise` on the training trials only (mean total RMSE
+as objective; the UKF search starts from the EKF's optimum with smaller steps); VQF runs with its
+default parameters. Every filter is then run on every trial and scored with
+:func:`filterkit.broad.metric.broad_errors` (RMSE over the movement phase, after removing the
+heading offset between the IMU's and the motion capture's earth frames). The tables average the
+per-trial RMSE values over the *test* trials of each group.
+
+Results on BROAD must carry the attribution :data:`ATTRIBUTION` (CC BY 4.0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict
+
+import numpy as np
+import torch
+
+from .filters import NoiseParameters, initial_orientation, integrate_gyroscope, make_quaternion_filter, tune_noise
+from .loader import ATTRIBUTION, BroadTrial, load_broad, to_sequences
+from .metric import broad_errors
+from .vqf_peer import run_vqf, vqf_available, vqf_version
+
+DEFAULT_TRAIN = (3, 9, 11, 16, 25, 31, 34)
+"""Training trials (BROAD numbers): one per kind of motion or disturbance present in the data."""
+FILTERS = ("ekf", "ukf", "vqf", "vqf_offline", "gyro")
+LABELS = {
+    "ekf": "EKF (multiplicative)",
+    "ukf": "UKF (error-state)",
+    "vqf": "VQF (online)",
+    "vqf_offline": "VQF (offline)",
+    "gyro": "gyro only",
+}
+GROUPS = ("undisturbed", "disturbed")
+
+__all__ = ["run_broad_benchmark", "summarize", "markdown_tables", "main", "DEFAULT_TRAIN", "ATTRIBUTION"]
+
+
+def _number(name: str) -> int:
+    return int(name.split("_", 1)[0])
+
+
+def _split(trials: Sequence[BroadTrial], train, test) -> tuple[list[BroadTrial], list[BroadTrial]]:
+    def matches(trial: BroadTrial, selection) -> bool:
+        for item in selection:
+            if isinstance(item, (int, np.integer)) and _number(trial.name) == int(item):
+                return True
+            if isinstance(item, str) and (trial.name == item or trial.name.startswith(item + "_")):
+                return True
+        return False
+
+    train_set = [t for t in trials if matches(t, train)]
+    if test is None:
+        test_set = [t for t in trials if not matches(t, train)]
+    else:
+        test_set = [t for t in trials if matches(t, test)]
+    overlap = {t.name for t in train_set} & {t.name for t in test_set}
+    if overlap:
+        raise ValueError(f"test_trials: overlap with the training trials: {sorted(overlap)}")
+    return train_set, test_set
+
+
+def _row(filter_name: str, trial: BroadTrial, split: str, errors, index: int, rate_hz: float, seconds: float) -> dict:
+    values = errors.as_dict(index)
+    return {
+        "filter": filter_name,
+        "trial": trial.name,
+        "groups": list(trial.groups),
+        "split": split,
+        "rate_hz": rate_hz,
+        "total": values["total"],
+        "heading": values["heading"],
+        "inclination": values["inclination"],
+        "heading_offset": values["heading_offset"],
+        "scored_samples": int(errors.count[index]),
+        "seconds": seconds,
+    }
+
+
+def run_broad_benchmark(
+    path,
+    *,
+    rate_hz: float = 50.0,
+    train_trials: Sequence[int | str] = DEFAULT_TRAIN,
+    test_trials: Sequence[int | str] | None = None,
+    filters: Sequence[str] = FILTERS,
+    params: Mapping[str, NoiseParameters] | None = None,
+    tune: bool = True,
+    tune_steps: Mapping[str, Sequence[float]] | None = None,
+    verbose: bool = False,
+) -> list[dict]:
+    """Tune on ``train_trials``, run ``filters`` on every trial, return one row per (filter, trial).
+
+    Args:
+        path: the BROAD data directory.
+        rate_hz: the rate every trial is resampled to.
+        train_trials / test_trials: BROAD numbers or names; test defaults to every other trial.
+        filters: among ``"ekf"``, ``"ukf"``, ``"vqf"`` (online), ``"vqf_offline"``, ``"gyro"``.
+        params: given noise parameters per filter (skips tuning that filter).
+        tune: tune the EKF/UKF (else defaults or ``params``).
+        tune_steps: log-step schedules per filter for :func:`tune_noise`.
+
+    Rows: ``filter, trial, groups, split ("train"/"test"), rate_hz, total, heading, inclination``
+    (RMSE, degrees), ``heading_offset`` (deg), ``scored_samples``, ``seconds`` (run time) and, in
+    the first row of each tuned filter, ``params`` and ``tuning`` (the search history).
+    """
+    unknown = [f for f in filters if f not in FILTERS]
+    if unknown:
+        raise ValueError(f"filters: expected names among {FILTERS}, got {unknown}")
+    trials = load_broad(path, rate_hz=rate_hz)
+    train, test = _split(trials, train_trials, test_trials)
+    if not train and tune and any(f in ("ekf", "ukf") for f in filters):
+        raise ValueError("train_trials: none of them is present in the data")
+    everything = train + test
+    split_of = {t.name: "train" for t in train} | {t.name: "test" for t in test}
+    sequences = to_sequences(everything, pad=True)
+    train_sequences = to_sequences(train, pad=True) if train else None
+    rows: list[dict] = []
+    chosen: dict[str, NoiseParameters] = dict(params or {})
+    schedules = {"ekf": (1.0, 0.5, 0.25), "ukf": (0.5, 0.25)}
+    schedules.update({k: tuple(v) for k, v in (tune_steps or {}).items()})
+    for name in filters:
+        started = time.perf_counter()
+        if name in ("ekf", "ukf"):
+            history = None
+            if name not in chosen and tune:
+                start = chosen.get("ekf") if name == "ukf" else None
+                rounds = 2 if name == "ekf" else 1
+                chosen[name], history = tune_noise(
+                    name, train_sequences, start=start, steps=schedules[name], rounds_per_step=rounds, verbose=verbose
+                )
+            filt = make_quaternion_filter(name, rate_hz, chosen.get(name))
+            with torch.no_grad():
+                result = filt(sequences.observations, actions=sequences.actions, masks=sequences.masks)
+            errors = broad_errors(result.means, sequences.states, sequences.movement, sequences.valid)
+            seconds = time.perf_counter() - started
+            for i, trial in enumerate(everything):
+                rows.append(_row(name, trial, split_of[trial.name], errors, i, rate_hz, seconds / len(everything)))
+            first = rows[-len(everything)]
+            first["params"] = asdict(chosen.get(name) or NoiseParameters())
+            first["params"] = {k: float(v) for k, v in first["params"].items()}
+            if history is not None:
+                first["tuning"] = history
+        elif name == "gyro":
+            q0, _ = initial_orientation(sequences.observations["acc"], sequences.observations["mag"], steps=int(rate_hz))
+            estimate = integrate_gyroscope(sequences.actions, 1.0 / rate_hz, q0)
+            errors = broad_errors(estimate, sequences.states, sequences.movement, sequences.valid)
+            seconds = time.perf_counter() - started
+            for i, trial in enumerate(everything):
+                rows.append(_row(name, trial, split_of[trial.name], errors, i, rate_hz, seconds / len(everything)))
+        else:
+            if not vqf_available():
+                if verbose:
+                    print(f"[broad] skipping {name}: the 'vqf' package is not installed (pip install vqf)", file=sys.stderr)
+                continue
+            for trial in everything:
+                t0 = time.perf_counter()
+                estimate = run_vqf(trial, offline=(name == "vqf_offline"))
+                errors = broad_errors(estimate, trial.quat, trial.movement, trial.valid)
+                row = _row(name, trial, split_of[trial.name], errors, 0, rate_hz, time.perf_counter() - t0)
+                row["vqf_version"] = vqf_version()
+                rows.append(row)
+        if verbose:
+            print(f"[broad] {name}: {time.perf_counter() - started:.1f} s", file=sys.stderr, flush=True)
+    return rows
+
+
+def summarize(rows: Sequence[dict], *, split: str = "test", groups: Sequence[str] = GROUPS + ("all",)) -> list[dict]:
+    """Mean of the per-trial RMSE values per (filter, group) over the trials of ``split``."""
+    out = []
+    names = list(dict.fromkeys(r["filter"] for r in rows))
+    for name in names:
+        for group in groups:
+            picked = [r for r in rows if r["filter"] == name and r["split"] == split and (group == "all" or group in r["groups"])]
+            if not picked:
+                continue
+            out.append(
+                {
+                    "filter": name,
+                    "group": group,
+                    "trials": len(picked),
+                    **{k: float(np.mean([r[k] for r in picked])) for k in ("total", "heading", "inclination")},
+                }
+            )
+    return out
+
+
+def markdown_tables(rows: Sequence[dict], *, split: str = "test") -> str:
+    """The group table and the per-trial table (total / heading / inclination RMSE, degrees)."""
+    if not rows:
+        return "(no results)\n" + ATTRIBUTION
+    rate = rows[0]["rate_hz"]
+    lines = [
+        f"BROAD orientation error, RMSE in degrees over the movement phases ({split} trials, {rate:g} Hz, "
+        "mean of per-trial RMSE; heading offset between the earth frames removed).",
+        "",
+        "| filter | group | trials | total | heading | inclination |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for s in summarize(rows, split=split):
+        lines.append(
+            f"| {LABELS.get(s['filter'], s['filter'])} | {s['group']} | {s['trials']} | "
+            f"{s['total']:.2f} | {s['heading']:.2f} | {s['inclination']:.2f} |"
+        )
+    names = list(dict.fromkeys(r["filter"] for r in rows))
+    trials = list(dict.fromkeys(r["trial"] for r in rows if r["split"] == split))
+    lines += ["", "Per trial, total RMSE (heading / inclination) in degrees:", ""]
+    lines.append("| trial | " + " | ".join(LABELS.get(n, n) for n in names) + " |")
+    lines.append("|---|" + "---:|" * len(names))
+    for trial in trials:
+        cells = []
+        for n in names:
+            hit = [r for r in rows if r["filter"] == n and r["trial"] == trial]
+            cells.append(f"{hit[0]['total']:.2f} ({hit[0]['heading']:.2f} / {hit[0]['inclination']:.2f})" if hit else "-")
+        lines.append(f"| {trial} | " + " | ".join(cells) + " |")
+    lines += ["", ATTRIBUTION]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Classical filters and VQF on the BROAD benchmark.")
+    parser.add_argument("--data", default="../shared/data/broad", help="BROAD data directory (default: %(default)s)")
+    parser.add_argument("--rate", type=float, default=50.0, help="resampling rate in Hz (default: %(default)s)")
+    parser.add_argument("--train", default=",".join(map(str, DEFAULT_TRAIN)), help="training trial numbers, comma separated")
+    parser.add_argument("--test", default=None, help="test trial numbers (default: all others)")
+    parser.add_argument("--filters", default=",".join(FILTERS), help="filters to run (default: %(default)s)")
+    parser.add_argument("--params", default=None, help="JSON file from an earlier run: reuse its tuned parameters")
+    parser.add_argument("--no-tune", action="store_true", help="use default noise parameters")
+    parser.add_argument("--out", default="broad_results.json", help="JSON output (default: %(default)s)")
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+
+    def numbers(text):
+        return None if text is None else [int(x) if x.strip().isdigit() else x.strip() for x in text.split(",") if x.strip()]
+
+    params = None
+    if args.params:
+        with open(args.params) as handle:
+            saved = json.load(handle)
+        params = {k: NoiseParameters(**v) for k, v in saved.get("params", {}).items()}
+    started = time.perf_counter()
+    rows = run_broad_benchmark(
+        args.data,
+        rate_hz=args.rate,
+        train_trials=numbers(args.train),
+        test_trials=numbers(args.test),
+        filters=[f.strip() for f in args.filters.split(",") if f.strip()],
+        params=params,
+        tune=not args.no_tune,
+        verbose=not args.quiet,
+    )
+    tables = markdown_tables(rows, split="test")
+    print(tables)
+    if any(r["split"] == "train" for r in rows):
+        print("\n(training trials, for reference)\n")
+        print(markdown_tables(rows, split="train").split("\n\nPer trial")[0])
+    tuned = {r["filter"]: r["params"] for r in rows if "params" in r}
+    payload = {
+        "attribution": ATTRIBUTION,
+        "rate_hz": args.rate,
+        "train_trials": numbers(args.train),
+        "vqf_version": vqf_version(),
+        "torch_version": torch.__version__,
+        "seconds": time.perf_counter() - started,
+        "params": tuned,
+        "summary": summarize(rows, split="test"),
+        "summary_train": summarize(rows, split="train"),
+        "rows": rows,
+    }
+    with open(args.out, "w") as handle:
+        json.dump(payload, handle, indent=1, default=lambda x: x.tolist() if hasattr(x, "tolist") else str(x))
+    if not args.quiet:
+        print(f"\nwrote {args.out} ({payload['seconds']:.0f} s)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
