@@ -59,7 +59,13 @@ class Gaussian:
         if batch_size is not None:
             sizes["B"] = batch_size
         check_tensor(mean_name, mean, ("B", "D"), sizes=sizes)
-        check_tensor(cov_name, covariance, ("B", "D", "D"), dtype=mean.dtype, device=mean.device, sizes=sizes)
+        check_tensor(cov_name, covariance, ("B", "D", "D"), device=mean.device, sizes=sizes)
+        # The covariance may be kept more precise than the mean (KalmanUpdate(covariance_dtype=...)),
+        # never less.
+        if not covariance.is_floating_point() or torch.finfo(covariance.dtype).eps > torch.finfo(mean.dtype).eps:
+            raise ValueError(
+                f"{cov_name}: expected dtype {mean.dtype} (that of the mean) or a more precise one, got {covariance.dtype}"
+            )
         # A NaN or inf mean would run through every step unnoticed (the covariance check catches its own).
         check_finite(mean_name, mean)
         check_covariance(cov_name, covariance)

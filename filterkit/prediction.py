@@ -29,13 +29,22 @@ class PredictionRule(nn.Module):
 class LinearizedPrediction(PredictionRule):
     """EKF prediction: ``m' = f(m, a)``, ``P' = F P F^T + Q`` with ``F`` the Jacobian at the mean.
 
-    For linear models this is the Kalman filter's prediction exactly.
+    For linear models this is the Kalman filter's prediction exactly. ``covariance_dtype`` (e.g.
+    ``torch.float64``) keeps the covariance in that precision while the mean stays in the data's:
+    in float32, covariances whose condition number exceeds ~1/eps (8e6) lose positive
+    definiteness, both in the arithmetic and when rounded for storage.
     """
+
+    def __init__(self, *, covariance_dtype: torch.dtype | None = None) -> None:
+        super().__init__()
+        self.covariance_dtype = covariance_dtype
 
     def forward(self, belief: Gaussian, model: ProcessModel, action: Tensor | None, *, generator=None) -> Gaussian:
         mean, jac = model.linearize(belief.mean, action)
         noise = model.noise_covariance(belief.mean, action)
-        cov = jac @ belief.covariance @ jac.mT + noise
+        work = self.covariance_dtype or belief.covariance.dtype
+        jac = jac.to(work)
+        cov = jac @ belief.covariance.to(work) @ jac.mT + noise.to(work)
         return Gaussian(mean, symmetrize(cov))
 
 

@@ -51,18 +51,21 @@ def can_share_covariance(filt, belief, masks: Mapping[str, Tensor]) -> bool:
 class _SharedRecursion:
     """The data-independent half: covariances, gains and the affine mean maps of every step."""
 
-    def __init__(self, filt, reference: Tensor, obs_names: list[str], action: Tensor | None) -> None:
+    def __init__(self, filt, reference: Tensor, obs_names: list[str], action: Tensor | None, work: torch.dtype) -> None:
         process = filt.process_model
         self.dim = process.state_dim
         zero = torch.zeros(1, self.dim, dtype=reference.dtype, device=reference.device)
-        self.transition = process.jacobian(zero, action)[0]
-        self.process_noise = process.noise_covariance(zero, action).reshape(self.dim, self.dim)
+        # The recursion runs in ``work`` precision (the update rule's covariance_dtype).
+        self.transition = process.jacobian(zero, action)[0].to(work)
+        self.process_noise = process.noise_covariance(zero, action).reshape(self.dim, self.dim).to(work)
         self.control = process.B if getattr(process, "B", None) is not None else None
         self.sensors = {name: filt.sensors[name] for name in obs_names}
-        self.obs_matrix = {name: s.jacobian(zero)[0] for name, s in self.sensors.items()}
-        self.obs_noise = {name: s.noise_covariance(zero).reshape(1, s.obs_dim, s.obs_dim) for name, s in self.sensors.items()}
-        self.eye = torch.eye(self.dim, dtype=reference.dtype, device=reference.device)
-        self.zero = zero
+        self.obs_matrix = {name: s.jacobian(zero)[0].to(work) for name, s in self.sensors.items()}
+        self.obs_noise = {
+            name: s.noise_covariance(zero).reshape(1, s.obs_dim, s.obs_dim).to(work) for name, s in self.sensors.items()
+        }
+        self.eye = torch.eye(self.dim, dtype=work, device=reference.device)
+        self.zero = zero.to(work)
 
     def step(self, cov: Tensor, present: tuple[bool, ...]) -> dict:
         """One step from the posterior covariance [1, D, D]; ``present`` says which sensors update."""
@@ -95,8 +98,8 @@ class _SharedRecursion:
 
 def _stack_per_sensor(records: list[dict], key: str, name: str, shape: tuple[int, int], like: Tensor, fill: float) -> Tensor:
     """[T, *shape]: the per-step matrices of ``name`` under ``key``, ``fill`` where it was absent."""
-    blank = torch.full(shape, fill, dtype=like.dtype, device=like.device)
-    return torch.stack([r[key].get(name, blank) for r in records])
+    blank = torch.full(shape, fill, dtype=records[0]["cov"].dtype, device=like.device)
+    return torch.stack([r[key].get(name, blank) for r in records]).to(like.dtype)
 
 
 def shared_covariance_filter(
@@ -109,9 +112,11 @@ def shared_covariance_filter(
     # Masked observations may hold NaN: zero them so no NaN reaches values or gradients.
     obs = {name: torch.where(masks[name].unsqueeze(-1), observations[name], 0.0) for name in names}
     start = time.perf_counter()
-    recursion = _SharedRecursion(filt, belief.mean, names, None if actions is None else actions[:1, 0])
+    dtype = belief.mean.dtype
+    work = filt.update.covariance_dtype or belief.covariance.dtype
+    recursion = _SharedRecursion(filt, belief.mean, names, None if actions is None else actions[:1, 0], work)
     records: list[dict] = []
-    cov = belief.covariance[:1]
+    cov = belief.covariance[:1].to(work)
     steady: dict | None = None
     for t in range(steps):
         if steady is not None and pattern[t] == pattern[t - 1]:
@@ -129,15 +134,16 @@ def shared_covariance_filter(
 
     # The data terms of every step's affine mean map, in one batched product each.
     dim = recursion.dim
-    offsets = torch.zeros(belief.mean.shape[0], steps, dim, dtype=cov.dtype, device=cov.device)
+    like = belief.mean
+    offsets = torch.zeros(belief.mean.shape[0], steps, dim, dtype=dtype, device=cov.device)
     for name in names:
         sensor = recursion.sensors[name]
-        maps = _stack_per_sensor(records, "obs_maps", name, (dim, sensor.obs_dim), cov, 0.0)
+        maps = _stack_per_sensor(records, "obs_maps", name, (dim, sensor.obs_dim), like, 0.0)
         offsets = offsets + torch.einsum("tdz,btz->btd", maps, obs[name])
     if actions is not None and recursion.control is not None:
-        control = torch.stack([r["control_map"] for r in records]) @ recursion.control  # [T, D, Da]
+        control = torch.stack([r["control_map"] for r in records]).to(dtype) @ recursion.control  # [T, D, Da]
         offsets = offsets + torch.einsum("tdk,btk->btd", control, actions)
-    mean_maps = torch.stack([r["mean_map"] for r in records])  # [T, D, D]
+    mean_maps = torch.stack([r["mean_map"] for r in records]).to(dtype)  # [T, D, D]
     mean = belief.mean
     means = []
     for t in range(steps):
@@ -151,22 +157,22 @@ def shared_covariance_filter(
     step_actions = None if actions is None else actions.reshape(batch * steps, -1)
     running = filt.process_model(previous, step_actions).reshape(batch, steps, dim)
     diagnostics: dict[str, Tensor] = {}
-    log_lik = torch.zeros(batch, dtype=cov.dtype, device=cov.device)
+    log_lik = torch.zeros(batch, dtype=dtype, device=cov.device)
     for name in names:
         sensor = recursion.sensors[name]
         innovation = obs[name] - sensor(running.reshape(batch * steps, dim)).reshape(batch, steps, -1)
-        gains = _stack_per_sensor(records, "gains", name, (dim, sensor.obs_dim), cov, 0.0)
-        s = _stack_per_sensor(records, "innovation_covs", name, (sensor.obs_dim, sensor.obs_dim), cov, float("nan"))
+        gains = _stack_per_sensor(records, "gains", name, (dim, sensor.obs_dim), like, 0.0)
+        s = _stack_per_sensor(records, "innovation_covs", name, (sensor.obs_dim, sensor.obs_dim), like, float("nan"))
         running = running + torch.einsum("tdz,btz->btd", gains, innovation)
         # Masked steps hold NaN innovation covariances; give the density a harmless identity there.
         here = torch.tensor([p[names.index(name)] for p in pattern], device=cov.device)
-        eye = torch.eye(sensor.obs_dim, dtype=cov.dtype, device=cov.device)
+        eye = torch.eye(sensor.obs_dim, dtype=dtype, device=cov.device)
         step_ll = gaussian_log_density(innovation, torch.where(here.reshape(-1, 1, 1), s, eye).unsqueeze(0))
         log_lik = log_lik + torch.where(here, step_ll, torch.zeros_like(step_ll)).sum(dim=1)
         diagnostics[f"innovation/{name}"] = innovation
         diagnostics[f"innovation_covariance/{name}"] = s.unsqueeze(0).expand(batch, -1, -1, -1)
         diagnostics[f"gain/{name}"] = gains.unsqueeze(0).expand(batch, -1, -1, -1)
-    covariances = torch.stack([r["cov"][0] for r in records])
+    covariances = torch.stack([r["cov"][0] for r in records])  # kept in the recursion's precision
     elapsed = time.perf_counter() - start
     return FilterResult(
         means=means_t,

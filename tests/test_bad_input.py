@@ -264,7 +264,7 @@ def test_initial_mean_and_covariance_disagree(kf, seq, task):
 
 def test_initial_dtype_mismatch(kf, seq, task):
     init = initial_of(task)
-    with pytest.raises(ValueError, match=exact("initial.covariance: expected dtype torch.float64, got torch.float32")):
+    with pytest.raises(ValueError, match=exact("initial.covariance: expected dtype torch.float64 (that of the mean) or a more precise one, got torch.float32")):
         call(kf, seq, task, initial=Gaussian(init.mean, init.covariance.float()))
 
 

@@ -127,7 +127,7 @@ def run_broad_benchmark(
     train_sequences = to_sequences(train, pad=True) if train else None
     rows: list[dict] = []
     chosen: dict[str, NoiseParameters] = dict(params or {})
-    schedules = {"ekf": (1.0, 0.5, 0.25), "ukf": (0.5, 0.25)}
+    schedules = {"ekf": (1.0, 0.5, 0.25, 0.125), "ukf": (0.25, 0.125)}
     schedules.update({k: tuple(v) for k, v in (tune_steps or {}).items()})
     for name in filters:
         started = time.perf_counter()
@@ -135,7 +135,7 @@ def run_broad_benchmark(
             history = None
             if name not in chosen and tune:
                 start = chosen.get("ekf") if name == "ukf" else None
-                rounds = 2 if name == "ekf" else 1
+                rounds = 3 if name == "ekf" else 1
                 chosen[name], history = tune_noise(
                     name, train_sequences, start=start, steps=schedules[name], rounds_per_step=rounds, verbose=verbose
                 )

@@ -78,6 +78,7 @@ __all__ = [
     "integrate_gyroscope",
     "tune_noise",
     "make_quaternion_filter",
+    "TUNED_50HZ",
 ]
 
 
@@ -138,6 +139,18 @@ class NoiseParameters:
     @classmethod
     def names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))
+
+
+TUNED_50HZ = NoiseParameters(
+    gyro_noise=0.003679,
+    bias_noise=3.679e-05,
+    acc_noise=2.241,
+    mag_noise=14.78,
+    acc_adapt=20.09,
+    mag_adapt=0.4017,
+)
+"""EKF noise parameters from :func:`tune_noise` at 50 Hz on the default training trials of
+:mod:`filterkit.broad.benchmark` (``DEFAULT_TRAIN``); a good start for other rates and filters."""
 
 
 # --------------------------------------------------------------------------------------------

@@ -113,9 +113,9 @@ def from_axis_angle(axis: Tensor, angle: Tensor | float) -> Tensor:
     """Quaternion of a rotation by ``angle`` (rad) about ``axis`` [..., 3] (normalised here)."""
     axis = axis / axis.norm(dim=-1, keepdim=True)
     angle = torch.as_tensor(angle, dtype=axis.dtype, device=axis.device)
-    if angle.dim() == 0 or angle.shape[-1:] != (1,):
-        angle = angle.unsqueeze(-1)
-    return torch.cat([torch.cos(0.5 * angle), torch.sin(0.5 * angle) * axis], dim=-1)
+    angle = angle.unsqueeze(-1)
+    axis, angle = torch.broadcast_tensors(axis, angle)
+    return torch.cat([torch.cos(0.5 * angle[..., :1]), torch.sin(0.5 * angle) * axis], dim=-1)
 
 
 def to_rotation_matrix(q: Tensor) -> Tensor:

@@ -12,30 +12,44 @@ from .base import UpdateOutput, UpdateRule, gain_and_log_density, measurement_no
 
 
 def joseph_update(
-    prior: Gaussian, residual: Tensor, jac: Tensor, noise: Tensor
+    prior: Gaussian, residual: Tensor, jac: Tensor, noise: Tensor, *, work_dtype: torch.dtype | None = None
 ) -> tuple[Gaussian, Tensor, Tensor, Tensor]:
     """One Joseph-form update given residual [B, Dz], H [B, Dz, D] and R [B, Dz, Dz].
 
     Returns the posterior, the gain K [B, D, Dz], the innovation covariance S [B, Dz, Dz] and the
-    log-density of the residual under S [B]. The
-    Joseph form ``(I - K H) P (I - K H)^T + K R K^T`` stays positive definite under round-off,
-    unlike ``P - K S K^T``.
+    log-density of the residual under S [B]. The Joseph form ``(I - K H) P (I - K H)^T + K R K^T``
+    stays positive definite under round-off, unlike ``P - K S K^T``. ``work_dtype`` runs the
+    covariance arithmetic in another precision and keeps the posterior covariance in it; the mean,
+    gain, S and log-density come back in the mean's dtype.
     """
-    p_ht = prior.covariance @ jac.mT
+    dtype = prior.mean.dtype
+    work = work_dtype or prior.covariance.dtype
+    cov, jac, noise = prior.covariance.to(work), jac.to(work), noise.to(work)
+    p_ht = cov @ jac.mT
     innovation_cov = symmetrize(jac @ p_ht + noise)
-    gain, log_density = gain_and_log_density(p_ht, innovation_cov, residual)
-    mean = prior.mean + (gain @ residual.unsqueeze(-1)).squeeze(-1)
-    eye = torch.eye(prior.dim, dtype=jac.dtype, device=jac.device)
+    gain, log_density = gain_and_log_density(p_ht, innovation_cov, residual.to(work))
+    eye = torch.eye(prior.dim, dtype=work, device=jac.device)
     i_kh = eye - gain @ jac
-    cov = i_kh @ prior.covariance @ i_kh.mT + gain @ noise @ gain.mT
-    return Gaussian(mean, symmetrize(cov)), gain, innovation_cov, log_density
+    cov = symmetrize(i_kh @ cov @ i_kh.mT + gain @ noise @ gain.mT)
+    gain, innovation_cov, log_density = gain.to(dtype), innovation_cov.to(dtype), log_density.to(dtype)
+    mean = prior.mean + (gain @ residual.unsqueeze(-1)).squeeze(-1)
+    return Gaussian(mean, cov), gain, innovation_cov, log_density
 
 
 class KalmanUpdate(UpdateRule):
-    """Analytic Kalman gain; with nonlinear sensors, the EKF update (Jacobian at the prior mean)."""
+    """Analytic Kalman gain; with nonlinear sensors, the EKF update (Jacobian at the prior mean).
+
+    ``covariance_dtype`` (e.g. ``torch.float64``) keeps the covariance, in this update and in the
+    default prediction, in that precision while means stay in the data's dtype: what keeps
+    float32 filters positive definite on ill-conditioned systems (condition number > ~1e7).
+    """
+
+    def __init__(self, *, covariance_dtype: torch.dtype | None = None) -> None:
+        super().__init__()
+        self.covariance_dtype = covariance_dtype
 
     def default_prediction(self) -> LinearizedPrediction:
-        return LinearizedPrediction()
+        return LinearizedPrediction(covariance_dtype=self.covariance_dtype)
 
     def update_one(
         self, prior: Gaussian, observation: Tensor, sensor: MeasurementModel, *, generator=None, noise: Tensor | None = None, modality: str = ""
@@ -43,7 +57,9 @@ class KalmanUpdate(UpdateRule):
         predicted, jac = sensor.linearize(prior.mean)
         noise = measurement_noise(sensor, prior.mean, noise)
         residual = observation - predicted
-        posterior, gain, innovation_cov, log_density = joseph_update(prior, residual, jac, noise)
+        posterior, gain, innovation_cov, log_density = joseph_update(
+            prior, residual, jac, noise, work_dtype=self.covariance_dtype
+        )
         return UpdateOutput(
             posterior,
             log_density,
