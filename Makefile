@@ -8,7 +8,7 @@ STAMP := $(VENV)/.filterkit-installed
 
 $(STAMP): constraints.txt setup.cfg pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet -c constraints.txt -e '.[test,bench]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[test,bench,softrobot,broad,docs]'
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -27,6 +27,10 @@ test-slow: setup
 
 bench: setup
 	$(PY) benchmarks/classical_speed.py
+
+# The documentation site (mkdocs, warnings and broken links are errors) into site/.
+docs: setup
+	$(PY) -m mkdocs build --strict
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from .atomic import write_json_atomic
-from .compare import compare, compare_dataset, dataset_sequences, learned_setup_for
+from .compare import ALL_FILTER_NAMES, compare, compare_dataset, dataset_sequences, learned_setup_for
 from .differentiable import LEARNED_FILTERS, LearnedSetup
 from .plotting import plot_trajectories
 from .protocol import PROTOCOLS, ProtocolConfig, train_learned_filters
@@ -18,7 +18,7 @@ from .registry import FILTERS, FilterOptions
 from .tasks import TASKS, get_task
 
 DEMO_FILTERS = ("ekf", "ukf", "enkf", "pf", "filterpy-ekf", "filterpy-ukf")
-ALL_FILTERS = (*FILTERS, *LEARNED_FILTERS)
+ALL_FILTERS = ALL_FILTER_NAMES
 
 
 def _names(text: str, valid: Sequence[str]) -> list[str]:
@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _run_compare(args: argparse.Namespace) -> int:
-    if args.data:
+    if getattr(args, "data", None):
         table = compare_dataset(args.data, args.filters, modalities=args.modalities, folds=max(args.folds, 2), seed=args.seed, protocol=_protocol(args))
         print(table.to_markdown())
         if args.json:

@@ -6,14 +6,26 @@ import math
 from dataclasses import asdict, dataclass, replace
 import torch
 
+from .amdf import LATENT_FILTERS, AlphaMDFConfig
 from .differentiable import LEARNED_FILTERS, LearnedSetup
 from .metrics import chi2_bounds, mae, nees, rmse
-from .protocol import ProtocolConfig, evaluation_view, mean_and_standard_error, protocol_summary, train_learned_filters
+from .protocol import (
+    ProtocolConfig,
+    evaluation_view,
+    mean_and_standard_error,
+    protocol_summary,
+    run_latent_filter,
+    train_latent_filters,
+    train_learned_filters,
+)
 from .registry import FILTERS, FilterOptions, make_filter
 from .result import FilterResult
 from .sequences import Sequences
 from .tasks import get_task
 from .tasks.base import Task
+
+
+ALL_FILTER_NAMES = (*FILTERS, *LEARNED_FILTERS, *LATENT_FILTERS)
 
 
 @dataclass
@@ -158,6 +170,11 @@ def learned_setup_for(task: Task, **overrides) -> LearnedSetup:
     return LearnedSetup(**options)
 
 
+def latent_config_for(task: Task) -> AlphaMDFConfig:
+    """α-MDF's CPU preset for a built-in task: its state, its (vector) sensors and actions."""
+    return AlphaMDFConfig.cpu(task.state_dim, {name: s.obs_dim for name, s in task.sensors.items()}, task.action_dim)
+
+
 def compare(
     task: str | Task,
     filters: list[str],
@@ -181,29 +198,39 @@ def compare(
     """
     task = get_task(task) if isinstance(task, str) else task
     options = options or FilterOptions(seed=seed)
-    unknown = [f for f in filters if f not in FILTERS and f not in LEARNED_FILTERS]
+    unknown = [f for f in filters if f not in ALL_FILTER_NAMES]
     if unknown:
-        raise ValueError(f"filters: expected names among {', '.join([*FILTERS, *LEARNED_FILTERS])}, got {unknown}")
+        raise ValueError(f"filters: expected names among {', '.join(ALL_FILTER_NAMES)}, got {unknown}")
     learned = [f for f in filters if f in LEARNED_FILTERS]
+    latent = [f for f in filters if f in LATENT_FILTERS]
     protocol = protocol or ProtocolConfig(seed=seed)
     per_filter: dict[str, list[ComparisonRow]] = {name: [] for name in filters}
     for fold in range(folds):
         fold_seed = seed + fold
         data = task.sample(batch_size, steps, seed=fold_seed)
         models: dict = {}
-        if learned:
+        latent_models: dict = {}
+        if learned or latent:
             train = task.sample(train_sequences, train_steps, seed=10_000 + 2 * fold_seed)
             val = task.sample(max(train_sequences // 10, 2), train_steps, seed=10_001 + 2 * fold_seed)
             fold_protocol = replace(protocol, seed=protocol.seed + fold)
+        if learned:
             trained = train_learned_filters(learned, learned_setup_for(task), train, val, fold_protocol)
             models = {name: evaluation_view(model, fold_protocol) for name, model in trained.items()}
+        if latent:
+            latent_models = train_latent_filters(latent, latent_config_for(task), train, val, fold_protocol)
         outputs = {}
         for name in filters:
+            if name in latent_models:
+                with torch.no_grad():
+                    outputs[name], truth = run_latent_filter(latent_models[name], data, generator=torch.Generator().manual_seed(seed))
+                per_filter[name].append(score(name, outputs[name], truth))
+                continue
             flt = models[name] if name in models else make_filter(name, task, replace(options, seed=options.seed + fold))
             outputs[name] = _run(flt, name, task.initial, data, options.seed + fold)
             per_filter[name].append(score(name, outputs[name], data))
     rows = [aggregate(per_filter[name]) for name in filters]
-    training = protocol_summary(protocol, learned_setup_for(task)) if learned else None
+    training = protocol_summary(protocol, learned_setup_for(task)) if learned or latent else None
     return Comparison(task.name, batch_size, steps, seed, rows, folds=folds, training=training), data, outputs
 
 
@@ -250,6 +277,7 @@ def compare_dataset(
         raise ValueError(f"folds: expected 2 <= folds <= {data.batch_size} (the number of sequences), got {folds}")
     setup = LearnedSetup(state_dim=data.states.shape[-1], modalities=vector, action_dim=0 if data.actions is None else data.actions.shape[-1])
     protocol = protocol or ProtocolConfig(seed=seed)
+    protocol = replace(protocol, window=min(protocol.window, data.steps))  # short recordings: whole sequences
     per_filter: dict[str, list[ComparisonRow]] = {name: [] for name in filters}
     for fold, (train_idx, test_idx) in enumerate(kfold_splits(data.batch_size, folds, seed=seed)):
         fit_idx, val_idx = train_val_split(train_idx, 0.1, seed=seed + fold)

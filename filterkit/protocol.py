@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
@@ -152,3 +152,50 @@ def mean_and_standard_error(values: list[float]) -> tuple[float, float]:
         return mean, 0.0
     var = sum((v - mean) ** 2 for v in values) / (k - 1)
     return mean, math.sqrt(var / k)
+
+
+def train_latent_filters(
+    names: list[str],
+    config,
+    train: Sequences,
+    val: Sequences,
+    cfg: ProtocolConfig,
+    *,
+    checkpoint_root: str | Path | None = None,
+) -> dict[str, nn.Module]:
+    """Train latent filters (α-MDF, its ablations and the fusion baselines) from one initialisation.
+
+    ``config`` is an :class:`~filterkit.amdf.AlphaMDFConfig`. Every filter starts from exact
+    copies of the same transformer process model, decoder and auxiliary model (the controlled
+    comparison: only the gain or the fusion differs), with the same seed, data and budget. The
+    latent pipeline is trained end to end with α-MDF's loss under either protocol (it has no
+    state-space process model to pre-train).
+    """
+    from .amdf import LATENT_FILTERS, make_latent_filter
+
+    for name in names:
+        check_choice("filters", name, LATENT_FILTERS)
+    torch.manual_seed(cfg.seed)
+    reference = make_latent_filter("amdf", config).to(train.states.dtype)
+    window = max(cfg.window, config.window + 2)  # the two-step unroll needs N + 2 steps
+    trained: dict[str, nn.Module] = {}
+    for index, name in enumerate(names):
+        torch.manual_seed(cfg.seed + 1 + index)
+        shared = {part: copy.deepcopy(getattr(reference, part)) for part in ("process_model", "decoder", "auxiliary")}
+        model = make_latent_filter(name, config, **shared).to(train.states.dtype)
+        directory = None if checkpoint_root is None else Path(checkpoint_root) / name
+        train_cfg = _train_config(cfg, seconds=cfg.train_seconds, seed_offset=0)
+        Trainer(model, replace(train_cfg, window=window), checkpoint_dir=directory).fit(train, val)
+        trained[name] = model
+    return trained
+
+
+def run_latent_filter(model: nn.Module, data: Sequences, *, generator: torch.Generator | None = None):
+    """Filter ``data`` started from its first N true states (lifted by the auxiliary model, as the
+    authors' code does); returns the result for steps N.. and the matching truth window."""
+    n = model.cfg.window
+    rest = data.window(n, data.steps)
+    result = model(
+        rest.observations, actions=rest.actions, masks=rest.masks, initial_states=data.states[:, :n], generator=generator
+    )
+    return result, rest

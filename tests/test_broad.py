@@ -291,20 +291,31 @@ def test_error_state_jacobians_match_autodiff() -> None:
     q = _torch(Rotation.random(4, random_state=9))
     state = torch.cat([q, 0.01 * torch.randn(4, 3, dtype=torch.float64, generator=gen)], -1)
     action = torch.randn(4, 3, dtype=torch.float64, generator=gen)
+    zero = torch.zeros(4, 6, dtype=torch.float64)
+    reference = torch.tensor([0.0, 20.0, -40.0], dtype=torch.float64)
+    sensors = (GravityModel(7), MagneticFieldModel(7, reference=reference, heading_only=False), MagneticFieldModel(7, reference=reference))
+    # Analytic error Jacobians (taken at δ = 0) against the autodiff fallback (taken when δ is not
+    # exactly zero), which must also route the per-sequence nominal rows through autodiff's row copies.
+    tiny = torch.full((4, 6), 1e-300, dtype=torch.float64)
     wrapper = ErrorStateProcess(process)
     wrapper.set(state, process(state, action))
-    zero = torch.zeros(4, 6, dtype=torch.float64)
     _, analytic = wrapper.linearize(zero, action)
-    _, auto = autodiff_linearize(wrapper.forward, zero, action)
-    torch.testing.assert_close(analytic, auto, atol=1e-6, rtol=1e-5)  # first-order bias coupling
-    reference = torch.tensor([0.0, 20.0, -40.0], dtype=torch.float64)
-    for sensor in (GravityModel(7), MagneticFieldModel(7, reference=reference, heading_only=False), MagneticFieldModel(7, reference=reference)):
+    _, auto = wrapper.linearize(tiny, action)
+    torch.testing.assert_close(analytic[:, :3, :3], auto[:, :3, :3])
+    torch.testing.assert_close(analytic, auto, atol=1e-3, rtol=0)  # -dt I vs -dt J_r(ω dt), ω dt ~ 0.05
+    for sensor in sensors:
         wrap = ErrorStateSensor(sensor, process)
         wrap.set(sensor, state)
         value, jac = wrap.linearize(zero)
-        auto_value, auto_jac = autodiff_linearize(wrap.forward, zero)
+        auto_value, auto_jac = wrap.linearize(tiny)
         torch.testing.assert_close(value, auto_value)
         torch.testing.assert_close(jac, auto_jac)
+    # Sigma-point style rows (batch-major, K per sequence) see their own sequence's nominal state.
+    points = 0.01 * torch.randn(4, 13, 6, dtype=torch.float64, generator=gen)
+    rows = wrapper(points.reshape(52, 6), action.repeat_interleave(13, 0)).reshape(4, 13, 6)
+    single = ErrorStateProcess(process)
+    single.set(state[2:3], process(state[2:3], action[2:3]))
+    torch.testing.assert_close(rows[2], single(points[2], action[2:3].expand(13, 3)))
     # retract / local are inverse; the full-state Q is PSD with the quaternion's radial direction empty.
     delta = 0.1 * torch.randn(4, 6, dtype=torch.float64, generator=gen)
     torch.testing.assert_close(process.local(state, process.retract(state, delta)), delta)

@@ -55,7 +55,9 @@ class LatentEnKFGain(UpdateRule):
         dim: d.
         modalities: names in fusion order.
         learned_noise: build an R model per modality (False: R must come in ``noises``).
-        noise_hidden, min_std, init_std: the R models (heteroscedastic :class:`NoiseModel` s).
+        noise_hidden: hidden width(s) of each R model (a heteroscedastic :class:`NoiseModel`).
+        min_std: lower bound of R's standard deviations (latent units).
+        init_std: starting value of R's standard deviations (latent units).
 
     Call: as :class:`~filterkit.amdf.attention.AttentionGain`; ``noises`` {m: [B, d] variances
     or [B, d, d] (diagonal used)} replace the learned R. Diagnostics: ``gain_diagonal/<m>`` [B, d].

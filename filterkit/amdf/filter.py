@@ -57,8 +57,10 @@ class AlphaMDF(LatentEnsembleFilter):
         encoders: {modality: module} replacing the built encoders; a module maps raw
             observations [N, ...] and a size E to a latent ensemble [N, E, d_x] (see
             :class:`~filterkit.amdf.encoders.LatentEnsembleEncoder`). Shared as given.
-        process_model, decoder, auxiliary: shared parts (the same objects), e.g. from another
-            AlphaMDF, so that two filters differ in the gain only.
+        process_model: a shared process model (the same object), e.g. from another AlphaMDF,
+            so that two filters differ in the gain only.
+        decoder: a shared decoder (the same object), as for ``process_model``.
+        auxiliary: a shared auxiliary encoder (the same object), as for ``process_model``.
         name: the registry name recorded by :meth:`config`.
 
     Forward and training: see :class:`~filterkit.amdf.latent.LatentEnsembleFilter`.

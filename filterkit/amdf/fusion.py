@@ -44,7 +44,9 @@ class FusionEnKF(LatentEnsembleFilter):
         config: the same :class:`~filterkit.amdf.config.AlphaMDFConfig` as α-MDF (``gain`` and
             ``attention`` are unused; ``enkf['min_std']`` / ``['init_std']`` bound the variances).
         fusion: 'feature', 'unimodal' or 'crossmodal'.
-        process_model, decoder, auxiliary: shared parts, as for :class:`~filterkit.amdf.AlphaMDF`.
+        process_model: a shared process model, as for :class:`~filterkit.amdf.AlphaMDF`.
+        decoder: a shared decoder, as for :class:`~filterkit.amdf.AlphaMDF`.
+        auxiliary: a shared auxiliary encoder, as for :class:`~filterkit.amdf.AlphaMDF`.
     """
 
     def __init__(

@@ -66,8 +66,10 @@ class LatentEnsembleFilter(nn.Module):
 
     Args:
         config: the sizes and options.
-        process_model, decoder, auxiliary: share these parts with another filter (the same
-            objects); built fresh from ``config`` when None.
+        process_model: share this process model with another filter (the same object);
+            built fresh from ``config`` when None.
+        decoder: share this decoder, likewise (None: a new one).
+        auxiliary: share this auxiliary encoder, likewise (None: a new one).
 
     Subclasses set ``self.gain`` and implement :meth:`encode` and :meth:`config`.
     """

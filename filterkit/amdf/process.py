@@ -43,7 +43,9 @@ class TransformerProcessModel(ProcessModel):
         action_dim: Da (0: no action token).
         window: N, the longest window (sets the size of the time-position table).
         embed_hidden: widths of the token embedding layers; the last is the transformer width.
-        heads, layers, feedforward: the self-attention layers (heads must divide the width).
+        heads: attention heads of each self-attention layer (they must divide the width).
+        layers: number of self-attention layers.
+        feedforward: width of each layer's feed-forward block.
         head_hidden: hidden widths of the output layers.
         stochastic: 'flipout', 'dropout' or None (plain layers) for the embedding and output layers.
         residual: predict the change of the newest latent state rather than the state itself.

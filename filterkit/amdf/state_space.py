@@ -58,7 +58,7 @@ class StateSpaceAttentionGain(AttentionGain):
             linear h's Jacobian at 0) and gives the observed indices of selecting sensors.
         observed: {modality: state indices it informs}; overrides what ``sensors`` say.
         perturb: draw the perturbed observation ensemble (False: every member sees z itself).
-        attention: options of :class:`AttentionGain` (heads, scale, keys, ...).
+        **attention (Any): options of :class:`AttentionGain` (heads, scale, keys, ...).
     """
 
     def __init__(

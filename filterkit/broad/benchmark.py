@@ -8,7 +8,9 @@ as objective; the UKF search starts from the EKF's optimum with smaller steps); 
 default parameters. Every filter is then run on every trial and scored with
 :func:`filterkit.broad.metric.broad_errors` (RMSE over the movement phase, after removing the
 heading offset between the IMU's and the motion capture's earth frames). The tables average the
-per-trial RMSE values over the *test* trials of each group.
+per-trial RMSE values over the *test* trials of each group. The last column scores without removing
+the heading offset, as BROAD's own evaluation code does (the published ground truth is already
+aligned with magnetic north, so a 9D filter's heading is comparable as is).
 
 Results on BROAD must carry the attribution :data:`ATTRIBUTION` (CC BY 4.0).
 """
@@ -70,8 +72,11 @@ def _split(trials: Sequence[BroadTrial], train, test) -> tuple[list[BroadTrial],
     return train_set, test_set
 
 
-def _row(filter_name: str, trial: BroadTrial, split: str, errors, index: int, rate_hz: float, seconds: float) -> dict:
+def _row(filter_name: str, trial: BroadTrial, split: str, errors, index: int, rate_hz: float, seconds: float, raw=None) -> dict:
     values = errors.as_dict(index)
+    extra = {}
+    if raw is not None:
+        extra = {f"{k}_no_offset_removal": v for k, v in raw.as_dict(index).items() if k != "heading_offset"}
     return {
         "filter": filter_name,
         "trial": trial.name,
@@ -84,6 +89,7 @@ def _row(filter_name: str, trial: BroadTrial, split: str, errors, index: int, ra
         "heading_offset": values["heading_offset"],
         "scored_samples": int(errors.count[index]),
         "seconds": seconds,
+        **extra,
     }
 
 
@@ -127,7 +133,7 @@ def run_broad_benchmark(
     train_sequences = to_sequences(train, pad=True) if train else None
     rows: list[dict] = []
     chosen: dict[str, NoiseParameters] = dict(params or {})
-    schedules = {"ekf": (1.0, 0.5, 0.25, 0.125), "ukf": (0.25, 0.125)}
+    schedules = {"ekf": (0.5, 0.25, 0.125), "ukf": (0.25, 0.125)}
     schedules.update({k: tuple(v) for k, v in (tune_steps or {}).items()})
     for name in filters:
         started = time.perf_counter()
@@ -135,7 +141,7 @@ def run_broad_benchmark(
             history = None
             if name not in chosen and tune:
                 start = chosen.get("ekf") if name == "ukf" else None
-                rounds = 3 if name == "ekf" else 1
+                rounds = 2 if name == "ekf" else 1
                 chosen[name], history = tune_noise(
                     name, train_sequences, start=start, steps=schedules[name], rounds_per_step=rounds, verbose=verbose
                 )
@@ -143,9 +149,10 @@ def run_broad_benchmark(
             with torch.no_grad():
                 result = filt(sequences.observations, actions=sequences.actions, masks=sequences.masks)
             errors = broad_errors(result.means, sequences.states, sequences.movement, sequences.valid)
+            raw = broad_errors(result.means, sequences.states, sequences.movement, sequences.valid, remove_offset=False)
             seconds = time.perf_counter() - started
             for i, trial in enumerate(everything):
-                rows.append(_row(name, trial, split_of[trial.name], errors, i, rate_hz, seconds / len(everything)))
+                rows.append(_row(name, trial, split_of[trial.name], errors, i, rate_hz, seconds / len(everything), raw))
             first = rows[-len(everything)]
             first["params"] = asdict(chosen.get(name) or NoiseParameters())
             first["params"] = {k: float(v) for k, v in first["params"].items()}
@@ -155,9 +162,10 @@ def run_broad_benchmark(
             q0, _ = initial_orientation(sequences.observations["acc"], sequences.observations["mag"], steps=int(rate_hz))
             estimate = integrate_gyroscope(sequences.actions, 1.0 / rate_hz, q0)
             errors = broad_errors(estimate, sequences.states, sequences.movement, sequences.valid)
+            raw = broad_errors(estimate, sequences.states, sequences.movement, sequences.valid, remove_offset=False)
             seconds = time.perf_counter() - started
             for i, trial in enumerate(everything):
-                rows.append(_row(name, trial, split_of[trial.name], errors, i, rate_hz, seconds / len(everything)))
+                rows.append(_row(name, trial, split_of[trial.name], errors, i, rate_hz, seconds / len(everything), raw))
         else:
             if not vqf_available():
                 if verbose:
@@ -167,7 +175,8 @@ def run_broad_benchmark(
                 t0 = time.perf_counter()
                 estimate = run_vqf(trial, offline=(name == "vqf_offline"))
                 errors = broad_errors(estimate, trial.quat, trial.movement, trial.valid)
-                row = _row(name, trial, split_of[trial.name], errors, 0, rate_hz, time.perf_counter() - t0)
+                raw = broad_errors(estimate, trial.quat, trial.movement, trial.valid, remove_offset=False)
+                row = _row(name, trial, split_of[trial.name], errors, 0, rate_hz, time.perf_counter() - t0, raw)
                 row["vqf_version"] = vqf_version()
                 rows.append(row)
         if verbose:
@@ -190,6 +199,11 @@ def summarize(rows: Sequence[dict], *, split: str = "test", groups: Sequence[str
                     "group": group,
                     "trials": len(picked),
                     **{k: float(np.mean([r[k] for r in picked])) for k in ("total", "heading", "inclination")},
+                    **{
+                        k: float(np.mean([r[k] for r in picked]))
+                        for k in ("total_no_offset_removal", "heading_no_offset_removal")
+                        if all(k in r for r in picked)
+                    },
                 }
             )
     return out
@@ -204,13 +218,14 @@ def markdown_tables(rows: Sequence[dict], *, split: str = "test") -> str:
         f"BROAD orientation error, RMSE in degrees over the movement phases ({split} trials, {rate:g} Hz, "
         "mean of per-trial RMSE; heading offset between the earth frames removed).",
         "",
-        "| filter | group | trials | total | heading | inclination |",
-        "|---|---|---:|---:|---:|---:|",
+        "| filter | group | trials | total | heading | inclination | total, no offset removal |",
+        "|---|---|---:|---:|---:|---:|---:|",
     ]
     for s in summarize(rows, split=split):
+        raw = s.get("total_no_offset_removal")
         lines.append(
             f"| {LABELS.get(s['filter'], s['filter'])} | {s['group']} | {s['trials']} | "
-            f"{s['total']:.2f} | {s['heading']:.2f} | {s['inclination']:.2f} |"
+            f"{s['total']:.2f} | {s['heading']:.2f} | {s['inclination']:.2f} | {'-' if raw is None else f'{raw:.2f}'} |"
         )
     names = list(dict.fromkeys(r["filter"] for r in rows))
     trials = list(dict.fromkeys(r["trial"] for r in rows if r["split"] == split))

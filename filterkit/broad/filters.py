@@ -124,14 +124,20 @@ def _log_param(module: nn.Module, name: str, value, learnable: bool, like: torch
 
 @dataclass
 class NoiseParameters:
-    """Noise densities and adaptation gains of the quaternion filters (see the module docstring)."""
+    """Noise densities and adaptation gains of the quaternion filters (see the module docstring).
 
-    gyro_noise: float | Tensor = 0.01
-    bias_noise: float | Tensor = 1e-4
-    acc_noise: float | Tensor = 0.5
-    mag_noise: float | Tensor = 2.0
-    acc_adapt: float | Tensor = 1.0
-    mag_adapt: float | Tensor = 0.02
+    The defaults come from a first run of :func:`tune_noise` (EKF, 50 Hz, the default training
+    trials of :mod:`filterkit.broad.benchmark`, started from σ_g = 0.01, σ_b = 1e-4, σ_a = 0.5,
+    σ_m = 2, κ_a = 1, κ_m = 0.02 with log-steps 1, 0.5, 0.25 and moves ±1, ±2 -- a mean training
+    total RMSE of 15.6 deg before and 3.13 deg after); the benchmark refines them further.
+    """
+
+    gyro_noise: float | Tensor = 0.003679
+    bias_noise: float | Tensor = 3.679e-05
+    acc_noise: float | Tensor = 2.241
+    mag_noise: float | Tensor = 14.78
+    acc_adapt: float | Tensor = 20.09
+    mag_adapt: float | Tensor = 0.4017
 
     def as_dict(self) -> dict[str, float]:
         return {k: float(v) if not isinstance(v, Tensor) or v.dim() == 0 else v.tolist() for k, v in asdict(self).items()}
@@ -438,16 +444,21 @@ class ErrorStateProcess(ProcessModel):
     def set(self, nominal: Tensor, predicted: Tensor) -> None:
         self.nominal, self.predicted = nominal, predicted
 
+    def _f(self, delta: Tensor, action: Tensor | None, nominal: Tensor, predicted: Tensor) -> Tensor:
+        return self._process.local(predicted, self._process(self._process.retract(nominal, delta), action))
+
     def forward(self, delta: Tensor, action: Tensor | None = None) -> Tensor:
         rows = delta.shape[0]
-        moved = self._process(self._process.retract(per_row(self.nominal, rows), delta), action)
-        return self._process.local(per_row(self.predicted, rows), moved)
+        return self._f(delta, action, per_row(self.nominal, rows), per_row(self.predicted, rows))
 
     def linearize(self, delta: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        if hasattr(self._process, "error_linearize") and delta.shape[0] == self.nominal.shape[0]:
+        # The analytic Jacobian holds at δ = 0, where the error-state filters linearise.
+        if hasattr(self._process, "error_linearize") and delta.shape[0] == self.nominal.shape[0] and not bool(delta.any()):
             _, jac = self._process.error_linearize(self.nominal, action)
             return torch.zeros_like(delta), jac
-        return autodiff_linearize(self, delta, action)
+        rows = delta.shape[0]
+        # Nominal rows go in as row inputs: autodiff tiles the rows, which per_row cannot know.
+        return autodiff_linearize(self._f, delta, action, per_row(self.nominal, rows), per_row(self.predicted, rows))
 
     def noise_covariance(self, delta: Tensor, action: Tensor | None = None) -> Tensor:
         return self._process.error_noise_covariance(per_row(self.nominal, delta.shape[0]), action)
@@ -472,17 +483,24 @@ class ErrorStateSensor(MeasurementModel):
         project = getattr(sensor, "error_projection", None)
         self.projection = project(nominal, self.state_dim) if project is not None else None
 
+    def _h(self, delta: Tensor, nominal: Tensor, projection: Tensor | None = None) -> Tensor:
+        if projection is not None:
+            delta = (projection @ delta.unsqueeze(-1)).squeeze(-1)
+        return self._sensor(self._process.retract(nominal, delta))
+
     def forward(self, delta: Tensor) -> Tensor:
         rows = delta.shape[0]
-        if self.projection is not None:
-            delta = (per_row(self.projection, rows) @ delta.unsqueeze(-1)).squeeze(-1)
-        return self._sensor(self._process.retract(per_row(self.nominal, rows), delta))
+        projection = None if self.projection is None else per_row(self.projection, rows)
+        return self._h(delta, per_row(self.nominal, rows), projection)
 
     def linearize(self, delta: Tensor) -> tuple[Tensor, Tensor]:
         analytic = getattr(self._sensor, "error_linearize", None)
-        if analytic is not None and delta.shape[0] == self.nominal.shape[0]:
-            return analytic(self._process.retract(self.nominal, delta), self.state_dim)
-        return autodiff_linearize(self, delta)
+        # The analytic Jacobian holds at δ = 0, where the error-state filters linearise.
+        if analytic is not None and delta.shape[0] == self.nominal.shape[0] and not bool(delta.any()):
+            return analytic(self.nominal, self.state_dim)
+        rows = delta.shape[0]
+        inputs = (per_row(self.nominal, rows),) + (() if self.projection is None else (per_row(self.projection, rows),))
+        return autodiff_linearize(self._h, delta, *inputs)
 
     def noise_covariance(self, delta: Tensor) -> Tensor:
         return self._sensor.noise_covariance(per_row(self.nominal, delta.shape[0]))
@@ -635,6 +653,7 @@ class ErrorStateFilter(nn.Module):
         noises: Mapping[str, Tensor] | None = None,
         mag_reference: Tensor | None = None,
         diagnostics: bool = False,
+        keep_covariances: bool = True,
     ) -> FilterResult:
         """Filter whole sequences.
 
@@ -647,6 +666,8 @@ class ErrorStateFilter(nn.Module):
             noises: {modality: [B, T, 3, 3]} measurement noise replacing R (learned, heteroscedastic).
             mag_reference: the earth-frame field [B, 3]; default: the sensor's or estimated.
             diagnostics: keep per-step innovations, their covariances and gains.
+            keep_covariances: False keeps only the last step's covariance ([B, 1, d, d]; saves
+                memory in large tuning batches).
 
         Returns:
             :class:`~filterkit.FilterResult` with ``means`` [B, T, D] (unit quaternion first),
@@ -667,15 +688,15 @@ class ErrorStateFilter(nn.Module):
             for name in observations
         }
         noises = dict(noises or {})
-        estimated, reference = self.initial_belief(observations, masks)
-        if initial is None:
-            initial = estimated
-        if mag_reference is not None:
-            reference = mag_reference
         sensors = dict(self.sensors)
-        if "mag" in sensors and getattr(sensors["mag"], "reference", 0) is None:
-            sensors["mag"] = sensors["mag"].with_reference(reference)
-        elif "mag" in sensors and mag_reference is not None:
+        uses_mag = "mag" in observations and "mag" in sensors
+        needs_reference = uses_mag and mag_reference is None and getattr(sensors["mag"], "reference", 0) is None
+        if initial is None or needs_reference:
+            estimated, reference = self.initial_belief(observations, masks)
+            initial = estimated if initial is None else initial
+            if needs_reference:
+                mag_reference = reference
+        if uses_mag and mag_reference is not None:
             sensors["mag"] = sensors["mag"].with_reference(mag_reference)
 
         nominal = initial.mean.expand(batch, self.state_dim)
@@ -683,6 +704,7 @@ class ErrorStateFilter(nn.Module):
         threads = torch.get_num_threads()
         if self.num_threads is not None and first.device.type == "cpu":
             torch.set_num_threads(self.num_threads)
+        self._keep_covariances = bool(keep_covariances)
         try:
             if self.fast and not diagnostics and self._fast_applies(sensors):
                 return self._fast_kalman(observations, actions, masks, noises, nominal, cov, sensors)
@@ -738,7 +760,8 @@ class ErrorStateFilter(nn.Module):
                     for key, value in out.diagnostics.items():
                         kept.setdefault(key, []).append(value)
             means.append(nominal)
-            covs.append(cov)
+            if self._keep_covariances or t == steps - 1:
+                covs.append(cov)
         elapsed = time.perf_counter() - start
         return FilterResult(
             means=torch.stack(means, dim=1),
@@ -858,7 +881,8 @@ class ErrorStateFilter(nn.Module):
                 ll = log_density_from_inverse(residual, s_inv, log_det)
                 log_lik = log_lik + torch.where(mask, ll, torch.zeros_like(ll))
             means.append(q if b is None else torch.cat([q, b], -1))
-            covs.append(p)
+            if self._keep_covariances or t == steps - 1:
+                covs.append(p)
         elapsed = time.perf_counter() - start
         return FilterResult(
             means=torch.stack(means, dim=1),
@@ -980,6 +1004,7 @@ def evaluate_candidates(
             {k: tile(v) for k, v in sequences.observations.items()},
             actions=tile(sequences.actions),
             masks={k: tile(v) for k, v in sequences.masks.items()},
+            keep_covariances=False,
         )
         errors = broad_errors(result.means, tile(sequences.states), tile(sequences.movement), tile(sequences.valid))
     return errors.total.reshape(reps, batch)
@@ -992,6 +1017,7 @@ def tune_noise(
     start: NoiseParameters | None = None,
     steps: Sequence[float] = (1.0, 0.5, 0.25),
     rounds_per_step: int = 2,
+    moves: Sequence[int] = (-1, 1),
     tune: Sequence[str] | None = None,
     with_bias: bool = True,
     heading_only: bool = True,
@@ -1001,7 +1027,7 @@ def tune_noise(
 
     Procedure: objective = mean over the training trials of the BROAD total RMSE (deg). Each round
     evaluates, in one batched filter run, the current point, every tuned parameter moved alone by
-    ``±s`` and ``±2s`` in natural-log space, and the point that combines the improving single moves
+    ``moves x s`` in natural-log space (default ``±s``), and the point that combines the improving single moves
     of the previous round. The best point evaluated so far becomes the next current point. The step
     ``s`` runs through ``steps``, ``rounds_per_step`` rounds each. Returns the best parameters and
     the history (one entry per round).
@@ -1015,7 +1041,7 @@ def tune_noise(
         for _ in range(rounds_per_step):
             candidates = [dict(current)]
             for name in names:
-                for move in (-2, -1, 1, 2):
+                for move in moves:
                     c = dict(current)
                     c[name] = current[name] * math.exp(move * s)
                     candidates.append(c)
@@ -1029,10 +1055,11 @@ def tune_noise(
                 best_score, best_point = float(mean[index]), dict(candidates[index])
             combined = dict(current)
             for i, name in enumerate(names):
-                block = mean[1 + 4 * i : 5 + 4 * i]
+                width = len(moves)
+                block = mean[1 + width * i : 1 + width * (i + 1)]
                 j = int(block.argmin())
                 if float(block[j]) < centre:
-                    combined[name] = candidates[1 + 4 * i + j][name]
+                    combined[name] = candidates[1 + width * i + j][name]
             history.append({"step": s, "centre": centre, "best": best_score, "point": dict(best_point), "evaluated": len(candidates)})
             if verbose:
                 shown = {k: round(v, 5) for k, v in best_point.items()}

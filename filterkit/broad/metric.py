@@ -26,8 +26,14 @@ Definitions (quaternions w, x, y, z, sensor-to-earth, see :mod:`filterkit.broad.
    from the same samples. A trial's scores are reported per trial; groups average the per-trial
    RMSE values (as the BROAD paper does).
 
-This follows the description in the BROAD publication (Laidig et al., Data 6(7), 2021,
-doi:10.3390/data6070072); the heading offset estimator (circular mean) is this module's choice.
+This follows the BROAD publication (Laidig et al., Data 6(7), 2021, doi:10.3390/data6070072). Two
+notes on the relation to BROAD's own evaluation: (a) its error quaternion is the inverse of
+``q_err`` here, which changes no angle; (b) the published ground truth is already expressed in a
+frame aligned with magnetic north, and BROAD's scripts score 9D estimates *without* removing a
+heading offset -- ``remove_offset=False`` gives exactly that score. With the offset removed (the
+default here) a constant heading misalignment costs nothing, which also makes 6D estimates (no
+magnetometer) and estimates in other earth frames comparable. The offset estimator (circular
+mean) is this module's choice.
 """
 
 from __future__ import annotations

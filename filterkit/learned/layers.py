@@ -60,7 +60,8 @@ class StochasticLinear(nn.Module):
     posterior standard deviations through softplus.
 
     Args:
-        in_features, out_features: layer sizes.
+        in_features: input width.
+        out_features: output width.
         kind: 'flipout', 'dropout' or 'none'.
         prior_std: standard deviation of the zero-mean Gaussian prior in :meth:`kl_divergence`.
         dropout: drop probability for ``kind='dropout'``.

@@ -19,7 +19,8 @@ class LearnedProcessModel(ProcessModel):
     """Neural transition on rows: ``state`` [N, D], ``action`` [N, Da] or None -> [N, D].
 
     Args:
-        state_dim, action_dim: D and Da (0: no action).
+        state_dim: D.
+        action_dim: Da (0: no action).
         architecture: 'mlp' (``f = g(x, a)``), 'residual' (``f = x + g(x, a)``) or 'linear'
             (a learned affine map ``A x + B a + c``, started at the identity ``A = I, B = 0, c = 0``
             so that untrained rollouts neither explode nor collapse).

@@ -220,10 +220,12 @@ class LearnedMeasurementModel(MeasurementModel):
     """Learned ``h(x)``: ``state`` [N, D] -> [N, Dz], with a constant fallback R.
 
     Args:
-        state_dim, obs_dim: D and Dz.
+        state_dim: D.
+        obs_dim: Dz.
         indices: when given (Dz state indices), ``h(x) = x[:, indices]`` ("z reads these state
             components"), which is linear; otherwise an MLP with ``hidden`` widths (``()``: affine).
-        hidden, activation: the MLP's hidden widths and activation.
+        hidden: the MLP's hidden widths.
+        activation: the MLP's activation.
         noise: the fallback R used when the update gets no per-step noise; default a learned
             constant diagonal. It must be constant: h(x) does not see the raw observation.
     """
@@ -283,7 +285,8 @@ class LearnedSensor(nn.Module):
         noise_input: R is a function of the encoder's 'features' or of the 'observation' z.
         noise_structure: 'diagonal' or 'full' R.
         noise_hidden: hidden width(s) of R's MLP.
-        min_std, init_std: bounds and starting value of R's standard deviations (and the fallback's).
+        min_std: lower bound of R's standard deviations (and the fallback's), in z's units.
+        init_std: starting value of R's standard deviations (and the fallback's), in z's units.
     """
 
     def __init__(

@@ -1,0 +1,103 @@
+# The documentation site: `make docs` (or `.venv/bin/python -m mkdocs build --strict`) builds it into
+# site/; tests/test_docs_site.py builds it too. Strict: every warning -- a broken link, a missing
+# anchor, an unresolved cross-reference, a docstring griffe cannot match to its signature -- fails.
+site_name: filterkit
+site_description: Classical and learned Bayesian filters as interchangeable parts, in batched, differentiable PyTorch
+repo_name: filterkit
+docs_dir: docs
+site_dir: site
+strict: true
+
+# Notebooks live in notebooks/ (where the test suite executes them); the hook adds every
+# notebooks/*.ipynb to the site under tutorials/ and to the Tutorials section of the nav.
+hooks:
+  - mkdocs_hooks.py
+
+exclude_docs: |
+  /README.md
+
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+  not_found: warn
+
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Concepts: concepts.md
+  - Swapping gains: swapping-gains.md
+  - Bring your own data: data-format.md
+  - Training: training.md
+  - Soft robot: softrobot.md
+  - Results: results.md
+  - Performance: performance.md
+  - Tutorials: []  # filled by mkdocs_hooks.py from notebooks/*.ipynb
+  - API reference:
+      - filterkit: api/index.md
+      - filterkit.beliefs: api/beliefs.md
+      - filterkit.models: api/models.md
+      - filterkit.prediction: api/prediction.md
+      - filterkit.updates: api/updates.md
+      - filterkit.filter: api/filter.md
+      - filterkit.result: api/result.md
+      - filterkit.classical: api/classical.md
+      - filterkit.tasks: api/tasks.md
+      - filterkit.metrics: api/metrics.md
+      - filterkit.data: api/data.md
+      - filterkit.learned: api/learned.md
+      - filterkit.training: api/training.md
+      - filterkit.differentiable: api/differentiable.md
+      - filterkit.protocol: api/protocol.md
+      - filterkit.amdf: api/amdf.md
+      - filterkit.compare: api/compare.md
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+    - search.suggest
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - md_in_html
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.details
+  - pymdownx.highlight
+  - pymdownx.inlinehilite
+  - pymdownx.superfences
+
+plugins:
+  - search
+  - mkdocs-jupyter:
+      execute: false  # the test suite executes the notebooks (pytest --nbmake notebooks/)
+      include: ["*.ipynb"]
+      include_source: true
+      ignore_h1_titles: false
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            extensions:
+              - mkdocs_hooks.py:SphinxRoles
+            show_root_heading: false
+            show_root_toc_entry: false
+            show_source: false
+            show_signature_annotations: true
+            separate_signature: true
+            signature_crossrefs: true
+            merge_init_into_class: true
+            members_order: source
+            filters: ["!^_"]
+            heading_level: 2
+            show_symbol_type_heading: true
+            show_symbol_type_toc: true
