@@ -33,4 +33,4 @@ docs: setup
 	$(PY) -m mkdocs build --strict
 
 clean:
-	rm -rf $(VENV) results .pytest_cache
+	rm -rf $(VENV) results .pytest_cache site

@@ -9,12 +9,9 @@ site_dir: site
 strict: true
 
 # Notebooks live in notebooks/ (where the test suite executes them); the hook adds every
-# notebooks/*.ipynb to the site under tutorials/ and to the Tutorials section of the nav.
+# notebooks/*.ipynb to the site (under notebooks/) and to the Tutorials section of the nav.
 hooks:
   - mkdocs_hooks.py
-
-exclude_docs: |
-  /README.md
 
 validation:
   omitted_files: warn
@@ -80,6 +77,7 @@ plugins:
       include: ["*.ipynb"]
       include_source: true
       ignore_h1_titles: false
+      cache: false  # no .cache/ in the repository
   - mkdocstrings:
       default_handler: python
       handlers:

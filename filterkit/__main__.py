@@ -1,3 +1,4 @@
+"""``python -m filterkit ...``: the command line (see :func:`filterkit.cli.main`)."""
 from .cli import main
 
 raise SystemExit(main())

@@ -59,6 +59,7 @@ def check_tensor(
 
 
 def check_floating(name: str, value: Tensor) -> None:
+    """Raise ValueError unless ``value`` is a floating-point tensor (float32 or float64)."""
     if not value.is_floating_point():
         raise ValueError(f"{name}: expected a floating-point tensor (float32 or float64), got {value.dtype}")
 
@@ -91,6 +92,7 @@ def check_covariance(name: str, value: Tensor, *, atol_scale: float = 1e3) -> No
 
 
 def check_same_dtype_device(name: str, value: Tensor, reference: Tensor, reference_name: str) -> None:
+    """Raise ValueError unless ``value`` has the dtype and device of ``reference``."""
     if value.dtype != reference.dtype:
         raise ValueError(f"{name}: expected dtype {reference.dtype} (that of {reference_name}), got {value.dtype}")
     if value.device != reference.device:
@@ -98,12 +100,14 @@ def check_same_dtype_device(name: str, value: Tensor, reference: Tensor, referen
 
 
 def check_positive_int(name: str, value: object) -> int:
+    """``value`` if it is an int > 0 (not a bool), else ValueError naming ``name``."""
     if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
         raise ValueError(f"{name}: expected a positive integer, got {value!r}")
     return value
 
 
 def check_choice(name: str, value: object, choices: Sequence[str]) -> str:
+    """``value`` if it is one of ``choices``, else ValueError listing them."""
     if value not in choices:
         raise ValueError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
     return value  # type: ignore[return-value]

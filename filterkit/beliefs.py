@@ -73,10 +73,12 @@ class Gaussian:
 
     @property
     def batch_size(self) -> int:
+        """B."""
         return self.mean.shape[0]
 
     @property
     def dim(self) -> int:
+        """D, the state dimension."""
         return self.mean.shape[-1]
 
     def where(self, mask: Tensor, other: "Gaussian") -> "Gaussian":
@@ -93,12 +95,15 @@ class Gaussian:
         return self.mean.unsqueeze(1) + noise @ chol.mT
 
     def to_ensemble(self, size: int, *, generator: torch.Generator | None = None) -> "Ensemble":
+        """An :class:`Ensemble` of ``size`` draws [B, size, D] from this Gaussian."""
         return Ensemble(self.sample(size, generator=generator))
 
     def to_particles(self, size: int, *, generator: torch.Generator | None = None) -> "Particles":
+        """Uniformly weighted :class:`Particles` from ``size`` draws [B, size, D]."""
         return Particles.uniform(self.sample(size, generator=generator))
 
     def to_gaussian(self) -> "Gaussian":
+        """The belief itself (every belief has ``to_gaussian``)."""
         return self
 
 
@@ -110,14 +115,17 @@ class Ensemble:
 
     @property
     def batch_size(self) -> int:
+        """B."""
         return self.members.shape[0]
 
     @property
     def size(self) -> int:
+        """E, the number of members."""
         return self.members.shape[1]
 
     @property
     def dim(self) -> int:
+        """D, the state dimension."""
         return self.members.shape[-1]
 
     @property
@@ -132,9 +140,11 @@ class Ensemble:
         return centred.mT @ centred / (self.size - 1)
 
     def where(self, mask: Tensor, other: "Ensemble") -> "Ensemble":
+        """Per batch element: this ensemble where ``mask`` [B] is true, ``other`` where false."""
         return Ensemble(_batched_where(mask, self.members, other.members))
 
     def to_gaussian(self) -> Gaussian:
+        """The Gaussian with the sample mean [B, D] and covariance [B, D, D]."""
         return Gaussian(self.mean, self.covariance)
 
 
@@ -147,20 +157,24 @@ class Particles:
 
     @classmethod
     def uniform(cls, states: Tensor) -> "Particles":
+        """Equally weighted particles (log-weights ``-log P``) at ``states`` [B, P, D]."""
         batch, count, _ = states.shape
         log_w = torch.full((batch, count), -math.log(count), dtype=states.dtype, device=states.device)
         return cls(states, log_w)
 
     @property
     def batch_size(self) -> int:
+        """B."""
         return self.states.shape[0]
 
     @property
     def size(self) -> int:
+        """P, the number of particles."""
         return self.states.shape[1]
 
     @property
     def dim(self) -> int:
+        """D, the state dimension."""
         return self.states.shape[-1]
 
     @property
@@ -185,9 +199,11 @@ class Particles:
         return torch.exp(-torch.logsumexp(2.0 * self.log_weights, dim=1))
 
     def where(self, mask: Tensor, other: "Particles") -> "Particles":
+        """Per batch element: these particles where ``mask`` [B] is true, ``other`` where false."""
         return Particles(_batched_where(mask, self.states, other.states), _batched_where(mask, self.log_weights, other.log_weights))
 
     def to_gaussian(self) -> Gaussian:
+        """The Gaussian with the weighted mean [B, D] and covariance [B, D, D]."""
         return Gaussian(self.mean, self.covariance)
 
 

@@ -65,6 +65,7 @@ def _protocol(args: argparse.Namespace) -> ProtocolConfig:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``python -m filterkit`` (subcommands demo, compare, train, generate)."""
     parser = argparse.ArgumentParser(prog="python -m filterkit", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="compare filters on the nonlinear pendulum; print a table, write a plot")
@@ -156,6 +157,7 @@ def _run_train(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit status (2 on bad input)."""
     args = build_parser().parse_args(argv)
     try:
         if args.command == "generate":

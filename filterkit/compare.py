@@ -51,6 +51,10 @@ class ComparisonRow:
 
 @dataclass
 class Comparison:
+    """A whole comparison: the task or dataset, its sizes (B sequences of T ``steps``), the seed and one
+    :class:`ComparisonRow` per filter; ``training`` records the learned filters' budgets, if any.
+    ``to_dict()`` is what ``--json`` writes.
+    """
     task: str
     batch_size: int
     steps: int
@@ -60,6 +64,7 @@ class Comparison:
     training: dict | None = None
 
     def to_dict(self) -> dict:
+        """A JSON-serialisable dict of every field, the rows as dicts."""
         return {
             "task": self.task,
             "batch_size": self.batch_size,
@@ -106,6 +111,12 @@ def _run(flt, name: str, initial, data: Sequences, seed: int) -> FilterResult:
 
 
 def score(name: str, result: FilterResult, data: Sequences) -> ComparisonRow:
+    """Score one filter's ``result`` against the true states of ``data``.
+
+    RMSE and MAE are in the state's units over all sequences, steps and components; NEES is the
+    mean over B*T steps against its 95% chi-square bounds (``inf`` when a covariance is singular);
+    the log-likelihood is per step (None if not finite); ``step_ms`` is the result's time per step.
+    """
     low, high = chi2_bounds(data.states.shape[-1], data.batch_size * data.steps)
     try:
         mean_nees = float(nees(data.states, result.means, result.covariances).mean())

@@ -73,6 +73,7 @@ class LearnedSetup:
     extra: dict = field(default_factory=dict)
 
     def obs_dim(self, modality: str) -> int:
+        """Dz of the encoder output for ``modality``: ``latent_obs_dim`` if set, else the modality's own."""
         return self.latent_obs_dim or self.modalities[modality]
 
 
@@ -89,12 +90,15 @@ class WithProcessNoise(ProcessModel):
         self.noise = noise
 
     def forward(self, state: Tensor, action: Tensor | None = None) -> Tensor:
+        """The shared mean dynamics: ``state`` [N, D], ``action`` [N, Da] or None -> [N, D]."""
         return self.base(state, action)
 
     def linearize(self, state: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``(f [N, D], d f / d x [N, D, D])`` of the shared base model."""
         return self.base.linearize(state, action)
 
     def noise_covariance(self, state: Tensor, action: Tensor | None = None) -> Tensor:
+        """This filter's own Q [N, D, D] (or broadcastable), from ``[state, action]``."""
         features = state if action is None else torch.cat([state, action], dim=-1)
         return self.noise(features)
 
@@ -126,6 +130,7 @@ class DifferentiableFilter(nn.Module):
 
     @property
     def process_model(self) -> ProcessModel:
+        """The process model of the wrapped :class:`~filterkit.Filter` (shared across a comparison)."""
         return self.filter.process_model
 
     def initial_from_state(self, state: Tensor) -> Gaussian:

@@ -108,6 +108,7 @@ class Filter(nn.Module):
 
     @property
     def state_dim(self) -> int:
+        """D, the process model's state dimension."""
         return self.process_model.state_dim
 
     def initial_belief(self, initial: Belief, *, batch_size: int | None = None, generator: torch.Generator | None = None) -> Belief:

@@ -1,4 +1,8 @@
-"""Matplotlib figures for filtered trajectories (imported lazily: plotting is optional at run time)."""
+"""Matplotlib figures for filtered trajectories (imported lazily: plotting is optional at run time).
+
+Figures are built with ``matplotlib.figure.Figure`` rather than pyplot, so saving a plot never
+switches the session's backend (notebooks keep showing figures inline) and needs no display.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,22 @@ from pathlib import Path
 from .atomic import atomic_path
 from .result import FilterResult
 from .sequences import Sequences
+
+
+def new_figure(rows: int, cols: int = 1, **subplots):
+    """``(figure, axes [rows, cols])`` without pyplot; ``subplots`` go to ``Figure.subplots``."""
+    from matplotlib.figure import Figure
+
+    figsize = subplots.pop("figsize", (8, 2.2 * rows))
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(rows, cols, squeeze=False, **subplots)
+
+
+def save_figure(fig, path: str | Path, *, dpi: int = 110) -> Path:
+    """Save ``fig`` to ``path`` atomically (no half-written image on failure)."""
+    with atomic_path(path) as temporary:
+        fig.savefig(temporary, dpi=dpi)
+    return Path(path)
 
 
 def plot_trajectories(
@@ -19,15 +39,11 @@ def plot_trajectories(
     dt: float = 1.0,
 ) -> Path:
     """One panel per state dimension: truth, each filter's mean and its ±2σ band; saved to ``path``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import torch
 
     dim = data.states.shape[-1]
     time = torch.arange(data.steps) * dt
-    fig, axes = plt.subplots(dim, 1, figsize=(8, 2.2 * dim), sharex=True, squeeze=False)
+    fig, axes = new_figure(dim, 1, sharex=True)
     for d in range(dim):
         ax = axes[d, 0]
         ax.plot(time, data.states[sequence, :, d].cpu(), color="black", lw=1.5, label="truth")
@@ -40,9 +56,4 @@ def plot_trajectories(
     axes[-1, 0].set_xlabel("time [s]" if dt != 1.0 else "step")
     axes[0, 0].legend(loc="upper right", fontsize="small", ncol=3)
     fig.tight_layout()
-    try:
-        with atomic_path(path) as temporary:
-            fig.savefig(temporary, dpi=110)
-    finally:
-        plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)

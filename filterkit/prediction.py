@@ -23,6 +23,10 @@ class PredictionRule(nn.Module):
     def forward(
         self, belief: Belief, model: ProcessModel, action: Tensor | None, *, generator: torch.Generator | None = None
     ) -> Belief:  # pragma: no cover - abstract
+        """Predicted belief of the next step from ``belief`` (B batch elements, state D).
+
+        ``action`` is [B, Da] or None; ``generator`` seeds any sampling (process noise).
+        """
         raise NotImplementedError
 
 
@@ -40,6 +44,7 @@ class LinearizedPrediction(PredictionRule):
         self.covariance_dtype = covariance_dtype
 
     def forward(self, belief: Gaussian, model: ProcessModel, action: Tensor | None, *, generator=None) -> Gaussian:
+        """EKF prediction: mean ``f(m, a)`` [B, D], covariance ``F P F^T + Q`` [B, D, D]."""
         mean, jac = model.linearize(belief.mean, action)
         noise = model.noise_covariance(belief.mean, action)
         work = self.covariance_dtype or belief.covariance.dtype
@@ -56,6 +61,7 @@ class UnscentedPrediction(PredictionRule):
         self.sigma_points = points
 
     def forward(self, belief: Gaussian, model: ProcessModel, action: Tensor | None, *, generator=None) -> Gaussian:
+        """Unscented prediction: sigma points through ``f``, then their weighted mean [B, D] and covariance + Q [B, D, D]."""
         sigmas = self.sigma_points.points(belief.mean, belief.covariance)
         propagated = apply_rowwise(model, sigmas, action, with_action=True)
         noise = batched_noise(model.noise_covariance(belief.mean, action), belief.batch_size)
@@ -82,6 +88,7 @@ class SamplePrediction(PredictionRule):
     belief_type = Ensemble
 
     def forward(self, belief: Ensemble | Particles, model: ProcessModel, action: Tensor | None, *, generator=None):
+        """Every member or particle [B, E or P, D] through ``f`` plus a draw of the process noise; weights unchanged."""
         if isinstance(belief, Particles):
             return Particles(propagate_samples(belief.states, model, action, generator=generator), belief.log_weights)
         return Ensemble(propagate_samples(belief.members, model, action, generator=generator))

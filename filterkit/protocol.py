@@ -60,6 +60,7 @@ class OneStepObjective(nn.Module):
         self.process_model = process_model
 
     def training_loss(self, batch: Sequences, *, generator: torch.Generator | None = None) -> Tensor:
+        """Mean Gaussian NLL of ``x_t`` under ``N(f(x_{t-1}, a_t), Q)`` over the window's B*(W-1) transitions (a scalar)."""
         dim = batch.states.shape[-1]
         previous = batch.states[:, :-1].reshape(-1, dim)
         target = batch.states[:, 1:].reshape(-1, dim)
@@ -69,6 +70,7 @@ class OneStepObjective(nn.Module):
         return gaussian_nll_loss(mean, cov, target)
 
     def config(self) -> dict:
+        """The constructor record for checkpoints: ``{'kind': 'one-step-process'}``."""
         return {"kind": "one-step-process"}
 
 
@@ -166,8 +168,9 @@ def train_latent_filters(
     """Train latent filters (α-MDF, its ablations and the fusion baselines) from one initialisation.
 
     ``config`` is an :class:`~filterkit.amdf.AlphaMDFConfig`. Every filter starts from exact
-    copies of the same transformer process model, decoder and auxiliary model (the controlled
-    comparison: only the gain or the fusion differs), with the same seed, data and budget. The
+    copies of the same transformer process model, decoder, auxiliary model and (except the
+    fusion baselines, which have their own feature extractors) encoders: the controlled
+    comparison, where only the gain or the fusion differs, with the same seed, data and budget. The
     latent pipeline is trained end to end with α-MDF's loss under either protocol (it has no
     state-space process model to pre-train).
     """
@@ -182,6 +185,8 @@ def train_latent_filters(
     for index, name in enumerate(names):
         torch.manual_seed(cfg.seed + 1 + index)
         shared = {part: copy.deepcopy(getattr(reference, part)) for part in ("process_model", "decoder", "auxiliary")}
+        if not name.endswith("-fusion"):  # the fusion baselines build their own feature extractors
+            shared["encoders"] = copy.deepcopy(dict(reference.encoders))
         model = make_latent_filter(name, config, **shared).to(train.states.dtype)
         directory = None if checkpoint_root is None else Path(checkpoint_root) / name
         train_cfg = _train_config(cfg, seconds=cfg.train_seconds, seed_offset=0)

@@ -34,8 +34,10 @@ class FilterResult:
 
     @property
     def batch_size(self) -> int:
+        """B."""
         return self.means.shape[0]
 
     @property
     def steps(self) -> int:
+        """T."""
         return self.means.shape[1]

@@ -44,10 +44,12 @@ class Sequences:
 
     @property
     def batch_size(self) -> int:
+        """B, the number of sequences."""
         return self.states.shape[0]
 
     @property
     def steps(self) -> int:
+        """T, the number of time steps."""
         return self.states.shape[1]
 
     def select(self, index: Tensor | slice) -> "Sequences":

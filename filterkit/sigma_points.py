@@ -33,6 +33,7 @@ class MerweScaledSigmaPoints:
 
     @property
     def num_points(self) -> int:
+        """2D + 1."""
         return 2 * self.dim + 1
 
     def weights(self, like: Tensor) -> tuple[Tensor, Tensor]:

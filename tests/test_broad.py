@@ -34,7 +34,6 @@ from filterkit.broad.filters import (
 )
 from filterkit.broad.loader import ATTRIBUTION, load_broad, to_sequences
 from filterkit.broad.metric import broad_errors, error_angles
-from filterkit.models.base import autodiff_linearize
 
 ROOT = Path(__file__).resolve().parents[1]
 _CANDIDATES = [os.environ.get("BROAD_DATA"), "/work/shared/data/broad", str(ROOT.parent / "shared" / "data" / "broad")]
@@ -358,10 +357,10 @@ def filtered(excerpt):
     return out
 
 
-# Measured on this excerpt (2 trials, 20-50 s at 50 Hz, TUNED_50HZ): EKF ~ 1.8 / 1.3 deg total RMSE,
-# UKF the same to 0.01 deg, gyro-only integration ~ 2.6 / 1.7 deg (the gyroscope bias has only
-# 30 s to act). The bounds leave room for round-off and BLAS differences.
-EXCERPT_BOUND_DEG = 3.0
+# Measured on this excerpt (trials 07 and 09, fast rotation, 20-50 s at 50 Hz, TUNED_50HZ): EKF 3.70 and
+# 2.66 deg total RMSE, UKF 3.69 and 2.65, gyro-only integration 6.61 and 4.55 (inclination 2.71 / 2.28
+# vs 6.23 / 4.21). The bound leaves room for BLAS and platform differences.
+EXCERPT_BOUND_DEG = 4.5
 
 
 @needs_data

@@ -155,9 +155,11 @@ class AttentionGain(UpdateRule):
         return (STATE_BLOCK, *self.modalities)
 
     def default_prediction(self) -> SamplePrediction:
+        """Ensembles are predicted member by member: :class:`~filterkit.SamplePrediction`."""
         return SamplePrediction()
 
     def initial_belief(self, initial: Gaussian, *, generator: torch.Generator | None = None) -> Ensemble:
+        """An ensemble of E draws [B, E, d] from the Gaussian ``initial``."""
         return initial.to_ensemble(self.ensemble_size, generator=generator)
 
     # -- building blocks -------------------------------------------------------------------------
@@ -299,14 +301,22 @@ class AttentionGain(UpdateRule):
         generator: torch.Generator | None = None,
         noises: Mapping[str, Tensor] | None = None,
     ) -> UpdateOutput:
+        """Fuse every available modality into ``prior`` [B, E, d] in one attention.
+
+        Returns the posterior ensemble [B, E, d], no log-likelihood (None) and the diagnostics
+        described in the class docstring. ``sensors``, ``generator`` and ``noises`` are accepted for
+        the :class:`~filterkit.UpdateRule` signature and unused.
+        """
         members = prior.members if isinstance(prior, Ensemble) else prior
         posterior, diagnostics = self.fuse(members, observations, masks)
         return UpdateOutput(Ensemble(posterior), None, diagnostics)
 
     def update_one(self, *args, **kwargs):  # pragma: no cover - the gain fuses jointly
+        """Not available: the attention fuses all modalities jointly (call the gain instead)."""
         raise NotImplementedError("AttentionGain fuses every modality in one attention; call it, not update_one")
 
     def extra_repr(self) -> str:
+        """The sizes and options shown by ``repr``."""
         return (
             f"dim={self.dim}, ensemble_size={self.ensemble_size}, modalities={list(self.modalities)}, heads={self.heads}, "
             f"scale={self.scale_mode!r}, keys={self.keys!r}, positional={self.positional!r}, "

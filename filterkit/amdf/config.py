@@ -157,6 +157,7 @@ class AlphaMDFConfig:
 
     @property
     def image_modalities(self) -> tuple[str, ...]:
+        """Names of the image modalities (those given as [C, H, W])."""
         return tuple(k for k, v in self.modalities.items() if isinstance(v, tuple))
 
     def with_options(self, **changes: Any) -> "AlphaMDFConfig":
@@ -191,12 +192,14 @@ class AlphaMDFConfig:
         return cls(state_dim=state_dim, modalities=dict(modalities), action_dim=action_dim, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict of every option (image shapes as lists)."""
         data = asdict(self)
         data["modalities"] = {k: list(v) if isinstance(v, tuple) else v for k, v in self.modalities.items()}
         return data
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "AlphaMDFConfig":
+        """The config from :meth:`to_dict`'s output; unknown keys raise ValueError."""
         known = {f.name for f in fields(cls)}
         unknown = set(data) - known
         if unknown:

@@ -10,31 +10,8 @@ from pathlib import Path
 
 from torch import Tensor
 
+from ..plotting import new_figure, save_figure
 from ..result import FilterResult
-
-
-def _save(fig, path: str | Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    try:
-        fig.savefig(tmp, dpi=110)
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-        plt.close(fig)
-    return path
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def plot_attention(
@@ -53,7 +30,6 @@ def plot_attention(
     (``gain.block_names``). Steps where a modality was hidden are shaded below the areas when
     ``masks`` (default ``result.masks``) say so.
     """
-    plt = _pyplot()
     if "attention_accumulated" not in result.diagnostics:
         raise ValueError("result: expected diagnostics['attention_accumulated'] (a run with the attention gain)")
     shares = result.diagnostics["attention_accumulated"][sequence].detach().cpu().float()  # [T, M+1]
@@ -61,7 +37,8 @@ def plot_attention(
         raise ValueError(f"blocks: expected {shares.shape[-1]} names, got {list(blocks)}")
     steps = shares.shape[0]
     time = [t * dt for t in range(steps)]
-    fig, ax = plt.subplots(figsize=(8, 3))
+    fig, axes = new_figure(1, 1, figsize=(8, 3))
+    ax = axes[0, 0]
     ax.stackplot(time, shares.T.numpy(), labels=list(blocks), alpha=0.85)
     masks = result.masks if masks is None else masks
     for row, name in enumerate(blocks[1:]):
@@ -75,7 +52,7 @@ def plot_attention(
     ax.set_xlabel("time [s]" if dt != 1.0 else "step")
     ax.legend(loc="upper right", fontsize="small", ncol=len(blocks))
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_decoded(
@@ -92,13 +69,12 @@ def plot_decoded(
     ``result.members`` [B, T, E, D] are the decoded ensemble members (as :class:`AlphaMDF` returns);
     ``truth`` [B, T, D] is optional.
     """
-    plt = _pyplot()
     import torch
 
     mean = result.means[sequence].detach().cpu().float()
     dim = mean.shape[-1]
     time = torch.arange(mean.shape[0]) * dt
-    fig, axes = plt.subplots(dim, 1, figsize=(8, 2.2 * dim), sharex=True, squeeze=False)
+    fig, axes = new_figure(dim, 1, sharex=True)
     members = None if result.members is None else result.members[sequence].detach().cpu().float()
     std = result.covariances[sequence].detach().cpu().float().diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt()
     for d in range(dim):
@@ -115,4 +91,4 @@ def plot_decoded(
     axes[-1, 0].set_xlabel("time [s]" if dt != 1.0 else "step")
     axes[0, 0].legend(loc="upper right", fontsize="small", ncol=4)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)

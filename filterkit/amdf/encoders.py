@@ -72,6 +72,7 @@ class LatentEnsembleEncoder(nn.Module):
         return cls(mlp((features, *hidden, latent_dim), stochastic=stochastic), image_trunk(kind, shape, features))
 
     def forward(self, raw: Tensor, size: int) -> Tensor:
+        """Latent observation ensemble [N, size, d] from raw observations [N, ...] (each row drawn ``size`` times)."""
         rows = raw.shape[0]
         features = raw if self.trunk is None else self.trunk(raw)
         if features.dim() != 2:
@@ -96,6 +97,7 @@ class GaussianEncoder(nn.Module):
             self.std.bias.fill_(inverse_softplus(init_std - min_std))
 
     def forward(self, features: Tensor) -> tuple[Tensor, Tensor]:
+        """``(mean [N, d], variances [N, d])`` from ``features`` [N, F]; variances >= ``min_std^2``."""
         std = self.min_std + F.softplus(self.std(features))
         return self.mean(features), std.square()
 

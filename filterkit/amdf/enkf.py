@@ -92,9 +92,11 @@ class LatentEnKFGain(UpdateRule):
         )
 
     def default_prediction(self) -> SamplePrediction:
+        """Ensembles are predicted member by member: :class:`~filterkit.SamplePrediction`."""
         return SamplePrediction()
 
     def initial_belief(self, initial: Gaussian, *, generator: torch.Generator | None = None) -> Ensemble:
+        """Not available: the latent filter builds its own initial ensembles."""
         raise NotImplementedError("LatentEnKFGain works inside a latent filter, which starts its own ensembles")
 
     def variances(self, name: str, observed: Tensor, noise: Tensor | None) -> Tensor:
@@ -115,6 +117,12 @@ class LatentEnKFGain(UpdateRule):
         generator: torch.Generator | None = None,
         noises: Mapping[str, Tensor] | None = None,
     ) -> UpdateOutput:
+        """Fuse the latent observation ensembles into ``prior`` [B, E, d], modality by modality.
+
+        ``observations`` {m: [B, E, d] or [B, d]}, ``masks`` {m: [B] bool} (missing: all present),
+        ``noises`` {m: [B, d] variances or [B, d, d]} replace the learned R. Returns the posterior
+        ensemble [B, E, d], no log-likelihood and ``gain_diagonal/<m>`` [B, d] (0 where masked).
+        """
         members = prior.members
         batch = members.shape[0]
         masks, noises = masks or {}, noises or {}
@@ -140,4 +148,5 @@ class LatentEnKFGain(UpdateRule):
         return UpdateOutput(Ensemble(members), None, diagnostics)
 
     def update_one(self, *args, **kwargs):  # pragma: no cover - forward handles ensembles of observations
+        """Not available: :meth:`forward` fuses ensembles of observations."""
         raise NotImplementedError("LatentEnKFGain fuses latent observation ensembles in forward")

@@ -120,6 +120,10 @@ class FusionEnKF(LatentEnsembleFilter):
         return like.new_zeros(rows, width)
 
     def encode(self, observations: Mapping[str, Tensor], masks: Mapping[str, Tensor], *, generator=None) -> Encoded:
+        """One fused latent observation per step: ``observations`` {m: [B, T, ...]} and ``masks``
+        {m: [B, T] bool} -> an ensemble of E draws [B, T, E, d] from the fused Gaussian (its
+        variances [B, T, d] as the noise), under the modality name ``'fused'``.
+        """
         names = [m for m in self.modalities if m in observations]
         batch, steps = observations[names[0]].shape[:2]
         rows = batch * steps
@@ -141,4 +145,5 @@ class FusionEnKF(LatentEnsembleFilter):
         )
 
     def config(self) -> dict:
+        """The constructor record for checkpoints: name, config dict, no custom encoders."""
         return {"name": self.name, "config": self.cfg.to_dict(), "custom_encoders": []}

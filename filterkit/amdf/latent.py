@@ -48,6 +48,7 @@ class Encoded:
     noises: dict[str, Tensor] = field(default_factory=dict)
 
     def at(self, t: int) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, Tensor]]:
+        """``(observations, masks, noises)`` of step ``t``: {k: [B, E, d]}, {k: [B]}, {k: [B, d]}."""
         return (
             {k: v[:, t] for k, v in self.observations.items()},
             {k: v[:, t] for k, v in self.masks.items()},
@@ -118,12 +119,14 @@ class LatentEnsembleFilter(nn.Module):
         raise NotImplementedError
 
     def config(self) -> dict:  # pragma: no cover
+        """The JSON-serialisable constructor record (``Trainable.config``); subclasses implement it."""
         raise NotImplementedError
 
     # -- shared pipeline ---------------------------------------------------------------------------
 
     @property
     def ensemble_size(self) -> int:
+        """E, the members of every latent ensemble."""
         return self.cfg.ensemble_size
 
     encoder_prefixes: tuple[str, ...] = ("encoders",)

@@ -140,5 +140,6 @@ class TransformerProcessModel(ProcessModel):
         return self.sequence_forward(state.unsqueeze(1) if state.dim() == 2 else state, action)
 
     def noise_covariance(self, state: Tensor, action: Tensor | None = None) -> Tensor:
+        """The constant process noise ``noise_std^2 I`` [1, d, d] of the row interface."""
         eye = torch.eye(self.state_dim, dtype=state.dtype, device=state.device)
         return (self.noise_std.to(state.dtype) ** 2 * eye).unsqueeze(0)

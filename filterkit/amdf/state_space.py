@@ -153,6 +153,11 @@ class StateSpaceAttentionGain(AttentionGain):
         generator: torch.Generator | None = None,
         noises: Mapping[str, Tensor] | None = None,
     ) -> UpdateOutput:
+        """Lift every modality's observation to a state ensemble, then fuse them into ``prior``
+        [B, E, D] in one attention. ``observations`` {m: [B, Dz]}, ``masks`` {m: [B] bool},
+        ``sensors`` {m: MeasurementModel}; returns the posterior [B, E, D] and the attention
+        diagnostics (no log-likelihood).
+        """
         masks = dict(masks or {})
         lifted = self.lifted_ensembles(prior, observations, masks, sensors, generator=generator, noises=dict(noises or {}))
         posterior, diagnostics = self.fuse(prior.members, lifted, masks, index_available=self.index_available)

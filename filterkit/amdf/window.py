@@ -29,18 +29,22 @@ class WindowedEnsemble:
 
     @property
     def batch_size(self) -> int:
+        """B."""
         return self.window.shape[0]
 
     @property
     def length(self) -> int:
+        """N, the number of steps in the window."""
         return self.window.shape[1]
 
     @property
     def size(self) -> int:
+        """E, the members of each ensemble."""
         return self.window.shape[2]
 
     @property
     def dim(self) -> int:
+        """D (or d), the state dimension."""
         return self.window.shape[3]
 
     @property
@@ -50,13 +54,16 @@ class WindowedEnsemble:
 
     @property
     def mean(self) -> Tensor:
+        """Sample mean [B, D] of the newest ensemble."""
         return self.members.mean(dim=1)
 
     @property
     def covariance(self) -> Tensor:
+        """Sample covariance [B, D, D] of the newest ensemble."""
         return self.latest().covariance
 
     def latest(self) -> Ensemble:
+        """The newest ensemble as an :class:`~filterkit.Ensemble` [B, E, D]."""
         return Ensemble(self.members)
 
     def push(self, members: Tensor) -> "WindowedEnsemble":

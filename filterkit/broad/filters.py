@@ -148,15 +148,16 @@ class NoiseParameters:
 
 
 TUNED_50HZ = NoiseParameters(
-    gyro_noise=0.003679,
-    bias_noise=3.679e-05,
+    gyro_noise=0.002865,
+    bias_noise=4.724e-05,
     acc_noise=2.241,
-    mag_noise=14.78,
-    acc_adapt=20.09,
+    mag_noise=11.51,
+    acc_adapt=102.0,
     mag_adapt=0.4017,
 )
-"""EKF noise parameters from :func:`tune_noise` at 50 Hz on the default training trials of
-:mod:`filterkit.broad.benchmark` (``DEFAULT_TRAIN``); a good start for other rates and filters."""
+"""EKF noise parameters from ``python -m filterkit.broad.benchmark --rate 50`` (:func:`tune_noise`
+at 50 Hz on the default training trials ``DEFAULT_TRAIN``, starting from the defaults): mean
+training total RMSE 2.99 deg. A good start for the UKF, other rates and learned filters."""
 
 
 # --------------------------------------------------------------------------------------------

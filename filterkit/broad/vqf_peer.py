@@ -21,8 +21,9 @@ __all__ = ["vqf_available", "vqf_version", "run_vqf", "vqf_errors"]
 
 
 def vqf_available() -> bool:
+    """Whether the ``vqf`` package can be imported."""
     try:
-        import vqf  # noqa: F401
+        _require()
     except ImportError:
         return False
     return True

@@ -75,6 +75,7 @@ class ModalityInfo:
                 object.__setattr__(self, key, tuple(getattr(self, key)))
 
     def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict: kind, names and units (lists or None)."""
         return {
             "kind": self.kind,
             "names": None if self.names is None else list(self.names),

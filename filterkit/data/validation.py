@@ -26,6 +26,7 @@ def check_names(name: str, value: object, *, where: str = "", length: int | None
 
 
 def check_modality_name(name: object, *, where: str = "") -> str:
+    """``name`` if it can be an HDF5 group name (a non-empty str without '/', not '.'), else ValueError."""
     # The name becomes an HDF5 path component, so it may not contain '/' or be '.'.
     if not isinstance(name, str) or not name or "/" in name or name == ".":
         raise ValueError(f"{where}modality name: expected a non-empty str without '/', got {name!r}")
@@ -85,6 +86,7 @@ class RecordSpec:
 
     @classmethod
     def from_metadata(cls, metadata: DatasetMetadata) -> "RecordSpec":
+        """The sizes ``metadata`` fixes: D from the state names, Da from the action names, Dz of named vectors."""
         spec = cls(modalities={m: info.kind for m, info in metadata.modalities.items()})
         spec.state_dim = len(metadata.state_names)
         if metadata.action_names is not None:

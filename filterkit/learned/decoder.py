@@ -46,6 +46,7 @@ class Decoder(nn.Module):
         self.net = mlp((width, *hidden, state_dim), activation=activation, stochastic=stochastic)
 
     def forward(self, latent: Tensor) -> Tensor:
+        """State estimate [N, D] from latent states ``latent`` [N, d]."""
         _check_last_axis("latent", latent, self.latent_dim)
         return self.net(self.stem(latent))
 
@@ -68,5 +69,6 @@ class AuxiliaryEncoder(nn.Module):
         self.net = mlp((state_dim, *hidden, latent_dim), activation=activation, stochastic=stochastic)
 
     def forward(self, state: Tensor) -> Tensor:
+        """Latent state [N, d] from true states ``state`` [N, D]."""
         _check_last_axis("state", state, self.state_dim)
         return self.net(state)

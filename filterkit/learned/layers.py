@@ -111,6 +111,9 @@ class StochasticLinear(nn.Module):
         return self.kind != "none" and not self.deterministic
 
     def forward(self, x: Tensor) -> Tensor:
+        """``x`` [..., in_features] -> [..., out_features]; every row draws its own weights
+        (Flipout) or dropout mask, also in ``eval()``, unless the layer is deterministic.
+        """
         if not self.stochastic:
             return F.linear(x, self.weight, self.bias)
         if self.kind == "dropout":
@@ -137,6 +140,7 @@ class StochasticLinear(nn.Module):
         return total
 
     def extra_repr(self) -> str:
+        """The sizes and kind shown by ``repr``."""
         extra = f", dropout={self.dropout}" if self.kind == "dropout" else ""
         return f"in_features={self.in_features}, out_features={self.out_features}, kind={self.kind!r}{extra}"
 

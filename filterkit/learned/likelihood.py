@@ -40,6 +40,7 @@ class LearnedLikelihood(nn.Module):
         self.net = mlp((obs_dim + state_dim, *hidden, 1), activation=activation)
 
     def log_likelihood(self, z: Tensor, states: Tensor) -> Tensor:
+        """Unnormalised log-likelihood [B, P] of ``z`` [B, Dz] for each particle of ``states`` [B, P, D]."""
         sizes: dict[str, int] = {}
         check_tensor("z", z, ("B", self.obs_dim), sizes=sizes)
         check_tensor("states", states, ("B", None, self.state_dim), sizes=sizes)
@@ -63,6 +64,10 @@ class GaussianLikelihood(nn.Module):
         self.measurement = measurement
 
     def log_likelihood(self, z: Tensor, states: Tensor, noise: Tensor | None = None) -> Tensor:
+        """``log N(z; h(x_p), R)`` [B, P] of ``z`` [B, Dz] for every particle of ``states`` [B, P, D].
+
+        ``noise`` [B, Dz, Dz], when given, replaces the measurement model's R (one per batch element).
+        """
         obs_dim = self.measurement.obs_dim
         sizes: dict[str, int] = {}
         check_tensor("z", z, ("B", obs_dim), sizes=sizes)
@@ -136,4 +141,5 @@ class MixtureBandwidth(nn.Module):
         self.log_std = nn.Parameter(torch.full((dim,), math.log(init_std - min_std)))
 
     def forward(self) -> Tensor:
+        """The kernel standard deviations [dim], in the state's units."""
         return self.min_std + self.log_std.exp()

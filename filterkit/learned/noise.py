@@ -138,5 +138,6 @@ class NoiseModel(nn.Module):
         return torch.linalg.cholesky(self(inputs))
 
     def extra_repr(self) -> str:
+        """The sizes and options shown by ``repr``."""
         source = "" if self.input_dim is None else f", input_dim={self.input_dim}"
         return f"dim={self.dim}, kind={self.kind!r}, structure={self.structure!r}{source}, min_std={self.min_std}"

@@ -86,6 +86,7 @@ class LearnedProcessModel(ProcessModel):
         return torch.cat([state, action], dim=-1)
 
     def forward(self, state: Tensor, action: Tensor | None = None) -> Tensor:
+        """Mean of the next state: ``state`` [N, D], ``action`` [N, Da] or None -> [N, D]."""
         out = self.net(self._inputs(state, action))
         return state + out if self.architecture == "residual" else out
 

@@ -44,6 +44,7 @@ class Encoder(nn.Module):
         raise NotImplementedError
 
     def forward(self, raw: Tensor) -> Tensor:
+        """z [N, output_dim] from the raw observation [N, ...]: the last layer applied to :meth:`features`."""
         return self.head(self.features(raw))
 
 
@@ -75,6 +76,7 @@ class MLPEncoder(Encoder):
         self.head = StochasticLinear(self.feature_dim, output_dim, kind=_layer_kind(stochastic))
 
     def features(self, raw: Tensor) -> Tensor:
+        """Hidden features [N, feature_dim] of vector observations ``raw`` [N, input_dim]."""
         check_tensor("raw", raw, (None, self.input_dim))
         return self.body(raw)
 
@@ -118,6 +120,7 @@ class SmallCNNEncoder(Encoder):
         self.head = StochasticLinear(feature_dim, output_dim, kind=kind)
 
     def features(self, raw: Tensor) -> Tensor:
+        """Features [N, feature_dim] of images ``raw`` [N, C, size, size] (float)."""
         _check_images("raw", raw, self.channels, self.size)
         return self.fc(self.convs(raw))
 
@@ -175,6 +178,7 @@ class ResNet18Backbone(nn.Module):
                 nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
 
     def forward(self, images: Tensor) -> Tensor:
+        """Pooled features [N, 512] of ``images`` [N, C, H, W] (float)."""
         _check_images("images", images, self.channels)
         return self.pool(self.stages(self.stem(images)))
 
@@ -213,6 +217,7 @@ class ResNet18Encoder(Encoder):
         self.head = StochasticLinear(self.feature_dim, output_dim, kind=_layer_kind(stochastic))
 
     def features(self, raw: Tensor) -> Tensor:
+        """Features [N, feature_dim] of images ``raw`` [N, C, H, W]: backbone, ``fc``, stochastic layers."""
         return self.stochastic_hidden(self.fc(self.backbone(raw)))
 
 
@@ -263,6 +268,7 @@ class LearnedMeasurementModel(MeasurementModel):
         self.noise = noise
 
     def forward(self, state: Tensor) -> Tensor:
+        """Predicted observation [N, Dz] from ``state`` [N, D] (selected components or the MLP)."""
         check_tensor("state", state, (None, self.state_dim))
         if self.net is None:
             return state[:, self.indices]

@@ -170,12 +170,15 @@ class FunctionProcessModel(ProcessModel):
         self.register_buffer("Q", _constant_covariance("noise_covariance", noise_covariance, state_dim))
 
     def forward(self, state: Tensor, action: Tensor | None = None) -> Tensor:
+        """``fn(state [N, D], action [N, Da] | None) -> [N, D]``."""
         return self.fn(state, action)
 
     def noise_covariance(self, state: Tensor, action: Tensor | None = None) -> Tensor:
+        """The constant Q [D, D]."""
         return self.Q
 
     def numpy_function(self) -> Callable[[Array, Array | None], Array]:
+        """``numpy_fn`` if given, else ``fn`` wrapped for numpy arrays ``(x [D], a [Da] | None) -> [D]``."""
         return self.numpy_fn if self.numpy_fn is not None else super().numpy_function()
 
 
@@ -197,10 +200,13 @@ class FunctionMeasurementModel(MeasurementModel):
         self.register_buffer("R", _constant_covariance("noise_covariance", noise_covariance, obs_dim))
 
     def forward(self, state: Tensor) -> Tensor:
+        """``fn(state [N, D]) -> [N, Dz]``."""
         return self.fn(state)
 
     def noise_covariance(self, state: Tensor) -> Tensor:
+        """The constant R [Dz, Dz]."""
         return self.R
 
     def numpy_function(self) -> Callable[[Array], Array]:
+        """``numpy_fn`` if given, else ``fn`` wrapped for numpy arrays ``x [D] -> [Dz]``."""
         return self.numpy_fn if self.numpy_fn is not None else super().numpy_function()

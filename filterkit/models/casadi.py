@@ -201,6 +201,7 @@ class CasadiProcessModel(ProcessModel):
         return _CasadiCall.apply(self._casadi, *self._inputs(state, action))
 
     def noise_covariance(self, state: Tensor, action: Tensor | None = None) -> Tensor:
+        """The constant Q [D, D]."""
         return self.Q
 
     def jacobian(self, state: Tensor, action: Tensor | None = None) -> Tensor:
@@ -208,10 +209,12 @@ class CasadiProcessModel(ProcessModel):
         return self._casadi.jacobians(self._inputs(state, action))[0]
 
     def linearize(self, state: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``(f [N, D], d f / d x [N, D, D])`` with casadi's exact Jacobian (torch cannot trace casadi)."""
         # torch.func cannot trace through casadi, so the EKF takes casadi's own Jacobian.
         return self(state, action), self.jacobian(state, action)
 
     def numpy_function(self) -> Callable[[Array, Array | None], Array]:
+        """The casadi function on numpy arrays: ``(x [D], a [Da] | None) -> [D]``."""
         call = self._casadi.numpy_function()
         action_dim = self.action_dim
 
@@ -258,6 +261,7 @@ class CasadiMeasurementModel(MeasurementModel):
         return _CasadiCall.apply(self._casadi, self._check_state(state))
 
     def noise_covariance(self, state: Tensor) -> Tensor:
+        """The constant R [Dz, Dz]."""
         return self.R
 
     def jacobian(self, state: Tensor) -> Tensor:
@@ -265,8 +269,10 @@ class CasadiMeasurementModel(MeasurementModel):
         return self._casadi.jacobians((self._check_state(state),))[0]
 
     def linearize(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        """``(h [N, Dz], d h / d x [N, Dz, D])`` with casadi's exact Jacobian (torch cannot trace casadi)."""
         # torch.func cannot trace through casadi, so the EKF takes casadi's own Jacobian.
         return self(state), self.jacobian(state)
 
     def numpy_function(self) -> Callable[[Array], Array]:
+        """The casadi function on numpy arrays: ``x [D] -> [Dz]``."""
         return self._casadi.numpy_function()

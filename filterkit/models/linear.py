@@ -68,6 +68,7 @@ class LinearProcessModel(ProcessModel):
         return cls(A, noise_covariance=_as_tensor("noise_covariance", noise_covariance, dtype), control_matrix=B)
 
     def forward(self, state: Tensor, action: Tensor | None = None) -> Tensor:
+        """``A x + B a``: ``state`` [N, D], ``action`` [N, Da] (required when Da > 0) -> [N, D]."""
         out = state @ self.A.mT
         if self.B is not None:
             if action is None:
@@ -76,12 +77,15 @@ class LinearProcessModel(ProcessModel):
         return out
 
     def noise_covariance(self, state: Tensor, action: Tensor | None = None) -> Tensor:
+        """The constant Q [D, D]."""
         return self.Q
 
     def linearize(self, state: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``(A x + B a [N, D], A expanded to [N, D, D])``."""
         return self(state, action), self.A.expand(state.shape[0], -1, -1)
 
     def numpy_function(self) -> Callable[[Array, Array | None], Array]:
+        """``(x [D], a [Da] | None) -> A x + B a [D]`` on numpy arrays (float64)."""
         A = self.A.double().numpy()
         B = None if self.B is None else self.B.double().numpy()
 
@@ -118,14 +122,18 @@ class LinearMeasurementModel(MeasurementModel):
         return cls(_as_tensor("C", system.C, dtype), noise_covariance=_as_tensor("noise_covariance", noise_covariance, dtype))
 
     def forward(self, state: Tensor) -> Tensor:
+        """``H x``: ``state`` [N, D] -> [N, Dz]."""
         return state @ self.H.mT
 
     def noise_covariance(self, state: Tensor) -> Tensor:
+        """The constant R [Dz, Dz]."""
         return self.R
 
     def linearize(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        """``(H x [N, Dz], H expanded to [N, Dz, D])``."""
         return self(state), self.H.expand(state.shape[0], -1, -1)
 
     def numpy_function(self) -> Callable[[Array], Array]:
+        """``x [D] -> H x [Dz]`` on numpy arrays (float64)."""
         H = self.H.double().numpy()
         return lambda x: H @ x

@@ -35,6 +35,7 @@ GENERATOR_VERSION = 1
 
 @dataclass(frozen=True)
 class Preset:
+    """Default sizes of a generated dataset: ``image_size`` (pixels per side) and ``steps_per_trial`` (frames at 30 Hz)."""
     image_size: int
     steps_per_trial: int
 
@@ -273,6 +274,7 @@ def default_dataset(
 
 
 def build_parser(prog: str = "python -m filterkit generate softrobot") -> argparse.ArgumentParser:
+    """The argument parser of ``python -m filterkit generate softrobot``."""
     parser = argparse.ArgumentParser(
         prog=prog,
         description="Simulate the five-segment soft arm (40 pressures, 5 IMUs, front camera) and write a filterkit dataset.",

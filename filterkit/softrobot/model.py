@@ -59,6 +59,7 @@ def imu_names(segments: int = SEGMENTS) -> tuple[str, ...]:
 
 
 def imu_units(segments: int = SEGMENTS) -> tuple[str, ...]:
+    """Units of the IMU columns, six per link: m/s^2 (accelerometer x, y, z), then rad/s (gyroscope)."""
     return IMU_AXIS_UNITS * segments
 
 
@@ -113,13 +114,16 @@ class ArmConfig:
 
     @property
     def timestep(self) -> float:
+        """The physics time step in seconds: one frame (1/30 s) over ``substeps``."""
         return 1.0 / (FRAME_RATE_HZ * self.substeps)
 
     @property
     def action_dim(self) -> int:
+        """Da: pressure-driven tendons, eight per segment."""
         return self.segments * TENDONS_PER_SEGMENT
 
     def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict of every field."""
         return asdict(self)
 
 

@@ -76,9 +76,11 @@ class GLBackendInfo:
 
     @property
     def available(self) -> bool:
+        """Whether a usable backend was chosen (not None and not a 'disabled' value)."""
         return self.backend not in (None, "", "disable", "disabled", "off", "false", "0")
 
     def describe(self) -> str:
+        """A one-paragraph account of the choice, with what to install or set when nothing works."""
         tries = "; ".join(f"{name}: {outcome}" for name, outcome in self.tried)
         if self.available:
             text = f"MuJoCo OpenGL backend: MUJOCO_GL={self.backend} ({self.source})"
@@ -201,6 +203,7 @@ def blend_images(base: np.ndarray, other: np.ndarray, blend: float) -> np.ndarra
 
 
 def check_blend(blend: object) -> float:
+    """``blend`` as a float if it is a number in [0, 1], else ValueError."""
     if isinstance(blend, bool) or not isinstance(blend, (int, float, np.floating, np.integer)):
         raise ValueError(f"background_blend: expected a number in [0, 1], got {blend!r}")
     value = float(blend)
@@ -301,6 +304,7 @@ class ArmRenderer:
         _hook_exit()
 
     def upload_textures(self) -> None:
+        """Send the model's textures to the GL context again (after a texture changed, e.g. the wall)."""
         import mujoco
 
         self._check_open()
@@ -329,6 +333,7 @@ class ArmRenderer:
             raise RuntimeError("the renderer is closed")
 
     def close(self) -> None:
+        """Free the GL context and buffers; safe to call twice."""
         if self._context is not None:
             self._context.free()
             self._context = None

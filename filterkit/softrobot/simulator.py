@@ -74,6 +74,7 @@ class NoiseConfig:
         return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
     def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict of every field."""
         return asdict(self)
 
 
@@ -99,6 +100,7 @@ class Trial:
     """Linear speed of the tip at the last recorded frame, m/s."""
 
     def to_record(self) -> SequenceRecord:
+        """The trial as a dataset :class:`~filterkit.data.SequenceRecord` (obs ``imu``, and ``rgb``, ``depth`` when rendered)."""
         obs = {"imu": self.imu}
         if self.rgb is not None:
             obs["rgb"] = self.rgb
@@ -179,6 +181,7 @@ class SoftArmSimulator:
 
     @property
     def frame_dt(self) -> float:
+        """Seconds per recorded frame (1/30)."""
         return 1.0 / FRAME_RATE_HZ
 
     # -- physics ------------------------------------------------------------------------------
@@ -208,6 +211,7 @@ class SoftArmSimulator:
         mujoco.mj_forward(self.model, self.data)
 
     def joint_speed(self) -> float:
+        """The largest joint speed |qvel| now (rad/s for hinges, m/s for slides)."""
         return float(np.abs(self.data.qvel).max())
 
     def is_at_rest(self, tolerance: float = REST_SPEED) -> bool:
@@ -242,6 +246,7 @@ class SoftArmSimulator:
         return np.concatenate([self.data.site_xpos[self._tip], quaternion_xyzw(self.data.site_xmat[self._tip])])
 
     def tip_speed(self) -> float:
+        """Linear speed of the hand tip in the world frame now, m/s."""
         velocity = np.zeros(6)
         mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._tip, velocity, 0)
         return float(np.linalg.norm(velocity[3:]))
@@ -314,6 +319,7 @@ class SoftArmSimulator:
     # -- resources ----------------------------------------------------------------------------
 
     def close(self) -> None:
+        """Close the renderer, if any; safe to call twice."""
         if self.renderer is not None:
             self.renderer.close()
             self.renderer = None

@@ -36,6 +36,7 @@ def check_positive_float(name: str, value: object, *, allow_zero: bool = False) 
 
 
 def check_float_dtype(name: str, value: object) -> torch.dtype:
+    """``value`` if it is a floating-point ``torch.dtype``, else ValueError."""
     if not isinstance(value, torch.dtype) or not value.is_floating_point:
         raise ValueError(f"{name}: expected a floating-point torch dtype, got {value!r}")
     return value
@@ -82,10 +83,12 @@ class Task:
 
     @property
     def state_dim(self) -> int:
+        """D, the process model's state dimension."""
         return self.process_model.state_dim
 
     @property
     def action_dim(self) -> int:
+        """Da, the process model's action dimension (0: no actions)."""
         return self.process_model.action_dim
 
     @property

@@ -28,6 +28,7 @@ class Context:
 
     @property
     def distributed(self) -> bool:
+        """Whether more than one process trains (``world_size > 1``)."""
         return self.world_size > 1
 
     @property
@@ -82,6 +83,7 @@ class LossModule(nn.Module):
         self.model = model
 
     def forward(self, batch: Sequences, generator: torch.Generator | None, options: dict[str, Any]) -> Tensor:
+        """``model.training_loss(batch, generator=generator, **options)``: a scalar."""
         return self.model.training_loss(batch, generator=generator, **options)
 
 

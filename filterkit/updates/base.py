@@ -90,6 +90,13 @@ class UpdateRule(nn.Module):
         generator: torch.Generator | None = None,
         noises: Mapping[str, Tensor] | None = None,
     ) -> UpdateOutput:
+        """Fuse this step's observations into ``prior``, modality by modality in the order of ``sensors``.
+
+        ``observations`` {m: [B, Dz]}, ``masks`` {m: [B] bool}: where a mask is false the modality is
+        skipped for that batch element (the belief stays the prior's). Returns the posterior, the
+        step's log-likelihood [B] summed over modalities (None if the rule has none) and the
+        diagnostics keyed ``<name>/<modality>``, plus those of :meth:`finish`.
+        """
         noises = noises or {}
         belief = prior
         log_lik = None

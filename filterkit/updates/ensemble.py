@@ -29,14 +29,22 @@ class EnsembleKalmanUpdate(UpdateRule):
             raise ValueError(f"ensemble_size: expected at least 2 members, got {ensemble_size}")
 
     def default_prediction(self) -> SamplePrediction:
+        """Ensembles are predicted member by member: :class:`~filterkit.SamplePrediction`."""
         return SamplePrediction()
 
     def initial_belief(self, initial: Gaussian, *, generator=None) -> Ensemble:
+        """An ensemble of ``ensemble_size`` draws [B, E, D] from ``initial``."""
         return initial.to_ensemble(self.ensemble_size, generator=generator)
 
     def update_one(
         self, prior: Ensemble, observation: Tensor, sensor: MeasurementModel, *, generator=None, noise: Tensor | None = None, modality: str = ""
     ) -> UpdateOutput:
+        """Perturbed-observation EnKF update of every member [B, E, D] with ``observation`` [B, Dz].
+
+        The gain comes from the ensemble's cross-covariances; the log-likelihood [B] is that of the
+        innovation under the ensemble's innovation covariance; diagnostics ``innovation`` [B, Dz],
+        ``innovation_covariance`` [B, Dz, Dz] and ``gain`` [B, D, Dz].
+        """
         members = prior.members
         count = prior.size
         projected = apply_rowwise(sensor, members, with_action=False)  # [B, E, Dz]

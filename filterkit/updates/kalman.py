@@ -49,11 +49,18 @@ class KalmanUpdate(UpdateRule):
         self.covariance_dtype = covariance_dtype
 
     def default_prediction(self) -> LinearizedPrediction:
+        """The matching EKF prediction (:class:`~filterkit.LinearizedPrediction`, same covariance dtype)."""
         return LinearizedPrediction(covariance_dtype=self.covariance_dtype)
 
     def update_one(
         self, prior: Gaussian, observation: Tensor, sensor: MeasurementModel, *, generator=None, noise: Tensor | None = None, modality: str = ""
     ) -> UpdateOutput:
+        """(Extended) Kalman update with ``observation`` [B, Dz], Joseph-form covariance.
+
+        Linearises the sensor at the prior mean. Returns the posterior Gaussian, log N(innovation; 0, S)
+        [B] and the diagnostics ``innovation`` [B, Dz], ``innovation_covariance`` [B, Dz, Dz] and
+        ``gain`` [B, D, Dz].
+        """
         predicted, jac = sensor.linearize(prior.mean)
         noise = measurement_noise(sensor, prior.mean, noise)
         residual = observation - predicted

@@ -53,14 +53,21 @@ class ParticleUpdate(UpdateRule):
         self.likelihoods = nn.ModuleDict(dict(likelihoods or {}))
 
     def default_prediction(self) -> SamplePrediction:
+        """Particles are propagated one by one: :class:`~filterkit.SamplePrediction`."""
         return SamplePrediction()
 
     def initial_belief(self, initial: Gaussian, *, generator=None) -> Particles:
+        """``num_particles`` uniformly weighted draws [B, P, D] from ``initial``."""
         return initial.to_particles(self.num_particles, generator=generator)
 
     def update_one(
         self, prior: Particles, observation: Tensor, sensor: MeasurementModel, *, generator=None, noise: Tensor | None = None, modality: str = ""
     ) -> UpdateOutput:
+        """Reweight the particles [B, P, D] by the likelihood of ``observation`` [B, Dz].
+
+        The likelihood is the modality's learned one if the rule has it, else the sensor's Gaussian.
+        Returns the renormalised particles and log p(z), the log of the weighted mean likelihood [B].
+        """
         learned = self.likelihoods[modality] if modality in self.likelihoods else None
         if learned is not None:
             log_lik = learned.log_likelihood(observation, prior.states)  # [B, P]
@@ -74,6 +81,7 @@ class ParticleUpdate(UpdateRule):
         return UpdateOutput(Particles(prior.states, joint - evidence.unsqueeze(1)), evidence)
 
     def finish(self, posterior: Particles, *, generator=None) -> tuple[Particles, dict[str, Tensor]]:
+        """Resample where the effective sample size is below ``ess_threshold * P``; diagnostics ``ess`` [B], ``resampled`` [B] bool."""
         ess = posterior.effective_sample_size
         needed = ess < self.ess_threshold * posterior.size
         if self.resampling == "soft":

@@ -31,9 +31,11 @@ class UnscentedUpdate(UpdateRule):
         return self.sigma_points
 
     def prepare(self, state_dim: int) -> None:
+        """Build the default sigma points for ``state_dim`` (D) if none were given; check given ones match."""
         self._points(state_dim)
 
     def default_prediction(self) -> UnscentedPrediction:
+        """The matching :class:`~filterkit.UnscentedPrediction` with the same sigma points."""
         if self.sigma_points is None:
             raise ValueError("sigma_points: UnscentedUpdate needs sigma points to build its prediction; pass them")
         return UnscentedPrediction(self.sigma_points)
@@ -41,6 +43,10 @@ class UnscentedUpdate(UpdateRule):
     def update_one(
         self, prior: Gaussian, observation: Tensor, sensor: MeasurementModel, *, generator=None, noise: Tensor | None = None, modality: str = ""
     ) -> UpdateOutput:
+        """Unscented update with ``observation`` [B, Dz]: sigma points through the sensor, then the gain
+        from their cross-covariance. Returns the posterior Gaussian, log N(innovation; 0, S) [B] and
+        the diagnostics ``innovation`` [B, Dz], ``innovation_covariance`` [B, Dz, Dz], ``gain`` [B, D, Dz].
+        """
         points = self._points(prior.dim)
         sigmas = points.points(prior.mean, prior.covariance)
         projected = apply_rowwise(sensor, sigmas, with_action=False)
