@@ -29,7 +29,9 @@ nav:
   - Training: training.md
   - Soft robot: softrobot.md
   - Results: results.md
-  - Performance: performance.md
+  - Performance:
+      - Classical filters: performance.md
+      - α-MDF and learned filters: performance-amdf.md
   - Tutorials: []  # filled by mkdocs_hooks.py from notebooks/*.ipynb
   - API reference:
       - filterkit: api/index.md
@@ -49,6 +51,7 @@ nav:
       - filterkit.protocol: api/protocol.md
       - filterkit.amdf: api/amdf.md
       - filterkit.compare: api/compare.md
+      - filterkit.broad: api/broad.md
 
 theme:
   name: material

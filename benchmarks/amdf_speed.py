@@ -32,6 +32,7 @@ Flipout layers, monkeypatched here for the measurement only.
 
     python benchmarks/amdf_speed.py            # benchmarks/results/amdf_speed.json + docs/performance-amdf.md
     python benchmarks/amdf_speed.py --quick    # 2 rounds, one pass, no profile or what-ifs (smoke test)
+    python benchmarks/amdf_speed.py --docs-only  # docs/performance-amdf.md from the saved JSON
 
 A deadline (``--budget-s``, 130 s by default) cuts rounds and optional phases short on a slow or
 busy machine, so the whole run stays under 3 minutes.
@@ -553,7 +554,10 @@ def suggested_fixes(results: dict) -> list[str]:
 
     def measured(name: str, key: str = "ratio_to_dekf") -> str:
         row = rows.get((name, batch))
-        return "" if row is None or row.get(key) is None else f" (measured at 1 thread, B = {batch}: {row[key]:.2f})"
+        if row is None or row.get(key) is None:
+            return ""
+        what = "α-MDF / dEKF" if key == "ratio_to_dekf" else "3 / 1 modalities"
+        return f" ({what} {row[key]:.2f}, measured at 1 thread, B = {batch})"
 
     fixes = []
     if any(op["op"] == "aten::bernoulli_" for p in profiles.values() for op in p["ops"]["top"][:3]):
@@ -561,9 +565,8 @@ def suggested_fixes(results: dict) -> list[str]:
             "Flipout sign draws: `filterkit/learned/layers.py::_rademacher` makes ±1 signs with "
             "`torch.empty(shape).bernoulli_(0.5)`, a slow path on CPU (some 30 ns per sign on this machine); "
             "`torch.randn(shape).sign_()` or `torch.randint(0, 2, shape, dtype=x.dtype).mul_(2).sub_(1)` give the same "
-            "distribution about 5x and 3.5x faster (one-thread micro-benchmark). "
-            "α-MDF / dEKF with that change" + measured("amdf-imu[fast-signs]") + ", three / one modality"
-            + measured("amdf-3vec[fast-signs]", "ratio_to_one_modality") + "."
+            "distribution about 5x and 3.5x faster (one-thread micro-benchmark). With that change"
+            + measured("amdf-imu[fast-signs]") + measured("amdf-3vec[fast-signs]", "ratio_to_one_modality") + "."
         )
         fixes.append(
             "Fewer random numbers per Flipout call: after the fix above `aten::normal_` leads (per layer call: "
@@ -583,13 +586,16 @@ def suggested_fixes(results: dict) -> list[str]:
         )
     fixes.append(
         "The floor without any sampling (`stochastic=None`)" + measured("amdf-imu[none]") + " is the transformer "
-        "process model on B·E rows of N + 1 = 4 tokens: softmax over rows of length 4, `copy_` from permuting the "
-        "window [B, N, E, d] -> [B·E, N, d] and `torch.cat` in `WindowedEnsemble.push` every step, and the key "
-        "`sort` in the gain. Keeping the window member-major, embedding only the newest state each step (the N - 1 "
-        "older token embeddings can be cached when the embedding is deterministic), and a `compile=` option for "
-        "the latent step like `Filter`'s would attack it. The dEKF does its work on B rows (8 B inside the "
-        "autodiff Jacobian), α-MDF on 16 B, so at B = 32 the paper's ratio needs that gap closed, not only the "
-        "sampling overhead."
+        "process model on B·E rows of N + 1 = 4 tokens, plus the gain. Its softmax runs over rows of length 4, a slow "
+        "CPU path in torch (one-thread micro-benchmark: `softmax(-1)` of a [1024, 4, 4] tensor ~340 µs against "
+        "~70 µs for max / exp / sum written out, and nn.TransformerEncoderLayer's fast path ~1.6 ms per call at "
+        "[512, 4, 32]); a hand-written attention for the few tokens of the window would avoid it. `copy_` is next "
+        "(some 50 copies per step, among them the window permute [B, N, E, d] -> [B·E, N, d] in `predict` and the "
+        "`torch.cat` of `WindowedEnsemble.push`): keeping the window member-major would remove those; the key "
+        "`sort` in the gain follows. Embedding only the newest state each step (the N - 1 older token embeddings "
+        "can be cached when the embedding is deterministic) and a `compile=` option for the latent step, like "
+        "`Filter`'s, are the larger changes. The dEKF does its work on B rows (8 B inside the autodiff Jacobian), "
+        "α-MDF on E B = 16 B, so at B = 32 the paper's ratio needs that gap closed, not only the sampling overhead."
     )
     return fixes
 
@@ -803,7 +809,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     parser.add_argument("--docs", type=Path, default=DEFAULT_DOCS)
     parser.add_argument("--no-docs", action="store_true")
+    parser.add_argument("--docs-only", action="store_true", help="render --docs from the saved --json, timing nothing")
     args = parser.parse_args(argv)
+    if args.docs_only:
+        import json
+
+        write_text_atomic(args.docs, render_docs(json.loads(args.json.read_text())))
+        log(f"wrote {args.docs} from {args.json}")
+        return 0
     deadline = Deadline(args.budget_s)
     torch.set_num_threads(STATED_THREADS)
     results: dict = {

@@ -242,6 +242,16 @@ def markdown_tables(rows: Sequence[dict], *, split: str = "test") -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Command line: tune, run and score the filters, print the tables, write the JSON results.
+
+    Args:
+        argv: command-line arguments (default: ``sys.argv[1:]``); see ``--help`` for ``--data``,
+            ``--rate``, ``--train``, ``--test``, ``--filters``, ``--params``, ``--no-tune``,
+            ``--out`` and ``--quiet``.
+
+    Returns:
+        The exit status, 0.
+    """
     parser = argparse.ArgumentParser(description="Classical filters and VQF on the BROAD benchmark.")
     parser.add_argument("--data", default="../shared/data/broad", help="BROAD data directory (default: %(default)s)")
     parser.add_argument("--rate", type=float, default=50.0, help="resampling rate in Hz (default: %(default)s)")

@@ -140,10 +140,12 @@ class NoiseParameters:
     mag_adapt: float | Tensor = 0.4017
 
     def as_dict(self) -> dict[str, float]:
+        """``{name: value}`` of every parameter: a float, or a list for a per-sequence tensor [B]."""
         return {k: float(v) if not isinstance(v, Tensor) or v.dim() == 0 else v.tolist() for k, v in asdict(self).items()}
 
     @classmethod
     def names(cls) -> tuple[str, ...]:
+        """The parameter names in field order (``gyro_noise``, ``bias_noise``, ``acc_noise``, ...)."""
         return tuple(f.name for f in fields(cls))
 
 
@@ -194,16 +196,22 @@ class QuaternionProcessModel(ProcessModel):
 
     @property
     def gyro_noise(self) -> Tensor:
+        """Gyroscope noise density σ_g (rad/s/√Hz), [] or [B]; stored as its log."""
         return self.log_gyro_noise.exp()
 
     @property
     def bias_noise(self) -> Tensor:
+        """Gyroscope bias random walk σ_b (rad/s/√s), [] or [B]; stored as its log."""
         return self.log_bias_noise.exp()
 
     def _rate(self, state: Tensor, action: Tensor) -> Tensor:
         return action - state[:, 4:7] if self.with_bias else action
 
     def forward(self, state: Tensor, action: Tensor | None = None) -> Tensor:
+        """Next full state [N, D] from ``state`` [N, D] and the gyroscope ``action`` [N, 3] (rad/s).
+
+        ``q' = normalize(q) * exp((a - b) dt)`` (``b = 0`` without bias); the bias is carried over.
+        """
         q = quat.normalize(state[:, :4])
         moved = quat.multiply(q, quat.exp(self._rate(state, action) * self.dt))
         return torch.cat([moved, state[:, 4:]], dim=-1)
@@ -292,18 +300,22 @@ class GravityModel(MeasurementModel):
 
     @property
     def noise(self) -> Tensor:
+        """Accelerometer noise σ_a (m/s²), [] or [B]; stored as its log."""
         return self.log_noise.exp()
 
     @property
     def adapt(self) -> Tensor:
+        """Adaptation gain κ_a (1/(m/s²)²) of R_acc × (1 + κ_a (|a| - g)²), [] or [B]."""
         return self.log_adapt.exp()
 
     def forward(self, state: Tensor) -> Tensor:
+        """Predicted accelerometer reading at rest [N, 3] (m/s²): ``g R(q)^T e_z`` for ``state`` [N, D]."""
         up = torch.zeros(3, dtype=state.dtype, device=state.device)
         up[2] = self.gravity
         return quat.rotate_inverse(quat.normalize(state[:, :4]), up.expand(state.shape[0], 3))
 
     def noise_covariance(self, state: Tensor) -> Tensor:
+        """Constant R = σ_a² I, [1, 3, 3] (or [N, 3, 3] per sequence); adaptive R: ``observation_noise``."""
         return _scalar_cov(per_row(self.noise, state.shape[0]) ** 2, 3, state)
 
     def error_linearize(self, state: Tensor, error_dim: int) -> tuple[Tensor, Tensor]:
@@ -348,10 +360,12 @@ class MagneticFieldModel(MeasurementModel):
 
     @property
     def noise(self) -> Tensor:
+        """Magnetometer noise σ_m (µT), [] or [B]; stored as its log."""
         return self.log_noise.exp()
 
     @property
     def adapt(self) -> Tensor:
+        """Adaptation gain κ_m (1/µT²) of R_mag × (1 + κ_m ((|m| - |B|)² + (|B| Δdip)²)), [] or [B]."""
         return self.log_adapt.exp()
 
     def with_reference(self, reference: Tensor) -> "MagneticFieldModel":
@@ -377,13 +391,19 @@ class MagneticFieldModel(MeasurementModel):
         return quat.rotate_inverse(quat.normalize(state[:, :4]), reference)
 
     def forward(self, state: Tensor) -> Tensor:
+        """Predicted magnetometer reading [N, 3] (µT): ``R(q)^T m_E`` with the reference field ``m_E``.
+
+        Raises ValueError when no ``reference`` is set.
+        """
         return self._h(state, self._reference_rows(state))
 
     def linearize(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        """``(h(state) [N, 3], dh/dx [N, 3, D])`` over the full state, by autodiff."""
         # The per-row reference goes in as a row input so that autodiff's row copies keep it aligned.
         return autodiff_linearize(self._h, state, self._reference_rows(state))
 
     def noise_covariance(self, state: Tensor) -> Tensor:
+        """Constant R = σ_m² I, [1, 3, 3] (or [N, 3, 3] per sequence); adaptive R: ``observation_noise``."""
         return _scalar_cov(per_row(self.noise, state.shape[0]) ** 2, 3, state)
 
     def vertical(self, state: Tensor) -> Tensor:
@@ -443,16 +463,19 @@ class ErrorStateProcess(ProcessModel):
         self.predicted: Tensor | None = None
 
     def set(self, nominal: Tensor, predicted: Tensor) -> None:
+        """Set this step's nominal state ``x`` [B, D] and its prediction ``f(x, a)`` [B, D]."""
         self.nominal, self.predicted = nominal, predicted
 
     def _f(self, delta: Tensor, action: Tensor | None, nominal: Tensor, predicted: Tensor) -> Tensor:
         return self._process.local(predicted, self._process(self._process.retract(nominal, delta), action))
 
     def forward(self, delta: Tensor, action: Tensor | None = None) -> Tensor:
+        """Predicted error [N, d]: ``f(x ⊞ δ, a) ⊟ f(x, a)`` for ``delta`` [N, d], gyroscope ``action`` [N, 3]."""
         rows = delta.shape[0]
         return self._f(delta, action, per_row(self.nominal, rows), per_row(self.predicted, rows))
 
     def linearize(self, delta: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``(f_err(δ) [N, d], F [N, d, d])``: analytic at δ = 0 (``error_linearize``), autodiff otherwise."""
         # The analytic Jacobian holds at δ = 0, where the error-state filters linearise.
         if hasattr(self._process, "error_linearize") and delta.shape[0] == self.nominal.shape[0] and not bool(delta.any()):
             _, jac = self._process.error_linearize(self.nominal, action)
@@ -462,6 +485,7 @@ class ErrorStateProcess(ProcessModel):
         return autodiff_linearize(self._f, delta, action, per_row(self.nominal, rows), per_row(self.predicted, rows))
 
     def noise_covariance(self, delta: Tensor, action: Tensor | None = None) -> Tensor:
+        """Error-state process noise Q [N | 1, d, d] at the nominal state (``error_noise_covariance``)."""
         return self._process.error_noise_covariance(per_row(self.nominal, delta.shape[0]), action)
 
 
@@ -479,6 +503,7 @@ class ErrorStateSensor(MeasurementModel):
         self.projection: Tensor | None = None
 
     def set(self, sensor: MeasurementModel, nominal: Tensor) -> None:
+        """Set the wrapped ``sensor`` and the nominal state ``x`` [B, D]; computes the projection Π."""
         object.__setattr__(self, "_sensor", sensor)
         self.nominal = nominal
         project = getattr(sensor, "error_projection", None)
@@ -490,11 +515,13 @@ class ErrorStateSensor(MeasurementModel):
         return self._sensor(self._process.retract(nominal, delta))
 
     def forward(self, delta: Tensor) -> Tensor:
+        """Predicted observation [N, Dz]: ``h(x ⊞ Π δ)`` for ``delta`` [N, d]."""
         rows = delta.shape[0]
         projection = None if self.projection is None else per_row(self.projection, rows)
         return self._h(delta, per_row(self.nominal, rows), projection)
 
     def linearize(self, delta: Tensor) -> tuple[Tensor, Tensor]:
+        """``(h_err(δ) [N, Dz], dh_err/dδ [N, Dz, d])``: the sensor's ``error_linearize`` at δ = 0, else autodiff."""
         analytic = getattr(self._sensor, "error_linearize", None)
         # The analytic Jacobian holds at δ = 0, where the error-state filters linearise.
         if analytic is not None and delta.shape[0] == self.nominal.shape[0] and not bool(delta.any()):
@@ -504,6 +531,7 @@ class ErrorStateSensor(MeasurementModel):
         return autodiff_linearize(self._h, delta, *inputs)
 
     def noise_covariance(self, delta: Tensor) -> Tensor:
+        """The wrapped sensor's R [N | 1, Dz, Dz] at the nominal state."""
         return self._sensor.noise_covariance(per_row(self.nominal, delta.shape[0]))
 
 
@@ -608,10 +636,12 @@ class ErrorStateFilter(nn.Module):
 
     @property
     def state_dim(self) -> int:
+        """Dimension D of the full state: 7 (quaternion + gyroscope bias) or 4."""
         return self.process.state_dim
 
     @property
     def error_dim(self) -> int:
+        """Dimension d of the error state: 6 (rotation error + bias error) or 3."""
         return self.process.error_dim
 
     def initial_belief(

@@ -84,14 +84,17 @@ class BroadTrial:
 
     @property
     def steps(self) -> int:
+        """Number of samples ``T`` on the trial's time grid."""
         return int(self.time.shape[0])
 
     @property
     def duration_s(self) -> float:
+        """Length of the trial in seconds, ``steps / rate_hz``."""
         return self.steps / self.rate_hz
 
     @property
     def disturbed(self) -> bool:
+        """Whether the trial is labelled ``"disturbed"`` in ``groups``."""
         return "disturbed" in self.groups
 
     @property
@@ -139,6 +142,7 @@ class BroadSequences(Sequences):
 
     @property
     def dt(self) -> float:
+        """Time step in seconds, ``1 / rate_hz``."""
         return 1.0 / self.rate_hz
 
     @property
@@ -147,6 +151,11 @@ class BroadSequences(Sequences):
         return self.valid & self.movement
 
     def select(self, index: Tensor | slice) -> "BroadSequences":
+        """The sub-batch ``index`` (a slice or index tensor over the batch axis).
+
+        Keeps ``valid``, ``movement``, ``lengths``, ``names`` and ``groups`` of the selected trials
+        and the ``rate_hz``.
+        """
         base = super().select(index)
         positions = np.arange(self.batch_size)[index.cpu().numpy() if isinstance(index, Tensor) else index]
         positions = np.atleast_1d(positions)
@@ -164,6 +173,11 @@ class BroadSequences(Sequences):
         )
 
     def window(self, start: int, stop: int) -> "BroadSequences":
+        """Time steps ``start:stop`` of every trial, ``valid`` and ``movement`` included.
+
+        ``lengths`` become the real samples inside the window, ``lengths - start`` clamped to
+        ``[0, window length]``.
+        """
         base = super().window(start, stop)
         return BroadSequences(
             states=base.states,

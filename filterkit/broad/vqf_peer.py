@@ -30,6 +30,7 @@ def vqf_available() -> bool:
 
 
 def vqf_version() -> str | None:
+    """The installed ``vqf`` package version (e.g. ``"2.1.2"``), or None when it is not installed."""
     try:
         from importlib.metadata import version
 

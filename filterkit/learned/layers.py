@@ -49,7 +49,8 @@ def inverse_softplus(value: float) -> float:
 
 
 def _rademacher(shape: torch.Size, like: Tensor) -> Tensor:
-    return torch.empty(shape, dtype=like.dtype, device=like.device).bernoulli_(0.5).mul_(2.0).sub_(1.0)
+    # Integer draws are several times faster than bernoulli_ on the CPU (half of α-MDF's time).
+    return torch.randint(0, 2, shape, device=like.device).to(like.dtype).mul_(2.0).sub_(1.0)
 
 
 class StochasticLinear(nn.Module):
