@@ -86,8 +86,11 @@ PENDULUM = {"dt": 0.05, "length": 1.0, "gravity": 9.81, "damping": 0.1}
 OPTIONS = FilterOptions()  # sigma-point parameters (alpha, beta, kappa) shared with filterpy
 
 
+_START = time.perf_counter()
+
+
 def log(message: str) -> None:
-    print(f"[bench] {message}", file=sys.stderr, flush=True)
+    print(f"[bench {time.perf_counter() - _START:5.0f} s] {message}", file=sys.stderr, flush=True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1144,8 +1147,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch", type=int, default=1024, help="independent systems B (default 1024)")
     parser.add_argument("--steps", type=int, default=200, help="time steps T (default 200)")
-    parser.add_argument("--subset", type=int, default=128,
-                        help="systems the looped peers are timed on, scaled to B (default 128; half of it for the scaling check)")
+    parser.add_argument("--subset", type=int, default=64,
+                        help="systems the looped peers are timed on, scaled to B (default 64; half of it for the scaling check)")
     parser.add_argument("--repeats", type=int, default=5, help="timed repeats of each torch/JAX filter (best is reported)")
     parser.add_argument("--peer-repeats", type=int, default=3, help="timed repeats of each looped peer (best is reported)")
     parser.add_argument("--budget", type=float, default=15.0,

@@ -7,10 +7,12 @@ import shutil
 import sys
 import tempfile
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 from .atomic import write_json_atomic
-from .compare import ALL_FILTER_NAMES, compare, compare_dataset, dataset_sequences, learned_setup_for
+from .compare import ALL_FILTER_NAMES, compare, compare_dataset, dataset_sequences, learned_setup_for, observation_statistics
+from .data import load_dataset
 from .differentiable import LEARNED_FILTERS, LearnedSetup
 from .plotting import plot_trajectories
 from .protocol import PROTOCOLS, ProtocolConfig, train_learned_filters
@@ -128,24 +130,29 @@ def _run_train(args: argparse.Namespace) -> int:
         data = dataset_sequences(args.data, modalities=args.modalities)
         cut = max(1, data.batch_size // 10)
         train, val = data.select(slice(cut, None)), data.select(slice(0, cut))
+        modalities = {m: o.shape[-1] for m, o in data.observations.items()}
         setup = LearnedSetup(
             state_dim=data.states.shape[-1],
-            modalities={m: o.shape[-1] for m, o in data.observations.items()},
+            modalities=modalities,
             action_dim=0 if data.actions is None else data.actions.shape[-1],
+            # Statistics of the training sequences only, saved with the checkpoint's setup.
+            normalization=observation_statistics(load_dataset(args.data), list(range(cut, data.batch_size)), list(modalities)),
         )
         source = Path(args.data).stem
+        protocol = replace(_protocol(args), window=min(_protocol(args).window, data.steps))  # short recordings
     else:
         task = get_task(args.task)
         train = task.sample(args.train_sequences, args.steps, seed=10_000 + args.seed)
         val = task.sample(max(args.train_sequences // 10, 2), args.steps, seed=10_001 + args.seed)
         setup, source = learned_setup_for(task), args.task
+        protocol = _protocol(args)
     out = Path(args.out or f"models/{args.filter}-{source}-seed{args.seed}")
     out.parent.mkdir(parents=True, exist_ok=True)
     # Train into a staging folder and move the finished checkpoint into place only at the end,
     # so an interrupted or failed run leaves nothing half-written under ``out``.
     staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}-staging-"))
     try:
-        model = train_learned_filters([args.filter], setup, train, val, _protocol(args), checkpoint_root=staging)[args.filter]
+        model = train_learned_filters([args.filter], setup, train, val, protocol, checkpoint_root=staging)[args.filter]
         out.mkdir(exist_ok=True)
         for item in (staging / args.filter).iterdir():
             item.replace(out / item.name)

@@ -245,6 +245,15 @@ def compare(
     return Comparison(task.name, batch_size, steps, seed, rows, folds=folds, training=training), data, outputs
 
 
+def observation_statistics(dataset, indices: list[int], modalities: list[str]) -> dict:
+    """The observation statistics of the training sequences ``indices`` (JSON, for a LearnedSetup)."""
+    from .data import NormalizationStats
+
+    stats = NormalizationStats.compute(dataset, indices).to_dict()
+    keep = {f"obs/{m}" for m in modalities}
+    return {**stats, "stats": {key: value for key, value in stats["stats"].items() if key in keep}}
+
+
 def dataset_sequences(path: str, *, modalities: list[str] | None = None, dtype: torch.dtype = torch.float32) -> Sequences:
     """A dataset file (docs/data-format.md) as one batch, cropped to its shortest sequence."""
     from .data import load_dataset
@@ -271,7 +280,7 @@ def compare_dataset(
     Each fold trains every filter under ``protocol`` on the other folds (a tenth held out for
     validation) and scores it on its own sequences, started from their first true state.
     """
-    from .data import kfold_splits, train_val_split
+    from .data import kfold_splits, load_dataset, train_val_split
 
     not_learned = [f for f in filters if f not in LEARNED_FILTERS]
     if not_learned:
@@ -290,11 +299,13 @@ def compare_dataset(
     protocol = protocol or ProtocolConfig(seed=seed)
     protocol = replace(protocol, window=min(protocol.window, data.steps))  # short recordings: whole sequences
     per_filter: dict[str, list[ComparisonRow]] = {name: [] for name in filters}
+    dataset = load_dataset(path)
     for fold, (train_idx, test_idx) in enumerate(kfold_splits(data.batch_size, folds, seed=seed)):
         fit_idx, val_idx = train_val_split(train_idx, 0.1, seed=seed + fold)
         index = lambda ids: torch.as_tensor(ids, dtype=torch.long)  # noqa: E731
         fold_protocol = replace(protocol, seed=protocol.seed + fold)
-        trained = train_learned_filters(filters, setup, data.select(index(fit_idx)), data.select(index(val_idx)), fold_protocol)
+        fold_setup = replace(setup, normalization=observation_statistics(dataset, fit_idx, list(vector)))
+        trained = train_learned_filters(filters, fold_setup, data.select(index(fit_idx)), data.select(index(val_idx)), fold_protocol)
         test = data.select(index(test_idx))
         for name, model in trained.items():
             with torch.no_grad():

@@ -28,6 +28,7 @@ from torch import Tensor, nn
 from ._checks import check_choice
 from .amdf.state_space import StateSpaceAttentionGain
 from .beliefs import Gaussian
+from .data.normalization import NormalizationStats
 from .filter import Filter
 from .learned import (
     LearnedLikelihood,
@@ -56,6 +57,9 @@ class LearnedSetup:
     the size of each encoder's output z (default: the modality's own dimension).
     ``architecture`` is the process model's ('mlp', 'residual', 'linear'); ``encoder_hidden`` and
     ``measurement_hidden`` are the widths of the sensor encoder and of h(x) (``()``: affine).
+    ``normalization`` holds the training data's observation statistics
+    (:meth:`filterkit.data.NormalizationStats.to_dict`): observations are normalised with them
+    before the encoders, and they are saved with every checkpoint as part of the setup.
     """
 
     state_dim: int
@@ -70,6 +74,7 @@ class LearnedSetup:
     num_particles: int = 100
     soft_alpha: float = 0.05
     initial_std: float = 0.1
+    normalization: dict | None = None
     extra: dict = field(default_factory=dict)
 
     def obs_dim(self, modality: str) -> int:
@@ -127,6 +132,7 @@ class DifferentiableFilter(nn.Module):
         if loss == "mixture_nll" and bandwidth is None:
             raise ValueError("bandwidth: the mixture NLL needs a MixtureBandwidth, got None")
         self.bandwidth = bandwidth
+        self._stats = NormalizationStats.from_dict(setup.normalization) if setup.normalization else None
 
     @property
     def process_model(self) -> ProcessModel:
@@ -149,7 +155,12 @@ class DifferentiableFilter(nn.Module):
         generator: torch.Generator | None = None,
         keep_samples: bool = False,
     ) -> FilterResult:
-        """Filter sequences (same call as :meth:`Filter.forward`)."""
+        """Filter sequences (same call as :meth:`Filter.forward`); raw observations in their units."""
+        if self._stats is not None:
+            observations = {
+                m: self._stats.normalize(f"obs/{m}", obs) if f"obs/{m}" in self._stats.stats else obs
+                for m, obs in observations.items()
+            }
         return self.filter(
             observations, initial=initial, actions=actions, masks=masks, generator=generator, keep_samples=keep_samples
         )

@@ -20,6 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import check_choice
+from .data.fingerprint import sequences_fingerprint
 from .differentiable import LEARNED_FILTERS, DifferentiableFilter, LearnedSetup, build_learned_filter, make_shared_parts
 from .models.base import ProcessModel
 from .sequences import Sequences
@@ -127,7 +128,13 @@ def train_learned_filters(
         shared = process if cfg.protocol == "frozen-process" else copy.deepcopy(process)
         model = build_learned_filter(name, setup, process_model=shared, sensors=sensors).to(dtype)
         directory = None if checkpoint_root is None else Path(checkpoint_root) / name
-        Trainer(model, _train_config(cfg, seconds=cfg.train_seconds, seed_offset=0), checkpoint_dir=directory).fit(train, val)
+        trainer = Trainer(
+            model,
+            _train_config(cfg, seconds=cfg.train_seconds, seed_offset=0),
+            checkpoint_dir=directory,
+            data_fingerprint=sequences_fingerprint(train),
+        )
+        trainer.fit(train, val)
         trained[name] = model
     return trained
 
@@ -190,7 +197,10 @@ def train_latent_filters(
         model = make_latent_filter(name, config, **shared).to(train.states.dtype)
         directory = None if checkpoint_root is None else Path(checkpoint_root) / name
         train_cfg = _train_config(cfg, seconds=cfg.train_seconds, seed_offset=0)
-        Trainer(model, replace(train_cfg, window=window), checkpoint_dir=directory).fit(train, val)
+        trainer = Trainer(
+            model, replace(train_cfg, window=window), checkpoint_dir=directory, data_fingerprint=sequences_fingerprint(train)
+        )
+        trainer.fit(train, val)
         trained[name] = model
     return trained
 

@@ -57,7 +57,9 @@ def test_train_writes_a_checkpoint_and_leaves_no_staging(tmp_path: Path) -> None
             "--train-sequences", "8", "--steps", "20", "--out", str(target)]
     assert main(args) == 0
     assert sorted(p.name for p in target.iterdir()) == ["checkpoint.pt", "config.json", "history.json"]
-    assert json.loads((target / "config.json").read_text())["model"]["name"] == "dekf"
+    config = json.loads((target / "config.json").read_text())
+    assert config["model"]["name"] == "dekf"
+    assert len(config["data_fingerprint"]) == 64 and config["seed"] == 0
     assert sorted(p.name for p in target.parent.iterdir()) == ["dekf"]
 
 
@@ -83,3 +85,18 @@ def test_errors_name_what_was_wrong(tmp_path: Path, capsys) -> None:
     save_dataset(path, task.sample(4, 5, seed=0), rate_hz=10.0, state_names=["a", "b"])
     assert main(["compare", "--data", str(path), "--filters", "kf", "--folds", "2"]) == 2
     assert "only learned filters" in capsys.readouterr().err
+
+
+def test_training_on_a_dataset_saves_its_normalisation_with_the_checkpoint(tmp_path: Path) -> None:
+    task = get_task("linear", state_dim=2, obs_dim=1)
+    path = tmp_path / "data.h5"
+    data = task.sample(10, 12, seed=0)
+    data.observations["y"] = 100.0 + 5.0 * data.observations["y"]  # far from zero mean, unit std
+    save_dataset(path, data, rate_hz=10.0, state_names=["a", "b"])
+    target = tmp_path / "m"
+    args = ["train", "--data", str(path), "--filter", "dekf", "--train-seconds", "1", "--pretrain-seconds", "1", "--out", str(target)]
+    assert main(args) == 0
+    stats = json.loads((target / "config.json").read_text())["model"]["setup"]["normalization"]["stats"]["obs/y"]
+    train_obs = data.observations["y"][1:].reshape(-1)  # the first sequence is held out for validation
+    assert stats["mean"][0] == pytest.approx(float(train_obs.mean()), rel=1e-6)
+    assert stats["std"][0] == pytest.approx(float(train_obs.std(unbiased=False)), rel=1e-3)

@@ -8,11 +8,11 @@
 * :class:`WindowDataset`, :func:`collate_windows`, :func:`windows_to_sequences` -- fixed-length
   windows for a ``torch.utils.data.DataLoader``.
 * :func:`kfold_splits`, :func:`train_val_split` -- splits by whole sequence.
-* :func:`fingerprint` -- a content hash to store with a checkpoint.
+* :func:`fingerprint`, :func:`sequences_fingerprint` -- content hashes to store with a checkpoint.
 """
 
 from .dataset import Dataset
-from .fingerprint import fingerprint
+from .fingerprint import fingerprint, sequences_fingerprint
 from .format import FORMAT_VERSION, DatasetMetadata, ModalityInfo, SequenceRecord
 from .loader import load_dataset
 from .normalization import FeatureStats, NormalizationStats
@@ -31,6 +31,7 @@ __all__ = [
     "WindowDataset",
     "collate_windows",
     "fingerprint",
+    "sequences_fingerprint",
     "kfold_splits",
     "load_dataset",
     "save_dataset",

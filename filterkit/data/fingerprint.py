@@ -8,6 +8,7 @@ import os
 
 import numpy as np
 
+from ..sequences import Sequences
 from .dataset import Dataset
 from .loader import load_dataset
 
@@ -39,4 +40,17 @@ def fingerprint(path_or_dataset: str | os.PathLike[str] | Dataset) -> str:
             _update_array(digest, f"obs/{name}", record.obs[name])
         for name in sorted(record.mask):
             _update_array(digest, f"mask/{name}", record.mask[name])
+    return digest.hexdigest()
+
+
+def sequences_fingerprint(batch: Sequences) -> str:
+    """Hex sha256 of an in-memory batch (states, actions, observations, masks), for checkpoints of
+    models trained on data that never was a file (simulated tasks)."""
+    digest = hashlib.sha256()
+    _update_array(digest, "state", batch.states.detach().cpu().numpy())
+    if batch.actions is not None:
+        _update_array(digest, "action", batch.actions.detach().cpu().numpy())
+    for name in sorted(batch.observations):
+        _update_array(digest, f"obs/{name}", batch.observations[name].detach().cpu().numpy())
+        _update_array(digest, f"mask/{name}", batch.masks[name].detach().cpu().numpy())
     return digest.hexdigest()
