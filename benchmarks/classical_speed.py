@@ -179,6 +179,20 @@ def contention_probe_us() -> float:
 CONTENTION_WARN_US = 200.0
 
 
+def wait_until_idle(limit_s: float, *, checks: int = 3, every_s: float = 5.0) -> float:
+    """Wait (at most ``limit_s``) for ``checks`` consecutive uncontended probes; returns seconds waited."""
+    start = time.perf_counter()
+    good = 0
+    while time.perf_counter() - start < limit_s:
+        good = good + 1 if contention_probe_us() < CONTENTION_WARN_US else 0
+        if good >= checks:
+            break
+        time.sleep(every_s)
+    waited = time.perf_counter() - start
+    log(f"waited {waited:.0f} s for an idle machine ({'idle' if good >= checks else 'gave up, still busy'})")
+    return waited
+
+
 def count_ops_per_step(fn: Callable[[], object], steps: int) -> float:
     """Aten operators dispatched per time step by ``fn()`` (kernel launches, roughly)."""
     from torch.utils._python_dispatch import TorchDispatchMode
@@ -535,9 +549,16 @@ def filterkit_variants(task, *, linear: bool, compile_ukf: bool) -> dict[str, tu
         variants["ekf"] = (make_filter("ekf", task, OPTIONS), "ekf")
     ukf = make_filter("ukf", task, OPTIONS)
     variants["ukf"] = (ukf, "ukf")
+    # The sigma-point path proper: on a linear task the UKF shares its covariance recursion, so
+    # hiding the linearity shows the per-sequence cost (and what compile=True does for it).
+    process = as_nonlinear(ukf.process_model) if linear else ukf.process_model
+    sensors = {name: as_nonlinear(s) for name, s in ukf.sensors.items()} if linear else dict(ukf.sensors)
+    suffix = " (as_nonlinear, sigma points)" if linear else ""
+    if linear:
+        variants[f"ukf{suffix}"] = (Filter(process, sensors, update=ukf.update, prediction=ukf.prediction), "ukf")
     if compile_ukf:
-        compiled = Filter(ukf.process_model, dict(ukf.sensors), update=ukf.update, prediction=ukf.prediction, compile=True)
-        variants["ukf (compile=True)"] = (compiled, "ukf")
+        compiled = Filter(process, sensors, update=ukf.update, prediction=ukf.prediction, compile=True)
+        variants[f"ukf{suffix} (compile=True)"] = (compiled, "ukf")
     return variants
 
 
@@ -913,23 +934,30 @@ def _find(section: dict, name: str) -> dict | None:
     return next((r for r in section["rows"] if r["name"] == name and "total_ms" in r), None)
 
 
+def _probes(machine: dict) -> list[float]:
+    """The contention probes of a run, in order: start, after each section, end."""
+    values = [machine.get("cholesky_probe_us_start"), *machine.get("cholesky_probe_us_sections", {}).values(),
+              machine.get("cholesky_probe_us_end")]
+    return [v for v in values if v is not None]
+
+
 def _contended(machine: dict) -> bool:
-    probes = [machine.get("cholesky_probe_us_start"), machine.get("cholesky_probe_us_end")]
-    return any(p is not None and p > CONTENTION_WARN_US for p in probes)
+    return any(p > CONTENTION_WARN_US for p in _probes(machine))
 
 
 def _load_text(machine: dict) -> str:
     """How busy the machine was during the run (load averages, the Cholesky contention probe)."""
     cpus = machine.get("logical_cpus") or 1
     load, load_end = machine.get("load_average_start"), machine.get("load_average_end")
-    probes = [machine.get("cholesky_probe_us_start"), machine.get("cholesky_probe_us_end")]
+    probes = _probes(machine)
     if not load:
         return ""
     text = f" The 1-minute load average was {load[0]:.1f}"
     text += f" at the start and {load_end[0]:.1f} at the end of the run" if load_end else ""
     text += f" on {cpus} logical CPUs"
-    if all(p is not None for p in probes):
-        text += f"; one 4x4 Cholesky factorisation took {probes[0]:.0f} µs / {probes[1]:.0f} µs (start / end)"
+    if probes:
+        text += "; one 4x4 Cholesky factorisation took " + " / ".join(f"{p:.0f}" for p in probes)
+        text += " µs (probes at the start, between the sections and at the end)"
     text += "."
     busy = max(load[0], load_end[0] if load_end else 0.0) > 0.75 * cpus
     if _contended(machine):
@@ -977,10 +1005,16 @@ def render_docs(results: dict) -> str:
         else:
             state = "met" if info["met"] else "**not met**"
             bar_lines.append(f"- `make_filter('{name}')`: {_fmt_ratio(info['speedup'])} faster than filterpy: {state}")
-    compiled = _find(lin, "filterkit ukf (compile=True)")
+    per_sequence = _find(lin, "filterkit ukf (as_nonlinear, sigma points)")
+    if per_sequence:
+        bar_lines.append(
+            f"- the UKF's per-sequence sigma-point path (`as_nonlinear` models, not required): "
+            f"{_fmt_ratio(per_sequence['speedup_vs_filterpy'])}"
+        )
+    compiled = _find(lin, "filterkit ukf (as_nonlinear, sigma points) (compile=True)")
     if compiled:
         bar_lines.append(
-            f"- `ukf` with `compile=True` (not required): {_fmt_ratio(compiled['speedup_vs_filterpy'])} "
+            f"- the same with `compile=True` (not required): {_fmt_ratio(compiled['speedup_vs_filterpy'])} "
             f"(after a {compiled['compile_s']:.0f} s compile)"
         )
     dyn = results.get("dynamax", {})
@@ -1059,22 +1093,26 @@ def render_docs(results: dict) -> str:
         f"{cfg['subset']} systems and scaled linearly to B (see the scaling table: a ratio near 1 means "
         f"per-system time does not depend on how many systems are looped).",
         "",
-        "## Why the linear Kalman filter is so fast",
+        "## Why the linear Kalman filter (and the UKF on a linear model) is so fast",
         "",
         "When the whole batch shares one linear model (same F, H, Q, R, one initial covariance and the "
-        "same mask pattern), the covariances and gains of the Kalman filter do not depend on the data. "
+        "same mask pattern), the covariances and gains of the Kalman filter do not depend on the data, "
+        "and neither do the UKF's: its unscented transform is exact for linear models. "
         "filterkit detects that at the boundary (`filterkit/shared_kalman.py`) and runs the covariance "
         "recursion once, on a batch of one, stopping when it reaches its steady state (the posterior "
         "covariance no longer changes beyond round-off). Each step's posterior mean is then an affine map "
         "of the previous one, m_t = T_t m_{t-1} + G_t y_t, whose data terms for all steps are one batched "
         "product; the recursion left over is one [B, D] x [D, D] product per step. " + steady_text + " "
         "`make_filter('ekf')` on a linear model is the same filter (its Jacobians are the constant "
-        "matrices), so it takes the same path.",
+        "matrices), so it takes the same path. `make_filter('ukf')` takes it too: the batch-of-one "
+        "recursion runs the UKF's own sigma-point prediction and update (so its gains are the UKF's), and "
+        "only the means are propagated for the whole batch. The sigma-point path proper, with one "
+        "covariance per sequence, is measured in the pendulum rows.",
         "",
         "## The honest cost when nothing can be shared",
         "",
-        "Hide the linearity (`as_nonlinear`, the EKF row with autodiff Jacobians), use sigma points (UKF), "
-        "or filter a nonlinear system (the pendulum rows), and every sequence carries its own covariance: "
+        "Hide the linearity (`as_nonlinear`, the EKF row with autodiff Jacobians) or filter a nonlinear "
+        "system (the pendulum rows), and every sequence carries its own covariance: "
         "each step linearises B models by autodiff or pushes B x (2D + 1) sigma points through the model, "
         "factorises B covariances and forms B gains. The work is still batched, one kernel over all B "
         "systems per operation, but a step is a few hundred flops per system, so the number of operators "
@@ -1154,6 +1192,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--budget", type=float, default=15.0,
                         help="seconds of timed calls per variant after which repeating stops (at least 2 calls; default 15)")
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (default 2)")
+    parser.add_argument("--wait-idle", type=float, default=0.0, metavar="SECONDS",
+                        help="on a shared machine: wait up to SECONDS for other work to stop before timing")
     parser.add_argument("--skip-compile", action="store_true", help="leave out the compile=True UKF")
     parser.add_argument("--no-dynamax", action="store_true", help="do not try dynamax")
     parser.add_argument("--dynamax-python", default=DEFAULT_DYNAMAX_PYTHON,
@@ -1180,6 +1220,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     torch.set_num_threads(args.threads)
+    if args.wait_idle > 0:
+        wait_until_idle(args.wait_idle)
     started = time.perf_counter()
     results: dict = {
         "schema": 1,
@@ -1191,8 +1233,11 @@ def main(argv: list[str] | None = None) -> int:
                    "speedup_bar": SPEEDUP_BAR, "agreement_tol": AGREEMENT_TOL},
     }
     log(f"torch.set_num_threads({args.threads}); B={args.batch}, T={args.steps}, peers on {args.subset} systems")
+    probes = results["machine"]["cholesky_probe_us_sections"] = {}
     linear_system = bench_linear(args, results)
+    probes["after linear"] = contention_probe_us()
     bench_nonlinear(args, results)
+    probes["after nonlinear"] = contention_probe_us()
     bench_single(args, results)
     for section in ("linear", "nonlinear", "single"):
         add_speedups(results[section])
@@ -1216,10 +1261,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{SPEEDUP_BAR:g}x bar, filterkit {name}: {_fmt_ratio(info['speedup'])} -> {'met' if info['met'] else 'NOT MET'}")
     for name, text in results.get("profiles", {}).items():
         print(f"\nprofile of filterkit {name} (below the bar):\n{text}")
-    probes = [results["machine"]["cholesky_probe_us_start"], results["machine"]["cholesky_probe_us_end"]]
-    if max(probes) > CONTENTION_WARN_US:
-        print(f"WARNING: thread contention: a 4x4 Cholesky took {probes[0]:.0f} / {probes[1]:.0f} µs (start / end) "
-              f"with {args.threads} torch threads (a few µs when idle); the machine is shared, torch timings are inflated")
+    if _contended(results["machine"]):
+        probes = " / ".join(f"{p:.0f}" for p in _probes(results["machine"]))
+        print(f"WARNING: thread contention: a 4x4 Cholesky took {probes} µs (start / sections / end) with "
+              f"{args.threads} torch threads (a few µs when idle); the machine is shared, torch timings are inflated")
     dyn = results["dynamax"]
     if dyn["status"] != "ok":
         print(f"dynamax: {dyn['status']}: {dyn['reason']}")

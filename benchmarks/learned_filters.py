@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import platform
+from dataclasses import replace
 import time
 from pathlib import Path
 
@@ -69,7 +70,7 @@ def _fields(row):
     return {"rmse": row.rmse, "mae": row.mae, "nees": row.nees, "step_ms": row.step_ms}
 
 
-def markdown(linear, pendulum, cfg) -> str:
+def markdown(linear, pendulum, cfg, pendulum_cfg) -> str:
     oracle = next(r["rmse"] for r in linear["rows"] if r["filter"] == "kf")
     lines = [
         "## Learned filters (differentiable filters over one shared process model)",
@@ -97,7 +98,8 @@ def markdown(linear, pendulum, cfg) -> str:
         f"### Pendulum: learned filters vs a classical model with a 20% wrong length ({pendulum['test_sequences']} x {pendulum['steps']})",
         "",
         "`ekf-wrong` / `ukf-wrong` use the pendulum model with length 1.2 m against data from 1.0 m; "
-        "`ekf` uses the true model (reference). The learned filters use a residual MLP process model.",
+        "`ekf` uses the true model (reference). The learned filters use a residual MLP process model, "
+        f"pre-trained for at most {pendulum_cfg.pretrain_seconds:.0f} s, then {pendulum_cfg.train_seconds:.0f} s per filter.",
         "",
         "| filter | RMSE | MAE | NEES | ms / step |",
         "|---|---:|---:|---:|---:|",
@@ -112,19 +114,25 @@ def markdown(linear, pendulum, cfg) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--filters", default=",".join(LEARNED_FILTERS))
-    parser.add_argument("--train-seconds", type=float, default=150.0)
-    parser.add_argument("--pretrain-seconds", type=float, default=30.0)
+    parser.add_argument("--train-seconds", type=float, default=120.0, help="linear task, per filter")
+    parser.add_argument("--pretrain-seconds", type=float, default=30.0, help="linear task")
+    parser.add_argument("--pendulum-train-seconds", type=float, default=100.0)
+    parser.add_argument("--pendulum-pretrain-seconds", type=float, default=90.0)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (tiny kernels: one is fastest)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--write-docs", action="store_true")
     args = parser.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     cfg = ProtocolConfig(train_seconds=args.train_seconds, pretrain_seconds=args.pretrain_seconds, seed=args.seed, batch_size=16, window=10)
+    pendulum_cfg = replace(cfg, train_seconds=args.pendulum_train_seconds, pretrain_seconds=args.pendulum_pretrain_seconds)
     filters = args.filters.split(",")
     linear = run_task("linear", filters, cfg, classical=["kf"])
-    pendulum = run_task("pendulum", filters, cfg, classical=["ekf", "ekf-wrong", "ukf-wrong"], wrong=get_task("pendulum", length=1.2))
+    pendulum = run_task(
+        "pendulum", filters, pendulum_cfg, classical=["ekf", "ekf-wrong", "ukf-wrong"], wrong=get_task("pendulum", length=1.2)
+    )
     payload = {"linear": linear, "pendulum": pendulum, "torch": torch.__version__, "threads": torch.get_num_threads()}
     write_json_atomic(ROOT / "benchmarks" / "results" / "learned_filters.json", payload)
-    text = markdown(linear, pendulum, cfg)
+    text = markdown(linear, pendulum, cfg, pendulum_cfg)
     print(text)
     if args.write_docs:
         replace_section(ROOT / "docs" / "results.md", "learned-filters", text)

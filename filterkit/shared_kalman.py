@@ -1,4 +1,4 @@
-"""The Kalman filter when the whole batch shares one linear model: one covariance recursion for all.
+"""Gaussian filters when the whole batch shares one linear model: one covariance recursion for all.
 
 With linear models, constant noise, one initial covariance and the same mask pattern for every
 sequence, the covariances and gains do not depend on the data. So:
@@ -11,6 +11,7 @@ sequence, the covariances and gains do not depend on the data. So:
 3. innovations and the log-likelihood are evaluated for all steps at once afterwards.
 
 The numbers are those of the general path (to round-off), from a small fraction of the kernels.
+Both the Kalman rule and the unscented rule qualify: the recursion runs the filter's own rules.
 """
 
 from __future__ import annotations
@@ -22,10 +23,11 @@ import torch
 from torch import Tensor
 
 from .beliefs import Gaussian, symmetrize
-from .prediction import LinearizedPrediction
+from .prediction import LinearizedPrediction, UnscentedPrediction
 from .result import FilterResult
 from .updates.base import gaussian_log_density
-from .updates.kalman import KalmanUpdate, joseph_update
+from .updates.kalman import KalmanUpdate
+from .updates.unscented import UnscentedUpdate
 
 # Relative change of the posterior covariance below which the recursion counts as converged:
 # a few units in the last place, so reusing the steady-state gain changes nothing measurable.
@@ -34,9 +36,17 @@ _STEADY_RTOL = 16.0
 _STEADY_CHECK_EVERY = 8
 
 
+SHARED_RULES = ((KalmanUpdate, LinearizedPrediction), (UnscentedUpdate, UnscentedPrediction))
+
+
 def can_share_covariance(filt, belief, masks: Mapping[str, Tensor]) -> bool:
-    """True when the fast path gives the general path's numbers (checked once, at the boundary)."""
-    if type(filt.update) is not KalmanUpdate or type(filt.prediction) is not LinearizedPrediction:
+    """True when the fast path gives the general path's numbers (checked once, at the boundary).
+
+    That needs a Gaussian rule whose covariance recursion cannot depend on the data: the Kalman
+    rule or the unscented rule (whose transform is exact for linear models) over linear models,
+    one initial covariance and the same mask pattern for the whole batch.
+    """
+    if (type(filt.update), type(filt.prediction)) not in SHARED_RULES:
         return False
     if not isinstance(belief, Gaussian) or not filt.process_model.is_linear:
         return False
@@ -49,28 +59,29 @@ def can_share_covariance(filt, belief, masks: Mapping[str, Tensor]) -> bool:
 
 
 class _SharedRecursion:
-    """The data-independent half: covariances, gains and the affine mean maps of every step."""
+    """The data-independent half: covariances, gains and the affine mean maps of every step.
 
-    def __init__(self, filt, reference: Tensor, obs_names: list[str], action: Tensor | None, work: torch.dtype) -> None:
+    It runs the filter's own prediction and update rules on a batch of one, about a zero mean
+    (with linear models the covariance does not depend on the mean), and reads the gains back.
+    """
+
+    def __init__(self, filt, reference: Tensor, obs_names: list[str], action: Tensor | None) -> None:
         process = filt.process_model
         self.dim = process.state_dim
-        zero = torch.zeros(1, self.dim, dtype=reference.dtype, device=reference.device)
-        # The recursion runs in ``work`` precision (the update rule's covariance_dtype).
-        self.transition = process.jacobian(zero, action)[0].to(work)
-        self.process_noise = process.noise_covariance(zero, action).reshape(self.dim, self.dim).to(work)
+        self.filt, self.action = filt, action
+        self.zero = torch.zeros(1, self.dim, dtype=reference.dtype, device=reference.device)
+        self.transition = process.jacobian(self.zero, action)[0]
         self.control = process.B if getattr(process, "B", None) is not None else None
         self.sensors = {name: filt.sensors[name] for name in obs_names}
-        self.obs_matrix = {name: s.jacobian(zero)[0].to(work) for name, s in self.sensors.items()}
-        self.obs_noise = {
-            name: s.noise_covariance(zero).reshape(1, s.obs_dim, s.obs_dim).to(work) for name, s in self.sensors.items()
-        }
-        self.eye = torch.eye(self.dim, dtype=work, device=reference.device)
-        self.zero = zero.to(work)
+        self.obs_matrix = {name: s.jacobian(self.zero)[0] for name, s in self.sensors.items()}
+        self.no_observation = {name: torch.zeros(1, s.obs_dim, dtype=reference.dtype, device=reference.device) for name, s in self.sensors.items()}
+        self.eye = torch.eye(self.dim, dtype=reference.dtype, device=reference.device)
 
     def step(self, cov: Tensor, present: tuple[bool, ...]) -> dict:
         """One step from the posterior covariance [1, D, D]; ``present`` says which sensors update."""
+        filt = self.filt
+        cov = filt.prediction(Gaussian(self.zero, cov), filt.process_model, self.action).covariance
         A = self.transition
-        cov = symmetrize(A @ cov @ A.mT + self.process_noise)
         mean_map, control_map = A, self.eye
         obs_maps: dict[str, Tensor] = {}
         gains: dict[str, Tensor] = {}
@@ -78,14 +89,14 @@ class _SharedRecursion:
         for (name, H), here in zip(self.obs_matrix.items(), present):
             if not here:
                 continue
-            residual = torch.zeros(1, H.shape[0], dtype=cov.dtype, device=cov.device)
-            post, gain, innovation_cov, _ = joseph_update(Gaussian(self.zero, cov), residual, H.unsqueeze(0), self.obs_noise[name])
-            cov = post.covariance
-            contraction = self.eye - gain[0] @ H
+            out = filt.update.update_one(Gaussian(self.zero, cov), self.no_observation[name], self.sensors[name], modality=name)
+            cov = out.belief.covariance
+            gain = out.diagnostics["gain"][0]
+            contraction = self.eye - gain @ H
             mean_map, control_map = contraction @ mean_map, contraction @ control_map
             obs_maps = {k: contraction @ v for k, v in obs_maps.items()}
-            obs_maps[name] = gain[0]
-            gains[name], innovation_covs[name] = gain[0], innovation_cov[0]
+            obs_maps[name] = gain
+            gains[name], innovation_covs[name] = gain, out.diagnostics["innovation_covariance"][0]
         return {
             "cov": cov,
             "mean_map": mean_map,
@@ -110,13 +121,15 @@ def shared_covariance_filter(
     steps = observations[names[0]].shape[1]
     pattern = [tuple(p) for p in zip(*(masks[name][0].tolist() for name in names))]  # one host read
     # Masked observations may hold NaN: zero them so no NaN reaches values or gradients.
-    obs = {name: torch.where(masks[name].unsqueeze(-1), observations[name], 0.0) for name in names}
+    obs = {
+        name: observations[name] if all(p[i] for p in pattern) else torch.where(masks[name].unsqueeze(-1), observations[name], 0.0)
+        for i, name in enumerate(names)
+    }
     start = time.perf_counter()
     dtype = belief.mean.dtype
-    work = filt.update.covariance_dtype or belief.covariance.dtype
-    recursion = _SharedRecursion(filt, belief.mean, names, None if actions is None else actions[:1, 0], work)
+    recursion = _SharedRecursion(filt, belief.mean, names, None if actions is None else actions[:1, 0])
     records: list[dict] = []
-    cov = belief.covariance[:1].to(work)
+    cov = belief.covariance[:1]
     steady: dict | None = None
     for t in range(steps):
         if steady is not None and pattern[t] == pattern[t - 1]:
@@ -145,15 +158,16 @@ def shared_covariance_filter(
         offsets = offsets + torch.einsum("tdk,btk->btd", control, actions)
     mean_maps = torch.stack([r["mean_map"] for r in records]).to(dtype)  # [T, D, D]
     mean = belief.mean
-    means = []
+    means = [mean]
     for t in range(steps):
         mean = torch.addmm(offsets[:, t], mean, mean_maps[t].T)
         means.append(mean)
-    means_t = torch.stack(means, dim=1)
+    with_initial = torch.stack(means, dim=1)  # [B, T + 1, D]: one copy serves means and priors
+    means_t = with_initial[:, 1:]
 
     # Innovations of every sensor at every step, from the priors (vectorised over time).
     batch = means_t.shape[0]
-    previous = torch.cat([belief.mean.unsqueeze(1), means_t[:, :-1]], dim=1).reshape(batch * steps, dim)
+    previous = with_initial[:, :-1].reshape(batch * steps, dim)
     step_actions = None if actions is None else actions.reshape(batch * steps, -1)
     running = filt.process_model(previous, step_actions).reshape(batch, steps, dim)
     diagnostics: dict[str, Tensor] = {}

@@ -8,16 +8,18 @@ from torch import Tensor
 from ..beliefs import Gaussian, symmetrize
 from ..models.base import MeasurementModel
 from ..prediction import LinearizedPrediction
+from ..linalg import spd_inverse_logdet
 from .base import UpdateOutput, UpdateRule, gain_and_log_density, measurement_noise
 
 
 def joseph_update(
-    prior: Gaussian, residual: Tensor, jac: Tensor, noise: Tensor, *, work_dtype: torch.dtype | None = None
-) -> tuple[Gaussian, Tensor, Tensor, Tensor]:
+    prior: Gaussian, residual: Tensor | None, jac: Tensor, noise: Tensor, *, work_dtype: torch.dtype | None = None
+) -> tuple[Gaussian, Tensor, Tensor, Tensor | None]:
     """One Joseph-form update given residual [B, Dz], H [B, Dz, D] and R [B, Dz, Dz].
 
     Returns the posterior, the gain K [B, D, Dz], the innovation covariance S [B, Dz, Dz] and the
-    log-density of the residual under S [B]. The Joseph form ``(I - K H) P (I - K H)^T + K R K^T``
+    log-density of the residual under S [B]. With ``residual=None`` only the covariance and gain
+    are updated (the mean is returned unchanged, the log-density is None). The Joseph form ``(I - K H) P (I - K H)^T + K R K^T``
     stays positive definite under round-off, unlike ``P - K S K^T``. ``work_dtype`` runs the
     covariance arithmetic in another precision and keeps the posterior covariance in it; the mean,
     gain, S and log-density come back in the mean's dtype.
@@ -27,13 +29,18 @@ def joseph_update(
     cov, jac, noise = prior.covariance.to(work), jac.to(work), noise.to(work)
     p_ht = cov @ jac.mT
     innovation_cov = symmetrize(jac @ p_ht + noise)
-    gain, log_density = gain_and_log_density(p_ht, innovation_cov, residual.to(work))
+    if residual is None:
+        gain, log_density = p_ht @ spd_inverse_logdet(innovation_cov)[0], None
+    else:
+        gain, log_density = gain_and_log_density(p_ht, innovation_cov, residual.to(work))
     eye = torch.eye(prior.dim, dtype=work, device=jac.device)
     i_kh = eye - gain @ jac
     cov = symmetrize(i_kh @ cov @ i_kh.mT + gain @ noise @ gain.mT)
-    gain, innovation_cov, log_density = gain.to(dtype), innovation_cov.to(dtype), log_density.to(dtype)
+    gain, innovation_cov = gain.to(dtype), innovation_cov.to(dtype)
+    if residual is None:
+        return Gaussian(prior.mean, cov), gain, innovation_cov, None
     mean = prior.mean + (gain @ residual.unsqueeze(-1)).squeeze(-1)
-    return Gaussian(mean, cov), gain, innovation_cov, log_density
+    return Gaussian(mean, cov), gain, innovation_cov, log_density.to(dtype)
 
 
 class KalmanUpdate(UpdateRule):
