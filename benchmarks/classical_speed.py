@@ -1038,7 +1038,11 @@ def render_docs(results: dict) -> str:
     else:
         dyn_line = f"dynamax was not timed: {dyn.get('reason', 'not run')}."
     load_text = _load_text(machine)
-    ukf_lin = _find(lin, "filterkit ukf")
+    # The per-sequence sigma-point UKF on the linear task (older results: make_filter('ukf') was it).
+    sigma_name = "ukf (as_nonlinear, sigma points)"
+    ukf_lin = _find(lin, f"filterkit {sigma_name}")
+    if ukf_lin is None:
+        sigma_name, ukf_lin = "ukf", _find(lin, "filterkit ukf")
     ukf_nl = _find(nonlin, "filterkit ukf")
     ukf_nl_c = _find(nonlin, "filterkit ukf (compile=True)")
     ekf_nl = _find(nonlin, "filterkit ekf")
@@ -1111,18 +1115,20 @@ def render_docs(results: dict) -> str:
         "",
         "## The honest cost when nothing can be shared",
         "",
-        "Hide the linearity (`as_nonlinear`, the EKF row with autodiff Jacobians) or filter a nonlinear "
-        "system (the pendulum rows), and every sequence carries its own covariance: "
+        "Hide the linearity (`as_nonlinear`: the EKF row with autodiff Jacobians, the UKF rows with sigma "
+        "points) or filter a nonlinear system (the pendulum rows), and every sequence carries its own "
+        "covariance: "
         "each step linearises B models by autodiff or pushes B x (2D + 1) sigma points through the model, "
         "factorises B covariances and forms B gains. The work is still batched, one kernel over all B "
         "systems per operation, but a step is a few hundred flops per system, so the number of operators "
         f"counts: filterkit dispatches about {ops_text('ekf (as_nonlinear, autodiff)')} aten operators per "
-        f"step for the autodiff EKF and {ops_text('ukf')} for the UKF (against {ops_text('kf')} per step, on "
-        "average over the run, for the shared KF, whose recursion stops at the steady state)"
+        f"step for the autodiff EKF and {ops_text(sigma_name)} for the sigma-point UKF (against "
+        f"{ops_text('kf')} per step, on average over the run, for the shared KF, whose recursion stops at "
+        "the steady state)"
         + (
             f"; at B = {cfg['batch']} a UKF step takes {_fmt_us(ukf_lin['per_step_us'])} µs, about "
-            f"{ukf_lin['per_step_us'] / ops['ukf']:.0f} µs per operator. "
-            if ukf_lin and ops.get("ukf")
+            f"{ukf_lin['per_step_us'] / ops[sigma_name]:.0f} µs per operator. "
+            if ukf_lin and ops.get(sigma_name)
             else ". "
         )
         + (

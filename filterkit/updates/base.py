@@ -122,7 +122,9 @@ class UpdateRule(nn.Module):
 
 def log_density_from_inverse(residual: Tensor, inverse: Tensor, log_det: Tensor) -> Tensor:
     """log N(residual; 0, S) given ``S^-1`` [..., Dz, Dz] and ``log det S`` [...]; batch axes broadcast."""
-    maha = (residual.unsqueeze(-2) @ inverse @ residual.unsqueeze(-1))[..., 0, 0]
+    # einsum contracts without materialising the broadcast (many residuals per inverse: particles,
+    # or every step of a batch against one shared S), several times faster than batched matmuls.
+    maha = torch.einsum("...i,...ij,...j->...", residual, inverse, residual)
     return -0.5 * (maha + log_det + residual.shape[-1] * math.log(2.0 * math.pi))
 
 
