@@ -74,7 +74,6 @@ class _SharedRecursion:
         self.control = process.B if getattr(process, "B", None) is not None else None
         self.sensors = {name: filt.sensors[name] for name in obs_names}
         self.obs_matrix = {name: s.jacobian(self.zero)[0] for name, s in self.sensors.items()}
-        self.no_observation = {name: torch.zeros(1, s.obs_dim, dtype=reference.dtype, device=reference.device) for name, s in self.sensors.items()}
         self.eye = torch.eye(self.dim, dtype=reference.dtype, device=reference.device)
 
     def step(self, cov: Tensor, present: tuple[bool, ...]) -> dict:
@@ -89,14 +88,14 @@ class _SharedRecursion:
         for (name, H), here in zip(self.obs_matrix.items(), present):
             if not here:
                 continue
-            out = filt.update.update_one(Gaussian(self.zero, cov), self.no_observation[name], self.sensors[name], modality=name)
-            cov = out.belief.covariance
-            gain = out.diagnostics["gain"][0]
+            posterior, gain, innovation_cov = filt.update.covariance_update(Gaussian(self.zero, cov), self.sensors[name], modality=name)
+            cov = posterior.covariance
+            gain = gain[0]
             contraction = self.eye - gain @ H
             mean_map, control_map = contraction @ mean_map, contraction @ control_map
             obs_maps = {k: contraction @ v for k, v in obs_maps.items()}
             obs_maps[name] = gain
-            gains[name], innovation_covs[name] = gain, out.diagnostics["innovation_covariance"][0]
+            gains[name], innovation_covs[name] = gain, innovation_cov[0]
         return {
             "cov": cov,
             "mean_map": mean_map,

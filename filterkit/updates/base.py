@@ -76,6 +76,17 @@ class UpdateRule(nn.Module):
         """
         raise NotImplementedError
 
+    def covariance_update(self, prior: Gaussian, sensor: MeasurementModel, *, modality: str = "") -> tuple[Gaussian, Tensor, Tensor]:
+        """The data-independent part of a Gaussian update with a linear sensor.
+
+        Returns the posterior (its covariance; the mean is not meaningful), the gain K [B, D, Dz]
+        and the innovation covariance S [B, Dz, Dz]. Used by the shared-covariance path; the
+        default runs :meth:`update_one` with a zero observation, rules may do less work.
+        """
+        zero = torch.zeros(prior.batch_size, sensor.obs_dim, dtype=prior.mean.dtype, device=prior.mean.device)
+        out = self.update_one(prior, zero, sensor, generator=None, modality=modality)
+        return out.belief, out.diagnostics["gain"], out.diagnostics["innovation_covariance"]
+
     def finish(self, posterior: Belief, *, generator: torch.Generator | None) -> tuple[Belief, dict[str, Tensor]]:
         """Hook after all modalities are fused (particle resampling); default: nothing."""
         return posterior, {}
