@@ -98,24 +98,36 @@ def log(message: str) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def time_best(fn: Callable[[], object], repeats: int, *, warmup: int = 1, budget_s: float = math.inf) -> tuple[dict, object]:
+def time_best(
+    fn: Callable[[], object],
+    repeats: int,
+    *,
+    warmup: int = 1,
+    budget_s: float = math.inf,
+    min_total_s: float = 0.0,
+    max_repeats: int | None = None,
+) -> tuple[dict, object]:
     """Best and median wall time of ``fn()`` over ``repeats`` calls after ``warmup`` calls.
 
     Stops early (after at least two timed calls) once the timed calls have taken ``budget_s``,
-    so a slow variant on a busy machine cannot stretch the run. Returns the timing and the last
-    call's result.
+    so a slow variant on a busy machine cannot stretch the run. A fast one keeps going (up to
+    ``max_repeats`` calls) until the timed calls add up to ``min_total_s``: more chances to catch
+    the machine quiet, at little cost. Returns the timing and the last call's result.
     """
+    max_repeats = max(repeats, max_repeats or repeats)
     result = None
     for _ in range(warmup):
         result = fn()
     runs: list[float] = []
     cpu: list[float] = []  # process CPU time, all threads: a diagnostic of how much waiting was in a run
-    for _ in range(repeats):
+    for _ in range(max_repeats):
         start, start_cpu = time.perf_counter(), time.process_time()
         result = fn()
         runs.append(time.perf_counter() - start)
         cpu.append(time.process_time() - start_cpu)
         if len(runs) >= 2 and sum(runs) > budget_s:
+            break
+        if len(runs) >= repeats and sum(runs) >= min_total_s:
             break
     return {"best_s": min(runs), "median_s": statistics.median(runs), "runs_s": runs, "cpu_s": cpu}, result
 
@@ -580,7 +592,7 @@ def time_filterkit(
         call()  # compiles (and possibly recompiles for the first steps' input layouts)
         record["first_call_s"] = time.perf_counter() - start
     # One warm-up call (for the compiled filter: a second call, in case of late recompiles).
-    timing, result = time_best(call, repeats, warmup=1, budget_s=budget_s)
+    timing, result = time_best(call, repeats, warmup=1, budget_s=budget_s, min_total_s=1.0, max_repeats=4 * repeats)
     record.update(timing)
     if filt.compile:
         record["compile_s"] = max(record["first_call_s"] - record["best_s"], 0.0)
@@ -1162,11 +1174,13 @@ def render_docs(results: dict) -> str:
         "- Data: `get_task('cv')` (nearly-constant velocity in 2-d, position measured; dt = 0.1) and "
         "`get_task('pendulum')` (damped pendulum with smooth random torques, angle measured), sampled "
         "with fixed seeds; all filters start from the task's prior on x_{-1} and predict before each update.",
-        f"- filterkit: `make_filter('kf' | 'ekf' | 'ukf', task)`, the EKF over `as_nonlinear` models and the "
-        f"UKF with `compile=True`; Merwe sigma points alpha = {OPTIONS.alpha:g}, beta = {OPTIONS.beta:g}, "
+        f"- filterkit: `make_filter('kf' | 'ekf' | 'ukf', task)`, the EKF and UKF over `as_nonlinear` models "
+        f"and the sigma-point UKF with `compile=True`; Merwe sigma points alpha = {OPTIONS.alpha:g}, beta = {OPTIONS.beta:g}, "
         f"kappa = {OPTIONS.kappa:g} for both libraries. Each is called on the whole batch under "
         f"`torch.no_grad()` (input validation included), once to warm up, then timed "
-        f"{cfg['repeats']} times; the table shows the best. The compiled UKF's first call (compile, with a "
+        f"{cfg['repeats']} times (a fast filter up to {4 * cfg['repeats']} times, until its calls add up to "
+        f"1 s; a slow one stops, after at least two, once its calls pass {cfg.get('budget_s', 15):g} s); the table shows the best. The compiled "
+        "UKF's first call (compile, with a "
         "cold inductor cache) is reported apart, as the difference between the first call and the best call.",
         "- filterpy: `KalmanFilter`, `ExtendedKalmanFilter` and `UnscentedKalmanFilter` driven directly in "
         "numpy as in the textbook (F and H matrices, numpy fx / hx, hand-written pendulum Jacobian; "
@@ -1236,7 +1250,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": machine_info(args.threads),
         "config": {"batch": args.batch, "steps": args.steps, "subset": args.subset, "repeats": args.repeats,
                    "peer_repeats": args.peer_repeats, "dtype": "float64", "threads": args.threads,
-                   "speedup_bar": SPEEDUP_BAR, "agreement_tol": AGREEMENT_TOL},
+                   "speedup_bar": SPEEDUP_BAR, "agreement_tol": AGREEMENT_TOL, "budget_s": args.budget},
     }
     log(f"torch.set_num_threads({args.threads}); B={args.batch}, T={args.steps}, peers on {args.subset} systems")
     probes = results["machine"]["cholesky_probe_us_sections"] = {}

@@ -66,7 +66,10 @@ def check_floating(name: str, value: Tensor) -> None:
 
 def check_finite(name: str, value: Tensor, mask: Tensor | None = None) -> None:
     """Raise if ``value`` holds NaN or inf where ``mask`` (broadcast over trailing axes) is true."""
-    bad = ~torch.isfinite(value)
+    finite = torch.isfinite(value)
+    if bool(finite.all()):  # the common case, one pass: no mask arithmetic needed
+        return
+    bad = ~finite
     if mask is not None:
         bad = bad & mask.reshape(mask.shape + (1,) * (value.dim() - mask.dim()))
     if bool(bad.any()):
