@@ -25,6 +25,7 @@ from torch import Tensor, nn
 
 from ..beliefs import Belief, Gaussian
 from ..linalg import spd_inverse_logdet
+from ..rowwise import batched_noise
 from ..models.base import MeasurementModel
 from ..prediction import PredictionRule
 
@@ -157,4 +158,4 @@ def gain_and_log_density(cross: Tensor, innovation_cov: Tensor, residual: Tensor
 def measurement_noise(sensor: MeasurementModel, prior_mean: Tensor, noise: Tensor | None) -> Tensor:
     """This step's R as [B, Dz, Dz]: the given ``noise`` if any, else the sensor's own at the prior mean."""
     value = sensor.noise_covariance(prior_mean) if noise is None else noise
-    return value.expand(prior_mean.shape[0], *value.shape[-2:])
+    return batched_noise(value, prior_mean.shape[0])
