@@ -27,8 +27,7 @@ ratios swing from run to run; one thread has no such waits).
 
 Where a target is missed the script profiles (torch.profiler top operators and a per-module
 breakdown from forward hooks, one thread) and times what-ifs against the dEKF: config options that
-need no library change (``stochastic='dropout'`` or ``None``), and a faster Rademacher draw in the
-Flipout layers, monkeypatched here for the measurement only.
+need no library change (``stochastic='dropout'`` or ``None``).
 
     python benchmarks/amdf_speed.py            # benchmarks/results/amdf_speed.json + docs/performance-amdf.md
     python benchmarks/amdf_speed.py --quick    # 2 rounds, one pass, no profile or what-ifs (smoke test)
@@ -60,7 +59,6 @@ from filterkit.amdf import AlphaMDFConfig, make_latent_filter  # noqa: E402
 from filterkit.atomic import atomic_path, write_json_atomic  # noqa: E402
 from filterkit.beliefs import Gaussian  # noqa: E402
 from filterkit.differentiable import LearnedSetup, build_learned_filter  # noqa: E402
-from filterkit.learned import layers as flipout_layers  # noqa: E402
 
 DEFAULT_JSON = ROOT / "benchmarks" / "results" / "amdf_speed.json"
 DEFAULT_DOCS = ROOT / "docs" / "performance-amdf.md"
@@ -111,8 +109,6 @@ LABELS = {
     "amdf-3img": "α-MDF, CPU preset (IMU + 64x64 RGB + depth, small CNN)",
     "amdf-imu[dropout]": "α-MDF (IMU), `stochastic='dropout'` (config)",
     "amdf-imu[none]": "α-MDF (IMU), `stochastic=None` (config; no sampling: the floor)",
-    "amdf-imu[fast-signs]": "α-MDF (IMU), Flipout signs from `randn().sign_()` (library change, monkeypatched)",
-    "amdf-3vec[fast-signs]": "α-MDF (IMU + 2x 256-d), Flipout signs from `randn().sign_()` (monkeypatched)",
 }
 
 
@@ -163,8 +159,6 @@ def build_models(seed: int, variants: bool) -> dict[str, dict]:
         for key, stochastic in (("amdf-imu[dropout]", "dropout"), ("amdf-imu[none]", None)):
             config = AlphaMDFConfig.cpu(STATE_DIM, MODALITY_SETS["amdf-imu"], ACTION_DIM, stochastic=stochastic)
             models[key] = {"model": make_latent_filter("amdf", config).eval(), "kind": "amdf", "modalities": MODALITY_SETS["amdf-imu"]}
-        for base in ("amdf-imu", "amdf-3vec"):
-            models[f"{base}[fast-signs]"] = {**models[base], "fast_signs": True}
     return models
 
 
@@ -181,27 +175,9 @@ def make_inputs(batch: int, steps: int, seed: int) -> dict:
     }
 
 
-def _fast_rademacher(shape: torch.Size, like: torch.Tensor) -> torch.Tensor:
-    """±1 draws as the sign of standard normals (what-if only)."""
-    return torch.randn(shape, dtype=like.dtype, device=like.device).sign_()
-
-
-@contextmanager
-def fast_signs(enabled: bool = True):
-    """Swap ``filterkit.learned.layers._rademacher`` for :func:`_fast_rademacher` inside the block."""
-    original = flipout_layers._rademacher
-    if enabled:
-        flipout_layers._rademacher = _fast_rademacher
-    try:
-        yield
-    finally:
-        flipout_layers._rademacher = original
-
-
 def make_call(entry: dict, inputs: dict) -> Callable[[], object]:
     """A no-argument call that filters the whole batch of sequences once (under no_grad)."""
     model, actions = entry["model"], inputs["actions"]
-    patched = bool(entry.get("fast_signs"))
     if entry["kind"] == "learned":
         batch = actions.shape[0]
         eye = torch.eye(STATE_DIM).expand(batch, STATE_DIM, STATE_DIM)
@@ -219,7 +195,7 @@ def make_call(entry: dict, inputs: dict) -> Callable[[], object]:
     initial_states = inputs["initial_states"]
 
     def call():
-        with torch.no_grad(), fast_signs(patched):
+        with torch.no_grad():
             return model(observations, actions=actions, initial_states=initial_states)
 
     return call
@@ -444,7 +420,7 @@ def run_batch(
 
 def run_what_ifs(models: dict, batch: int, steps: int, *, seed: int, budget_s: float) -> dict:
     inputs = make_inputs(batch, steps, seed + batch)
-    names = ["dekf", "amdf-imu", "amdf-imu[fast-signs]", "amdf-imu[dropout]", "amdf-imu[none]", "amdf-3vec", "amdf-3vec[fast-signs]"]
+    names = ["dekf", "amdf-imu", "amdf-imu[dropout]", "amdf-imu[none]", "amdf-3vec"]
     calls = {name: make_call(models[name], inputs) for name in names}
     timings = interleaved(calls, steps, max_rounds=5, min_rounds=2, budget_s=budget_s)
     dekf = timings["dekf"]["best_s"]
@@ -452,10 +428,8 @@ def run_what_ifs(models: dict, batch: int, steps: int, *, seed: int, budget_s: f
     for name in names[1:]:
         t = timings[name]
         row = {"name": name, "label": LABELS[name], "best_s": t["best_s"], "median_s": t["median_s"], "ratio_to_dekf": t["best_s"] / dekf}
-        base = name.split("[")[0]
-        if base == "amdf-3vec":
-            one = "amdf-imu[fast-signs]" if "fast" in name else "amdf-imu"
-            row["ratio_to_one_modality"] = t["best_s"] / timings[one]["best_s"]
+        if name == "amdf-3vec":
+            row["ratio_to_one_modality"] = t["best_s"] / timings["amdf-imu"]["best_s"]
         rows.append(row)
         log(f"  what-if B={batch} {name:<22s} {t['best_s'] * 1e3:8.2f} ms/step  {t['best_s'] / dekf:.2f}x dEKF")
     return {"batch": batch, "steps": steps, "rounds": len(timings["dekf"]["runs_s"]), "dekf_best_s": dekf, "rows": rows}
@@ -485,22 +459,6 @@ def summarise(results: dict) -> list[str]:
     """Data-driven sentences about the profile and the what-ifs."""
     out = []
     profiles = results.get("profile", {})
-    bern = [
-        (p["label"], op["share"])
-        for key, p in profiles.items()
-        if key.split("@")[0] in ("amdf-imu", "amdf-3vec")
-        for op in p["ops"]["top"]
-        if op["op"] == "aten::bernoulli_"
-    ]
-    if bern:
-        out.append(
-            "`aten::bernoulli_` takes " + "; ".join(f"{100 * share:.0f}% ({label})" for label, share in bern)
-            + " of α-MDF's self CPU time. It is the Flipout sign draw (`filterkit/learned/layers.py`, `_rademacher`: "
-            "`torch.empty(shape).bernoulli_(0.5)`, two ±1 tensors per layer call, one entry per row and feature), a "
-            "slow path on CPU. Every encoder, process-model and decoder layer of α-MDF is Flipout and samples at "
-            "test time, on B·E rows (E = 16 members), while the dEKF's layers are deterministic and run on B rows "
-            "(times 8 inside the autodiff Jacobian)."
-        )
     ops = results["passes"].get("1", {}).get("batches", {}).get("B1", {}).get("ops_per_step")
     if ops:
         b1 = results["passes"]["1"]["batches"]["B1"]["targets"]["amdf_vs_dekf"]["ratio"]
@@ -509,7 +467,7 @@ def summarise(results: dict) -> list[str]:
             f"operators per step, the dEKF {ops['dekf']:.0f}; the one-thread ratio there is {b1:.2f}. At B = 32 the "
             "work on the B·E rows dominates and the ratio grows."
         )
-    for key in ("amdf-imu[fast-signs]@B32", "amdf-imu[none]@B32"):
+    for key in ("amdf-imu@B32", "amdf-imu[none]@B32"):
         p = profiles.get(key)
         if p:
             tops = ", ".join(f"`{op['op']}` {100 * op['share']:.0f}%" for op in p["ops"]["top"][:3])
@@ -522,7 +480,6 @@ def summarise(results: dict) -> list[str]:
         rows = {r["name"]: r for r in section["rows"]}
         parts = [f"as shipped {rows['amdf-imu']['ratio_to_dekf']:.2f}"]
         for name, text in (
-            ("amdf-imu[fast-signs]", "with `randn().sign_()` signs"),
             ("amdf-imu[dropout]", "with `stochastic='dropout'`"),
             ("amdf-imu[none]", "with deterministic layers"),
         ):
@@ -531,12 +488,9 @@ def summarise(results: dict) -> list[str]:
             f"What-ifs at {section['threads']} thread(s), B = {section['batch']}: α-MDF / dEKF " + ", ".join(parts)
             + f" (target {TARGETS['amdf_vs_dekf']['paper_ratio']:.2f})"
         )
-        three, three_fast = rows.get("amdf-3vec"), rows.get("amdf-3vec[fast-signs]")
-        if three and three_fast:
-            sentence += (
-                f"; 3 / 1 modalities {three['ratio_to_one_modality']:.2f} as shipped, {three_fast['ratio_to_one_modality']:.2f} "
-                f"with the faster signs (target {TARGETS['three_vs_one']['paper_ratio']:.2f})"
-            )
+        three = rows.get("amdf-3vec")
+        if three:
+            sentence += f"; 3 / 1 modalities {three['ratio_to_one_modality']:.2f} (target {TARGETS['three_vs_one']['paper_ratio']:.2f})"
         out.append(sentence + ".")
     return out
 
@@ -559,43 +513,27 @@ def suggested_fixes(results: dict) -> list[str]:
         what = "α-MDF / dEKF" if key == "ratio_to_dekf" else "3 / 1 modalities"
         return f" ({what} {row[key]:.2f}, measured at 1 thread, B = {batch})"
 
-    fixes = []
-    if any(op["op"] == "aten::bernoulli_" for p in profiles.values() for op in p["ops"]["top"][:3]):
-        fixes.append(
-            "Flipout sign draws: `filterkit/learned/layers.py::_rademacher` makes ±1 signs with "
-            "`torch.empty(shape).bernoulli_(0.5)`, a slow path on CPU (some 30 ns per sign on this machine); "
-            "`torch.randn(shape).sign_()` or `torch.randint(0, 2, shape, dtype=x.dtype).mul_(2).sub_(1)` give the same "
-            "distribution about 5x and 3.5x faster (one-thread micro-benchmark). With that change"
-            + measured("amdf-imu[fast-signs]") + measured("amdf-3vec[fast-signs]", "ratio_to_one_modality") + "."
-        )
-        fixes.append(
-            "Fewer random numbers per Flipout call: after the fix above `aten::normal_` leads (per layer call: "
-            "rows x (in + out) signs and rows x out bias noise, rows = B·T·E). Signs unpacked from random bits "
-            "(one 64-bit draw per 64 signs) and a cheaper bias-noise draw would shrink it further."
-        )
-    fixes.append(
+    fixes = [
         "MC dropout instead of Flipout for the CPU preset (`AlphaMDFConfig.cpu(..., stochastic='dropout')`, a config "
-        "choice the design allows)" + measured("amdf-imu[dropout]") + "."
-    )
+        "choice the design allows)" + measured("amdf-imu[dropout]") + ": one random number per row and input "
+        "instead of Flipout's signs for inputs and outputs plus a matrix product for the perturbation.",
+    ]
     if "amdf-3vec@B32" in profiles or "amdf-3vec@B1" in profiles:
         fixes.append(
             "Vector encoders run all their stochastic layers on B·T·E rows although the E members of a step see the "
             "same observation (`LatentEnsembleEncoder.for_vectors` has no trunk); a deterministic first layer run "
-            "once per observation, as the image path already does with its CNN trunk, cuts the work of that layer "
-            "E-fold. This is where the three-modality cost goes (the encoders' share in the profile above)."
+            "once per observation, as the image path does with its CNN trunk, would cut that layer's work E-fold "
+            "(a model change: the first layer would no longer sample). This is where the three-modality cost goes "
+            "(the encoders' share in the profile above)."
         )
     fixes.append(
         "The floor without any sampling (`stochastic=None`)" + measured("amdf-imu[none]") + " is the transformer "
-        "process model on B·E rows of N + 1 = 4 tokens, plus the gain. Its softmax runs over rows of length 4, a slow "
-        "CPU path in torch (one-thread micro-benchmark: `softmax(-1)` of a [1024, 4, 4] tensor ~340 µs against "
-        "~70 µs for max / exp / sum written out, and nn.TransformerEncoderLayer's fast path ~1.6 ms per call at "
-        "[512, 4, 32]); a hand-written attention for the few tokens of the window would avoid it. `copy_` is next "
-        "(some 50 copies per step, among them the window permute [B, N, E, d] -> [B·E, N, d] in `predict` and the "
-        "`torch.cat` of `WindowedEnsemble.push`): keeping the window member-major would remove those; the key "
-        "`sort` in the gain follows. Embedding only the newest state each step (the N - 1 older token embeddings "
-        "can be cached when the embedding is deterministic) and a `compile=` option for the latent step, like "
-        "`Filter`'s, are the larger changes. The dEKF does its work on B rows (8 B inside the autodiff Jacobian), "
-        "α-MDF on E B = 16 B, so at B = 32 the paper's ratio needs that gap closed, not only the sampling overhead."
+        "process model on B·E rows of N + 1 = 4 tokens, plus the gain. Left: the state tokens of the window are "
+        "re-embedded every step (the N - 1 older embeddings could be cached if the embedding were deterministic), "
+        "`copy_` from the window permute [B, N, E, d] -> [B·E, N, d] and the `torch.cat` of `WindowedEnsemble.push` "
+        "(a member-major window would remove them), and the gain's key `sort` over the members (small rows are a "
+        "slow CPU path). The dEKF does its work on B rows (8 B inside the autodiff Jacobian), α-MDF on E B = 16 B, "
+        "so at B = 32 the paper's ratio needs that gap closed, not only the sampling overhead."
     )
     return fixes
 
@@ -734,10 +672,7 @@ def render_docs(results: dict) -> str:
             "",
             "Interleaved with the dEKF in one run. `stochastic` is an `AlphaMDFConfig` option (no library change; "
             "MC dropout is one of the two stochastic-layer choices the design allows, `None` removes test-time "
-            "sampling and is only a floor). 'Flipout signs from `randn().sign_()`' replaces "
-            "`filterkit.learned.layers._rademacher` (`torch.empty(shape).bernoulli_(0.5).mul_(2).sub_(1)`) by a "
-            "monkeypatch inside this benchmark, to measure what that one-line library change would give; the "
-            "draws stay exact ±1 Rademacher signs.",
+            "sampling and is only a floor.",
             "",
             "| variant | threads | B | ms per step (best) | ratio to dEKF (target <= 1.34) | 3 / 1 modalities (target <= 1.44) |",
             "|---|---|---|---|---|---|",
@@ -753,7 +688,7 @@ def render_docs(results: dict) -> str:
         lines += ["### Findings", ""] + [f"- {f}" for f in results["findings"]] + [""]
     fixes = suggested_fixes(results)
     if fixes:
-        lines += ["### What would fix it (library changes, not made here)", ""] + [f"{i}. {f}" for i, f in enumerate(fixes, 1)] + [""]
+        lines += ["### What would close the rest (not made here)", ""] + [f"{i}. {f}" for i, f in enumerate(fixes, 1)] + [""]
     if results.get("skipped"):
         lines += ["Skipped for the time budget: " + "; ".join(results["skipped"]) + ".", ""]
     lines += [
@@ -868,7 +803,7 @@ def main(argv: list[str] | None = None) -> int:
         for batch in [max(b for _, b in missed)]:
             steps = dict(BATCHES)[batch]
             inputs = make_inputs(batch, steps, args.seed + batch)
-            for name in ("amdf-imu", "amdf-3vec", "dekf", "amdf-imu[fast-signs]", "amdf-imu[none]"):
+            for name in ("amdf-imu", "amdf-3vec", "dekf", "amdf-imu[none]"):
                 if deadline.left() < 0.1 * args.budget_s:
                     results["skipped"].append(f"profile of {name} at B = {batch}")
                     continue

@@ -426,6 +426,33 @@ def test_transformer_process_model_samples_per_member():
     assert paper.width == 256 and len(paper.layers) == 3 and paper.layers[0].self_attn.num_heads == 8
 
 
+@pytest.mark.parametrize("layers", [1, 2])
+def test_process_model_last_layer_computes_only_the_last_token_exactly(layers):
+    from filterkit.amdf.process import last_token_output
+
+    torch.manual_seed(3)
+    model = TransformerProcessModel(5, 2, window=3, embed_hidden=(8,), heads=2, layers=layers, head_hidden=(8,), feedforward=12)
+    model = model.double()
+    tokens = torch.randn(6, 4, 8, dtype=torch.float64, requires_grad=True)
+    full = model.layers[-1](tokens)[:, -1]
+    last = last_token_output(model.layers[-1], tokens)
+    torch.testing.assert_close(last, full, rtol=1e-12, atol=1e-12)
+    # Same gradients too, so training is unchanged.
+    (grad_full,) = torch.autograd.grad(full.square().sum(), tokens)
+    (grad_last,) = torch.autograd.grad(last.square().sum(), tokens)
+    torch.testing.assert_close(grad_last, grad_full, rtol=1e-10, atol=1e-12)
+    # The whole model equals running every layer in full (deterministic layers).
+    states, action = torch.randn(6, 3, 5, dtype=torch.float64), torch.randn(6, 2, dtype=torch.float64)
+    with deterministic(model):
+        x = model.state_embed(states) + model.time_position[:3] + model.type_embedding[0]
+        a = model.action_embed(action) + model.time_position[3] + model.type_embedding[1]
+        x = torch.cat([x, a.unsqueeze(1)], dim=1)
+        for layer in model.layers:
+            x = layer(x)
+        expected = states[:, -1] + model.head(model.final_norm(x[:, -1]))
+        torch.testing.assert_close(model(states, action), expected, rtol=1e-12, atol=1e-12)
+
+
 def test_configs_presets_round_trip_and_rebuild():
     paper = AlphaMDFConfig.paper(7, {"imu": 30, "rgb": [3, 224, 224]}, 40)
     assert paper.latent_dim == 256 and paper.ensemble_size == 32 and paper.window == 3

@@ -93,6 +93,19 @@ def test_flipout_empirical_mean_and_variance_match_the_weight_posterior():
     torch.testing.assert_close(many.var(0), expected, rtol=0.08, atol=0)
 
 
+def test_rademacher_signs_are_balanced_and_uncorrelated_across_bits():
+    from filterkit.learned.layers import _rademacher
+
+    like = torch.zeros((), dtype=torch.float64)
+    signs = _rademacher(torch.Size((40000, 45)), like)  # 45: not a multiple of the 32 bits per draw
+    assert signs.shape == (40000, 45) and signs.dtype == torch.float64
+    assert set(signs.unique().tolist()) == {-1.0, 1.0}
+    # Mean and pairwise correlations of independent fair signs: standard error 1/sqrt(40000) = 0.005.
+    assert float(signs.mean(0).abs().max()) < 0.025
+    correlation = (signs.T @ signs) / signs.shape[0] - torch.eye(45, dtype=torch.float64)
+    assert float(correlation.abs().max()) < 0.025
+
+
 def test_flipout_kl_divergence_matches_torch_distributions():
     layer = StochasticLinear(3, 2, kind="flipout", prior_std=0.7, init_std=0.2)
     with torch.no_grad():

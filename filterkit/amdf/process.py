@@ -35,6 +35,20 @@ PROCESS_PRESETS: dict[str, dict] = {
 }
 
 
+def last_token_output(layer: nn.TransformerEncoderLayer, tokens: Tensor) -> Tensor:
+    """The pre-norm ``layer``'s output at the last token only: ``tokens`` [R, n, w] -> [R, w].
+
+    The prediction reads nothing but the last token of the last layer, so its other tokens'
+    queries and feed-forward blocks would be wasted work (three quarters of the layer at N = 3);
+    the result equals ``layer(tokens)[:, -1]``.
+    """
+    normed = layer.norm1(tokens)
+    attended = layer.self_attn(normed[:, -1:], normed, normed, need_weights=False)[0][:, 0]
+    last = tokens[:, -1] + layer.dropout1(attended)
+    hidden = layer.dropout(layer.activation(layer.linear1(layer.norm2(last))))
+    return last + layer.dropout2(layer.linear2(hidden))
+
+
 class TransformerProcessModel(ProcessModel):
     """Latent transition from a window of states: ``predict(window [B, N, E, d], action [B, Da]) -> [B, E, d]``.
 
@@ -121,9 +135,9 @@ class TransformerProcessModel(ProcessModel):
             tokens = torch.cat([tokens, act.unsqueeze(1)], dim=1)
         elif action is not None:
             raise ValueError(f"action: this model takes no action, expected None, got shape {list(action.shape)}")
-        for layer in self.layers:
+        for layer in self.layers[:-1]:
             tokens = layer(tokens)
-        out = self.head(self.final_norm(tokens[:, -1]))
+        out = self.head(self.final_norm(last_token_output(self.layers[-1], tokens)))
         return states[:, -1] + out if self.residual else out
 
     def predict(self, window: Tensor | WindowedEnsemble, action: Tensor | None = None) -> Tensor:

@@ -48,9 +48,24 @@ def inverse_softplus(value: float) -> float:
     return value if value > 30.0 else math.log(math.expm1(value))
 
 
+_SIGN_BIT = -(2**31)  # 0x80000000 as an int32
+_FLOAT32_ONE = 0x3F800000  # the bit pattern of 1.0f
+
+
 def _rademacher(shape: torch.Size, like: Tensor) -> Tensor:
-    # Integer draws are several times faster than bernoulli_ on the CPU (half of α-MDF's time).
-    return torch.randint(0, 2, shape, device=like.device).to(like.dtype).mul_(2.0).sub_(1.0)
+    """Independent ±1 signs of ``like``'s dtype and device, ``shape`` [..., n].
+
+    The CPU generator's cost is per number drawn, so 32 signs come from the bits of each random
+    32-bit integer; each bit is moved to the sign bit of 1.0f, which gives float32 ±1 with no
+    conversion pass. Together a fifth of the time of one integer draw per sign (at batch 32 the
+    sign draws were α-MDF's largest cost).
+    """
+    *lead, n = shape
+    words = torch.randint(-(2**31), 2**31, (*lead, (n + 31) // 32), dtype=torch.int32, device=like.device)
+    to_sign_bit = 31 - torch.arange(32, dtype=torch.int32, device=like.device)
+    patterns = (words.unsqueeze(-1) << to_sign_bit).bitwise_and_(_SIGN_BIT).bitwise_or_(_FLOAT32_ONE)
+    signs = patterns.flatten(-2)[..., :n].view(torch.float32)
+    return signs if like.dtype == torch.float32 else signs.to(like.dtype)
 
 
 class StochasticLinear(nn.Module):
@@ -119,15 +134,14 @@ class StochasticLinear(nn.Module):
             return F.linear(x, self.weight, self.bias)
         if self.kind == "dropout":
             return F.linear(F.dropout(x, self.dropout, training=True), self.weight, self.bias)
-        weight_std = F.softplus(self.weight_rho)
-        perturbation = weight_std * torch.randn_like(weight_std)
-        rows = x.shape[:-1]
-        sign_in = _rademacher(rows + (self.in_features,), x)
-        sign_out = _rademacher(rows + (self.out_features,), x)
-        flipped = F.linear(x * sign_in, perturbation) * sign_out
-        # The bias is additive, so an exact independent draw per row is as cheap as a flipped one.
-        bias_noise = F.softplus(self.bias_rho) * torch.randn(rows + (self.out_features,), dtype=x.dtype, device=x.device)
-        return F.linear(x, self.weight, self.bias) + flipped + bias_noise
+        perturbation = F.softplus(self.weight_rho) * torch.randn_like(self.weight_rho)
+        bias_perturbation = F.softplus(self.bias_rho) * torch.randn_like(self.bias_rho)
+        signs = _rademacher(x.shape[:-1] + (self.in_features + self.out_features,), x)
+        sign_in, sign_out = signs.split((self.in_features, self.out_features), dim=-1)
+        # The bias is a weight on a constant input, so it is flipped with the row's output signs
+        # like the weights: each row still sees N(bias, std^2) with one draw for the whole batch.
+        flipped = F.linear(x * sign_in, perturbation, bias_perturbation) * sign_out
+        return F.linear(x, self.weight, self.bias) + flipped
 
     def kl_divergence(self) -> Tensor:
         """KL(posterior || N(0, prior_std^2)) summed over weights and bias; 0 for non-Bayesian kinds."""
