@@ -6,6 +6,7 @@
 2. Pendulum: the learned filters against a classical EKF/UKF whose model has a 20% wrong length.
 
     python benchmarks/learned_filters.py --write-docs
+    python benchmarks/learned_filters.py --write-docs --tasks pendulum   # rerun one task, keep the other's saved rows
 
 Seeds, budgets and the protocol are saved with the results (benchmarks/results/learned_filters.json).
 """
@@ -13,6 +14,7 @@ Seeds, budgets and the protocol are saved with the results (benchmarks/results/l
 from __future__ import annotations
 
 import argparse
+import json
 import platform
 from dataclasses import replace
 import time
@@ -29,13 +31,20 @@ from filterkit.tasks import get_task
 from results_page import replace_section
 
 ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results" / "learned_filters.json"
+CLAIM_FILTERS = ("dekf", "denkf", "dpf", "dpf-m-lrn")  # the differentiable filters of the pendulum claim
 BARS = {"dekf": 1.10, "denkf": 1.10, "dattn": 1.15, "dpf": 1.25, "dpf-m-lrn": 1.25}
 
 
 def _evaluate(flt, task, data, seed):
+    """The score row, the RMSE of each sequence [B] (over its steps and components) and of each
+    state component [D] (over sequences and steps)."""
     with torch.no_grad():
         out = flt(data.observations, initial=task.initial, actions=data.actions, generator=torch.Generator().manual_seed(seed))
-    return score("", out, data)
+    squared = (out.means - data.states).square()
+    per_sequence = squared.mean(dim=(1, 2)).sqrt()
+    per_component = squared.mean(dim=(0, 1)).sqrt()
+    return score("", out, data), per_sequence, per_component
 
 
 def run_task(task_name, filters, cfg, *, classical, wrong=None, train_sequences=256, test_sequences=64, steps=200):
@@ -48,13 +57,13 @@ def run_task(task_name, filters, cfg, *, classical, wrong=None, train_sequences=
     for name in classical:
         model_task = wrong if (wrong is not None and name.endswith("-wrong")) else task
         row = _evaluate(make_filter(name.removesuffix("-wrong"), model_task), task, test, cfg.seed)
-        rows.append({"filter": name, "kind": "classical", "train_s": 0.0, **_fields(row)})
+        rows.append({"filter": name, "kind": "classical", "train_s": 0.0, **_fields(*row)})
     start = time.perf_counter()
     trained = train_learned_filters(filters, setup, train, val, cfg)
     total = time.perf_counter() - start
     for name, model in trained.items():
         row = _evaluate(evaluation_view(model, cfg), task, test, cfg.seed)
-        rows.append({"filter": name, "kind": "learned", **_fields(row)})
+        rows.append({"filter": name, "kind": "learned", **_fields(*row)})
     return {
         "task": task_name,
         "train_sequences": train_sequences,
@@ -66,8 +75,16 @@ def run_task(task_name, filters, cfg, *, classical, wrong=None, train_sequences=
     }
 
 
-def _fields(row):
-    return {"rmse": row.rmse, "mae": row.mae, "nees": row.nees, "step_ms": row.step_ms}
+def _fields(row, per_sequence, per_component):
+    return {
+        "rmse": row.rmse,
+        "mae": row.mae,
+        "nees": row.nees,
+        "step_ms": row.step_ms,
+        "component_rmse": per_component.tolist(),
+        "sequence_rmse_median": float(per_sequence.median()),
+        "sequence_rmse_max": float(per_sequence.max()),
+    }
 
 
 def markdown(linear, pendulum, cfg, pendulum_cfg) -> str:
@@ -98,16 +115,43 @@ def markdown(linear, pendulum, cfg, pendulum_cfg) -> str:
         f"### Pendulum: learned filters vs a classical model with a 20% wrong length ({pendulum['test_sequences']} x {pendulum['steps']})",
         "",
         "`ekf-wrong` / `ukf-wrong` use the pendulum model with length 1.2 m against data from 1.0 m; "
-        "`ekf` uses the true model (reference). The learned filters use a residual MLP process model, "
-        f"pre-trained for at most {pendulum_cfg.pretrain_seconds:.0f} s, then {pendulum_cfg.train_seconds:.0f} s per filter.",
+        "`ekf` uses the true model (reference). The learned filters use a residual MLP process model that reads "
+        "the angle as (sin, cos) (the task declares it an angle; some test pendulums swing over the top, to "
+        f"angles no training window reached), pre-trained for at most {pendulum_cfg.pretrain_seconds:.0f} s, then "
+        f"{pendulum_cfg.train_seconds:.0f} s per filter, on windows whose initial belief starts "
+        f"{pendulum['training']['setup']['initial_error_std']} off the truth per component (so the sensor side "
+        "learns to correct a wrong start, as it must from the prior at test time). Sequence RMSE: the RMSE of "
+        "each test sequence; its median and worst show whether a few sequences dominate.",
         "",
-        "| filter | RMSE | MAE | NEES | ms / step |",
-        "|---|---:|---:|---:|---:|",
+        "| filter | RMSE | angle RMSE | velocity RMSE | MAE | sequence RMSE median | worst sequence RMSE | NEES | ms / step |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     wrong = min(r["rmse"] for r in pendulum["rows"] if r["filter"].endswith("-wrong"))
+    learned = [r for r in pendulum["rows"] if r["filter"] in CLAIM_FILTERS]
     for r in pendulum["rows"]:
         mark = " (beats the wrong model)" if r["kind"] == "learned" and r["rmse"] < wrong else ""
-        lines.append(f"| {r['filter']}{mark} | {r['rmse']:.4f} | {r['mae']:.4f} | {r['nees']:.2f} | {r['step_ms']:.2f} |")
+        lines.append(
+            f"| {r['filter']}{mark} | {r['rmse']:.4f} | {r['component_rmse'][0]:.4f} | {r['component_rmse'][1]:.4f} | "
+            f"{r['mae']:.4f} | {r['sequence_rmse_median']:.4f} | "
+            f"{r['sequence_rmse_max']:.4f} | {r['nees']:.2f} | {r['step_ms']:.2f} |"
+        )
+    beaten = [r["filter"] for r in learned if r["rmse"] < wrong]
+    verdict = "met" if len(beaten) == len(learned) else "NOT met"
+    lines += [
+        "",
+        f"Claim (each differentiable filter, {', '.join(CLAIM_FILTERS)}, beats the wrong-length classical filter "
+        f"in RMSE): **{verdict}** ({len(beaten)} of {len(learned)}; best wrong-model RMSE {wrong:.4f}).",
+    ]
+    attention = next((r for r in pendulum["rows"] if r["filter"] == "dattn"), None)
+    if attention is not None:
+        lines += [
+            "",
+            f"`dattn` (the attention gain in state space, for the α-MDF comparison) is context, not part of the "
+            f"claim: its gain is per state index (the diagonal mask), so the angle reading can correct the angle "
+            f"but never the unobserved velocity, which only the process model carries (velocity RMSE "
+            f"{attention['component_rmse'][1]:.3f} against the dEKF's "
+            f"{next(r['component_rmse'][1] for r in pendulum['rows'] if r['filter'] == 'dekf'):.3f}).",
+        ]
     return "\n".join(lines)
 
 
@@ -121,17 +165,30 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (tiny kernels: one is fastest)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--write-docs", action="store_true")
+    parser.add_argument(
+        "--tasks", default="linear,pendulum", help="tasks to run; the others are read from the saved JSON (same code, seeds)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cfg = ProtocolConfig(train_seconds=args.train_seconds, pretrain_seconds=args.pretrain_seconds, seed=args.seed, batch_size=16, window=10)
     pendulum_cfg = replace(cfg, train_seconds=args.pendulum_train_seconds, pretrain_seconds=args.pendulum_pretrain_seconds)
     filters = args.filters.split(",")
-    linear = run_task("linear", filters, cfg, classical=["kf"])
-    pendulum = run_task(
-        "pendulum", filters, pendulum_cfg, classical=["ekf", "ekf-wrong", "ukf-wrong"], wrong=get_task("pendulum", length=1.2)
+    tasks = args.tasks.split(",")
+    unknown = set(tasks) - {"linear", "pendulum"}
+    if unknown:
+        parser.error(f"--tasks: expected some of linear,pendulum, got {sorted(unknown)}")
+    saved = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    missing = [t for t in ("linear", "pendulum") if t not in tasks and t not in saved]
+    if missing:
+        parser.error(f"--tasks: {missing} not run and not in {RESULTS}; run them too")
+    linear = run_task("linear", filters, cfg, classical=["kf"]) if "linear" in tasks else saved["linear"]
+    pendulum = (
+        run_task("pendulum", filters, pendulum_cfg, classical=["ekf", "ekf-wrong", "ukf-wrong"], wrong=get_task("pendulum", length=1.2))
+        if "pendulum" in tasks
+        else saved["pendulum"]
     )
     payload = {"linear": linear, "pendulum": pendulum, "torch": torch.__version__, "threads": torch.get_num_threads()}
-    write_json_atomic(ROOT / "benchmarks" / "results" / "learned_filters.json", payload)
+    write_json_atomic(RESULTS, payload)
     text = markdown(linear, pendulum, cfg, pendulum_cfg)
     print(text)
     if args.write_docs:

@@ -165,9 +165,19 @@ def aggregate(rows: list[ComparisonRow]) -> ComparisonRow:
     )
 
 
+NONLINEAR_INITIAL_ERROR_STD = 0.5
+"""Std of the offset of a training window's initial mean from the truth on nonlinear tasks."""
+
+
 def learned_setup_for(task: Task, **overrides) -> LearnedSetup:
     """The learned filters' setup for a built-in task: the learner knows the state, the sensors
-    and the model class (affine for linear tasks, a residual MLP otherwise), not the parameters."""
+    and the model class (affine for linear tasks, a residual MLP otherwise), not the parameters.
+
+    On nonlinear tasks the process model also knows which state components are angles (its
+    networks read their sine and cosine, so a pendulum that swings over the top stays in what
+    was learned), and training windows start ``NONLINEAR_INITIAL_ERROR_STD`` off the truth, so
+    that the sensor side learns to pull a wrong estimate back as it must from the prior at test time.
+    """
     linear = task.is_linear
     options = dict(
         state_dim=task.state_dim,
@@ -176,6 +186,8 @@ def learned_setup_for(task: Task, **overrides) -> LearnedSetup:
         architecture="linear" if linear else "residual",
         encoder_hidden=() if linear else (64,),
         measurement_hidden=() if linear else (64,),
+        angles=() if linear else task.angles,
+        initial_error_std=0.0 if linear else NONLINEAR_INITIAL_ERROR_STD,
     )
     options.update(overrides)
     return LearnedSetup(**options)

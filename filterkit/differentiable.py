@@ -57,6 +57,13 @@ class LearnedSetup:
     the size of each encoder's output z (default: the modality's own dimension).
     ``architecture`` is the process model's ('mlp', 'residual', 'linear'); ``encoder_hidden`` and
     ``measurement_hidden`` are the widths of the sensor encoder and of h(x) (``()``: affine).
+    Training windows start from ``N(x_0 + e, (initial_std^2 + initial_error_std^2) I)`` with
+    ``e ~ N(0, initial_error_std^2 I)``: a start off the truth, as at test time when a filter starts
+    from a prior, makes the sensor side learn to pull a wrong estimate back (with starts on the
+    truth and a good process model, ignoring the sensors costs little in a short window).
+    ``angles`` are the state indices that are angles (radians): the process model's networks (f
+    and a heteroscedastic Q) read their (sin, cos) (:class:`~filterkit.learned.AngleFeatures`);
+    the sensor side reads the raw state, since a sensor may measure the unwrapped angle.
     ``normalization`` holds the training data's observation statistics
     (:meth:`filterkit.data.NormalizationStats.to_dict`): observations are normalised with them
     before the encoders, and they are saved with every checkpoint as part of the setup.
@@ -74,7 +81,9 @@ class LearnedSetup:
     num_particles: int = 100
     soft_alpha: float = 0.05
     initial_std: float = 0.1
+    initial_error_std: float = 0.0
     normalization: dict | None = None
+    angles: tuple[int, ...] = ()
     extra: dict = field(default_factory=dict)
 
     def obs_dim(self, modality: str) -> int:
@@ -86,7 +95,8 @@ class WithProcessNoise(ProcessModel):
     """A shared process model's mean dynamics with a process noise of one filter's own.
 
     ``forward`` and ``linearize`` delegate to ``base`` (the shared object, so its parameters stay
-    shared); ``noise_covariance`` comes from ``noise``, fed with ``[x, a]`` when heteroscedastic.
+    shared); ``noise_covariance`` comes from ``noise``, fed with the base's network inputs
+    (``[features(x), a]``) when heteroscedastic.
     """
 
     def __init__(self, base: ProcessModel, noise: NoiseModel) -> None:
@@ -103,16 +113,19 @@ class WithProcessNoise(ProcessModel):
         return self.base.linearize(state, action)
 
     def noise_covariance(self, state: Tensor, action: Tensor | None = None) -> Tensor:
-        """This filter's own Q [N, D, D] (or broadcastable), from ``[state, action]``."""
-        features = state if action is None else torch.cat([state, action], dim=-1)
-        return self.noise(features)
+        """This filter's own Q [N, D, D] (or broadcastable), from the base's network inputs."""
+        if self.noise.kind != "heteroscedastic":
+            return self.noise(None)
+        if isinstance(self.base, LearnedProcessModel):
+            return self.noise(self.base.network_inputs(state, action))
+        return self.noise(state if action is None else torch.cat([state, action], dim=-1))
 
 
 class DifferentiableFilter(nn.Module):
     """A learnable :class:`Filter` with a training loss (the trainer's ``Trainable``).
 
-    Training windows start from the window's first true state: the filter's initial belief is
-    ``N(x_0, initial_std^2 I)`` and it filters steps 1..W-1, scored against the true states there.
+    Training windows start from the window's first true state ``x_0``: the filter's initial belief
+    is :meth:`initial_from_state` and it filters steps 1..W-1, scored against the true states there.
     """
 
     def __init__(
@@ -139,10 +152,15 @@ class DifferentiableFilter(nn.Module):
         """The process model of the wrapped :class:`~filterkit.Filter` (shared across a comparison)."""
         return self.filter.process_model
 
-    def initial_from_state(self, state: Tensor) -> Gaussian:
-        """``N(state, initial_std^2 I)`` for ``state`` [B, D]."""
+    def initial_from_state(self, state: Tensor, *, generator: torch.Generator | None = None) -> Gaussian:
+        """``N(state + e, (initial_std^2 + initial_error_std^2) I)`` for ``state`` [B, D], with
+        ``e ~ N(0, initial_error_std^2 I)`` drawn from ``generator`` (no draw when that std is 0)."""
         eye = torch.eye(state.shape[-1], dtype=state.dtype, device=state.device)
-        cov = (self.setup.initial_std**2) * eye
+        error_std = self.setup.initial_error_std
+        cov = (self.setup.initial_std**2 + error_std**2) * eye
+        if error_std > 0:
+            noise = torch.randn(state.shape, dtype=state.dtype, device=state.device, generator=generator)
+            state = state + error_std * noise
         return Gaussian(state, cov.expand(state.shape[0], -1, -1))
 
     def forward(
@@ -170,7 +188,7 @@ class DifferentiableFilter(nn.Module):
         rest = batch.window(1, batch.steps)
         result = self(
             rest.observations,
-            initial=self.initial_from_state(batch.states[:, 0]),
+            initial=self.initial_from_state(batch.states[:, 0], generator=generator),
             actions=rest.actions,
             masks=rest.masks,
             generator=generator,
@@ -198,7 +216,12 @@ def make_shared_parts(setup: LearnedSetup) -> tuple[LearnedProcessModel, dict[st
     """The process model and the sensor encoders every learned filter of a comparison starts from."""
     noise = NoiseModel(setup.state_dim, kind="constant", structure="diagonal")
     process = LearnedProcessModel(
-        setup.state_dim, setup.action_dim, architecture=setup.architecture, hidden=setup.hidden, noise=noise
+        setup.state_dim,
+        setup.action_dim,
+        architecture=setup.architecture,
+        hidden=setup.hidden,
+        noise=noise,
+        angles=setup.angles,
     )
     sensors = {
         name: LearnedSensor(
@@ -251,7 +274,10 @@ def build_learned_filter(
         default_loss = "mse"
         if name == "dpf-m-lrn":
             noise = NoiseModel(
-                setup.state_dim, kind="heteroscedastic", structure="diagonal", input_dim=setup.state_dim + setup.action_dim
+                setup.state_dim,
+                kind="heteroscedastic",
+                structure="diagonal",
+                input_dim=setup.state_dim + len(setup.angles) + setup.action_dim,
             )
             process = WithProcessNoise(process, noise)
             bandwidth = MixtureBandwidth(setup.state_dim)

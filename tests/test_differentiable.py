@@ -123,3 +123,38 @@ def test_a_short_training_run_approaches_the_kalman_filter():
         oracle = __import__("filterkit").make_filter("kf", task)(test.observations, initial=task.initial)
     ratio = float(rmse(learned.means, test.states) / rmse(oracle.means, test.states))
     assert ratio < 1.25, ratio
+
+
+def test_training_windows_can_start_off_the_truth_with_a_calibrated_belief():
+    task = get_task("pendulum")
+    setup = learned_setup_for(task)
+    assert setup.angles == (0,) and setup.initial_error_std == 0.5
+    assert learned_setup_for(get_task("linear")).initial_error_std == 0.0
+    flt = build_learned_filter("dekf", setup)
+    state = torch.zeros(20000, 2)
+    belief = flt.initial_from_state(state, generator=torch.Generator().manual_seed(0))
+    # The mean is the truth plus N(0, 0.5^2) per component; the covariance covers that offset.
+    torch.testing.assert_close(belief.mean.std(0), torch.full((2,), 0.5), rtol=0.03, atol=0)
+    torch.testing.assert_close(belief.mean.mean(0), torch.zeros(2), rtol=0, atol=0.02)
+    expected = (setup.initial_std**2 + 0.25) * torch.eye(2)
+    torch.testing.assert_close(belief.covariance[0], expected)
+    again = flt.initial_from_state(state, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(again.mean, belief.mean, rtol=0, atol=0)
+    on_truth = build_learned_filter("dekf", learned_setup_for(get_task("linear")))
+    exact = on_truth.initial_from_state(torch.ones(3, 2), generator=torch.Generator().manual_seed(0))
+    assert torch.equal(exact.mean, torch.ones(3, 2))
+
+
+def test_mixture_filter_noise_reads_the_angle_features():
+    task = get_task("pendulum")
+    setup = learned_setup_for(task)
+    flt = build_learned_filter("dpf-m-lrn", setup)
+    process = flt.process_model
+    assert isinstance(process, WithProcessNoise) and process.noise.input_dim == 4  # (omega, sin, cos, torque)
+    state, action = torch.randn(5, 2), torch.randn(5, 1)
+    turned = state + torch.tensor([2 * torch.pi, 0.0])
+    torch.testing.assert_close(process.noise_covariance(turned, action), process.noise_covariance(state, action), rtol=1e-5, atol=1e-6)
+    data = task.sample(2, 6, seed=1)
+    flt = flt.double()
+    out = flt(data.observations, initial=flt.initial_from_state(data.states[:, 0]), actions=data.actions)
+    assert torch.isfinite(out.means).all()

@@ -549,3 +549,39 @@ def test_learned_parts_run_inside_a_filter_and_train_end_to_end(update):
     result.means.square().mean().backward()
     for module in (process.net, sensor.encoder, sensor.noise.net, sensor.measurement.net):
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+
+
+# --------------------------------------------------------------------------- angle features
+
+
+def test_angle_features_replace_angles_by_sine_and_cosine():
+    from filterkit.learned import AngleFeatures
+
+    features = AngleFeatures(3, angles=(1,))
+    state = torch.tensor([[0.5, math.pi / 2, -2.0], [1.0, 7 * math.pi, 3.0]], dtype=torch.float64)
+    expected = torch.tensor([[0.5, -2.0, 1.0, 0.0], [1.0, 3.0, 0.0, -1.0]], dtype=torch.float64)
+    torch.testing.assert_close(features(state), expected, rtol=0, atol=1e-12)
+    assert features.out_dim == 4
+    plain = AngleFeatures(3)
+    assert plain(state) is state and plain.out_dim == 3
+    for bad in ((3,), (0, 0), (-1,)):
+        with pytest.raises(ValueError, match="angles: expected distinct state indices in \\[0, 3\\)"):
+            AngleFeatures(3, angles=bad)
+
+
+def test_process_model_with_angles_is_periodic_in_them():
+    torch.manual_seed(4)
+    model = LearnedProcessModel(2, 1, architecture="residual", angles=(0,), noise=NoiseModel(2, kind="heteroscedastic", input_dim=4))
+    model = model.double()
+    state, action = randn(6, 2), randn(6, 1)
+    turned = state + torch.tensor([2 * math.pi * 3, 0.0], dtype=torch.float64)
+    # A residual model carries the raw angle through and learns a change that repeats every turn.
+    torch.testing.assert_close(model(turned, action) - turned, model(state, action) - state, rtol=0, atol=1e-9)
+    torch.testing.assert_close(model.noise_covariance(turned, action), model.noise_covariance(state, action), rtol=0, atol=1e-9)
+    _, jac = model.linearize(state, action)
+    _, jac_turned = model.linearize(turned, action)
+    torch.testing.assert_close(jac_turned, jac, rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="noise: a heteroscedastic Q takes \\[features\\(x\\), a\\], expected input_dim 4"):
+        LearnedProcessModel(2, 1, angles=(0,), noise=NoiseModel(2, kind="heteroscedastic", input_dim=3))
+    with pytest.raises(ValueError, match="angles: the 'linear' architecture is affine"):
+        LearnedProcessModel(2, 1, architecture="linear", angles=(0,))

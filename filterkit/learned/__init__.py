@@ -7,6 +7,7 @@ interfaces: :class:`LearnedProcessModel` is a :class:`~filterkit.models.base.Pro
 """
 
 from .decoder import AuxiliaryEncoder, Decoder
+from .features import AngleFeatures
 from .layers import ACTIVATIONS, LAYER_KINDS, StochasticLinear, deterministic, mlp, stochastic_layers
 from .likelihood import GaussianLikelihood, LearnedLikelihood, MixtureBandwidth, mixture_nll
 from .noise import NoiseModel
@@ -22,6 +23,7 @@ from .sensors import (
 )
 
 __all__ = [
+    "AngleFeatures",
     "StochasticLinear",
     "mlp",
     "deterministic",

@@ -9,6 +9,7 @@ from torch import Tensor
 
 from .._checks import check_choice, check_tensor
 from ..models.base import ProcessModel, autodiff_linearize
+from .features import AngleFeatures
 from .layers import StochasticLinear, deterministic, mlp
 from .noise import NoiseModel
 
@@ -31,6 +32,9 @@ class LearnedProcessModel(ProcessModel):
         noise: the process noise Q; default a constant diagonal :class:`NoiseModel`. A
             heteroscedastic one takes ``[x, a]`` (input_dim ``D + Da``) as its input.
         activation: hidden activation of g.
+        angles: state indices that are angles (radians): g (and a heteroscedastic Q) reads their
+            (sin, cos) instead of the raw value (see :class:`~filterkit.learned.AngleFeatures`),
+            so a 'residual' or 'mlp' model learned on one turn holds on every turn.
 
     ``is_linear`` stays false even for 'linear': its affine offset ``c`` is outside the ``A x + B a``
     form that the shared-covariance Kalman path assumes.
@@ -46,10 +50,14 @@ class LearnedProcessModel(ProcessModel):
         stochastic: str | None = None,
         noise: NoiseModel | None = None,
         activation: str = "relu",
+        angles: Sequence[int] = (),
     ) -> None:
         super().__init__(state_dim, action_dim)
         self.architecture = check_choice("architecture", architecture, ARCHITECTURES)
-        in_dim = state_dim + action_dim
+        self.features = AngleFeatures(state_dim, angles)
+        if architecture == "linear" and self.features.angles:
+            raise ValueError(f"angles: the 'linear' architecture is affine in the raw state, expected (), got {list(angles)}")
+        in_dim = self.features.out_dim + action_dim
         if architecture == "linear":
             kind = "none" if stochastic is None else check_choice("stochastic", stochastic, ("flipout", "dropout"))
             self.net = StochasticLinear(in_dim, state_dim, kind=kind)
@@ -67,32 +75,33 @@ class LearnedProcessModel(ProcessModel):
             raise ValueError(f"noise: expected a NoiseModel of dim {state_dim} (state_dim), got dim {noise.dim}")
         if noise.kind == "heteroscedastic" and noise.input_dim != in_dim:
             raise ValueError(
-                f"noise: a heteroscedastic Q takes [x, a], expected input_dim {in_dim} "
-                f"(state_dim + action_dim), got {noise.input_dim}"
+                f"noise: a heteroscedastic Q takes [features(x), a], expected input_dim {in_dim} "
+                f"(state_dim + len(angles) + action_dim), got {noise.input_dim}"
             )
         self.noise = noise
 
-    def _inputs(self, state: Tensor, action: Tensor | None) -> Tensor:
-        """``[x, a]`` [N, D + Da], after checking shapes (cheap: no host synchronisation)."""
+    def network_inputs(self, state: Tensor, action: Tensor | None) -> Tensor:
+        """``[features(x), a]`` [N, in_dim], after checking shapes (cheap: no host synchronisation)."""
         sizes: dict[str, int] = {}
         check_tensor("state", state, ("N", self.state_dim), sizes=sizes)
+        features = self.features(state)
         if self.action_dim == 0:
             if action is not None:
                 raise ValueError(f"action: this model takes no action, expected None, got shape {list(action.shape)}")
-            return state
+            return features
         if action is None:
             raise ValueError(f"action: this model takes a {self.action_dim}-d action, expected [N, {self.action_dim}], got None")
         check_tensor("action", action, ("N", self.action_dim), sizes=sizes)
-        return torch.cat([state, action], dim=-1)
+        return torch.cat([features, action], dim=-1)
 
     def forward(self, state: Tensor, action: Tensor | None = None) -> Tensor:
         """Mean of the next state: ``state`` [N, D], ``action`` [N, Da] or None -> [N, D]."""
-        out = self.net(self._inputs(state, action))
+        out = self.net(self.network_inputs(state, action))
         return state + out if self.architecture == "residual" else out
 
     def noise_covariance(self, state: Tensor, action: Tensor | None = None) -> Tensor:
         """Q: [1, D, D] when constant, [N, D, D] when heteroscedastic."""
-        inputs = self._inputs(state, action) if self.noise.kind == "heteroscedastic" else None
+        inputs = self.network_inputs(state, action) if self.noise.kind == "heteroscedastic" else None
         return self.noise(inputs)
 
     def linearize(self, state: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:

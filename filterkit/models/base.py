@@ -59,7 +59,8 @@ def autodiff_jacobian(fn: Callable[..., Tensor], state: Tensor, *row_inputs: Ten
 
 def _torch_to_numpy_function(module: nn.Module, takes_action: bool) -> Callable[..., Array]:
     def call(x: Array, a: Array | None = None) -> Array:
-        param = next(iter(module.buffers()), None)
+        tensors = (t for t in (*module.parameters(), *module.buffers()) if t.is_floating_point())
+        param = next(tensors, None)
         dtype = param.dtype if param is not None else torch.float64
         xt = torch.as_tensor(np.asarray(x), dtype=dtype).reshape(1, -1)
         with torch.no_grad():

@@ -54,7 +54,8 @@ class Task:
 
     ``initial`` has batch 1 (mean [1, D], covariance [1, D, D]). ``action_sampler`` draws random
     actions when :meth:`sample` is not given any; a task whose process takes an action but has no
-    sampler must be given actions explicitly.
+    sampler must be given actions explicitly. ``angles`` lists the state indices that are angles
+    in radians (unwrapped: they may run over several turns), for learners that want to know.
     """
 
     name: str
@@ -65,9 +66,13 @@ class Task:
     state_names: tuple[str, ...]
     description: str = ""
     action_sampler: ActionSampler | None = None
+    angles: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         dim = self.process_model.state_dim
+        self.angles = tuple(int(i) for i in self.angles)
+        if len(set(self.angles)) != len(self.angles) or any(not 0 <= i < dim for i in self.angles):
+            raise ValueError(f"angles: expected distinct state indices in [0, {dim}), got {list(self.angles)}")
         if not self.sensors:
             raise ValueError("sensors: expected at least one measurement model, got none")
         for modality, sensor in self.sensors.items():

@@ -157,4 +157,5 @@ def pendulum(
             f"dt={dt}, torque-driven, angle measured with std {angle_std}"
         ),
         action_sampler=sampler,
+        angles=(0,),
     )
