@@ -55,6 +55,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from _timing import count_ops_per_step, cpu_model  # noqa: E402
 from filterkit.amdf import AlphaMDFConfig, make_latent_filter  # noqa: E402
 from filterkit.atomic import atomic_path, write_json_atomic  # noqa: E402
 from filterkit.beliefs import Gaussian  # noqa: E402
@@ -269,22 +270,6 @@ def ratio(timings: dict, numerator: str, denominator: str) -> dict | None:
     }
 
 
-def count_ops_per_step(call: Callable[[], object], steps: int) -> float:
-    """Aten operators dispatched per time step (kernel launches, roughly)."""
-    from torch.utils._python_dispatch import TorchDispatchMode
-
-    class Counter(TorchDispatchMode):
-        count = 0
-
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            Counter.count += 1
-            return func(*args, **(kwargs or {}))
-
-    with Counter():
-        call()
-    return Counter.count / steps
-
-
 # --------------------------------------------------------------------------------------------
 # Profiling
 # --------------------------------------------------------------------------------------------
@@ -436,16 +421,8 @@ def run_what_ifs(models: dict, batch: int, steps: int, *, seed: int, budget_s: f
 
 
 def machine_info() -> dict:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     return {
-        "cpu_model": cpu,
+        "cpu_model": cpu_model(),
         "logical_cpus": os.cpu_count(),
         "platform": platform.platform(),
         "python": platform.python_version(),

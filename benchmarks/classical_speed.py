@@ -66,6 +66,7 @@ import filterpy  # noqa: E402
 from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter, MerweScaledSigmaPoints  # noqa: E402
 from filterpy.kalman import UnscentedKalmanFilter  # noqa: E402
 
+from _timing import count_ops_per_step, cpu_model  # noqa: E402
 from filterkit.filter import Filter  # noqa: E402
 from filterkit.registry import FilterOptions, as_nonlinear, make_filter  # noqa: E402
 from filterkit.tasks import get_task  # noqa: E402
@@ -141,14 +142,6 @@ def rel_diff(value: np.ndarray, reference: np.ndarray) -> float:
 
 
 def machine_info(threads: int) -> dict:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     versions = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__}
     versions["filterpy"] = getattr(filterpy, "__version__", "unknown")
     try:
@@ -161,7 +154,7 @@ def machine_info(threads: int) -> dict:
 
     versions["scipy"] = scipy.__version__
     return {
-        "cpu_model": cpu,
+        "cpu_model": cpu_model(),
         "logical_cpus": os.cpu_count(),
         "platform": platform.platform(),
         "torch_threads": threads,
@@ -203,22 +196,6 @@ def wait_until_idle(limit_s: float, *, checks: int = 3, every_s: float = 5.0) ->
     waited = time.perf_counter() - start
     log(f"waited {waited:.0f} s for an idle machine ({'idle' if good >= checks else 'gave up, still busy'})")
     return waited
-
-
-def count_ops_per_step(fn: Callable[[], object], steps: int) -> float:
-    """Aten operators dispatched per time step by ``fn()`` (kernel launches, roughly)."""
-    from torch.utils._python_dispatch import TorchDispatchMode
-
-    class Counter(TorchDispatchMode):
-        count = 0
-
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            Counter.count += 1
-            return func(*args, **(kwargs or {}))
-
-    with Counter():
-        fn()
-    return Counter.count / steps
 
 
 def profile_top(fn: Callable[[], object], lines: int = 18) -> str:
