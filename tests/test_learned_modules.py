@@ -106,6 +106,36 @@ def test_rademacher_signs_are_balanced_and_uncorrelated_across_bits():
     assert float(correlation.abs().max()) < 0.025
 
 
+def test_repeated_rows_draw_independent_samples_from_the_weight_posterior():
+    from filterkit.learned.layers import mlp, repeated_rows
+
+    layer = StochasticLinear(5, 3, kind="flipout", init_std=0.3).double()
+    x = randn(2, 5)
+    size = 20000
+    with torch.no_grad():
+        out = layer.repeated(x, size).reshape(2, size, 3)
+        mean = F.linear(x, layer.weight, layer.bias)
+        variance = x.square() @ F.softplus(layer.weight_rho).square().T + F.softplus(layer.bias_rho).square()
+    # Every repetition is an independent draw of W x + b with W from the posterior: exact moments,
+    # and no correlation between repetitions (Flipout's shared perturbation would leave some).
+    torch.testing.assert_close(out.mean(1), mean, rtol=0, atol=float(5 * variance.sqrt().max() / math.sqrt(size)))
+    torch.testing.assert_close(out.var(1), variance, rtol=0.04, atol=0)
+    pairs = (out[:, 0::2] - mean.unsqueeze(1)) * (out[:, 1::2] - mean.unsqueeze(1))
+    assert float((pairs.mean(1) / variance).abs().max()) < 0.05
+    # Deterministic and plain layers repeat the mean; dropout falls back to the repeated rows.
+    with deterministic(layer):
+        torch.testing.assert_close(layer.repeated(x, 3), mean.repeat_interleave(3, dim=0))
+    plain = StochasticLinear(5, 3, kind="none").double()
+    torch.testing.assert_close(plain.repeated(x, 4), plain(x.repeat_interleave(4, dim=0)))
+    net = mlp((5, 4, 2), stochastic="dropout").double()
+    torch.manual_seed(1)
+    via = repeated_rows(net, x, 6)
+    torch.manual_seed(1)
+    torch.testing.assert_close(via, net(x.repeat_interleave(6, dim=0)))
+    with pytest.raises(ValueError, match="size"):
+        layer.repeated(x, 0)
+
+
 def test_flipout_kl_divergence_matches_torch_distributions():
     layer = StochasticLinear(3, 2, kind="flipout", prior_std=0.7, init_std=0.2)
     with torch.no_grad():

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .._checks import check_choice, check_positive_int
-from ..learned.layers import inverse_softplus, mlp
+from ..learned.layers import inverse_softplus, mlp, repeated_rows
 from ..learned.sensors import ResNet18Encoder, SmallCNNEncoder
 
 
@@ -77,7 +77,7 @@ class LatentEnsembleEncoder(nn.Module):
         features = raw if self.trunk is None else self.trunk(raw)
         if features.dim() != 2:
             raise ValueError(f"raw: expected vectors [N, D] (or an image trunk), got features of shape {list(features.shape)}")
-        out = self.head(features.repeat_interleave(size, dim=0))
+        out = repeated_rows(self.head, features, size)
         return out.reshape(rows, size, out.shape[-1])
 
 

@@ -143,6 +143,28 @@ class StochasticLinear(nn.Module):
         flipped = F.linear(x * sign_in, perturbation, bias_perturbation) * sign_out
         return F.linear(x, self.weight, self.bias) + flipped
 
+    def repeated(self, x: Tensor, size: int) -> Tensor:
+        """The layer on every row of ``x`` [N, in] repeated ``size`` times -> [N * size, out].
+
+        Output rows ``n * size .. (n + 1) * size - 1`` belong to input row n, each with its own
+        sample, as ``self(x.repeat_interleave(size, dim=0))``. For Flipout it is cheaper and
+        exact: a repetition with its own weight draw gives an output
+        ``N(W x + b, softplus(rho)^2 x^2 + softplus(rho_b)^2)`` independent of the others, so the
+        mean and the variance are computed once per distinct row and only the noise per
+        repetition (the local reparameterisation trick); Flipout's shared perturbation would
+        only approximate that independence.
+        """
+        size = check_positive_int("size", size)
+        if not self.stochastic:
+            return F.linear(x, self.weight, self.bias).repeat_interleave(size, dim=0)
+        if self.kind == "dropout":
+            return self(x.repeat_interleave(size, dim=0))
+        mean = F.linear(x, self.weight, self.bias)
+        variance = F.linear(x.square(), F.softplus(self.weight_rho).square(), F.softplus(self.bias_rho).square())
+        noise = torch.randn((*x.shape[:-1], size, self.out_features), dtype=x.dtype, device=x.device)
+        out = mean.unsqueeze(-2) + variance.sqrt().unsqueeze(-2) * noise
+        return out.reshape(-1, self.out_features)
+
     def kl_divergence(self) -> Tensor:
         """KL(posterior || N(0, prior_std^2)) summed over weights and bias; 0 for non-Bayesian kinds."""
         if self.kind != "flipout":
@@ -193,6 +215,18 @@ def mlp(
         if index < len(sizes) - 2 or final_activation:
             layers.append(activation_module(activation))
     return nn.Sequential(*layers)
+
+
+def repeated_rows(network: nn.Module, x: Tensor, size: int) -> Tensor:
+    """``network(x.repeat_interleave(size, dim=0))`` for ``x`` [N, in], every repetition its own sample.
+
+    When the network is an ``nn.Sequential`` starting with a :class:`StochasticLinear` (as
+    :func:`mlp` builds them), that layer runs through :meth:`StochasticLinear.repeated`, once per
+    distinct row; the rest runs on the repeated rows.
+    """
+    if isinstance(network, nn.Sequential) and len(network) and isinstance(network[0], StochasticLinear):
+        return network[1:](network[0].repeated(x, size))
+    return network(x.repeat_interleave(size, dim=0))
 
 
 def stochastic_layers(module: nn.Module) -> Iterator[StochasticLinear]:
