@@ -495,14 +495,6 @@ def suggested_fixes(results: dict) -> list[str]:
         "choice the design allows)" + measured("amdf-imu[dropout]") + ": one random number per row and input "
         "instead of Flipout's signs for inputs and outputs plus a matrix product for the perturbation.",
     ]
-    if "amdf-3vec@B32" in profiles or "amdf-3vec@B1" in profiles:
-        fixes.append(
-            "Vector encoders run all their stochastic layers on B·T·E rows although the E members of a step see the "
-            "same observation (`LatentEnsembleEncoder.for_vectors` has no trunk); a deterministic first layer run "
-            "once per observation, as the image path does with its CNN trunk, would cut that layer's work E-fold "
-            "(a model change: the first layer would no longer sample). This is where the three-modality cost goes "
-            "(the encoders' share in the profile above)."
-        )
     fixes.append(
         "The floor without any sampling (`stochastic=None`)" + measured("amdf-imu[none]") + " is the transformer "
         "process model on B·E rows of N + 1 = 4 tokens, plus the gain. Left: the state tokens of the window are "
