@@ -303,7 +303,9 @@ def module_groups(entry: dict) -> dict[str, list[torch.nn.Module]]:
     model = entry["model"]
     if entry["kind"] == "amdf":
         process = model.process_model
-        parts = [process.state_embed, *process.layers, process.final_norm, process.head]
+        # The last layer runs through its parts (only the last token is computed): hook those.
+        last = list(process.layers[-1].children())
+        parts = [process.state_embed, *process.layers[:-1], *last, process.final_norm, process.head]
         if process.action_embed is not None:
             parts.append(process.action_embed)
         return {
