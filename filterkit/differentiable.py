@@ -39,6 +39,7 @@ from .learned import (
     NoiseModel,
     mixture_nll,
 )
+from .learned.layers import sampling_generator
 from .models.base import ProcessModel
 from .result import FilterResult
 from .sequences import Sequences
@@ -179,9 +180,10 @@ class DifferentiableFilter(nn.Module):
                 m: self._stats.normalize(f"obs/{m}", obs) if f"obs/{m}" in self._stats.stats else obs
                 for m, obs in observations.items()
             }
-        return self.filter(
-            observations, initial=initial, actions=actions, masks=masks, generator=generator, keep_samples=keep_samples
-        )
+        with sampling_generator(self, generator):
+            return self.filter(
+                observations, initial=initial, actions=actions, masks=masks, generator=generator, keep_samples=keep_samples
+            )
 
     def run_window(self, batch: Sequences, *, generator: torch.Generator | None = None) -> tuple[FilterResult, Tensor]:
         """Filter steps 1.. of ``batch`` from its first true state; returns the result and the truth."""

@@ -234,6 +234,25 @@ def test_every_modality_subset_gives_finite_estimates(name):
     assert len(seen) == 2 ** len(MODS) - 1
 
 
+@pytest.mark.parametrize("stochastic", ["flipout", "dropout"])
+def test_a_filter_generator_drives_every_stochastic_layer(stochastic):
+    model = make_latent_filter("amdf", tiny_config(stochastic=stochastic))
+    states, obs, actions = tiny_data()
+
+    def run(seed):
+        torch.manual_seed(1000 + seed)  # the global generator must not matter
+        with torch.no_grad():
+            return model(obs, actions=actions, initial_states=states[:, :2], generator=torch.Generator().manual_seed(seed))
+
+    first, again, other = run(5), run(5), run(6)
+    torch.testing.assert_close(again.members, first.members, rtol=0, atol=0)
+    assert not torch.allclose(other.members, first.members)
+    assert all(layer.generator is None for layer in model.modules() if hasattr(layer, "generator") and hasattr(layer, "kind"))
+    batch = Sequences(states=states, observations=obs, actions=actions)
+    losses = [model.training_loss(batch, generator=torch.Generator().manual_seed(3)) for _ in range(2)]
+    torch.testing.assert_close(losses[0], losses[1], rtol=0, atol=0)
+
+
 # -- (4) gradients -----------------------------------------------------------------------------------------
 
 

@@ -26,11 +26,11 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import check_choice
+from ..draws import draw
 from .config import AlphaMDFConfig
 from .encoders import GaussianEncoder, feature_extractor
 from .enkf import LatentEnKFGain
 from .latent import Encoded, LatentEnsembleFilter
-from .sampling import draw
 from .process import TransformerProcessModel
 
 FUSIONS = ("feature", "unimodal", "crossmodal")

@@ -22,12 +22,13 @@ from torch import Tensor, nn
 
 from .._checks import check_choice, check_finite
 from ..beliefs import Ensemble
+from ..draws import draw
 from ..learned.decoder import AuxiliaryEncoder, Decoder
+from ..learned.layers import sampling_generator
 from ..result import FilterResult
 from ..sequences import Sequences
 from .config import INITS, AlphaMDFConfig
 from .process import TransformerProcessModel
-from .sampling import draw
 from .window import WindowedEnsemble
 
 
@@ -236,45 +237,46 @@ class LatentEnsembleFilter(nn.Module):
         [B, T, M+1] for the attention gain), ``step_time_s`` (encoding, filtering and decoding,
         per step), ``masks``.
         """
-        check_choice("init", init, INITS)
-        clean, full, batch, steps = self.prepare(observations, masks, actions)
-        if init == "auxiliary":
-            if initial_states is None:
-                raise ValueError("initial_states: init='auxiliary' lifts true states, expected [B, n, D_s], got None")
-            shape = tuple(initial_states.shape)
-            if len(shape) != 3 or shape[0] != batch or shape[-1] != self.cfg.state_dim or not 1 <= shape[1] <= self.cfg.window:
-                raise ValueError(
-                    f"initial_states: expected [B, n, {self.cfg.state_dim}] with B={batch}, 1 <= n <= {self.cfg.window}, "
-                    f"got {list(initial_states.shape)}"
-                )
-        start = time.perf_counter()
-        encoded = self.encode(clean, full, generator=generator)
-        window = self.lift_states(initial_states, generator=generator) if init == "auxiliary" else self.encoder_window(encoded)
-        posteriors, diagnostics = [], {}
-        for t in range(steps):
-            action = None if actions is None else actions[:, t]
-            _, posterior, diag = self.step(window, action, encoded.at(t), generator=generator)
-            window = window.push(posterior)
-            posteriors.append(posterior)
-            for key, value in diag.items():
-                diagnostics.setdefault(key, []).append(value)
-        latent = torch.stack(posteriors, dim=1)  # [B, T, E, d]
-        members = self.decoder(latent)
-        elapsed = time.perf_counter() - start
-        means = members.mean(dim=2)
-        centred = members - means.unsqueeze(2)
-        covariances = centred.mT @ centred / (self.ensemble_size - 1)
-        stacked = {k: torch.stack(v, dim=1) for k, v in diagnostics.items()}
-        if keep_latent:
-            stacked["latent"] = latent
-        return FilterResult(
-            means=means,
-            covariances=covariances,
-            step_time_s=elapsed / steps,
-            members=members,
-            diagnostics=stacked,
-            masks=full,
-        )
+        with sampling_generator(self, generator):
+            check_choice("init", init, INITS)
+            clean, full, batch, steps = self.prepare(observations, masks, actions)
+            if init == "auxiliary":
+                if initial_states is None:
+                    raise ValueError("initial_states: init='auxiliary' lifts true states, expected [B, n, D_s], got None")
+                shape = tuple(initial_states.shape)
+                if len(shape) != 3 or shape[0] != batch or shape[-1] != self.cfg.state_dim or not 1 <= shape[1] <= self.cfg.window:
+                    raise ValueError(
+                        f"initial_states: expected [B, n, {self.cfg.state_dim}] with B={batch}, 1 <= n <= {self.cfg.window}, "
+                        f"got {list(initial_states.shape)}"
+                    )
+            start = time.perf_counter()
+            encoded = self.encode(clean, full, generator=generator)
+            window = self.lift_states(initial_states, generator=generator) if init == "auxiliary" else self.encoder_window(encoded)
+            posteriors, diagnostics = [], {}
+            for t in range(steps):
+                action = None if actions is None else actions[:, t]
+                _, posterior, diag = self.step(window, action, encoded.at(t), generator=generator)
+                window = window.push(posterior)
+                posteriors.append(posterior)
+                for key, value in diag.items():
+                    diagnostics.setdefault(key, []).append(value)
+            latent = torch.stack(posteriors, dim=1)  # [B, T, E, d]
+            members = self.decoder(latent)
+            elapsed = time.perf_counter() - start
+            means = members.mean(dim=2)
+            centred = members - means.unsqueeze(2)
+            covariances = centred.mT @ centred / (self.ensemble_size - 1)
+            stacked = {k: torch.stack(v, dim=1) for k, v in diagnostics.items()}
+            if keep_latent:
+                stacked["latent"] = latent
+            return FilterResult(
+                means=means,
+                covariances=covariances,
+                step_time_s=elapsed / steps,
+                members=members,
+                diagnostics=stacked,
+                masks=full,
+            )
 
     # -- training -------------------------------------------------------------------------------
 
@@ -327,37 +329,38 @@ class LatentEnsembleFilter(nn.Module):
         ``encoders_only`` returns the encoder term alone (for pre-training the encoders).
         Windows must hold at least N + 2 steps.
         """
-        window, length = self.cfg.window, batch.steps
-        if length < window + 2:
-            raise ValueError(f"batch: expected windows of at least N + 2 = {window + 2} steps, got {length}")
-        states = batch.states
-        rows = torch.arange(batch.batch_size, device=states.device).unsqueeze(1)
-        like = torch.empty((), device=states.device)
-        choices = length - window - 1  # t in N .. W - 2
-        uniform = draw("uniform", (batch.batch_size,), like, generator)
-        start = window + (uniform * choices).long().clamp_max(choices - 1)
-        times = start.unsqueeze(1) + torch.arange(-window, 2, device=states.device)  # [B, N + 2]
-        picked = states[rows, times]
-        truth = picked[:, window:]
-        steps = times[:, window:]
-        observations = {m: obs[rows, steps] for m, obs in batch.observations.items()}
-        masks = {m: batch.masks[m][rows, steps] for m in batch.observations}
-        actions = None if batch.actions is None or not self.cfg.action_dim else batch.actions[rows, steps]
-        clean, full, _, _ = self.prepare(observations, masks, actions)
-        probability = self.cfg.modality_dropout if modality_dropout is None else modality_dropout
-        full = self.drop_modalities(full, probability, generator)
-        for name in clean:
-            keep = full[name].reshape(full[name].shape + (1,) * (clean[name].dim() - 2))
-            clean[name] = torch.where(keep, clean[name], torch.zeros((), dtype=clean[name].dtype, device=states.device))
-        encoded = self.encode(clean, full, generator=generator)
-        loss = self.encoder_loss(encoded, truth)
-        if encoders_only:
+        with sampling_generator(self, generator):
+            window, length = self.cfg.window, batch.steps
+            if length < window + 2:
+                raise ValueError(f"batch: expected windows of at least N + 2 = {window + 2} steps, got {length}")
+            states = batch.states
+            rows = torch.arange(batch.batch_size, device=states.device).unsqueeze(1)
+            like = torch.empty((), device=states.device)
+            choices = length - window - 1  # t in N .. W - 2
+            uniform = draw("uniform", (batch.batch_size,), like, generator)
+            start = window + (uniform * choices).long().clamp_max(choices - 1)
+            times = start.unsqueeze(1) + torch.arange(-window, 2, device=states.device)  # [B, N + 2]
+            picked = states[rows, times]
+            truth = picked[:, window:]
+            steps = times[:, window:]
+            observations = {m: obs[rows, steps] for m, obs in batch.observations.items()}
+            masks = {m: batch.masks[m][rows, steps] for m in batch.observations}
+            actions = None if batch.actions is None or not self.cfg.action_dim else batch.actions[rows, steps]
+            clean, full, _, _ = self.prepare(observations, masks, actions)
+            probability = self.cfg.modality_dropout if modality_dropout is None else modality_dropout
+            full = self.drop_modalities(full, probability, generator)
+            for name in clean:
+                keep = full[name].reshape(full[name].shape + (1,) * (clean[name].dim() - 2))
+                clean[name] = torch.where(keep, clean[name], torch.zeros((), dtype=clean[name].dtype, device=states.device))
+            encoded = self.encode(clean, full, generator=generator)
+            loss = self.encoder_loss(encoded, truth)
+            if encoders_only:
+                return loss
+            belief = self.lift_states(picked[:, :window], generator=generator)
+            for s in range(2):
+                action = None if actions is None else actions[:, s]
+                prior, posterior, _ = self.step(belief, action, encoded.at(s), generator=generator)
+                both = torch.stack([prior, posterior], dim=1)  # [B, 2, E, d]
+                loss = loss + self.decoded_error(both, truth[:, s : s + 1].expand(-1, 2, -1)).mean(0).sum()
+                belief = belief.push(posterior)
             return loss
-        belief = self.lift_states(picked[:, :window], generator=generator)
-        for s in range(2):
-            action = None if actions is None else actions[:, s]
-            prior, posterior, _ = self.step(belief, action, encoded.at(s), generator=generator)
-            both = torch.stack([prior, posterior], dim=1)  # [B, 2, E, d]
-            loss = loss + self.decoded_error(both, truth[:, s : s + 1].expand(-1, 2, -1)).mean(0).sum()
-            belief = belief.push(posterior)
-        return loss

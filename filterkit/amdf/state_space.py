@@ -25,11 +25,11 @@ from torch import Tensor, nn
 
 from .._checks import check_choice, check_positive_int
 from ..beliefs import Ensemble
+from ..draws import draw
 from ..filter import Filter
 from ..models.base import MeasurementModel, ProcessModel
 from ..updates.base import UpdateOutput, measurement_noise
 from .attention import AttentionGain
-from .sampling import draw
 
 LIFTS = ("learned", "pinv")
 

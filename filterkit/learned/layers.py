@@ -13,7 +13,9 @@ into rows, so a layer here perturbs every row of its input batch independently:
 * ``kind='none'``: a plain affine layer, so that one layer type serves every configuration.
 
 Stochastic layers ignore ``train()`` / ``eval()``; sampling stops only under :func:`deterministic`
-(or with ``layer.deterministic = True``), which uses the mean weights.
+(or with ``layer.deterministic = True``), which uses the mean weights. They draw from torch's
+global generator, or from ``layer.generator`` when set (:func:`sampling_generator` sets it for a
+whole model, which is how a filter's ``generator=`` reaches them).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .._checks import check_choice, check_positive_int
+from ..draws import draw
 
 LAYER_KINDS = ("flipout", "dropout", "none")
 
@@ -52,7 +55,7 @@ _SIGN_BIT = -(2**31)  # 0x80000000 as an int32
 _FLOAT32_ONE = 0x3F800000  # the bit pattern of 1.0f
 
 
-def _rademacher(shape: torch.Size, like: Tensor) -> Tensor:
+def _rademacher(shape: torch.Size, like: Tensor, generator: torch.Generator | None = None) -> Tensor:
     """Independent ±1 signs of ``like``'s dtype and device, ``shape`` [..., n].
 
     The CPU generator's cost is per number drawn, so 32 signs come from the bits of each random
@@ -61,7 +64,7 @@ def _rademacher(shape: torch.Size, like: Tensor) -> Tensor:
     sign draws were α-MDF's largest cost).
     """
     *lead, n = shape
-    words = torch.randint(-(2**31), 2**31, (*lead, (n + 31) // 32), dtype=torch.int32, device=like.device)
+    words = draw("bits", (*lead, (n + 31) // 32), like, generator)
     to_sign_bit = 31 - torch.arange(32, dtype=torch.int32, device=like.device)
     patterns = (words.unsqueeze(-1) << to_sign_bit).bitwise_and_(_SIGN_BIT).bitwise_or_(_FLOAT32_ONE)
     signs = patterns.flatten(-2)[..., :n].view(torch.float32)
@@ -109,6 +112,7 @@ class StochasticLinear(nn.Module):
         self.prior_std = float(prior_std)
         self.dropout = float(dropout)
         self.deterministic = False
+        self.generator: torch.Generator | None = None
         self.weight = nn.Parameter(torch.empty(out_features, in_features))
         self.bias = nn.Parameter(torch.empty(out_features))
         # The mean's initialisation is nn.Linear's, so kind='none' behaves like nn.Linear.
@@ -133,10 +137,13 @@ class StochasticLinear(nn.Module):
         if not self.stochastic:
             return F.linear(x, self.weight, self.bias)
         if self.kind == "dropout":
-            return F.linear(F.dropout(x, self.dropout, training=True), self.weight, self.bias)
-        perturbation = F.softplus(self.weight_rho) * torch.randn_like(self.weight_rho)
-        bias_perturbation = F.softplus(self.bias_rho) * torch.randn_like(self.bias_rho)
-        signs = _rademacher(x.shape[:-1] + (self.in_features + self.out_features,), x)
+            keep = draw("uniform", tuple(x.shape), x, self.generator) >= self.dropout
+            return F.linear(x * keep / (1.0 - self.dropout), self.weight, self.bias)
+        weight_noise = draw("normal", tuple(self.weight_rho.shape), self.weight_rho, self.generator)
+        bias_noise = draw("normal", tuple(self.bias_rho.shape), self.bias_rho, self.generator)
+        perturbation = F.softplus(self.weight_rho) * weight_noise
+        bias_perturbation = F.softplus(self.bias_rho) * bias_noise
+        signs = _rademacher(x.shape[:-1] + (self.in_features + self.out_features,), x, self.generator)
         sign_in, sign_out = signs.split((self.in_features, self.out_features), dim=-1)
         # The bias is a weight on a constant input, so it is flipped with the row's output signs
         # like the weights: each row still sees N(bias, std^2) with one draw for the whole batch.
@@ -161,7 +168,7 @@ class StochasticLinear(nn.Module):
             return self(x.repeat_interleave(size, dim=0))
         mean = F.linear(x, self.weight, self.bias)
         variance = F.linear(x.square(), F.softplus(self.weight_rho).square(), F.softplus(self.bias_rho).square())
-        noise = torch.randn((*x.shape[:-1], size, self.out_features), dtype=x.dtype, device=x.device)
+        noise = draw("normal", (*x.shape[:-1], size, self.out_features), x, self.generator)
         out = mean.unsqueeze(-2) + variance.sqrt().unsqueeze(-2) * noise
         return out.reshape(-1, self.out_features)
 
@@ -232,6 +239,27 @@ def repeated_rows(network: nn.Module, x: Tensor, size: int) -> Tensor:
 def stochastic_layers(module: nn.Module) -> Iterator[StochasticLinear]:
     """All :class:`StochasticLinear` layers inside ``module`` (itself included)."""
     return (m for m in module.modules() if isinstance(m, StochasticLinear))
+
+
+@contextmanager
+def sampling_generator(module: nn.Module, generator: torch.Generator | None) -> Iterator[nn.Module]:
+    """Within the block, every stochastic layer of ``module`` draws from ``generator``.
+
+    ``None`` leaves the layers as they are (the global generator unless one is already set). The
+    previous generators are restored on exit, so blocks nest.
+    """
+    if generator is None:
+        yield module
+        return
+    layers = list(stochastic_layers(module))
+    saved = [layer.generator for layer in layers]
+    for layer in layers:
+        layer.generator = generator
+    try:
+        yield module
+    finally:
+        for layer, value in zip(layers, saved):
+            layer.generator = value
 
 
 @contextmanager
