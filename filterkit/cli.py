@@ -74,7 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(demo, batch=32, steps=200)
     demo.set_defaults(plot="results/demo.png", json="results/demo.json")
 
-    cmp = sub.add_parser("compare", help="compare named filters on a built-in task or a dataset file")
+    cmp = sub.add_parser(
+        "compare",
+        help="compare named filters on a built-in task or a dataset file",
+        epilog="Real IMU data: 'compare --task broad --data PATH [--filters ...] [--rate 50]' (see 'compare --task broad --help').",
+    )
     source = cmp.add_mutually_exclusive_group(required=True)
     source.add_argument("--task", choices=sorted(TASKS))
     source.add_argument("--data", metavar="PATH", help="a dataset in filterkit's HDF5 format (learned filters only)")
@@ -163,8 +167,50 @@ def _run_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _is_broad(argv: Sequence[str]) -> bool:
+    """Whether ``argv`` is ``compare --task broad ...`` (the BROAD benchmark has its own options)."""
+    if not argv or argv[0] != "compare":
+        return False
+    rest = list(argv[1:])
+    return "--task=broad" in rest or any(a == "--task" and b == "broad" for a, b in zip(rest, rest[1:]))
+
+
+def _run_broad(argv: Sequence[str]) -> int:
+    """``compare --task broad``: tune/train on BROAD's training trials, print the tables per group."""
+    from .broad.benchmark import FILTERS as BROAD_FILTERS, markdown_tables, run_broad_benchmark, summarize
+
+    parser = argparse.ArgumentParser(prog="python -m filterkit compare --task broad", description="Orientation filters on the BROAD IMU data.")
+    parser.add_argument("--task", choices=["broad"], required=True)
+    parser.add_argument("--data", required=True, metavar="PATH", help="the BROAD data folder (the *.hdf5 trials and trials.json)")
+    parser.add_argument("--filters", default="ekf,ukf,dekf,vqf,gyro", type=lambda t: _names(t, BROAD_FILTERS), help=f"comma-separated, among: {', '.join(BROAD_FILTERS)}")
+    parser.add_argument("--rate", type=float, default=50.0, help="resampling rate in Hz (default: %(default)s)")
+    parser.add_argument("--train-seconds", type=float, default=120.0, help="training budget per learned filter")
+    parser.add_argument("--ensemble-size", type=_positive, default=32)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", metavar="PATH", help="also write the rows and group summaries as JSON")
+    args = parser.parse_args(argv[1:])
+    if not Path(args.data).expanduser().is_dir():
+        raise ValueError(f"--data: expected the BROAD data folder, got {args.data!r}, which is not a directory")
+    rows = run_broad_benchmark(
+        args.data, rate_hz=args.rate, filters=args.filters, train_seconds=args.train_seconds,
+        ensemble_size=args.ensemble_size, seed=args.seed,
+    )
+    print(markdown_tables(rows, split="test"))
+    if args.json:
+        write_json_atomic(args.json, {"rate_hz": args.rate, "seed": args.seed, "summary": summarize(rows), "rows": rows})
+        print(f"\nwrote {args.json}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit status (2 on bad input)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if _is_broad(argv):
+        try:
+            return _run_broad(argv)
+        except (ValueError, FileNotFoundError, NotADirectoryError) as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
     args = build_parser().parse_args(argv)
     try:
         if args.command == "generate":

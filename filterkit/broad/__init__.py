@@ -11,6 +11,11 @@ not part of filterkit; every function takes the path of a local copy.
 * :mod:`.metric` -- :func:`broad_errors`: total / heading / inclination RMSE (degrees).
 * :mod:`.filters` -- the quaternion process model, the accelerometer and magnetometer models,
   :class:`QuaternionEKF` and :class:`QuaternionUKF` (error-state filters) and :func:`tune_noise`.
+* :mod:`.features` -- :func:`disturbance_features`: causal per-sample cues of disturbances.
+* :mod:`.learned` -- :class:`LearnedNoiseEKF` (dEKF with a learned heteroscedastic R) and the
+  parts every learned BROAD filter shares (:class:`NoiseScaleNet`, :func:`training_view`).
+* :mod:`.ensemble` -- :class:`LearnedNoiseEnKF` (dEnKF) and :class:`AttentionGainFilter`.
+* :mod:`.training` -- :func:`train_learned_filter` and :func:`build_learned`.
 * :mod:`.vqf_peer` -- VQF (PyPI ``vqf``) on the same trials.
 * :mod:`.benchmark` -- :func:`run_broad_benchmark` and the command line.
 """
@@ -29,8 +34,12 @@ from .filters import (
     make_quaternion_filter,
     tune_noise,
 )
+from .ensemble import AttentionGainFilter, LearnedNoiseEnKF
+from .features import disturbance_features
+from .learned import LearnedNoiseEKF, LearnedOrientationFilter, NoiseScaleNet, orientation_loss, training_view
 from .loader import ATTRIBUTION, BroadSequences, BroadTrial, list_trials, load_broad, to_sequences
 from .metric import BroadErrors, broad_errors
+from .training import LEARNED, build_learned, train_learned_filter
 
 __all__ = [
     "ATTRIBUTION",
@@ -53,4 +62,15 @@ __all__ = [
     "integrate_gyroscope",
     "make_quaternion_filter",
     "tune_noise",
+    "disturbance_features",
+    "NoiseScaleNet",
+    "LearnedOrientationFilter",
+    "LearnedNoiseEKF",
+    "LearnedNoiseEnKF",
+    "AttentionGainFilter",
+    "training_view",
+    "orientation_loss",
+    "LEARNED",
+    "build_learned",
+    "train_learned_filter",
 ]

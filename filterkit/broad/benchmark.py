@@ -1,11 +1,14 @@
-"""The BROAD benchmark: tune on training trials, score EKF, UKF and VQF on test trials.
+"""The BROAD benchmark: tune/train on training trials, score classical, learned and VQF on test trials.
 
     python -m filterkit.broad.benchmark --data ../shared/data/broad --rate 50 --out broad_results.json
 
 Protocol: all trials are resampled to ``rate_hz``. The noise parameters of the EKF and the UKF are
 tuned by :func:`filterkit.broad.filters.tune_noise` on the training trials only (mean total RMSE
 as objective; the UKF search starts from the EKF's optimum with smaller steps); VQF runs with its
-default parameters. Every filter is then run on every trial and scored with
+default parameters. The learned filters (``dekf``, ``denkf``, ``attention``, see
+:mod:`filterkit.broad.learned` and :mod:`filterkit.broad.ensemble`) start from the EKF's tuned
+parameters and are trained by :func:`filterkit.broad.training.train_learned_filter` on windows of
+the same training trials, each for ``train_seconds`` of wall-clock time. Every filter is then run on every trial and scored with
 :func:`filterkit.broad.metric.broad_errors` (RMSE over the movement phase, after removing the
 heading offset between the IMU's and the motion capture's earth frames). The tables average the
 per-trial RMSE values over the *test* trials of each group. The last column scores without removing
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -26,18 +30,23 @@ from dataclasses import asdict
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from .filters import NoiseParameters, initial_orientation, integrate_gyroscope, make_quaternion_filter, tune_noise
 from .loader import ATTRIBUTION, BroadTrial, load_broad, to_sequences
 from .metric import broad_errors
+from .training import DEFAULT_TRAINING, ENSEMBLE_TRAINING, LEARNED, train_learned_filter
 from .vqf_peer import run_vqf, vqf_available, vqf_version
 
 DEFAULT_TRAIN = (3, 9, 11, 16, 25, 31, 34)
 """Training trials (BROAD numbers): one per kind of motion or disturbance present in the data."""
-FILTERS = ("ekf", "ukf", "vqf", "vqf_offline", "gyro")
+FILTERS = ("ekf", "ukf", *LEARNED, "vqf", "vqf_offline", "gyro")
 LABELS = {
     "ekf": "EKF (multiplicative)",
     "ukf": "UKF (error-state)",
+    "dekf": "dEKF, learned R",
+    "denkf": "dEnKF, learned R",
+    "attention": "attention gain, learned R",
     "vqf": "VQF (online)",
     "vqf_offline": "VQF (offline)",
     "gyro": "gyro only",
@@ -92,6 +101,40 @@ def _row(filter_name: str, trial: BroadTrial, split: str, errors, index: int, ra
     }
 
 
+def _score_rows(name: str, estimate: Tensor, sequences, trials: Sequence[BroadTrial], split_of: Mapping[str, str], seconds: float) -> list[dict]:
+    """One row per trial of the batched ``estimate`` [B, T, 4+] of the filter ``name`` (``sequences`` of ``trials``)."""
+    errors = broad_errors(estimate, sequences.states, sequences.movement, sequences.valid)
+    raw = broad_errors(estimate, sequences.states, sequences.movement, sequences.valid, remove_offset=False)
+    share = seconds / len(trials)
+    return [_row(name, trial, split_of[trial.name], errors, i, sequences.rate_hz, share, raw) for i, trial in enumerate(trials)]
+
+
+def _learned_rows(name: str, train: list[BroadTrial], sequences, trials, split_of, trained: dict, *, params, train_seconds: float,
+                  ensemble_size: int, train_ensemble_size: int, seed: int, checkpoint_root, verbose: bool,
+                  start_error: float) -> list[dict]:
+    """Train the learned filter ``name`` on ``train`` (into ``trained``), score it on ``sequences``."""
+    config = DEFAULT_TRAINING if name == "dekf" else ENSEMBLE_TRAINING
+    config = type(config).from_dict({**config.to_dict(), "max_seconds": float(train_seconds), "progress": verbose})
+    folder = None if checkpoint_root is None else f"{checkpoint_root}/{name}-seed{seed}"
+    options = {"start_error": start_error} if name == "dekf" else {"ensemble_size": train_ensemble_size, "start_error": start_error}
+    # Cut to the shortest training trial: windows must not fall into padding.
+    model, record = train_learned_filter(
+        name, to_sequences(train), params=params, config=config, seed=seed, checkpoint_dir=folder,
+        options=options, start_from=trained.get("dekf") if name != "dekf" else None,
+    )
+    trained[name] = model
+    if name != "dekf":
+        # The learned parts do not depend on the ensemble size: evaluate with more members.
+        model.ensemble_size = record["evaluation_ensemble_size"] = ensemble_size
+    started = time.perf_counter()
+    with torch.no_grad():
+        result = model(sequences.observations, actions=sequences.actions, masks=sequences.masks, generator=torch.Generator().manual_seed(seed))
+    record["evaluation_seconds"] = time.perf_counter() - started
+    rows = _score_rows(name, result.means, sequences, trials, split_of, record["evaluation_seconds"])
+    rows[0]["training"] = record
+    return rows
+
+
 def run_broad_benchmark(
     path,
     *,
@@ -102,7 +145,13 @@ def run_broad_benchmark(
     params: Mapping[str, NoiseParameters] | None = None,
     tune: bool = True,
     tune_steps: Mapping[str, Sequence[float]] | None = None,
+    train_seconds: float = 120.0,
+    ensemble_size: int = 32,
+    train_ensemble_size: int = 16,
+    seed: int = 0,
+    checkpoint_root: str | os.PathLike[str] | None = None,
     verbose: bool = False,
+    start_error: float = 3.0,
 ) -> list[dict]:
     """Tune on ``train_trials``, run ``filters`` on every trial, return one row per (filter, trial).
 
@@ -110,33 +159,55 @@ def run_broad_benchmark(
         path: the BROAD data directory.
         rate_hz: the rate every trial is resampled to.
         train_trials / test_trials: BROAD numbers or names; test defaults to every other trial.
-        filters: among ``"ekf"``, ``"ukf"``, ``"vqf"`` (online), ``"vqf_offline"``, ``"gyro"``.
-        params: given noise parameters per filter (skips tuning that filter).
+        filters: among ``"ekf"``, ``"ukf"``, ``"dekf"``, ``"denkf"``, ``"attention"``, ``"vqf"``
+            (online), ``"vqf_offline"``, ``"gyro"``.
+        params: given noise parameters per filter (skips tuning that filter); the learned
+            filters start from ``params["ekf"]`` (tuned first when the EKF is not listed).
         tune: tune the EKF/UKF (else defaults or ``params``).
         tune_steps: log-step schedules per filter for :func:`tune_noise`.
+        train_seconds: training budget of each learned filter (wall clock).
+        ensemble_size: members of the dEnKF and the attention filter at evaluation.
+        train_ensemble_size: their members while training (a step's cost grows with it). The
+            ensemble filters start from the trained dEKF's learned R when the dEKF runs first.
+        seed: seed of the learned filters' initialisation, training windows and ensemble noise.
+        checkpoint_root: a folder (e.g. ``models/broad``) for the learned filters' checkpoints,
+            one sub-folder per filter; None writes none.
+        start_error: the learned filters' ``start_error`` (training windows start off the truth by
+            that many initial standard deviations; see :class:`~filterkit.broad.learned.LearnedOrientationFilter`).
 
     Rows: ``filter, trial, groups, split ("train"/"test"), rate_hz, total, heading, inclination``
     (RMSE, degrees), ``heading_offset`` (deg), ``scored_samples``, ``seconds`` (run time) and, in
-    the first row of each tuned filter, ``params`` and ``tuning`` (the search history).
+    the first row of each tuned filter, ``params`` and ``tuning`` (the search history), of
+    each learned filter ``training`` (seed, configuration, seconds, losses).
     """
     unknown = [f for f in filters if f not in FILTERS]
     if unknown:
         raise ValueError(f"filters: expected names among {FILTERS}, got {unknown}")
-    trials = load_broad(path, rate_hz=rate_hz)
+    trials = load_broad(path, rate_hz=rate_hz, with_bias=True)
     train, test = _split(trials, train_trials, test_trials)
-    if not train and tune and any(f in ("ekf", "ukf") for f in filters):
+    learned = [f for f in filters if f in LEARNED]
+    if not train and ((tune and any(f in ("ekf", "ukf") for f in filters)) or learned):
         raise ValueError("train_trials: none of them is present in the data")
     everything = train + test
     split_of = {t.name: "train" for t in train} | {t.name: "test" for t in test}
-    sequences = to_sequences(everything, pad=True)
-    train_sequences = to_sequences(train, pad=True) if train else None
+    trained: dict = {}
+    sequences = to_sequences(everything, pad=True, with_bias=False)
+    train_sequences = to_sequences(train, pad=True, with_bias=False) if train else None
     rows: list[dict] = []
     chosen: dict[str, NoiseParameters] = dict(params or {})
     schedules = {"ekf": (0.5, 0.25, 0.125), "ukf": (0.25, 0.125)}
     schedules.update({k: tuple(v) for k, v in (tune_steps or {}).items()})
+    if learned and "ekf" not in chosen and tune and "ekf" not in filters:
+        chosen["ekf"], _ = tune_noise("ekf", train_sequences, steps=schedules["ekf"], rounds_per_step=2, verbose=verbose)
     for name in filters:
         started = time.perf_counter()
-        if name in ("ekf", "ukf"):
+        if name in LEARNED:
+            rows += _learned_rows(
+                name, train, sequences, everything, split_of, trained, params=chosen.get("ekf"), train_seconds=train_seconds, ensemble_size=ensemble_size,
+                train_ensemble_size=train_ensemble_size, seed=seed, checkpoint_root=checkpoint_root, verbose=verbose,
+                start_error=start_error,
+            )
+        elif name in ("ekf", "ukf"):
             history = None
             if name not in chosen and tune:
                 start = chosen.get("ekf") if name == "ukf" else None
@@ -147,11 +218,7 @@ def run_broad_benchmark(
             filt = make_quaternion_filter(name, rate_hz, chosen.get(name))
             with torch.no_grad():
                 result = filt(sequences.observations, actions=sequences.actions, masks=sequences.masks)
-            errors = broad_errors(result.means, sequences.states, sequences.movement, sequences.valid)
-            raw = broad_errors(result.means, sequences.states, sequences.movement, sequences.valid, remove_offset=False)
-            seconds = time.perf_counter() - started
-            for i, trial in enumerate(everything):
-                rows.append(_row(name, trial, split_of[trial.name], errors, i, rate_hz, seconds / len(everything), raw))
+            rows += _score_rows(name, result.means, sequences, everything, split_of, time.perf_counter() - started)
             first = rows[-len(everything)]
             first["params"] = asdict(chosen.get(name) or NoiseParameters())
             first["params"] = {k: float(v) for k, v in first["params"].items()}
@@ -160,11 +227,7 @@ def run_broad_benchmark(
         elif name == "gyro":
             q0, _ = initial_orientation(sequences.observations["acc"], sequences.observations["mag"], steps=int(rate_hz))
             estimate = integrate_gyroscope(sequences.actions, 1.0 / rate_hz, q0)
-            errors = broad_errors(estimate, sequences.states, sequences.movement, sequences.valid)
-            raw = broad_errors(estimate, sequences.states, sequences.movement, sequences.valid, remove_offset=False)
-            seconds = time.perf_counter() - started
-            for i, trial in enumerate(everything):
-                rows.append(_row(name, trial, split_of[trial.name], errors, i, rate_hz, seconds / len(everything), raw))
+            rows += _score_rows(name, estimate, sequences, everything, split_of, time.perf_counter() - started)
         else:
             if not vqf_available():
                 if verbose:

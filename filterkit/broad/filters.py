@@ -664,6 +664,12 @@ class ErrorStateFilter(nn.Module):
         q0, reference = initial_orientation(acc, mag_in, mask=mask, steps=steps)
         batch = q0.shape[0]
         mean = q0 if not self.process.with_bias else torch.cat([q0, torch.zeros(batch, 3, dtype=q0.dtype, device=q0.device)], -1)
+        return Gaussian(mean, self.initial_covariance(q0)), (reference if mag is not None else None)
+
+    def initial_covariance(self, q0: Tensor) -> Tensor:
+        """Error covariance [B, d, d] at orientation ``q0`` [B, 4] from ``initial_std``: tilt, heading
+        (about the earth vertical, seen in the sensor frame) and bias standard deviations."""
+        batch = q0.shape[0]
         tilt, heading, bias = self.initial_std
         k = quat.rotate_inverse(q0, torch.tensor([0.0, 0.0, 1.0], dtype=q0.dtype, device=q0.device).expand(batch, 3))
         kk = k.unsqueeze(-1) * k.unsqueeze(-2)
@@ -672,7 +678,7 @@ class ErrorStateFilter(nn.Module):
         cov[:, :3, :3] = p_theta
         if self.process.with_bias:
             cov[:, 3:, 3:] = bias**2 * _eye(3, q0)
-        return Gaussian(mean, cov), (reference if mag is not None else None)
+        return cov
 
     def forward(
         self,
@@ -682,6 +688,7 @@ class ErrorStateFilter(nn.Module):
         actions: Tensor,
         masks: Mapping[str, Tensor] | None = None,
         noises: Mapping[str, Tensor] | None = None,
+        noise_scales: Mapping[str, Tensor] | None = None,
         mag_reference: Tensor | None = None,
         diagnostics: bool = False,
         keep_covariances: bool = True,
@@ -695,6 +702,9 @@ class ErrorStateFilter(nn.Module):
             actions: gyroscope [B, T, 3]; ``actions[:, t]`` drives the step into t.
             masks: {modality: [B, T] bool}; false skips that update.
             noises: {modality: [B, T, 3, 3]} measurement noise replacing R (learned, heteroscedastic).
+            noise_scales: {modality: [B, T]} positive factors multiplying that modality's R (the
+                sensor's, adaptive or not, or ``noises``): a learned heteroscedastic correction
+                that leaves the classical filter unchanged where it is 1.
             mag_reference: the earth-frame field [B, 3]; default: the sensor's or estimated.
             diagnostics: keep per-step innovations, their covariances and gains.
             keep_covariances: False keeps only the last step's covariance ([B, 1, d, d]; saves
@@ -719,6 +729,10 @@ class ErrorStateFilter(nn.Module):
             for name in observations
         }
         noises = dict(noises or {})
+        scales = dict(noise_scales or {})
+        for name, scale in scales.items():
+            if name not in observations or scale.shape != (batch, steps):
+                raise ValueError(f"noise_scales[{name!r}]: expected an observed modality's [B, T] = [{batch}, {steps}], got {list(scale.shape)}")
         sensors = dict(self.sensors)
         uses_mag = "mag" in observations and "mag" in sensors
         needs_reference = uses_mag and mag_reference is None and getattr(sensors["mag"], "reference", 0) is None
@@ -738,12 +752,12 @@ class ErrorStateFilter(nn.Module):
         self._keep_covariances = bool(keep_covariances)
         try:
             if self.fast and not diagnostics and self._fast_applies(sensors):
-                return self._fast_kalman(observations, actions, masks, noises, nominal, cov, sensors)
-            return self._generic(observations, actions, masks, noises, nominal, cov, sensors, diagnostics)
+                return self._fast_kalman(observations, actions, masks, noises, scales, nominal, cov, sensors)
+            return self._generic(observations, actions, masks, noises, scales, nominal, cov, sensors, diagnostics)
         finally:
             torch.set_num_threads(threads)
 
-    def _generic(self, observations, actions, masks, noises, nominal, cov, sensors, diagnostics) -> FilterResult:
+    def _generic(self, observations, actions, masks, noises, scales, nominal, cov, sensors, diagnostics) -> FilterResult:
         """The step loop with filterkit's prediction and update rules on the error state."""
         batch, steps = actions.shape[:2]
         zeros = torch.zeros(batch, self.error_dim, dtype=nominal.dtype, device=nominal.device)
@@ -770,6 +784,9 @@ class ErrorStateFilter(nn.Module):
                     noise = sensor.observation_noise(nominal, z, self.adaptive)
                 else:
                     noise = None
+                if name in scales:
+                    base = noise if noise is not None else sensor.noise_covariance(nominal)
+                    noise = base * scales[name][:, t, None, None]
                 error_sensor.set(sensor, nominal)
                 out = self.update(
                     Gaussian(zeros, cov),
@@ -811,7 +828,7 @@ class ErrorStateFilter(nn.Module):
             and all(type(m) in (GravityModel, MagneticFieldModel) for m in sensors.values())
         )
 
-    def _fast_kalman(self, observations, actions, masks, noises, nominal, cov, sensors) -> FilterResult:
+    def _fast_kalman(self, observations, actions, masks, noises, scales, nominal, cov, sensors) -> FilterResult:
         """Fused multiplicative EKF: the generic recursion with the models' Jacobians written out.
 
         Per step: ``q <- q * exp((gyr - b) dt)``, ``P <- F P F^T + Q``; per modality (in order):
@@ -840,7 +857,7 @@ class ErrorStateFilter(nn.Module):
         for name, sensor in sensors.items():
             if name not in observations:
                 continue
-            entry = {"name": name, "z": observations[name], "mask": masks[name], "noise": noises.get(name)}
+            entry = {"name": name, "z": observations[name], "mask": masks[name], "noise": noises.get(name), "scale": scales.get(name)}
             entry["var"] = (per_row(sensor.noise, batch) ** 2).expand(batch)
             entry["adapt"] = (per_row(sensor.adapt, batch)).expand(batch) if self.adaptive else None
             if isinstance(sensor, GravityModel):
@@ -891,6 +908,8 @@ class ErrorStateFilter(nn.Module):
                     else:
                         var = entry["var"]
                 noise = entry["noise"][:, t] if entry["noise"] is not None else var[:, None, None] * eye3
+                if entry["scale"] is not None:
+                    noise = noise * entry["scale"][:, t, None, None]
                 residual = z - h
                 p_ht = p[:, :, :3] @ jac.mT  # [B, d, 3]
                 s_mat = symmetrize(jac @ p_ht[:, :3, :] + noise)
