@@ -55,7 +55,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from _timing import count_ops_per_step, cpu_model  # noqa: E402
+from _timing import count_ops_per_step, cpu_model, interleaved  # noqa: E402
 from filterkit.amdf import AlphaMDFConfig, make_latent_filter  # noqa: E402
 from filterkit.atomic import atomic_path, write_json_atomic  # noqa: E402
 from filterkit.beliefs import Gaussian  # noqa: E402
@@ -220,42 +220,6 @@ def contention_probe_us() -> float:
         x.softmax(-1)
         runs.append(time.perf_counter() - start)
     return 1e6 * min(runs)
-
-
-def interleaved(
-    calls: dict[str, Callable[[], object]], steps: int, *, max_rounds: int, min_rounds: int, budget_s: float, warmup: bool = True
-) -> dict[str, dict]:
-    """Per-step times (s) of every call, round-robin, the order reversed every other round.
-
-    One warm-up call each (unless ``warmup`` is false); then rounds until ``max_rounds``, or until the next round (predicted
-    from the last one) would end past ``budget_s`` once ``min_rounds`` are done.
-    """
-    names = list(calls)
-    for name in names if warmup else ():
-        calls[name]()
-    samples: dict[str, list[float]] = {name: [] for name in names}
-    library: dict[str, list[float]] = {name: [] for name in names}
-    start = time.perf_counter()
-    last = 0.0
-    for r in range(max_rounds):
-        if r >= min_rounds and time.perf_counter() - start + last > budget_s:
-            break
-        begin = time.perf_counter()
-        for name in names if r % 2 == 0 else names[::-1]:
-            t0 = time.perf_counter()
-            result = calls[name]()
-            samples[name].append((time.perf_counter() - t0) / steps)
-            library[name].append(float(result.step_time_s))
-        last = time.perf_counter() - begin
-    return {
-        name: {
-            "best_s": min(samples[name]),
-            "median_s": statistics.median(samples[name]),
-            "runs_s": samples[name],
-            "library_step_time_s_best": min(library[name]),
-        }
-        for name in names
-    }
 
 
 def ratio(timings: dict, numerator: str, denominator: str) -> dict | None:
