@@ -81,6 +81,7 @@ def section(rows: list[dict], *, command: str, seconds: float, ensemble_size: in
     and, given ``others`` (saved runs with other seeds), the seed table."""
     learned = {r["filter"]: r["training"] for r in rows if "training" in r}
     budget = "; ".join(f"{LABELS[k]}: {v['steps']} optimiser steps in {v['seconds']:.0f} s" for k, v in learned.items())
+    start_error = next((v["model"].get("start_error", 0.0) for v in learned.values()), 0.0)
     test = sorted({r["trial"] for r in rows if r["split"] == "test"})
     head = [
         "## Orientation estimation on real IMU data (BROAD)",
@@ -92,7 +93,10 @@ def section(rows: list[dict], *, command: str, seconds: float, ensemble_size: in
         "search on the training trials' mean total RMSE; the learned filters start from the tuned EKF "
         "and learn R per step and modality from disturbance features (dEKF, dEnKF) and, for the "
         f"attention gain, a per-dimension trust weight ({budget}; the ensemble filters start from the trained "
-        f"dEKF's learned R, train with 16 members and run with {ensemble_size}). VQF runs with its default "
+        f"dEKF's learned R, train with 16 members and run with {ensemble_size}; training windows of 10 s, 5 s for "
+        f"the ensemble filters, start {start_error:g} initial standard deviations off the true orientation, "
+        "so that the learned R must let the sensors pull a wrong start back). With `--params` the EKF/UKF "
+        "parameters come from the tuning run (`benchmarks/results/broad_tuning.json`). VQF runs with its default "
         "parameters. Lower is better; every filter sees the same resampled data. The tables are one seed and "
         "one split; with so few training steps the learned filters move by a few tenths of a degree from "
         "seed to seed (see the seed table at the end when other seeds were run).",
