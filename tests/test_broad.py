@@ -20,15 +20,12 @@ from scipy.spatial.transform import Rotation, Slerp
 from filterkit import Filter, KalmanUpdate
 from filterkit.beliefs import Gaussian
 from filterkit.broad import quaternion as Q
-from filterkit.broad.filters import (
+from filterkit.broad.filters import ErrorStateProcess, ErrorStateSensor, QuaternionEKF, QuaternionUKF
+from filterkit.broad.models import (
     TUNED_50HZ,
-    ErrorStateProcess,
-    ErrorStateSensor,
     GravityModel,
     MagneticFieldModel,
-    QuaternionEKF,
     QuaternionProcessModel,
-    QuaternionUKF,
     initial_orientation,
     integrate_gyroscope,
 )

@@ -9,8 +9,10 @@ not part of filterkit; every function takes the path of a local copy.
   observations ``acc`` and ``mag``).
 * :mod:`.quaternion` -- small torch quaternion toolbox (w, x, y, z).
 * :mod:`.metric` -- :func:`broad_errors`: total / heading / inclination RMSE (degrees).
-* :mod:`.filters` -- the quaternion process model, the accelerometer and magnetometer models,
-  :class:`QuaternionEKF` and :class:`QuaternionUKF` (error-state filters) and :func:`tune_noise`.
+* :mod:`.models` -- the quaternion process model, the accelerometer and magnetometer models,
+  :class:`NoiseParameters`, :func:`initial_orientation` and :func:`integrate_gyroscope`.
+* :mod:`.filters` -- :class:`QuaternionEKF` and :class:`QuaternionUKF` (error-state filters).
+* :mod:`.tuning` -- :func:`tune_noise`: the noise parameters from training trials.
 * :mod:`.features` -- :func:`disturbance_features`: causal per-sample cues of disturbances.
 * :mod:`.learned` -- :class:`LearnedNoiseEKF` (dEKF with a learned heteroscedastic R) and the
   parts every learned BROAD filter shares (:class:`NoiseScaleNet`, :func:`training_view`).
@@ -20,20 +22,17 @@ not part of filterkit; every function takes the path of a local copy.
 * :mod:`.benchmark` -- :func:`run_broad_benchmark` and the command line.
 """
 
-from .filters import (
+from .filters import ErrorStateFilter, QuaternionEKF, QuaternionUKF, make_quaternion_filter
+from .models import (
     TUNED_50HZ,
-    ErrorStateFilter,
     GravityModel,
     MagneticFieldModel,
     NoiseParameters,
-    QuaternionEKF,
     QuaternionProcessModel,
-    QuaternionUKF,
     initial_orientation,
     integrate_gyroscope,
-    make_quaternion_filter,
-    tune_noise,
 )
+from .tuning import tune_noise
 from .ensemble import AttentionGainFilter, LearnedNoiseEnKF
 from .features import disturbance_features
 from .learned import LearnedNoiseEKF, LearnedOrientationFilter, NoiseScaleNet, orientation_loss, training_view

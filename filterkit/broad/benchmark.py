@@ -3,7 +3,7 @@
     python -m filterkit.broad.benchmark --data ../shared/data/broad --rate 50 --out broad_results.json
 
 Protocol: all trials are resampled to ``rate_hz``. The noise parameters of the EKF and the UKF are
-tuned by :func:`filterkit.broad.filters.tune_noise` on the training trials only (mean total RMSE
+tuned by :func:`filterkit.broad.tuning.tune_noise` on the training trials only (mean total RMSE
 as objective; the UKF search starts from the EKF's optimum with smaller steps); VQF runs with its
 default parameters. The learned filters (``dekf``, ``denkf``, ``attention``, see
 :mod:`filterkit.broad.learned` and :mod:`filterkit.broad.ensemble`) start from the EKF's tuned
@@ -32,7 +32,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .filters import NoiseParameters, initial_orientation, integrate_gyroscope, make_quaternion_filter, tune_noise
+from .filters import make_quaternion_filter
+from .models import NoiseParameters, initial_orientation, integrate_gyroscope
+from .tuning import tune_noise
 from .loader import ATTRIBUTION, BroadTrial, load_broad, to_sequences
 from .metric import broad_errors
 from .training import DEFAULT_TRAINING, ENSEMBLE_TRAINING, LEARNED, train_learned_filter

@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from .._checks import check_tensor
-from .filters import GRAVITY
+from .models import GRAVITY
 
 FEATURE_NAMES = ("acc_norm", "acc_norm_avg", "gyro_norm", "mag_norm", "mag_norm_avg", "dip", "dip_avg")
 FEATURE_UNITS = (1.0, 1.0, 1.0, 5.0, 5.0, 5.0, 5.0)  # m/s², m/s², rad/s, µT, µT, deg, deg
@@ -65,7 +65,7 @@ def disturbance_features(
         observations: {"acc": [B, T, 3] (m/s²), "mag": [B, T, 3] (µT)}.
         actions: gyroscope [B, T, 3] (rad/s).
         reference: the earth-frame magnetic field [B, 3] (µT) of each sequence, e.g. from
-            :func:`~filterkit.broad.filters.initial_orientation`.
+            :func:`~filterkit.broad.models.initial_orientation`.
         rate_hz: sampling rate (for the running windows).
         window_s: length of the running windows in seconds.
     """

@@ -38,7 +38,8 @@ from ..result import FilterResult
 from ..sequences import Sequences
 from . import quaternion as quat
 from .features import FEATURE_COUNT, disturbance_features
-from .filters import NoiseParameters, QuaternionEKF
+from .filters import QuaternionEKF
+from .models import NoiseParameters
 from .loader import BroadSequences
 
 MODALITIES = ("acc", "mag")

@@ -14,7 +14,7 @@ import time
 import torch
 
 from ..training import TrainConfig, Trainer
-from .filters import NoiseParameters
+from .models import NoiseParameters
 from .loader import BroadSequences
 from .learned import LearnedNoiseEKF, LearnedOrientationFilter, training_view
 
