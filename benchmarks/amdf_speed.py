@@ -461,14 +461,18 @@ def suggested_fixes(results: dict) -> list[str]:
         "choice the design allows)" + measured("amdf-imu[dropout]") + ": one random number per row and input "
         "instead of Flipout's signs for inputs and outputs plus a matrix product for the perturbation.",
     ]
+    floor = rows.get(("amdf-imu[none]", batch), {}).get("ratio_to_dekf")
+    verdict = (
+        "below the target: what stands between is the sampling, Flipout's random draws and its second matrix product per layer"
+        if floor is not None and floor <= TARGETS["amdf_vs_dekf"]["paper_ratio"]
+        else "above the target even before sampling: the dEKF does its work on B rows (8 B inside its Jacobian), α-MDF on E B"
+    )
     fixes.append(
-        "The floor without any sampling (`stochastic=None`)" + measured("amdf-imu[none]") + " is the transformer "
-        "process model on B·E rows of N + 1 = 4 tokens, plus the gain. Left: the state tokens of the window are "
-        "re-embedded every step (the N - 1 older embeddings could be cached if the embedding were deterministic), "
-        "`copy_` from the window permute [B, N, E, d] -> [B·E, N, d] and the `torch.cat` of `WindowedEnsemble.push` "
-        "(a member-major window would remove them), and the gain's key `sort` over the members (small rows are a "
-        "slow CPU path). The dEKF does its work on B rows (8 B inside the autodiff Jacobian), α-MDF on E B = 16 B, "
-        "so at B = 32 the paper's ratio needs that gap closed, not only the sampling overhead."
+        "The floor without any sampling (`stochastic=None`)" + measured("amdf-imu[none]") + f" is {verdict}. "
+        "Left in the floor: the state tokens of the window are re-embedded every step (the N - 1 older embeddings "
+        "could be cached if the embedding were deterministic), `copy_` from the window permute [B, N, E, d] -> "
+        "[B·E, N, d] and the `torch.cat` of `WindowedEnsemble.push` (a member-major window would remove them), and "
+        "the gain's key `sort` over the members (small rows are a slow CPU path)."
     )
     return fixes
 
@@ -532,6 +536,14 @@ def render_docs(results: dict) -> str:
             else:
                 verdict = "**unclear**: the passes disagree (see the contention note)"
             lines.append(f"| {target['label']} | {batch} | {cells[0]} | {cells[1]} | <= {target['paper_ratio']:.2f} | {verdict} |")
+    lines += [
+        "",
+        "The paper does not give a batch size; filtering one robot online, as it does, is batch 1. Batch 32 "
+        "(many sequences at once, as in evaluation or training) is measured too: α-MDF's work grows with the "
+        "B·E rows of its ensemble (E = 16), the dEKF's with B (times 8 inside its autodiff Jacobian), so per-call "
+        "overhead hides the difference at batch 1 and arithmetic and random draws show it at batch 32 (the "
+        "what-ifs below say how much of it is sampling).",
+    ]
     if m.get("contended"):
         lines += [
             "",
