@@ -118,7 +118,7 @@ def _learned_rows(name: str, train: list[BroadTrial], sequences, trials, split_o
     config = DEFAULT_TRAINING if name == "dekf" else ENSEMBLE_TRAINING
     config = type(config).from_dict({**config.to_dict(), "max_seconds": float(train_seconds), "progress": verbose})
     folder = None if checkpoint_root is None else f"{checkpoint_root}/{name}-seed{seed}"
-    options = {"start_error": start_error} if name == "dekf" else {"ensemble_size": train_ensemble_size, "start_error": start_error}
+    options = {"start_error": start_error} | ({} if name == "dekf" else {"ensemble_size": train_ensemble_size})
     # Cut to the shortest training trial: windows must not fall into padding.
     model, record = train_learned_filter(
         name, to_sequences(train), params=params, config=config, seed=seed, checkpoint_dir=folder,

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from .._checks import check_positive_int
+from .._checks import check_indices, check_positive_int
 
 
 class AngleFeatures(nn.Module):
@@ -26,10 +26,7 @@ class AngleFeatures(nn.Module):
     def __init__(self, state_dim: int, angles: Sequence[int] = ()) -> None:
         super().__init__()
         self.state_dim = check_positive_int("state_dim", state_dim)
-        angles = tuple(int(i) for i in angles)
-        if len(set(angles)) != len(angles) or any(not 0 <= i < state_dim for i in angles):
-            raise ValueError(f"angles: expected distinct state indices in [0, {state_dim}), got {list(angles)}")
-        self.angles = angles
+        self.angles = angles = check_indices("angles", angles, state_dim)
         self.register_buffer("_angle_index", torch.tensor(angles, dtype=torch.long), persistent=False)
         others = [i for i in range(state_dim) if i not in angles]
         self.register_buffer("_other_index", torch.tensor(others, dtype=torch.long), persistent=False)

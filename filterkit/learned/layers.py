@@ -242,6 +242,21 @@ def stochastic_layers(module: nn.Module) -> Iterator[StochasticLinear]:
 
 
 @contextmanager
+def _layers_set(module: nn.Module, name: str, value: object) -> Iterator[nn.Module]:
+    """Within the block, attribute ``name`` of every stochastic layer of ``module`` is ``value``;
+    the previous values are restored on exit, so blocks nest."""
+    layers = list(stochastic_layers(module))
+    saved = [getattr(layer, name) for layer in layers]
+    for layer in layers:
+        setattr(layer, name, value)
+    try:
+        yield module
+    finally:
+        for layer, previous in zip(layers, saved):
+            setattr(layer, name, previous)
+
+
+@contextmanager
 def sampling_generator(module: nn.Module, generator: torch.Generator | None) -> Iterator[nn.Module]:
     """Within the block, every stochastic layer of ``module`` draws from ``generator``.
 
@@ -251,15 +266,8 @@ def sampling_generator(module: nn.Module, generator: torch.Generator | None) -> 
     if generator is None:
         yield module
         return
-    layers = list(stochastic_layers(module))
-    saved = [layer.generator for layer in layers]
-    for layer in layers:
-        layer.generator = generator
-    try:
+    with _layers_set(module, "generator", generator):
         yield module
-    finally:
-        for layer, value in zip(layers, saved):
-            layer.generator = value
 
 
 @contextmanager
@@ -268,12 +276,5 @@ def deterministic(module: nn.Module, enabled: bool = True) -> Iterator[nn.Module
 
     The previous settings are restored on exit, so blocks nest. ``enabled=False`` forces sampling.
     """
-    layers = list(stochastic_layers(module))
-    saved = [layer.deterministic for layer in layers]
-    for layer in layers:
-        layer.deterministic = enabled
-    try:
+    with _layers_set(module, "deterministic", enabled):
         yield module
-    finally:
-        for layer, value in zip(layers, saved):
-            layer.deterministic = value

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .._checks import check_positive_int, check_tensor
+from .._checks import check_indices, check_positive_int, check_tensor
 from ..beliefs import Gaussian
 from ..models.base import MeasurementModel, ProcessModel
 from ..sequences import Sequences
@@ -70,9 +70,7 @@ class Task:
 
     def __post_init__(self) -> None:
         dim = self.process_model.state_dim
-        self.angles = tuple(int(i) for i in self.angles)
-        if len(set(self.angles)) != len(self.angles) or any(not 0 <= i < dim for i in self.angles):
-            raise ValueError(f"angles: expected distinct state indices in [0, {dim}), got {list(self.angles)}")
+        self.angles = check_indices("angles", self.angles, dim)
         if not self.sensors:
             raise ValueError("sensors: expected at least one measurement model, got none")
         for modality, sensor in self.sensors.items():
