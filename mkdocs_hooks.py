@@ -61,11 +61,15 @@ def on_config(config: Any) -> Any:
 def on_files(files: Files, config: Any) -> Files:
     """Add every notebooks/*.ipynb to the site's files (under notebooks/, outside docs/)."""
     for nb in _notebooks():
-        files.append(File(f"{TUTORIALS}/{nb.name}", str(ROOT), config.site_dir, config.use_directory_urls))
+        files.append(
+            File(f"{TUTORIALS}/{nb.name}", str(ROOT), config.site_dir, config.use_directory_urls)
+        )
     return files
 
 
-_ROLE = re.compile(r":(?:py:)?(?:class|meth|func|attr|mod|data|exc|obj):`(~?)([A-Za-z_][\w.]*)(\(\))?`")
+_ROLE = re.compile(
+    r":(?:py:)?(?:class|meth|func|attr|mod|data|exc|obj):`(~?)([A-Za-z_][\w.]*)(\(\))?`"
+)
 
 
 class SphinxRoles(griffe.Extension):

@@ -36,7 +36,13 @@ def count_ops_per_step(fn: Callable[[], object], steps: int) -> float:
 
 
 def interleaved(
-    calls: dict[str, Callable[[], object]], steps: int, *, max_rounds: int, min_rounds: int, budget_s: float, warmup: bool = True
+    calls: dict[str, Callable[[], object]],
+    steps: int,
+    *,
+    max_rounds: int,
+    min_rounds: int,
+    budget_s: float,
+    warmup: bool = True,
 ) -> dict[str, dict]:
     """Per-step times (s) of every call, round-robin, the order reversed every other round.
 

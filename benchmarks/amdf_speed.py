@@ -56,6 +56,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from _timing import count_ops_per_step, cpu_model, interleaved  # noqa: E402
+
 from filterkit.amdf import AlphaMDFConfig, make_latent_filter  # noqa: E402
 from filterkit.atomic import atomic_path, write_json_atomic  # noqa: E402
 from filterkit.beliefs import Gaussian  # noqa: E402
@@ -91,15 +92,30 @@ TARGETS = {
 CONTEXT_RATIOS = {  # reported beside the targets, not judged
     "dpf_vs_dekf": ("dpf", "dekf", PAPER_S["dpf"] / PAPER_S["dekf"], "DPF / dEKF"),
     "denkf_vs_dekf": ("denkf", "dekf", None, "dEnKF / dEKF"),
-    "three_images_vs_one": ("amdf-3img", "amdf-imu", PAPER_S["amdf-3"] / PAPER_S["amdf-imu"], "α-MDF 3 modalities (64x64 images) / 1 modality"),
+    "three_images_vs_one": (
+        "amdf-3img",
+        "amdf-imu",
+        PAPER_S["amdf-3"] / PAPER_S["amdf-imu"],
+        "α-MDF 3 modalities (64x64 images) / 1 modality",
+    ),
 }
-PAPER_ROW = {"dekf": "dekf", "dpf": "dpf", "amdf-imu": "amdf-imu", "amdf-3vec": "amdf-3", "amdf-3img": "amdf-3"}
+PAPER_ROW = {
+    "dekf": "dekf",
+    "dpf": "dpf",
+    "amdf-imu": "amdf-imu",
+    "amdf-3vec": "amdf-3",
+    "amdf-3img": "amdf-3",
+}
 
 MAIN = ("dekf", "dpf", "denkf", "amdf-imu", "amdf-3vec", "amdf-3img")
 MODALITY_SETS = {
     "amdf-imu": {"imu": IMU_DIM},
     "amdf-3vec": {"imu": IMU_DIM, "rgb": FEATURE_DIM, "depth": FEATURE_DIM},
-    "amdf-3img": {"imu": IMU_DIM, "rgb": [3, IMAGE_SIZE, IMAGE_SIZE], "depth": [1, IMAGE_SIZE, IMAGE_SIZE]},
+    "amdf-3img": {
+        "imu": IMU_DIM,
+        "rgb": [3, IMAGE_SIZE, IMAGE_SIZE],
+        "depth": [1, IMAGE_SIZE, IMAGE_SIZE],
+    },
 }
 LABELS = {
     "dekf": "dEKF (IMU)",
@@ -152,14 +168,25 @@ def build_models(seed: int, variants: bool) -> dict[str, dict]:
         flt = build_learned_filter(name, setup).eval()
         models[name] = {"model": flt, "kind": "learned", "modalities": {"imu": IMU_DIM}}
     for name, modalities in MODALITY_SETS.items():
-        model = make_latent_filter("amdf", AlphaMDFConfig.cpu(STATE_DIM, modalities, ACTION_DIM)).eval()
+        model = make_latent_filter(
+            "amdf", AlphaMDFConfig.cpu(STATE_DIM, modalities, ACTION_DIM)
+        ).eval()
         models[name] = {"model": model, "kind": "amdf", "modalities": modalities}
     for entry in models.values():
-        entry["params"] = {"whole": count_parameters(entry["model"]), "process_model": count_parameters(entry["model"].process_model)}
+        entry["params"] = {
+            "whole": count_parameters(entry["model"]),
+            "process_model": count_parameters(entry["model"].process_model),
+        }
     if variants:
         for key, stochastic in (("amdf-imu[dropout]", "dropout"), ("amdf-imu[none]", None)):
-            config = AlphaMDFConfig.cpu(STATE_DIM, MODALITY_SETS["amdf-imu"], ACTION_DIM, stochastic=stochastic)
-            models[key] = {"model": make_latent_filter("amdf", config).eval(), "kind": "amdf", "modalities": MODALITY_SETS["amdf-imu"]}
+            config = AlphaMDFConfig.cpu(
+                STATE_DIM, MODALITY_SETS["amdf-imu"], ACTION_DIM, stochastic=stochastic
+            )
+            models[key] = {
+                "model": make_latent_filter("amdf", config).eval(),
+                "kind": "amdf",
+                "modalities": MODALITY_SETS["amdf-imu"],
+            }
     return models
 
 
@@ -192,7 +219,9 @@ def make_call(entry: dict, inputs: dict) -> Callable[[], object]:
         return call
     observations = {}
     for name, spec in entry["modalities"].items():
-        observations[name] = inputs[name if name == "imu" else f"{name}_{'img' if isinstance(spec, list) else 'vec'}"]
+        observations[name] = inputs[
+            name if name == "imu" else f"{name}_{'img' if isinstance(spec, list) else 'vec'}"
+        ]
     initial_states = inputs["initial_states"]
 
     def call():
@@ -252,11 +281,20 @@ def profile_ops(call: Callable[[], object], top: int = 10) -> dict:
         if best is None or total < best[1]:
             best = (averages, total)
     averages, total = best
-    events = sorted((e for e in averages if e.key.startswith("aten::")), key=lambda e: e.self_cpu_time_total, reverse=True)
+    events = sorted(
+        (e for e in averages if e.key.startswith("aten::")),
+        key=lambda e: e.self_cpu_time_total,
+        reverse=True,
+    )
     return {
         "total_self_cpu_ms": total / 1e3,
         "top": [
-            {"op": e.key, "self_cpu_ms": e.self_cpu_time_total / 1e3, "share": e.self_cpu_time_total / total, "calls": e.count}
+            {
+                "op": e.key,
+                "self_cpu_ms": e.self_cpu_time_total / 1e3,
+                "share": e.self_cpu_time_total / total,
+                "calls": e.count,
+            }
             for e in events[:top]
         ],
     }
@@ -281,7 +319,11 @@ def module_groups(entry: dict) -> dict[str, list[torch.nn.Module]]:
         }
     flt = model.filter
     # LearnedSensor.encode calls its parts directly (not through __call__): hook the parts.
-    encoder_parts = [part for sensor in flt.encoders.values() for part in (*sensor.encoder.children(), sensor.noise)]
+    encoder_parts = [
+        part
+        for sensor in flt.encoders.values()
+        for part in (*sensor.encoder.children(), sensor.noise)
+    ]
     return {
         "encoders": encoder_parts,
         "prediction (process model + Jacobian)": [flt.prediction],
@@ -342,12 +384,22 @@ def module_breakdown(entry: dict, call: Callable[[], object], repeats: int = 2) 
 
 
 def run_batch(
-    models: dict, batch: int, steps: int, *, seed: int, max_rounds: int, min_rounds: int, budget_s: float, count_ops: bool,
+    models: dict,
+    batch: int,
+    steps: int,
+    *,
+    seed: int,
+    max_rounds: int,
+    min_rounds: int,
+    budget_s: float,
+    count_ops: bool,
     warmup: bool = True,
 ) -> dict:
     inputs = make_inputs(batch, steps, seed + batch)
     calls = {name: make_call(models[name], inputs) for name in MAIN}
-    timings = interleaved(calls, steps, max_rounds=max_rounds, min_rounds=min_rounds, budget_s=budget_s, warmup=warmup)
+    timings = interleaved(
+        calls, steps, max_rounds=max_rounds, min_rounds=min_rounds, budget_s=budget_s, warmup=warmup
+    )
     section: dict = {
         "batch": batch,
         "steps": steps,
@@ -358,14 +410,27 @@ def run_batch(
     }
     for key, t in TARGETS.items():
         r = ratio(timings, t["numerator"], t["denominator"])
-        section["targets"][key] = {**t, "ratios": r, "ratio": r["best_over_best"], "met": r["best_over_best"] <= t["paper_ratio"]}
+        section["targets"][key] = {
+            **t,
+            "ratios": r,
+            "ratio": r["best_over_best"],
+            "met": r["best_over_best"] <= t["paper_ratio"],
+        }
     for key, (num, den, paper, label) in CONTEXT_RATIOS.items():
-        section["context"][key] = {"numerator": num, "denominator": den, "paper_ratio": paper, "label": label, "ratios": ratio(timings, num, den)}
+        section["context"][key] = {
+            "numerator": num,
+            "denominator": den,
+            "paper_ratio": paper,
+            "label": label,
+            "ratios": ratio(timings, num, den),
+        }
     if count_ops:
         section["ops_per_step"] = {name: count_ops_per_step(calls[name], steps) for name in MAIN}
     for name in MAIN:
         t = timings[name]
-        log(f"  B={batch:<3d} {name:<10s} best {t['best_s'] * 1e3:8.2f} ms/step  median {t['median_s'] * 1e3:8.2f}  ({section['rounds']} rounds)")
+        log(
+            f"  B={batch:<3d} {name:<10s} best {t['best_s'] * 1e3:8.2f} ms/step  median {t['median_s'] * 1e3:8.2f}  ({section['rounds']} rounds)"
+        )
     return section
 
 
@@ -378,12 +443,26 @@ def run_what_ifs(models: dict, batch: int, steps: int, *, seed: int, budget_s: f
     rows = []
     for name in names[1:]:
         t = timings[name]
-        row = {"name": name, "label": LABELS[name], "best_s": t["best_s"], "median_s": t["median_s"], "ratio_to_dekf": t["best_s"] / dekf}
+        row = {
+            "name": name,
+            "label": LABELS[name],
+            "best_s": t["best_s"],
+            "median_s": t["median_s"],
+            "ratio_to_dekf": t["best_s"] / dekf,
+        }
         if name == "amdf-3vec":
             row["ratio_to_one_modality"] = t["best_s"] / timings["amdf-imu"]["best_s"]
         rows.append(row)
-        log(f"  what-if B={batch} {name:<22s} {t['best_s'] * 1e3:8.2f} ms/step  {t['best_s'] / dekf:.2f}x dEKF")
-    return {"batch": batch, "steps": steps, "rounds": len(timings["dekf"]["runs_s"]), "dekf_best_s": dekf, "rows": rows}
+        log(
+            f"  what-if B={batch} {name:<22s} {t['best_s'] * 1e3:8.2f} ms/step  {t['best_s'] / dekf:.2f}x dEKF"
+        )
+    return {
+        "batch": batch,
+        "steps": steps,
+        "rounds": len(timings["dekf"]["runs_s"]),
+        "dekf_best_s": dekf,
+        "rows": rows,
+    }
 
 
 def machine_info() -> dict:
@@ -428,7 +507,8 @@ def summarise(results: dict) -> list[str]:
         ):
             parts.append(f"{text} {rows[name]['ratio_to_dekf']:.2f}")
         sentence = (
-            f"What-ifs at {section['threads']} thread(s), B = {section['batch']}: α-MDF / dEKF " + ", ".join(parts)
+            f"What-ifs at {section['threads']} thread(s), B = {section['batch']}: α-MDF / dEKF "
+            + ", ".join(parts)
             + f" (target {TARGETS['amdf_vs_dekf']['paper_ratio']:.2f})"
         )
         three = rows.get("amdf-3vec")
@@ -458,7 +538,9 @@ def suggested_fixes(results: dict) -> list[str]:
 
     fixes = [
         "MC dropout instead of Flipout for the CPU preset (`AlphaMDFConfig.cpu(..., stochastic='dropout')`, a config "
-        "choice the design allows)" + measured("amdf-imu[dropout]") + ": one random number per row and input "
+        "choice the design allows)"
+        + measured("amdf-imu[dropout]")
+        + ": one random number per row and input "
         "instead of Flipout's signs for inputs and outputs plus a matrix product for the perturbation.",
     ]
     floor = rows.get(("amdf-imu[none]", batch), {}).get("ratio_to_dekf")
@@ -468,7 +550,9 @@ def suggested_fixes(results: dict) -> list[str]:
         else "above the target even before sampling: the dEKF does its work on B rows (8 B inside its Jacobian), α-MDF on E B"
     )
     fixes.append(
-        "The floor without any sampling (`stochastic=None`)" + measured("amdf-imu[none]") + f" is {verdict}. "
+        "The floor without any sampling (`stochastic=None`)"
+        + measured("amdf-imu[none]")
+        + f" is {verdict}. "
         "Left in the floor: the state tokens of the window are re-embedded every step (the N - 1 older embeddings "
         "could be cached if the embedding were deterministic), `copy_` from the window permute [B, N, E, d] -> "
         "[B·E, N, d] and the `torch.cat` of `WindowedEnsemble.push` (a member-major window would remove them), and "
@@ -535,7 +619,9 @@ def render_docs(results: dict) -> str:
                 verdict = "**not met**"
             else:
                 verdict = "**unclear**: the passes disagree (see the contention note)"
-            lines.append(f"| {target['label']} | {batch} | {cells[0]} | {cells[1]} | <= {target['paper_ratio']:.2f} | {verdict} |")
+            lines.append(
+                f"| {target['label']} | {batch} | {cells[0]} | {cells[1]} | <= {target['paper_ratio']:.2f} | {verdict} |"
+            )
     lines += [
         "",
         "The paper does not give a batch size; filtering one robot online, as it does, is batch 1. Batch 32 "
@@ -574,7 +660,11 @@ def render_docs(results: dict) -> str:
                     f"{'-' if paper is None else f'{paper:.3f}'} | {_x(None if paper is None else paper / PAPER_S['dekf'])} | "
                     f"{'-' if ops is None else f'{ops:.0f}'} |"
                 )
-            lines += ["", "| ratio | best / best | median / median | paper | target |", "|---|---|---|---|---|"]
+            lines += [
+                "",
+                "| ratio | best / best | median / median | paper | target |",
+                "|---|---|---|---|---|",
+            ]
             for target in section["targets"].values():
                 r = target["ratios"]
                 lines.append(
@@ -583,7 +673,9 @@ def render_docs(results: dict) -> str:
                 )
             for ctx in section["context"].values():
                 r = ctx["ratios"]
-                lines.append(f"| {ctx['label']} | {r['best_over_best']:.2f} | {r['median_over_median']:.2f} | {_x(ctx['paper_ratio'])} | (context) |")
+                lines.append(
+                    f"| {ctx['label']} | {r['best_over_best']:.2f} | {r['median_over_median']:.2f} | {_x(ctx['paper_ratio'])} | (context) |"
+                )
             lines.append("")
     lines += [
         "Model sizes (parameters; a Flipout layer holds a mean and a scale per weight, 'mean weights' leaves the scales out):",
@@ -598,7 +690,12 @@ def render_docs(results: dict) -> str:
         )
     lines.append("")
     if results.get("profile"):
-        lines += ["### Where the time goes", "", f"Profiled at {results['profile_threads']} thread (no waits on descheduled threads in the numbers).", ""]
+        lines += [
+            "### Where the time goes",
+            "",
+            f"Profiled at {results['profile_threads']} thread (no waits on descheduled threads in the numbers).",
+            "",
+        ]
         for prof in results["profile"].values():
             shares = ", ".join(f"{k} {100 * v:.0f}%" for k, v in prof["modules"]["shares"].items())
             lines += [
@@ -635,7 +732,11 @@ def render_docs(results: dict) -> str:
         lines += ["### Findings", ""] + [f"- {f}" for f in results["findings"]] + [""]
     fixes = suggested_fixes(results)
     if fixes:
-        lines += ["### What would close the rest (not made here)", ""] + [f"{i}. {f}" for i, f in enumerate(fixes, 1)] + [""]
+        lines += (
+            ["### What would close the rest (not made here)", ""]
+            + [f"{i}. {f}" for i, f in enumerate(fixes, 1)]
+            + [""]
+        )
     if results.get("skipped"):
         lines += ["Skipped for the time budget: " + "; ".join(results["skipped"]) + ".", ""]
     lines += [
@@ -684,14 +785,26 @@ def write_text_atomic(path: Path, text: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--budget-s", type=float, default=130.0, help="wall-clock budget of the whole run (s)")
-    parser.add_argument("--rounds", type=int, default=7, help="interleaved rounds per batch size (at most)")
+    parser.add_argument(
+        "--budget-s", type=float, default=130.0, help="wall-clock budget of the whole run (s)"
+    )
+    parser.add_argument(
+        "--rounds", type=int, default=7, help="interleaved rounds per batch size (at most)"
+    )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--quick", action="store_true", help="2 rounds, the 2-thread pass only, no profile or what-ifs")
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="2 rounds, the 2-thread pass only, no profile or what-ifs",
+    )
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     parser.add_argument("--docs", type=Path, default=DEFAULT_DOCS)
     parser.add_argument("--no-docs", action="store_true")
-    parser.add_argument("--docs-only", action="store_true", help="render --docs from the saved --json, timing nothing")
+    parser.add_argument(
+        "--docs-only",
+        action="store_true",
+        help="render --docs from the saved --json, timing nothing",
+    )
     args = parser.parse_args(argv)
     if args.docs_only:
         import json
@@ -707,7 +820,9 @@ def main(argv: list[str] | None = None) -> int:
         "machine": machine_info(),
         "dtype": "float32",
         "paper_s_per_step": PAPER_S,
-        "targets": {k: {"label": t["label"], "paper_ratio": t["paper_ratio"]} for k, t in TARGETS.items()},
+        "targets": {
+            k: {"label": t["label"], "paper_ratio": t["paper_ratio"]} for k, t in TARGETS.items()
+        },
         "dekf_hidden": list(DEKF_HIDDEN),
         "passes": {},
         "skipped": [],
@@ -723,23 +838,42 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(threads)
         log(f"pass: torch.set_num_threads({threads})")
         pass_start = deadline.elapsed()
-        pass_budget = (0.2 * args.budget_s) if threads == 1 and not args.quick else deadline.left() - reserve
+        pass_budget = (
+            (0.2 * args.budget_s) if threads == 1 and not args.quick else deadline.left() - reserve
+        )
         batches = {}
         for batch, steps in BATCHES:
             spent = deadline.elapsed() - pass_start
             budget = max(0.0, pass_budget * (0.3 if batch == 1 else 1.0) - spent)
             batches[f"B{batch}"] = run_batch(
-                models, batch, steps, seed=args.seed, max_rounds=rounds, budget_s=budget,
+                models,
+                batch,
+                steps,
+                seed=args.seed,
+                max_rounds=rounds,
+                budget_s=budget,
                 min_rounds=min(rounds, 3 if batch == 1 else 2),
                 count_ops=(threads == 1 and batch == 1 and not args.quick),
                 # The first pass warmed every model up; only the new thread pool needs it, at B = 1.
                 warmup=(threads == thread_passes[0] or batch == 1),
             )
-        results["passes"][str(threads)] = {"threads": threads, "batches": batches, "wall_s": deadline.elapsed() - pass_start}
-    results["passes"] = dict(sorted(results["passes"].items(), key=lambda kv: int(kv[0]) != STATED_THREADS))
+        results["passes"][str(threads)] = {
+            "threads": threads,
+            "batches": batches,
+            "wall_s": deadline.elapsed() - pass_start,
+        }
+    results["passes"] = dict(
+        sorted(results["passes"].items(), key=lambda kv: int(kv[0]) != STATED_THREADS)
+    )
 
     missed = sorted(
-        {(p["threads"], s["batch"]) for p in results["passes"].values() for s in p["batches"].values() for t in s["targets"].values() if not t["met"]},
+        {
+            (p["threads"], s["batch"])
+            for p in results["passes"].values()
+            for s in p["batches"].values()
+            for t in s["targets"].values()
+            if not t["met"]
+        },
         key=lambda tb: (-tb[1], tb[0]),  # batch 32 first, one thread first
     )
     if missed and not args.quick:
@@ -771,14 +905,21 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             torch.set_num_threads(threads)
             budget = min(deadline.left() - 5, 0.12 * args.budget_s)
-            section = run_what_ifs(models, batch, dict(BATCHES)[batch], seed=args.seed, budget_s=budget)
+            section = run_what_ifs(
+                models, batch, dict(BATCHES)[batch], seed=args.seed, budget_s=budget
+            )
             results["what_if"].append({"threads": threads, **section})
         torch.set_num_threads(STATED_THREADS)
     results["findings"] = summarise(results)
     results["machine"]["load_average_end"] = list(os.getloadavg())
     results["machine"]["contention_probe_us_end"] = contention_probe_us()
-    probe = max(results["machine"]["contention_probe_us_start"], results["machine"]["contention_probe_us_end"])
-    results["machine"]["contended"] = bool(probe > 200.0 or results["machine"]["load_average_start"][0] > (os.cpu_count() or 1))
+    probe = max(
+        results["machine"]["contention_probe_us_start"],
+        results["machine"]["contention_probe_us_end"],
+    )
+    results["machine"]["contended"] = bool(
+        probe > 200.0 or results["machine"]["load_average_start"][0] > (os.cpu_count() or 1)
+    )
     results["wall_s"] = deadline.elapsed()
     write_json_atomic(args.json, results)
     log(f"wrote {args.json}")

@@ -30,11 +30,18 @@ import time
 from pathlib import Path
 
 import torch
+from results_page import replace_section
 
 from filterkit.atomic import write_json_atomic
 from filterkit.broad import ATTRIBUTION, NoiseParameters
-from filterkit.broad.benchmark import DEFAULT_TRAIN, FILTERS, LABELS, markdown_tables, run_broad_benchmark, summarize
-from results_page import replace_section
+from filterkit.broad.benchmark import (
+    DEFAULT_TRAIN,
+    FILTERS,
+    LABELS,
+    markdown_tables,
+    run_broad_benchmark,
+    summarize,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -49,7 +56,9 @@ def reading(rows: list[dict]) -> str:
             cells = []
             for group in ("undisturbed", "disturbed"):
                 ours, theirs = means[(name, group)], means[(peer, group)]
-                cells.append(f"{group} {ours:.2f} vs {theirs:.2f} deg ({'better' if ours < theirs else 'worse'})")
+                cells.append(
+                    f"{group} {ours:.2f} vs {theirs:.2f} deg ({'better' if ours < theirs else 'worse'})"
+                )
             parts.append(f"against {LABELS[peer]}: " + ", ".join(cells))
         lines.append(f"* **{LABELS[name]}** " + "; ".join(parts) + ".")
     return "\n".join(lines)
@@ -67,20 +76,34 @@ def seed_table(runs: list[dict]) -> str:
     ]
     for name in names:
         cells = [
-            f"{m[(name, 'undisturbed')]:.2f} / {m[(name, 'disturbed')]:.2f}" if (name, "disturbed") in m else "-" for m in means
+            f"{m[(name, 'undisturbed')]:.2f} / {m[(name, 'disturbed')]:.2f}"
+            if (name, "disturbed") in m
+            else "-"
+            for m in means
         ]
         lines.append(f"| {LABELS[name]} | " + " | ".join(cells) + " |")
-    steps = [{r["filter"]: r["training"]["steps"] for r in run["rows"] if "training" in r} for run in runs]
-    counts = ["seed {}: {}".format(run["seed"], ", ".join(f"{k} {v}" for k, v in s.items())) for run, s in zip(runs, steps)]
+    steps = [
+        {r["filter"]: r["training"]["steps"] for r in run["rows"] if "training" in r}
+        for run in runs
+    ]
+    counts = [
+        "seed {}: {}".format(run["seed"], ", ".join(f"{k} {v}" for k, v in s.items()))
+        for run, s in zip(runs, steps)
+    ]
     lines += ["", "Optimiser steps in the budget: " + "; ".join(counts) + "."]
     return "\n".join(lines)
 
 
-def section(rows: list[dict], *, command: str, seconds: float, ensemble_size: int, others: list[dict] = ()) -> str:
+def section(
+    rows: list[dict], *, command: str, seconds: float, ensemble_size: int, others: list[dict] = ()
+) -> str:
     """The markdown of the "broad" section: protocol, the reading, the group tables, the per-trial table
     and, given ``others`` (saved runs with other seeds), the seed table."""
     learned = {r["filter"]: r["training"] for r in rows if "training" in r}
-    budget = "; ".join(f"{LABELS[k]}: {v['steps']} optimiser steps in {v['seconds']:.0f} s" for k, v in learned.items())
+    budget = "; ".join(
+        f"{LABELS[k]}: {v['steps']} optimiser steps in {v['seconds']:.0f} s"
+        for k, v in learned.items()
+    )
     start_error = next((v["model"].get("start_error", 0.0) for v in learned.values()), 0.0)
     test = sorted({r["trial"] for r in rows if r["split"] == "test"})
     head = [
@@ -115,27 +138,64 @@ def section(rows: list[dict], *, command: str, seconds: float, ensemble_size: in
 
 def main() -> None:
     """Run the benchmark (see the module docstring); ``--write-docs`` updates docs/results.md."""
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "broad"), help="BROAD data folder")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--data", default=str(ROOT.parent / "shared" / "data" / "broad"), help="BROAD data folder"
+    )
     parser.add_argument("--rate", type=float, default=50.0)
     parser.add_argument("--filters", default=",".join(FILTERS))
-    parser.add_argument("--train-seconds", type=float, default=120.0, help="training budget per learned filter")
+    parser.add_argument(
+        "--train-seconds", type=float, default=120.0, help="training budget per learned filter"
+    )
     parser.add_argument("--ensemble-size", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--start-error", type=float, default=3.0, help="learned filters: training windows start this many initial stds off the truth"
+        "--start-error",
+        type=float,
+        default=3.0,
+        help="learned filters: training windows start this many initial stds off the truth",
     )
-    parser.add_argument("--checkpoints", metavar="DIR", help="save the learned filters' checkpoints here (e.g. models/broad)")
-    parser.add_argument("--params", metavar="JSON", help="reuse the tuned EKF/UKF parameters of an earlier run's broad.json")
+    parser.add_argument(
+        "--checkpoints",
+        metavar="DIR",
+        help="save the learned filters' checkpoints here (e.g. models/broad)",
+    )
+    parser.add_argument(
+        "--params",
+        metavar="JSON",
+        help="reuse the tuned EKF/UKF parameters of an earlier run's broad.json",
+    )
     parser.add_argument("--write-docs", action="store_true")
-    parser.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "broad.json"), help="where the JSON goes (default: %(default)s)")
-    parser.add_argument("--render", metavar="JSON", help="only re-render the section from an earlier run's broad.json")
-    parser.add_argument("--also", metavar="JSON", action="append", default=[], help="runs with other seeds to list in the section")
+    parser.add_argument(
+        "--json",
+        default=str(ROOT / "benchmarks" / "results" / "broad.json"),
+        help="where the JSON goes (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--render",
+        metavar="JSON",
+        help="only re-render the section from an earlier run's broad.json",
+    )
+    parser.add_argument(
+        "--also",
+        metavar="JSON",
+        action="append",
+        default=[],
+        help="runs with other seeds to list in the section",
+    )
     args = parser.parse_args()
     others = [json.loads(Path(p).read_text()) for p in args.also]
     if args.render:
         saved = json.loads(Path(args.render).read_text())
-        text = section(saved["rows"], command=saved["command"], seconds=saved["seconds"], ensemble_size=saved["ensemble_size"], others=others)
+        text = section(
+            saved["rows"],
+            command=saved["command"],
+            seconds=saved["seconds"],
+            ensemble_size=saved["ensemble_size"],
+            others=others,
+        )
         print(text)
         if args.write_docs:
             replace_section(ROOT / "docs" / "results.md", "broad", text)
@@ -144,7 +204,9 @@ def main() -> None:
     params = None
     if args.params:
         saved = json.loads(Path(args.params).read_text())
-        tuned = saved.get("params") or {r["filter"]: r["params"] for r in saved["rows"] if "params" in r}
+        tuned = saved.get("params") or {
+            r["filter"]: r["params"] for r in saved["rows"] if "params" in r
+        }
         params = {k: NoiseParameters(**v) for k, v in tuned.items()}
     started = time.perf_counter()
     rows = run_broad_benchmark(
@@ -179,7 +241,9 @@ def main() -> None:
         "rows": rows,
     }
     write_json_atomic(args.json, payload)
-    text = section(rows, command=command, seconds=seconds, ensemble_size=args.ensemble_size, others=others)
+    text = section(
+        rows, command=command, seconds=seconds, ensemble_size=args.ensemble_size, others=others
+    )
     print(text)
     if args.write_docs:
         replace_section(ROOT / "docs" / "results.md", "broad", text)

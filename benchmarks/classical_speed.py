@@ -63,10 +63,14 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import filterpy  # noqa: E402
-from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter, MerweScaledSigmaPoints  # noqa: E402
-from filterpy.kalman import UnscentedKalmanFilter  # noqa: E402
-
 from _timing import count_ops_per_step, cpu_model  # noqa: E402
+from filterpy.kalman import (  # noqa: E402
+    ExtendedKalmanFilter,
+    KalmanFilter,
+    MerweScaledSigmaPoints,
+    UnscentedKalmanFilter,  # noqa: E402
+)
+
 from filterkit.filter import Filter  # noqa: E402
 from filterkit.registry import FilterOptions, as_nonlinear, make_filter  # noqa: E402
 from filterkit.tasks import get_task  # noqa: E402
@@ -120,7 +124,9 @@ def time_best(
     for _ in range(warmup):
         result = fn()
     runs: list[float] = []
-    cpu: list[float] = []  # process CPU time, all threads: a diagnostic of how much waiting was in a run
+    cpu: list[
+        float
+    ] = []  # process CPU time, all threads: a diagnostic of how much waiting was in a run
     for _ in range(max_repeats):
         start, start_cpu = time.perf_counter(), time.process_time()
         result = fn()
@@ -130,7 +136,12 @@ def time_best(
             break
         if len(runs) >= repeats and sum(runs) >= min_total_s:
             break
-    return {"best_s": min(runs), "median_s": statistics.median(runs), "runs_s": runs, "cpu_s": cpu}, result
+    return {
+        "best_s": min(runs),
+        "median_s": statistics.median(runs),
+        "runs_s": runs,
+        "cpu_s": cpu,
+    }, result
 
 
 def rel_diff(value: np.ndarray, reference: np.ndarray) -> float:
@@ -142,7 +153,11 @@ def rel_diff(value: np.ndarray, reference: np.ndarray) -> float:
 
 
 def machine_info(threads: int) -> dict:
-    versions = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__}
+    versions = {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+    }
     versions["filterpy"] = getattr(filterpy, "__version__", "unknown")
     try:
         import pykalman
@@ -194,7 +209,9 @@ def wait_until_idle(limit_s: float, *, checks: int = 3, every_s: float = 5.0) ->
             break
         time.sleep(every_s)
     waited = time.perf_counter() - start
-    log(f"waited {waited:.0f} s for an idle machine ({'idle' if good >= checks else 'gave up, still busy'})")
+    log(
+        f"waited {waited:.0f} s for an idle machine ({'idle' if good >= checks else 'gave up, still busy'})"
+    )
     return waited
 
 
@@ -286,8 +303,12 @@ def filterpy_ukf_linear(system: LinearSystem, z: np.ndarray) -> tuple[np.ndarray
 
     means, covs = np.empty((count, steps, dim)), np.empty((count, steps, dim, dim))
     for b in range(count):
-        points = MerweScaledSigmaPoints(dim, alpha=OPTIONS.alpha, beta=OPTIONS.beta, kappa=OPTIONS.kappa)
-        ukf = UnscentedKalmanFilter(dim_x=dim, dim_z=obs_dim, dt=system.task.dt, hx=hx, fx=fx, points=points)
+        points = MerweScaledSigmaPoints(
+            dim, alpha=OPTIONS.alpha, beta=OPTIONS.beta, kappa=OPTIONS.kappa
+        )
+        ukf = UnscentedKalmanFilter(
+            dim_x=dim, dim_z=obs_dim, dt=system.task.dt, hx=hx, fx=fx, points=points
+        )
         ukf.x, ukf.P = system.m0.copy(), system.P0.copy()
         ukf.Q, ukf.R = system.Q, system.R
         for t in range(steps):
@@ -344,7 +365,11 @@ class PendulumSystem:
 
     def fx(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Semi-implicit Euler: velocity first, then the angle with the new velocity."""
-        accel = -(self.gravity / self.length) * np.sin(x[0]) - self.damping * x[1] + u[0] / self.length**2
+        accel = (
+            -(self.gravity / self.length) * np.sin(x[0])
+            - self.damping * x[1]
+            + u[0] / self.length**2
+        )
         velocity = x[1] + self.dt * accel
         return np.array([x[0] + self.dt * velocity, velocity])
 
@@ -365,10 +390,16 @@ class PendulumSystem:
         x, u = rng.standard_normal((16, 2)), rng.standard_normal((16, 1))
         value, jac = self.task.process_model.linearize(torch.as_tensor(x), torch.as_tensor(u))
         for i in range(len(x)):
-            if not np.allclose(self.fx(x[i], u[i]), value[i].detach().numpy(), rtol=1e-13, atol=1e-14):
+            if not np.allclose(
+                self.fx(x[i], u[i]), value[i].detach().numpy(), rtol=1e-13, atol=1e-14
+            ):
                 raise AssertionError("the numpy pendulum model differs from the task's")
-            if not np.allclose(self.jacobian(x[i], u[i]), jac[i].detach().numpy(), rtol=1e-13, atol=1e-14):
-                raise AssertionError("the numpy pendulum Jacobian differs from the task's autodiff Jacobian")
+            if not np.allclose(
+                self.jacobian(x[i], u[i]), jac[i].detach().numpy(), rtol=1e-13, atol=1e-14
+            ):
+                raise AssertionError(
+                    "the numpy pendulum Jacobian differs from the task's autodiff Jacobian"
+                )
 
 
 class _PendulumEKF(ExtendedKalmanFilter):
@@ -382,7 +413,9 @@ class _PendulumEKF(ExtendedKalmanFilter):
         self.x = self._fx(self.x, u)
 
 
-def filterpy_ekf_pendulum(system: PendulumSystem, z: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def filterpy_ekf_pendulum(
+    system: PendulumSystem, z: np.ndarray, u: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     count, steps, obs_dim = z.shape
     dim = system.m0.size
     means, covs = np.empty((count, steps, dim)), np.empty((count, steps, dim, dim))
@@ -397,7 +430,9 @@ def filterpy_ekf_pendulum(system: PendulumSystem, z: np.ndarray, u: np.ndarray) 
     return means, covs
 
 
-def filterpy_ukf_pendulum(system: PendulumSystem, z: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def filterpy_ukf_pendulum(
+    system: PendulumSystem, z: np.ndarray, u: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     count, steps, obs_dim = z.shape
     dim = system.m0.size
 
@@ -406,8 +441,12 @@ def filterpy_ukf_pendulum(system: PendulumSystem, z: np.ndarray, u: np.ndarray) 
 
     means, covs = np.empty((count, steps, dim)), np.empty((count, steps, dim, dim))
     for b in range(count):
-        points = MerweScaledSigmaPoints(dim, alpha=OPTIONS.alpha, beta=OPTIONS.beta, kappa=OPTIONS.kappa)
-        ukf = UnscentedKalmanFilter(dim_x=dim, dim_z=obs_dim, dt=system.dt, hx=system.hx, fx=fx, points=points)
+        points = MerweScaledSigmaPoints(
+            dim, alpha=OPTIONS.alpha, beta=OPTIONS.beta, kappa=OPTIONS.kappa
+        )
+        ukf = UnscentedKalmanFilter(
+            dim_x=dim, dim_z=obs_dim, dt=system.dt, hx=system.hx, fx=fx, points=points
+        )
         ukf.x, ukf.P, ukf.Q, ukf.R = system.m0.copy(), system.P0.copy(), system.Q, system.R
         for t in range(steps):
             ukf.predict(u=u[b, t])
@@ -418,7 +457,7 @@ def filterpy_ukf_pendulum(system: PendulumSystem, z: np.ndarray, u: np.ndarray) 
 
 # The dynamax worker runs in dynamax's own environment (numpy + jax only), fed through an .npz.
 _DYNAMAX_WORKER = textwrap.dedent(
-    '''
+    """
     import json, sys, time
     import numpy as np
 
@@ -478,11 +517,13 @@ _DYNAMAX_WORKER = textwrap.dedent(
         }, open(out_json, "w"))
 
     main(*sys.argv[1:4])
-    '''
+    """
 )
 
 
-def run_dynamax(system: LinearSystem, python: str, subset: int, repeats: int, timeout: float) -> dict:
+def run_dynamax(
+    system: LinearSystem, python: str, subset: int, repeats: int, timeout: float
+) -> dict:
     """dynamax's lgssm_filter, jit + vmap over the batch, in a subprocess of its own environment."""
     if not Path(python).exists():
         return {
@@ -492,24 +533,38 @@ def run_dynamax(system: LinearSystem, python: str, subset: int, repeats: int, ti
         }
     F, Q = system.F, system.Q
     with tempfile.TemporaryDirectory(prefix="filterkit-bench-dynamax-") as tmp:
-        data, out_json, out_npz, worker = (Path(tmp) / n for n in ("data.npz", "out.json", "out.npz", "worker.py"))
+        data, out_json, out_npz, worker = (
+            Path(tmp) / n for n in ("data.npz", "out.json", "out.npz", "worker.py")
+        )
         np.savez(
             data,
-            F=F, Q=Q, H=system.H, R=system.R, z=system.z, subset=subset, repeats=repeats,
+            F=F,
+            Q=Q,
+            H=system.H,
+            R=system.R,
+            z=system.z,
+            subset=subset,
+            repeats=repeats,
             # dynamax's initial distribution is that of the first state, before its first update.
-            m1=F @ system.m0, P1=F @ system.P0 @ F.T + Q,
+            m1=F @ system.m0,
+            P1=F @ system.P0 @ F.T + Q,
         )
         worker.write_text(_DYNAMAX_WORKER)
         try:
             proc = subprocess.run(
                 [python, str(worker), str(data), str(out_json), str(out_npz)],
-                capture_output=True, text=True, timeout=timeout,
+                capture_output=True,
+                text=True,
+                timeout=timeout,
             )
         except subprocess.TimeoutExpired:
             return {"status": "failed", "reason": f"timed out after {timeout:.0f} s"}
         if proc.returncode != 0:
             tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
-            return {"status": "failed", "reason": " | ".join(tail) or f"exit status {proc.returncode}"}
+            return {
+                "status": "failed",
+                "reason": " | ".join(tail) or f"exit status {proc.returncode}",
+            }
         result = json.loads(out_json.read_text())
         arrays = np.load(out_npz)
         for key in ("means", "covs", "exact_means", "exact_covs"):
@@ -541,12 +596,19 @@ def filterkit_variants(task, *, linear: bool, compile_ukf: bool) -> dict[str, tu
     # The sigma-point path proper: on a linear task the UKF shares its covariance recursion, so
     # hiding the linearity shows the per-sequence cost (and what compile=True does for it).
     process = as_nonlinear(ukf.process_model) if linear else ukf.process_model
-    sensors = {name: as_nonlinear(s) for name, s in ukf.sensors.items()} if linear else dict(ukf.sensors)
+    sensors = (
+        {name: as_nonlinear(s) for name, s in ukf.sensors.items()} if linear else dict(ukf.sensors)
+    )
     suffix = " (as_nonlinear, sigma points)" if linear else ""
     if linear:
-        variants[f"ukf{suffix}"] = (Filter(process, sensors, update=ukf.update, prediction=ukf.prediction), "ukf")
+        variants[f"ukf{suffix}"] = (
+            Filter(process, sensors, update=ukf.update, prediction=ukf.prediction),
+            "ukf",
+        )
     if compile_ukf:
-        compiled = Filter(process, sensors, update=ukf.update, prediction=ukf.prediction, compile=True)
+        compiled = Filter(
+            process, sensors, update=ukf.update, prediction=ukf.prediction, compile=True
+        )
         variants[f"ukf{suffix} (compile=True)"] = (compiled, "ukf")
     return variants
 
@@ -560,6 +622,7 @@ def time_filterkit(
     filt: Filter, observations, initial, actions, repeats: int, budget_s: float
 ) -> tuple[dict, object]:
     """Timings of one filterkit variant over the whole batch (compile time apart when compiled)."""
+
     def call():
         return run_filterkit(filt, observations, initial, actions)
 
@@ -569,7 +632,9 @@ def time_filterkit(
         call()  # compiles (and possibly recompiles for the first steps' input layouts)
         record["first_call_s"] = time.perf_counter() - start
     # One warm-up call (for the compiled filter: a second call, in case of late recompiles).
-    timing, result = time_best(call, repeats, warmup=1, budget_s=budget_s, min_total_s=1.0, max_repeats=4 * repeats)
+    timing, result = time_best(
+        call, repeats, warmup=1, budget_s=budget_s, min_total_s=1.0, max_repeats=4 * repeats
+    )
     record.update(timing)
     if filt.compile:
         record["compile_s"] = max(record["first_call_s"] - record["best_s"], 0.0)
@@ -581,7 +646,9 @@ def time_filterkit(
 # --------------------------------------------------------------------------------------------
 
 
-def _row(name: str, implementation: str, kind: str, timing: dict, batch: int, steps: int, **extra) -> dict:
+def _row(
+    name: str, implementation: str, kind: str, timing: dict, batch: int, steps: int, **extra
+) -> dict:
     total = timing["best_s"]
     row = {
         "name": name,
@@ -607,8 +674,15 @@ def _peer_row(name, implementation, kind, timing, subset, batch, steps, **extra)
     scaled["runs_s"] = [r * scale for r in timing["runs_s"]]
     scaled["cpu_s"] = [r * scale for r in timing["cpu_s"]]
     return _row(
-        name, implementation, kind, scaled, batch, steps,
-        measured_on=f"{subset} systems, scaled x{scale:g}", subset_ms=1e3 * timing["best_s"], **extra
+        name,
+        implementation,
+        kind,
+        scaled,
+        batch,
+        steps,
+        measured_on=f"{subset} systems, scaled x{scale:g}",
+        subset_ms=1e3 * timing["best_s"],
+        **extra,
     )
 
 
@@ -636,28 +710,57 @@ def bench_linear(args, results: dict) -> LinearSystem:
     initial = system.task.initial_belief(batch)
     rows, reference, scaling = [], {}, []
 
-    peers = {"kf": ("KalmanFilter", filterpy_kf), "ekf": ("ExtendedKalmanFilter", filterpy_ekf_linear),
-             "ukf": ("UnscentedKalmanFilter", filterpy_ukf_linear)}
+    peers = {
+        "kf": ("KalmanFilter", filterpy_kf),
+        "ekf": ("ExtendedKalmanFilter", filterpy_ekf_linear),
+        "ukf": ("UnscentedKalmanFilter", filterpy_ukf_linear),
+    }
     for kind, (cls, fn) in peers.items():
         log(f"linear: filterpy {cls} on {half} and {subset} systems")
-        fn(system, system.z[:2])  # warm-up: first-call costs (imports, caches) stay out of the timing
-        small, _ = time_best(lambda: fn(system, system.z[:half]), args.peer_repeats, warmup=0, budget_s=args.budget)
+        fn(
+            system, system.z[:2]
+        )  # warm-up: first-call costs (imports, caches) stay out of the timing
+        small, _ = time_best(
+            lambda: fn(system, system.z[:half]), args.peer_repeats, warmup=0, budget_s=args.budget
+        )
         timing, reference[kind] = time_best(
             lambda: fn(system, system.z[:subset]), args.peer_repeats, warmup=0, budget_s=args.budget
         )
         ratio = (timing["best_s"] / subset) / (small["best_s"] / half)
-        scaling.append({"filter": f"filterpy {cls}", "sizes": [half, subset],
-                        "per_system_ms": [1e3 * small["best_s"] / half, 1e3 * timing["best_s"] / subset],
-                        "ratio": ratio})
-        rows.append(_peer_row(f"filterpy {cls}", "filterpy", kind, timing, subset, batch, steps, reference=True))
+        scaling.append(
+            {
+                "filter": f"filterpy {cls}",
+                "sizes": [half, subset],
+                "per_system_ms": [1e3 * small["best_s"] / half, 1e3 * timing["best_s"] / subset],
+                "ratio": ratio,
+            }
+        )
+        rows.append(
+            _peer_row(
+                f"filterpy {cls}", "filterpy", kind, timing, subset, batch, steps, reference=True
+            )
+        )
 
     log(f"linear: pykalman on {subset} systems")
     pykalman_kf(system, system.z[:2])
     timing, (means, covs) = time_best(
-        lambda: pykalman_kf(system, system.z[:subset]), args.peer_repeats, warmup=0, budget_s=args.budget
+        lambda: pykalman_kf(system, system.z[:subset]),
+        args.peer_repeats,
+        warmup=0,
+        budget_s=args.budget,
     )
-    rows.append(_peer_row("pykalman KalmanFilter.filter", "pykalman", "kf", timing, subset, batch, steps,
-                          agreement=_agreement(means, covs, reference["kf"])))
+    rows.append(
+        _peer_row(
+            "pykalman KalmanFilter.filter",
+            "pykalman",
+            "kf",
+            timing,
+            subset,
+            batch,
+            steps,
+            agreement=_agreement(means, covs, reference["kf"]),
+        )
+    )
 
     if args.no_dynamax:
         dyn = {"status": "not run", "reason": "--no-dynamax"}
@@ -666,12 +769,24 @@ def bench_linear(args, results: dict) -> LinearSystem:
         dyn = run_dynamax(system, args.dynamax_python, subset, args.repeats, args.dynamax_timeout)
     if dyn["status"] == "ok":
         exact = _agreement(dyn.pop("exact_means"), dyn.pop("exact_covs"), reference["kf"])
-        rows.append(_row("dynamax lgssm_filter (jit + vmap)", "dynamax", "kf", dyn, batch, steps,
-                         measured_on="full batch", compile_s=max(dyn["first_call_s"] - dyn["best_s"], 0.0),
-                         agreement=_agreement(dyn.pop("means"), dyn.pop("covs"), reference["kf"]),
-                         agreement_without_boost=exact))
+        rows.append(
+            _row(
+                "dynamax lgssm_filter (jit + vmap)",
+                "dynamax",
+                "kf",
+                dyn,
+                batch,
+                steps,
+                measured_on="full batch",
+                compile_s=max(dyn["first_call_s"] - dyn["best_s"], 0.0),
+                agreement=_agreement(dyn.pop("means"), dyn.pop("covs"), reference["kf"]),
+                agreement_without_boost=exact,
+            )
+        )
         dyn["agreement_without_boost"] = exact
-    results["dynamax"] = {k: v for k, v in dyn.items() if k not in ("means", "covs", "exact_means", "exact_covs")}
+    results["dynamax"] = {
+        k: v for k, v in dyn.items() if k not in ("means", "covs", "exact_means", "exact_covs")
+    }
     if dyn["status"] != "ok":
         log(f"dynamax: {dyn['status']}: {dyn['reason']}")
 
@@ -680,56 +795,105 @@ def bench_linear(args, results: dict) -> LinearSystem:
     for name, (filt, kind) in variants.items():
         log(f"linear: filterkit {name}")
         try:
-            timing, result = time_filterkit(filt, system.observations, initial, None, args.repeats, args.budget)
+            timing, result = time_filterkit(
+                filt, system.observations, initial, None, args.repeats, args.budget
+            )
         except Exception as error:  # a failed compile must not hide the other numbers
-            rows.append({"name": f"filterkit {name}", "implementation": "filterkit", "kind": kind,
-                         "error": f"{type(error).__name__}: {error}"})
+            rows.append(
+                {
+                    "name": f"filterkit {name}",
+                    "implementation": "filterkit",
+                    "kind": kind,
+                    "error": f"{type(error).__name__}: {error}",
+                }
+            )
             log(f"  failed: {error}")
             continue
         means, covs = _result_arrays(result, subset)
-        extra = {"measured_on": "full batch", "agreement": _agreement(means, covs, reference[kind]),
-                 "bar_required": name in BAR_VARIANTS}
+        extra = {
+            "measured_on": "full batch",
+            "agreement": _agreement(means, covs, reference[kind]),
+            "bar_required": name in BAR_VARIANTS,
+        }
         if "compile_s" in timing:
             extra["compile_s"], extra["first_call_s"] = timing["compile_s"], timing["first_call_s"]
-        rows.append(_row(f"filterkit {name}", "filterkit", kind, timing, batch, steps, variant=name, **extra))
+        rows.append(
+            _row(
+                f"filterkit {name}", "filterkit", kind, timing, batch, steps, variant=name, **extra
+            )
+        )
         if name == "kf":
             kf_result = result
-    results["linear"] = {"task": "cv", "description": system.task.description, "state_dim": 4, "obs_dim": 2,
-                         "rows": rows, "scaling": scaling,
-                         "steady_state_step": None if kf_result is None else steady_state_step(kf_result)}
+    results["linear"] = {
+        "task": "cv",
+        "description": system.task.description,
+        "state_dim": 4,
+        "obs_dim": 2,
+        "rows": rows,
+        "scaling": scaling,
+        "steady_state_step": None if kf_result is None else steady_state_step(kf_result),
+    }
     return system
 
 
 def bench_nonlinear(args, results: dict) -> None:
     batch, steps, subset = args.batch, args.steps, args.subset
-    system = PendulumSystem(get_task("pendulum", dtype=torch.float64, **PENDULUM), batch, steps, seed=1)
+    system = PendulumSystem(
+        get_task("pendulum", dtype=torch.float64, **PENDULUM), batch, steps, seed=1
+    )
     initial = system.task.initial_belief(batch)
     rows, reference = [], {}
-    peers = {"ekf": ("ExtendedKalmanFilter", filterpy_ekf_pendulum), "ukf": ("UnscentedKalmanFilter", filterpy_ukf_pendulum)}
+    peers = {
+        "ekf": ("ExtendedKalmanFilter", filterpy_ekf_pendulum),
+        "ukf": ("UnscentedKalmanFilter", filterpy_ukf_pendulum),
+    }
     for kind, (cls, fn) in peers.items():
         log(f"pendulum: filterpy {cls} on {subset} systems")
         z, u = system.z[:subset], system.u[:subset]
         fn(system, z[:2], u[:2])
-        timing, reference[kind] = time_best(lambda: fn(system, z, u), args.peer_repeats, warmup=0, budget_s=args.budget)
-        rows.append(_peer_row(f"filterpy {cls}", "filterpy", kind, timing, subset, batch, steps, reference=True))
-    for name, (filt, kind) in filterkit_variants(system.task, linear=False, compile_ukf=not args.skip_compile).items():
+        timing, reference[kind] = time_best(
+            lambda: fn(system, z, u), args.peer_repeats, warmup=0, budget_s=args.budget
+        )
+        rows.append(
+            _peer_row(
+                f"filterpy {cls}", "filterpy", kind, timing, subset, batch, steps, reference=True
+            )
+        )
+    for name, (filt, kind) in filterkit_variants(
+        system.task, linear=False, compile_ukf=not args.skip_compile
+    ).items():
         log(f"pendulum: filterkit {name}")
         try:
             timing, result = time_filterkit(
                 filt, system.observations, initial, system.actions, args.repeats, args.budget
             )
         except Exception as error:
-            rows.append({"name": f"filterkit {name}", "implementation": "filterkit", "kind": kind,
-                         "error": f"{type(error).__name__}: {error}"})
+            rows.append(
+                {
+                    "name": f"filterkit {name}",
+                    "implementation": "filterkit",
+                    "kind": kind,
+                    "error": f"{type(error).__name__}: {error}",
+                }
+            )
             log(f"  failed: {error}")
             continue
         means, covs = _result_arrays(result, subset)
         extra = {"measured_on": "full batch", "agreement": _agreement(means, covs, reference[kind])}
         if "compile_s" in timing:
             extra["compile_s"], extra["first_call_s"] = timing["compile_s"], timing["first_call_s"]
-        rows.append(_row(f"filterkit {name}", "filterkit", kind, timing, batch, steps, variant=name, **extra))
-    results["nonlinear"] = {"task": "pendulum", "description": system.task.description, "state_dim": 2,
-                            "obs_dim": 1, "rows": rows}
+        rows.append(
+            _row(
+                f"filterkit {name}", "filterkit", kind, timing, batch, steps, variant=name, **extra
+            )
+        )
+    results["nonlinear"] = {
+        "task": "pendulum",
+        "description": system.task.description,
+        "state_dim": 2,
+        "obs_dim": 1,
+        "rows": rows,
+    }
 
 
 def bench_single(args, results: dict) -> None:
@@ -738,23 +902,54 @@ def bench_single(args, results: dict) -> None:
     system = LinearSystem(get_task("cv", dtype=torch.float64), 1, steps, seed=2)
     initial = system.task.initial_belief(1)
     rows, reference = [], {}
-    for kind, (cls, fn) in {"kf": ("KalmanFilter", filterpy_kf), "ekf": ("ExtendedKalmanFilter", filterpy_ekf_linear),
-                            "ukf": ("UnscentedKalmanFilter", filterpy_ukf_linear)}.items():
+    for kind, (cls, fn) in {
+        "kf": ("KalmanFilter", filterpy_kf),
+        "ekf": ("ExtendedKalmanFilter", filterpy_ekf_linear),
+        "ukf": ("UnscentedKalmanFilter", filterpy_ukf_linear),
+    }.items():
         log(f"B=1: filterpy {cls}")
-        timing, reference[kind] = time_best(lambda: fn(system, system.z), repeats, warmup=1, budget_s=args.budget)
+        timing, reference[kind] = time_best(
+            lambda: fn(system, system.z), repeats, warmup=1, budget_s=args.budget
+        )
         rows.append(_row(f"filterpy {cls}", "filterpy", kind, timing, 1, steps, reference=True))
-    for name, (filt, kind) in filterkit_variants(system.task, linear=True, compile_ukf=False).items():
+    for name, (filt, kind) in filterkit_variants(
+        system.task, linear=True, compile_ukf=False
+    ).items():
         log(f"B=1: filterkit {name}")
-        timing, result = time_filterkit(filt, system.observations, initial, None, repeats, args.budget)
+        timing, result = time_filterkit(
+            filt, system.observations, initial, None, repeats, args.budget
+        )
         means, covs = _result_arrays(result, 1)
         ops = count_ops_per_step(lambda: run_filterkit(filt, system.observations, initial), steps)
-        rows.append(_row(f"filterkit {name}", "filterkit", kind, timing, 1, steps, variant=name,
-                         agreement=_agreement(means, covs, reference[kind]), aten_ops_per_step=ops))
+        rows.append(
+            _row(
+                f"filterkit {name}",
+                "filterkit",
+                kind,
+                timing,
+                1,
+                steps,
+                variant=name,
+                agreement=_agreement(means, covs, reference[kind]),
+                aten_ops_per_step=ops,
+            )
+        )
     dyn = results.get("dynamax", {})
     if dyn.get("status") == "ok":
-        rows.append(_row("dynamax lgssm_filter (jit)", "dynamax", "kf",
-                         {"best_s": dyn["single_best_s"], "median_s": statistics.median(dyn["single_runs_s"])},
-                         1, steps, note="different data (the first sequence of the batch)"))
+        rows.append(
+            _row(
+                "dynamax lgssm_filter (jit)",
+                "dynamax",
+                "kf",
+                {
+                    "best_s": dyn["single_best_s"],
+                    "median_s": statistics.median(dyn["single_runs_s"]),
+                },
+                1,
+                steps,
+                note="different data (the first sequence of the batch)",
+            )
+        )
     results["single"] = {"task": "cv", "rows": rows}
 
 
@@ -784,7 +979,9 @@ def profile_slow_paths(system: LinearSystem, results: dict) -> None:
         filt = variants[row["variant"]][0]
         log(f"profiling filterkit {row['variant']} (below the {SPEEDUP_BAR:g}x bar)")
         run_filterkit(filt, system.observations, initial)
-        profiles[row["variant"]] = profile_top(lambda: run_filterkit(filt, system.observations, initial))
+        profiles[row["variant"]] = profile_top(
+            lambda: run_filterkit(filt, system.observations, initial)
+        )
     results["profiles"] = profiles
 
 
@@ -800,7 +997,9 @@ def check_agreement(results: dict) -> list[str]:
                 continue
             agreement = row["agreement"]
             if not max(agreement["mean"], agreement["cov"]) <= AGREEMENT_TOL:  # also catches NaN
-                bad.append(f"{section}: {row['name']}: mean {agreement['mean']:.1e}, cov {agreement['cov']:.1e}")
+                bad.append(
+                    f"{section}: {row['name']}: mean {agreement['mean']:.1e}, cov {agreement['cov']:.1e}"
+                )
     return bad
 
 
@@ -844,8 +1043,15 @@ def _bar_cell(row: dict) -> str:
 
 
 def table_batch(section: dict, *, with_bar: bool) -> str:
-    head = ["implementation", "whole batch (ms)", "µs per step (batch)", "speed-up vs filterpy",
-            "max rel. diff. means", "max rel. diff. covariances", "timed on"]
+    head = [
+        "implementation",
+        "whole batch (ms)",
+        "µs per step (batch)",
+        "speed-up vs filterpy",
+        "max rel. diff. means",
+        "max rel. diff. covariances",
+        "timed on",
+    ]
     if with_bar:
         head.append(f"{SPEEDUP_BAR:g}x bar")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -859,9 +1065,18 @@ def table_batch(section: dict, *, with_bar: bool) -> str:
         if "compile_s" in row:
             name += f" (+{row['compile_s']:.1f} s compile)"
         mean, cov = _fmt_diff(row.get("agreement"))
-        speedup = "1x (reference)" if row.get("reference") else _fmt_ratio(row.get("speedup_vs_filterpy"))
-        cells = [name, _fmt_ms(row["total_ms"]), _fmt_us(row["per_step_us"]), speedup, mean, cov,
-                 row.get("measured_on", "")]
+        speedup = (
+            "1x (reference)" if row.get("reference") else _fmt_ratio(row.get("speedup_vs_filterpy"))
+        )
+        cells = [
+            name,
+            _fmt_ms(row["total_ms"]),
+            _fmt_us(row["per_step_us"]),
+            speedup,
+            mean,
+            cov,
+            row.get("measured_on", ""),
+        ]
         if with_bar:
             cells.append(_bar_cell(row))
         lines.append("| " + " | ".join(cells) + " |")
@@ -869,14 +1084,28 @@ def table_batch(section: dict, *, with_bar: bool) -> str:
 
 
 def table_single(section: dict) -> str:
-    head = ["implementation", "µs per step", "speed-up vs filterpy", "max rel. diff. (means / covs)", "aten ops per step"]
+    head = [
+        "implementation",
+        "µs per step",
+        "speed-up vs filterpy",
+        "max rel. diff. (means / covs)",
+        "aten ops per step",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in section["rows"]:
         agreement = row.get("agreement")
-        diff = f"{agreement['mean']:.1e} / {agreement['cov']:.1e}" if agreement else ("(reference)" if row.get("reference") else "")
-        speedup = "1x (reference)" if row.get("reference") else _fmt_ratio(row.get("speedup_vs_filterpy"))
+        diff = (
+            f"{agreement['mean']:.1e} / {agreement['cov']:.1e}"
+            if agreement
+            else ("(reference)" if row.get("reference") else "")
+        )
+        speedup = (
+            "1x (reference)" if row.get("reference") else _fmt_ratio(row.get("speedup_vs_filterpy"))
+        )
         ops = f"{row['aten_ops_per_step']:.0f}" if "aten_ops_per_step" in row else ""
-        lines.append(f"| {row['name']} | {_fmt_us(row['per_step_us'])} | {speedup} | {diff} | {ops} |")
+        lines.append(
+            f"| {row['name']} | {_fmt_us(row['per_step_us'])} | {speedup} | {diff} | {ops} |"
+        )
     return "\n".join(lines)
 
 
@@ -925,8 +1154,11 @@ def _find(section: dict, name: str) -> dict | None:
 
 def _probes(machine: dict) -> list[float]:
     """The contention probes of a run, in order: start, after each section, end."""
-    values = [machine.get("cholesky_probe_us_start"), *machine.get("cholesky_probe_us_sections", {}).values(),
-              machine.get("cholesky_probe_us_end")]
+    values = [
+        machine.get("cholesky_probe_us_start"),
+        *machine.get("cholesky_probe_us_sections", {}).values(),
+        machine.get("cholesky_probe_us_end"),
+    ]
     return [v for v in values if v is not None]
 
 
@@ -969,8 +1201,12 @@ def render_docs(results: dict) -> str:
     bars = results["bars"]
     steady = lin.get("steady_state_step")
     worst = max(
-        (max(r["agreement"]["mean"], r["agreement"]["cov"]) for sec in (lin, nonlin, single) for r in sec["rows"]
-         if r.get("implementation") == "filterkit" and "agreement" in r),
+        (
+            max(r["agreement"]["mean"], r["agreement"]["cov"])
+            for sec in (lin, nonlin, single)
+            for r in sec["rows"]
+            if r.get("implementation") == "filterkit" and "agreement" in r
+        ),
         default=float("nan"),
     )
 
@@ -993,7 +1229,9 @@ def render_docs(results: dict) -> str:
             bar_lines.append(f"- `{name}`: not measured")
         else:
             state = "met" if info["met"] else "**not met**"
-            bar_lines.append(f"- `make_filter('{name}')`: {_fmt_ratio(info['speedup'])} faster than filterpy: {state}")
+            bar_lines.append(
+                f"- `make_filter('{name}')`: {_fmt_ratio(info['speedup'])} faster than filterpy: {state}"
+            )
     per_sequence = _find(lin, "filterkit ukf (as_nonlinear, sigma points)")
     if per_sequence:
         bar_lines.append(
@@ -1035,7 +1273,11 @@ def render_docs(results: dict) -> str:
     ukf_nl = _find(nonlin, "filterkit ukf")
     ukf_nl_c = _find(nonlin, "filterkit ukf (compile=True)")
     ekf_nl = _find(nonlin, "filterkit ekf")
-    ops = {r.get("variant"): r.get("aten_ops_per_step") for r in single["rows"] if r.get("implementation") == "filterkit"}
+    ops = {
+        r.get("variant"): r.get("aten_ops_per_step")
+        for r in single["rows"]
+        if r.get("implementation") == "filterkit"
+    }
 
     def ops_text(name):
         value = ops.get(name)
@@ -1068,8 +1310,11 @@ def render_docs(results: dict) -> str:
         "",
         *bar_lines,
         *(
-            ["", "The run was made on a contended machine (see Method): treat these verdicts as provisional "
-             "and rerun the command on an idle one."]
+            [
+                "",
+                "The run was made on a contended machine (see Method): treat these verdicts as provisional "
+                "and rerun the command on an idle one.",
+            ]
             if _contended(machine)
             else []
         ),
@@ -1095,7 +1340,9 @@ def render_docs(results: dict) -> str:
         "recursion once, on a batch of one, stopping when it reaches its steady state (the posterior "
         "covariance no longer changes beyond round-off). Each step's posterior mean is then an affine map "
         "of the previous one, m_t = T_t m_{t-1} + G_t y_t, whose data terms for all steps are one batched "
-        "product; the recursion left over is one [B, D] x [D, D] product per step. " + steady_text + " "
+        "product; the recursion left over is one [B, D] x [D, D] product per step. "
+        + steady_text
+        + " "
         "`make_filter('ekf')` on a linear model is the same filter (its Jacobians are the constant "
         "matrices), so it takes the same path. `make_filter('ukf')` takes it too: the batch-of-one "
         "recursion runs the UKF's own sigma-point prediction and update (so its gains are the UKF's), and "
@@ -1173,37 +1420,91 @@ def render_docs(results: dict) -> str:
     if profiles:
         lines += ["## Profiles of the paths below the bar", ""]
         for name, text in profiles.items():
-            lines += [f"`{name}` (one full-batch call, cProfile, top entries by internal time):", "", "```text",
-                      text.rstrip(), "```", ""]
+            lines += [
+                f"`{name}` (one full-batch call, cProfile, top entries by internal time):",
+                "",
+                "```text",
+                text.rstrip(),
+                "```",
+                "",
+            ]
     return "\n".join(lines)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--batch", type=int, default=1024, help="independent systems B (default 1024)")
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--batch", type=int, default=1024, help="independent systems B (default 1024)"
+    )
     parser.add_argument("--steps", type=int, default=200, help="time steps T (default 200)")
-    parser.add_argument("--subset", type=int, default=64,
-                        help="systems the looped peers are timed on, scaled to B (default 64; half of it for the scaling check)")
-    parser.add_argument("--repeats", type=int, default=5, help="timed repeats of each torch/JAX filter (best is reported)")
-    parser.add_argument("--peer-repeats", type=int, default=3, help="timed repeats of each looped peer (best is reported)")
-    parser.add_argument("--budget", type=float, default=15.0,
-                        help="seconds of timed calls per variant after which repeating stops (at least 2 calls; default 15)")
+    parser.add_argument(
+        "--subset",
+        type=int,
+        default=64,
+        help="systems the looped peers are timed on, scaled to B (default 64; half of it for the scaling check)",
+    )
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=5,
+        help="timed repeats of each torch/JAX filter (best is reported)",
+    )
+    parser.add_argument(
+        "--peer-repeats",
+        type=int,
+        default=3,
+        help="timed repeats of each looped peer (best is reported)",
+    )
+    parser.add_argument(
+        "--budget",
+        type=float,
+        default=15.0,
+        help="seconds of timed calls per variant after which repeating stops (at least 2 calls; default 15)",
+    )
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (default 2)")
-    parser.add_argument("--wait-idle", type=float, default=0.0, metavar="SECONDS",
-                        help="on a shared machine: wait up to SECONDS for other work to stop before timing")
-    parser.add_argument("--skip-compile", action="store_true", help="leave out the compile=True UKF")
+    parser.add_argument(
+        "--wait-idle",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="on a shared machine: wait up to SECONDS for other work to stop before timing",
+    )
+    parser.add_argument(
+        "--skip-compile", action="store_true", help="leave out the compile=True UKF"
+    )
     parser.add_argument("--no-dynamax", action="store_true", help="do not try dynamax")
-    parser.add_argument("--dynamax-python", default=DEFAULT_DYNAMAX_PYTHON,
-                        help=f"interpreter of an environment with dynamax (default {DEFAULT_DYNAMAX_PYTHON})")
-    parser.add_argument("--dynamax-timeout", type=float, default=240.0, help="seconds before the dynamax subprocess is abandoned")
-    parser.add_argument("--output", type=Path, default=DEFAULT_JSON, help=f"results JSON (default {DEFAULT_JSON.relative_to(ROOT)})")
-    parser.add_argument("--write-docs", action="store_true", help=f"also write {DEFAULT_DOCS.relative_to(ROOT)}")
-    parser.add_argument("--docs-only", action="store_true", help="only regenerate the docs from --output, no timing")
+    parser.add_argument(
+        "--dynamax-python",
+        default=DEFAULT_DYNAMAX_PYTHON,
+        help=f"interpreter of an environment with dynamax (default {DEFAULT_DYNAMAX_PYTHON})",
+    )
+    parser.add_argument(
+        "--dynamax-timeout",
+        type=float,
+        default=240.0,
+        help="seconds before the dynamax subprocess is abandoned",
+    )
+    parser.add_argument(
+        "--output",
+        type=Path,
+        default=DEFAULT_JSON,
+        help=f"results JSON (default {DEFAULT_JSON.relative_to(ROOT)})",
+    )
+    parser.add_argument(
+        "--write-docs", action="store_true", help=f"also write {DEFAULT_DOCS.relative_to(ROOT)}"
+    )
+    parser.add_argument(
+        "--docs-only", action="store_true", help="only regenerate the docs from --output, no timing"
+    )
     parser.add_argument("--docs", type=Path, default=DEFAULT_DOCS, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     for name in ("batch", "steps", "subset", "repeats", "peer_repeats", "threads"):
         if getattr(args, name) < 1:
-            parser.error(f"--{name.replace('_', '-')}: expected a positive integer, got {getattr(args, name)}")
+            parser.error(
+                f"--{name.replace('_', '-')}: expected a positive integer, got {getattr(args, name)}"
+            )
     args.subset = min(args.subset, args.batch)
     return args
 
@@ -1223,13 +1524,26 @@ def main(argv: list[str] | None = None) -> int:
     results: dict = {
         "schema": 1,
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "command": " ".join(["python", "benchmarks/classical_speed.py", *(sys.argv[1:] if argv is None else argv)]),
+        "command": " ".join(
+            ["python", "benchmarks/classical_speed.py", *(sys.argv[1:] if argv is None else argv)]
+        ),
         "machine": machine_info(args.threads),
-        "config": {"batch": args.batch, "steps": args.steps, "subset": args.subset, "repeats": args.repeats,
-                   "peer_repeats": args.peer_repeats, "dtype": "float64", "threads": args.threads,
-                   "speedup_bar": SPEEDUP_BAR, "agreement_tol": AGREEMENT_TOL, "budget_s": args.budget},
+        "config": {
+            "batch": args.batch,
+            "steps": args.steps,
+            "subset": args.subset,
+            "repeats": args.repeats,
+            "peer_repeats": args.peer_repeats,
+            "dtype": "float64",
+            "threads": args.threads,
+            "speedup_bar": SPEEDUP_BAR,
+            "agreement_tol": AGREEMENT_TOL,
+            "budget_s": args.budget,
+        },
     }
-    log(f"torch.set_num_threads({args.threads}); B={args.batch}, T={args.steps}, peers on {args.subset} systems")
+    log(
+        f"torch.set_num_threads({args.threads}); B={args.batch}, T={args.steps}, peers on {args.subset} systems"
+    )
     probes = results["machine"]["cholesky_probe_us_sections"] = {}
     linear_system = bench_linear(args, results)
     probes["after linear"] = contention_probe_us()
@@ -1240,7 +1554,8 @@ def main(argv: list[str] | None = None) -> int:
         add_speedups(results[section])
     results["bars"] = {
         r["variant"]: {"speedup": r["speedup_vs_filterpy"], "met": r["bar_met"]}
-        for r in results["linear"]["rows"] if r.get("bar_required") and "bar_met" in r
+        for r in results["linear"]["rows"]
+        if r.get("bar_required") and "bar_met" in r
     }
     profile_slow_paths(linear_system, results)
     bad = check_agreement(results)
@@ -1250,18 +1565,24 @@ def main(argv: list[str] | None = None) -> int:
     results["machine"]["cholesky_probe_us_end"] = contention_probe_us()
     results["wall_time_s"] = time.perf_counter() - started
 
-    print(f"torch.set_num_threads({args.threads}); {results['machine']['cpu_model']}; "
-          f"looped peers (filterpy, pykalman) timed on {args.subset} systems and scaled linearly to B={args.batch}.\n")
+    print(
+        f"torch.set_num_threads({args.threads}); {results['machine']['cpu_model']}; "
+        f"looped peers (filterpy, pykalman) timed on {args.subset} systems and scaled linearly to B={args.batch}.\n"
+    )
     print(render_tables(results))
     print()
     for name, info in results["bars"].items():
-        print(f"{SPEEDUP_BAR:g}x bar, filterkit {name}: {_fmt_ratio(info['speedup'])} -> {'met' if info['met'] else 'NOT MET'}")
+        print(
+            f"{SPEEDUP_BAR:g}x bar, filterkit {name}: {_fmt_ratio(info['speedup'])} -> {'met' if info['met'] else 'NOT MET'}"
+        )
     for name, text in results.get("profiles", {}).items():
         print(f"\nprofile of filterkit {name} (below the bar):\n{text}")
     if _contended(results["machine"]):
         probes = " / ".join(f"{p:.0f}" for p in _probes(results["machine"]))
-        print(f"WARNING: thread contention: a 4x4 Cholesky took {probes} µs (start / sections / end) with "
-              f"{args.threads} torch threads (a few µs when idle); the machine is shared, torch timings are inflated")
+        print(
+            f"WARNING: thread contention: a 4x4 Cholesky took {probes} µs (start / sections / end) with "
+            f"{args.threads} torch threads (a few µs when idle); the machine is shared, torch timings are inflated"
+        )
     dyn = results["dynamax"]
     if dyn["status"] != "ok":
         print(f"dynamax: {dyn['status']}: {dyn['reason']}")
@@ -1271,7 +1592,10 @@ def main(argv: list[str] | None = None) -> int:
         write_atomic(args.docs, render_docs(results))
         log(f"wrote {args.docs}")
     if bad:
-        print(f"\nAGREEMENT FAILURE (tolerance {AGREEMENT_TOL:g}):\n  " + "\n  ".join(bad), file=sys.stderr)
+        print(
+            f"\nAGREEMENT FAILURE (tolerance {AGREEMENT_TOL:g}):\n  " + "\n  ".join(bad),
+            file=sys.stderr,
+        )
         return 1
     return 0
 

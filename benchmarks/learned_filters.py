@@ -16,23 +16,33 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-from dataclasses import replace
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
+from results_page import replace_section
 
 from filterkit.atomic import write_json_atomic
 from filterkit.compare import learned_setup_for, score
 from filterkit.differentiable import LEARNED_FILTERS
-from filterkit.protocol import ProtocolConfig, evaluation_view, protocol_summary, train_learned_filters
+from filterkit.protocol import (
+    ProtocolConfig,
+    evaluation_view,
+    protocol_summary,
+    train_learned_filters,
+)
 from filterkit.registry import make_filter
 from filterkit.tasks import get_task
-from results_page import replace_section
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "learned_filters.json"
-CLAIM_FILTERS = ("dekf", "denkf", "dpf", "dpf-m-lrn")  # the differentiable filters of the pendulum claim
+CLAIM_FILTERS = (
+    "dekf",
+    "denkf",
+    "dpf",
+    "dpf-m-lrn",
+)  # the differentiable filters of the pendulum claim
 BARS = {"dekf": 1.10, "denkf": 1.10, "dattn": 1.15, "dpf": 1.25, "dpf-m-lrn": 1.25}
 
 
@@ -40,14 +50,29 @@ def _evaluate(flt, task, data, seed):
     """The score row, the RMSE of each sequence [B] (over its steps and components) and of each
     state component [D] (over sequences and steps)."""
     with torch.no_grad():
-        out = flt(data.observations, initial=task.initial, actions=data.actions, generator=torch.Generator().manual_seed(seed))
+        out = flt(
+            data.observations,
+            initial=task.initial,
+            actions=data.actions,
+            generator=torch.Generator().manual_seed(seed),
+        )
     squared = (out.means - data.states).square()
     per_sequence = squared.mean(dim=(1, 2)).sqrt()
     per_component = squared.mean(dim=(0, 1)).sqrt()
     return score("", out, data), per_sequence, per_component
 
 
-def run_task(task_name, filters, cfg, *, classical, wrong=None, train_sequences=256, test_sequences=64, steps=200):
+def run_task(
+    task_name,
+    filters,
+    cfg,
+    *,
+    classical,
+    wrong=None,
+    train_sequences=256,
+    test_sequences=64,
+    steps=200,
+):
     task = get_task(task_name)
     train = task.sample(train_sequences, 100, seed=10_000 + cfg.seed)
     val = task.sample(train_sequences // 10, 100, seed=10_001 + cfg.seed)
@@ -108,8 +133,12 @@ def markdown(linear, pendulum, cfg, pendulum_cfg) -> str:
     for r in linear["rows"]:
         gap = r["rmse"] / oracle
         bar = BARS.get(r["filter"])
-        verdict = "-" if bar is None else (f"<= {bar:.2f} met" if gap <= bar else f"<= {bar:.2f} MISSED")
-        lines.append(f"| {r['filter']} | {r['rmse']:.4f} | {gap:.3f} | {verdict} | {r['nees']:.2f} | {r['step_ms']:.2f} |")
+        verdict = (
+            "-" if bar is None else (f"<= {bar:.2f} met" if gap <= bar else f"<= {bar:.2f} MISSED")
+        )
+        lines.append(
+            f"| {r['filter']} | {r['rmse']:.4f} | {gap:.3f} | {verdict} | {r['nees']:.2f} | {r['step_ms']:.2f} |"
+        )
     lines += [
         "",
         f"### Pendulum: learned filters vs a classical model with a 20% wrong length ({pendulum['test_sequences']} x {pendulum['steps']})",
@@ -156,22 +185,40 @@ def markdown(linear, pendulum, cfg, pendulum_cfg) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--filters", default=",".join(LEARNED_FILTERS))
-    parser.add_argument("--train-seconds", type=float, default=120.0, help="linear task, per filter")
+    parser.add_argument(
+        "--train-seconds", type=float, default=120.0, help="linear task, per filter"
+    )
     parser.add_argument("--pretrain-seconds", type=float, default=30.0, help="linear task")
     parser.add_argument("--pendulum-train-seconds", type=float, default=100.0)
     parser.add_argument("--pendulum-pretrain-seconds", type=float, default=90.0)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (tiny kernels: one is fastest)")
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch threads (tiny kernels: one is fastest)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--write-docs", action="store_true")
     parser.add_argument(
-        "--tasks", default="linear,pendulum", help="tasks to run; the others are read from the saved JSON (same code, seeds)"
+        "--tasks",
+        default="linear,pendulum",
+        help="tasks to run; the others are read from the saved JSON (same code, seeds)",
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    cfg = ProtocolConfig(train_seconds=args.train_seconds, pretrain_seconds=args.pretrain_seconds, seed=args.seed, batch_size=16, window=10)
-    pendulum_cfg = replace(cfg, train_seconds=args.pendulum_train_seconds, pretrain_seconds=args.pendulum_pretrain_seconds)
+    cfg = ProtocolConfig(
+        train_seconds=args.train_seconds,
+        pretrain_seconds=args.pretrain_seconds,
+        seed=args.seed,
+        batch_size=16,
+        window=10,
+    )
+    pendulum_cfg = replace(
+        cfg,
+        train_seconds=args.pendulum_train_seconds,
+        pretrain_seconds=args.pendulum_pretrain_seconds,
+    )
     filters = args.filters.split(",")
     tasks = args.tasks.split(",")
     unknown = set(tasks) - {"linear", "pendulum"}
@@ -181,13 +228,26 @@ def main() -> None:
     missing = [t for t in ("linear", "pendulum") if t not in tasks and t not in saved]
     if missing:
         parser.error(f"--tasks: {missing} not run and not in {RESULTS}; run them too")
-    linear = run_task("linear", filters, cfg, classical=["kf"]) if "linear" in tasks else saved["linear"]
+    linear = (
+        run_task("linear", filters, cfg, classical=["kf"]) if "linear" in tasks else saved["linear"]
+    )
     pendulum = (
-        run_task("pendulum", filters, pendulum_cfg, classical=["ekf", "ekf-wrong", "ukf-wrong"], wrong=get_task("pendulum", length=1.2))
+        run_task(
+            "pendulum",
+            filters,
+            pendulum_cfg,
+            classical=["ekf", "ekf-wrong", "ukf-wrong"],
+            wrong=get_task("pendulum", length=1.2),
+        )
         if "pendulum" in tasks
         else saved["pendulum"]
     )
-    payload = {"linear": linear, "pendulum": pendulum, "torch": torch.__version__, "threads": torch.get_num_threads()}
+    payload = {
+        "linear": linear,
+        "pendulum": pendulum,
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+    }
     write_json_atomic(RESULTS, payload)
     text = markdown(linear, pendulum, cfg, pendulum_cfg)
     print(text)

@@ -47,10 +47,18 @@ from filterkit.softrobot.experiments import (  # noqa: E402
 
 COMMAND = "python benchmarks/softrobot_experiments.py"
 OPTIONS = {  # flag -> ExperimentConfig field
-    "--folds": "folds", "--seed": "seed", "--trials": "trials", "--size": "size", "--steps": "steps_per_trial",
-    "--pretrain-seconds": "pretrain_seconds", "--learned-seconds": "learned_seconds",
-    "--latent-imu-seconds": "latent_imu_seconds", "--latent-seconds": "latent_seconds", "--batch-size": "batch_size",
-    "--timing-steps": "timing_steps", "--timing-seconds": "timing_seconds",
+    "--folds": "folds",
+    "--seed": "seed",
+    "--trials": "trials",
+    "--size": "size",
+    "--steps": "steps_per_trial",
+    "--pretrain-seconds": "pretrain_seconds",
+    "--learned-seconds": "learned_seconds",
+    "--latent-imu-seconds": "latent_imu_seconds",
+    "--latent-seconds": "latent_seconds",
+    "--batch-size": "batch_size",
+    "--timing-steps": "timing_steps",
+    "--timing-seconds": "timing_seconds",
 }
 
 
@@ -62,28 +70,54 @@ def build_parser() -> argparse.ArgumentParser:
     types = {f.name: f.type for f in fields(ExperimentConfig)}
     for flag, name in OPTIONS.items():
         kind = float if types[name] in ("float", float) else int
-        parser.add_argument(flag, dest=name, type=kind, default=None, help=f"ExperimentConfig.{name}")
-    parser.add_argument("--blends", default=None, help="comma-separated background blends, e.g. 0,0.5,1")
-    parser.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="'paper': ExperimentConfig.paper()")
+        parser.add_argument(
+            flag, dest=name, type=kind, default=None, help=f"ExperimentConfig.{name}"
+        )
+    parser.add_argument(
+        "--blends", default=None, help="comma-separated background blends, e.g. 0,0.5,1"
+    )
+    parser.add_argument(
+        "--preset",
+        choices=("cpu", "paper"),
+        default="cpu",
+        help="'paper': ExperimentConfig.paper()",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    parser.add_argument("--cache-dir", default=None, help="dataset cache (default ~/.cache/filterkit/softrobot)")
+    parser.add_argument(
+        "--cache-dir", default=None, help="dataset cache (default ~/.cache/filterkit/softrobot)"
+    )
     parser.add_argument("--results-dir", type=Path, default=ROOT / "benchmarks" / "results")
-    parser.add_argument("--docs", type=Path, default=ROOT / "docs" / "results.md", help="the page the sections go to")
+    parser.add_argument(
+        "--docs",
+        type=Path,
+        default=ROOT / "docs" / "results.md",
+        help="the page the sections go to",
+    )
     parser.add_argument("--no-docs", action="store_true", help="write the JSON only")
-    parser.add_argument("--docs-only", action="store_true", help="re-render the sections from the saved JSON, run nothing")
+    parser.add_argument(
+        "--docs-only",
+        action="store_true",
+        help="re-render the sections from the saved JSON, run nothing",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser
 
 
 def config_from(args: argparse.Namespace) -> ExperimentConfig:
     """The ExperimentConfig of the preset with the given flags on top (checked by ExperimentConfig)."""
-    changes = {name: getattr(args, name) for name in OPTIONS.values() if getattr(args, name) is not None}
+    changes = {
+        name: getattr(args, name) for name in OPTIONS.values() if getattr(args, name) is not None
+    }
     if args.blends is not None:
         try:
             changes["blends"] = tuple(float(b) for b in args.blends.split(","))
         except ValueError:
-            raise ValueError(f"--blends: expected comma-separated numbers in [0, 1], got {args.blends!r}") from None
-    return ExperimentConfig.paper(**changes) if args.preset == "paper" else ExperimentConfig(**changes)
+            raise ValueError(
+                f"--blends: expected comma-separated numbers in [0, 1], got {args.blends!r}"
+            ) from None
+    return (
+        ExperimentConfig.paper(**changes) if args.preset == "paper" else ExperimentConfig(**changes)
+    )
 
 
 def write_section(name: str, payload: dict, docs: Path) -> str:
@@ -127,7 +161,9 @@ def main(argv: list[str] | None = None) -> int:
     log(f"dataset {session.path} ({len(session.dataset)} trials), {config.folds} folds")
 
     def timer(calls, steps):
-        return interleaved(calls, steps, max_rounds=50, min_rounds=3, budget_s=config.timing_seconds)
+        return interleaved(
+            calls, steps, max_rounds=50, min_rounds=3, budget_s=config.timing_seconds
+        )
 
     for name in names:
         begin = time.perf_counter()
@@ -140,7 +176,9 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(payload["rows"], indent=1), flush=True)
         else:
             print(write_section(name, payload, args.docs), flush=True)
-        log(f"{name} done in {payload['seconds']:.0f} s (total {time.perf_counter() - start:.0f} s)")
+        log(
+            f"{name} done in {payload['seconds']:.0f} s (total {time.perf_counter() - start:.0f} s)"
+        )
     return 0
 
 

@@ -28,8 +28,14 @@ from .result import FilterResult
 from .sequences import Sequences
 from .sigma_points import MerweScaledSigmaPoints
 from .tasks import TASKS, Task, get_task
-from .updates import EnsembleKalmanUpdate, KalmanUpdate, ParticleUpdate, UnscentedUpdate
-from .updates import UpdateOutput, UpdateRule
+from .updates import (
+    EnsembleKalmanUpdate,
+    KalmanUpdate,
+    ParticleUpdate,
+    UnscentedUpdate,
+    UpdateOutput,
+    UpdateRule,
+)
 
 __version__ = "0.1.0"
 

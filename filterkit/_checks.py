@@ -32,7 +32,9 @@ def check_tensor(
     arguments instead of broadcasting it silently.
     """
     if not isinstance(value, Tensor):
-        raise TypeError(f"{name}: expected a torch.Tensor of shape {_shape_str(shape)}, got {type(value).__name__}")
+        raise TypeError(
+            f"{name}: expected a torch.Tensor of shape {_shape_str(shape)}, got {type(value).__name__}"
+        )
     if value.dim() != len(shape):
         raise ValueError(
             f"{name}: expected {len(shape)} dimensions {_shape_str(shape)}, got shape {list(value.shape)}"
@@ -61,7 +63,9 @@ def check_tensor(
 def check_floating(name: str, value: Tensor) -> None:
     """Raise ValueError unless ``value`` is a floating-point tensor (float32 or float64)."""
     if not value.is_floating_point():
-        raise ValueError(f"{name}: expected a floating-point tensor (float32 or float64), got {value.dtype}")
+        raise ValueError(
+            f"{name}: expected a floating-point tensor (float32 or float64), got {value.dtype}"
+        )
 
 
 def check_finite(name: str, value: Tensor, mask: Tensor | None = None) -> None:
@@ -75,31 +79,45 @@ def check_finite(name: str, value: Tensor, mask: Tensor | None = None) -> None:
     if bool(bad.any()):
         index = tuple(int(i) for i in bad.nonzero()[0])
         where = " where the mask is true" if mask is not None else ""
-        raise ValueError(f"{name}: expected finite values{where}, got {value[index].item()} at index {index}")
+        raise ValueError(
+            f"{name}: expected finite values{where}, got {value[index].item()} at index {index}"
+        )
 
 
 def check_covariance(name: str, value: Tensor, *, atol_scale: float = 1e3) -> None:
     """Raise unless ``value`` [..., D, D] is symmetric and positive definite."""
     if value.dim() < 2 or value.shape[-1] != value.shape[-2]:
-        raise ValueError(f"{name}: expected square matrices [..., D, D], got shape {list(value.shape)}")
+        raise ValueError(
+            f"{name}: expected square matrices [..., D, D], got shape {list(value.shape)}"
+        )
     check_finite(name, value)
     eps = torch.finfo(value.dtype).eps
     scale = value.abs().amax(dim=(-1, -2), keepdim=True).clamp_min(eps)
     asym = ((value - value.mT).abs() / scale).amax()
     if asym > atol_scale * eps:
-        raise ValueError(f"{name}: expected a symmetric matrix, got relative asymmetry {asym.item():.3g}")
+        raise ValueError(
+            f"{name}: expected a symmetric matrix, got relative asymmetry {asym.item():.3g}"
+        )
     _, info = torch.linalg.cholesky_ex(value)
     if bool((info != 0).any()):
         eigmin = torch.linalg.eigvalsh(0.5 * (value + value.mT)).amin().item()
-        raise ValueError(f"{name}: expected a positive-definite matrix, got smallest eigenvalue {eigmin:.3g}")
+        raise ValueError(
+            f"{name}: expected a positive-definite matrix, got smallest eigenvalue {eigmin:.3g}"
+        )
 
 
-def check_same_dtype_device(name: str, value: Tensor, reference: Tensor, reference_name: str) -> None:
+def check_same_dtype_device(
+    name: str, value: Tensor, reference: Tensor, reference_name: str
+) -> None:
     """Raise ValueError unless ``value`` has the dtype and device of ``reference``."""
     if value.dtype != reference.dtype:
-        raise ValueError(f"{name}: expected dtype {reference.dtype} (that of {reference_name}), got {value.dtype}")
+        raise ValueError(
+            f"{name}: expected dtype {reference.dtype} (that of {reference_name}), got {value.dtype}"
+        )
     if value.device != reference.device:
-        raise ValueError(f"{name}: expected device {reference.device} (that of {reference_name}), got {value.device}")
+        raise ValueError(
+            f"{name}: expected device {reference.device} (that of {reference_name}), got {value.device}"
+        )
 
 
 def check_positive_int(name: str, value: object) -> int:
@@ -113,7 +131,9 @@ def check_indices(name: str, values: Sequence[int], size: int) -> tuple[int, ...
     """``values`` as a tuple of distinct ints in ``[0, size)``, else ValueError naming ``name``."""
     indices = tuple(int(i) for i in values)
     if len(set(indices)) != len(indices) or any(not 0 <= i < size for i in indices):
-        raise ValueError(f"{name}: expected distinct state indices in [0, {size}), got {list(indices)}")
+        raise ValueError(
+            f"{name}: expected distinct state indices in [0, {size}), got {list(indices)}"
+        )
     return indices
 
 

@@ -11,12 +11,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Union
 
 import torch
 from torch import Tensor
 
-from ._checks import check_covariance, check_finite, check_floating, check_positive_int, check_tensor
+from ._checks import (
+    check_covariance,
+    check_finite,
+    check_floating,
+    check_positive_int,
+    check_tensor,
+)
 
 
 def symmetrize(matrix: Tensor) -> Tensor:
@@ -37,8 +42,13 @@ class Gaussian:
 
     @classmethod
     def create(
-        cls, mean: Tensor, covariance: Tensor, *, batch_size: int | None = None, name: str | None = None
-    ) -> "Gaussian":
+        cls,
+        mean: Tensor,
+        covariance: Tensor,
+        *,
+        batch_size: int | None = None,
+        name: str | None = None,
+    ) -> Gaussian:
         """Validated constructor; ``mean`` [D] or [B, D], ``covariance`` [D, D] or [B, D, D].
 
         Unbatched or batch-1 inputs are expanded to ``batch_size`` (views, no copies). ``name``
@@ -47,9 +57,13 @@ class Gaussian:
         mean_name = "mean" if name is None else f"{name}.mean"
         cov_name = "covariance" if name is None else f"{name}.covariance"
         if not isinstance(mean, Tensor):
-            raise TypeError(f"{mean_name}: expected a torch.Tensor [D] or [B, D], got {type(mean).__name__}")
+            raise TypeError(
+                f"{mean_name}: expected a torch.Tensor [D] or [B, D], got {type(mean).__name__}"
+            )
         if not isinstance(covariance, Tensor):
-            raise TypeError(f"{cov_name}: expected a torch.Tensor [D, D] or [B, D, D], got {type(covariance).__name__}")
+            raise TypeError(
+                f"{cov_name}: expected a torch.Tensor [D, D] or [B, D, D], got {type(covariance).__name__}"
+            )
         check_floating(mean_name, mean)
         if mean.dim() == 1 or (batch_size is not None and mean.dim() == 2 and mean.shape[0] == 1):
             mean = mean.reshape(1, -1).expand(1 if batch_size is None else batch_size, -1)
@@ -62,7 +76,10 @@ class Gaussian:
         check_tensor(cov_name, covariance, ("B", "D", "D"), device=mean.device, sizes=sizes)
         # The covariance may be kept more precise than the mean (KalmanUpdate(covariance_dtype=...)),
         # never less.
-        if not covariance.is_floating_point() or torch.finfo(covariance.dtype).eps > torch.finfo(mean.dtype).eps:
+        if (
+            not covariance.is_floating_point()
+            or torch.finfo(covariance.dtype).eps > torch.finfo(mean.dtype).eps
+        ):
             raise ValueError(
                 f"{cov_name}: expected dtype {mean.dtype} (that of the mean) or a more precise one, got {covariance.dtype}"
             )
@@ -81,28 +98,34 @@ class Gaussian:
         """D, the state dimension."""
         return self.mean.shape[-1]
 
-    def where(self, mask: Tensor, other: "Gaussian") -> "Gaussian":
+    def where(self, mask: Tensor, other: Gaussian) -> Gaussian:
         """Per batch element: ``self`` where ``mask`` [B] is true, else ``other``."""
-        return Gaussian(_batched_where(mask, self.mean, other.mean), _batched_where(mask, self.covariance, other.covariance))
+        return Gaussian(
+            _batched_where(mask, self.mean, other.mean),
+            _batched_where(mask, self.covariance, other.covariance),
+        )
 
     def sample(self, size: int, *, generator: torch.Generator | None = None) -> Tensor:
         """Draw ``size`` samples per batch element: [B, size, D]."""
         check_positive_int("size", size)
         noise = torch.randn(
-            (self.batch_size, size, self.dim), dtype=self.mean.dtype, device=self.mean.device, generator=generator
+            (self.batch_size, size, self.dim),
+            dtype=self.mean.dtype,
+            device=self.mean.device,
+            generator=generator,
         )
         chol = torch.linalg.cholesky(self.covariance)
         return self.mean.unsqueeze(1) + noise @ chol.mT
 
-    def to_ensemble(self, size: int, *, generator: torch.Generator | None = None) -> "Ensemble":
+    def to_ensemble(self, size: int, *, generator: torch.Generator | None = None) -> Ensemble:
         """An :class:`Ensemble` of ``size`` draws [B, size, D] from this Gaussian."""
         return Ensemble(self.sample(size, generator=generator))
 
-    def to_particles(self, size: int, *, generator: torch.Generator | None = None) -> "Particles":
+    def to_particles(self, size: int, *, generator: torch.Generator | None = None) -> Particles:
         """Uniformly weighted :class:`Particles` from ``size`` draws [B, size, D]."""
         return Particles.uniform(self.sample(size, generator=generator))
 
-    def to_gaussian(self) -> "Gaussian":
+    def to_gaussian(self) -> Gaussian:
         """The belief itself (every belief has ``to_gaussian``)."""
         return self
 
@@ -139,7 +162,7 @@ class Ensemble:
         centred = self.members - self.mean.unsqueeze(1)
         return centred.mT @ centred / (self.size - 1)
 
-    def where(self, mask: Tensor, other: "Ensemble") -> "Ensemble":
+    def where(self, mask: Tensor, other: Ensemble) -> Ensemble:
         """Per batch element: this ensemble where ``mask`` [B] is true, ``other`` where false."""
         return Ensemble(_batched_where(mask, self.members, other.members))
 
@@ -156,10 +179,12 @@ class Particles:
     log_weights: Tensor
 
     @classmethod
-    def uniform(cls, states: Tensor) -> "Particles":
+    def uniform(cls, states: Tensor) -> Particles:
         """Equally weighted particles (log-weights ``-log P``) at ``states`` [B, P, D]."""
         batch, count, _ = states.shape
-        log_w = torch.full((batch, count), -math.log(count), dtype=states.dtype, device=states.device)
+        log_w = torch.full(
+            (batch, count), -math.log(count), dtype=states.dtype, device=states.device
+        )
         return cls(states, log_w)
 
     @property
@@ -198,13 +223,16 @@ class Particles:
         """Kish's effective sample size 1 / sum(w^2), [B]."""
         return torch.exp(-torch.logsumexp(2.0 * self.log_weights, dim=1))
 
-    def where(self, mask: Tensor, other: "Particles") -> "Particles":
+    def where(self, mask: Tensor, other: Particles) -> Particles:
         """Per batch element: these particles where ``mask`` [B] is true, ``other`` where false."""
-        return Particles(_batched_where(mask, self.states, other.states), _batched_where(mask, self.log_weights, other.log_weights))
+        return Particles(
+            _batched_where(mask, self.states, other.states),
+            _batched_where(mask, self.log_weights, other.log_weights),
+        )
 
     def to_gaussian(self) -> Gaussian:
         """The Gaussian with the weighted mean [B, D] and covariance [B, D, D]."""
         return Gaussian(self.mean, self.covariance)
 
 
-Belief = Union[Gaussian, Ensemble, Particles]
+Belief = Gaussian | Ensemble | Particles

@@ -16,8 +16,13 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 import torch
-from filterpy.kalman import EnsembleKalmanFilter, ExtendedKalmanFilter, KalmanFilter, MerweScaledSigmaPoints
-from filterpy.kalman import UnscentedKalmanFilter
+from filterpy.kalman import (
+    EnsembleKalmanFilter,
+    ExtendedKalmanFilter,
+    KalmanFilter,
+    MerweScaledSigmaPoints,
+    UnscentedKalmanFilter,
+)
 from filterpy.stats import logpdf
 from torch import Tensor
 
@@ -40,12 +45,16 @@ __all__ = [
 ]
 
 
-def _numpy_jacobian(model: ProcessModel | MeasurementModel, takes_action: bool) -> Callable[..., Array]:
+def _numpy_jacobian(
+    model: ProcessModel | MeasurementModel, takes_action: bool
+) -> Callable[..., Array]:
     """The model's Jacobian on numpy arrays: a constant matrix for linear models, else torch's."""
     if model.is_linear:
         probe = torch.zeros(1, model.state_dim, dtype=torch.float64)
         if takes_action:
-            action = torch.zeros(1, model.action_dim, dtype=torch.float64) if model.action_dim else None
+            action = (
+                torch.zeros(1, model.action_dim, dtype=torch.float64) if model.action_dim else None
+            )
             matrix = model.jacobian(probe, action)[0].numpy()
         else:
             matrix = model.jacobian(probe)[0].numpy()
@@ -55,7 +64,11 @@ def _numpy_jacobian(model: ProcessModel | MeasurementModel, takes_action: bool) 
         xt = torch.as_tensor(np.asarray(x, dtype=float)).reshape(1, -1)
         with torch.no_grad():
             if takes_action:
-                at = None if a is None else torch.as_tensor(np.asarray(a, dtype=float)).reshape(1, -1)
+                at = (
+                    None
+                    if a is None
+                    else torch.as_tensor(np.asarray(a, dtype=float)).reshape(1, -1)
+                )
                 return model.jacobian(xt, at)[0].numpy()
             return model.jacobian(xt)[0].numpy()
 
@@ -64,19 +77,29 @@ def _numpy_jacobian(model: ProcessModel | MeasurementModel, takes_action: bool) 
 
 def _constant_noise(model: ProcessModel | MeasurementModel) -> Array:
     probe = torch.zeros(1, model.state_dim, dtype=torch.float64)
-    noise = model.noise_covariance(probe, None) if isinstance(model, ProcessModel) else model.noise_covariance(probe)
+    noise = (
+        model.noise_covariance(probe, None)
+        if isinstance(model, ProcessModel)
+        else model.noise_covariance(probe)
+    )
     return noise.reshape(noise.shape[-2:]).numpy()
 
 
 class FilterpyFilter:
     """Base adapter: subclasses build one filterpy filter per sequence and say how to step it."""
 
-    def __init__(self, process_model: ProcessModel, sensors: MeasurementModel | Mapping[str, MeasurementModel]) -> None:
+    def __init__(
+        self,
+        process_model: ProcessModel,
+        sensors: MeasurementModel | Mapping[str, MeasurementModel],
+    ) -> None:
         # Reuse the torch filter's argument checks, so both backends reject the same inputs.
         self._checker = Filter(process_model, sensors, update=KalmanUpdate())
         # filterpy computes in float64: work on float64 copies, never on the caller's modules.
         self.process_model = copy.deepcopy(process_model).double()
-        self.sensors = {name: copy.deepcopy(s).double() for name, s in as_sensor_dict(sensors).items()}
+        self.sensors = {
+            name: copy.deepcopy(s).double() for name, s in as_sensor_dict(sensors).items()
+        }
         self.fx = self.process_model.numpy_function()
         self.hx = {name: s.numpy_function() for name, s in self.sensors.items()}
         self.Q = _constant_noise(self.process_model)
@@ -156,9 +179,14 @@ class FilterpyKalmanFilter(FilterpyFilter):
         super().__init__(process_model, sensors)
         models = [self.process_model, *self.sensors.values()]
         if not all(m.is_linear for m in models):
-            raise ValueError("process_model, sensors: filterpy's KalmanFilter needs linear models; use the EKF or UKF")
+            raise ValueError(
+                "process_model, sensors: filterpy's KalmanFilter needs linear models; use the EKF or UKF"
+            )
         self.F = _numpy_jacobian(self.process_model, True)(np.zeros(process_model.state_dim))
-        self.H = {name: _numpy_jacobian(s, False)(np.zeros(s.state_dim)) for name, s in self.sensors.items()}
+        self.H = {
+            name: _numpy_jacobian(s, False)(np.zeros(s.state_dim))
+            for name, s in self.sensors.items()
+        }
         self.B = None
         if process_model.action_dim:
             self.B = self.process_model.B.detach().cpu().numpy()
@@ -219,7 +247,15 @@ class FilterpyExtendedKalmanFilter(FilterpyFilter):
 class FilterpyUnscentedKalmanFilter(FilterpyFilter):
     """filterpy's ``UnscentedKalmanFilter`` with Merwe's scaled sigma points (alpha, beta, kappa)."""
 
-    def __init__(self, process_model: ProcessModel, sensors, *, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0) -> None:
+    def __init__(
+        self,
+        process_model: ProcessModel,
+        sensors,
+        *,
+        alpha: float = 1.0,
+        beta: float = 2.0,
+        kappa: float = 0.0,
+    ) -> None:
         super().__init__(process_model, sensors)
         # filterpy does not check its parameters; filterkit's points raise on the same bad values.
         _CheckedSigmaPoints(process_model.state_dim, alpha=alpha, beta=beta, kappa=kappa)
@@ -227,9 +263,16 @@ class FilterpyUnscentedKalmanFilter(FilterpyFilter):
 
     def _make(self, mean: Array, cov: Array) -> UnscentedKalmanFilter:
         first_name, first = next(iter(self.sensors.items()))
-        points = MerweScaledSigmaPoints(mean.size, alpha=self.alpha, beta=self.beta, kappa=self.kappa)
+        points = MerweScaledSigmaPoints(
+            mean.size, alpha=self.alpha, beta=self.beta, kappa=self.kappa
+        )
         ukf = UnscentedKalmanFilter(
-            dim_x=mean.size, dim_z=first.obs_dim, dt=1.0, hx=self.hx[first_name], fx=lambda x, dt: x, points=points
+            dim_x=mean.size,
+            dim_z=first.obs_dim,
+            dt=1.0,
+            hx=self.hx[first_name],
+            fx=lambda x, dt: x,
+            points=points,
         )
         ukf.x, ukf.P, ukf.Q = mean, cov, self.Q
         return ukf
@@ -251,7 +294,14 @@ class FilterpyUnscentedKalmanFilter(FilterpyFilter):
 class FilterpyEnsembleKalmanFilter(FilterpyFilter):
     """filterpy's ``EnsembleKalmanFilter``; it draws from numpy's global generator, seeded by ``seed``."""
 
-    def __init__(self, process_model: ProcessModel, sensors, *, ensemble_size: int = 100, seed: int | None = 0) -> None:
+    def __init__(
+        self,
+        process_model: ProcessModel,
+        sensors,
+        *,
+        ensemble_size: int = 100,
+        seed: int | None = 0,
+    ) -> None:
         super().__init__(process_model, sensors)
         check_positive_int("ensemble_size", ensemble_size)
         if ensemble_size < 2:
@@ -260,7 +310,9 @@ class FilterpyEnsembleKalmanFilter(FilterpyFilter):
             raise ValueError(f"seed: expected an integer or None, got {seed!r}")
         self.ensemble_size, self.seed = ensemble_size, seed
 
-    def __call__(self, observations, *, initial, actions=None, masks=None, generator=None, keep_samples=False) -> FilterResult:
+    def __call__(
+        self, observations, *, initial, actions=None, masks=None, generator=None, keep_samples=False
+    ) -> FilterResult:
         if self.seed is not None:
             np.random.seed(self.seed)
         return super().__call__(observations, initial=initial, actions=actions, masks=masks)
@@ -268,7 +320,13 @@ class FilterpyEnsembleKalmanFilter(FilterpyFilter):
     def _make(self, mean: Array, cov: Array) -> EnsembleKalmanFilter:
         first_name, first = next(iter(self.sensors.items()))
         enkf = EnsembleKalmanFilter(
-            x=mean, P=cov, dim_z=first.obs_dim, dt=1.0, N=self.ensemble_size, hx=self.hx[first_name], fx=lambda x, dt: x
+            x=mean,
+            P=cov,
+            dim_z=first.obs_dim,
+            dt=1.0,
+            N=self.ensemble_size,
+            hx=self.hx[first_name],
+            fx=lambda x, dt: x,
         )
         enkf.Q = self.Q
         return enkf

@@ -11,12 +11,19 @@ from dataclasses import replace
 from pathlib import Path
 
 from .atomic import write_json_atomic
-from .compare import ALL_FILTER_NAMES, compare, compare_dataset, dataset_sequences, learned_setup_for, observation_statistics
+from .compare import (
+    ALL_FILTER_NAMES,
+    compare,
+    compare_dataset,
+    dataset_sequences,
+    learned_setup_for,
+    observation_statistics,
+)
 from .data import load_dataset
 from .differentiable import LEARNED_FILTERS, LearnedSetup
 from .plotting import plot_trajectories
 from .protocol import PROTOCOLS, ProtocolConfig, train_learned_filters
-from .registry import FILTERS, FilterOptions
+from .registry import FilterOptions
 from .tasks import TASKS, get_task
 
 DEMO_FILTERS = ("ekf", "ukf", "enkf", "pf", "filterpy-ekf", "filterpy-ukf")
@@ -39,8 +46,12 @@ def _positive(text: str) -> int:
 
 
 def _add_run_options(parser: argparse.ArgumentParser, *, batch: int, steps: int) -> None:
-    parser.add_argument("--seed", type=int, default=0, help="seed for the data and the sampling filters")
-    parser.add_argument("--batch", type=_positive, default=batch, help="number of simulated test sequences")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed for the data and the sampling filters"
+    )
+    parser.add_argument(
+        "--batch", type=_positive, default=batch, help="number of simulated test sequences"
+    )
     parser.add_argument("--steps", type=_positive, default=steps, help="time steps per sequence")
     parser.add_argument("--ensemble-size", type=_positive, default=200)
     parser.add_argument("--particles", type=_positive, default=2000)
@@ -49,10 +60,21 @@ def _add_run_options(parser: argparse.ArgumentParser, *, batch: int, steps: int)
 
 
 def _add_training_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--protocol", choices=PROTOCOLS, default="frozen-process", help="how learned filters are trained")
-    parser.add_argument("--train-seconds", type=float, default=150.0, help="training budget per learned filter")
-    parser.add_argument("--pretrain-seconds", type=float, default=30.0, help="process-model pre-training budget")
-    parser.add_argument("--train-sequences", type=_positive, default=256, help="simulated training sequences")
+    parser.add_argument(
+        "--protocol",
+        choices=PROTOCOLS,
+        default="frozen-process",
+        help="how learned filters are trained",
+    )
+    parser.add_argument(
+        "--train-seconds", type=float, default=150.0, help="training budget per learned filter"
+    )
+    parser.add_argument(
+        "--pretrain-seconds", type=float, default=30.0, help="process-model pre-training budget"
+    )
+    parser.add_argument(
+        "--train-sequences", type=_positive, default=256, help="simulated training sequences"
+    )
     parser.add_argument("--progress", action="store_true", help="show training progress bars")
 
 
@@ -70,7 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``python -m filterkit`` (subcommands demo, compare, train, generate)."""
     parser = argparse.ArgumentParser(prog="python -m filterkit", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="compare filters on the nonlinear pendulum; print a table, write a plot")
+    demo = sub.add_parser(
+        "demo", help="compare filters on the nonlinear pendulum; print a table, write a plot"
+    )
     _add_run_options(demo, batch=32, steps=200)
     demo.set_defaults(plot="results/demo.png", json="results/demo.json")
 
@@ -81,10 +105,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     source = cmp.add_mutually_exclusive_group(required=True)
     source.add_argument("--task", choices=sorted(TASKS))
-    source.add_argument("--data", metavar="PATH", help="a dataset in filterkit's HDF5 format (learned filters only)")
-    cmp.add_argument("--filters", required=True, type=lambda t: _names(t, ALL_FILTERS), help=f"comma-separated, among: {', '.join(ALL_FILTERS)}")
-    cmp.add_argument("--modalities", type=lambda t: [m for m in t.split(",") if m], help="with --data: modalities to use")
-    cmp.add_argument("--folds", type=_positive, default=1, help="k folds (dataset: split by sequence; task: independent draws)")
+    source.add_argument(
+        "--data", metavar="PATH", help="a dataset in filterkit's HDF5 format (learned filters only)"
+    )
+    cmp.add_argument(
+        "--filters",
+        required=True,
+        type=lambda t: _names(t, ALL_FILTERS),
+        help=f"comma-separated, among: {', '.join(ALL_FILTERS)}",
+    )
+    cmp.add_argument(
+        "--modalities",
+        type=lambda t: [m for m in t.split(",") if m],
+        help="with --data: modalities to use",
+    )
+    cmp.add_argument(
+        "--folds",
+        type=_positive,
+        default=1,
+        help="k folds (dataset: split by sequence; task: independent draws)",
+    )
     _add_run_options(cmp, batch=32, steps=200)
     _add_training_options(cmp)
 
@@ -95,19 +135,34 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--filter", required=True, choices=LEARNED_FILTERS)
     train.add_argument("--modalities", type=lambda t: [m for m in t.split(",") if m])
     train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--steps", type=_positive, default=100, help="steps per simulated training sequence")
-    train.add_argument("--out", metavar="DIR", help="checkpoint folder (default models/<filter>-<task>-seed<S>)")
+    train.add_argument(
+        "--steps", type=_positive, default=100, help="steps per simulated training sequence"
+    )
+    train.add_argument(
+        "--out", metavar="DIR", help="checkpoint folder (default models/<filter>-<task>-seed<S>)"
+    )
     _add_training_options(train)
 
     gen = sub.add_parser("generate", help="generate a simulated dataset (softrobot)")
     gen.add_argument("dataset", choices=["softrobot"])
-    gen.add_argument("rest", nargs=argparse.REMAINDER, help="options of the generator (see --help after the name)")
+    gen.add_argument(
+        "rest",
+        nargs=argparse.REMAINDER,
+        help="options of the generator (see --help after the name)",
+    )
     return parser
 
 
 def _run_compare(args: argparse.Namespace) -> int:
     if getattr(args, "data", None):
-        table = compare_dataset(args.data, args.filters, modalities=args.modalities, folds=max(args.folds, 2), seed=args.seed, protocol=_protocol(args))
+        table = compare_dataset(
+            args.data,
+            args.filters,
+            modalities=args.modalities,
+            folds=max(args.folds, 2),
+            seed=args.seed,
+            protocol=_protocol(args),
+        )
         print(table.to_markdown())
         if args.json:
             write_json_atomic(args.json, table.to_dict())
@@ -115,10 +170,24 @@ def _run_compare(args: argparse.Namespace) -> int:
     task_name = "pendulum" if args.command == "demo" else args.task
     filters = list(DEMO_FILTERS) if args.command == "demo" else args.filters
     task = get_task(task_name)
-    options = FilterOptions(ensemble_size=args.ensemble_size, num_particles=args.particles, seed=args.seed)
+    options = FilterOptions(
+        ensemble_size=args.ensemble_size, num_particles=args.particles, seed=args.seed
+    )
     protocol = _protocol(args) if args.command == "compare" else None
-    extra = {"folds": args.folds, "protocol": protocol, "train_sequences": args.train_sequences} if protocol else {}
-    table, data, outputs = compare(task, filters, batch_size=args.batch, steps=args.steps, seed=args.seed, options=options, **extra)
+    extra = (
+        {"folds": args.folds, "protocol": protocol, "train_sequences": args.train_sequences}
+        if protocol
+        else {}
+    )
+    table, data, outputs = compare(
+        task,
+        filters,
+        batch_size=args.batch,
+        steps=args.steps,
+        seed=args.seed,
+        options=options,
+        **extra,
+    )
     print(table.to_markdown())
     if args.json:
         write_json_atomic(args.json, table.to_dict())
@@ -140,10 +209,14 @@ def _run_train(args: argparse.Namespace) -> int:
             modalities=modalities,
             action_dim=0 if data.actions is None else data.actions.shape[-1],
             # Statistics of the training sequences only, saved with the checkpoint's setup.
-            normalization=observation_statistics(load_dataset(args.data), list(range(cut, data.batch_size)), list(modalities)),
+            normalization=observation_statistics(
+                load_dataset(args.data), list(range(cut, data.batch_size)), list(modalities)
+            ),
         )
         source = Path(args.data).stem
-        protocol = replace(_protocol(args), window=min(_protocol(args).window, data.steps))  # short recordings
+        protocol = replace(
+            _protocol(args), window=min(_protocol(args).window, data.steps)
+        )  # short recordings
     else:
         task = get_task(args.task)
         train = task.sample(args.train_sequences, args.steps, seed=10_000 + args.seed)
@@ -156,7 +229,9 @@ def _run_train(args: argparse.Namespace) -> int:
     # so an interrupted or failed run leaves nothing half-written under ``out``.
     staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}-staging-"))
     try:
-        model = train_learned_filters([args.filter], setup, train, val, protocol, checkpoint_root=staging)[args.filter]
+        model = train_learned_filters(
+            [args.filter], setup, train, val, protocol, checkpoint_root=staging
+        )[args.filter]
         out.mkdir(exist_ok=True)
         for item in (staging / args.filter).iterdir():
             item.replace(out / item.name)
@@ -172,32 +247,63 @@ def _is_broad(argv: Sequence[str]) -> bool:
     if not argv or argv[0] != "compare":
         return False
     rest = list(argv[1:])
-    return "--task=broad" in rest or any(a == "--task" and b == "broad" for a, b in zip(rest, rest[1:]))
+    return "--task=broad" in rest or any(
+        a == "--task" and b == "broad" for a, b in zip(rest, rest[1:])
+    )
 
 
 def _run_broad(argv: Sequence[str]) -> int:
     """``compare --task broad``: tune/train on BROAD's training trials, print the tables per group."""
-    from .broad.benchmark import FILTERS as BROAD_FILTERS, markdown_tables, run_broad_benchmark, summarize
+    from .broad.benchmark import FILTERS as BROAD_FILTERS
+    from .broad.benchmark import markdown_tables, run_broad_benchmark, summarize
 
-    parser = argparse.ArgumentParser(prog="python -m filterkit compare --task broad", description="Orientation filters on the BROAD IMU data.")
+    parser = argparse.ArgumentParser(
+        prog="python -m filterkit compare --task broad",
+        description="Orientation filters on the BROAD IMU data.",
+    )
     parser.add_argument("--task", choices=["broad"], required=True)
-    parser.add_argument("--data", required=True, metavar="PATH", help="the BROAD data folder (the *.hdf5 trials and trials.json)")
-    parser.add_argument("--filters", default="ekf,ukf,dekf,vqf,gyro", type=lambda t: _names(t, BROAD_FILTERS), help=f"comma-separated, among: {', '.join(BROAD_FILTERS)}")
-    parser.add_argument("--rate", type=float, default=50.0, help="resampling rate in Hz (default: %(default)s)")
-    parser.add_argument("--train-seconds", type=float, default=120.0, help="training budget per learned filter")
+    parser.add_argument(
+        "--data",
+        required=True,
+        metavar="PATH",
+        help="the BROAD data folder (the *.hdf5 trials and trials.json)",
+    )
+    parser.add_argument(
+        "--filters",
+        default="ekf,ukf,dekf,vqf,gyro",
+        type=lambda t: _names(t, BROAD_FILTERS),
+        help=f"comma-separated, among: {', '.join(BROAD_FILTERS)}",
+    )
+    parser.add_argument(
+        "--rate", type=float, default=50.0, help="resampling rate in Hz (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--train-seconds", type=float, default=120.0, help="training budget per learned filter"
+    )
     parser.add_argument("--ensemble-size", type=_positive, default=32)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--json", metavar="PATH", help="also write the rows and group summaries as JSON")
+    parser.add_argument(
+        "--json", metavar="PATH", help="also write the rows and group summaries as JSON"
+    )
     args = parser.parse_args(argv[1:])
     if not Path(args.data).expanduser().is_dir():
-        raise ValueError(f"--data: expected the BROAD data folder, got {args.data!r}, which is not a directory")
+        raise ValueError(
+            f"--data: expected the BROAD data folder, got {args.data!r}, which is not a directory"
+        )
     rows = run_broad_benchmark(
-        args.data, rate_hz=args.rate, filters=args.filters, train_seconds=args.train_seconds,
-        ensemble_size=args.ensemble_size, seed=args.seed,
+        args.data,
+        rate_hz=args.rate,
+        filters=args.filters,
+        train_seconds=args.train_seconds,
+        ensemble_size=args.ensemble_size,
+        seed=args.seed,
     )
     print(markdown_tables(rows, split="test"))
     if args.json:
-        write_json_atomic(args.json, {"rate_hz": args.rate, "seed": args.seed, "summary": summarize(rows), "rows": rows})
+        write_json_atomic(
+            args.json,
+            {"rate_hz": args.rate, "seed": args.seed, "summary": summarize(rows), "rows": rows},
+        )
         print(f"\nwrote {args.json}")
     return 0
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, replace
+
 import torch
 
 from .amdf import LATENT_FILTERS, AlphaMDFConfig
@@ -23,7 +24,6 @@ from .result import FilterResult
 from .sequences import Sequences
 from .tasks import get_task
 from .tasks.base import Task
-
 
 ALL_FILTER_NAMES = (*FILTERS, *LEARNED_FILTERS, *LATENT_FILTERS)
 
@@ -55,6 +55,7 @@ class Comparison:
     :class:`ComparisonRow` per filter; ``training`` records the learned filters' budgets, if any.
     ``to_dict()`` is what ``--json`` writes.
     """
+
     task: str
     batch_size: int
     steps: int
@@ -107,7 +108,13 @@ def run_filter(name: str, task: Task, data: Sequences, options: FilterOptions) -
 def _run(flt, name: str, initial, data: Sequences, seed: int) -> FilterResult:
     generator = torch.Generator(device=data.states.device).manual_seed(seed)
     with torch.no_grad():
-        return flt(data.observations, initial=initial, actions=data.actions, masks=data.masks, generator=generator)
+        return flt(
+            data.observations,
+            initial=initial,
+            actions=data.actions,
+            masks=data.masks,
+            generator=generator,
+        )
 
 
 def score(name: str, result: FilterResult, data: Sequences) -> ComparisonRow:
@@ -147,7 +154,9 @@ def aggregate(rows: list[ComparisonRow]) -> ComparisonRow:
     def stat(field: str) -> tuple[float, float]:
         return mean_and_standard_error([getattr(r, field) for r in rows])
 
-    (r_mean, r_se), (m_mean, m_se), (n_mean, n_se), (t_mean, t_se) = map(stat, ("rmse", "mae", "nees", "step_ms"))
+    (r_mean, r_se), (m_mean, m_se), (n_mean, n_se), (t_mean, t_se) = map(
+        stat, ("rmse", "mae", "nees", "step_ms")
+    )
     lls = [r.log_likelihood for r in rows]
     return ComparisonRow(
         filter=rows[0].filter,
@@ -195,7 +204,9 @@ def learned_setup_for(task: Task, **overrides) -> LearnedSetup:
 
 def latent_config_for(task: Task) -> AlphaMDFConfig:
     """α-MDF's CPU preset for a built-in task: its state, its (vector) sensors and actions."""
-    return AlphaMDFConfig.cpu(task.state_dim, {name: s.obs_dim for name, s in task.sensors.items()}, task.action_dim)
+    return AlphaMDFConfig.cpu(
+        task.state_dim, {name: s.obs_dim for name, s in task.sensors.items()}, task.action_dim
+    )
 
 
 def compare(
@@ -223,7 +234,9 @@ def compare(
     options = options or FilterOptions(seed=seed)
     unknown = [f for f in filters if f not in ALL_FILTER_NAMES]
     if unknown:
-        raise ValueError(f"filters: expected names among {', '.join(ALL_FILTER_NAMES)}, got {unknown}")
+        raise ValueError(
+            f"filters: expected names among {', '.join(ALL_FILTER_NAMES)}, got {unknown}"
+        )
     learned = [f for f in filters if f in LEARNED_FILTERS]
     latent = [f for f in filters if f in LATENT_FILTERS]
     protocol = protocol or ProtocolConfig(seed=seed)
@@ -235,26 +248,44 @@ def compare(
         latent_models: dict = {}
         if learned or latent:
             train = task.sample(train_sequences, train_steps, seed=10_000 + 2 * fold_seed)
-            val = task.sample(max(train_sequences // 10, 2), train_steps, seed=10_001 + 2 * fold_seed)
+            val = task.sample(
+                max(train_sequences // 10, 2), train_steps, seed=10_001 + 2 * fold_seed
+            )
             fold_protocol = replace(protocol, seed=protocol.seed + fold)
         if learned:
-            trained = train_learned_filters(learned, learned_setup_for(task), train, val, fold_protocol)
-            models = {name: evaluation_view(model, fold_protocol) for name, model in trained.items()}
+            trained = train_learned_filters(
+                learned, learned_setup_for(task), train, val, fold_protocol
+            )
+            models = {
+                name: evaluation_view(model, fold_protocol) for name, model in trained.items()
+            }
         if latent:
-            latent_models = train_latent_filters(latent, latent_config_for(task), train, val, fold_protocol)
+            latent_models = train_latent_filters(
+                latent, latent_config_for(task), train, val, fold_protocol
+            )
         outputs = {}
         for name in filters:
             if name in latent_models:
                 with torch.no_grad():
-                    outputs[name], truth = run_latent_filter(latent_models[name], data, generator=torch.Generator().manual_seed(seed))
+                    outputs[name], truth = run_latent_filter(
+                        latent_models[name], data, generator=torch.Generator().manual_seed(seed)
+                    )
                 per_filter[name].append(score(name, outputs[name], truth))
                 continue
-            flt = models[name] if name in models else make_filter(name, task, replace(options, seed=options.seed + fold))
+            flt = (
+                models[name]
+                if name in models
+                else make_filter(name, task, replace(options, seed=options.seed + fold))
+            )
             outputs[name] = _run(flt, name, task.initial, data, options.seed + fold)
             per_filter[name].append(score(name, outputs[name], data))
     rows = [aggregate(per_filter[name]) for name in filters]
     training = protocol_summary(protocol, learned_setup_for(task)) if learned or latent else None
-    return Comparison(task.name, batch_size, steps, seed, rows, folds=folds, training=training), data, outputs
+    return (
+        Comparison(task.name, batch_size, steps, seed, rows, folds=folds, training=training),
+        data,
+        outputs,
+    )
 
 
 def observation_statistics(dataset, indices: list[int], modalities: list[str]) -> dict:
@@ -266,7 +297,9 @@ def observation_statistics(dataset, indices: list[int], modalities: list[str]) -
     return {**stats, "stats": {key: value for key, value in stats["stats"].items() if key in keep}}
 
 
-def dataset_sequences(path: str, *, modalities: list[str] | None = None, dtype: torch.dtype = torch.float32) -> Sequences:
+def dataset_sequences(
+    path: str, *, modalities: list[str] | None = None, dtype: torch.dtype = torch.float32
+) -> Sequences:
     """A dataset file (docs/data-format.md) as one batch, cropped to its shortest sequence."""
     from .data import load_dataset
 
@@ -274,7 +307,9 @@ def dataset_sequences(path: str, *, modalities: list[str] | None = None, dtype: 
     if modalities:
         missing = [m for m in modalities if m not in dataset.modalities]
         if missing:
-            raise ValueError(f"modalities: expected names among {list(dataset.modalities)}, got {missing}")
+            raise ValueError(
+                f"modalities: expected names among {list(dataset.modalities)}, got {missing}"
+            )
     return dataset.to_sequences(modalities=modalities, dtype=dtype, crop_to_shortest=True)
 
 
@@ -304,24 +339,50 @@ def compare_dataset(
     vector = {m: obs.shape[-1] for m, obs in data.observations.items() if obs.dim() == 3}
     if len(vector) != len(data.observations):
         images = sorted(set(data.observations) - set(vector))
-        raise ValueError(f"modalities: these learned filters take vector modalities, got images {images}; select others")
+        raise ValueError(
+            f"modalities: these learned filters take vector modalities, got images {images}; select others"
+        )
     if folds < 2 or folds > data.batch_size:
-        raise ValueError(f"folds: expected 2 <= folds <= {data.batch_size} (the number of sequences), got {folds}")
-    setup = LearnedSetup(state_dim=data.states.shape[-1], modalities=vector, action_dim=0 if data.actions is None else data.actions.shape[-1])
+        raise ValueError(
+            f"folds: expected 2 <= folds <= {data.batch_size} (the number of sequences), got {folds}"
+        )
+    setup = LearnedSetup(
+        state_dim=data.states.shape[-1],
+        modalities=vector,
+        action_dim=0 if data.actions is None else data.actions.shape[-1],
+    )
     protocol = protocol or ProtocolConfig(seed=seed)
-    protocol = replace(protocol, window=min(protocol.window, data.steps))  # short recordings: whole sequences
+    protocol = replace(
+        protocol, window=min(protocol.window, data.steps)
+    )  # short recordings: whole sequences
     per_filter: dict[str, list[ComparisonRow]] = {name: [] for name in filters}
     dataset = load_dataset(path)
     for fold, (train_idx, test_idx) in enumerate(kfold_splits(data.batch_size, folds, seed=seed)):
         fit_idx, val_idx = train_val_split(train_idx, 0.1, seed=seed + fold)
         index = lambda ids: torch.as_tensor(ids, dtype=torch.long)  # noqa: E731
         fold_protocol = replace(protocol, seed=protocol.seed + fold)
-        fold_setup = replace(setup, normalization=observation_statistics(dataset, fit_idx, list(vector)))
-        trained = train_learned_filters(filters, fold_setup, data.select(index(fit_idx)), data.select(index(val_idx)), fold_protocol)
+        fold_setup = replace(
+            setup, normalization=observation_statistics(dataset, fit_idx, list(vector))
+        )
+        trained = train_learned_filters(
+            filters,
+            fold_setup,
+            data.select(index(fit_idx)),
+            data.select(index(val_idx)),
+            fold_protocol,
+        )
         test = data.select(index(test_idx))
         for name, model in trained.items():
             with torch.no_grad():
                 result, _ = evaluation_view(model, fold_protocol).run_window(test)
             per_filter[name].append(score(name, result, test.window(1, test.steps)))
     rows = [aggregate(per_filter[name]) for name in filters]
-    return Comparison(str(path), len(test_idx), data.steps - 1, seed, rows, folds=folds, training=protocol_summary(protocol, setup))
+    return Comparison(
+        str(path),
+        len(test_idx),
+        data.steps - 1,
+        seed,
+        rows,
+        folds=folds,
+        training=protocol_summary(protocol, setup),
+    )

@@ -146,21 +146,27 @@ class DifferentiableFilter(nn.Module):
         if loss == "mixture_nll" and bandwidth is None:
             raise ValueError("bandwidth: the mixture NLL needs a MixtureBandwidth, got None")
         self.bandwidth = bandwidth
-        self._stats = NormalizationStats.from_dict(setup.normalization) if setup.normalization else None
+        self._stats = (
+            NormalizationStats.from_dict(setup.normalization) if setup.normalization else None
+        )
 
     @property
     def process_model(self) -> ProcessModel:
         """The process model of the wrapped :class:`~filterkit.Filter` (shared across a comparison)."""
         return self.filter.process_model
 
-    def initial_from_state(self, state: Tensor, *, generator: torch.Generator | None = None) -> Gaussian:
+    def initial_from_state(
+        self, state: Tensor, *, generator: torch.Generator | None = None
+    ) -> Gaussian:
         """``N(state + e, (initial_std^2 + initial_error_std^2) I)`` for ``state`` [B, D], with
         ``e ~ N(0, initial_error_std^2 I)`` drawn from ``generator`` (no draw when that std is 0)."""
         eye = torch.eye(state.shape[-1], dtype=state.dtype, device=state.device)
         error_std = self.setup.initial_error_std
         cov = (self.setup.initial_std**2 + error_std**2) * eye
         if error_std > 0:
-            noise = torch.randn(state.shape, dtype=state.dtype, device=state.device, generator=generator)
+            noise = torch.randn(
+                state.shape, dtype=state.dtype, device=state.device, generator=generator
+            )
             state = state + error_std * noise
         return Gaussian(state, cov.expand(state.shape[0], -1, -1))
 
@@ -177,15 +183,24 @@ class DifferentiableFilter(nn.Module):
         """Filter sequences (same call as :meth:`Filter.forward`); raw observations in their units."""
         if self._stats is not None:
             observations = {
-                m: self._stats.normalize(f"obs/{m}", obs) if f"obs/{m}" in self._stats.stats else obs
+                m: self._stats.normalize(f"obs/{m}", obs)
+                if f"obs/{m}" in self._stats.stats
+                else obs
                 for m, obs in observations.items()
             }
         with sampling_generator(self, generator):
             return self.filter(
-                observations, initial=initial, actions=actions, masks=masks, generator=generator, keep_samples=keep_samples
+                observations,
+                initial=initial,
+                actions=actions,
+                masks=masks,
+                generator=generator,
+                keep_samples=keep_samples,
             )
 
-    def run_window(self, batch: Sequences, *, generator: torch.Generator | None = None) -> tuple[FilterResult, Tensor]:
+    def run_window(
+        self, batch: Sequences, *, generator: torch.Generator | None = None
+    ) -> tuple[FilterResult, Tensor]:
         """Filter steps 1.. of ``batch`` from its first true state; returns the result and the truth."""
         rest = batch.window(1, batch.steps)
         result = self(
@@ -198,7 +213,9 @@ class DifferentiableFilter(nn.Module):
         )
         return result, rest.states
 
-    def training_loss(self, batch: Sequences, *, generator: torch.Generator | None = None) -> Tensor:
+    def training_loss(
+        self, batch: Sequences, *, generator: torch.Generator | None = None
+    ) -> Tensor:
         """The scalar loss on one batch of windows [B, W, ...]."""
         result, truth = self.run_window(batch, generator=generator)
         if self.loss == "mixture_nll":
@@ -262,10 +279,15 @@ def build_learned_filter(
         update, default_loss = EnsembleKalmanUpdate(ensemble_size=setup.ensemble_size), "mse+nll"
     elif name == "dattn":
         obs_dims = {k: setup.obs_dim(k) for k in encoders}
-        update = StateSpaceAttentionGain(setup.state_dim, setup.ensemble_size, obs_dims, sensors=measurement)
+        update = StateSpaceAttentionGain(
+            setup.state_dim, setup.ensemble_size, obs_dims, sensors=measurement
+        )
         default_loss = "mse"
     else:
-        likelihoods = {k: LearnedLikelihood(setup.obs_dim(k), setup.state_dim, hidden=setup.hidden) for k in encoders}
+        likelihoods = {
+            k: LearnedLikelihood(setup.obs_dim(k), setup.state_dim, hidden=setup.hidden)
+            for k in encoders
+        }
         update = ParticleUpdate(
             num_particles=setup.num_particles,
             resampling="soft",
@@ -285,4 +307,6 @@ def build_learned_filter(
             bandwidth = MixtureBandwidth(setup.state_dim)
             default_loss = "mixture_nll"
     flt = Filter(process, measurement, update=update, encoders=encoders)
-    return DifferentiableFilter(flt, name=name, setup=setup, loss=loss or default_loss, bandwidth=bandwidth)
+    return DifferentiableFilter(
+        flt, name=name, setup=setup, loss=loss or default_loss, bandwidth=bandwidth
+    )

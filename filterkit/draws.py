@@ -6,7 +6,9 @@ import torch
 from torch import Tensor
 
 
-def draw(kind: str, shape: tuple[int, ...], like: Tensor, generator: torch.Generator | None) -> Tensor:
+def draw(
+    kind: str, shape: tuple[int, ...], like: Tensor, generator: torch.Generator | None
+) -> Tensor:
     """Standard normal (``kind='normal'``), uniform [0, 1) (``'uniform'``) or uniformly random int32
     bit patterns (``'bits'``, dtype int32 whatever ``like``'s) of ``shape`` on ``like``'s device.
 
@@ -16,7 +18,9 @@ def draw(kind: str, shape: tuple[int, ...], like: Tensor, generator: torch.Gener
     """
     device = generator.device if generator is not None else like.device
     if kind == "bits":
-        words = torch.randint(-(2**31), 2**31, shape, generator=generator, device=device, dtype=torch.int32)
+        words = torch.randint(
+            -(2**31), 2**31, shape, generator=generator, device=device, dtype=torch.int32
+        )
         return words.to(like.device)
     fn = torch.randn if kind == "normal" else torch.rand
     return fn(shape, generator=generator, device=device, dtype=like.dtype).to(like.device)

@@ -28,15 +28,21 @@ from .updates.base import UpdateOutput, UpdateRule
 DEFAULT_MODALITY = "y"
 
 
-def as_sensor_dict(sensors: MeasurementModel | Mapping[str, MeasurementModel]) -> dict[str, MeasurementModel]:
+def as_sensor_dict(
+    sensors: MeasurementModel | Mapping[str, MeasurementModel],
+) -> dict[str, MeasurementModel]:
     """One sensor becomes ``{"y": sensor}``; a mapping is kept in its order (the fusion order)."""
     if isinstance(sensors, MeasurementModel):
         return {DEFAULT_MODALITY: sensors}
     if not isinstance(sensors, Mapping) or not sensors:
-        raise TypeError(f"sensors: expected a MeasurementModel or a non-empty mapping of them, got {type(sensors).__name__}")
+        raise TypeError(
+            f"sensors: expected a MeasurementModel or a non-empty mapping of them, got {type(sensors).__name__}"
+        )
     for name, sensor in sensors.items():
         if not isinstance(sensor, MeasurementModel):
-            raise TypeError(f"sensors[{name!r}]: expected a MeasurementModel, got {type(sensor).__name__}")
+            raise TypeError(
+                f"sensors[{name!r}]: expected a MeasurementModel, got {type(sensor).__name__}"
+            )
     return dict(sensors)
 
 
@@ -68,7 +74,9 @@ class Filter(nn.Module):
     ) -> None:
         super().__init__()
         if not isinstance(process_model, ProcessModel):
-            raise TypeError(f"process_model: expected a ProcessModel, got {type(process_model).__name__}")
+            raise TypeError(
+                f"process_model: expected a ProcessModel, got {type(process_model).__name__}"
+            )
         if not isinstance(update, UpdateRule):
             raise TypeError(f"update: expected an UpdateRule, got {type(update).__name__}")
         self.process_model = process_model
@@ -86,7 +94,10 @@ class Filter(nn.Module):
         self.prediction = prediction
         for owner, rule in (("update", self.update), ("prediction", self.prediction)):
             points = getattr(rule, "sigma_points", None)
-            if points is not None and getattr(points, "dim", process_model.state_dim) != process_model.state_dim:
+            if (
+                points is not None
+                and getattr(points, "dim", process_model.state_dim) != process_model.state_dim
+            ):
                 raise ValueError(
                     f"{owner}.sigma_points: expected points for state dimension {process_model.state_dim} "
                     f"(the process model's), got {points.dim}"
@@ -94,7 +105,9 @@ class Filter(nn.Module):
         self.encoders = nn.ModuleDict(dict(encoders or {}))
         for name in self.encoders:
             if name not in self.sensors:
-                raise ValueError(f"encoders: expected modalities among {list(self.sensors)}, got {name!r}")
+                raise ValueError(
+                    f"encoders: expected modalities among {list(self.sensors)}, got {name!r}"
+                )
         self.compile = bool(compile)
         self._compiled_step = None
 
@@ -111,15 +124,29 @@ class Filter(nn.Module):
         """D, the process model's state dimension."""
         return self.process_model.state_dim
 
-    def initial_belief(self, initial: Belief, *, batch_size: int | None = None, generator: torch.Generator | None = None) -> Belief:
+    def initial_belief(
+        self,
+        initial: Belief,
+        *,
+        batch_size: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Belief:
         """Validate ``initial`` and convert a Gaussian into the update rule's belief type."""
         if isinstance(initial, Gaussian):
-            gaussian = Gaussian.create(initial.mean, initial.covariance, batch_size=batch_size, name="initial")
+            gaussian = Gaussian.create(
+                initial.mean, initial.covariance, batch_size=batch_size, name="initial"
+            )
             if gaussian.dim != self.state_dim:
-                raise ValueError(f"initial: expected state dimension {self.state_dim}, got {gaussian.dim}")
+                raise ValueError(
+                    f"initial: expected state dimension {self.state_dim}, got {gaussian.dim}"
+                )
             return self.update.initial_belief(gaussian, generator=generator)
         if not isinstance(initial, self.update.belief_type):
-            kinds = "a Gaussian" if self.update.belief_type is Gaussian else f"a Gaussian or a {self.update.belief_type.__name__}"
+            kinds = (
+                "a Gaussian"
+                if self.update.belief_type is Gaussian
+                else f"a Gaussian or a {self.update.belief_type.__name__}"
+            )
             raise TypeError(f"initial: expected {kinds}, got {type(initial).__name__}")
         if batch_size is not None and initial.batch_size != batch_size:
             raise ValueError(f"initial: expected batch size {batch_size}, got {initial.batch_size}")
@@ -144,8 +171,13 @@ class Filter(nn.Module):
         """
         prior = self.prediction(belief, self.process_model, action, generator=generator)
         if masks is None:
-            masks = {name: torch.ones(obs.shape[0], dtype=torch.bool, device=obs.device) for name, obs in observations.items()}
-        return prior, self.update(prior, observations, masks, self.sensors, generator=generator, noises=noises)
+            masks = {
+                name: torch.ones(obs.shape[0], dtype=torch.bool, device=obs.device)
+                for name, obs in observations.items()
+            }
+        return prior, self.update(
+            prior, observations, masks, self.sensors, generator=generator, noises=noises
+        )
 
     def encode(
         self, observations: Mapping[str, Tensor], masks: Mapping[str, Tensor] | None = None
@@ -163,7 +195,9 @@ class Filter(nn.Module):
             raw = observations[name]
             if not isinstance(raw, Tensor) or raw.dim() < 3:
                 got = list(raw.shape) if isinstance(raw, Tensor) else type(raw).__name__
-                raise ValueError(f"observations[{name!r}]: expected raw observations [B, T, ...], got {got}")
+                raise ValueError(
+                    f"observations[{name!r}]: expected raw observations [B, T, ...], got {got}"
+                )
             if masks is not None and name in masks:
                 keep = masks[name].reshape(masks[name].shape + (1,) * (raw.dim() - 2))
                 raw = torch.where(keep, raw, torch.zeros((), dtype=raw.dtype, device=raw.device))
@@ -185,7 +219,9 @@ class Filter(nn.Module):
         sizes: dict[str, int] = {}
         for name, obs in observations.items():
             if name not in self.sensors:
-                raise ValueError(f"observations: expected modalities among {list(self.sensors)}, got {name!r}")
+                raise ValueError(
+                    f"observations: expected modalities among {list(self.sensors)}, got {name!r}"
+                )
             check_tensor(
                 f"observations[{name!r}]",
                 obs,
@@ -198,10 +234,19 @@ class Filter(nn.Module):
         masks = masks or {}
         for name in masks:
             if name not in observations:
-                raise ValueError(f"masks: expected modalities among {list(observations)}, got {name!r}")
+                raise ValueError(
+                    f"masks: expected modalities among {list(observations)}, got {name!r}"
+                )
         for name, obs in observations.items():
             if name in masks:
-                mask = check_tensor(f"masks[{name!r}]", masks[name], ("B", "T"), dtype=torch.bool, device=obs.device, sizes=sizes)
+                mask = check_tensor(
+                    f"masks[{name!r}]",
+                    masks[name],
+                    ("B", "T"),
+                    dtype=torch.bool,
+                    device=obs.device,
+                    sizes=sizes,
+                )
             else:
                 mask = torch.ones(obs.shape[:2], dtype=torch.bool, device=obs.device)
             check_finite(f"observations[{name!r}]", obs, mask)
@@ -209,18 +254,34 @@ class Filter(nn.Module):
         action_dim = self.process_model.action_dim
         if action_dim > 0:
             if actions is None:
-                raise ValueError(f"actions: the process model takes a {action_dim}-d action, expected [B, T, {action_dim}], got None")
-            check_tensor("actions", actions, ("B", "T", action_dim), dtype=reference.dtype, device=reference.device, sizes=sizes)
+                raise ValueError(
+                    f"actions: the process model takes a {action_dim}-d action, expected [B, T, {action_dim}], got None"
+                )
+            check_tensor(
+                "actions",
+                actions,
+                ("B", "T", action_dim),
+                dtype=reference.dtype,
+                device=reference.device,
+                sizes=sizes,
+            )
             check_finite("actions", actions)
         elif actions is not None:
-            raise ValueError(f"actions: the process model takes no action, expected None, got shape {list(actions.shape)}")
+            raise ValueError(
+                f"actions: the process model takes no action, expected None, got shape {list(actions.shape)}"
+            )
         return full_masks
 
     def _check_model_tensors(self, reference: Tensor) -> None:
         """Raise unless the models' floating-point buffers and parameters share the data's dtype and device."""
-        models = [("process_model", self.process_model)] + [(f"sensors[{k!r}]", s) for k, s in self.sensors.items()]
+        models = [("process_model", self.process_model)] + [
+            (f"sensors[{k!r}]", s) for k, s in self.sensors.items()
+        ]
         for owner, model in models:
-            for kind, named in (("buffer", model.named_buffers()), ("parameter", model.named_parameters())):
+            for kind, named in (
+                ("buffer", model.named_buffers()),
+                ("parameter", model.named_parameters()),
+            ):
                 for name, value in named:
                     if value is None or not value.is_floating_point():
                         continue
@@ -276,7 +337,13 @@ class Filter(nn.Module):
         if not noises and can_share_covariance(self, belief, full_masks):
             return shared_covariance_filter(self, belief, observations, actions, full_masks)
         return self._run_sequence(
-            belief, observations, actions, full_masks, noises=noises, generator=generator, keep_samples=keep_samples
+            belief,
+            observations,
+            actions,
+            full_masks,
+            noises=noises,
+            generator=generator,
+            keep_samples=keep_samples,
         )
 
     def _run_sequence(
@@ -336,17 +403,31 @@ def first_observation(observations: object) -> tuple[str, Tensor]:
     """The first modality's name and tensor; raise unless ``observations`` is a non-empty mapping of
     tensors with at least one sequence and one time step."""
     if not isinstance(observations, Mapping) or not observations:
-        got = type(observations).__name__ if not isinstance(observations, Mapping) else "an empty mapping"
-        raise TypeError(f"observations: expected a non-empty mapping {{modality: [B, T, Dz] tensor}}, got {got}")
+        got = (
+            type(observations).__name__
+            if not isinstance(observations, Mapping)
+            else "an empty mapping"
+        )
+        raise TypeError(
+            f"observations: expected a non-empty mapping {{modality: [B, T, Dz] tensor}}, got {got}"
+        )
     name, first = next(iter(observations.items()))
     if not isinstance(first, Tensor):
-        raise TypeError(f"observations[{name!r}]: expected a torch.Tensor [B, T, Dz], got {type(first).__name__}")
+        raise TypeError(
+            f"observations[{name!r}]: expected a torch.Tensor [B, T, Dz], got {type(first).__name__}"
+        )
     if first.dim() >= 1 and first.shape[0] == 0:
-        raise ValueError(f"observations[{name!r}]: expected at least one sequence (B >= 1), got shape {list(first.shape)}")
+        raise ValueError(
+            f"observations[{name!r}]: expected at least one sequence (B >= 1), got shape {list(first.shape)}"
+        )
     if first.dim() >= 2 and first.shape[1] == 0:
-        raise ValueError(f"observations[{name!r}]: expected at least one time step (T >= 1), got shape {list(first.shape)}")
+        raise ValueError(
+            f"observations[{name!r}]: expected at least one time step (T >= 1), got shape {list(first.shape)}"
+        )
     if first.dim() < 1:
-        raise ValueError(f"observations[{name!r}]: expected 3 dimensions [B, T, Dz], got shape {list(first.shape)}")
+        raise ValueError(
+            f"observations[{name!r}]: expected 3 dimensions [B, T, Dz], got shape {list(first.shape)}"
+        )
     return name, first
 
 

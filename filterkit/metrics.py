@@ -13,7 +13,13 @@ import torch
 from scipy.stats import chi2
 from torch import Tensor
 
-from ._checks import check_covariance, check_floating, check_positive_int, check_same_dtype_device, check_tensor
+from ._checks import (
+    check_covariance,
+    check_floating,
+    check_positive_int,
+    check_same_dtype_device,
+    check_tensor,
+)
 
 
 def _check_trajectories(**named: Tensor) -> int:
@@ -34,8 +40,12 @@ def _errors(estimate: Tensor, truth: Tensor, dims: Sequence[int] | None) -> Tens
     if dims is None:
         return estimate - truth
     dims = list(dims)
-    if not dims or any(isinstance(d, bool) or not isinstance(d, int) or not -width <= d < width for d in dims):
-        raise ValueError(f"dims: expected a non-empty sequence of state indices in [{-width}, {width}), got {dims!r}")
+    if not dims or any(
+        isinstance(d, bool) or not isinstance(d, int) or not -width <= d < width for d in dims
+    ):
+        raise ValueError(
+            f"dims: expected a non-empty sequence of state indices in [{-width}, {width}), got {dims!r}"
+        )
     return (estimate - truth)[..., dims]
 
 
@@ -43,7 +53,13 @@ def _reduce(values: Tensor, per_dimension: bool) -> Tensor:
     return values.mean(dim=(0, 1)) if per_dimension else values.mean()
 
 
-def rmse(estimate: Tensor, truth: Tensor, *, dims: Sequence[int] | None = None, per_dimension: bool = False) -> Tensor:
+def rmse(
+    estimate: Tensor,
+    truth: Tensor,
+    *,
+    dims: Sequence[int] | None = None,
+    per_dimension: bool = False,
+) -> Tensor:
     """Root-mean-square error of ``estimate`` [B, T, D] against ``truth`` [B, T, D].
 
     The mean runs over batch, time and the state components ``dims`` (all if None, e.g. ``[0, 1]``
@@ -53,12 +69,20 @@ def rmse(estimate: Tensor, truth: Tensor, *, dims: Sequence[int] | None = None, 
     return _reduce(_errors(estimate, truth, dims).square(), per_dimension).sqrt()
 
 
-def mae(estimate: Tensor, truth: Tensor, *, dims: Sequence[int] | None = None, per_dimension: bool = False) -> Tensor:
+def mae(
+    estimate: Tensor,
+    truth: Tensor,
+    *,
+    dims: Sequence[int] | None = None,
+    per_dimension: bool = False,
+) -> Tensor:
     """Mean absolute error of ``estimate`` [B, T, D] against ``truth`` [B, T, D]; options as :func:`rmse`."""
     return _reduce(_errors(estimate, truth, dims).abs(), per_dimension)
 
 
-def _whiten(residual: Tensor, name: str, covariance: Tensor, reference: str) -> tuple[Tensor, Tensor]:
+def _whiten(
+    residual: Tensor, name: str, covariance: Tensor, reference: str
+) -> tuple[Tensor, Tensor]:
     """``L^-1 r`` [B, T, D] and ``L`` [B, T, D, D] for ``covariance = L L^T``.
 
     ``residual`` [B, T, D] is already checked; ``covariance`` (called ``name``) must match it, the
@@ -68,7 +92,9 @@ def _whiten(residual: Tensor, name: str, covariance: Tensor, reference: str) -> 
     check_same_dtype_device(name, covariance, residual, reference)
     check_covariance(name, covariance)
     factor = torch.linalg.cholesky(covariance)
-    return torch.linalg.solve_triangular(factor, residual.unsqueeze(-1), upper=False).squeeze(-1), factor
+    return torch.linalg.solve_triangular(factor, residual.unsqueeze(-1), upper=False).squeeze(
+        -1
+    ), factor
 
 
 def nees(truth: Tensor, mean: Tensor, covariance: Tensor) -> Tensor:
@@ -102,11 +128,19 @@ def gaussian_nll(truth: Tensor, mean: Tensor, covariance: Tensor) -> Tensor:
     _check_trajectories(mean=mean, truth=truth)
     whitened, factor = _whiten(truth - mean, "covariance", covariance, "mean")
     half_log_det = factor.diagonal(dim1=-2, dim2=-1).log().sum(dim=-1)
-    return 0.5 * whitened.square().sum(dim=-1) + half_log_det + 0.5 * truth.shape[-1] * math.log(2.0 * math.pi)
+    return (
+        0.5 * whitened.square().sum(dim=-1)
+        + half_log_det
+        + 0.5 * truth.shape[-1] * math.log(2.0 * math.pi)
+    )
 
 
 def _check_confidence(confidence: float) -> float:
-    if isinstance(confidence, bool) or not isinstance(confidence, (int, float)) or not 0.0 < confidence < 1.0:
+    if (
+        isinstance(confidence, bool)
+        or not isinstance(confidence, (int, float))
+        or not 0.0 < confidence < 1.0
+    ):
         raise ValueError(f"confidence: expected a probability in (0, 1), got {confidence!r}")
     return float(confidence)
 

@@ -51,7 +51,9 @@ def plot_trajectories(
             mean = res.means[sequence, :, d].detach().cpu()
             std = res.covariances[sequence, :, d, d].detach().clamp_min(0).sqrt().cpu()
             (line,) = ax.plot(time, mean, lw=1, label=name)
-            ax.fill_between(time, mean - 2 * std, mean + 2 * std, color=line.get_color(), alpha=0.12)
+            ax.fill_between(
+                time, mean - 2 * std, mean + 2 * std, color=line.get_color(), alpha=0.12
+            )
         ax.set_ylabel(state_names[d] if state_names else f"x[{d}]")
     axes[-1, 0].set_xlabel("time [s]" if dt != 1.0 else "step")
     axes[0, 0].legend(loc="upper right", fontsize="small", ncol=3)

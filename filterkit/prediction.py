@@ -21,7 +21,12 @@ class PredictionRule(nn.Module):
     belief_type: type = Gaussian
 
     def forward(
-        self, belief: Belief, model: ProcessModel, action: Tensor | None, *, generator: torch.Generator | None = None
+        self,
+        belief: Belief,
+        model: ProcessModel,
+        action: Tensor | None,
+        *,
+        generator: torch.Generator | None = None,
     ) -> Belief:  # pragma: no cover - abstract
         """Predicted belief of the next step from ``belief`` (B batch elements, state D).
 
@@ -43,7 +48,9 @@ class LinearizedPrediction(PredictionRule):
         super().__init__()
         self.covariance_dtype = covariance_dtype
 
-    def forward(self, belief: Gaussian, model: ProcessModel, action: Tensor | None, *, generator=None) -> Gaussian:
+    def forward(
+        self, belief: Gaussian, model: ProcessModel, action: Tensor | None, *, generator=None
+    ) -> Gaussian:
         """EKF prediction: mean ``f(m, a)`` [B, D], covariance ``F P F^T + Q`` [B, D, D]."""
         mean, jac = model.linearize(belief.mean, action)
         noise = model.noise_covariance(belief.mean, action)
@@ -60,7 +67,9 @@ class UnscentedPrediction(PredictionRule):
         super().__init__()
         self.sigma_points = points
 
-    def forward(self, belief: Gaussian, model: ProcessModel, action: Tensor | None, *, generator=None) -> Gaussian:
+    def forward(
+        self, belief: Gaussian, model: ProcessModel, action: Tensor | None, *, generator=None
+    ) -> Gaussian:
         """Unscented prediction: sigma points through ``f``, then their weighted mean [B, D] and covariance + Q [B, D, D]."""
         sigmas = self.sigma_points.points(belief.mean, belief.covariance)
         propagated = apply_rowwise(model, sigmas, action, with_action=True)
@@ -70,7 +79,11 @@ class UnscentedPrediction(PredictionRule):
 
 
 def propagate_samples(
-    samples: Tensor, model: ProcessModel, action: Tensor | None, *, generator: torch.Generator | None
+    samples: Tensor,
+    model: ProcessModel,
+    action: Tensor | None,
+    *,
+    generator: torch.Generator | None,
 ) -> Tensor:
     """Each sample [B, K, D] through ``f`` plus its own draw of process noise: [B, K, D]."""
     batch, count, dim = samples.shape
@@ -87,8 +100,18 @@ class SamplePrediction(PredictionRule):
 
     belief_type = Ensemble
 
-    def forward(self, belief: Ensemble | Particles, model: ProcessModel, action: Tensor | None, *, generator=None):
+    def forward(
+        self,
+        belief: Ensemble | Particles,
+        model: ProcessModel,
+        action: Tensor | None,
+        *,
+        generator=None,
+    ):
         """Every member or particle [B, E or P, D] through ``f`` plus a draw of the process noise; weights unchanged."""
         if isinstance(belief, Particles):
-            return Particles(propagate_samples(belief.states, model, action, generator=generator), belief.log_weights)
+            return Particles(
+                propagate_samples(belief.states, model, action, generator=generator),
+                belief.log_weights,
+            )
         return Ensemble(propagate_samples(belief.members, model, action, generator=generator))

@@ -21,7 +21,13 @@ from torch import Tensor, nn
 
 from ._checks import check_choice
 from .data.fingerprint import sequences_fingerprint
-from .differentiable import LEARNED_FILTERS, DifferentiableFilter, LearnedSetup, build_learned_filter, make_shared_parts
+from .differentiable import (
+    LEARNED_FILTERS,
+    DifferentiableFilter,
+    LearnedSetup,
+    build_learned_filter,
+    make_shared_parts,
+)
 from .models.base import ProcessModel
 from .sequences import Sequences
 from .training import TrainConfig, Trainer
@@ -60,12 +66,16 @@ class OneStepObjective(nn.Module):
         super().__init__()
         self.process_model = process_model
 
-    def training_loss(self, batch: Sequences, *, generator: torch.Generator | None = None) -> Tensor:
+    def training_loss(
+        self, batch: Sequences, *, generator: torch.Generator | None = None
+    ) -> Tensor:
         """Mean Gaussian NLL of ``x_t`` under ``N(f(x_{t-1}, a_t), Q)`` over the window's B*(W-1) transitions (a scalar)."""
         dim = batch.states.shape[-1]
         previous = batch.states[:, :-1].reshape(-1, dim)
         target = batch.states[:, 1:].reshape(-1, dim)
-        action = None if batch.actions is None else batch.actions[:, 1:].reshape(previous.shape[0], -1)
+        action = (
+            None if batch.actions is None else batch.actions[:, 1:].reshape(previous.shape[0], -1)
+        )
         mean = self.process_model(previous, action)
         cov = self.process_model.noise_covariance(previous, action).expand(mean.shape[0], dim, dim)
         return gaussian_nll_loss(mean, cov, target)
@@ -90,9 +100,14 @@ def _train_config(cfg: ProtocolConfig, *, seconds: float, seed_offset: int) -> T
     )
 
 
-def pretrain_process_model(process: ProcessModel, train: Sequences, val: Sequences, cfg: ProtocolConfig) -> None:
+def pretrain_process_model(
+    process: ProcessModel, train: Sequences, val: Sequences, cfg: ProtocolConfig
+) -> None:
     """Fit the process model (f and Q) by one-step prediction, in place."""
-    Trainer(OneStepObjective(process), _train_config(cfg, seconds=cfg.pretrain_seconds, seed_offset=1000)).fit(train, val)
+    Trainer(
+        OneStepObjective(process),
+        _train_config(cfg, seconds=cfg.pretrain_seconds, seed_offset=1000),
+    ).fit(train, val)
 
 
 def train_learned_filters(
@@ -191,26 +206,38 @@ def train_latent_filters(
     trained: dict[str, nn.Module] = {}
     for index, name in enumerate(names):
         torch.manual_seed(cfg.seed + 1 + index)
-        shared = {part: copy.deepcopy(getattr(reference, part)) for part in ("process_model", "decoder", "auxiliary")}
+        shared = {
+            part: copy.deepcopy(getattr(reference, part))
+            for part in ("process_model", "decoder", "auxiliary")
+        }
         if not name.endswith("-fusion"):  # the fusion baselines build their own feature extractors
             shared["encoders"] = copy.deepcopy(dict(reference.encoders))
         model = make_latent_filter(name, config, **shared).to(train.states.dtype)
         directory = None if checkpoint_root is None else Path(checkpoint_root) / name
         train_cfg = _train_config(cfg, seconds=cfg.train_seconds, seed_offset=0)
         trainer = Trainer(
-            model, replace(train_cfg, window=window), checkpoint_dir=directory, data_fingerprint=sequences_fingerprint(train)
+            model,
+            replace(train_cfg, window=window),
+            checkpoint_dir=directory,
+            data_fingerprint=sequences_fingerprint(train),
         )
         trainer.fit(train, val)
         trained[name] = model
     return trained
 
 
-def run_latent_filter(model: nn.Module, data: Sequences, *, generator: torch.Generator | None = None):
+def run_latent_filter(
+    model: nn.Module, data: Sequences, *, generator: torch.Generator | None = None
+):
     """Filter ``data`` started from its first N true states (lifted by the auxiliary model, as the
     authors' code does); returns the result for steps N.. and the matching truth window."""
     n = model.cfg.window
     rest = data.window(n, data.steps)
     result = model(
-        rest.observations, actions=rest.actions, masks=rest.masks, initial_states=data.states[:, :n], generator=generator
+        rest.observations,
+        actions=rest.actions,
+        masks=rest.masks,
+        initial_states=data.states[:, :n],
+        generator=generator,
     )
     return result, rest

@@ -16,7 +16,12 @@ from .classical import (
     FilterpyUnscentedKalmanFilter,
 )
 from .filter import Filter
-from .models.base import FunctionMeasurementModel, FunctionProcessModel, MeasurementModel, ProcessModel
+from .models.base import (
+    FunctionMeasurementModel,
+    FunctionProcessModel,
+    MeasurementModel,
+    ProcessModel,
+)
 from .sigma_points import MerweScaledSigmaPoints
 from .tasks.base import Task
 from .updates import EnsembleKalmanUpdate, KalmanUpdate, ParticleUpdate, UnscentedUpdate
@@ -72,7 +77,9 @@ def _ekf(task: Task, opts: FilterOptions) -> Filter:
 
 
 def _points(task: Task, opts: FilterOptions) -> MerweScaledSigmaPoints:
-    return MerweScaledSigmaPoints(task.state_dim, alpha=opts.alpha, beta=opts.beta, kappa=opts.kappa)
+    return MerweScaledSigmaPoints(
+        task.state_dim, alpha=opts.alpha, beta=opts.beta, kappa=opts.kappa
+    )
 
 
 def _ukf(task: Task, opts: FilterOptions) -> Filter:
@@ -80,11 +87,17 @@ def _ukf(task: Task, opts: FilterOptions) -> Filter:
 
 
 def _enkf(task: Task, opts: FilterOptions) -> Filter:
-    return Filter(task.process_model, task.sensors, update=EnsembleKalmanUpdate(ensemble_size=opts.ensemble_size))
+    return Filter(
+        task.process_model,
+        task.sensors,
+        update=EnsembleKalmanUpdate(ensemble_size=opts.ensemble_size),
+    )
 
 
 def _pf(task: Task, opts: FilterOptions) -> Filter:
-    return Filter(task.process_model, task.sensors, update=ParticleUpdate(num_particles=opts.num_particles))
+    return Filter(
+        task.process_model, task.sensors, update=ParticleUpdate(num_particles=opts.num_particles)
+    )
 
 
 FILTERS: dict[str, Callable[[Task, FilterOptions], object]] = {
@@ -94,7 +107,9 @@ FILTERS: dict[str, Callable[[Task, FilterOptions], object]] = {
     "enkf": _enkf,
     "pf": _pf,
     "filterpy-kf": lambda task, opts: FilterpyKalmanFilter(task.process_model, task.sensors),
-    "filterpy-ekf": lambda task, opts: FilterpyExtendedKalmanFilter(task.process_model, task.sensors),
+    "filterpy-ekf": lambda task, opts: FilterpyExtendedKalmanFilter(
+        task.process_model, task.sensors
+    ),
     "filterpy-ukf": lambda task, opts: FilterpyUnscentedKalmanFilter(
         task.process_model, task.sensors, alpha=opts.alpha, beta=opts.beta, kappa=opts.kappa
     ),

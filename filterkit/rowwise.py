@@ -16,7 +16,9 @@ def flatten_rows(states: Tensor, action: Tensor | None) -> tuple[Tensor, Tensor 
     return rows, action.repeat_interleave(count, dim=0)
 
 
-def apply_rowwise(fn: Callable[..., Tensor], states: Tensor, action: Tensor | None = None, *, with_action: bool) -> Tensor:
+def apply_rowwise(
+    fn: Callable[..., Tensor], states: Tensor, action: Tensor | None = None, *, with_action: bool
+) -> Tensor:
     """``fn`` on every state of ``states`` [B, K, D] (with the batch element's action): [B, K, Do]."""
     batch, count, _ = states.shape
     rows, actions = flatten_rows(states, action)

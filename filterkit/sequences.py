@@ -32,12 +32,20 @@ class Sequences:
             check_tensor("actions", self.actions, ("B", "T", None), sizes=sizes)
         for name, obs in self.observations.items():
             if obs.dim() < 3:
-                raise ValueError(f"observations[{name!r}]: expected [B, T, ...], got shape {list(obs.shape)}")
-            check_tensor(f"observations[{name!r}]", obs, ("B", "T") + (None,) * (obs.dim() - 2), sizes=sizes)
+                raise ValueError(
+                    f"observations[{name!r}]: expected [B, T, ...], got shape {list(obs.shape)}"
+                )
+            check_tensor(
+                f"observations[{name!r}]", obs, ("B", "T") + (None,) * (obs.dim() - 2), sizes=sizes
+            )
         for name in self.masks:
             if name not in self.observations:
-                raise ValueError(f"masks: expected keys among {sorted(self.observations)}, got {name!r}")
-            check_tensor(f"masks[{name!r}]", self.masks[name], ("B", "T"), dtype=torch.bool, sizes=sizes)
+                raise ValueError(
+                    f"masks: expected keys among {sorted(self.observations)}, got {name!r}"
+                )
+            check_tensor(
+                f"masks[{name!r}]", self.masks[name], ("B", "T"), dtype=torch.bool, sizes=sizes
+            )
         for name, obs in self.observations.items():
             if name not in self.masks:
                 self.masks[name] = torch.ones(obs.shape[:2], dtype=torch.bool, device=obs.device)
@@ -52,7 +60,7 @@ class Sequences:
         """T, the number of time steps."""
         return self.states.shape[1]
 
-    def select(self, index: Tensor | slice) -> "Sequences":
+    def select(self, index: Tensor | slice) -> Sequences:
         """The sub-batch ``index`` (a slice or index tensor over the batch axis)."""
         return Sequences(
             states=self.states[index],
@@ -61,7 +69,7 @@ class Sequences:
             masks={k: v[index] for k, v in self.masks.items()},
         )
 
-    def window(self, start: int, stop: int) -> "Sequences":
+    def window(self, start: int, stop: int) -> Sequences:
         """Time steps ``start:stop`` of every sequence."""
         return Sequences(
             states=self.states[:, start:stop],

@@ -22,7 +22,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
-from .beliefs import Gaussian, symmetrize
+from .beliefs import Gaussian
 from .prediction import LinearizedPrediction, UnscentedPrediction
 from .result import FilterResult
 from .updates.base import gaussian_log_density
@@ -65,7 +65,9 @@ class _SharedRecursion:
     (with linear models the covariance does not depend on the mean), and reads the gains back.
     """
 
-    def __init__(self, filt, reference: Tensor, obs_names: list[str], action: Tensor | None) -> None:
+    def __init__(
+        self, filt, reference: Tensor, obs_names: list[str], action: Tensor | None
+    ) -> None:
         process = filt.process_model
         self.dim = process.state_dim
         self.filt, self.action = filt, action
@@ -88,7 +90,9 @@ class _SharedRecursion:
         for (name, H), here in zip(self.obs_matrix.items(), present):
             if not here:
                 continue
-            posterior, gain, innovation_cov = filt.update.covariance_update(Gaussian(self.zero, cov), self.sensors[name], modality=name)
+            posterior, gain, innovation_cov = filt.update.covariance_update(
+                Gaussian(self.zero, cov), self.sensors[name], modality=name
+            )
             cov = posterior.covariance
             gain = gain[0]
             contraction = self.eye - gain @ H
@@ -106,14 +110,20 @@ class _SharedRecursion:
         }
 
 
-def _stack_per_sensor(records: list[dict], key: str, name: str, shape: tuple[int, int], like: Tensor, fill: float) -> Tensor:
+def _stack_per_sensor(
+    records: list[dict], key: str, name: str, shape: tuple[int, int], like: Tensor, fill: float
+) -> Tensor:
     """[T, *shape]: the per-step matrices of ``name`` under ``key``, ``fill`` where it was absent."""
     blank = torch.full(shape, fill, dtype=records[0]["cov"].dtype, device=like.device)
     return torch.stack([r[key].get(name, blank) for r in records]).to(like.dtype)
 
 
 def shared_covariance_filter(
-    filt, belief: Gaussian, observations: Mapping[str, Tensor], actions: Tensor | None, masks: Mapping[str, Tensor]
+    filt,
+    belief: Gaussian,
+    observations: Mapping[str, Tensor],
+    actions: Tensor | None,
+    masks: Mapping[str, Tensor],
 ) -> FilterResult:
     """Run the Kalman filter with one covariance recursion shared by the batch (see module docs)."""
     names = [name for name in filt.sensors if name in observations]
@@ -121,12 +131,16 @@ def shared_covariance_filter(
     pattern = [tuple(p) for p in zip(*(masks[name][0].tolist() for name in names))]  # one host read
     # Masked observations may hold NaN: zero them so no NaN reaches values or gradients.
     obs = {
-        name: observations[name] if all(p[i] for p in pattern) else torch.where(masks[name].unsqueeze(-1), observations[name], 0.0)
+        name: observations[name]
+        if all(p[i] for p in pattern)
+        else torch.where(masks[name].unsqueeze(-1), observations[name], 0.0)
         for i, name in enumerate(names)
     }
     start = time.perf_counter()
     dtype = belief.mean.dtype
-    recursion = _SharedRecursion(filt, belief.mean, names, None if actions is None else actions[:1, 0])
+    recursion = _SharedRecursion(
+        filt, belief.mean, names, None if actions is None else actions[:1, 0]
+    )
     records: list[dict] = []
     cov = belief.covariance[:1]
     steady: dict | None = None
@@ -153,7 +167,9 @@ def shared_covariance_filter(
         maps = _stack_per_sensor(records, "obs_maps", name, (dim, sensor.obs_dim), like, 0.0)
         offsets = offsets + torch.einsum("tdz,btz->btd", maps, obs[name])
     if actions is not None and recursion.control is not None:
-        control = torch.stack([r["control_map"] for r in records]).to(dtype) @ recursion.control  # [T, D, Da]
+        control = (
+            torch.stack([r["control_map"] for r in records]).to(dtype) @ recursion.control
+        )  # [T, D, Da]
         offsets = offsets + torch.einsum("tdk,btk->btd", control, actions)
     mean_maps = torch.stack([r["mean_map"] for r in records]).to(dtype)  # [T, D, D]
     mean = belief.mean
@@ -173,14 +189,20 @@ def shared_covariance_filter(
     log_lik = torch.zeros(batch, dtype=dtype, device=cov.device)
     for name in names:
         sensor = recursion.sensors[name]
-        innovation = obs[name] - sensor(running.reshape(batch * steps, dim)).reshape(batch, steps, -1)
+        innovation = obs[name] - sensor(running.reshape(batch * steps, dim)).reshape(
+            batch, steps, -1
+        )
         gains = _stack_per_sensor(records, "gains", name, (dim, sensor.obs_dim), like, 0.0)
-        s = _stack_per_sensor(records, "innovation_covs", name, (sensor.obs_dim, sensor.obs_dim), like, float("nan"))
+        s = _stack_per_sensor(
+            records, "innovation_covs", name, (sensor.obs_dim, sensor.obs_dim), like, float("nan")
+        )
         running = running + torch.einsum("tdz,btz->btd", gains, innovation)
         # Masked steps hold NaN innovation covariances; give the density a harmless identity there.
         here = torch.tensor([p[names.index(name)] for p in pattern], device=cov.device)
         eye = torch.eye(sensor.obs_dim, dtype=dtype, device=cov.device)
-        step_ll = gaussian_log_density(innovation, torch.where(here.reshape(-1, 1, 1), s, eye).unsqueeze(0))
+        step_ll = gaussian_log_density(
+            innovation, torch.where(here.reshape(-1, 1, 1), s, eye).unsqueeze(0)
+        )
         log_lik = log_lik + torch.where(here, step_ll, torch.zeros_like(step_ll)).sum(dim=1)
         diagnostics[f"innovation/{name}"] = innovation
         diagnostics[f"innovation_covariance/{name}"] = s.unsqueeze(0).expand(batch, -1, -1, -1)

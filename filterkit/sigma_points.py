@@ -16,7 +16,9 @@ class MerweScaledSigmaPoints:
     as filterpy's (which takes the rows of the upper factor).
     """
 
-    def __init__(self, dim: int, *, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0) -> None:
+    def __init__(
+        self, dim: int, *, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0
+    ) -> None:
         self.dim = check_positive_int("dim", dim)
         if not alpha > 0:
             raise ValueError(f"alpha: expected a positive number, got {alpha!r}")
@@ -43,12 +45,18 @@ class MerweScaledSigmaPoints:
     def points(self, mean: Tensor, covariance: Tensor) -> Tensor:
         """Sigma points [B, 2n+1, D] of ``mean`` [B, D], ``covariance`` [B, D, D]."""
         if mean.shape[-1] != self.dim:
-            raise ValueError(f"mean: expected state dimension {self.dim}, got shape {list(mean.shape)}")
-        offsets = torch.linalg.cholesky((self.dim + self.lambda_) * covariance).mT  # rows = columns of L
+            raise ValueError(
+                f"mean: expected state dimension {self.dim}, got shape {list(mean.shape)}"
+            )
+        offsets = torch.linalg.cholesky(
+            (self.dim + self.lambda_) * covariance
+        ).mT  # rows = columns of L
         centre = mean.unsqueeze(1)
         return torch.cat([centre, centre + offsets, centre - offsets], dim=1)
 
-    def transform(self, points: Tensor, *, noise: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    def transform(
+        self, points: Tensor, *, noise: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """Unscented transform of propagated points [B, S, Do].
 
         Returns ``(mean [B, Do], covariance [B, Do, Do] (+ noise), deviations [B, S, Do])``.

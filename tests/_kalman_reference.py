@@ -59,7 +59,9 @@ def random_spd(rng: np.random.Generator, dim: int, scale: float) -> np.ndarray:
     return 0.5 * (s + s.T)
 
 
-def random_linear_system(seed: int, dim: int, obs_dims: tuple[int, ...], action_dim: int = 0) -> LinearSystem:
+def random_linear_system(
+    seed: int, dim: int, obs_dims: tuple[int, ...], action_dim: int = 0
+) -> LinearSystem:
     """A random system whose A has spectral radius <= 0.97; sensors named s0, s1, ..."""
     rng = np.random.default_rng(seed)
     A = rng.standard_normal((dim, dim))
@@ -67,7 +69,10 @@ def random_linear_system(seed: int, dim: int, obs_dims: tuple[int, ...], action_
     Q = random_spd(rng, dim, rng.uniform(0.05, 0.5))
     sensors = {}
     for k, dz in enumerate(obs_dims):
-        sensors[f"s{k}"] = (rng.standard_normal((dz, dim)), random_spd(rng, dz, rng.uniform(0.05, 1.0)))
+        sensors[f"s{k}"] = (
+            rng.standard_normal((dz, dim)),
+            random_spd(rng, dz, rng.uniform(0.05, 1.0)),
+        )
     m0 = rng.standard_normal(dim)
     P0 = random_spd(rng, dim, rng.uniform(0.2, 2.0))
     B = rng.standard_normal((dim, action_dim)) if action_dim else None
@@ -86,7 +91,9 @@ def system_from_models(process, sensors: dict, m0, P0) -> LinearSystem:
     )
 
 
-def simulate(system: LinearSystem, batch: int, steps: int, seed: int, with_actions: bool | None = None):
+def simulate(
+    system: LinearSystem, batch: int, steps: int, seed: int, with_actions: bool | None = None
+):
     """Ground truth from numpy's generator: (observations {m: [B, T, Dz]}, actions [B, T, Da] | None)."""
     rng = np.random.default_rng(seed)
     dim = system.dim
@@ -100,7 +107,9 @@ def simulate(system: LinearSystem, batch: int, steps: int, seed: int, with_actio
         if actions is not None:
             x = x + actions[:, t] @ system.B.T
         for name, (H, R) in system.sensors.items():
-            obs[name][:, t] = x @ H.T + rng.standard_normal((batch, H.shape[0])) @ np.linalg.cholesky(R).T
+            obs[name][:, t] = (
+                x @ H.T + rng.standard_normal((batch, H.shape[0])) @ np.linalg.cholesky(R).T
+            )
     return obs, actions
 
 
@@ -125,8 +134,14 @@ def reference_kf(system: LinearSystem, observations: dict, masks: dict | None = 
     ``masks`` {m: [B, T] bool} -- false skips that modality's update at that step.
     """
     obs = {k: to_numpy(v) for k, v in observations.items()}
-    msk = {k: (np.ones(v.shape[:2], bool) if masks is None or k not in masks else to_numpy(masks[k]).astype(bool))
-           for k, v in obs.items()}
+    msk = {
+        k: (
+            np.ones(v.shape[:2], bool)
+            if masks is None or k not in masks
+            else to_numpy(masks[k]).astype(bool)
+        )
+        for k, v in obs.items()
+    }
     acts = None if actions is None else to_numpy(actions)
     first = next(iter(obs.values()))
     batch, steps = first.shape[:2]
@@ -142,7 +157,9 @@ def reference_kf(system: LinearSystem, observations: dict, masks: dict | None = 
         if P.ndim == 3:
             P = P[b]
         for t in range(steps):
-            m, P = kf_predict(m, P, system.A, system.Q, system.B, None if acts is None else acts[b, t])
+            m, P = kf_predict(
+                m, P, system.A, system.Q, system.B, None if acts is None else acts[b, t]
+            )
             priors[b, t] = P
             for name, (H, R) in system.sensors.items():
                 if name in obs and msk[name][b, t]:
@@ -152,7 +169,9 @@ def reference_kf(system: LinearSystem, observations: dict, masks: dict | None = 
     return means, covs, priors, lls
 
 
-def joint_log_likelihood(system: LinearSystem, observations: dict, masks: dict | None = None, actions=None, b: int = 0):
+def joint_log_likelihood(
+    system: LinearSystem, observations: dict, masks: dict | None = None, actions=None, b: int = 0
+):
     """``log p(observed y's)`` of sequence ``b`` from the dense joint Gaussian (masked entries dropped).
 
     With ``X = [x_0 .. x_{T-1}]`` stacked, ``x_t = A^{t+1} x_{-1} + sum_{k<=t} A^{t-k} (B u_k + w_k)``,
@@ -171,7 +190,7 @@ def joint_log_likelihood(system: LinearSystem, observations: dict, masks: dict |
     Mw = np.zeros((steps * dim, steps * dim))
     for t in range(steps):
         for k in range(t + 1):
-            Mw[t * dim:(t + 1) * dim, k * dim:(k + 1) * dim] = powers[t - k]
+            Mw[t * dim : (t + 1) * dim, k * dim : (k + 1) * dim] = powers[t - k]
     drive = np.zeros(steps * dim)
     if actions is not None:
         u = to_numpy(actions)[b]
@@ -186,17 +205,19 @@ def joint_log_likelihood(system: LinearSystem, observations: dict, masks: dict |
             if name not in obs:
                 continue
             block = np.zeros((H.shape[0], steps * dim))
-            block[:, t * dim:(t + 1) * dim] = H
+            block[:, t * dim : (t + 1) * dim] = H
             rows.append(block)
             noise_blocks.append(R)
             values.append(obs[name][t])
-            present = True if masks is None or name not in masks else bool(to_numpy(masks[name])[b, t])
+            present = (
+                True if masks is None or name not in masks else bool(to_numpy(masks[name])[b, t])
+            )
             keep.extend([present] * H.shape[0])
     Hbig = np.vstack(rows)
     Rbig = np.zeros((Hbig.shape[0], Hbig.shape[0]))
     i = 0
     for R in noise_blocks:
-        Rbig[i:i + R.shape[0], i:i + R.shape[0]] = R
+        Rbig[i : i + R.shape[0], i : i + R.shape[0]] = R
         i += R.shape[0]
     y = np.concatenate(values)
     mean_y = Hbig @ mean_x

@@ -38,7 +38,14 @@ def linear_task() -> Task:
 def cv_task() -> Task:
     base = get_task("cv", dims=2, dt=0.1)
     h = torch.tensor([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)
-    return _with_sensors(base, {"velocity": LinearMeasurementModel(h, noise_covariance=0.3**2 * torch.eye(2, dtype=torch.float64))})
+    return _with_sensors(
+        base,
+        {
+            "velocity": LinearMeasurementModel(
+                h, noise_covariance=0.3**2 * torch.eye(2, dtype=torch.float64)
+            )
+        },
+    )
 
 
 def _bob(state: torch.Tensor) -> torch.Tensor:
@@ -53,7 +60,11 @@ def bob_numpy(x: np.ndarray) -> np.ndarray:
 def pendulum_task() -> Task:
     base = get_task("pendulum", dt=DT, length=LENGTH, gravity=GRAVITY, damping=DAMPING)
     bob = FunctionMeasurementModel(
-        _bob, state_dim=2, obs_dim=2, noise_covariance=0.15**2 * torch.eye(2, dtype=torch.float64), numpy_fn=bob_numpy
+        _bob,
+        state_dim=2,
+        obs_dim=2,
+        noise_covariance=0.15**2 * torch.eye(2, dtype=torch.float64),
+        numpy_fn=bob_numpy,
     )
     return _with_sensors(base, {"bob": bob})
 
@@ -61,7 +72,9 @@ def pendulum_task() -> Task:
 PROBLEMS = {"linear": linear_task, "cv": cv_task, "pendulum": pendulum_task}
 
 
-def random_masks(task: Task, batch: int, steps: int, *, seed: int, shared: bool) -> dict[str, torch.Tensor]:
+def random_masks(
+    task: Task, batch: int, steps: int, *, seed: int, shared: bool
+) -> dict[str, torch.Tensor]:
     """Each modality present with probability 0.6 (the first always at step 0); ``shared``: one
     pattern for the whole batch, else an independent pattern per sequence."""
     gen = torch.Generator().manual_seed(seed)
@@ -78,7 +91,9 @@ def random_masks(task: Task, batch: int, steps: int, *, seed: int, shared: bool)
 def random_initial(task: Task, batch: int, *, seed: int) -> Gaussian:
     """Different means per sequence, one covariance (what the shared path accepts)."""
     gen = torch.Generator().manual_seed(seed)
-    mean = task.initial.mean + 0.3 * torch.randn(batch, task.state_dim, generator=gen, dtype=torch.float64)
+    mean = task.initial.mean + 0.3 * torch.randn(
+        batch, task.state_dim, generator=gen, dtype=torch.float64
+    )
     return Gaussian(mean, task.initial.covariance.expand(batch, -1, -1))
 
 

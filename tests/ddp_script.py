@@ -62,7 +62,9 @@ def main(out: Path) -> None:
         progress=False,
         curriculum=[{"steps": 10, "trainable": ["readout.weight"]}],
     )
-    trainer = Trainer(model, config, checkpoint_dir=out / "models" / "linear", data_fingerprint="toy")
+    trainer = Trainer(
+        model, config, checkpoint_dir=out / "models" / "linear", data_fingerprint="toy"
+    )
     assert trainer.context.world_size == 2 and trainer.context.rank == rank
     initial = {k: v.detach().clone() for k, v in model.state_dict().items()}
     train, val = synthetic(32, 30, seed=0), synthetic(5, 30, seed=1)

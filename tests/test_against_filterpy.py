@@ -13,11 +13,11 @@ import math
 import numpy as np
 import pytest
 import torch
+from _kalman_reference import assert_rel_close, to_numpy
+from _problems import DAMPING, DT, GRAVITY, LENGTH, bob_numpy, data
 from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter, UnscentedKalmanFilter
 from filterpy.kalman import MerweScaledSigmaPoints as FilterpyPoints
 
-from _kalman_reference import assert_rel_close, to_numpy
-from _problems import DAMPING, DT, GRAVITY, LENGTH, bob_numpy, data
 from filterkit import (
     EnsembleKalmanUpdate,
     Filter,
@@ -71,7 +71,9 @@ def general_path_calls(monkeypatch):
 
 
 @pytest.mark.parametrize("problem", ["linear", "cv"])
-@pytest.mark.parametrize("shared_masks", [True, False], ids=["batch-wide-masks", "per-sequence-masks"])
+@pytest.mark.parametrize(
+    "shared_masks", [True, False], ids=["batch-wide-masks", "per-sequence-masks"]
+)
 def test_kf_matches_filterpy_adapter(problem, shared_masks, general_path_calls):
     task, seq, masks, initial = data(problem, shared_masks=shared_masks)
     kf = Filter(task.process_model, task.sensors, update=KalmanUpdate())
@@ -89,7 +91,9 @@ def test_kf_general_path_equals_shared_path(problem, general_path_calls):
     task, seq, masks, initial = data(problem, shared_masks=True)
     shared = Filter(task.process_model, task.sensors, update=KalmanUpdate())
     general = Filter(
-        as_nonlinear(task.process_model), {k: as_nonlinear(s) for k, s in task.sensors.items()}, update=KalmanUpdate()
+        as_nonlinear(task.process_model),
+        {k: as_nonlinear(s) for k, s in task.sensors.items()},
+        update=KalmanUpdate(),
     )
     a = shared(seq.observations, initial=initial, actions=seq.actions, masks=masks)
     assert len(general_path_calls) == 0
@@ -101,14 +105,19 @@ def test_kf_general_path_equals_shared_path(problem, general_path_calls):
         for name in task.sensors:
             present = masks[name][0]
             assert_rel_close(
-                b.diagnostics[f"{key}/{name}"][:, present], a.diagnostics[f"{key}/{name}"][:, present], 1e-12, key
+                b.diagnostics[f"{key}/{name}"][:, present],
+                a.diagnostics[f"{key}/{name}"][:, present],
+                1e-12,
+                key,
             )
 
 
 def test_kf_matches_raw_filterpy_driven_by_hand():
     """filterpy's KalmanFilter with the system matrices, one predict and one update per present sensor."""
     task, seq, masks, initial = data("linear", batch=3, steps=30, shared_masks=False, seed=3)
-    A, Q, B = (to_numpy(m) for m in (task.process_model.A, task.process_model.Q, task.process_model.B))
+    A, Q, B = (
+        to_numpy(m) for m in (task.process_model.A, task.process_model.Q, task.process_model.B)
+    )
     sensors = {name: (to_numpy(s.H), to_numpy(s.R)) for name, s in task.sensors.items()}
     obs = {k: to_numpy(v) for k, v in seq.observations.items()}
     acts = to_numpy(seq.actions)
@@ -117,7 +126,13 @@ def test_kf_matches_raw_filterpy_driven_by_hand():
     )
     for b in range(3):
         kf = KalmanFilter(dim_x=4, dim_z=2, dim_u=2)
-        kf.x, kf.P, kf.F, kf.Q, kf.B = to_numpy(initial.mean[b]), to_numpy(initial.covariance[b]), A, Q, B
+        kf.x, kf.P, kf.F, kf.Q, kf.B = (
+            to_numpy(initial.mean[b]),
+            to_numpy(initial.covariance[b]),
+            A,
+            Q,
+            B,
+        )
         log_lik = 0.0
         for t in range(30):
             kf.predict(u=acts[b, t])
@@ -149,7 +164,9 @@ def test_ekf_matches_filterpy_adapter(problem, general_path_calls):
 
 
 def pendulum_step_numpy(x, u):
-    velocity = x[1] + DT * (-(GRAVITY / LENGTH) * math.sin(x[0]) - DAMPING * x[1] + u[0] / LENGTH**2)
+    velocity = x[1] + DT * (
+        -(GRAVITY / LENGTH) * math.sin(x[0]) - DAMPING * x[1] + u[0] / LENGTH**2
+    )
     return np.array([x[0] + DT * velocity, velocity])
 
 
@@ -209,9 +226,9 @@ def test_ukf_matches_filterpy_adapter(problem, alpha, beta, kappa):
     ours = Filter(task.process_model, task.sensors, update=UnscentedUpdate(points))(
         seq.observations, initial=initial, actions=seq.actions, masks=masks
     )
-    reference = FilterpyUnscentedKalmanFilter(task.process_model, task.sensors, alpha=alpha, beta=beta, kappa=kappa)(
-        seq.observations, initial=initial, actions=seq.actions, masks=masks
-    )
+    reference = FilterpyUnscentedKalmanFilter(
+        task.process_model, task.sensors, alpha=alpha, beta=beta, kappa=kappa
+    )(seq.observations, initial=initial, actions=seq.actions, masks=masks)
     assert_same_result(ours, reference, what=f"ukf/{problem}")
 
 
@@ -230,7 +247,11 @@ def test_ukf_matches_raw_filterpy_driven_by_hand(alpha, beta, kappa):
     )
     for b in range(3):
         ukf = UnscentedKalmanFilter(
-            dim_x=2, dim_z=1, dt=DT, hx=h["angle"], fx=lambda x, dt: x,
+            dim_x=2,
+            dim_z=1,
+            dt=DT,
+            hx=h["angle"],
+            fx=lambda x, dt: x,
             points=FilterpyPoints(2, alpha=alpha, beta=beta, kappa=kappa),
         )
         ukf.x, ukf.P, ukf.Q = to_numpy(initial.mean[b]), to_numpy(initial.covariance[b]), Q
@@ -269,12 +290,16 @@ def test_enkf_matches_filterpy_enkf_in_distribution():
     task = get_task("linear", state_dim=3, obs_dim=2, seed=2)
     seq = task.sample(batch, steps, seed=7)
     initial = task.initial_belief(batch)
-    kf = Filter(task.process_model, task.sensors, update=KalmanUpdate())(seq.observations, initial=initial)
-    enkf = Filter(task.process_model, task.sensors, update=EnsembleKalmanUpdate(ensemble_size=members))
-    ours = enkf(seq.observations, initial=initial, generator=torch.Generator().manual_seed(1))
-    theirs = FilterpyEnsembleKalmanFilter(task.process_model, task.sensors, ensemble_size=members, seed=1)(
+    kf = Filter(task.process_model, task.sensors, update=KalmanUpdate())(
         seq.observations, initial=initial
     )
+    enkf = Filter(
+        task.process_model, task.sensors, update=EnsembleKalmanUpdate(ensemble_size=members)
+    )
+    ours = enkf(seq.observations, initial=initial, generator=torch.Generator().manual_seed(1))
+    theirs = FilterpyEnsembleKalmanFilter(
+        task.process_model, task.sensors, ensemble_size=members, seed=1
+    )(seq.observations, initial=initial)
 
     def per_sequence(result):
         mean_err = (result.means - kf.means).square().mean(dim=(1, 2))
@@ -284,7 +309,9 @@ def test_enkf_matches_filterpy_enkf_in_distribution():
     for label, a, b in zip(("mean", "covariance"), per_sequence(ours), per_sequence(theirs)):
         se = math.sqrt(a.var().item() / batch + b.var().item() / batch)
         diff = abs(a.mean().item() - b.mean().item())
-        assert diff <= 4.0 * se, f"{label}: torch {a.mean():.4g} vs filterpy {b.mean():.4g}, {diff / se:.2f} standard errors"
+        assert diff <= 4.0 * se, (
+            f"{label}: torch {a.mean():.4g} vs filterpy {b.mean():.4g}, {diff / se:.2f} standard errors"
+        )
         assert a.mean() > 0 and b.mean() > 0
     # Both are near the KF (sampling error of ~20 members) and far from a trivial filter.
     posterior_var = kf.covariances.diagonal(dim1=-2, dim2=-1).mean().item()
@@ -308,7 +335,9 @@ def test_enkf_matches_filterpy_enkf_with_the_same_random_numbers(monkeypatch):
 
     batch, steps, members = 2, 6, 7
     task, seq, _, initial = data("linear", batch=batch, steps=steps, seed=8)
-    enkf = Filter(task.process_model, task.sensors, update=EnsembleKalmanUpdate(ensemble_size=members))
+    enkf = Filter(
+        task.process_model, task.sensors, update=EnsembleKalmanUpdate(ensemble_size=members)
+    )
     draws = []
     real_randn = torch.randn
 
@@ -318,7 +347,13 @@ def test_enkf_matches_filterpy_enkf_with_the_same_random_numbers(monkeypatch):
         return out
 
     monkeypatch.setattr(torch, "randn", recording_randn)
-    ours = enkf(seq.observations, initial=initial, actions=seq.actions, generator=torch.Generator().manual_seed(2), keep_samples=True)
+    ours = enkf(
+        seq.observations,
+        initial=initial,
+        actions=seq.actions,
+        generator=torch.Generator().manual_seed(2),
+        keep_samples=True,
+    )
     monkeypatch.undo()
     names = list(task.sensors)
     assert len(draws) == 1 + steps * (1 + len(names))
@@ -342,7 +377,9 @@ def test_enkf_matches_filterpy_enkf_with_the_same_random_numbers(monkeypatch):
         monkeypatch.setattr(fp_enkf, "multivariate_normal", fake_multivariate_normal)
         m0, p0 = to_numpy(initial.mean[b]), to_numpy(initial.covariance[b])
         queue.append(to_numpy(draws[0][b]))
-        flt = EnsembleKalmanFilter(x=m0, P=p0, dim_z=2, dt=1.0, N=members, hx=hx["y"], fx=lambda x, dt: x)
+        flt = EnsembleKalmanFilter(
+            x=m0, P=p0, dim_z=2, dt=1.0, N=members, hx=hx["y"], fx=lambda x, dt: x
+        )
         flt.Q = Q
         k = 1
         for t in range(steps):

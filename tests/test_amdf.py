@@ -50,21 +50,32 @@ def tiny_config(**changes) -> AlphaMDFConfig:
         ensemble_size=4,
         window=2,
         encoder_hidden=(16,),
-        process={"embed_hidden": (8,), "heads": 2, "layers": 1, "feedforward": 16, "head_hidden": (8,)},
+        process={
+            "embed_hidden": (8,),
+            "heads": 2,
+            "layers": 1,
+            "feedforward": 16,
+            "head_hidden": (8,),
+        },
         decoder_stem=(8,),
         decoder_hidden=(8,),
         auxiliary_hidden=(8,),
         enkf={"noise_hidden": 8},
     )
     options.update(changes)
-    return AlphaMDFConfig.cpu(state_dim=2, modalities={"a": 3, "b": 4, "c": 2}, action_dim=1, **options)
+    return AlphaMDFConfig.cpu(
+        state_dim=2, modalities={"a": 3, "b": 4, "c": 2}, action_dim=1, **options
+    )
 
 
 def tiny_data(batch=3, steps=5, dtype=torch.float32, seed=1):
     g = torch.Generator().manual_seed(seed)
     states = torch.randn(batch, steps, 2, generator=g, dtype=dtype)
-    obs = {"a": torch.randn(batch, steps, 3, generator=g, dtype=dtype), "b": torch.randn(batch, steps, 4, generator=g, dtype=dtype),
-           "c": torch.randn(batch, steps, 2, generator=g, dtype=dtype)}
+    obs = {
+        "a": torch.randn(batch, steps, 3, generator=g, dtype=dtype),
+        "b": torch.randn(batch, steps, 4, generator=g, dtype=dtype),
+        "c": torch.randn(batch, steps, 2, generator=g, dtype=dtype),
+    }
     actions = torch.randn(batch, steps, 1, generator=g, dtype=dtype)
     return states, obs, actions
 
@@ -72,7 +83,10 @@ def tiny_data(batch=3, steps=5, dtype=torch.float32, seed=1):
 def gain_inputs(batch=3, dtype=torch.float64, seed=2):
     g = torch.Generator().manual_seed(seed)
     prior = torch.randn(batch, MEMBERS, DIM, generator=g, dtype=dtype)
-    obs = {m: torch.randn(batch, MEMBERS, DIM, generator=g, dtype=dtype) * (1 + i) + i for i, m in enumerate(MODS)}
+    obs = {
+        m: torch.randn(batch, MEMBERS, DIM, generator=g, dtype=dtype) * (1 + i) + i
+        for i, m in enumerate(MODS)
+    }
     return prior, obs
 
 
@@ -87,7 +101,9 @@ GAIN_OPTIONS = [
 
 def make_gain(**options) -> AttentionGain:
     gain = AttentionGain(DIM, MEMBERS, MODS, return_map=True, **options).double()
-    with torch.no_grad():  # non-trivial block embeddings and projections, so the check is not at a symmetric start
+    with (
+        torch.no_grad()
+    ):  # non-trivial block embeddings and projections, so the check is not at a symmetric start
         for p in gain.parameters():
             p.add_(0.3 * torch.randn_like(p))
     return gain
@@ -100,7 +116,11 @@ def make_gain(**options) -> AttentionGain:
 def test_diagonal_mask_gives_a_per_index_convex_combination(options):
     gain = make_gain(**options)
     prior, obs = gain_inputs()
-    masks = {"a": torch.tensor([True, True, False]), "b": torch.tensor([True, False, False]), "c": torch.tensor([True, True, False])}
+    masks = {
+        "a": torch.tensor([True, True, False]),
+        "b": torch.tensor([True, False, False]),
+        "c": torch.tensor([True, True, False]),
+    }
     out = gain(Ensemble(prior), obs, masks)
     full = out.diagnostics["attention_map"]  # [B, d, (M+1) d]
     assert full.shape == (3, DIM, (len(MODS) + 1) * DIM)
@@ -108,10 +128,14 @@ def test_diagonal_mask_gives_a_per_index_convex_combination(options):
     eye = torch.eye(DIM, dtype=torch.bool)
     off = blocks.masked_select(~eye.reshape(1, DIM, 1, DIM).expand_as(blocks))
     assert torch.equal(off, torch.zeros_like(off))  # the mask keeps only each block's diagonal
-    weights = torch.diagonal(blocks, dim1=1, dim2=3).transpose(1, 2)  # [B, d, M+1]: w[b, i, k] = map[b, i, k d + i]
+    weights = torch.diagonal(blocks, dim1=1, dim2=3).transpose(
+        1, 2
+    )  # [B, d, M+1]: w[b, i, k] = map[b, i, k d + i]
     assert torch.equal(weights, out.diagnostics["attention"])
     assert bool((weights >= 0).all())
-    torch.testing.assert_close(weights.sum(-1), torch.ones(3, DIM, dtype=torch.float64), rtol=0, atol=1e-12)
+    torch.testing.assert_close(
+        weights.sum(-1), torch.ones(3, DIM, dtype=torch.float64), rtol=0, atol=1e-12
+    )
     alpha = weights[..., 1:]  # [B, d, M]
     assert float(alpha.detach().sum(-1).max()) <= 1.0 + 1e-12
     # Masked modalities get exactly zero weight; with every modality masked the prior passes unchanged.
@@ -124,7 +148,9 @@ def test_diagonal_mask_gives_a_per_index_convex_combination(options):
     torch.testing.assert_close(out.belief.members, expected, rtol=0, atol=1e-12)
     accumulated = out.diagnostics["attention_accumulated"]
     torch.testing.assert_close(accumulated, weights.mean(1))
-    torch.testing.assert_close(accumulated.sum(-1), torch.ones(3, dtype=torch.float64), rtol=0, atol=1e-12)
+    torch.testing.assert_close(
+        accumulated.sum(-1), torch.ones(3, dtype=torch.float64), rtol=0, atol=1e-12
+    )
 
 
 def test_observation_vectors_broadcast_to_members_and_absent_modalities_are_missing():
@@ -132,9 +158,13 @@ def test_observation_vectors_broadcast_to_members_and_absent_modalities_are_miss
     prior, obs = gain_inputs()
     vectors = {"a": obs["a"][:, 0], "b": obs["b"][:, 0]}  # [B, d]; 'c' absent
     out = gain(Ensemble(prior), vectors, {})
-    expanded = gain(Ensemble(prior), {k: v.unsqueeze(1).expand(-1, MEMBERS, -1) for k, v in vectors.items()}, {})
+    expanded = gain(
+        Ensemble(prior), {k: v.unsqueeze(1).expand(-1, MEMBERS, -1) for k, v in vectors.items()}, {}
+    )
     assert torch.equal(out.belief.members, expanded.belief.members)
-    assert torch.equal(out.diagnostics["attention"][..., 3], torch.zeros(3, DIM, dtype=torch.float64))
+    assert torch.equal(
+        out.diagnostics["attention"][..., 3], torch.zeros(3, DIM, dtype=torch.float64)
+    )
 
 
 def test_sorted_keys_make_the_gain_member_order_equivariant():
@@ -147,7 +177,9 @@ def test_sorted_keys_make_the_gain_member_order_equivariant():
         same = torch.allclose(permuted.belief.members, out.belief.members[:, perm], atol=1e-12)
         assert same == equivariant
         if equivariant:
-            torch.testing.assert_close(permuted.diagnostics["attention"], out.diagnostics["attention"], rtol=0, atol=1e-12)
+            torch.testing.assert_close(
+                permuted.diagnostics["attention"], out.diagnostics["attention"], rtol=0, atol=1e-12
+            )
 
 
 # -- (2) a masked-out modality has no influence at all ------------------------------------------------
@@ -157,7 +189,10 @@ def test_sorted_keys_make_the_gain_member_order_equivariant():
 def test_masked_modality_input_changes_nothing_in_the_gain(diagonal_mask):
     gain = make_gain(diagonal_mask=diagonal_mask)
     prior, obs = gain_inputs()
-    masks = {m: torch.tensor([True, False, True]) if m == "b" else torch.ones(3, dtype=torch.bool) for m in MODS}
+    masks = {
+        m: torch.tensor([True, False, True]) if m == "b" else torch.ones(3, dtype=torch.bool)
+        for m in MODS
+    }
 
     def run(values):
         gain.zero_grad()
@@ -165,7 +200,12 @@ def test_masked_modality_input_changes_nothing_in_the_gain(diagonal_mask):
         inputs = {m: v.clone().requires_grad_(True) for m, v in values.items()}
         out = gain(Ensemble(p), inputs, masks).belief.members
         (out.sin().sum()).backward()
-        return out.detach(), p.grad, {m: v.grad for m, v in inputs.items()}, [q.grad.clone() for q in gain.parameters()]
+        return (
+            out.detach(),
+            p.grad,
+            {m: v.grad for m, v in inputs.items()},
+            [q.grad.clone() for q in gain.parameters()],
+        )
 
     changed = dict(obs)
     changed["b"] = obs["b"].clone()
@@ -180,7 +220,9 @@ def test_masked_modality_input_changes_nothing_in_the_gain(diagonal_mask):
         assert torch.equal(a, b)
 
 
-@pytest.mark.parametrize("name", ["amdf", "amdf-nomask", "latent-enkf", "crossmodal-fusion", "feature-fusion"])
+@pytest.mark.parametrize(
+    "name", ["amdf", "amdf-nomask", "latent-enkf", "crossmodal-fusion", "feature-fusion"]
+)
 def test_masked_modality_input_changes_nothing_in_the_model(name):
     model = make_latent_filter(name, tiny_config())
     states, obs, actions = tiny_data()
@@ -193,11 +235,24 @@ def test_masked_modality_input_changes_nothing_in_the_model(name):
     def run(values):
         model.zero_grad()
         torch.manual_seed(5)  # stochastic layers draw from the global generator
-        result = model(values, actions=actions, masks=masks, initial_states=states[:, :2], generator=torch.Generator().manual_seed(3))
+        result = model(
+            values,
+            actions=actions,
+            masks=masks,
+            initial_states=states[:, :2],
+            generator=torch.Generator().manual_seed(3),
+        )
         torch.manual_seed(6)
-        loss = model.training_loss(Sequences(states, values, actions, dict(masks)), generator=torch.Generator().manual_seed(4))
+        loss = model.training_loss(
+            Sequences(states, values, actions, dict(masks)),
+            generator=torch.Generator().manual_seed(4),
+        )
         (result.means.square().sum() + loss).backward()
-        return result.members.detach(), loss.detach(), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+        return (
+            result.members.detach(),
+            loss.detach(),
+            {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None},
+        )
 
     ref, other = run(obs), run(changed)
     assert torch.equal(ref[0], other[0])
@@ -220,14 +275,18 @@ def test_every_modality_subset_gives_finite_estimates(name):
             for subset in itertools.combinations(MODS, size):
                 masks = {m: torch.full((3, 5), m in subset) for m in MODS}
                 result = model(obs, actions=actions, masks=masks, initial_states=states[:, :2])
-                assert result.means.shape == (3, 5, 2) and bool(torch.isfinite(result.members).all())
+                assert result.means.shape == (3, 5, 2) and bool(
+                    torch.isfinite(result.members).all()
+                )
                 if "attention" in result.diagnostics:
                     hidden = [i + 1 for i, m in enumerate(MODS) if m not in subset]
                     assert bool((result.diagnostics["attention"][..., hidden] == 0).all())
                 # Only the present modalities, passed as a smaller dict, give the same numbers
                 # (with the layers at their means: absent encoders draw no samples).
                 with deterministic(model):
-                    sub = model({m: obs[m] for m in subset}, actions=actions, initial_states=states[:, :2])
+                    sub = model(
+                        {m: obs[m] for m in subset}, actions=actions, initial_states=states[:, :2]
+                    )
                     full = model(obs, actions=actions, masks=masks, initial_states=states[:, :2])
                 torch.testing.assert_close(sub.means, full.means, rtol=0, atol=1e-6)
                 seen.append(subset)
@@ -242,14 +301,25 @@ def test_a_filter_generator_drives_every_stochastic_layer(stochastic):
     def run(seed):
         torch.manual_seed(1000 + seed)  # the global generator must not matter
         with torch.no_grad():
-            return model(obs, actions=actions, initial_states=states[:, :2], generator=torch.Generator().manual_seed(seed))
+            return model(
+                obs,
+                actions=actions,
+                initial_states=states[:, :2],
+                generator=torch.Generator().manual_seed(seed),
+            )
 
     first, again, other = run(5), run(5), run(6)
     torch.testing.assert_close(again.members, first.members, rtol=0, atol=0)
     assert not torch.allclose(other.members, first.members)
-    assert all(layer.generator is None for layer in model.modules() if hasattr(layer, "generator") and hasattr(layer, "kind"))
+    assert all(
+        layer.generator is None
+        for layer in model.modules()
+        if hasattr(layer, "generator") and hasattr(layer, "kind")
+    )
     batch = Sequences(states=states, observations=obs, actions=actions)
-    losses = [model.training_loss(batch, generator=torch.Generator().manual_seed(3)) for _ in range(2)]
+    losses = [
+        model.training_loss(batch, generator=torch.Generator().manual_seed(3)) for _ in range(2)
+    ]
     torch.testing.assert_close(losses[0], losses[1], rtol=0, atol=0)
 
 
@@ -260,7 +330,11 @@ def test_a_filter_generator_drives_every_stochastic_layer(stochastic):
 def test_attention_gain_gradcheck(options):
     gain = make_gain(**options)
     prior, obs = gain_inputs(batch=2)
-    masks = {"a": torch.tensor([True, False]), "b": torch.tensor([True, True]), "c": torch.tensor([False, True])}
+    masks = {
+        "a": torch.tensor([True, False]),
+        "b": torch.tensor([True, True]),
+        "c": torch.tensor([False, True]),
+    }
 
     def fn(p, a, b, c):
         return gain(Ensemble(p), {"a": a, "b": b, "c": c}, masks).belief.members
@@ -270,17 +344,34 @@ def test_attention_gain_gradcheck(options):
 
 
 def test_model_gradcheck_with_deterministic_stochastic_layers():
-    config = tiny_config(latent_dim=4, ensemble_size=3, process={"embed_hidden": (4,), "heads": 1, "feedforward": 4, "head_hidden": (4,)},
-                         encoder_hidden=(4,), decoder_stem=(4,), decoder_hidden=(4,), auxiliary_hidden=(4,))
+    config = tiny_config(
+        latent_dim=4,
+        ensemble_size=3,
+        process={"embed_hidden": (4,), "heads": 1, "feedforward": 4, "head_hidden": (4,)},
+        encoder_hidden=(4,),
+        decoder_stem=(4,),
+        decoder_hidden=(4,),
+        auxiliary_hidden=(4,),
+    )
     model = AlphaMDF(config).double()
     states, obs, actions = tiny_data(batch=1, steps=2, dtype=torch.float64)
-    masks = {"a": torch.tensor([[True, False]]), "b": torch.ones(1, 2, dtype=torch.bool), "c": torch.tensor([[False, True]])}
+    masks = {
+        "a": torch.tensor([[True, False]]),
+        "b": torch.ones(1, 2, dtype=torch.bool),
+        "c": torch.tensor([[False, True]]),
+    }
 
     def fn(a, b, initial):
-        return model({"a": a, "b": b, "c": obs["c"]}, actions=actions, masks=masks, initial_states=initial).means
+        return model(
+            {"a": a, "b": b, "c": obs["c"]}, actions=actions, masks=masks, initial_states=initial
+        ).means
 
     with deterministic(model):
-        inputs = (obs["a"].requires_grad_(True), obs["b"].requires_grad_(True), states[:, :2].clone().requires_grad_(True))
+        inputs = (
+            obs["a"].requires_grad_(True),
+            obs["b"].requires_grad_(True),
+            states[:, :2].clone().requires_grad_(True),
+        )
         assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5)
         # Deterministic layers: the same call gives the same numbers.
         assert torch.equal(fn(*inputs), fn(*inputs))
@@ -314,14 +405,24 @@ def test_woodbury_enkf_update_matches_the_direct_formula():
     a = members - members.mean(1, keepdim=True)
     cov = a.mT @ a / 4
     gain = cov @ torch.linalg.inv(cov + torch.diag_embed(variances))
-    torch.testing.assert_close(updated, members + (observed - members) @ gain.mT, rtol=1e-10, atol=1e-10)
-    torch.testing.assert_close(gain_diagonal, torch.diagonal(gain, dim1=-2, dim2=-1), rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(
+        updated, members + (observed - members) @ gain.mT, rtol=1e-10, atol=1e-10
+    )
+    torch.testing.assert_close(
+        gain_diagonal, torch.diagonal(gain, dim1=-2, dim2=-1), rtol=1e-10, atol=1e-10
+    )
 
 
 def test_latent_enkf_swap_shares_the_process_model_and_runs():
     config = tiny_config()
     amdf = AlphaMDF(config)
-    enkf = AlphaMDF(config, gain="enkf", process_model=amdf.process_model, decoder=amdf.decoder, auxiliary=amdf.auxiliary)
+    enkf = AlphaMDF(
+        config,
+        gain="enkf",
+        process_model=amdf.process_model,
+        decoder=amdf.decoder,
+        auxiliary=amdf.auxiliary,
+    )
     assert enkf.process_model is amdf.process_model and enkf.decoder is amdf.decoder
     assert isinstance(enkf.gain, LatentEnKFGain) and isinstance(amdf.gain, AttentionGain)
     assert enkf.config()["name"] == "latent-enkf" and enkf.cfg.gain == "enkf"
@@ -343,7 +444,9 @@ def test_latent_enkf_swap_shares_the_process_model_and_runs():
     assert enkf(obs, actions=actions, init="encoders").means.shape == (3, 5, 2)
     assert amdf(obs, actions=actions, initial_states=states[:, :1]).means.shape == (3, 5, 2)
     for model in (amdf, enkf):
-        loss = model.training_loss(Sequences(states, obs, actions), generator=torch.Generator().manual_seed(0))
+        loss = model.training_loss(
+            Sequences(states, obs, actions), generator=torch.Generator().manual_seed(0)
+        )
         assert loss.dim() == 0 and bool(torch.isfinite(loss))
 
 
@@ -356,19 +459,27 @@ def test_fusion_baselines_run_and_fuse_as_specified(fusion):
     masks["b"][0] = False
     result = model(obs, actions=actions, masks=masks, initial_states=states[:, :2])
     assert result.members.shape == (3, 5, 4, 2) and bool(torch.isfinite(result.members).all())
-    loss = model.training_loss(Sequences(states, obs, actions), generator=torch.Generator().manual_seed(0))
+    loss = model.training_loss(
+        Sequences(states, obs, actions), generator=torch.Generator().manual_seed(0)
+    )
     loss.backward()
     assert bool(torch.isfinite(loss))
     if fusion == "unimodal":  # the product of Gaussians, by hand
         features = {m: torch.randn(4, 16) for m in MODS}
-        row_masks = {"a": torch.tensor([True, True, False, True]), "b": torch.tensor([True, False, False, False]), "c": torch.tensor([False, True, True, True])}
+        row_masks = {
+            "a": torch.tensor([True, True, False, True]),
+            "b": torch.tensor([True, False, False, False]),
+            "c": torch.tensor([False, True, True, True]),
+        }
         mean, var, _ = model.fuse(features, row_masks)
         stats = {m: model.heads[m](features[m]) for m in MODS}
         for r in range(4):
             present = [m for m in MODS if row_masks[m][r]]
             precision = sum(1 / stats[m][1][r] for m in present)
             torch.testing.assert_close(var[r], 1 / precision)
-            torch.testing.assert_close(mean[r], sum(stats[m][0][r] / stats[m][1][r] for m in present) / precision)
+            torch.testing.assert_close(
+                mean[r], sum(stats[m][0][r] / stats[m][1][r] for m in present) / precision
+            )
 
 
 def test_short_training_run_decreases_the_loss():
@@ -381,9 +492,12 @@ def test_short_training_run_decreases_the_loss():
     for _ in range(steps - 1):
         x.append(x[-1] @ rot.T + 0.05 * torch.randn(batch, 2, generator=g))
     states = torch.stack(x, 1)
-    obs = {"a": states @ torch.randn(2, 3, generator=g) + 0.1 * torch.randn(batch, steps, 3, generator=g),
-           "b": states[..., :1].repeat(1, 1, 4) + 0.1 * torch.randn(batch, steps, 4, generator=g),
-           "c": states + 0.1 * torch.randn(batch, steps, 2, generator=g)}
+    obs = {
+        "a": states @ torch.randn(2, 3, generator=g)
+        + 0.1 * torch.randn(batch, steps, 3, generator=g),
+        "b": states[..., :1].repeat(1, 1, 4) + 0.1 * torch.randn(batch, steps, 4, generator=g),
+        "c": states + 0.1 * torch.randn(batch, steps, 2, generator=g),
+    }
     actions = torch.zeros(batch, steps, 1)
     data = Sequences(states, obs, actions)
     model = AlphaMDF(tiny_config(latent_dim=8, ensemble_size=4, window=2))
@@ -407,7 +521,9 @@ def test_training_loss_checks_the_window_and_pretrains_encoders():
     states, obs, actions = tiny_data(steps=4)
     encoder_loss = model.training_loss(Sequences(states, obs, actions), encoders_only=True)
     encoder_loss.backward()
-    assert model.process_model.head[0].weight.grad is None  # only the encoders and the decoder take part
+    assert (
+        model.process_model.head[0].weight.grad is None
+    )  # only the encoders and the decoder take part
     assert model.encoders["a"].head[0].weight.grad is not None
 
 
@@ -419,7 +535,9 @@ def test_modality_dropout_never_hides_every_available_modality():
     stacked = torch.stack(list(dropped.values()), -1)
     assert bool(stacked.any(-1).all())
     assert not bool(dropped["c"][:250].any())  # unavailable stays unavailable
-    assert bool(torch.equal(dropped["a"][:, 0], dropped["a"][:, 1]))  # per sample, for the whole window
+    assert bool(
+        torch.equal(dropped["a"][:, 0], dropped["a"][:, 1])
+    )  # per sample, for the whole window
     assert 0.1 < stacked.float().mean() < 0.6
 
 
@@ -427,7 +545,9 @@ def test_modality_dropout_never_hides_every_available_modality():
 
 
 def test_transformer_process_model_samples_per_member():
-    model = TransformerProcessModel(6, 2, window=3, embed_hidden=(8,), heads=2, head_hidden=(8,), feedforward=8)
+    model = TransformerProcessModel(
+        6, 2, window=3, embed_hidden=(8,), heads=2, head_hidden=(8,), feedforward=8
+    )
     window = WindowedEnsemble.repeat(torch.randn(2, 1, 6).expand(2, 5, 6), 3)
     action = torch.randn(2, 2)
     out = model.predict(window, action)
@@ -442,7 +562,9 @@ def test_transformer_process_model_samples_per_member():
     assert pushed.window.shape == (2, 3, 5, 6) and torch.equal(pushed.members, out)
     assert torch.equal(pushed.window[:, 0], window.window[:, 1])
     paper = TransformerProcessModel.preset("paper", 256, 40, window=3)
-    assert paper.width == 256 and len(paper.layers) == 3 and paper.layers[0].self_attn.num_heads == 8
+    assert (
+        paper.width == 256 and len(paper.layers) == 3 and paper.layers[0].self_attn.num_heads == 8
+    )
 
 
 @pytest.mark.parametrize("layers", [1, 2])
@@ -450,7 +572,9 @@ def test_process_model_last_layer_computes_only_the_last_token_exactly(layers):
     from filterkit.amdf.process import last_token_output
 
     torch.manual_seed(3)
-    model = TransformerProcessModel(5, 2, window=3, embed_hidden=(8,), heads=2, layers=layers, head_hidden=(8,), feedforward=12)
+    model = TransformerProcessModel(
+        5, 2, window=3, embed_hidden=(8,), heads=2, layers=layers, head_hidden=(8,), feedforward=12
+    )
     model = model.double()
     tokens = torch.randn(6, 4, 8, dtype=torch.float64, requires_grad=True)
     full = model.layers[-1](tokens)[:, -1]
@@ -461,7 +585,10 @@ def test_process_model_last_layer_computes_only_the_last_token_exactly(layers):
     (grad_last,) = torch.autograd.grad(last.square().sum(), tokens)
     torch.testing.assert_close(grad_last, grad_full, rtol=1e-10, atol=1e-12)
     # The whole model equals running every layer in full (deterministic layers).
-    states, action = torch.randn(6, 3, 5, dtype=torch.float64), torch.randn(6, 2, dtype=torch.float64)
+    states, action = (
+        torch.randn(6, 3, 5, dtype=torch.float64),
+        torch.randn(6, 2, dtype=torch.float64),
+    )
     with deterministic(model):
         x = model.state_embed(states) + model.time_position[:3] + model.type_embedding[0]
         a = model.action_embed(action) + model.time_position[3] + model.type_embedding[1]
@@ -475,7 +602,11 @@ def test_process_model_last_layer_computes_only_the_last_token_exactly(layers):
 def test_configs_presets_round_trip_and_rebuild():
     paper = AlphaMDFConfig.paper(7, {"imu": 30, "rgb": [3, 224, 224]}, 40)
     assert paper.latent_dim == 256 and paper.ensemble_size == 32 and paper.window == 3
-    assert paper.encoder_hidden == (128, 256, 512) and paper.process["heads"] == 8 and paper.process["layers"] == 3
+    assert (
+        paper.encoder_hidden == (128, 256, 512)
+        and paper.process["heads"] == 8
+        and paper.process["layers"] == 3
+    )
     assert paper.image_modalities == ("rgb",)
     for name in LATENT_FILTERS:
         model = make_latent_filter(name, tiny_config())
@@ -488,8 +619,16 @@ def test_configs_presets_round_trip_and_rebuild():
 
 
 def test_image_modality_through_the_small_cnn():
-    config = AlphaMDFConfig.cpu(2, {"cam": [3, 16, 16], "v": 3}, latent_dim=8, ensemble_size=4, window=2,
-                                image_features=16, image_head_hidden=(8,), process={"embed_hidden": (8,), "feedforward": 8, "head_hidden": (8,)})
+    config = AlphaMDFConfig.cpu(
+        2,
+        {"cam": [3, 16, 16], "v": 3},
+        latent_dim=8,
+        ensemble_size=4,
+        window=2,
+        image_features=16,
+        image_head_hidden=(8,),
+        process={"embed_hidden": (8,), "feedforward": 8, "head_hidden": (8,)},
+    )
     model = AlphaMDF(config)
     images = torch.rand(2, 3, 3, 16, 16)
     result = model({"cam": images, "v": torch.randn(2, 3, 3)}, initial_states=torch.randn(2, 2, 2))
@@ -502,7 +641,9 @@ def test_image_modality_through_the_small_cnn():
 def test_state_space_attention_gain_replaces_the_kalman_gain_in_a_filter():
     process = LearnedProcessModel(3, 1, architecture="residual", hidden=(8,))
     sensors = {
-        "pos": LearnedSensor(MLPEncoder(2, 2, hidden=(8,)), 3, observation_model="select", indices=[0, 1]),
+        "pos": LearnedSensor(
+            MLPEncoder(2, 2, hidden=(8,)), 3, observation_model="select", indices=[0, 1]
+        ),
         "vel": LearnedSensor(MLPEncoder(4, 3, hidden=(8,)), 3, measurement_hidden=(8,)),
     }
     flt = state_space_attention_filter(process, sensors, ensemble_size=6)
@@ -514,7 +655,14 @@ def test_state_space_attention_gain_replaces_the_kalman_gain_in_a_filter():
     obs = {"pos": torch.randn(4, 6, 2, generator=g), "vel": torch.randn(4, 6, 4, generator=g)}
     masks = {"pos": torch.ones(4, 6, dtype=torch.bool), "vel": torch.rand(4, 6, generator=g) > 0.3}
     initial = Gaussian(torch.zeros(4, 3), torch.eye(3).expand(4, 3, 3))
-    result = flt(obs, initial=initial, actions=torch.randn(4, 6, 1, generator=g), masks=masks, generator=g, keep_samples=True)
+    result = flt(
+        obs,
+        initial=initial,
+        actions=torch.randn(4, 6, 1, generator=g),
+        masks=masks,
+        generator=g,
+        keep_samples=True,
+    )
     assert result.members.shape == (4, 6, 6, 3) and bool(torch.isfinite(result.means).all())
     weights = result.diagnostics["attention"]  # [B, T, 3, 3]
     assert bool((weights[:, :, 2, 1] == 0).all())  # 'pos' never informs index 2
@@ -523,9 +671,23 @@ def test_state_space_attention_gain_replaces_the_kalman_gain_in_a_filter():
     result.means.sum().backward()
     assert process.net[0].weight.grad is not None and flt.update.query.grad is not None
     # The same gain with the 'pinv' lift (h linearised at the prior mean every step).
-    pinv = Filter(process, {k: s.measurement for k, s in sensors.items()}, encoders=sensors,
-                  update=StateSpaceAttentionGain(3, 6, {"pos": 2, "vel": 3}, lift="pinv", sensors={k: s.measurement for k, s in sensors.items()}))
-    assert bool(torch.isfinite(pinv(obs, initial=initial, actions=torch.zeros(4, 6, 1), generator=g).means).all())
+    pinv = Filter(
+        process,
+        {k: s.measurement for k, s in sensors.items()},
+        encoders=sensors,
+        update=StateSpaceAttentionGain(
+            3,
+            6,
+            {"pos": 2, "vel": 3},
+            lift="pinv",
+            sensors={k: s.measurement for k, s in sensors.items()},
+        ),
+    )
+    assert bool(
+        torch.isfinite(
+            pinv(obs, initial=initial, actions=torch.zeros(4, 6, 1), generator=g).means
+        ).all()
+    )
 
 
 def test_diagnostic_plots(tmp_path):

@@ -20,7 +20,14 @@ from scipy.spatial.transform import Rotation, Slerp
 from filterkit import Filter, KalmanUpdate
 from filterkit.beliefs import Gaussian
 from filterkit.broad import quaternion as Q
-from filterkit.broad.filters import ErrorStateProcess, ErrorStateSensor, QuaternionEKF, QuaternionUKF
+from filterkit.broad.filters import (
+    ErrorStateProcess,
+    ErrorStateSensor,
+    QuaternionEKF,
+    QuaternionUKF,
+)
+from filterkit.broad.loader import ATTRIBUTION, load_broad, to_sequences
+from filterkit.broad.metric import broad_errors, error_angles
 from filterkit.broad.models import (
     TUNED_50HZ,
     GravityModel,
@@ -29,13 +36,18 @@ from filterkit.broad.models import (
     initial_orientation,
     integrate_gyroscope,
 )
-from filterkit.broad.loader import ATTRIBUTION, load_broad, to_sequences
-from filterkit.broad.metric import broad_errors, error_angles
 
 ROOT = Path(__file__).resolve().parents[1]
-_CANDIDATES = [os.environ.get("BROAD_DATA"), "/work/shared/data/broad", str(ROOT.parent / "shared" / "data" / "broad")]
+_CANDIDATES = [
+    os.environ.get("BROAD_DATA"),
+    "/work/shared/data/broad",
+    str(ROOT.parent / "shared" / "data" / "broad"),
+]
 DATA = next((Path(p) for p in _CANDIDATES if p and (Path(p) / "trials.json").is_file()), None)
-needs_data = pytest.mark.skipif(DATA is None, reason="BROAD data not found (set BROAD_DATA; download from github.com/dlaidig/broad)")
+needs_data = pytest.mark.skipif(
+    DATA is None,
+    reason="BROAD data not found (set BROAD_DATA; download from github.com/dlaidig/broad)",
+)
 
 # 30 s excerpts (20 s to 50 s) of two undisturbed trials: rest, then the start of the movement.
 EXCERPT_TRIALS = [7, 9]
@@ -66,7 +78,9 @@ def test_quaternion_products_rotations_and_matrices_match_scipy() -> None:
     torch.testing.assert_close(Q.angle_between(qa, qb), torch.tensor((a * b.inv()).magnitude()))
     # Sign blindness and normalisation.
     torch.testing.assert_close(Q.angle_between(-qa, 3.0 * qb), Q.angle_between(qa, qb))
-    torch.testing.assert_close(Q.normalize(2.5 * qa).norm(dim=-1), torch.ones(64, dtype=torch.float64))
+    torch.testing.assert_close(
+        Q.normalize(2.5 * qa).norm(dim=-1), torch.ones(64, dtype=torch.float64)
+    )
 
 
 def test_quaternion_exp_log_and_interpolation_match_scipy() -> None:
@@ -77,12 +91,17 @@ def test_quaternion_exp_log_and_interpolation_match_scipy() -> None:
     torch.testing.assert_close(Q.log(-_torch(r)), rotvec)  # the w >= 0 representative
     torch.testing.assert_close(Q.from_rotation_vector(rotvec), Q.exp(rotvec))
     axis = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
-    torch.testing.assert_close(Q.from_axis_angle(axis, 0.7), _torch(Rotation.from_rotvec([0, 0, 0.7])))
+    torch.testing.assert_close(
+        Q.from_axis_angle(axis, 0.7), _torch(Rotation.from_rotvec([0, 0, 0.7]))
+    )
     # Zero and tiny rotations: finite values and gradients.
     zero = torch.zeros(3, dtype=torch.float64, requires_grad=True)
     Q.exp(zero).sum().backward()
     assert torch.isfinite(zero.grad).all()
-    torch.testing.assert_close(Q.log(Q.exp(torch.full((3,), 1e-9, dtype=torch.float64))), torch.full((3,), 1e-9, dtype=torch.float64))
+    torch.testing.assert_close(
+        Q.log(Q.exp(torch.full((3,), 1e-9, dtype=torch.float64))),
+        torch.full((3,), 1e-9, dtype=torch.float64),
+    )
     # slerp against scipy's Slerp; nlerp stays unit and between the ends.
     ends = Rotation.random(2, random_state=4)
     weights = torch.linspace(0, 1, 11, dtype=torch.float64)
@@ -94,7 +113,9 @@ def test_quaternion_exp_log_and_interpolation_match_scipy() -> None:
     assert float(Q.angle_between(mid[5], expected[5])) < 0.05
     # skew
     u, w = torch.randn(2, 5, 3, dtype=torch.float64)
-    torch.testing.assert_close((Q.skew(u) @ w.unsqueeze(-1)).squeeze(-1), torch.linalg.cross(u, w, dim=-1))
+    torch.testing.assert_close(
+        (Q.skew(u) @ w.unsqueeze(-1)).squeeze(-1), torch.linalg.cross(u, w, dim=-1)
+    )
 
 
 def test_align_signs_makes_sequences_continuous() -> None:
@@ -102,7 +123,9 @@ def test_align_signs_makes_sequences_continuous() -> None:
     flipped = q * torch.where(torch.arange(20) % 3 == 0, -1.0, 1.0).to(q.dtype)[:, None]
     aligned = Q.align_signs(flipped, dim=0)
     assert ((aligned[1:] * aligned[:-1]).sum(-1) > 0).all()
-    torch.testing.assert_close(Q.angle_between(aligned, q), torch.zeros(20, dtype=torch.float64), atol=1e-7, rtol=0)
+    torch.testing.assert_close(
+        Q.angle_between(aligned, q), torch.zeros(20, dtype=torch.float64), atol=1e-7, rtol=0
+    )
 
 
 # ---------------------------------------------------------------------------------------- metric
@@ -110,7 +133,9 @@ def test_align_signs_makes_sequences_continuous() -> None:
 
 def _heading(angle: torch.Tensor | float) -> torch.Tensor:
     angle = torch.as_tensor(angle, dtype=torch.float64)
-    return Q.from_axis_angle(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(*angle.shape, 3), angle)
+    return Q.from_axis_angle(
+        torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(*angle.shape, 3), angle
+    )
 
 
 def _random_truth(steps: int, seed: int) -> torch.Tensor:
@@ -120,10 +145,18 @@ def _random_truth(steps: int, seed: int) -> torch.Tensor:
 def test_metric_pure_heading_offset_gives_zero_error() -> None:
     truth = _random_truth(200, 5)
     for offset_deg in (0.0, 37.0, -150.0, 179.0):
-        estimate = Q.multiply(_heading(math.radians(offset_deg)), truth)  # the IMU's earth frame is turned
+        estimate = Q.multiply(
+            _heading(math.radians(offset_deg)), truth
+        )  # the IMU's earth frame is turned
         e = broad_errors(estimate, truth)
-        assert float(e.total[0]) < 1e-5 and float(e.heading[0]) < 1e-5 and float(e.inclination[0]) < 1e-5
-        assert abs(((float(e.heading_offset[0]) + offset_deg + 180) % 360) - 180) < 1e-5  # q_err = q_z(-offset)
+        assert (
+            float(e.total[0]) < 1e-5
+            and float(e.heading[0]) < 1e-5
+            and float(e.inclination[0]) < 1e-5
+        )
+        assert (
+            abs(((float(e.heading_offset[0]) + offset_deg + 180) % 360) - 180) < 1e-5
+        )  # q_err = q_z(-offset)
         raw = broad_errors(estimate, truth, remove_offset=False)
         assert abs(float(raw.total[0]) - abs(offset_deg)) < 1e-6
 
@@ -131,7 +164,10 @@ def test_metric_pure_heading_offset_gives_zero_error() -> None:
 def test_metric_known_tilt_gives_inclination_error() -> None:
     truth = _random_truth(300, 6)
     tilt = math.radians(4.0)
-    axes = torch.tensor([[math.cos(a), math.sin(a), 0.0] for a in np.linspace(0, 2 * math.pi, 300)], dtype=torch.float64)
+    axes = torch.tensor(
+        [[math.cos(a), math.sin(a), 0.0] for a in np.linspace(0, 2 * math.pi, 300)],
+        dtype=torch.float64,
+    )
     wrong = Q.from_axis_angle(axes, tilt)  # earth-frame tilt about varying horizontal axes
     estimate = Q.multiply(_heading(0.5), Q.multiply(wrong, truth))  # plus a heading offset
     e = broad_errors(estimate, truth)
@@ -140,7 +176,13 @@ def test_metric_known_tilt_gives_inclination_error() -> None:
     assert float(e.heading[0]) < 1e-6
     # In general the inclination error is the angle between the true and the estimated vertical
     # as seen in the sensor frame (random perturbations, heading and tilt mixed).
-    perturbed = Q.multiply(truth, Q.exp(0.3 * torch.randn(300, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))))
+    perturbed = Q.multiply(
+        truth,
+        Q.exp(
+            0.3
+            * torch.randn(300, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+        ),
+    )
     angles, _ = error_angles(perturbed, truth, remove_offset=False)
     up = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(300, 3)
     cos = (Q.rotate_inverse(perturbed, up) * Q.rotate_inverse(truth, up)).sum(-1).clamp(-1, 1)
@@ -151,7 +193,9 @@ def test_metric_known_heading_error_and_masks() -> None:
     truth = _random_truth(400, 7)
     offset, err = math.radians(25.0), math.radians(3.0)
     signs = torch.where(torch.arange(400) % 2 == 0, 1.0, -1.0).to(torch.float64)
-    estimate = Q.multiply(_heading(offset + err * signs), truth)  # heading error +-3 deg around the offset
+    estimate = Q.multiply(
+        _heading(offset + err * signs), truth
+    )  # heading error +-3 deg around the offset
     e = broad_errors(estimate, truth)
     assert abs(float(e.heading[0]) - 3.0) < 1e-6 and abs(float(e.total[0]) - 3.0) < 1e-6
     assert float(e.inclination[0]) < 1e-6
@@ -167,7 +211,9 @@ def test_metric_known_heading_error_and_masks() -> None:
     assert int(e2.count[0]) == 190
     assert abs(float(e2.heading[0]) - 3.0) < 1e-6
     # Batched and numpy inputs agree with single ones.
-    both = broad_errors(torch.stack([estimate, spoiled]).numpy(), torch.stack([truth, truth]).numpy())
+    both = broad_errors(
+        torch.stack([estimate, spoiled]).numpy(), torch.stack([truth, truth]).numpy()
+    )
     assert abs(float(both.heading[0]) - 3.0) < 1e-6 and float(both.total[1]) > 10.0
 
 
@@ -198,10 +244,17 @@ def test_loader_shapes_rates_and_groups() -> None:
     np.testing.assert_array_equal(t.valid, ~np.isnan(t.quat).any(axis=1))
     assert 0.9 < t.valid.mean() < 1.0
     assert t.groups == ("undisturbed", "rotation", "slow", "no_breaks")
-    assert (t.disturbance_class, t.motion, t.speed, t.disturbance) == ("undisturbed", "rotation", "slow", None)
+    assert (t.disturbance_class, t.motion, t.speed, t.disturbance) == (
+        "undisturbed",
+        "rotation",
+        "slow",
+        None,
+    )
     both = load_broad(DATA, trials=[24, "30_disturbed_stationary_magnet_C"], rate_hz=100)
     assert [r.name for r in both] == ["24_disturbed_tapping_A", "30_disturbed_stationary_magnet_C"]
-    assert [r.disturbance for r in both] == ["tapping", "stationary_magnet"] and all(r.disturbed for r in both)
+    assert [r.disturbance for r in both] == ["tapping", "stationary_magnet"] and all(
+        r.disturbed for r in both
+    )
     assert all(r.rate_hz == 100 for r in both)
     np.testing.assert_allclose(np.diff(both[0].time), 0.01)
     assert abs(both[0].steps - native_duration(DATA, "24") * 100) <= 2
@@ -223,17 +276,26 @@ def test_resampling_keeps_unit_quaternions_and_the_rotation(records) -> None:
     # Ground truth at the new times matches the original's nearest samples.
     idx = np.rint(r.time * native.rate_hz).astype(int)
     ok = r.valid & native.valid[idx]
-    angle = np.degrees((_scipy(torch.tensor(r.quat[ok])) * _scipy(torch.tensor(native.quat[idx][ok])).inv()).magnitude())
+    angle = np.degrees(
+        (
+            _scipy(torch.tensor(r.quat[ok])) * _scipy(torch.tensor(native.quat[idx][ok])).inv()
+        ).magnitude()
+    )
     assert np.percentile(angle, 99) < 2.0
     # The gyroscope conserves the integrated angle (box average over each new interval).
-    np.testing.assert_allclose(r.gyr[1:].sum(0) / 50, native.gyr[1 : idx[-1] + 1].sum(0) / native.rate_hz, atol=1e-3)
+    np.testing.assert_allclose(
+        r.gyr[1:].sum(0) / 50, native.gyr[1 : idx[-1] + 1].sum(0) / native.rate_hz, atol=1e-3
+    )
+
     # Integrating the resampled gyroscope over 5 s of movement tracks the ground truth about as
     # well as integrating the original samples (measured: 6.2 deg vs 5.2 deg at most on trial 07).
     def drift(trial) -> float:
         start = int(np.argmax(trial.movement & trial.valid))
         n = int(5 * trial.rate_hz)
         q0 = torch.tensor(trial.quat[start : start + 1])
-        est = integrate_gyroscope(torch.tensor(trial.gyr[None, start + 1 : start + 1 + n]), 1 / trial.rate_hz, q0)[0]
+        est = integrate_gyroscope(
+            torch.tensor(trial.gyr[None, start + 1 : start + 1 + n]), 1 / trial.rate_hz, q0
+        )[0]
         truth = torch.tensor(trial.quat[start + 1 : start + 1 + n])
         good = ~torch.isnan(truth).any(-1)
         return math.degrees(float(Q.angle_between(est[good], truth[good]).max()))
@@ -245,16 +307,25 @@ def test_resampling_keeps_unit_quaternions_and_the_rotation(records) -> None:
 def test_to_sequences_layout(records) -> None:
     seqs = to_sequences(records, crop=EXCERPT)
     assert seqs.states.shape == (2, 1500, 4) and seqs.actions.shape == (2, 1500, 3)
-    assert set(seqs.observations) == {"acc", "mag"} and seqs.observations["mag"].shape == (2, 1500, 3)
+    assert set(seqs.observations) == {"acc", "mag"} and seqs.observations["mag"].shape == (
+        2,
+        1500,
+        3,
+    )
     assert seqs.rate_hz == 50 and seqs.names == tuple(r.name for r in records)
     assert seqs.valid.dtype == torch.bool and seqs.movement.any() and (~seqs.movement).any()
     padded = to_sequences(records, pad=True)
     lengths = [r.steps for r in records]
     assert padded.steps == max(lengths) and padded.lengths.tolist() == lengths
     short = int(np.argmin(lengths))
-    assert not padded.masks["acc"][short, min(lengths):].any() and not padded.valid[short, min(lengths):].any()
+    assert (
+        not padded.masks["acc"][short, min(lengths) :].any()
+        and not padded.valid[short, min(lengths) :].any()
+    )
     assert to_sequences(records).steps == min(lengths)
-    biased = to_sequences(load_broad(DATA, trials=EXCERPT_TRIALS, rate_hz=50, with_bias=True), crop=EXCERPT)
+    biased = to_sequences(
+        load_broad(DATA, trials=EXCERPT_TRIALS, rate_hz=50, with_bias=True), crop=EXCERPT
+    )
     assert biased.states.shape == (2, 1500, 7)
     assert float(biased.states[:, :, 4:].abs().max()) < 0.02  # rad/s
     part = seqs.select(torch.tensor([1])).window(0, 100)
@@ -289,7 +360,11 @@ def test_error_state_jacobians_match_autodiff() -> None:
     action = torch.randn(4, 3, dtype=torch.float64, generator=gen)
     zero = torch.zeros(4, 6, dtype=torch.float64)
     reference = torch.tensor([0.0, 20.0, -40.0], dtype=torch.float64)
-    sensors = (GravityModel(7), MagneticFieldModel(7, reference=reference, heading_only=False), MagneticFieldModel(7, reference=reference))
+    sensors = (
+        GravityModel(7),
+        MagneticFieldModel(7, reference=reference, heading_only=False),
+        MagneticFieldModel(7, reference=reference),
+    )
     # Analytic error Jacobians (taken at δ = 0) against the autodiff fallback (taken when δ is not
     # exactly zero), which must also route the per-sequence nominal rows through autodiff's row copies.
     tiny = torch.full((4, 6), 1e-300, dtype=torch.float64)
@@ -298,7 +373,9 @@ def test_error_state_jacobians_match_autodiff() -> None:
     _, analytic = wrapper.linearize(zero, action)
     _, auto = wrapper.linearize(tiny, action)
     torch.testing.assert_close(analytic[:, :3, :3], auto[:, :3, :3])
-    torch.testing.assert_close(analytic, auto, atol=1e-3, rtol=0)  # -dt I vs -dt J_r(ω dt), ω dt ~ 0.05
+    torch.testing.assert_close(
+        analytic, auto, atol=1e-3, rtol=0
+    )  # -dt I vs -dt J_r(ω dt), ω dt ~ 0.05
     for sensor in sensors:
         wrap = ErrorStateSensor(sensor, process)
         wrap.set(sensor, state)
@@ -324,9 +401,13 @@ def test_error_state_jacobians_match_autodiff() -> None:
 def test_models_plug_into_the_generic_filter(excerpt) -> None:
     """The process and sensor models are filterkit models: the generic additive EKF runs on them."""
     seqs = excerpt.window(0, 400)
-    q0, reference = initial_orientation(seqs.observations["acc"], seqs.observations["mag"], steps=50)
+    q0, reference = initial_orientation(
+        seqs.observations["acc"], seqs.observations["mag"], steps=50
+    )
     p = TUNED_50HZ
-    process = QuaternionProcessModel(1 / 50, with_bias=True, gyro_noise=p.gyro_noise, bias_noise=p.bias_noise)
+    process = QuaternionProcessModel(
+        1 / 50, with_bias=True, gyro_noise=p.gyro_noise, bias_noise=p.bias_noise
+    )
     sensors = {
         "acc": GravityModel(7, noise=p.acc_noise),
         "mag": MagneticFieldModel(7, reference=reference, noise=p.mag_noise),
@@ -348,7 +429,9 @@ def filtered(excerpt):
     out = {}
     with torch.no_grad():
         for name, cls in (("ekf", QuaternionEKF), ("ukf", QuaternionUKF)):
-            out[name] = cls(50, params=TUNED_50HZ)(excerpt.observations, actions=excerpt.actions, masks=excerpt.masks)
+            out[name] = cls(50, params=TUNED_50HZ)(
+                excerpt.observations, actions=excerpt.actions, masks=excerpt.masks
+            )
     q0, _ = initial_orientation(excerpt.observations["acc"], excerpt.observations["mag"], steps=50)
     out["gyro"] = integrate_gyroscope(excerpt.actions, 1 / 50, q0)
     return out
@@ -364,8 +447,15 @@ EXCERPT_BOUND_DEG = 4.5
 @pytest.mark.parametrize("name", ["ekf", "ukf"])
 def test_quaternion_filters_stay_unit_and_are_accurate(name, filtered, excerpt) -> None:
     result = filtered[name]
-    assert result.means.shape == (2, excerpt.steps, 7) and result.covariances.shape == (2, excerpt.steps, 6, 6)
-    torch.testing.assert_close(result.means[..., :4].norm(dim=-1), torch.ones(2, excerpt.steps, dtype=torch.float64))
+    assert result.means.shape == (2, excerpt.steps, 7) and result.covariances.shape == (
+        2,
+        excerpt.steps,
+        6,
+        6,
+    )
+    torch.testing.assert_close(
+        result.means[..., :4].norm(dim=-1), torch.ones(2, excerpt.steps, dtype=torch.float64)
+    )
     assert torch.isfinite(result.log_likelihood).all()
     errors = broad_errors(result.means, excerpt.states, excerpt.movement, excerpt.valid)
     gyro = broad_errors(filtered["gyro"], excerpt.states, excerpt.movement, excerpt.valid)
@@ -386,8 +476,12 @@ def test_fast_ekf_equals_the_generic_error_state_path(excerpt) -> None:
     masks = {k: v.clone() for k, v in seqs.masks.items()}
     masks["mag"][:, 50:80] = False  # masked steps skip the update in both paths
     with torch.no_grad():
-        fast = QuaternionEKF(50, params=TUNED_50HZ)(seqs.observations, actions=seqs.actions, masks=masks)
-        slow = QuaternionEKF(50, params=TUNED_50HZ, fast=False)(seqs.observations, actions=seqs.actions, masks=masks)
+        fast = QuaternionEKF(50, params=TUNED_50HZ)(
+            seqs.observations, actions=seqs.actions, masks=masks
+        )
+        slow = QuaternionEKF(50, params=TUNED_50HZ, fast=False)(
+            seqs.observations, actions=seqs.actions, masks=masks
+        )
     torch.testing.assert_close(fast.means, slow.means, atol=1e-10, rtol=0)
     torch.testing.assert_close(fast.covariances, slow.covariances, atol=1e-12, rtol=1e-8)
     torch.testing.assert_close(fast.log_likelihood, slow.log_likelihood)
@@ -424,4 +518,8 @@ def test_vqf_peer_runs(records) -> None:
 
 
 def test_attribution_names_the_source() -> None:
-    assert "Laidig" in ATTRIBUTION and "CC BY 4.0" in ATTRIBUTION and "github.com/dlaidig/broad" in ATTRIBUTION
+    assert (
+        "Laidig" in ATTRIBUTION
+        and "CC BY 4.0" in ATTRIBUTION
+        and "github.com/dlaidig/broad" in ATTRIBUTION
+    )

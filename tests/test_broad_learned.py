@@ -13,7 +13,14 @@ import pytest
 import torch
 from test_broad import DATA, needs_data
 
-from filterkit.broad import TUNED_50HZ, NoiseParameters, QuaternionEKF, integrate_gyroscope, load_broad, to_sequences
+from filterkit.broad import (
+    TUNED_50HZ,
+    NoiseParameters,
+    QuaternionEKF,
+    integrate_gyroscope,
+    load_broad,
+    to_sequences,
+)
 from filterkit.broad import quaternion as Q
 from filterkit.broad.ensemble import AttentionGainFilter, LearnedNoiseEnKF, tilt_heading_basis
 from filterkit.broad.features import FEATURE_NAMES, disturbance_features, running_mean
@@ -24,13 +31,19 @@ from filterkit.training import TrainConfig
 REFERENCE = torch.tensor([[0.0, 16.0, -41.0]], dtype=torch.float64)  # µT, ENU, like BROAD's lab
 
 
-def synthetic(steps: int = 40, batch: int = 1, seed: int = 0) -> tuple[dict, torch.Tensor, torch.Tensor]:
+def synthetic(
+    steps: int = 40, batch: int = 1, seed: int = 0
+) -> tuple[dict, torch.Tensor, torch.Tensor]:
     """Readings of a sensor turning at a constant rate in a clean field: (observations, gyro, truth)."""
     gen = torch.Generator().manual_seed(seed)
-    rate = 0.5 * torch.randn(batch, 1, 3, dtype=torch.float64, generator=gen).expand(batch, steps, 3)
+    rate = 0.5 * torch.randn(batch, 1, 3, dtype=torch.float64, generator=gen).expand(
+        batch, steps, 3
+    )
     truth = integrate_gyroscope(rate, 0.02, Q.identity(batch))
     up = torch.tensor([0.0, 0.0, 9.81], dtype=torch.float64).expand(batch, steps, 3)
-    acc = Q.rotate_inverse(truth, up) + 0.05 * torch.randn(batch, steps, 3, dtype=torch.float64, generator=gen)
+    acc = Q.rotate_inverse(truth, up) + 0.05 * torch.randn(
+        batch, steps, 3, dtype=torch.float64, generator=gen
+    )
     mag = Q.rotate_inverse(truth, REFERENCE.expand(batch, 3)[:, None].expand(batch, steps, 3))
     return {"acc": acc, "mag": mag}, rate.contiguous(), truth
 
@@ -55,7 +68,9 @@ def test_features_are_zero_at_rest_and_flag_taps_and_magnets() -> None:
     assert clean.shape == (1, steps, len(FEATURE_NAMES))
     torch.testing.assert_close(clean, torch.zeros_like(clean), atol=1e-6, rtol=0)
     acc[0, 30, 2] += 5.0  # a tap: |a| - g = 5 m/s² for one sample
-    mag[0, 40:] += torch.tensor([0.0, 0.0, -10.0], dtype=torch.float64)  # a magnet from sample 40 on
+    mag[0, 40:] += torch.tensor(
+        [0.0, 0.0, -10.0], dtype=torch.float64
+    )  # a magnet from sample 40 on
     out = disturbance_features({"acc": acc, "mag": mag}, gyr, REFERENCE, rate_hz=50)
     names = {n: i for i, n in enumerate(FEATURE_NAMES)}
     assert float(out[0, 30, names["acc_norm"]]) == pytest.approx(math.log1p(5.0))
@@ -63,15 +78,22 @@ def test_features_are_zero_at_rest_and_flag_taps_and_magnets() -> None:
     # Causal: nothing before the disturbance changes; the magnet shows in norm and dip.
     torch.testing.assert_close(out[:, :30], clean[:, :30])
     field = (REFERENCE + torch.tensor([0.0, 0.0, -10.0], dtype=torch.float64)).norm()
-    assert float(out[0, 45, names["mag_norm"]]) == pytest.approx(math.log1p(float(field - REFERENCE.norm()) / 5.0))
-    assert float(out[0, 45, names["dip"]]) > 0.5 and float(out[0, 39, names["dip"]]) == pytest.approx(0.0, abs=1e-6)
+    assert float(out[0, 45, names["mag_norm"]]) == pytest.approx(
+        math.log1p(float(field - REFERENCE.norm()) / 5.0)
+    )
+    assert float(out[0, 45, names["dip"]]) > 0.5 and float(
+        out[0, 39, names["dip"]]
+    ) == pytest.approx(0.0, abs=1e-6)
     # The running RMS over 0.5 s (25 samples) holding the one tap is sqrt(5² / 25) = 1 m/s².
     assert float(out[0, 45, names["acc_norm_avg"]]) == pytest.approx(math.log1p(1.0))
 
 
 def test_running_mean_is_causal_with_short_starts() -> None:
     x = torch.arange(1.0, 7.0, dtype=torch.float64).reshape(1, 6, 1)
-    torch.testing.assert_close(running_mean(x, 3)[0, :, 0], torch.tensor([1.0, 1.5, 2.0, 3.0, 4.0, 5.0], dtype=torch.float64))
+    torch.testing.assert_close(
+        running_mean(x, 3)[0, :, 0],
+        torch.tensor([1.0, 1.5, 2.0, 3.0, 4.0, 5.0], dtype=torch.float64),
+    )
 
 
 # ---------------------------------------------------------------------------------------- dEKF
@@ -89,7 +111,12 @@ def test_untrained_dekf_is_the_tuned_ekf_and_a_constant_factor_is_a_scaled_r() -
     with torch.no_grad():
         model.noise_net.net[-1].bias[0] = bound * math.atanh(math.log(4.0) / bound)
         scaled = model(obs, actions=gyr)
-        doubled = QuaternionEKF(50, params=NoiseParameters(**{**TUNED_50HZ.as_dict(), "acc_noise": 2 * TUNED_50HZ.acc_noise}))(obs, actions=gyr)
+        doubled = QuaternionEKF(
+            50,
+            params=NoiseParameters(
+                **{**TUNED_50HZ.as_dict(), "acc_noise": 2 * TUNED_50HZ.acc_noise}
+            ),
+        )(obs, actions=gyr)
     torch.testing.assert_close(scaled.means, doubled.means, atol=1e-12, rtol=0)
     assert float(Q.angle_between(scaled.means[..., :4], classical.means[..., :4]).max()) > 1e-6
 
@@ -97,10 +124,14 @@ def test_untrained_dekf_is_the_tuned_ekf_and_a_constant_factor_is_a_scaled_r() -
 def test_noise_scales_agree_between_the_fused_and_the_generic_ekf() -> None:
     obs, gyr, _ = synthetic(steps=30, batch=2)
     gen = torch.Generator().manual_seed(4)
-    scales = {k: torch.exp(2.0 * torch.randn(2, 30, dtype=torch.float64, generator=gen)) for k in obs}
+    scales = {
+        k: torch.exp(2.0 * torch.randn(2, 30, dtype=torch.float64, generator=gen)) for k in obs
+    }
     with torch.no_grad():
         fast = QuaternionEKF(50, params=TUNED_50HZ)(obs, actions=gyr, noise_scales=scales)
-        slow = QuaternionEKF(50, params=TUNED_50HZ, fast=False)(obs, actions=gyr, noise_scales=scales)
+        slow = QuaternionEKF(50, params=TUNED_50HZ, fast=False)(
+            obs, actions=gyr, noise_scales=scales
+        )
     torch.testing.assert_close(fast.means, slow.means, atol=1e-10, rtol=0)
 
 
@@ -121,7 +152,9 @@ def test_learned_r_path_passes_gradcheck() -> None:
 def test_training_loss_reaches_the_network_and_masks_skip_updates() -> None:
     obs, gyr, truth = synthetic(steps=30)
     model = LearnedNoiseEKF(50, params=TUNED_50HZ)
-    ref = torch.cat([truth, torch.zeros(1, 30, 3, dtype=torch.float64), REFERENCE[:, None].expand(1, 30, 3)], -1)
+    ref = torch.cat(
+        [truth, torch.zeros(1, 30, 3, dtype=torch.float64), REFERENCE[:, None].expand(1, 30, 3)], -1
+    )
     from filterkit.sequences import Sequences
 
     batch = Sequences(states=ref, observations={k: v + 0.5 for k, v in obs.items()}, actions=gyr)
@@ -129,18 +162,39 @@ def test_training_loss_reaches_the_network_and_masks_skip_updates() -> None:
     assert float(model.noise_net.net[-1].weight.grad.abs().sum()) > 0
     masks = {k: torch.zeros(1, 30, dtype=torch.bool) for k in obs}
     with torch.no_grad():
-        out = model(obs, actions=gyr, masks=masks, initial=model.window_start(batch)[0], mag_reference=REFERENCE)
-    torch.testing.assert_close(out.means[..., :4], integrate_gyroscope(gyr, 0.02, truth[:, 0]), atol=1e-12, rtol=0)
+        out = model(
+            obs,
+            actions=gyr,
+            masks=masks,
+            initial=model.window_start(batch)[0],
+            mag_reference=REFERENCE,
+        )
+    torch.testing.assert_close(
+        out.means[..., :4], integrate_gyroscope(gyr, 0.02, truth[:, 0]), atol=1e-12, rtol=0
+    )
 
 
 def test_training_windows_can_start_off_the_truth_with_a_calibrated_belief() -> None:
     from filterkit.sequences import Sequences
 
     batch_size = 4000
-    truth = Q.normalize(torch.randn(batch_size, 1, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(0)))
-    view = torch.cat([truth, torch.zeros(batch_size, 1, 3, dtype=torch.float64), REFERENCE[:, None].expand(batch_size, 1, 3)], -1)
+    truth = Q.normalize(
+        torch.randn(
+            batch_size, 1, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(0)
+        )
+    )
+    view = torch.cat(
+        [
+            truth,
+            torch.zeros(batch_size, 1, 3, dtype=torch.float64),
+            REFERENCE[:, None].expand(batch_size, 1, 3),
+        ],
+        -1,
+    )
     gyr = torch.zeros(batch_size, 1, 3, dtype=torch.float64)
-    batch = Sequences(states=view, observations={"acc": gyr.clone(), "mag": gyr.clone()}, actions=gyr)
+    batch = Sequences(
+        states=view, observations={"acc": gyr.clone(), "mag": gyr.clone()}, actions=gyr
+    )
     on_truth = LearnedNoiseEKF(50, params=TUNED_50HZ)
     exact, _ = on_truth.window_start(batch, generator=torch.Generator().manual_seed(1))
     torch.testing.assert_close(exact.mean[:, :4], truth[:, 0], rtol=0, atol=0)
@@ -152,9 +206,19 @@ def test_training_windows_can_start_off_the_truth_with_a_calibrated_belief() -> 
     # squared error angle is 9 trace(P_theta) (tilt 2 deg on two axes, heading 5 deg).
     angle = Q.angle_between(start.mean[:, :4], truth[:, 0])
     tilt, heading, _ = off.base.initial_std
-    torch.testing.assert_close(angle.square().mean(), torch.tensor(9.0 * (2 * tilt**2 + heading**2), dtype=torch.float64), rtol=0.06, atol=0)
+    torch.testing.assert_close(
+        angle.square().mean(),
+        torch.tensor(9.0 * (2 * tilt**2 + heading**2), dtype=torch.float64),
+        rtol=0.06,
+        atol=0,
+    )
     bias_error = start.mean[:, 4:]
-    torch.testing.assert_close(bias_error.std(0), torch.full((3,), 3.0 * off.base.initial_std[2], dtype=torch.float64), rtol=0.05, atol=0)
+    torch.testing.assert_close(
+        bias_error.std(0),
+        torch.full((3,), 3.0 * off.base.initial_std[2], dtype=torch.float64),
+        rtol=0.05,
+        atol=0,
+    )
     with pytest.raises(ValueError, match="start_error: expected a number >= 0"):
         LearnedNoiseEKF(50, start_error=-1.0)
 
@@ -164,7 +228,9 @@ def test_noise_scale_net_is_bounded() -> None:
     with torch.no_grad():
         net.net[-1].bias.fill_(1e6)
     scales = net(torch.zeros(1, 2, len(FEATURE_NAMES), dtype=torch.float64))
-    torch.testing.assert_close(scales["acc"], torch.full((1, 2), math.exp(3.0), dtype=torch.float64))
+    torch.testing.assert_close(
+        scales["acc"], torch.full((1, 2), math.exp(3.0), dtype=torch.float64)
+    )
 
 
 # ---------------------------------------------------------------------------------------- ensembles
@@ -178,14 +244,20 @@ def test_large_ensemble_denkf_approaches_the_ekf(excerpt) -> None:
         gaps = {}
         for size in (16, 1024):
             enkf = LearnedNoiseEnKF(50, params=TUNED_50HZ, ensemble_size=size)
-            out = enkf(seqs.observations, actions=seqs.actions, generator=torch.Generator().manual_seed(0))
-            gaps[size] = math.degrees(float(Q.angle_between(out.means[..., :4], ekf.means[..., :4])[:, 50:].mean()))
+            out = enkf(
+                seqs.observations, actions=seqs.actions, generator=torch.Generator().manual_seed(0)
+            )
+            gaps[size] = math.degrees(
+                float(Q.angle_between(out.means[..., :4], ekf.means[..., :4])[:, 50:].mean())
+            )
     # Measured: 1.66 deg (16 members) and 0.17 deg (1024) mean gap after the first second.
     assert gaps[1024] < 0.3 and gaps[1024] < 0.25 * gaps[16], gaps
 
 
 def test_tilt_heading_basis_is_orthonormal_with_the_vertical_last() -> None:
-    up = torch.nn.functional.normalize(torch.randn(5, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1)), dim=-1)
+    up = torch.nn.functional.normalize(
+        torch.randn(5, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1)), dim=-1
+    )
     basis = tilt_heading_basis(up)
     torch.testing.assert_close(basis.mT @ basis, torch.eye(3, dtype=torch.float64).expand(5, 3, 3))
     torch.testing.assert_close(basis[..., 2], up)
@@ -196,12 +268,21 @@ def test_attention_weights_are_convex_precision_weights_and_masks_zero_them() ->
     model = AttentionGainFilter(50, params=TUNED_50HZ, ensemble_size=8)
     prior = torch.tensor([[1e-4, 4e-4, 1e-2]], dtype=torch.float64)
     noise = torch.tensor([[3e-4, 4e-4, 1e-4]], dtype=torch.float64)
-    alpha = model.weights(prior, noise, torch.zeros(1, 3, dtype=torch.float64), torch.zeros(1, len(FEATURE_NAMES), dtype=torch.float64))
-    torch.testing.assert_close(alpha, prior / (prior + noise))  # untrained: a scalar Kalman gain per index
+    alpha = model.weights(
+        prior,
+        noise,
+        torch.zeros(1, 3, dtype=torch.float64),
+        torch.zeros(1, len(FEATURE_NAMES), dtype=torch.float64),
+    )
+    torch.testing.assert_close(
+        alpha, prior / (prior + noise)
+    )  # untrained: a scalar Kalman gain per index
     masks = {"acc": torch.ones(2, 40, dtype=torch.bool), "mag": torch.ones(2, 40, dtype=torch.bool)}
     masks["mag"][:, 10:20] = False
     with torch.no_grad():
-        model.scores["acc"][-1].bias.fill_(5.0)  # trust the accelerometer far more than precision says
+        model.scores["acc"][-1].bias.fill_(
+            5.0
+        )  # trust the accelerometer far more than precision says
         out = model(obs, actions=gyr, masks=masks, generator=torch.Generator().manual_seed(0))
     weights = out.diagnostics["attention"]
     assert weights.shape == (2, 40, 3) and bool(((weights >= 0) & (weights <= 1)).all())
@@ -215,7 +296,9 @@ def test_attention_weights_are_convex_precision_weights_and_masks_zero_them() ->
 @needs_data
 def test_training_runs_writes_a_checkpoint_and_rebuilds(excerpt, tmp_path) -> None:
     config = TrainConfig(lr=1e-2, max_steps=2, batch_size=2, window=40, progress=False)
-    model, record = train_learned_filter("dekf", excerpt, params=TUNED_50HZ, config=config, seed=3, checkpoint_dir=tmp_path / "dekf")
+    model, record = train_learned_filter(
+        "dekf", excerpt, params=TUNED_50HZ, config=config, seed=3, checkpoint_dir=tmp_path / "dekf"
+    )
     assert record["steps"] == 2 and record["seed"] == 3 and record["model"]["kind"] == "dekf"
     assert (tmp_path / "dekf" / "config.json").is_file()
     rebuilt = build_learned(record["model"])
@@ -244,7 +327,9 @@ def test_bad_inputs_name_the_argument(tmp_path, capsys) -> None:
     with pytest.raises(ValueError, match="kind"):
         build_learned({"kind": "nosuch", "rate_hz": 50})
     with pytest.raises(ValueError, match="noise_scales"):
-        QuaternionEKF(50)(obs, actions=gyr, noise_scales={"acc": torch.ones(1, 3, dtype=torch.float64)})
+        QuaternionEKF(50)(
+            obs, actions=gyr, noise_scales={"acc": torch.ones(1, 3, dtype=torch.float64)}
+        )
     from filterkit.cli import main
 
     assert main(["compare", "--task", "broad", "--data", str(tmp_path / "nowhere")]) == 2
@@ -256,11 +341,36 @@ def test_cli_compare_task_broad_prints_group_tables(tmp_path, capsys) -> None:
     from filterkit.cli import main
 
     out = tmp_path / "broad.json"
-    assert main(["compare", "--task", "broad", "--data", str(DATA), "--filters", "gyro", "--rate", "25", "--json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "compare",
+                "--task",
+                "broad",
+                "--data",
+                str(DATA),
+                "--filters",
+                "gyro",
+                "--rate",
+                "25",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
-    assert "| gyro only | undisturbed |" in printed and "| gyro only | disturbed |" in printed and "CC BY 4.0" in printed
+    assert (
+        "| gyro only | undisturbed |" in printed
+        and "| gyro only | disturbed |" in printed
+        and "CC BY 4.0" in printed
+    )
     import json
 
     payload = json.loads(out.read_text())
     test_rows = [r for r in payload["rows"] if r["split"] == "test"]
-    assert payload["rate_hz"] == 25 and len(test_rows) == 15 and all(r["total"] > 1.0 for r in test_rows)
+    assert (
+        payload["rate_hz"] == 25
+        and len(test_rows) == 15
+        and all(r["total"] > 1.0 for r in test_rows)
+    )

@@ -31,7 +31,9 @@ def sensor_casadi(x):
 
 
 def sensor_torch(x: torch.Tensor) -> torch.Tensor:
-    return torch.stack([torch.sin(x[:, 0]), x[:, 0] * x[:, 1], torch.exp(0.5 * x[:, 1]) * x[:, 0] ** 2], dim=-1)
+    return torch.stack(
+        [torch.sin(x[:, 0]), x[:, 0] * x[:, 1], torch.exp(0.5 * x[:, 1]) * x[:, 0] ** 2], dim=-1
+    )
 
 
 def make_process(kind=ca.SX) -> CasadiProcessModel:
@@ -73,7 +75,9 @@ def test_process_jacobian_matches_autodiff_and_finite_differences(kind):
     jac = model.jacobian(x, u)
     assert jac.shape == (7, 2, 2) and jac.dtype == torch.float64
     torch.testing.assert_close(jac, autodiff_jacobian(pendulum_torch, x, u), rtol=1e-12, atol=1e-14)
-    torch.testing.assert_close(jac, central_differences(lambda s: model(s, u), x), rtol=1e-6, atol=1e-9)
+    torch.testing.assert_close(
+        jac, central_differences(lambda s: model(s, u), x), rtol=1e-6, atol=1e-9
+    )
     # the closed form, so that all three cannot agree on a wrong answer
     expected = torch.zeros(7, 2, 2, dtype=torch.float64)
     expected[:, 0, 0], expected[:, 0, 1], expected[:, 1, 1] = 1.0, DT, 1.0 - DT * DAMPING
@@ -94,7 +98,9 @@ def test_jacobian_cache_serves_each_batch_size():
     model = make_sensor()
     for n, seed in [(5, 3), (1, 4), (5, 5), (9, 6)]:
         x = random_rows(n, 2, seed)
-        torch.testing.assert_close(model.jacobian(x), autodiff_jacobian(sensor_torch, x), rtol=1e-12, atol=1e-14)
+        torch.testing.assert_close(
+            model.jacobian(x), autodiff_jacobian(sensor_torch, x), rtol=1e-12, atol=1e-14
+        )
         torch.testing.assert_close(model(x), sensor_torch(x), rtol=1e-13, atol=1e-14)
 
 
@@ -103,7 +109,9 @@ def test_jacobian_cache_serves_each_batch_size():
 
 def test_forward_matches_torch_function(kind):
     x, u = random_rows(8, 2, seed=7), random_rows(8, 1, seed=8)
-    torch.testing.assert_close(make_process(kind)(x, u), pendulum_torch(x, u), rtol=1e-13, atol=1e-14)
+    torch.testing.assert_close(
+        make_process(kind)(x, u), pendulum_torch(x, u), rtol=1e-13, atol=1e-14
+    )
     torch.testing.assert_close(make_sensor(kind)(x), sensor_torch(x), rtol=1e-13, atol=1e-14)
 
 
@@ -171,8 +179,12 @@ def test_from_function_matches_expression_model(kind):
     assert (process.state_dim, process.action_dim, sensor.obs_dim) == (2, 1, 3)
     xs, us = random_rows(5, 2, seed=18), random_rows(5, 1, seed=19)
     torch.testing.assert_close(process(xs, us), pendulum_torch(xs, us), rtol=1e-13, atol=1e-14)
-    torch.testing.assert_close(process.jacobian(xs, us), make_process().jacobian(xs, us), rtol=1e-13, atol=1e-14)
-    torch.testing.assert_close(sensor.jacobian(xs), autodiff_jacobian(sensor_torch, xs), rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(
+        process.jacobian(xs, us), make_process().jacobian(xs, us), rtol=1e-13, atol=1e-14
+    )
+    torch.testing.assert_close(
+        sensor.jacobian(xs), autodiff_jacobian(sensor_torch, xs), rtol=1e-12, atol=1e-14
+    )
 
 
 def test_uncontrolled_process_ignores_actions():
@@ -182,8 +194,12 @@ def test_uncontrolled_process_ignores_actions():
     zero = torch.zeros(3, 1, dtype=torch.float64)
     assert model.action_dim == 0
     torch.testing.assert_close(model(xs), pendulum_torch(xs, zero), rtol=1e-13, atol=1e-14)
-    torch.testing.assert_close(model(xs, torch.ones(3, 5, dtype=torch.float64)), model(xs), rtol=0.0, atol=0.0)
-    np.testing.assert_allclose(model.numpy_function()(xs[0].numpy(), None), pendulum_torch(xs[:1], zero[:1])[0].numpy())
+    torch.testing.assert_close(
+        model(xs, torch.ones(3, 5, dtype=torch.float64)), model(xs), rtol=0.0, atol=0.0
+    )
+    np.testing.assert_allclose(
+        model.numpy_function()(xs[0].numpy(), None), pendulum_torch(xs[:1], zero[:1])[0].numpy()
+    )
     assert model.noise_covariance(xs) is model.Q
 
 
@@ -196,8 +212,12 @@ def test_numpy_functions_match_torch():
     for i in range(4):
         fx = f(x[i].numpy(), u[i].numpy())
         assert isinstance(fx, np.ndarray) and fx.shape == (2,)
-        np.testing.assert_allclose(fx, pendulum_torch(x[i : i + 1], u[i : i + 1])[0].numpy(), rtol=1e-13, atol=1e-14)
-        np.testing.assert_allclose(h(x[i].numpy()), sensor_torch(x[i : i + 1])[0].numpy(), rtol=1e-13, atol=1e-14)
+        np.testing.assert_allclose(
+            fx, pendulum_torch(x[i : i + 1], u[i : i + 1])[0].numpy(), rtol=1e-13, atol=1e-14
+        )
+        np.testing.assert_allclose(
+            h(x[i].numpy()), sensor_torch(x[i : i + 1])[0].numpy(), rtol=1e-13, atol=1e-14
+        )
     with pytest.raises(ValueError, match="^a: .*control input"):
         f(x[0].numpy(), None)
 
@@ -226,12 +246,16 @@ def test_bad_symbols_and_expressions_raise():
     x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
     with pytest.raises(ValueError, match=r"^state: expected a purely symbolic column"):
         CasadiMeasurementModel(2 * x, sensor_casadi(x), noise_covariance=R)
-    with pytest.raises(ValueError, match=r"^state: expected a non-empty column vector .*got SX of shape \[1, 2\]"):
+    with pytest.raises(
+        ValueError, match=r"^state: expected a non-empty column vector .*got SX of shape \[1, 2\]"
+    ):
         CasadiMeasurementModel(ca.SX.sym("x", 1, 2), ca.SX.sym("y", 1), noise_covariance=R[:1, :1])
     with pytest.raises(TypeError, match=r"^state: expected a casadi SX or MX symbol"):
         CasadiMeasurementModel(np.zeros(2), sensor_casadi(x), noise_covariance=R)
     with pytest.raises(ValueError, match=r"^action: expected a non-empty column vector"):
-        CasadiProcessModel(x, pendulum_casadi(x, [0.0]), action=ca.SX.sym("u", 0), noise_covariance=Q)
+        CasadiProcessModel(
+            x, pendulum_casadi(x, [0.0]), action=ca.SX.sym("u", 0), noise_covariance=Q
+        )
     with pytest.raises(ValueError, match=r"^expression: expected a column vector \[2, 1\]"):
         CasadiProcessModel(x, x[0], action=u, noise_covariance=Q)
     with pytest.raises(ValueError, match=r"^expression: .*of `state` and `action` only"):
@@ -254,7 +278,13 @@ def test_bad_functions_raise():
         CasadiProcessModel.from_function(pendulum_torch, noise_covariance=Q)
     with pytest.raises(ValueError, match=r"^fn: expected inputs \(x\) and one output"):
         CasadiMeasurementModel.from_function(ca.Function("h", [x, u], [x]), noise_covariance=Q)
-    with pytest.raises(ValueError, match=r"^fn: expected the output to be a column vector \[2, 1\]"):
-        CasadiProcessModel.from_function(ca.Function("f", [x, u], [sensor_casadi(x)]), noise_covariance=Q)
+    with pytest.raises(
+        ValueError, match=r"^fn: expected the output to be a column vector \[2, 1\]"
+    ):
+        CasadiProcessModel.from_function(
+            ca.Function("f", [x, u], [sensor_casadi(x)]), noise_covariance=Q
+        )
     with pytest.raises(ValueError, match=r"^fn: expected input 1 to be a non-empty column"):
-        CasadiProcessModel.from_function(ca.Function("f", [x, ca.SX.sym("u", 1, 2)], [x]), noise_covariance=Q)
+        CasadiProcessModel.from_function(
+            ca.Function("f", [x, ca.SX.sym("u", 1, 2)], [x]), noise_covariance=Q
+        )

@@ -89,7 +89,9 @@ def test_round_trip_keeps_values_dtypes_lengths_and_metadata(tmp_path: Path) -> 
 
 
 def test_minimal_file_without_actions_masks_or_units(tmp_path: Path) -> None:
-    records = [SequenceRecord(state=np.zeros((4, 1), np.float32), obs={"z": np.ones((4, 2), np.float64)})]
+    records = [
+        SequenceRecord(state=np.zeros((4, 1), np.float32), obs={"z": np.ones((4, 2), np.float64)})
+    ]
     dataset = load_dataset(save_dataset(tmp_path / "d.h5", records, rate_hz=1, state_names=["p"]))
     assert dataset.metadata.state_units is None and dataset.metadata.action_names is None
     assert dataset.records[0].action is None and dataset.records[0].mask == {}
@@ -101,7 +103,10 @@ def test_sequences_round_trip_with_channels_first_images(tmp_path: Path) -> None
     g = torch.Generator().manual_seed(0)
     batch = Sequences(
         states=torch.randn(2, 6, 3, generator=g),
-        observations={"imu": torch.randn(2, 6, 2, generator=g), "rgb": torch.rand(2, 6, 3, 4, 5, generator=g)},
+        observations={
+            "imu": torch.randn(2, 6, 2, generator=g),
+            "rgb": torch.rand(2, 6, 3, 4, 5, generator=g),
+        },
         actions=torch.randn(2, 6, 2, generator=g),
         masks={"imu": torch.rand(2, 6, generator=g) > 0.5},
     )
@@ -118,14 +123,21 @@ def test_sequences_round_trip_with_channels_first_images(tmp_path: Path) -> None
 
 def test_to_sequences_shapes_selection_and_cropping(tmp_path: Path) -> None:
     dataset = load_dataset(save_dataset(tmp_path / "d.h5", make_records(), **META))
-    with pytest.raises(ValueError, match=r"equal length, got lengths \[9, 12, 15\].*crop_to_shortest"):
+    with pytest.raises(
+        ValueError, match=r"equal length, got lengths \[9, 12, 15\].*crop_to_shortest"
+    ):
         dataset.to_sequences()
     batch = dataset.to_sequences(crop_to_shortest=True, dtype=torch.float64)
     assert batch.states.shape == (3, 9, 3) and batch.actions.shape == (3, 9, 2)
-    assert batch.observations["rgb"].shape == (3, 9, 3, 4, 5) and batch.observations["depth"].shape == (3, 9, 1, 4, 5)
+    assert batch.observations["rgb"].shape == (3, 9, 3, 4, 5) and batch.observations[
+        "depth"
+    ].shape == (3, 9, 1, 4, 5)
     assert batch.observations["rgb"].dtype == torch.float64
     record = dataset.records[2]
-    assert torch.equal(batch.observations["rgb"][2, :, 1], torch.from_numpy(record.obs["rgb"][:9, :, :, 1]).double())
+    assert torch.equal(
+        batch.observations["rgb"][2, :, 1],
+        torch.from_numpy(record.obs["rgb"][:9, :, :, 1]).double(),
+    )
     assert torch.equal(batch.masks["rgb"][2], torch.from_numpy(record.mask["rgb"][:9]))
     one = dataset.to_sequences([1], modalities=["imu"])
     assert list(one.observations) == ["imu"] and one.states.shape == (1, 9, 3)
@@ -159,7 +171,10 @@ def test_failed_overwrite_keeps_the_old_file_intact(tmp_path: Path) -> None:
     # A record that fails validation part-way through is a failure mid-write as well.
     bad = make_records(seed=2)
     bad[2].state[3, 0] = np.nan
-    with pytest.raises(ValueError, match=r"sequences\[2\]: state: expected finite values, got nan at index \[3, 0\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"sequences\[2\]: state: expected finite values, got nan at index \[3, 0\]",
+    ):
         save_dataset(target, bad, **META, overwrite=True)
     assert list(tmp_path.iterdir()) == [target]
     assert fingerprint(target) == before
@@ -178,13 +193,19 @@ def test_refuses_to_overwrite_unless_asked(tmp_path: Path) -> None:
 def test_save_validates_arguments(tmp_path: Path) -> None:
     records = make_records()
     with pytest.raises(ValueError, match=r"sequences\[0\]: state: expected 2 columns"):
-        save_dataset(tmp_path / "a.h5", records, **{**META, "state_names": ["x", "y"], "state_units": None})
+        save_dataset(
+            tmp_path / "a.h5", records, **{**META, "state_names": ["x", "y"], "state_units": None}
+        )
     with pytest.raises(ValueError, match="state_units: expected 3 entries"):
         save_dataset(tmp_path / "a.h5", records, **{**META, "state_units": ["m"]})
     with pytest.raises(ValueError, match="rate_hz: expected a positive finite float"):
         save_dataset(tmp_path / "a.h5", records, **{**META, "rate_hz": 0.0})
     with pytest.raises(ValueError, match="modality_info: expected keys among .* got 'lidar'"):
-        save_dataset(tmp_path / "a.h5", records, **{**META, "modality_info": {"lidar": ModalityInfo("vector")}})
+        save_dataset(
+            tmp_path / "a.h5",
+            records,
+            **{**META, "modality_info": {"lidar": ModalityInfo("vector")}},
+        )
     with pytest.raises(ValueError, match="sequences: expected at least one sequence"):
         save_dataset(tmp_path / "a.h5", [], **META)
     assert list(tmp_path.iterdir()) == []
@@ -223,16 +244,37 @@ def _replace(f: h5py.File, key: str, value: np.ndarray) -> None:
 
 
 MALFORMED = {
-    "no version": (lambda f: f.attrs.__delitem__("filterkit_format"), "missing root attribute 'filterkit_format'"),
-    "future version": (lambda f: f.attrs.__setitem__("filterkit_format", 2), "unknown format version 2"),
+    "no version": (
+        lambda f: f.attrs.__delitem__("filterkit_format"),
+        "missing root attribute 'filterkit_format'",
+    ),
+    "future version": (
+        lambda f: f.attrs.__setitem__("filterkit_format", 2),
+        "unknown format version 2",
+    ),
     "no rate": (lambda f: f.attrs.__delitem__("rate_hz"), "missing attribute 'rate_hz'"),
     "no modalities group": (lambda f: f.__delitem__("modalities"), "missing key 'modalities'"),
-    "no kind": (lambda f: f["modalities/imu"].attrs.__delitem__("kind"), "modalities/imu: missing attribute 'kind'"),
+    "no kind": (
+        lambda f: f["modalities/imu"].attrs.__delitem__("kind"),
+        "modalities/imu: missing attribute 'kind'",
+    ),
     "no sequences": (lambda f: f.__delitem__("sequences"), "missing key 'sequences'"),
-    "bad sequence name": (lambda f: f.move("sequences/seq_00001", "sequences/run1"), "expected a name like 'seq_00000'"),
-    "no state": (lambda f: f.__delitem__("sequences/seq_00001/state"), "sequence 'seq_00001': missing key 'state'"),
-    "no obs": (lambda f: f.__delitem__("sequences/seq_00000/obs/imu"), "sequence 'seq_00000': missing key 'obs/imu'"),
-    "no action": (lambda f: f.__delitem__("sequences/seq_00001/action"), "sequence 'seq_00001': missing key 'action'"),
+    "bad sequence name": (
+        lambda f: f.move("sequences/seq_00001", "sequences/run1"),
+        "expected a name like 'seq_00000'",
+    ),
+    "no state": (
+        lambda f: f.__delitem__("sequences/seq_00001/state"),
+        "sequence 'seq_00001': missing key 'state'",
+    ),
+    "no obs": (
+        lambda f: f.__delitem__("sequences/seq_00000/obs/imu"),
+        "sequence 'seq_00000': missing key 'obs/imu'",
+    ),
+    "no action": (
+        lambda f: f.__delitem__("sequences/seq_00001/action"),
+        "sequence 'seq_00001': missing key 'action'",
+    ),
     "misspelt key": (
         lambda f: f.move("sequences/seq_00000/action", "sequences/seq_00000/actions"),
         "sequence 'seq_00000': unexpected key 'actions'",
@@ -318,7 +360,9 @@ def test_stats_use_only_the_training_sequences(tmp_path: Path) -> None:
     action = np.concatenate([records[i].action for i in train]).astype(np.float64)
     np.testing.assert_allclose(stats.stats["action"].mean, action.mean(0), rtol=1e-6)
     # Images: per channel, over present steps only.
-    rgb = np.concatenate([records[i].obs["rgb"][records[i].mask["rgb"]] for i in train]).reshape(-1, 3)
+    rgb = np.concatenate([records[i].obs["rgb"][records[i].mask["rgb"]] for i in train]).reshape(
+        -1, 3
+    )
     np.testing.assert_allclose(stats.stats["obs/rgb"].mean, rgb.mean(0), rtol=1e-12)
     np.testing.assert_allclose(stats.stats["obs/rgb"].std, rgb.std(0), rtol=1e-12)
     assert stats.stats["obs/depth"].mean.shape == (1,)
@@ -349,14 +393,20 @@ def test_normalize_inverts_and_serialises(tmp_path: Path) -> None:
     ]:
         torch.testing.assert_close(stats.denormalize(key, back), value)
     full = torch.from_numpy(np.concatenate([records[0].state, records[1].state]))
-    torch.testing.assert_close(stats.normalize("state", full).mean(0), torch.zeros(3, dtype=torch.float64))
-    torch.testing.assert_close(stats.normalize("state", full).std(0, correction=0), torch.ones(3, dtype=torch.float64))
+    torch.testing.assert_close(
+        stats.normalize("state", full).mean(0), torch.zeros(3, dtype=torch.float64)
+    )
+    torch.testing.assert_close(
+        stats.normalize("state", full).std(0, correction=0), torch.ones(3, dtype=torch.float64)
+    )
     uint8 = torch.from_numpy(records[0].obs["rgb"]).permute(0, 3, 1, 2)
     assert stats.normalize("obs/rgb", uint8).dtype == torch.float32
 
     restored = NormalizationStats.from_dict(json.loads(json.dumps(stats.to_dict())))
     assert restored.to_dict() == stats.to_dict()
-    torch.testing.assert_close(restored.normalize("state", full), stats.normalize("state", full), rtol=0, atol=0)
+    torch.testing.assert_close(
+        restored.normalize("state", full), stats.normalize("state", full), rtol=0, atol=0
+    )
     with pytest.raises(KeyError, match="got 'obs/lidar'"):
         stats.normalize("obs/lidar", full)
 
@@ -381,7 +431,9 @@ def test_window_contents_collate_and_sequences(tmp_path: Path) -> None:
     assert torch.equal(item["state"], torch.from_numpy(record.state[3:7]).float())
     assert torch.equal(item["action"], torch.from_numpy(record.action[3:7]))
     assert sorted(item["obs"]) == ["imu", "rgb"]
-    assert torch.equal(item["obs"]["rgb"], torch.from_numpy(record.obs["rgb"][3:7]).permute(0, 3, 1, 2).float())
+    assert torch.equal(
+        item["obs"]["rgb"], torch.from_numpy(record.obs["rgb"][3:7]).permute(0, 3, 1, 2).float()
+    )
     assert torch.equal(item["mask"]["rgb"], torch.from_numpy(record.mask["rgb"][3:7]))
     assert bool(item["mask"]["imu"].all()) and item["mask"]["imu"].shape == (4,)
 
@@ -399,7 +451,9 @@ def test_windows_apply_stats_and_validate_records() -> None:
     records = make_records()
     stats = NormalizationStats.compute(records, [0])
     item = WindowDataset(records, 5, stats=stats)[0]
-    torch.testing.assert_close(item["state"], stats.normalize("state", torch.from_numpy(records[0].state[:5]).float()))
+    torch.testing.assert_close(
+        item["state"], stats.normalize("state", torch.from_numpy(records[0].state[:5]).float())
+    )
     bad = make_records()
     bad[1].state = bad[1].state[:, :2]
     with pytest.raises(ValueError, match=r"records\[1\]: state: expected 3 columns"):
@@ -426,7 +480,9 @@ def test_kfold_properties(n: int, k: int) -> None:
 
 def test_kfold_seed_and_errors() -> None:
     assert kfold_splits(20, 4, seed=0) != kfold_splits(20, 4, seed=1)
-    with pytest.raises(ValueError, match=r"k: expected an integer in \[2, num_sequences=3\], got 4"):
+    with pytest.raises(
+        ValueError, match=r"k: expected an integer in \[2, num_sequences=3\], got 4"
+    ):
         kfold_splits(3, 4)
     with pytest.raises(ValueError, match="got 1"):
         kfold_splits(3, 1)
@@ -466,7 +522,9 @@ def test_fingerprint_is_stable(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("change", ["value", "dtype", "mask", "name", "rate", "order"])
 def test_fingerprint_changes_with_the_data(tmp_path: Path, change: str) -> None:
-    base = fingerprint(save_dataset(tmp_path / "a.h5", tiny_records(), rate_hz=5.0, state_names=["p", "q"]))
+    base = fingerprint(
+        save_dataset(tmp_path / "a.h5", tiny_records(), rate_hz=5.0, state_names=["p", "q"])
+    )
     records, meta = tiny_records(), dict(rate_hz=5.0, state_names=["p", "q"])
     if change == "value":
         records[0].state[2, 1] += 1e-9

@@ -8,7 +8,12 @@ import pytest
 import torch
 
 from filterkit.compare import learned_setup_for
-from filterkit.differentiable import LEARNED_FILTERS, WithProcessNoise, build_learned_filter, make_shared_parts
+from filterkit.differentiable import (
+    LEARNED_FILTERS,
+    WithProcessNoise,
+    build_learned_filter,
+    make_shared_parts,
+)
 from filterkit.metrics import rmse
 from filterkit.protocol import OneStepObjective, ProtocolConfig, train_learned_filters
 from filterkit.tasks import get_task
@@ -28,7 +33,14 @@ def _base(process):
 def test_frozen_protocol_shares_one_process_model_object_and_leaves_it_unchanged(linear_data):
     task, train, val = linear_data
     setup = learned_setup_for(task, hidden=(8,))
-    cfg = ProtocolConfig(protocol="frozen-process", train_seconds=60, train_steps=3, pretrain_seconds=60, batch_size=4, window=6)
+    cfg = ProtocolConfig(
+        protocol="frozen-process",
+        train_seconds=60,
+        train_steps=3,
+        pretrain_seconds=60,
+        batch_size=4,
+        window=6,
+    )
     trained = train_learned_filters(list(LEARNED_FILTERS), setup, train, val, cfg)
     processes = [_base(model.process_model) for model in trained.values()]
     assert all(p is processes[0] for p in processes)
@@ -47,12 +59,20 @@ def test_end_to_end_protocol_starts_every_filter_from_the_same_initialisation(li
     torch.manual_seed(0)
     reference, _ = make_shared_parts(setup)
     reference = reference.to(train.states.dtype)
-    cfg = ProtocolConfig(protocol="end-to-end", train_seconds=60, train_steps=2, batch_size=4, window=6)
+    cfg = ProtocolConfig(
+        protocol="end-to-end", train_seconds=60, train_steps=2, batch_size=4, window=6
+    )
     trained = train_learned_filters(["dekf", "dpf"], setup, train, val, cfg)
     first, second = (_base(m.process_model) for m in trained.values())
     assert first is not second
     # Both trained from `reference` (same seed): their parameters moved, and differently.
-    moved = [any(not torch.equal(a, b) for a, b in zip(p.state_dict().values(), reference.state_dict().values())) for p in (first, second)]
+    moved = [
+        any(
+            not torch.equal(a, b)
+            for a, b in zip(p.state_dict().values(), reference.state_dict().values())
+        )
+        for p in (first, second)
+    ]
     assert all(moved)
 
 
@@ -60,9 +80,14 @@ def test_swapping_the_update_rule_keeps_the_same_process_model(linear_data):
     task, _, _ = linear_data
     setup = learned_setup_for(task)
     process, sensors = make_shared_parts(setup)
-    filters = [build_learned_filter(name, setup, process_model=process, sensors=sensors) for name in LEARNED_FILTERS]
+    filters = [
+        build_learned_filter(name, setup, process_model=process, sensors=sensors)
+        for name in LEARNED_FILTERS
+    ]
     assert all(_base(f.process_model) is process for f in filters)
-    assert len({type(f.filter.update).__name__ for f in filters}) == len(filters) - 1  # dpf and dpf-m-lrn share a rule type
+    assert (
+        len({type(f.filter.update).__name__ for f in filters}) == len(filters) - 1
+    )  # dpf and dpf-m-lrn share a rule type
 
 
 def test_one_step_pretraining_recovers_a_linear_transition():
@@ -72,7 +97,10 @@ def test_one_step_pretraining_recovers_a_linear_transition():
     torch.manual_seed(0)
     process, _ = make_shared_parts(setup)
     process = process.double()
-    Trainer(OneStepObjective(process), TrainConfig(lr=0.05, max_steps=300, batch_size=16, window=10, progress=False)).fit(data)
+    Trainer(
+        OneStepObjective(process),
+        TrainConfig(lr=0.05, max_steps=300, batch_size=16, window=10, progress=False),
+    ).fit(data)
     weight = process.net.weight[:, :2]
     assert torch.allclose(weight, task.process_model.A, atol=0.05), (weight, task.process_model.A)
     q_learned = process.noise_covariance(torch.zeros(1, 2, dtype=torch.float64))[0].diagonal()
@@ -106,7 +134,9 @@ def test_gradcheck_of_the_training_loss_in_float64(name, linear_data):
     def loss(*values):
         state = {f"model.{n}": v for n, v in zip(picked, values)}
         torch.manual_seed(0)  # stochastic parts (ensemble draws) repeat exactly at every evaluation
-        return torch.func.functional_call(wrapper, state, (batch, torch.Generator().manual_seed(0)), strict=False)
+        return torch.func.functional_call(
+            wrapper, state, (batch, torch.Generator().manual_seed(0)), strict=False
+        )
 
     inputs = tuple(params[n].detach().clone().requires_grad_(True) for n in picked)
     assert torch.autograd.gradcheck(loss, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
@@ -114,13 +144,21 @@ def test_gradcheck_of_the_training_loss_in_float64(name, linear_data):
 
 def test_a_short_training_run_approaches_the_kalman_filter():
     task = get_task("linear")
-    train, val, test = task.sample(128, 40, seed=4), task.sample(8, 40, seed=5), task.sample(32, 100, seed=6)
+    train, val, test = (
+        task.sample(128, 40, seed=4),
+        task.sample(8, 40, seed=5),
+        task.sample(32, 100, seed=6),
+    )
     setup = learned_setup_for(task)
-    cfg = ProtocolConfig(train_seconds=60, train_steps=600, pretrain_seconds=60, batch_size=16, window=10)
+    cfg = ProtocolConfig(
+        train_seconds=60, train_steps=600, pretrain_seconds=60, batch_size=16, window=10
+    )
     model = train_learned_filters(["dekf"], setup, train, val, cfg)["dekf"]
     with torch.no_grad():
         learned = model(test.observations, initial=task.initial)
-        oracle = __import__("filterkit").make_filter("kf", task)(test.observations, initial=task.initial)
+        oracle = __import__("filterkit").make_filter("kf", task)(
+            test.observations, initial=task.initial
+        )
     ratio = float(rmse(learned.means, test.states) / rmse(oracle.means, test.states))
     assert ratio < 1.25, ratio
 
@@ -141,7 +179,9 @@ def test_training_windows_can_start_off_the_truth_with_a_calibrated_belief():
     again = flt.initial_from_state(state, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(again.mean, belief.mean, rtol=0, atol=0)
     on_truth = build_learned_filter("dekf", learned_setup_for(get_task("linear")))
-    exact = on_truth.initial_from_state(torch.ones(3, 2), generator=torch.Generator().manual_seed(0))
+    exact = on_truth.initial_from_state(
+        torch.ones(3, 2), generator=torch.Generator().manual_seed(0)
+    )
     assert torch.equal(exact.mean, torch.ones(3, 2))
 
 
@@ -150,11 +190,20 @@ def test_mixture_filter_noise_reads_the_angle_features():
     setup = learned_setup_for(task)
     flt = build_learned_filter("dpf-m-lrn", setup)
     process = flt.process_model
-    assert isinstance(process, WithProcessNoise) and process.noise.input_dim == 4  # (omega, sin, cos, torque)
+    assert (
+        isinstance(process, WithProcessNoise) and process.noise.input_dim == 4
+    )  # (omega, sin, cos, torque)
     state, action = torch.randn(5, 2), torch.randn(5, 1)
     turned = state + torch.tensor([2 * torch.pi, 0.0])
-    torch.testing.assert_close(process.noise_covariance(turned, action), process.noise_covariance(state, action), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(
+        process.noise_covariance(turned, action),
+        process.noise_covariance(state, action),
+        rtol=1e-5,
+        atol=1e-6,
+    )
     data = task.sample(2, 6, seed=1)
     flt = flt.double()
-    out = flt(data.observations, initial=flt.initial_from_state(data.states[:, 0]), actions=data.actions)
+    out = flt(
+        data.observations, initial=flt.initial_from_state(data.states[:, 0]), actions=data.actions
+    )
     assert torch.isfinite(out.means).all()

@@ -34,15 +34,32 @@ needs_interrogate = pytest.mark.skipif(
 
 def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     env = {**os.environ, "NO_MKDOCS_2_WARNING": "1", "PYTHONWARNINGS": "ignore::DeprecationWarning"}
-    return subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300
+    )
 
 
 @needs_mkdocs
 def test_site_builds_strict(tmp_path: Path) -> None:
     site = tmp_path / "site"
-    proc = _run("-m", "mkdocs", "build", "--strict", "--config-file", str(ROOT / "mkdocs.yml"), "-d", str(site), cwd=ROOT)
+    proc = _run(
+        "-m",
+        "mkdocs",
+        "build",
+        "--strict",
+        "--config-file",
+        str(ROOT / "mkdocs.yml"),
+        "-d",
+        str(site),
+        cwd=ROOT,
+    )
     assert proc.returncode == 0, f"mkdocs build --strict failed:\n{proc.stdout}\n{proc.stderr}"
-    for page in ("index.html", "swapping-gains/index.html", "training/index.html", "results/index.html"):
+    for page in (
+        "index.html",
+        "swapping-gains/index.html",
+        "training/index.html",
+        "results/index.html",
+    ):
         assert (site / page).is_file(), page
     for api in API_PAGES:  # every API page rendered something from the docstrings
         path = site / "api" / ("index.html" if api.stem == "index" else f"{api.stem}/index.html")
@@ -75,7 +92,17 @@ def test_broken_references_fail_the_build(tmp_path: Path) -> None:
             }
         )
     )
-    proc = _run("-m", "mkdocs", "build", "--strict", "--config-file", str(config), "-d", str(tmp_path / "site"), cwd=tmp_path)
+    proc = _run(
+        "-m",
+        "mkdocs",
+        "build",
+        "--strict",
+        "--config-file",
+        str(config),
+        "-d",
+        str(tmp_path / "site"),
+        cwd=tmp_path,
+    )
     output = proc.stdout + proc.stderr
     assert proc.returncode != 0, f"a broken link must fail the strict build:\n{output}"
     for target in ("missing-page.md", "#absent", "filterkit.NoSuchThing"):
@@ -86,5 +113,7 @@ def test_broken_references_fail_the_build(tmp_path: Path) -> None:
 def test_public_api_docstring_coverage() -> None:
     proc = _run("-m", "interrogate", "-vv", "--fail-under", "100", "filterkit", cwd=ROOT)
     missed = "\n".join(line for line in proc.stdout.splitlines() if "MISSED" in line)
-    assert proc.returncode == 0, f"public API docstring coverage below 100%; missing:\n{missed}\n{proc.stderr}"
+    assert proc.returncode == 0, (
+        f"public API docstring coverage below 100%; missing:\n{missed}\n{proc.stderr}"
+    )
     assert "actual: 100.0%" in proc.stdout, proc.stdout

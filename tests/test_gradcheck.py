@@ -27,8 +27,8 @@ from filterkit import (
     LinearMeasurementModel,
     LinearProcessModel,
     MerweScaledSigmaPoints,
-    ParticleUpdate,
     Particles,
+    ParticleUpdate,
     UnscentedUpdate,
 )
 
@@ -54,7 +54,9 @@ def spd(factor: torch.Tensor, floor: float = 0.2) -> torch.Tensor:
 
 
 def h_nonlinear(x: torch.Tensor) -> torch.Tensor:
-    return torch.stack([x[:, 0] + 0.3 * torch.sin(x[:, 1]), 0.5 * x[:, 1] * x[:, 2] + 0.1 * x[:, 0] ** 2], dim=-1)
+    return torch.stack(
+        [x[:, 0] + 0.3 * torch.sin(x[:, 1]), 0.5 * x[:, 1] * x[:, 2] + 0.1 * x[:, 0] ** 2], dim=-1
+    )
 
 
 H_LINEAR = torch.tensor([[0.5, -1.0, 0.2]], dtype=F64)
@@ -64,7 +66,9 @@ R_LINEAR = torch.tensor([[0.3]], dtype=F64)
 def sensors(r_factor: torch.Tensor):
     """A nonlinear sensor whose R is an input, and a linear one that is masked for batch element 1."""
     return {
-        "y": FunctionMeasurementModel(h_nonlinear, state_dim=D, obs_dim=DZ, noise_covariance=spd(r_factor)),
+        "y": FunctionMeasurementModel(
+            h_nonlinear, state_dim=D, obs_dim=DZ, noise_covariance=spd(r_factor)
+        ),
         "z": LinearMeasurementModel(H_LINEAR, noise_covariance=R_LINEAR),
     }
 
@@ -92,7 +96,13 @@ def test_gradcheck_kalman_update():
         out = rule(Gaussian(mean, spd(p_factor)), {"y": y, "z": Z_OBS}, MASKS, sensors(r_factor))
         return out.belief.mean, out.belief.covariance, out.log_likelihood
 
-    check(fn, rand(B, D, seed=1), 0.5 * rand(B, D, D, seed=2), rand(B, DZ, seed=3), 0.4 * rand(DZ, DZ, seed=4))
+    check(
+        fn,
+        rand(B, D, seed=1),
+        0.5 * rand(B, D, D, seed=2),
+        rand(B, DZ, seed=3),
+        0.4 * rand(DZ, DZ, seed=4),
+    )
 
 
 @pytest.mark.parametrize("name", ["kf", "ukf", "enkf", "pf"])
@@ -114,7 +124,14 @@ def test_gradcheck_per_step_noise_override(name):
             prior = Ensemble(rand(B, 6, D, seed=61))
         else:
             prior = Particles(rand(B, 5, D, seed=61), torch.log_softmax(rand(B, 5, seed=62), dim=1))
-        out = rule(prior, {"y": y, "z": Z_OBS}, MASKS, sensors(fixed_r), generator=generator, noises={"y": spd(r_factors)})
+        out = rule(
+            prior,
+            {"y": y, "z": Z_OBS},
+            MASKS,
+            sensors(fixed_r),
+            generator=generator,
+            noises={"y": spd(r_factors)},
+        )
         belief = out.belief
         return belief.mean, belief.covariance, out.log_likelihood
 
@@ -129,7 +146,13 @@ def test_gradcheck_unscented_update(alpha, beta, kappa):
         out = rule(Gaussian(mean, spd(p_factor)), {"y": y, "z": Z_OBS}, MASKS, sensors(r_factor))
         return out.belief.mean, out.belief.covariance, out.log_likelihood
 
-    check(fn, rand(B, D, seed=11), 0.5 * rand(B, D, D, seed=12), rand(B, DZ, seed=13), 0.4 * rand(DZ, DZ, seed=14))
+    check(
+        fn,
+        rand(B, D, seed=11),
+        0.5 * rand(B, D, D, seed=12),
+        rand(B, DZ, seed=13),
+        0.4 * rand(DZ, DZ, seed=14),
+    )
 
 
 def test_gradcheck_ensemble_kalman_update():
@@ -137,7 +160,9 @@ def test_gradcheck_ensemble_kalman_update():
 
     def fn(members, y, r_factor):
         generator = torch.Generator().manual_seed(123)  # the same perturbations at every evaluation
-        out = rule(Ensemble(members), {"y": y, "z": Z_OBS}, MASKS, sensors(r_factor), generator=generator)
+        out = rule(
+            Ensemble(members), {"y": y, "z": Z_OBS}, MASKS, sensors(r_factor), generator=generator
+        )
         return out.belief.members, out.log_likelihood
 
     check(fn, rand(B, 6, D, seed=21), rand(B, DZ, seed=22), 0.4 * rand(DZ, DZ, seed=23))
@@ -148,13 +173,21 @@ def test_gradcheck_particle_reweighting():
 
     def fn(states, log_weights, y, r_factor):
         generator = torch.Generator().manual_seed(7)
-        out = rule(Particles(states, log_weights), {"y": y, "z": Z_OBS}, MASKS, sensors(r_factor), generator=generator)
+        out = rule(
+            Particles(states, log_weights),
+            {"y": y, "z": Z_OBS},
+            MASKS,
+            sensors(r_factor),
+            generator=generator,
+        )
         assert not out.diagnostics["resampled"].any()
         post = out.belief
         return post.log_weights, post.mean, post.covariance, out.log_likelihood
 
     log_weights = torch.log_softmax(rand(B, 5, seed=32), dim=1)
-    check(fn, rand(B, 5, D, seed=31), log_weights, rand(B, DZ, seed=33), 0.4 * rand(DZ, DZ, seed=34))
+    check(
+        fn, rand(B, 5, D, seed=31), log_weights, rand(B, DZ, seed=33), 0.4 * rand(DZ, DZ, seed=34)
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -177,10 +210,14 @@ def pendulum_like(theta: torch.Tensor):
 
 
 def sequence_models(theta, q_factor, scale):
-    process = FunctionProcessModel(pendulum_like(theta), state_dim=2, action_dim=1, noise_covariance=spd(q_factor, 0.01))
+    process = FunctionProcessModel(
+        pendulum_like(theta), state_dim=2, action_dim=1, noise_covariance=spd(q_factor, 0.01)
+    )
     bob = FunctionMeasurementModel(
         lambda x: torch.stack([scale[0] * torch.sin(x[:, 0]), x[:, 1]], dim=-1),
-        state_dim=2, obs_dim=2, noise_covariance=0.05 * torch.eye(2, dtype=F64),
+        state_dim=2,
+        obs_dim=2,
+        noise_covariance=0.05 * torch.eye(2, dtype=F64),
     )
     return process, {"bob": bob}
 
@@ -207,7 +244,11 @@ def test_gradcheck_filter_sequence_wrt_model_parameters(name):
         filt = Filter(process, sens, update=RULES[name]())
         initial = Gaussian(m0, torch.diag(torch.tensor([0.3, 0.2], dtype=F64)).expand(B, -1, -1))
         result = filt(
-            SEQ_OBS, initial=initial, actions=SEQ_ACTIONS, masks=SEQ_MASKS, generator=torch.Generator().manual_seed(5)
+            SEQ_OBS,
+            initial=initial,
+            actions=SEQ_ACTIONS,
+            masks=SEQ_MASKS,
+            generator=torch.Generator().manual_seed(5),
         )
         return result.means, result.covariances, result.log_likelihood
 
@@ -223,7 +264,16 @@ def test_gradcheck_shared_kalman_sequence_wrt_system_matrices():
         sensor = LinearMeasurementModel(H, noise_covariance=0.2 * torch.eye(2, dtype=F64))
         initial = Gaussian(m0, torch.eye(3, dtype=F64).expand(B, -1, -1))
         masks = {"y": torch.tensor([True, False, True, True, True]).expand(B, -1)}
-        result = Filter(process, {"y": sensor}, update=KalmanUpdate())({"y": y}, initial=initial, masks=masks)
+        result = Filter(process, {"y": sensor}, update=KalmanUpdate())(
+            {"y": y}, initial=initial, masks=masks
+        )
         return result.means, result.covariances, result.log_likelihood
 
-    check(fn, 0.5 * rand(3, 3, seed=51), rand(2, 3, seed=52), 0.3 * rand(3, 3, seed=53), rand(B, 5, 2, seed=54), rand(B, 3, seed=55))
+    check(
+        fn,
+        0.5 * rand(3, 3, seed=51),
+        rand(2, 3, seed=52),
+        0.3 * rand(3, 3, seed=53),
+        rand(B, 5, 2, seed=54),
+        rand(B, 3, seed=55),
+    )

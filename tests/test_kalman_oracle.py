@@ -17,8 +17,6 @@ import numpy as np
 import pytest
 import scipy.linalg
 import torch
-from filterpy.kalman import KalmanFilter
-
 from _kalman_reference import (
     LinearSystem,
     assert_rel_close,
@@ -30,6 +28,8 @@ from _kalman_reference import (
     to_numpy,
 )
 from _problems import data
+from filterpy.kalman import KalmanFilter
+
 from filterkit import (
     EnsembleKalmanUpdate,
     Filter,
@@ -62,15 +62,24 @@ def t64(x) -> torch.Tensor:
 
 def models(system: LinearSystem) -> tuple[LinearProcessModel, dict[str, LinearMeasurementModel]]:
     process = LinearProcessModel(
-        t64(system.A), noise_covariance=t64(system.Q), control_matrix=None if system.B is None else t64(system.B)
+        t64(system.A),
+        noise_covariance=t64(system.Q),
+        control_matrix=None if system.B is None else t64(system.B),
     )
-    sensors = {name: LinearMeasurementModel(t64(H), noise_covariance=t64(R)) for name, (H, R) in system.sensors.items()}
+    sensors = {
+        name: LinearMeasurementModel(t64(H), noise_covariance=t64(R))
+        for name, (H, R) in system.sensors.items()
+    }
     return process, sensors
 
 
 def general(process, sensors) -> Filter:
     """The KF through the general recursion: the same models with their linearity hidden."""
-    return Filter(as_nonlinear(process), {k: as_nonlinear(s) for k, s in sensors.items()}, update=KalmanUpdate())
+    return Filter(
+        as_nonlinear(process),
+        {k: as_nonlinear(s) for k, s in sensors.items()},
+        update=KalmanUpdate(),
+    )
 
 
 def initial_of(system: LinearSystem, batch: int) -> Gaussian:
@@ -94,10 +103,17 @@ def _autodiff_ekf(task) -> Filter:
     A, B = proc.A, proc.B
     process = FunctionProcessModel(
         lambda x, u: x @ A.mT + (0.0 if B is None else u @ B.mT),
-        state_dim=proc.state_dim, action_dim=proc.action_dim, noise_covariance=proc.Q,
+        state_dim=proc.state_dim,
+        action_dim=proc.action_dim,
+        noise_covariance=proc.Q,
     )
     sensors = {
-        name: FunctionMeasurementModel(lambda x, H=s.H: x @ H.mT, state_dim=s.state_dim, obs_dim=s.obs_dim, noise_covariance=s.R)
+        name: FunctionMeasurementModel(
+            lambda x, H=s.H: x @ H.mT,
+            state_dim=s.state_dim,
+            obs_dim=s.obs_dim,
+            noise_covariance=s.R,
+        )
         for name, s in task.sensors.items()
     }
     return Filter(process, sensors, update=KalmanUpdate())
@@ -112,8 +128,12 @@ def test_ekf_and_ukf_equal_exact_kf_on_linear_systems(problem):
         "ekf (registry)": make_filter("ekf", task),
         "ekf (autodiff)": _autodiff_ekf(task),
         "ukf (default points)": make_filter("ukf", task),
-        "ukf (alpha=0.1, beta=2, kappa=1)": make_filter("ukf", task, FilterOptions(alpha=0.1, beta=2.0, kappa=1.0)),
-        "ukf (alpha=1.5, beta=0, kappa=-1)": make_filter("ukf", task, FilterOptions(alpha=1.5, beta=0.0, kappa=-1.0)),
+        "ukf (alpha=0.1, beta=2, kappa=1)": make_filter(
+            "ukf", task, FilterOptions(alpha=0.1, beta=2.0, kappa=1.0)
+        ),
+        "ukf (alpha=1.5, beta=0, kappa=-1)": make_filter(
+            "ukf", task, FilterOptions(alpha=1.5, beta=0.0, kappa=-1.0)
+        ),
     }
     for label, filt in filters.items():
         result = filt(seq.observations, initial=initial, actions=seq.actions, masks=masks)
@@ -127,7 +147,10 @@ def test_ekf_and_ukf_equal_exact_kf_on_linear_systems(problem):
 
 @pytest.mark.parametrize(
     "rule,size",
-    [(lambda n: EnsembleKalmanUpdate(ensemble_size=n), 25), (lambda n: ParticleUpdate(num_particles=n), 100)],
+    [
+        (lambda n: EnsembleKalmanUpdate(ensemble_size=n), 25),
+        (lambda n: ParticleUpdate(num_particles=n), 100),
+    ],
     ids=["enkf", "pf"],
 )
 def test_sampling_filters_approach_kf_at_monte_carlo_rate(rule, size):
@@ -152,10 +175,17 @@ def test_sampling_filters_approach_kf_at_monte_carlo_rate(rule, size):
     rms = []
     for n in (size, 16 * size):
         filt = Filter(task.process_model, task.sensors, update=rule(n))
-        result = filt(seq.observations, initial=initial, actions=seq.actions, generator=torch.Generator().manual_seed(3))
+        result = filt(
+            seq.observations,
+            initial=initial,
+            actions=seq.actions,
+            generator=torch.Generator().manual_seed(3),
+        )
         rms.append(float(np.sqrt(np.mean((to_numpy(result.means) - kf_means) ** 2))))
     ratio = rms[0] / rms[1]
-    assert 3.0 <= ratio <= 5.5, f"RMS to KF {rms[0]:.4g} at N={size}, {rms[1]:.4g} at 16N: ratio {ratio:.2f}"
+    assert 3.0 <= ratio <= 5.5, (
+        f"RMS to KF {rms[0]:.4g} at N={size}, {rms[1]:.4g} at 16N: ratio {ratio:.2f}"
+    )
     # And the large set is genuinely close (well inside the posterior spread, ~0.5 here).
     assert rms[1] < 0.05
 
@@ -168,13 +198,18 @@ def test_sampling_filters_approach_kf_at_monte_carlo_rate(rule, size):
 def _converged(filt: Filter, process, sensors, batch_obs, actions=None):
     """Run long enough to converge; return (posterior covariance, gains {m: K}, prior covariance after it)."""
     dim = process.state_dim
-    initial = Gaussian(torch.zeros(1, dim, dtype=torch.float64), torch.eye(dim, dtype=torch.float64).expand(1, -1, -1))
+    initial = Gaussian(
+        torch.zeros(1, dim, dtype=torch.float64),
+        torch.eye(dim, dtype=torch.float64).expand(1, -1, -1),
+    )
     result = filt(batch_obs, initial=initial, actions=actions)
     cov = result.covariances[0]
     assert_rel_close(cov[-1], cov[-2], 1e-13, "Riccati recursion converged")
     posterior = Gaussian(result.means[:, -1], result.covariances[:, -1])
     step_obs = {k: v[:, -1] for k, v in batch_obs.items()}
-    prior, _ = filt.step(posterior, observations=step_obs, action=None if actions is None else actions[:, -1])
+    prior, _ = filt.step(
+        posterior, observations=step_obs, action=None if actions is None else actions[:, -1]
+    )
     gains = {k: result.diagnostics[f"gain/{k}"][0, -1] for k in sensors}
     return cov[-1], gains, prior.covariance[0]
 
@@ -185,7 +220,11 @@ def test_converged_gain_equals_dlqe_single_sensor(path):
     process, sensor = task.process_model, task.sensors["y"]
     A, Q, H, R = (to_numpy(m) for m in (process.A, process.Q, sensor.H, sensor.R))
     L, P, _ = control.dlqe(A, np.eye(4), H, Q, R)
-    filt = Filter(process, task.sensors, update=KalmanUpdate()) if path == "shared" else general(process, task.sensors)
+    filt = (
+        Filter(process, task.sensors, update=KalmanUpdate())
+        if path == "shared"
+        else general(process, task.sensors)
+    )
     obs = {"y": torch.zeros(1, 300, 2, dtype=torch.float64)}
     _, gains, prior = _converged(filt, process, task.sensors, obs)
     assert_rel_close(A @ to_numpy(gains["y"]), L, 1e-8, "A K_inf vs dlqe L")
@@ -214,14 +253,23 @@ def test_converged_gain_equals_dlqe_noise_input_matrix_and_two_sensors(path):
         "a": LinearMeasurementModel(t64(C1), noise_covariance=t64(R1)),
         "b": LinearMeasurementModel(t64(C2), noise_covariance=t64(R2)),
     }
-    filt = Filter(process, sensors, update=KalmanUpdate()) if path == "shared" else general(process, sensors)
-    obs = {"a": torch.zeros(1, 300, 1, dtype=torch.float64), "b": torch.zeros(1, 300, 2, dtype=torch.float64)}
+    filt = (
+        Filter(process, sensors, update=KalmanUpdate())
+        if path == "shared"
+        else general(process, sensors)
+    )
+    obs = {
+        "a": torch.zeros(1, 300, 1, dtype=torch.float64),
+        "b": torch.zeros(1, 300, 2, dtype=torch.float64),
+    }
     posterior, _, prior = _converged(filt, process, sensors, obs)
     post = to_numpy(posterior)
     assert_rel_close(A @ post @ C.T @ np.linalg.inv(R), L, 1e-8, "A P+ C^T R^-1 vs dlqe L")
     assert_rel_close(prior, P, 1e-8, "prior covariance vs dlqe P")
     S = C @ P @ C.T + R
-    assert_rel_close(post, P - P @ C.T @ np.linalg.solve(S, C @ P), 1e-8, "posterior vs joint update of dlqe P")
+    assert_rel_close(
+        post, P - P @ C.T @ np.linalg.solve(S, C @ P), 1e-8, "posterior vs joint update of dlqe P"
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -240,13 +288,18 @@ def test_log_likelihood_equals_dense_joint_gaussian(steps, mask_kind):
         masks = None
     else:
         rows = 1 if mask_kind == "batch-wide" else batch
-        masks = {name: np.broadcast_to(gen.random((rows, steps)) < 0.6, (batch, steps)).copy() for name in obs}
+        masks = {
+            name: np.broadcast_to(gen.random((rows, steps)) < 0.6, (batch, steps)).copy()
+            for name in obs
+        }
     process, sensors = models(system)
     observations = {k: t64(v) for k, v in obs.items()}
     torch_masks = None if masks is None else {k: torch.as_tensor(v) for k, v in masks.items()}
     truth = np.array([joint_log_likelihood(system, obs, masks, actions, b) for b in range(batch)])
     for filt in (Filter(process, sensors, update=KalmanUpdate()), general(process, sensors)):
-        result = filt(observations, initial=initial_of(system, batch), actions=t64(actions), masks=torch_masks)
+        result = filt(
+            observations, initial=initial_of(system, batch), actions=t64(actions), masks=torch_masks
+        )
         assert_rel_close(result.log_likelihood, truth, 1e-10, f"log-likelihood ({mask_kind})")
 
 
@@ -257,7 +310,9 @@ def test_log_likelihood_with_an_absent_modality_is_the_marginal_of_the_others():
     process, sensors = models(system)
     only_s1 = {"s1": obs["s1"]}
     truth = [joint_log_likelihood(system, only_s1, None, None, b) for b in range(2)]
-    result = Filter(process, sensors, update=KalmanUpdate())({"s1": t64(obs["s1"])}, initial=initial_of(system, 2))
+    result = Filter(process, sensors, update=KalmanUpdate())(
+        {"s1": t64(obs["s1"])}, initial=initial_of(system, 2)
+    )
     assert_rel_close(result.log_likelihood, truth, 1e-10, "marginal log-likelihood")
 
 
@@ -282,19 +337,31 @@ def test_masked_updates_are_skipped_exactly(batch_wide, monkeypatch):
     system, obs, actions, masks = _masked_problem(batch_wide)
     calls = []
     original = Filter._run_sequence
-    monkeypatch.setattr(Filter, "_run_sequence", lambda self, *a, **k: calls.append(1) or original(self, *a, **k))
+    monkeypatch.setattr(
+        Filter, "_run_sequence", lambda self, *a, **k: calls.append(1) or original(self, *a, **k)
+    )
     process, sensors = models(system)
     result = Filter(process, sensors, update=KalmanUpdate())(
-        {k: t64(v) for k, v in obs.items()}, initial=initial_of(system, 4), actions=t64(actions),
+        {k: t64(v) for k, v in obs.items()},
+        initial=initial_of(system, 4),
+        actions=t64(actions),
         masks={k: torch.as_tensor(v) for k, v in masks.items()},
     )
-    assert len(calls) == (0 if batch_wide else 1), "expected the shared path for batch-wide masks only"
+    assert len(calls) == (0 if batch_wide else 1), (
+        "expected the shared path for batch-wide masks only"
+    )
     means, covs, _, lls = reference_kf(system, obs, masks, actions)
     assert_matches_reference(result, means, covs, lls, 1e-10, "vs hand loop")
     # filterpy's KalmanFilter, its update simply not called where the mask is false.
     for b in range(4):
         kf = KalmanFilter(dim_x=3, dim_z=2, dim_u=1)
-        kf.x, kf.P, kf.F, kf.Q, kf.B = system.m0.copy(), system.P0.copy(), system.A, system.Q, system.B
+        kf.x, kf.P, kf.F, kf.Q, kf.B = (
+            system.m0.copy(),
+            system.P0.copy(),
+            system.A,
+            system.Q,
+            system.B,
+        )
         ll = 0.0
         for t in range(30):
             kf.predict(u=actions[b, t])
@@ -303,7 +370,9 @@ def test_masked_updates_are_skipped_exactly(batch_wide, monkeypatch):
                     kf.update(obs[name][b, t], R=R, H=H)
                     ll += kf.log_likelihood
             assert_rel_close(result.means[b, t], kf.x, 1e-9, f"filterpy mean b={b} t={t}")
-            assert_rel_close(result.covariances[b, t], kf.P, 1e-9, f"filterpy covariance b={b} t={t}")
+            assert_rel_close(
+                result.covariances[b, t], kf.P, 1e-9, f"filterpy covariance b={b} t={t}"
+            )
         assert_rel_close(result.log_likelihood[b], ll, 1e-9, f"filterpy log-likelihood b={b}")
     # Where every modality is masked the posterior is just the prediction: nothing was fused.
     gap = (~masks["s0"]) & (~masks["s1"])
@@ -357,7 +426,9 @@ def test_all_false_mask_equals_absent_modality():
     filt = Filter(process, sensors, update=KalmanUpdate())
     kwargs = dict(initial=initial_of(system, 4), actions=t64(actions))
     with_mask = filt(
-        {k: t64(v) for k, v in obs.items()}, masks={"s0": torch.as_tensor(masks["s0"]), "s1": torch.zeros(4, 30, dtype=torch.bool)}, **kwargs
+        {k: t64(v) for k, v in obs.items()},
+        masks={"s0": torch.as_tensor(masks["s0"]), "s1": torch.zeros(4, 30, dtype=torch.bool)},
+        **kwargs,
     )
     absent = filt({"s0": t64(obs["s0"])}, masks={"s0": torch.as_tensor(masks["s0"])}, **kwargs)
     assert_rel_close(with_mask.means, absent.means, 1e-12, "means")

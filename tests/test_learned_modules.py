@@ -48,7 +48,9 @@ def randn(*shape: int, scale: float = 1.0, dtype=torch.float64) -> torch.Tensor:
 
 
 def test_flipout_rows_get_their_own_sample_and_deterministic_uses_the_mean():
-    layer = StochasticLinear(4, 3, kind="flipout", init_std=0.2).eval()  # eval must not stop sampling
+    layer = StochasticLinear(
+        4, 3, kind="flipout", init_std=0.2
+    ).eval()  # eval must not stop sampling
     x = torch.randn(1, 4).expand(2, 4)
     out = layer(x)
     assert not torch.allclose(out[0], out[1])
@@ -89,7 +91,9 @@ def test_flipout_empirical_mean_and_variance_match_the_weight_posterior():
     # about 1.5% here, and 8% is over five of those.
     with torch.no_grad():
         many = torch.cat([layer(x.expand(50, 5)) for _ in range(2000)])
-        expected = (x.square() @ F.softplus(layer.weight_rho).square().T)[0] + F.softplus(layer.bias_rho).square()
+        expected = (x.square() @ F.softplus(layer.weight_rho).square().T)[0] + F.softplus(
+            layer.bias_rho
+        ).square()
     torch.testing.assert_close(many.var(0), expected, rtol=0.08, atol=0)
 
 
@@ -115,10 +119,15 @@ def test_repeated_rows_draw_independent_samples_from_the_weight_posterior():
     with torch.no_grad():
         out = layer.repeated(x, size).reshape(2, size, 3)
         mean = F.linear(x, layer.weight, layer.bias)
-        variance = x.square() @ F.softplus(layer.weight_rho).square().T + F.softplus(layer.bias_rho).square()
+        variance = (
+            x.square() @ F.softplus(layer.weight_rho).square().T
+            + F.softplus(layer.bias_rho).square()
+        )
     # Every repetition is an independent draw of W x + b with W from the posterior: exact moments,
     # and no correlation between repetitions (Flipout's shared perturbation would leave some).
-    torch.testing.assert_close(out.mean(1), mean, rtol=0, atol=float(5 * variance.sqrt().max() / math.sqrt(size)))
+    torch.testing.assert_close(
+        out.mean(1), mean, rtol=0, atol=float(5 * variance.sqrt().max() / math.sqrt(size))
+    )
     torch.testing.assert_close(out.var(1), variance, rtol=0.04, atol=0)
     pairs = (out[:, 0::2] - mean.unsqueeze(1)) * (out[:, 1::2] - mean.unsqueeze(1))
     assert float((pairs.mean(1) / variance).abs().max()) < 0.05
@@ -192,7 +201,9 @@ def test_mlp_structure_and_validation():
 @pytest.mark.parametrize("kind", ["constant", "heteroscedastic"])
 def test_noise_model_is_always_spd(kind, structure):
     dim, inputs_dim = 4, 3
-    model = NoiseModel(dim, kind=kind, structure=structure, input_dim=inputs_dim if kind != "constant" else None)
+    model = NoiseModel(
+        dim, kind=kind, structure=structure, input_dim=inputs_dim if kind != "constant" else None
+    )
     with torch.no_grad():  # random parameters, far from the initialisation
         for p in model.parameters():
             p.normal_(0.0, 3.0)
@@ -204,7 +215,11 @@ def test_noise_model_is_always_spd(kind, structure):
     variances = torch.diagonal(cov, dim1=-2, dim2=-1)
     assert bool((variances >= model.min_std**2).all())
     if structure == "full":
-        off = (cov / (variances.unsqueeze(-1) * variances.unsqueeze(-2)).sqrt() - torch.eye(dim)).abs().amax()
+        off = (
+            (cov / (variances.unsqueeze(-1) * variances.unsqueeze(-2)).sqrt() - torch.eye(dim))
+            .abs()
+            .amax()
+        )
         assert 0.1 < off <= 1.0 - CORRELATION_FLOOR + 1e-6  # correlated, but never degenerate
     chol = model.cholesky(inputs)
     torch.testing.assert_close(chol, chol.tril(), rtol=0, atol=0)
@@ -277,7 +292,9 @@ def test_residual_model_with_zero_last_layer_is_the_identity():
         model.net[-1].bias.zero_()
     x, a = randn(5, 3), randn(5, 2)
     torch.testing.assert_close(model(x, a), x, rtol=0, atol=0)
-    torch.testing.assert_close(model.jacobian(x, a), torch.eye(3, dtype=torch.float64).expand(5, 3, 3))
+    torch.testing.assert_close(
+        model.jacobian(x, a), torch.eye(3, dtype=torch.float64).expand(5, 3, 3)
+    )
 
 
 def test_linear_process_model_starts_at_the_identity_and_is_affine():
@@ -295,7 +312,9 @@ def test_learned_models_give_numpy_functions_for_the_filterpy_adapters():
     process = LearnedProcessModel(3, 1, noise=NoiseModel(3, structure="full")).double()
     sensor = LearnedMeasurementModel(3, 2, indices=[2, 0]).double()
     x, a = randn(1, 3), randn(1, 1)
-    np.testing.assert_allclose(process.numpy_function()(x[0].numpy(), a[0].numpy()), process(x, a)[0].detach().numpy())
+    np.testing.assert_allclose(
+        process.numpy_function()(x[0].numpy(), a[0].numpy()), process(x, a)[0].detach().numpy()
+    )
     np.testing.assert_allclose(sensor.numpy_function()(x[0].numpy()), x[0, [2, 0]].numpy())
 
 
@@ -330,7 +349,9 @@ def test_process_model_shape_errors_name_the_argument():
 
 
 def test_gradcheck_process_model():
-    model = LearnedProcessModel(2, 1, architecture="residual", hidden=(3,), stochastic="flipout", activation="tanh")
+    model = LearnedProcessModel(
+        2, 1, architecture="residual", hidden=(3,), stochastic="flipout", activation="tanh"
+    )
     model = model.double()
     x, a = randn(3, 2).requires_grad_(), randn(3, 1).requires_grad_()
     with deterministic(model):
@@ -342,9 +363,15 @@ def test_gradcheck_process_model():
 def test_gradcheck_noise_models(structure):
     constant = NoiseModel(3, structure=structure).double()
     names = [name for name, _ in constant.named_parameters()]
-    params = tuple(p.detach().clone().normal_(0.0, 0.5).requires_grad_() for p in constant.parameters())
-    assert torch.autograd.gradcheck(lambda *ps: functional_call(constant, dict(zip(names, ps)), ()), params)
-    hetero = NoiseModel(3, kind="heteroscedastic", structure=structure, input_dim=2, hidden=4, activation="tanh").double()
+    params = tuple(
+        p.detach().clone().normal_(0.0, 0.5).requires_grad_() for p in constant.parameters()
+    )
+    assert torch.autograd.gradcheck(
+        lambda *ps: functional_call(constant, dict(zip(names, ps)), ()), params
+    )
+    hetero = NoiseModel(
+        3, kind="heteroscedastic", structure=structure, input_dim=2, hidden=4, activation="tanh"
+    ).double()
     with torch.no_grad():
         hetero.net[-1].weight.normal_()
     inputs = randn(4, 2).requires_grad_()
@@ -359,7 +386,11 @@ def test_gradcheck_learned_likelihood_and_mixture_nll():
     truth = randn(2, 3).requires_grad_()
     log_w = randn(2, 5).requires_grad_()
     chol = (torch.eye(3, dtype=torch.float64) + 0.3 * randn(3, 3).tril(-1)).requires_grad_()
-    for bandwidth in (torch.tensor(0.7, dtype=torch.float64, requires_grad=True), (0.5 + randn(3).abs()).requires_grad_(), chol):
+    for bandwidth in (
+        torch.tensor(0.7, dtype=torch.float64, requires_grad=True),
+        (0.5 + randn(3).abs()).requires_grad_(),
+        chol,
+    ):
         assert torch.autograd.gradcheck(mixture_nll, (truth, states, log_w, bandwidth))
 
 
@@ -370,7 +401,10 @@ def _scipy_mixture_nll(truth, states, log_weights, cov):
     log_w = log_weights - scipy.special.logsumexp(log_weights, axis=-1, keepdims=True)
     out = np.empty(truth.shape[:-1])
     for index in np.ndindex(*truth.shape[:-1]):
-        dens = [scipy.stats.multivariate_normal(states[index][i], cov).logpdf(truth[index]) for i in range(states.shape[-2])]
+        dens = [
+            scipy.stats.multivariate_normal(states[index][i], cov).logpdf(truth[index])
+            for i in range(states.shape[-2])
+        ]
         out[index] = -scipy.special.logsumexp(log_w[index] + np.array(dens))
     return out
 
@@ -390,22 +424,35 @@ def test_mixture_nll_matches_scipy(form):
     else:
         bandwidth = np.tril(rng.normal(size=(dim, dim)) * 0.4, -1) + np.diag([0.7, 1.2, 0.9])
         cov = bandwidth @ bandwidth.T
-    bandwidth = bandwidth if form == "scalar" else torch.tensor(bandwidth)  # a float, or float64 like the data
+    bandwidth = (
+        bandwidth if form == "scalar" else torch.tensor(bandwidth)
+    )  # a float, or float64 like the data
     got = mixture_nll(torch.tensor(truth), torch.tensor(states), torch.tensor(log_w), bandwidth)
     assert got.shape == (batch, steps)
-    np.testing.assert_allclose(got.numpy(), _scipy_mixture_nll(truth, states, log_w, cov), rtol=1e-10)
+    np.testing.assert_allclose(
+        got.numpy(), _scipy_mixture_nll(truth, states, log_w, cov), rtol=1e-10
+    )
     # The [B, D] truth form: one time step.
-    first = mixture_nll(torch.tensor(truth[:, 0]), torch.tensor(states[:, 0]), torch.tensor(log_w[:, 0]), bandwidth)
+    first = mixture_nll(
+        torch.tensor(truth[:, 0]), torch.tensor(states[:, 0]), torch.tensor(log_w[:, 0]), bandwidth
+    )
     np.testing.assert_allclose(first.numpy(), got[:, 0].numpy(), rtol=1e-12)
 
 
 def test_mixture_nll_is_finite_far_from_every_particle_and_bandwidth_is_learnable():
     bandwidth = MixtureBandwidth(2, init_std=0.5).double()
     torch.testing.assert_close(bandwidth(), torch.full((2,), 0.5, dtype=torch.float64))
-    loss = mixture_nll(torch.full((1, 2), 1e3, dtype=torch.float64), randn(1, 4, 2), torch.zeros(1, 4, dtype=torch.float64), bandwidth())
+    loss = mixture_nll(
+        torch.full((1, 2), 1e3, dtype=torch.float64),
+        randn(1, 4, 2),
+        torch.zeros(1, 4, dtype=torch.float64),
+        bandwidth(),
+    )
     assert torch.isfinite(loss).all()
     loss.sum().backward()
-    assert torch.isfinite(bandwidth.log_std.grad).all() and bool((bandwidth.log_std.grad < 0).all())  # wider helps
+    assert torch.isfinite(bandwidth.log_std.grad).all() and bool(
+        (bandwidth.log_std.grad < 0).all()
+    )  # wider helps
 
 
 def test_mixture_nll_validation():
@@ -429,12 +476,23 @@ def test_gaussian_likelihood_matches_scipy():
     got = lik.log_likelihood(z, states).detach().numpy()
     R = sensor.noise_covariance(states[0])[0].detach().numpy()
     h = sensor(states.reshape(8, 3)).reshape(2, 4, 2).detach().numpy()
-    expected = np.array([[scipy.stats.multivariate_normal(h[b, p], R).logpdf(z[b].numpy()) for p in range(4)] for b in range(2)])
+    expected = np.array(
+        [
+            [scipy.stats.multivariate_normal(h[b, p], R).logpdf(z[b].numpy()) for p in range(4)]
+            for b in range(2)
+        ]
+    )
     np.testing.assert_allclose(got, expected, rtol=1e-10)
     noise = torch.diag_embed(torch.tensor([[0.5, 2.0], [1.0, 0.1]], dtype=torch.float64))
     got = lik.log_likelihood(z, states, noise).detach().numpy()
     expected = np.array(
-        [[scipy.stats.multivariate_normal(h[b, p], noise[b].numpy()).logpdf(z[b].numpy()) for p in range(4)] for b in range(2)]
+        [
+            [
+                scipy.stats.multivariate_normal(h[b, p], noise[b].numpy()).logpdf(z[b].numpy())
+                for p in range(4)
+            ]
+            for b in range(2)
+        ]
     )
     np.testing.assert_allclose(got, expected, rtol=1e-10)
 
@@ -478,17 +536,25 @@ def _resnet18_trunk_parameter_count(channels: int) -> int:
 
 
 def test_resnet18_trunk_has_the_known_parameter_count():
-    assert _resnet18_trunk_parameter_count(3) == 11_176_512  # torchvision's 11,689,512 minus fc 513,000
+    assert (
+        _resnet18_trunk_parameter_count(3) == 11_176_512
+    )  # torchvision's 11,689,512 minus fc 513,000
     backbone = ResNet18Backbone(3)
     assert sum(p.numel() for p in backbone.parameters()) == 11_176_512
-    assert sum(p.numel() for p in ResNet18Backbone(1).parameters()) == _resnet18_trunk_parameter_count(1)
+    assert sum(
+        p.numel() for p in ResNet18Backbone(1).parameters()
+    ) == _resnet18_trunk_parameter_count(1)
     convs = [m for m in backbone.modules() if isinstance(m, torch.nn.Conv2d)]
     assert len(convs) == 1 + 16 + 3  # stem, two 3x3 per block, three projection shortcuts
 
 
 def test_resnet18_encoder_224_forward_and_head_sizes():
     encoder = ResNet18Encoder(16, stochastic="flipout").eval()
-    head = [m for m in list(encoder.fc) + list(encoder.stochastic_hidden) if isinstance(m, StochasticLinear)]
+    head = [
+        m
+        for m in list(encoder.fc) + list(encoder.stochastic_hidden)
+        if isinstance(m, StochasticLinear)
+    ]
     assert [(m.in_features, m.out_features, m.kind) for m in head] == [
         (512, 2048, "none"),
         (2048, 2048, "none"),
@@ -517,7 +583,9 @@ def test_small_cnn_and_mlp_encoders():
 
 
 def test_learned_sensor_encode_and_measurement_model():
-    sensor = LearnedSensor(MLPEncoder(6, 2, stochastic="flipout"), 4, observation_model="select", indices=[3, 0])
+    sensor = LearnedSensor(
+        MLPEncoder(6, 2, stochastic="flipout"), 4, observation_model="select", indices=[3, 0]
+    )
     z, R = sensor.encode(torch.randn(5, 6))
     assert z.shape == (5, 2) and R.shape == (5, 2, 2)
     assert bool((torch.linalg.cholesky_ex(R).info == 0).all())
@@ -530,7 +598,12 @@ def test_learned_sensor_encode_and_measurement_model():
     members, noise = sensor.encode_ensemble(torch.randn(1, 6).expand(3, 6), 8)
     assert members.shape == (3, 8, 2) and noise.shape == (3, 2, 2)
     assert torch.unique(members.reshape(24, 2), dim=0).shape[0] == 24  # every sample its own draw
-    learned = LearnedSensor(SmallCNNEncoder(3, channels=1, size=16), 4, noise_input="observation", noise_structure="full")
+    learned = LearnedSensor(
+        SmallCNNEncoder(3, channels=1, size=16),
+        4,
+        noise_input="observation",
+        noise_structure="full",
+    )
     z, R = learned(torch.randn(2, 1, 16, 16))
     assert z.shape == (2, 3) and R.shape == (2, 3, 3) and not learned.measurement.is_linear
     assert learned.measurement(x).shape == (3, 3)
@@ -553,8 +626,17 @@ def test_learned_sensor_validation():
 
 def test_decoder_and_auxiliary_encoder_act_on_the_last_axis():
     decoder = Decoder(16, 7, stochastic="flipout")
-    sizes = [(m.in_features, m.out_features, m.kind) for m in decoder.modules() if isinstance(m, StochasticLinear)]
-    assert sizes == [(16, 256, "none"), (256, 128, "flipout"), (128, 32, "flipout"), (32, 7, "flipout")]
+    sizes = [
+        (m.in_features, m.out_features, m.kind)
+        for m in decoder.modules()
+        if isinstance(m, StochasticLinear)
+    ]
+    assert sizes == [
+        (16, 256, "none"),
+        (256, 128, "flipout"),
+        (128, 32, "flipout"),
+        (32, 7, "flipout"),
+    ]
     assert decoder(torch.randn(2, 5, 16)).shape == (2, 5, 7)
     aux = AuxiliaryEncoder(7, 16)
     assert aux(torch.randn(3, 7)).shape == (3, 16)
@@ -574,7 +656,11 @@ def test_learned_parts_run_inside_a_filter_and_train_end_to_end(update):
     sensor = LearnedSensor(MLPEncoder(raw_dim, 2), state_dim)
     filt = Filter(process, {"imu": sensor.measurement}, update=update, encoders={"imu": sensor})
     initial = Gaussian(torch.zeros(batch, state_dim), torch.eye(state_dim).expand(batch, -1, -1))
-    result = filt({"imu": torch.randn(batch, steps, raw_dim)}, initial=initial, actions=torch.randn(batch, steps, 1))
+    result = filt(
+        {"imu": torch.randn(batch, steps, raw_dim)},
+        initial=initial,
+        actions=torch.randn(batch, steps, 1),
+    )
     assert result.means.shape == (batch, steps, state_dim)
     result.means.square().mean().backward()
     for module in (process.net, sensor.encoder, sensor.noise.net, sensor.measurement.net):
@@ -595,23 +681,43 @@ def test_angle_features_replace_angles_by_sine_and_cosine():
     plain = AngleFeatures(3)
     assert plain(state) is state and plain.out_dim == 3
     for bad in ((3,), (0, 0), (-1,)):
-        with pytest.raises(ValueError, match="angles: expected distinct state indices in \\[0, 3\\)"):
+        with pytest.raises(
+            ValueError, match="angles: expected distinct state indices in \\[0, 3\\)"
+        ):
             AngleFeatures(3, angles=bad)
 
 
 def test_process_model_with_angles_is_periodic_in_them():
     torch.manual_seed(4)
-    model = LearnedProcessModel(2, 1, architecture="residual", angles=(0,), noise=NoiseModel(2, kind="heteroscedastic", input_dim=4))
+    model = LearnedProcessModel(
+        2,
+        1,
+        architecture="residual",
+        angles=(0,),
+        noise=NoiseModel(2, kind="heteroscedastic", input_dim=4),
+    )
     model = model.double()
     state, action = randn(6, 2), randn(6, 1)
     turned = state + torch.tensor([2 * math.pi * 3, 0.0], dtype=torch.float64)
     # A residual model carries the raw angle through and learns a change that repeats every turn.
-    torch.testing.assert_close(model(turned, action) - turned, model(state, action) - state, rtol=0, atol=1e-9)
-    torch.testing.assert_close(model.noise_covariance(turned, action), model.noise_covariance(state, action), rtol=0, atol=1e-9)
+    torch.testing.assert_close(
+        model(turned, action) - turned, model(state, action) - state, rtol=0, atol=1e-9
+    )
+    torch.testing.assert_close(
+        model.noise_covariance(turned, action),
+        model.noise_covariance(state, action),
+        rtol=0,
+        atol=1e-9,
+    )
     _, jac = model.linearize(state, action)
     _, jac_turned = model.linearize(turned, action)
     torch.testing.assert_close(jac_turned, jac, rtol=0, atol=1e-9)
-    with pytest.raises(ValueError, match="noise: a heteroscedastic Q takes \\[features\\(x\\), a\\], expected input_dim 4"):
-        LearnedProcessModel(2, 1, angles=(0,), noise=NoiseModel(2, kind="heteroscedastic", input_dim=3))
+    with pytest.raises(
+        ValueError,
+        match="noise: a heteroscedastic Q takes \\[features\\(x\\), a\\], expected input_dim 4",
+    ):
+        LearnedProcessModel(
+            2, 1, angles=(0,), noise=NoiseModel(2, kind="heteroscedastic", input_dim=3)
+        )
     with pytest.raises(ValueError, match="angles: the 'linear' architecture is affine"):
         LearnedProcessModel(2, 1, architecture="linear", angles=(0,))

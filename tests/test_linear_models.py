@@ -41,7 +41,9 @@ def test_from_control_matches_c2d_and_matrix_exponential():
     ad, bd = zoh_truth(DT)
     np.testing.assert_allclose(model.A.numpy(), sys_d.A, rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(model.B.numpy(), sys_d.B, rtol=1e-13, atol=1e-15)
-    np.testing.assert_allclose(model.A.numpy(), scipy.linalg.expm(A_CONT * DT), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(
+        model.A.numpy(), scipy.linalg.expm(A_CONT * DT), rtol=1e-12, atol=1e-14
+    )
     np.testing.assert_allclose(model.A.numpy(), ad, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(model.B.numpy(), bd, rtol=1e-12, atol=1e-14)
     assert (model.state_dim, model.action_dim, model.is_linear) == (2, 1, True)
@@ -50,7 +52,9 @@ def test_from_control_matches_c2d_and_matrix_exponential():
 
 
 def test_from_control_float32():
-    model = LinearProcessModel.from_control(mass_spring_damper(), noise_covariance=Q, dt=DT, dtype=torch.float32)
+    model = LinearProcessModel.from_control(
+        mass_spring_damper(), noise_covariance=Q, dt=DT, dtype=torch.float32
+    )
     assert model.A.dtype == model.B.dtype == model.Q.dtype == torch.float32
     np.testing.assert_allclose(model.A.numpy(), scipy.linalg.expm(A_CONT * DT), rtol=1e-6)
 
@@ -66,7 +70,9 @@ def test_forward_jacobian_and_numpy_function():
     np.testing.assert_allclose(jac.numpy(), np.broadcast_to(ad, (5, 2, 2)), rtol=1e-12, atol=1e-14)
     f = model.numpy_function()
     for i in range(5):
-        np.testing.assert_allclose(f(x[i].numpy(), u[i].numpy()), expected[i], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(
+            f(x[i].numpy(), u[i].numpy()), expected[i], rtol=1e-12, atol=1e-14
+        )
 
 
 def test_action_required_when_there_are_inputs():
@@ -82,7 +88,9 @@ def test_system_without_inputs_has_no_action():
     x = random_rows(3, 2, seed=3)
     expected = x.numpy() @ scipy.linalg.expm(A_CONT * DT).T
     np.testing.assert_allclose(model(x).numpy(), expected, rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(model.numpy_function()(x[0].numpy(), None), expected[0], rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(
+        model.numpy_function()(x[0].numpy(), None), expected[0], rtol=1e-12, atol=1e-14
+    )
 
 
 @pytest.mark.parametrize("dt", [None, DT])
@@ -95,7 +103,9 @@ def test_discrete_system_passes_through(dt):
 
 
 def test_discretisation_errors():
-    with pytest.raises(ValueError, match="^dt: a continuous-time system needs a positive sampling time, got None"):
+    with pytest.raises(
+        ValueError, match="^dt: a continuous-time system needs a positive sampling time, got None"
+    ):
         LinearProcessModel.from_control(mass_spring_damper(), noise_covariance=Q)
     with pytest.raises(ValueError, match="^dt: .*positive"):
         LinearProcessModel.from_control(mass_spring_damper(), noise_covariance=Q, dt=-0.1)
@@ -128,15 +138,24 @@ def test_constructor_shape_errors():
     eye = torch.eye(2, dtype=torch.float64)
     q = torch.as_tensor(Q)
     with pytest.raises(ValueError, match=r"^transition: expected shape \[3, 3\], got \[2, 3\]"):
-        LinearProcessModel(torch.zeros(2, 3, dtype=torch.float64), noise_covariance=torch.eye(3, dtype=torch.float64))
+        LinearProcessModel(
+            torch.zeros(2, 3, dtype=torch.float64),
+            noise_covariance=torch.eye(3, dtype=torch.float64),
+        )
     with pytest.raises(ValueError, match=r"^control_matrix: expected shape \[2, \*\]"):
-        LinearProcessModel(eye, noise_covariance=q, control_matrix=torch.zeros(3, 1, dtype=torch.float64))
+        LinearProcessModel(
+            eye, noise_covariance=q, control_matrix=torch.zeros(3, 1, dtype=torch.float64)
+        )
     with pytest.raises(ValueError, match=r"^control_matrix: expected dtype torch.float64"):
-        LinearProcessModel(eye, noise_covariance=q, control_matrix=torch.zeros(2, 1, dtype=torch.float32))
+        LinearProcessModel(
+            eye, noise_covariance=q, control_matrix=torch.zeros(2, 1, dtype=torch.float32)
+        )
     with pytest.raises(ValueError, match=r"^noise_covariance: expected shape \[2, 2\]"):
         LinearProcessModel(eye, noise_covariance=torch.eye(3, dtype=torch.float64))
     with pytest.raises(ValueError, match=r"^observation: expected a matrix \[Dz, D\]"):
-        LinearMeasurementModel(torch.ones(2, dtype=torch.float64), noise_covariance=torch.as_tensor(R))
+        LinearMeasurementModel(
+            torch.ones(2, dtype=torch.float64), noise_covariance=torch.as_tensor(R)
+        )
     with pytest.raises(ValueError, match=r"^noise_covariance: expected shape \[1, 1\]"):
         LinearMeasurementModel(torch.as_tensor(C), noise_covariance=eye)
 
@@ -154,4 +173,6 @@ def test_bad_noise_covariance(bad, message):
     with pytest.raises(ValueError, match=f"^noise_covariance: expected .*{message}"):
         LinearProcessModel.from_control(mass_spring_damper(), noise_covariance=bad, dt=DT)
     with pytest.raises(ValueError, match=f"^noise_covariance: expected .*{message}"):
-        LinearMeasurementModel(torch.eye(2, dtype=torch.float64), noise_covariance=torch.as_tensor(bad))
+        LinearMeasurementModel(
+            torch.eye(2, dtype=torch.float64), noise_covariance=torch.as_tensor(bad)
+        )

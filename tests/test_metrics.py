@@ -10,7 +10,9 @@ from scipy import stats
 from filterkit.metrics import chi2_bounds, consistency, gaussian_nll, mae, nees, nis, rmse
 
 
-def _random_gaussians(batch: int, steps: int, dim: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _random_gaussians(
+    batch: int, steps: int, dim: int, seed: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Truth, mean [B, T, D] and well-conditioned covariance [B, T, D, D], float64."""
     generator = torch.Generator().manual_seed(seed)
     truth = torch.randn(batch, steps, dim, generator=generator, dtype=torch.float64)
@@ -27,7 +29,9 @@ _ESTIMATE = torch.zeros(1, 2, 2)
 
 def test_rmse_by_hand() -> None:
     torch.testing.assert_close(rmse(_ESTIMATE, _TRUTH), torch.tensor(2.5))  # sqrt(25 / 4)
-    torch.testing.assert_close(rmse(_ESTIMATE, _TRUTH, per_dimension=True), torch.tensor([4.5, 8.0]).sqrt())
+    torch.testing.assert_close(
+        rmse(_ESTIMATE, _TRUTH, per_dimension=True), torch.tensor([4.5, 8.0]).sqrt()
+    )
     torch.testing.assert_close(rmse(_ESTIMATE, _TRUTH, dims=[1]), torch.tensor(8.0).sqrt())
     reordered = rmse(_ESTIMATE, _TRUTH, dims=[-1, 0], per_dimension=True)
     torch.testing.assert_close(reordered, torch.tensor([8.0, 4.5]).sqrt())
@@ -58,7 +62,12 @@ def test_nis_matches_an_explicit_inverse() -> None:
 def test_gaussian_nll_matches_scipy() -> None:
     truth, mean, covariance = _random_gaussians(2, 3, 4, seed=2)
     x, mu, cov = truth.numpy(), mean.numpy(), covariance.numpy()
-    expected = np.array([[-stats.multivariate_normal.logpdf(x[b, t], mu[b, t], cov[b, t]) for t in range(3)] for b in range(2)])
+    expected = np.array(
+        [
+            [-stats.multivariate_normal.logpdf(x[b, t], mu[b, t], cov[b, t]) for t in range(3)]
+            for b in range(2)
+        ]
+    )
     np.testing.assert_allclose(gaussian_nll(truth, mean, covariance).numpy(), expected, rtol=1e-10)
 
 
@@ -80,7 +89,9 @@ def test_gaussian_nll_in_float32_is_differentiable() -> None:
         (2, 50, 0.95, 74.222 / 50, 129.561 / 50),  # 100 degrees of freedom over 50 runs
     ],
 )
-def test_chi2_bounds_match_table_values(dof: int, count: int, confidence: float, low: float, high: float) -> None:
+def test_chi2_bounds_match_table_values(
+    dof: int, count: int, confidence: float, low: float, high: float
+) -> None:
     got_low, got_high = chi2_bounds(dof, count, confidence=confidence)
     assert got_low == pytest.approx(low, rel=1e-3)
     assert got_high == pytest.approx(high, rel=1e-3)
@@ -89,7 +100,9 @@ def test_chi2_bounds_match_table_values(dof: int, count: int, confidence: float,
 def _sampled_nees(scale: float, *, batch: int = 200, steps: int = 10, dim: int = 3) -> torch.Tensor:
     """NEES [B, T] of truths drawn exactly from N(mean, P), scored with the covariance ``scale * P``."""
     _, mean, covariance = _random_gaussians(batch, steps, dim, seed=4)
-    noise = torch.randn(batch, steps, dim, 1, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    noise = torch.randn(
+        batch, steps, dim, 1, generator=torch.Generator().manual_seed(5), dtype=torch.float64
+    )
     truth = mean + (torch.linalg.cholesky(covariance) @ noise).squeeze(-1)
     return nees(truth, mean, scale * covariance)
 
@@ -115,15 +128,21 @@ def test_shape_and_value_errors_name_the_argument() -> None:
     truth, mean, covariance = _random_gaussians(2, 3, 2, seed=6)
     with pytest.raises(ValueError, match=r"truth: expected size T=3 on axis 1"):
         rmse(mean, truth[:, :2])
-    with pytest.raises(ValueError, match=r"dims: expected a non-empty sequence of state indices in \[-2, 2\), got"):
+    with pytest.raises(
+        ValueError, match=r"dims: expected a non-empty sequence of state indices in \[-2, 2\), got"
+    ):
         rmse(mean, truth, dims=[2])
-    with pytest.raises(ValueError, match=r"covariance: expected shape \[2, 3, 2, 2\], got \[2, 3, 3, 3\]"):
+    with pytest.raises(
+        ValueError, match=r"covariance: expected shape \[2, 3, 2, 2\], got \[2, 3, 3, 3\]"
+    ):
         nees(truth, mean, torch.eye(3, dtype=torch.float64).expand(2, 3, 3, 3))
     with pytest.raises(ValueError, match="covariance: expected a positive-definite matrix"):
         gaussian_nll(truth, mean, -covariance)
     with pytest.raises(ValueError, match="innovation_covariance: expected dtype torch.float64"):
         nis(mean, covariance.float())
-    with pytest.raises(ValueError, match=r"confidence: expected a probability in \(0, 1\), got 1.5"):
+    with pytest.raises(
+        ValueError, match=r"confidence: expected a probability in \(0, 1\), got 1.5"
+    ):
         chi2_bounds(2, 1, confidence=1.5)
     with pytest.raises(ValueError, match="count: expected a positive integer, got 0"):
         chi2_bounds(2, 0)

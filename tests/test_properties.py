@@ -14,10 +14,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from _kalman_reference import assert_rel_close, random_linear_system, simulate
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from _kalman_reference import assert_rel_close, random_linear_system, simulate
 from filterkit import (
     Filter,
     FilterpyKalmanFilter,
@@ -56,10 +56,22 @@ def problems(draw):
     if mask_kind != "none":
         rng = np.random.default_rng(seed + 2)
         rows = 1 if mask_kind == "batch-wide" else batch
-        masks = {k: torch.as_tensor(np.broadcast_to(rng.random((rows, steps)) < 0.7, (batch, steps)).copy()) for k in obs}
+        masks = {
+            k: torch.as_tensor(
+                np.broadcast_to(rng.random((rows, steps)) < 0.7, (batch, steps)).copy()
+            )
+            for k in obs
+        }
     t = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
-    process = LinearProcessModel(t(system.A), noise_covariance=t(system.Q), control_matrix=None if system.B is None else t(system.B))
-    sensors = {k: LinearMeasurementModel(t(H), noise_covariance=t(R)) for k, (H, R) in system.sensors.items()}
+    process = LinearProcessModel(
+        t(system.A),
+        noise_covariance=t(system.Q),
+        control_matrix=None if system.B is None else t(system.B),
+    )
+    sensors = {
+        k: LinearMeasurementModel(t(H), noise_covariance=t(R))
+        for k, (H, R) in system.sensors.items()
+    }
     initial = Gaussian(t(system.m0).expand(batch, -1), t(system.P0).expand(batch, -1, -1))
     return dict(
         process=process,
@@ -86,7 +98,12 @@ def assert_results_close(a, b, rtol, what):
 def test_torch_kf_equals_filterpy_kf(p):
     ours = run(Filter(p["process"], p["sensors"], update=KalmanUpdate()), p)
     general = run(
-        Filter(as_nonlinear(p["process"]), {k: as_nonlinear(s) for k, s in p["sensors"].items()}, update=KalmanUpdate()), p
+        Filter(
+            as_nonlinear(p["process"]),
+            {k: as_nonlinear(s) for k, s in p["sensors"].items()},
+            update=KalmanUpdate(),
+        ),
+        p,
     )
     reference = run(FilterpyKalmanFilter(p["process"], p["sensors"]), p)
     assert_results_close(ours, reference, 1e-9, "shared/auto path vs filterpy")
@@ -100,7 +117,12 @@ def test_ekf_equals_ukf_equals_kf_on_linear_systems(p, alpha, beta, kappa_offset
     kappa = kappa_offset - dim + 1.0 if kappa_offset < 0 else kappa_offset  # dim + kappa > 0 always
     kf = run(Filter(p["process"], p["sensors"], update=KalmanUpdate()), p)
     ekf = run(
-        Filter(as_nonlinear(p["process"]), {k: as_nonlinear(s) for k, s in p["sensors"].items()}, update=KalmanUpdate()), p
+        Filter(
+            as_nonlinear(p["process"]),
+            {k: as_nonlinear(s) for k, s in p["sensors"].items()},
+            update=KalmanUpdate(),
+        ),
+        p,
     )
     points = MerweScaledSigmaPoints(dim, alpha=alpha, beta=beta, kappa=kappa)
     ukf = run(Filter(p["process"], p["sensors"], update=UnscentedUpdate(points)), p)
@@ -119,7 +141,11 @@ def test_posterior_covariance_is_below_the_prior(p, rule):
     process, sensors = p["process"], p["sensors"]
     if rule == "ekf":
         process, sensors = as_nonlinear(process), {k: as_nonlinear(s) for k, s in sensors.items()}
-    update = UnscentedUpdate(MerweScaledSigmaPoints(process.state_dim, alpha=0.5, kappa=1.0)) if rule == "ukf" else KalmanUpdate()
+    update = (
+        UnscentedUpdate(MerweScaledSigmaPoints(process.state_dim, alpha=0.5, kappa=1.0))
+        if rule == "ukf"
+        else KalmanUpdate()
+    )
     filt = Filter(process, sensors, update=update)
     belief = p["initial"]
     steps = next(iter(p["observations"].values())).shape[1]
@@ -135,7 +161,9 @@ def test_posterior_covariance_is_below_the_prior(p, rule):
         difference = prior.covariance - posterior.covariance
         eig = torch.linalg.eigvalsh(difference)
         scale = prior.covariance.abs().amax(dim=(-1, -2))
-        assert (eig.min(dim=-1).values >= -1e-11 * scale).all(), f"step {t}: min eigenvalue {eig.min().item():.3e}"
+        assert (eig.min(dim=-1).values >= -1e-11 * scale).all(), (
+            f"step {t}: min eigenvalue {eig.min().item():.3e}"
+        )
         # A present modality must actually reduce the uncertainty (trace strictly smaller).
         if masks is None:
             updated = torch.ones(difference.shape[0], dtype=torch.bool)

@@ -14,8 +14,8 @@ from filterkit.beliefs import Particles
 from filterkit.updates.resampling import (
     RESAMPLING_METHODS,
     multinomial_indices,
-    residual_indices,
     resample,
+    residual_indices,
     soft_resample,
     stratified_indices,
     systematic_indices,
@@ -44,7 +44,9 @@ def _filterpy_draws(method: str, weights: np.ndarray, seed: int) -> np.ndarray:
         return np.array([np.random.random()])
     if method == "residual":
         taken = int(np.floor(count * weights).sum())
-        return np.concatenate([np.random.random(count - taken), np.full(taken, 0.5)])  # padding is unused
+        return np.concatenate(
+            [np.random.random(count - taken), np.full(taken, 0.5)]
+        )  # padding is unused
     return np.random.random(count)
 
 
@@ -67,7 +69,9 @@ def _residual_reference(weights: np.ndarray, seed: int) -> np.ndarray:
     cumulative = np.cumsum(remainder / remainder.sum())
     cumulative[-1] = 1.0
     np.random.seed(seed)
-    return np.concatenate([fixed, np.searchsorted(cumulative, np.random.random(count - len(fixed)), side="right")])
+    return np.concatenate(
+        [fixed, np.searchsorted(cumulative, np.random.random(count - len(fixed)), side="right")]
+    )
 
 
 @pytest.mark.parametrize("count", [5, 17, 100])
@@ -76,7 +80,9 @@ def test_matches_filterpy_given_its_draws(method: str, count: int) -> None:
     weights = _random_weights(np.random.default_rng(count), 6, count)
     seeds = [1000 * count + b for b in range(len(weights))]
     uniforms = np.stack([_filterpy_draws(method, w, s) for w, s in zip(weights, seeds)])
-    ours = RESAMPLING_METHODS[method](torch.from_numpy(weights), uniforms=torch.from_numpy(uniforms))
+    ours = RESAMPLING_METHODS[method](
+        torch.from_numpy(weights), uniforms=torch.from_numpy(uniforms)
+    )
     expected = np.stack([_filterpy_indices(method, w, s) for w, s in zip(weights, seeds)])
     np.testing.assert_array_equal(ours.numpy(), expected)
 
@@ -106,7 +112,9 @@ def test_indices_stay_in_range_at_the_top_of_the_unit_interval(method: str) -> N
 
 @pytest.mark.parametrize("method", METHODS)
 def test_generator_draws_are_reproducible_and_skip_zero_weights(method: str) -> None:
-    weights = torch.tensor([[0.0, 0.5, 0.0, 0.5], [0.25, 0.25, 0.25, 0.25], [0.0, 0.0, 0.0, 3.0]], dtype=torch.float64)
+    weights = torch.tensor(
+        [[0.0, 0.5, 0.0, 0.5], [0.25, 0.25, 0.25, 0.25], [0.0, 0.0, 0.0, 3.0]], dtype=torch.float64
+    )
     first = RESAMPLING_METHODS[method](weights, generator=_seeded(3))
     second = RESAMPLING_METHODS[method](weights, generator=_seeded(3))
     assert first.shape == (3, 4)
@@ -136,7 +144,9 @@ def test_systematic_counts_are_floor_or_ceil() -> None:
     weights = torch.from_numpy(_random_weights(np.random.default_rng(8), 3, 20))
     for row in weights:
         counts = _counts("systematic", row[None], 500, seed=12).double()
-        assert bool((counts >= torch.floor(20 * row)).all()) and bool((counts <= torch.ceil(20 * row)).all())
+        assert bool((counts >= torch.floor(20 * row)).all()) and bool(
+            (counts <= torch.ceil(20 * row)).all()
+        )
 
 
 def test_residual_counts_are_at_least_floor() -> None:
@@ -155,7 +165,9 @@ def test_stratified_counts_are_within_two_of_p_times_w() -> None:
 
 def _log_weights(batch: int, count: int, seed: int, *, scale: float = 1.0) -> torch.Tensor:
     """Normalised float64 log-weights [B, P]; a larger ``scale`` makes them more uneven."""
-    return torch.log_softmax(scale * torch.randn(batch, count, generator=_seeded(seed), dtype=torch.float64), dim=1)
+    return torch.log_softmax(
+        scale * torch.randn(batch, count, generator=_seeded(seed), dtype=torch.float64), dim=1
+    )
 
 
 def _particles(log_weights: torch.Tensor, dim: int = 2) -> Particles:
@@ -170,13 +182,17 @@ def test_resample_gathers_states_and_resets_weights(method: str) -> None:
     out = resample(particles, method, generator=_seeded(5))
     indices = RESAMPLING_METHODS[method](particles.weights, generator=_seeded(5))
     assert torch.equal(out.states, particles.states[torch.arange(3)[:, None], indices])
-    torch.testing.assert_close(out.log_weights, torch.full((3, 9), -math.log(9), dtype=torch.float64))
+    torch.testing.assert_close(
+        out.log_weights, torch.full((3, 9), -math.log(9), dtype=torch.float64)
+    )
 
 
 def test_soft_resample_with_alpha_one_gives_uniform_weights() -> None:
     log_weights = _log_weights(4, 7, seed=2)
     out = soft_resample(_particles(log_weights), 1.0, generator=_seeded(0))
-    torch.testing.assert_close(out.log_weights, torch.full((4, 7), -math.log(7), dtype=torch.float64))
+    torch.testing.assert_close(
+        out.log_weights, torch.full((4, 7), -math.log(7), dtype=torch.float64)
+    )
 
 
 @pytest.mark.parametrize("alpha", [0.3, 0.8, 1.0])
@@ -213,14 +229,18 @@ def _soft_resampled_values(
     weights = log_weights.exp()[0]
     # States hold their own index, so the output states reveal the ancestors.
     states = torch.arange(count, dtype=torch.float64).expand(repeats, count)[..., None]
-    out = soft_resample(Particles(states, log_weights.expand(repeats, -1)), alpha, generator=_seeded(10))
+    out = soft_resample(
+        Particles(states, log_weights.expand(repeats, -1)), alpha, generator=_seeded(10)
+    )
     ancestors = out.states[..., 0].long()
     ratio = (weights / (alpha * weights + (1 - alpha) / count))[ancestors]
     return float((weights * values).sum()), ratio, out.weights, values[ancestors]
 
 
 def _within_standard_errors(estimates: torch.Tensor, truth: float, *, sigmas: float = 4.0) -> bool:
-    return abs(float(estimates.mean()) - truth) < sigmas * float(estimates.std()) / math.sqrt(len(estimates))
+    return abs(float(estimates.mean()) - truth) < sigmas * float(estimates.std()) / math.sqrt(
+        len(estimates)
+    )
 
 
 def test_soft_resample_draws_ancestors_from_q() -> None:
@@ -232,7 +252,9 @@ def test_soft_resample_draws_ancestors_from_q() -> None:
 
 def test_soft_resampled_weighted_mean_is_unbiased_in_expectation() -> None:
     # Renormalising the weights leaves an O(1/P) bias, negligible here against the sampling error.
-    truth, _, weights, values = _soft_resampled_values(count=400, repeats=2000, alpha=0.4, scale=1.0)
+    truth, _, weights, values = _soft_resampled_values(
+        count=400, repeats=2000, alpha=0.4, scale=1.0
+    )
     assert _within_standard_errors((weights * values).sum(dim=1), truth)
 
 
@@ -242,7 +264,10 @@ def test_soft_resampled_weighted_mean_is_unbiased_in_expectation() -> None:
         (torch.ones(4), "weights: expected 2 dimensions"),
         (torch.tensor([[0.5, -0.1, 0.6]]), "weights: expected non-negative values"),
         (torch.tensor([[0.5, float("nan"), 0.5]]), "weights: expected finite values"),
-        (torch.tensor([[0.5, 0.5], [0.0, 0.0]]), "weights: expected every row to have a positive sum"),
+        (
+            torch.tensor([[0.5, 0.5], [0.0, 0.0]]),
+            "weights: expected every row to have a positive sum",
+        ),
         (torch.tensor([[1, 2]]), "weights: expected a floating-point tensor"),
     ],
 )

@@ -29,7 +29,8 @@ from filterkit.softrobot import (  # noqa: E402
 )
 
 needs_rendering = pytest.mark.skipif(
-    not rendering_available(), reason=f"no offscreen OpenGL for MuJoCo: {gl_backend_info().describe()}"
+    not rendering_available(),
+    reason=f"no offscreen OpenGL for MuJoCo: {gl_backend_info().describe()}",
 )
 
 SIZE = 32
@@ -58,7 +59,14 @@ def test_model_dimensions(physics):
     assert model.nsensordata == 30
     assert physics.config.timestep == pytest.approx(1 / 600)
     assert len(action_names()) == 40 and len(set(action_names())) == 40
-    assert len(imu_names()) == 30 and imu_names()[:6] == ("imu0_ax", "imu0_ay", "imu0_az", "imu0_gx", "imu0_gy", "imu0_gz")
+    assert len(imu_names()) == 30 and imu_names()[:6] == (
+        "imu0_ax",
+        "imu0_ay",
+        "imu0_az",
+        "imu0_gx",
+        "imu0_gy",
+        "imu0_gz",
+    )
     assert STATE_NAMES == ("x", "y", "z", "qx", "qy", "qz", "qw")
 
 
@@ -66,7 +74,9 @@ def test_quaternion_convention():
     np.testing.assert_allclose(quaternion_xyzw(np.eye(3)), [0, 0, 0, 1])
     # 270 degrees about z is -90 degrees: MuJoCo's w < 0 is flipped to keep w >= 0.
     angle = np.radians(270)
-    rotation = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    rotation = np.array(
+        [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
+    )
     q = quaternion_xyzw(rotation)
     assert q[3] >= 0
     np.testing.assert_allclose(q, [0, 0, -np.sqrt(0.5), np.sqrt(0.5)], atol=1e-12)
@@ -104,7 +114,11 @@ def test_imu_noise_and_bias_at_rest():
     error = trial.imu[0] - clean
     total = np.sqrt(bias_std**2 + noise_std**2)
     assert (np.abs(error) < 5 * total).all() and np.abs(error).max() > 0
-    np.testing.assert_allclose(np.linalg.norm(trial.imu[0].reshape(5, 6)[:, :3], axis=1), 9.81, atol=5 * np.sqrt(3) * total[0])
+    np.testing.assert_allclose(
+        np.linalg.norm(trial.imu[0].reshape(5, 6)[:, :3], axis=1),
+        9.81,
+        atol=5 * np.sqrt(3) * total[0],
+    )
     assert trial.imu.dtype == np.float32
 
 
@@ -159,7 +173,9 @@ def test_background_blend_changes_only_background(camera):
 
 @needs_rendering
 def test_generate_writes_a_loadable_dataset(tmp_path):
-    path = generate(3, 16, 11, tmp_path / "arm.h5", steps_per_trial=8, trials_per_chain=2, progress=False)
+    path = generate(
+        3, 16, 11, tmp_path / "arm.h5", steps_per_trial=8, trials_per_chain=2, progress=False
+    )
     dataset = load_dataset(path)
     meta = dataset.metadata
     assert meta.rate_hz == 30.0 and meta.state_names == STATE_NAMES
@@ -172,7 +188,11 @@ def test_generate_writes_a_loadable_dataset(tmp_path):
     assert record.obs["rgb"].shape == (8, 16, 16, 3) and record.obs["rgb"].dtype == np.uint8
     assert record.obs["depth"].shape == (8, 16, 16) and record.obs["depth"].dtype == np.float32
     # The first trials do not depend on how many follow.
-    again = load_dataset(generate(2, 16, 11, tmp_path / "two.h5", steps_per_trial=8, trials_per_chain=2, progress=False))
+    again = load_dataset(
+        generate(
+            2, 16, 11, tmp_path / "two.h5", steps_per_trial=8, trials_per_chain=2, progress=False
+        )
+    )
     for a, b in zip(dataset.records, again.records):
         np.testing.assert_array_equal(a.obs["rgb"], b.obs["rgb"])
         np.testing.assert_array_equal(a.state, b.state)
@@ -180,11 +200,25 @@ def test_generate_writes_a_loadable_dataset(tmp_path):
 
 def test_cli_without_images(tmp_path, capsys):
     out = tmp_path / "imu.h5"
-    argv = ["--trials", "2", "--steps", "5", "--seed", "2", "--out", str(out), "--no-images", "--quiet"]
+    argv = [
+        "--trials",
+        "2",
+        "--steps",
+        "5",
+        "--seed",
+        "2",
+        "--out",
+        str(out),
+        "--no-images",
+        "--quiet",
+    ]
     assert main_generate(argv) == 0
     assert "frames/s" in capsys.readouterr().out
     dataset = load_dataset(out)
-    assert sorted(dataset.metadata.modalities) == ["imu"] and dataset.records[0].state.shape == (5, 7)
+    assert sorted(dataset.metadata.modalities) == ["imu"] and dataset.records[0].state.shape == (
+        5,
+        7,
+    )
     assert main_generate(argv) == 2  # exists, no --overwrite
     assert "exists" in capsys.readouterr().err
 
@@ -204,7 +238,10 @@ def test_default_dataset_is_cached(tmp_path):
     stamp = path.stat().st_mtime_ns
     assert default_dataset(tmp_path, trials=2, size=16, steps_per_trial=5, progress=False) == path
     assert path.stat().st_mtime_ns == stamp
-    assert default_dataset(tmp_path, trials=2, size=16, steps_per_trial=5, seed=1, progress=False) != path
+    assert (
+        default_dataset(tmp_path, trials=2, size=16, steps_per_trial=5, seed=1, progress=False)
+        != path
+    )
     assert len(load_dataset(path).records) == 2
 
 

@@ -34,15 +34,40 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import softrobot_experiments as script  # noqa: E402
 
 needs_rendering = pytest.mark.skipif(
-    not rendering_available(), reason=f"no offscreen OpenGL for MuJoCo: {gl_backend_info().describe()}"
+    not rendering_available(),
+    reason=f"no offscreen OpenGL for MuJoCo: {gl_backend_info().describe()}",
 )
 TINY = dict(
-    trials=6, size=16, steps_per_trial=12, folds=2, pretrain_seconds=0.2, learned_seconds=0.2,
-    latent_imu_seconds=0.2, latent_seconds=0.2, timing_steps=4, timing_seconds=0.5, blends=(0.0, 1.0),
+    trials=6,
+    size=16,
+    steps_per_trial=12,
+    folds=2,
+    pretrain_seconds=0.2,
+    learned_seconds=0.2,
+    latent_imu_seconds=0.2,
+    latent_seconds=0.2,
+    timing_steps=4,
+    timing_seconds=0.5,
+    blends=(0.0, 1.0),
 )
 TINY_FLAGS = [
-    "--trials", "6", "--size", "16", "--steps", "12", "--folds", "2", "--pretrain-seconds", "0.2",
-    "--learned-seconds", "0.2", "--latent-imu-seconds", "0.2", "--latent-seconds", "0.2", "--quiet",
+    "--trials",
+    "6",
+    "--size",
+    "16",
+    "--steps",
+    "12",
+    "--folds",
+    "2",
+    "--pretrain-seconds",
+    "0.2",
+    "--learned-seconds",
+    "0.2",
+    "--latent-imu-seconds",
+    "0.2",
+    "--latent-seconds",
+    "0.2",
+    "--quiet",
 ]
 
 
@@ -67,7 +92,9 @@ def test_orientation_error_is_the_geodesic_angle_in_degrees():
     estimate = torch.stack([identity, about_z_90, about_x_180, -about_z_90, 3.0 * about_z_90])
     truth = torch.stack([identity, identity, identity, about_z_90, about_z_90])
     # same; 90 deg; 180 deg; the sign of a quaternion does not matter; nor does its length
-    assert orientation_error_deg(estimate, truth).tolist() == pytest.approx([0.0, 90.0, 180.0, 0.0, 0.0], abs=1e-6)
+    assert orientation_error_deg(estimate, truth).tolist() == pytest.approx(
+        [0.0, 90.0, 180.0, 0.0, 0.0], abs=1e-6
+    )
 
 
 def test_pose_scores_average_over_sequences_and_steps():
@@ -173,7 +200,12 @@ def table(session) -> dict:
 
 @needs_rendering
 def test_table1_all_trains_every_all_modality_model_once_per_fold(session, table):
-    assert [row["filter"] for row in table["rows"]] == ["feature-fusion", "unimodal-fusion", "crossmodal-fusion", "amdf"]
+    assert [row["filter"] for row in table["rows"]] == [
+        "feature-fusion",
+        "unimodal-fusion",
+        "crossmodal-fusion",
+        "amdf",
+    ]
     _finite_rows(table["rows"])
     assert set(session.training_seconds) == {"all-latent/fold0", "all-latent/fold1"}
     runs = session.training_runs
@@ -184,15 +216,27 @@ def test_table1_all_trains_every_all_modality_model_once_per_fold(session, table
 def test_latent_experiments_share_the_trained_models(session, table):
     seconds = dict(session.training_seconds)
     subsets = run_experiment("table2-subsets", session)
-    assert [tuple(row["modalities"]) for row in subsets["rows"]] == list(SUBSETS) and len(SUBSETS) == 7
+    assert [tuple(row["modalities"]) for row in subsets["rows"]] == list(SUBSETS) and len(
+        SUBSETS
+    ) == 7
     _finite_rows(subsets["rows"])
     full = next(row for row in subsets["rows"] if len(row["modalities"]) == 3)
     amdf = next(row for row in table["rows"] if row["filter"] == "amdf")
-    assert full["ee_mae_cm"] == pytest.approx(amdf["ee_mae_cm"])  # same model, same seeds: repeatable
+    assert full["ee_mae_cm"] == pytest.approx(
+        amdf["ee_mae_cm"]
+    )  # same model, same seeds: repeatable
     ablation = run_experiment("mask-ablation", session)
     assert [row["filter"] for row in ablation["rows"]] == ["amdf", "amdf-nomask"]
     assert session.training_seconds == seconds  # nothing was trained again
-    assert set(ablation) >= {"experiment", "seed", "config", "folds", "training_seconds", "dataset", "rows"}
+    assert set(ablation) >= {
+        "experiment",
+        "seed",
+        "config",
+        "folds",
+        "training_seconds",
+        "dataset",
+        "rows",
+    }
 
 
 @needs_rendering
@@ -209,14 +253,23 @@ def test_wallclock_times_every_filter_against_the_dekf(session):
 
     def timer(calls, steps):
         seen.update(calls=sorted(calls), steps=steps)
-        return {name: {"best_s": 0.001 * (i + 1), "median_s": 0.002 * (i + 1), "runs_s": [0.0]} for i, name in enumerate(calls)}
+        return {
+            name: {"best_s": 0.001 * (i + 1), "median_s": 0.002 * (i + 1), "runs_s": [0.0]}
+            for i, name in enumerate(calls)
+        }
 
     result = run_experiment("wallclock", session, timer=timer)
     assert seen["steps"] == 4 and "dekf (imu)" in seen["calls"] and "amdf (all)" in seen["calls"]
     assert len(seen["calls"]) == 10
     dekf = next(row for row in result["rows"] if row["filter"] == "dekf (imu)")
     assert dekf["vs_dekf_best"] == 1.0
-    real = script.interleaved({"x": lambda: type("R", (), {"step_time_s": 0.0})()}, 1, max_rounds=2, min_rounds=1, budget_s=1)
+    real = script.interleaved(
+        {"x": lambda: type("R", (), {"step_time_s": 0.0})()},
+        1,
+        max_rounds=2,
+        min_rounds=1,
+        budget_s=1,
+    )
     assert real["x"]["best_s"] >= 0
 
 
@@ -224,7 +277,15 @@ def test_wallclock_times_every_filter_against_the_dekf(session):
 def test_script_writes_json_and_its_section(cache, tmp_path):
     docs = tmp_path / "docs" / "results.md"
     results = tmp_path / "results"
-    flags = [*TINY_FLAGS, "--cache-dir", str(cache), "--results-dir", str(results), "--docs", str(docs)]
+    flags = [
+        *TINY_FLAGS,
+        "--cache-dir",
+        str(cache),
+        "--results-dir",
+        str(results),
+        "--docs",
+        str(docs),
+    ]
     assert script.main(["mask-ablation", *flags]) == 0
     payload = json.loads((results / "softrobot_mask_ablation.json").read_text())
     assert payload["experiment"] == "mask-ablation" and payload["seed"] == 0
@@ -235,8 +296,12 @@ def test_script_writes_json_and_its_section(cache, tmp_path):
     assert f"<!-- BEGIN {SECTIONS['mask-ablation']} -->" in text and "α-MDF without M~" in text
     assert sorted(p.name for p in results.iterdir()) == ["softrobot_mask_ablation.json"]
     docs.write_text("# Results\n")
-    assert script.main(["all", "--docs-only", "--results-dir", str(results), "--docs", str(docs)]) == 0
-    assert f"<!-- BEGIN {SECTIONS['mask-ablation']} -->" in docs.read_text()  # re-rendered from the JSON
+    assert (
+        script.main(["all", "--docs-only", "--results-dir", str(results), "--docs", str(docs)]) == 0
+    )
+    assert (
+        f"<!-- BEGIN {SECTIONS['mask-ablation']} -->" in docs.read_text()
+    )  # re-rendered from the JSON
     assert SECTIONS["table1-imu"] not in docs.read_text()  # no JSON, no section
 
 
@@ -247,10 +312,22 @@ def test_a_failure_leaves_nothing_half_written(cache, tmp_path, monkeypatch):
     results = tmp_path / "results"
 
     def broken(name, session, *, timer=None):
-        return {"experiment": name, "rows": [], "not json": object()}  # fails while the JSON is written
+        return {
+            "experiment": name,
+            "rows": [],
+            "not json": object(),
+        }  # fails while the JSON is written
 
     monkeypatch.setattr(script, "run_experiment", broken)
-    flags = [*TINY_FLAGS, "--cache-dir", str(cache), "--results-dir", str(results), "--docs", str(docs)]
+    flags = [
+        *TINY_FLAGS,
+        "--cache-dir",
+        str(cache),
+        "--results-dir",
+        str(results),
+        "--docs",
+        str(docs),
+    ]
     with pytest.raises(TypeError):
         script.main(["table1-all", *flags])
     assert list(results.iterdir()) == []  # no JSON, no temporary file beside it

@@ -32,8 +32,8 @@ import functools
 import numpy as np
 import pytest
 import torch
-
 from _kalman_reference import assert_rel_close
+
 from filterkit import (
     Filter,
     FunctionMeasurementModel,
@@ -89,8 +89,12 @@ def build(kind: str, dtype: torch.dtype, covariance_dtype: torch.dtype | None = 
     eye = torch.eye(2, dtype=dtype)
     if kind == "ekf":
         u = torch.as_tensor(U_BIG, dtype=dtype)
-        process = FunctionProcessModel(lambda x, a=None: 0.5 * x + _nonlinear(x, u), state_dim=2, noise_covariance=Q)
-        sensor = FunctionMeasurementModel(lambda x: x + _nonlinear(x, u), state_dim=2, obs_dim=2, noise_covariance=R)
+        process = FunctionProcessModel(
+            lambda x, a=None: 0.5 * x + _nonlinear(x, u), state_dim=2, noise_covariance=Q
+        )
+        sensor = FunctionMeasurementModel(
+            lambda x: x + _nonlinear(x, u), state_dim=2, obs_dim=2, noise_covariance=R
+        )
         return Filter(process, {"y": sensor}, update=update)
     process = LinearProcessModel(0.5 * eye, noise_covariance=Q)
     sensor = LinearMeasurementModel(eye, noise_covariance=R)
@@ -99,7 +103,7 @@ def build(kind: str, dtype: torch.dtype, covariance_dtype: torch.dtype | None = 
     return Filter(process, {"y": sensor}, update=update)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def reference(kind: str) -> tuple[np.ndarray, np.ndarray]:
     """float64 numpy: means [B, T, 2] and covariances [B, T, 2, 2] (analytic Jacobians for the EKF)."""
     ys = observations()
@@ -147,7 +151,9 @@ FLOAT32_REASON = (
         (torch.float32, torch.float64),
         # Plain float32 arithmetic cannot: kept to show why the option exists.
         pytest.param(
-            torch.float32, None, marks=pytest.mark.xfail(raises=NotPositiveDefinite, strict=True, reason=FLOAT32_REASON)
+            torch.float32,
+            None,
+            marks=pytest.mark.xfail(raises=NotPositiveDefinite, strict=True, reason=FLOAT32_REASON),
         ),
     ],
     ids=["float64", "float32-with-float64-covariance-arithmetic", "float32-plain"],
@@ -159,18 +165,23 @@ def test_covariances_stay_symmetric_positive_definite(kind, dtype, covariance_dt
     # Accuracy against float64 numpy, relative to the scale of the compared values: float64 keeps
     # round-off at the 1e-15 level (the recursion is contractive); float32 at its eps, 6e-8.
     rtol = 1e-10 if dtype == torch.float64 else 1e-5
-    belief = Gaussian(torch.zeros(BATCH, 2, dtype=dtype), torch.as_tensor(Q_ILL, dtype=dtype).expand(BATCH, -1, -1))
+    belief = Gaussian(
+        torch.zeros(BATCH, 2, dtype=dtype),
+        torch.as_tensor(Q_ILL, dtype=dtype).expand(BATCH, -1, -1),
+    )
     smallest = np.inf
     with torch.no_grad():
         for start in range(0, STEPS, CHUNK):
             try:
-                result = filt({"y": ys[:, start:start + CHUNK]}, initial=belief)
+                result = filt({"y": ys[:, start : start + CHUNK]}, initial=belief)
             except ValueError as err:  # the filter's own check rejected the restart covariance
                 raise NotPositiveDefinite(f"step {start}: {err}") from err
             covs = result.covariances
             assert covs.dtype == (covariance_dtype or dtype) and result.means.dtype == dtype
             assert torch.isfinite(covs).all() and torch.isfinite(result.means).all()
-            assert torch.equal(covs, covs.mT), f"asymmetric covariance in steps {start}..{start + CHUNK}"
+            assert torch.equal(covs, covs.mT), (
+                f"asymmetric covariance in steps {start}..{start + CHUNK}"
+            )
             window = slice(start, start + CHUNK)
             assert_rel_close(covs, ref_covs[:, window], rtol, f"covariances, steps {start}..")
             assert_rel_close(result.means, ref_means[:, window], rtol, f"means, steps {start}..")

@@ -28,7 +28,9 @@ def _assert_same(a, b) -> None:
         assert torch.equal(a.actions, b.actions)
 
 
-def _assert_covariance_close(samples: np.ndarray, expected: np.ndarray, *, sigmas: float = 5.0) -> None:
+def _assert_covariance_close(
+    samples: np.ndarray, expected: np.ndarray, *, sigmas: float = 5.0
+) -> None:
     """Zero-mean ``samples`` [n, d] have covariance ``expected`` up to ``sigmas`` standard errors per entry.
 
     For Gaussian data the plug-in estimate S_ij has variance (C_ij^2 + C_ii C_jj) / n.
@@ -79,7 +81,11 @@ def test_shapes_and_dtypes(name):
     else:
         assert data.actions is None
     belief = task.initial_belief(5)
-    assert belief.mean.shape == (5, task.state_dim) and belief.covariance.shape == (5, task.state_dim, task.state_dim)
+    assert belief.mean.shape == (5, task.state_dim) and belief.covariance.shape == (
+        5,
+        task.state_dim,
+        task.state_dim,
+    )
     assert torch.equal(belief.mean[4], task.initial.mean[0])
     assert len(task.state_names) == task.state_dim
 
@@ -208,7 +214,9 @@ def test_first_state_is_one_transition_after_the_prior():
     x0 = task.sample(20000, 1, seed=0).states[:, 0].numpy()
     A, Q = task.process_model.A.numpy(), task.process_model.Q.numpy()
     expected_mean, expected_cov = A @ mean.numpy(), A @ A.T + Q
-    np.testing.assert_array_less(np.abs(x0.mean(axis=0) - expected_mean), 5 * np.sqrt(expected_cov.diagonal() / 20000))
+    np.testing.assert_array_less(
+        np.abs(x0.mean(axis=0) - expected_mean), 5 * np.sqrt(expected_cov.diagonal() / 20000)
+    )
     _assert_covariance_close(x0 - expected_mean, expected_cov)
 
 
@@ -262,9 +270,13 @@ def test_pendulum_numpy_function_matches_torch():
     expected = task.process_model(states, torques).numpy()
     f, h = task.process_model.numpy_function(), task.sensors["angle"].numpy_function()
     for i in range(6):
-        np.testing.assert_allclose(f(states[i].numpy(), torques[i].numpy()), expected[i], rtol=1e-12)
+        np.testing.assert_allclose(
+            f(states[i].numpy(), torques[i].numpy()), expected[i], rtol=1e-12
+        )
         np.testing.assert_array_equal(h(states[i].numpy()), states[i, :1].numpy())
-    np.testing.assert_allclose(f(states[0].numpy(), None), task.process_model(states[:1], None)[0].numpy())
+    np.testing.assert_allclose(
+        f(states[0].numpy(), None), task.process_model(states[:1], None)[0].numpy()
+    )
 
 
 def test_pendulum_measurement_noise_and_smooth_torques():
@@ -285,8 +297,13 @@ def test_pendulum_measurement_noise_and_smooth_torques():
 
 def test_wrong_length_model_differs_from_truth():
     truth, wrong = pendulum(length=1.0), pendulum(length=1.2)
-    state, torque = torch.tensor([[0.5, 0.2]], dtype=torch.float64), torch.zeros(1, 1, dtype=torch.float64)
-    assert not torch.allclose(truth.process_model(state, torque), wrong.process_model(state, torque))
+    state, torque = (
+        torch.tensor([[0.5, 0.2]], dtype=torch.float64),
+        torch.zeros(1, 1, dtype=torch.float64),
+    )
+    assert not torch.allclose(
+        truth.process_model(state, torque), wrong.process_model(state, torque)
+    )
 
 
 # --- argument validation ----------------------------------------------------------------------------
@@ -337,8 +354,16 @@ def test_bad_sample_arguments_are_named():
 
 def test_inconsistent_task_is_rejected():
     task = pendulum()
-    wrong_sensor = LinearMeasurementModel(torch.eye(3, dtype=torch.float64), noise_covariance=torch.eye(3, dtype=torch.float64))
-    base = dict(name="x", process_model=task.process_model, initial=task.initial, dt=0.1, state_names=("a", "b"))
+    wrong_sensor = LinearMeasurementModel(
+        torch.eye(3, dtype=torch.float64), noise_covariance=torch.eye(3, dtype=torch.float64)
+    )
+    base = dict(
+        name="x",
+        process_model=task.process_model,
+        initial=task.initial,
+        dt=0.1,
+        state_names=("a", "b"),
+    )
     with pytest.raises(ValueError, match="sensors"):
         Task(sensors={"y": wrong_sensor}, **base)
     with pytest.raises(ValueError, match="sensors"):

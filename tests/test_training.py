@@ -36,7 +36,9 @@ def ar1_sequences(
     x = torch.zeros(batch, steps, 1, dtype=DOUBLE)
     x[:, 0] = torch.randn(batch, 1, generator=generator, dtype=DOUBLE)
     for t in range(1, steps):
-        x[:, t] = coef * x[:, t - 1] + noise * torch.randn(batch, 1, generator=generator, dtype=DOUBLE)
+        x[:, t] = coef * x[:, t - 1] + noise * torch.randn(
+            batch, 1, generator=generator, dtype=DOUBLE
+        )
     y = x + 0.1 * torch.randn(x.shape, generator=generator, dtype=DOUBLE)
     return Sequences(states=scale * x, observations={"y": scale * y})
 
@@ -64,7 +66,9 @@ class AR1(nn.Module):
         target = x[:, 1:]
         weight = 1.0
         if self.jitter:
-            target = target + self.jitter * torch.randn(target.shape, generator=generator, dtype=DOUBLE)
+            target = target + self.jitter * torch.randn(
+                target.shape, generator=generator, dtype=DOUBLE
+            )
             weight = 1.0 + 0.1 * float(torch.rand(()))
         return weight * mse_loss(prediction.unsqueeze(-1), target.unsqueeze(-1))
 
@@ -89,7 +93,9 @@ class TwoPart(nn.Module):
         x = batch.states
         encoded = self.encoder(x)
         prediction = self.dynamics.coef * encoded[:, :-1]
-        return mse_loss(prediction, x[:, 1:]) + float(options.get("encoder_weight", 0.0)) * mse_loss(encoded, x)
+        return mse_loss(prediction, x[:, 1:]) + float(
+            options.get("encoder_weight", 0.0)
+        ) * mse_loss(encoded, x)
 
     def config(self) -> dict:
         return {}
@@ -106,7 +112,9 @@ def parameters(model: nn.Module) -> dict[str, torch.Tensor]:
 def test_learns_the_ar1_coefficient() -> None:
     train = ar1_sequences(64, 100, coef=0.8, seed=1)
     model = AR1()
-    config = quiet(lr=0.05, schedule="cosine", warmup_steps=10, max_steps=300, batch_size=16, window=20)
+    config = quiet(
+        lr=0.05, schedule="cosine", warmup_steps=10, max_steps=300, batch_size=16, window=20
+    )
     history = Trainer(model, config).fit(train)
 
     assert history.stopped == "max_steps" and len(history.loss) == 300 and history.step[-1] == 300
@@ -127,7 +135,11 @@ def test_same_seed_same_run_other_seed_other_windows() -> None:
     runs = []
     for seed in (3, 3, 4):
         torch.manual_seed(0)
-        runs.append(Trainer(AR1(), quiet(lr=0.01, max_steps=15, batch_size=4, window=8, seed=seed)).fit(train).loss)
+        runs.append(
+            Trainer(AR1(), quiet(lr=0.01, max_steps=15, batch_size=4, window=8, seed=seed))
+            .fit(train)
+            .loss
+        )
     assert runs[0] == runs[1]
     assert runs[0] != runs[2]
 
@@ -188,7 +200,9 @@ def test_curriculum_prefix_must_name_parameters() -> None:
 def test_max_seconds_stops_the_run() -> None:
     train = ar1_sequences(8, 20, coef=0.8)
     start = time.perf_counter()
-    history = Trainer(AR1(sleep=0.02), quiet(max_steps=100_000, max_seconds=0.3, batch_size=4)).fit(train)
+    history = Trainer(AR1(sleep=0.02), quiet(max_steps=100_000, max_seconds=0.3, batch_size=4)).fit(
+        train
+    )
     wall = time.perf_counter() - start
     assert history.stopped == "max_seconds"
     assert 2 <= len(history.loss) < 100
@@ -202,7 +216,12 @@ def test_gradient_clipping_bounds_the_applied_gradient() -> None:
     applied: list[float] = []
 
     def record(optimizer: torch.optim.Optimizer, args: object, kwargs: object) -> None:
-        grads = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
+        grads = [
+            p.grad
+            for group in optimizer.param_groups
+            for p in group["params"]
+            if p.grad is not None
+        ]
         applied.append(torch.linalg.vector_norm(torch.stack([g.norm() for g in grads])).item())
 
     trainer.optimizer.register_step_pre_hook(record)
@@ -221,7 +240,9 @@ def cosine(step: int, *, lr: float, warmup: int, total: int, floor: float) -> fl
     return lr * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * p)))
 
 
-def polynomial(step: int, *, lr: float, warmup: int, total: int, floor: float, power: float) -> float:
+def polynomial(
+    step: int, *, lr: float, warmup: int, total: int, floor: float, power: float
+) -> float:
     if step < warmup:
         return lr * (step + 1) / warmup
     p = (step - warmup) / (total - warmup)
@@ -230,13 +251,19 @@ def polynomial(step: int, *, lr: float, warmup: int, total: int, floor: float, p
 
 def test_schedules_follow_their_closed_forms() -> None:
     train = ar1_sequences(8, 20, coef=0.8)
-    config = quiet(lr=0.1, schedule="cosine", warmup_steps=4, max_steps=12, min_lr_factor=0.1, batch_size=4)
+    config = quiet(
+        lr=0.1, schedule="cosine", warmup_steps=4, max_steps=12, min_lr_factor=0.1, batch_size=4
+    )
     history = Trainer(AR1(), config).fit(train)
     expected = [cosine(s, lr=0.1, warmup=4, total=12, floor=0.1) for s in range(12)]
     assert history.lr == pytest.approx(expected, abs=1e-15)
-    assert history.lr[3] == pytest.approx(0.1) and history.lr[8] == pytest.approx(0.1 * (0.1 + 0.9 * 0.5))
+    assert history.lr[3] == pytest.approx(0.1) and history.lr[8] == pytest.approx(
+        0.1 * (0.1 + 0.9 * 0.5)
+    )
 
-    config = quiet(lr=0.1, schedule="polynomial", warmup_steps=3, max_steps=10, power=2.0, batch_size=4)
+    config = quiet(
+        lr=0.1, schedule="polynomial", warmup_steps=3, max_steps=10, power=2.0, batch_size=4
+    )
     history = Trainer(AR1(), config).fit(train)
     expected = [polynomial(s, lr=0.1, warmup=3, total=10, floor=0.0, power=2.0) for s in range(10)]
     assert history.lr == pytest.approx(expected, abs=1e-15)
@@ -251,20 +278,35 @@ def test_checkpoint_files_are_complete_and_rebuild_the_model(tmp_path: Path) -> 
     train, val = ar1_sequences(16, 30, coef=0.8, seed=1), ar1_sequences(4, 30, coef=0.8, seed=2)
     directory = tmp_path / "models" / "ar1"
     model = AR1(init=0.2)
-    trainer = Trainer(model, quiet(lr=0.05, max_steps=20, val_every=5, batch_size=4, window=10),
-                      checkpoint_dir=directory, data_fingerprint="abc123")
+    trainer = Trainer(
+        model,
+        quiet(lr=0.05, max_steps=20, val_every=5, batch_size=4, window=10),
+        checkpoint_dir=directory,
+        data_fingerprint="abc123",
+    )
     history = trainer.fit(train, val)
 
-    assert sorted(p.name for p in directory.iterdir()) == ["checkpoint.pt", "config.json", "history.json"]
+    assert sorted(p.name for p in directory.iterdir()) == [
+        "checkpoint.pt",
+        "config.json",
+        "history.json",
+    ]
     config = json.loads((directory / "config.json").read_text())
     assert config["model"] == {"init": 0.2, "jitter": 0.0, "sleep": 0.0}
     assert config["model_class"].endswith("AR1")
     assert config["train"]["max_steps"] == 20 and config["seed"] == 0
     assert config["data_fingerprint"] == "abc123"
-    assert config["torch_version"] == torch.__version__ and config["world_size"] == 1 and config["date"]
+    assert (
+        config["torch_version"] == torch.__version__
+        and config["world_size"] == 1
+        and config["date"]
+    )
     assert TrainConfig.from_dict(config["train"]) == trainer.config
     saved_history = json.loads((directory / "history.json").read_text())
-    assert saved_history == history.to_dict() and TrainHistory.from_dict(saved_history).loss == history.loss
+    assert (
+        saved_history == history.to_dict()
+        and TrainHistory.from_dict(saved_history).loss == history.loss
+    )
     state = torch.load(directory / "checkpoint.pt", weights_only=True)
     assert state["step"] == 20 and state["history"]["stopped"] == "max_steps"
     assert set(state) >= {"model", "best_model", "optimizer", "scheduler", "rng", "best_val_loss"}
@@ -273,11 +315,15 @@ def test_checkpoint_files_are_complete_and_rebuild_the_model(tmp_path: Path) -> 
     assert isinstance(best, AR1) and not best.training
     assert torch.equal(best.coef, model.coef)  # the trainer restored the best weights too
     assert history.val_loss[history.val_step.index(history.best_step)] == history.best_val_loss
-    last = load_checkpoint(directory / "checkpoint.pt", lambda options: AR1(**options), which="last")
+    last = load_checkpoint(
+        directory / "checkpoint.pt", lambda options: AR1(**options), which="last"
+    )
     assert torch.equal(last.coef, state["model"]["coef"])
 
 
-def test_a_failed_write_keeps_the_previous_checkpoint(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_failed_write_keeps_the_previous_checkpoint(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     train = ar1_sequences(8, 20, coef=0.8)
     trainer = Trainer(AR1(), quiet(max_steps=3, batch_size=4), checkpoint_dir=tmp_path)
     trainer.fit(train)
@@ -292,13 +338,26 @@ def test_a_failed_write_keeps_the_previous_checkpoint(tmp_path: Path, monkeypatc
         trainer.save()
     monkeypatch.undo()
     assert (tmp_path / "checkpoint.pt").read_bytes() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt", "config.json", "history.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "checkpoint.pt",
+        "config.json",
+        "history.json",
+    ]
 
 
 def test_resume_continues_exactly(tmp_path: Path) -> None:
     train, val = ar1_sequences(16, 40, coef=0.8, seed=1), ar1_sequences(4, 40, coef=0.8, seed=2)
-    config = quiet(lr=0.05, schedule="cosine", warmup_steps=3, max_steps=16, batch_size=4, window=8,
-                   grad_clip=1.0, val_every=3, patience=50)
+    config = quiet(
+        lr=0.05,
+        schedule="cosine",
+        warmup_steps=3,
+        max_steps=16,
+        batch_size=4,
+        window=8,
+        grad_clip=1.0,
+        val_every=3,
+        patience=50,
+    )
 
     torch.manual_seed(0)
     straight_model = AR1(jitter=0.3)
@@ -319,19 +378,29 @@ def test_resume_continues_exactly(tmp_path: Path) -> None:
     assert resumed.stopped == "max_steps" and second.step == 16
     for name, value in straight_model.state_dict().items():
         assert torch.equal(value, resumed_model.state_dict()[name]), name
-    assert resumed.loss == straight.loss and resumed.lr == straight.lr and resumed.val_loss == straight.val_loss
+    assert (
+        resumed.loss == straight.loss
+        and resumed.lr == straight.lr
+        and resumed.val_loss == straight.val_loss
+    )
     assert resumed.best_step == straight.best_step
 
 
 def test_resume_refuses_other_data_or_model(tmp_path: Path) -> None:
     train = ar1_sequences(8, 20, coef=0.8)
-    Trainer(AR1(), quiet(max_steps=2, batch_size=4), checkpoint_dir=tmp_path, data_fingerprint="a").fit(train)
+    Trainer(
+        AR1(), quiet(max_steps=2, batch_size=4), checkpoint_dir=tmp_path, data_fingerprint="a"
+    ).fit(train)
     with pytest.raises(ValueError, match="data_fingerprint"):
-        Trainer(AR1(), quiet(max_steps=4, batch_size=4), checkpoint_dir=tmp_path, data_fingerprint="b").resume()
+        Trainer(
+            AR1(), quiet(max_steps=4, batch_size=4), checkpoint_dir=tmp_path, data_fingerprint="b"
+        ).resume()
     with pytest.raises(ValueError, match="config"):
         Trainer(AR1(init=1.0), quiet(max_steps=4, batch_size=4), checkpoint_dir=tmp_path).resume()
     with pytest.warns(UserWarning, match="max_steps"):
-        assert Trainer(AR1(), quiet(max_steps=4, batch_size=4), checkpoint_dir=tmp_path).resume() == 2
+        assert (
+            Trainer(AR1(), quiet(max_steps=4, batch_size=4), checkpoint_dir=tmp_path).resume() == 2
+        )
     fresh = Trainer(AR1(), quiet(max_steps=2, batch_size=4), checkpoint_dir=tmp_path / "empty")
     assert fresh.fit(train, resume=True).step == [1, 2]  # nothing to resume: a fresh start
 
@@ -364,15 +433,21 @@ def test_sample_windows_cuts_aligned_windows() -> None:
     for b in range(3):
         # Each window is some contiguous piece of one sequence, the same piece in every field.
         matches = [
-            (s, t) for s in range(5) for t in range(9)
+            (s, t)
+            for s in range(5)
+            for t in range(9)
             if torch.equal(data.states[s, t : t + 4], batch.states[b])
         ]
         assert len(matches) == 1
         s, t = matches[0]
         assert torch.equal(data.observations["y"][s, t : t + 4], batch.observations["y"][b])
         assert torch.equal(data.masks["y"][s, t : t + 4], batch.masks["y"][b])
-    rows = sample_windows(data, batch_size=5, window=None, generator=torch.Generator().manual_seed(1))
-    assert sorted(rows.states[:, 0, 0].tolist()) == sorted(data.states[:, 0, 0].tolist())  # no repeats
+    rows = sample_windows(
+        data, batch_size=5, window=None, generator=torch.Generator().manual_seed(1)
+    )
+    assert sorted(rows.states[:, 0, 0].tolist()) == sorted(
+        data.states[:, 0, 0].tolist()
+    )  # no repeats
     with pytest.raises(ValueError, match="window"):
         sample_windows(data, batch_size=2, window=13, generator=torch.Generator())
 
@@ -384,7 +459,9 @@ def test_losses() -> None:
     root = torch.randn(4, 3, 2, 2, generator=generator, dtype=DOUBLE)
     covariance = root @ root.mT + 0.5 * torch.eye(2, dtype=DOUBLE)
 
-    assert mse_loss(mean, truth).item() == pytest.approx(((mean - truth) ** 2).mean().item(), rel=1e-14)
+    assert mse_loss(mean, truth).item() == pytest.approx(
+        ((mean - truth) ** 2).mean().item(), rel=1e-14
+    )
     reference = -torch.distributions.MultivariateNormal(mean, covariance).log_prob(truth).mean()
     nll = gaussian_nll_loss(mean, covariance, truth)
     assert nll.item() == pytest.approx(reference.item(), rel=1e-12)

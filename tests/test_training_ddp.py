@@ -17,6 +17,7 @@ import torch.distributed as dist
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "tests" / "ddp_script.py"
 
+
 def _environment() -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
@@ -39,7 +40,11 @@ def _gloo_problem() -> str | None:
         port = probe_socket.getsockname()[1]
     try:
         dist.init_process_group(
-            "gloo", init_method=f"tcp://127.0.0.1:{port}", rank=0, world_size=1, timeout=timedelta(seconds=30)
+            "gloo",
+            init_method=f"tcp://127.0.0.1:{port}",
+            rank=0,
+            world_size=1,
+            timeout=timedelta(seconds=30),
         )
         value = torch.ones(1)
         dist.all_reduce(value)
@@ -57,15 +62,24 @@ def test_two_processes_train_one_model(tmp_path: Path) -> None:
         pytest.skip(problem)
 
     command = [
-        sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone",
-        str(SCRIPT), str(tmp_path),
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node=2",
+        "--standalone",
+        str(SCRIPT),
+        str(tmp_path),
     ]
-    run = subprocess.run(command, cwd=ROOT, env=_environment(), capture_output=True, text=True, timeout=240)
+    run = subprocess.run(
+        command, cwd=ROOT, env=_environment(), capture_output=True, text=True, timeout=240
+    )
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
 
     ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1)]
     # Different initial weights per rank, yet DDP starts both from rank 0's and keeps them equal.
-    assert not torch.equal(ranks[0]["initial"]["readout.weight"], ranks[1]["initial"]["readout.weight"])
+    assert not torch.equal(
+        ranks[0]["initial"]["readout.weight"], ranks[1]["initial"]["readout.weight"]
+    )
     for name in ("readout.weight", "readout.bias"):
         assert torch.equal(ranks[0]["parameters"][name], ranks[1]["parameters"][name]), name
         assert torch.equal(ranks[0]["after_stage"][name], ranks[1]["after_stage"][name]), name
@@ -74,8 +88,12 @@ def test_two_processes_train_one_model(tmp_path: Path) -> None:
             assert torch.equal(rank["resumed"][name], rank["parameters"][name]), name
     # The curriculum stage trained the weight only: the bias is still rank 0's initial bias.
     assert torch.equal(ranks[1]["after_stage"]["readout.bias"], ranks[0]["initial"]["readout.bias"])
-    assert not torch.equal(ranks[1]["after_stage"]["readout.weight"], ranks[0]["initial"]["readout.weight"])
-    assert not torch.equal(ranks[1]["parameters"]["readout.bias"], ranks[0]["initial"]["readout.bias"])
+    assert not torch.equal(
+        ranks[1]["after_stage"]["readout.weight"], ranks[0]["initial"]["readout.weight"]
+    )
+    assert not torch.equal(
+        ranks[1]["parameters"]["readout.bias"], ranks[0]["initial"]["readout.bias"]
+    )
     # Each rank drew its own windows (seed + rank).
     assert not torch.equal(ranks[0]["first_batch"], ranks[1]["first_batch"])
 
@@ -88,7 +106,11 @@ def test_two_processes_train_one_model(tmp_path: Path) -> None:
     assert history["val_loss"][-1] < history["val_loss"][0]
 
     directory = tmp_path / "models" / "linear"
-    assert sorted(p.name for p in directory.iterdir()) == ["checkpoint.pt", "config.json", "history.json"]
+    assert sorted(p.name for p in directory.iterdir()) == [
+        "checkpoint.pt",
+        "config.json",
+        "history.json",
+    ]
     config = json.loads((directory / "config.json").read_text())
     assert config["world_size"] == 2 and config["data_fingerprint"] == "toy"
     state = torch.load(directory / "checkpoint.pt", weights_only=True)

@@ -115,11 +115,15 @@ class AttentionGain(UpdateRule):
         self.ensemble_size = check_positive_int("ensemble_size", ensemble_size)
         modalities = tuple(modalities)
         if not modalities or len(set(modalities)) != len(modalities) or STATE_BLOCK in modalities:
-            raise ValueError(f"modalities: expected distinct names other than {STATE_BLOCK!r}, got {list(modalities)}")
+            raise ValueError(
+                f"modalities: expected distinct names other than {STATE_BLOCK!r}, got {list(modalities)}"
+            )
         self.modalities = modalities
         self.heads = check_positive_int("heads", heads)
         if ensemble_size % heads:
-            raise ValueError(f"heads: expected a divisor of ensemble_size={ensemble_size}, got {heads}")
+            raise ValueError(
+                f"heads: expected a divisor of ensemble_size={ensemble_size}, got {heads}"
+            )
         self.scale_mode = check_choice("scale", scale, SCALES)
         self.keys = check_choice("keys", keys, KEY_MODES)
         self.positional = check_choice("positional", positional, POSITIONAL)
@@ -135,7 +139,9 @@ class AttentionGain(UpdateRule):
         elif positional == "sinusoidal":
             self.register_buffer("position", sinusoidal_table(dim, ensemble_size), persistent=False)
         elif positional == "concatenated":
-            self.register_buffer("position", sinusoidal_table(blocks * dim, ensemble_size), persistent=False)
+            self.register_buffer(
+                "position", sinusoidal_table(blocks * dim, ensemble_size), persistent=False
+            )
         else:
             self.position = None
         self.block = nn.Parameter(torch.zeros(blocks, ensemble_size)) if block_embedding else None
@@ -158,14 +164,19 @@ class AttentionGain(UpdateRule):
         """Ensembles are predicted member by member: :class:`~filterkit.SamplePrediction`."""
         return SamplePrediction()
 
-    def initial_belief(self, initial: Gaussian, *, generator: torch.Generator | None = None) -> Ensemble:
+    def initial_belief(
+        self, initial: Gaussian, *, generator: torch.Generator | None = None
+    ) -> Ensemble:
         """An ensemble of E draws [B, E, d] from the Gaussian ``initial``."""
         return initial.to_ensemble(self.ensemble_size, generator=generator)
 
     # -- building blocks -------------------------------------------------------------------------
 
     def stack_blocks(
-        self, members: Tensor, observations: Mapping[str, Tensor], masks: Mapping[str, Tensor] | None
+        self,
+        members: Tensor,
+        observations: Mapping[str, Tensor],
+        masks: Mapping[str, Tensor] | None,
     ) -> tuple[Tensor, Tensor]:
         """Values [B, M+1, E, d] (state first) and block availability [B, M+1] bool.
 
@@ -174,7 +185,9 @@ class AttentionGain(UpdateRule):
         """
         batch, count, dim = members.shape
         if count != self.ensemble_size or dim != self.dim:
-            raise ValueError(f"prior: expected members [B, {self.ensemble_size}, {self.dim}], got {list(members.shape)}")
+            raise ValueError(
+                f"prior: expected members [B, {self.ensemble_size}, {self.dim}], got {list(members.shape)}"
+            )
         masks = masks or {}
         zeros = members.new_zeros(())
         values, available = [members], [torch.ones(batch, dtype=torch.bool, device=members.device)]
@@ -186,18 +199,29 @@ class AttentionGain(UpdateRule):
             obs = observations[name]
             if obs.dim() == 2:
                 obs = obs.unsqueeze(1)
-            if obs.dim() != 3 or obs.shape[0] != batch or obs.shape[-1] != dim or obs.shape[1] not in (1, count):
+            if (
+                obs.dim() != 3
+                or obs.shape[0] != batch
+                or obs.shape[-1] != dim
+                or obs.shape[1] not in (1, count)
+            ):
                 raise ValueError(
                     f"observations[{name!r}]: expected [B, E, d] = [{batch}, {count}, {dim}] or [B, d], got {list(obs.shape)}"
                 )
             obs = obs.expand(batch, count, dim)
             mask = masks.get(name)
-            mask = torch.ones(batch, dtype=torch.bool, device=members.device) if mask is None else mask.reshape(batch)
+            mask = (
+                torch.ones(batch, dtype=torch.bool, device=members.device)
+                if mask is None
+                else mask.reshape(batch)
+            )
             values.append(torch.where(mask.reshape(batch, 1, 1), obs, zeros))
             available.append(mask)
         for name in observations:
             if name not in self.modalities:
-                raise ValueError(f"observations: expected modalities among {list(self.modalities)}, got {name!r}")
+                raise ValueError(
+                    f"observations: expected modalities among {list(self.modalities)}, got {name!r}"
+                )
         return torch.stack(values, dim=1), torch.stack(available, dim=1)
 
     def _positions(self, dtype: torch.dtype) -> tuple[Tensor | None, Tensor | None]:
@@ -211,7 +235,9 @@ class AttentionGain(UpdateRule):
 
     def queries_and_keys(self, values: Tensor) -> tuple[Tensor, Tensor]:
         """Queries [d, E] and keys [B, M+1, d, E] from the values [B, M+1, E, d]."""
-        tokens = values.transpose(-1, -2)  # [B, K, d, E]: one token per index, a vector over members
+        tokens = values.transpose(
+            -1, -2
+        )  # [B, K, d, E]: one token per index, a vector over members
         keys = tokens - tokens.mean(dim=-1, keepdim=True)
         if self.keys == "sorted":
             keys = keys.sort(dim=-1).values
@@ -288,7 +314,9 @@ class AttentionGain(UpdateRule):
         diagnostics = {"attention": compact, "attention_accumulated": compact.mean(dim=1)}
         if self.return_map:
             batch, dim, blocks = compact.shape
-            diagnostics["attention_map"] = self.full_map(weights) if full is None else full.reshape(batch, dim, blocks * dim)
+            diagnostics["attention_map"] = (
+                self.full_map(weights) if full is None else full.reshape(batch, dim, blocks * dim)
+            )
         return posterior, diagnostics
 
     def forward(
@@ -313,7 +341,9 @@ class AttentionGain(UpdateRule):
 
     def update_one(self, *args, **kwargs):  # pragma: no cover - the gain fuses jointly
         """Not available: the attention fuses all modalities jointly (call the gain instead)."""
-        raise NotImplementedError("AttentionGain fuses every modality in one attention; call it, not update_one")
+        raise NotImplementedError(
+            "AttentionGain fuses every modality in one attention; call it, not update_one"
+        )
 
     def extra_repr(self) -> str:
         """The sizes and options shown by ``repr``."""

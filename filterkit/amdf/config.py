@@ -62,7 +62,9 @@ def _tuples(value: Any) -> Any:
 def _merged(name: str, given: Mapping[str, Any], defaults: Mapping[str, Any]) -> dict[str, Any]:
     unknown = set(given) - set(defaults)
     if unknown:
-        raise ValueError(f"{name}: unknown options {sorted(unknown)}; expected some of {sorted(defaults)}")
+        raise ValueError(
+            f"{name}: unknown options {sorted(unknown)}; expected some of {sorted(defaults)}"
+        )
     return {**defaults, **_tuples(dict(given))}
 
 
@@ -114,31 +116,51 @@ class AlphaMDFConfig:
 
     def __post_init__(self) -> None:
         check_positive_int("state_dim", self.state_dim)
-        if isinstance(self.action_dim, bool) or not isinstance(self.action_dim, int) or self.action_dim < 0:
+        if (
+            isinstance(self.action_dim, bool)
+            or not isinstance(self.action_dim, int)
+            or self.action_dim < 0
+        ):
             raise ValueError(f"action_dim: expected an integer >= 0, got {self.action_dim!r}")
         if not isinstance(self.modalities, Mapping) or not self.modalities:
-            raise ValueError(f"modalities: expected a non-empty {{name: dim or [C, H, W]}}, got {self.modalities!r}")
+            raise ValueError(
+                f"modalities: expected a non-empty {{name: dim or [C, H, W]}}, got {self.modalities!r}"
+            )
         modalities: dict[str, Any] = {}
         for name, spec in self.modalities.items():
             if not isinstance(name, str) or not name or name == "state":
-                raise ValueError(f"modalities: expected non-empty names other than 'state', got {name!r}")
+                raise ValueError(
+                    f"modalities: expected non-empty names other than 'state', got {name!r}"
+                )
             if isinstance(spec, int) and not isinstance(spec, bool):
                 modalities[name] = check_positive_int(f"modalities[{name!r}]", spec)
             elif isinstance(spec, (list, tuple)) and len(spec) == 3:
-                modalities[name] = tuple(check_positive_int(f"modalities[{name!r}]", s) for s in spec)
+                modalities[name] = tuple(
+                    check_positive_int(f"modalities[{name!r}]", s) for s in spec
+                )
             else:
-                raise ValueError(f"modalities[{name!r}]: expected a vector size or [C, H, W], got {spec!r}")
+                raise ValueError(
+                    f"modalities[{name!r}]: expected a vector size or [C, H, W], got {spec!r}"
+                )
         object.__setattr__(self, "modalities", modalities)
         for name in ("latent_dim", "window", "image_features"):
             check_positive_int(name, getattr(self, name))
         check_positive_int("ensemble_size", self.ensemble_size)
         if self.ensemble_size < 2:
-            raise ValueError(f"ensemble_size: expected at least 2 members, got {self.ensemble_size}")
+            raise ValueError(
+                f"ensemble_size: expected at least 2 members, got {self.ensemble_size}"
+            )
         if self.stochastic is not None:
             check_choice("stochastic", self.stochastic, ("flipout", "dropout"))
         check_choice("image_encoder", self.image_encoder, IMAGE_ENCODERS)
         check_choice("gain", self.gain, GAINS)
-        for name in ("encoder_hidden", "image_head_hidden", "decoder_stem", "decoder_hidden", "auxiliary_hidden"):
+        for name in (
+            "encoder_hidden",
+            "image_head_hidden",
+            "decoder_stem",
+            "decoder_hidden",
+            "auxiliary_hidden",
+        ):
             value = tuple(getattr(self, name))
             for size in value:
                 check_positive_int(name, size)
@@ -151,7 +173,9 @@ class AlphaMDFConfig:
         object.__setattr__(self, "attention", attention)
         object.__setattr__(self, "enkf", _merged("enkf", self.enkf, _ENKF_DEFAULTS))
         if not 0.0 <= self.modality_dropout < 1.0:
-            raise ValueError(f"modality_dropout: expected a probability in [0, 1), got {self.modality_dropout!r}")
+            raise ValueError(
+                f"modality_dropout: expected a probability in [0, 1), got {self.modality_dropout!r}"
+            )
         if not self.init_noise_std >= 0.0:
             raise ValueError(f"init_noise_std: expected a number >= 0, got {self.init_noise_std!r}")
 
@@ -160,7 +184,7 @@ class AlphaMDFConfig:
         """Names of the image modalities (those given as [C, H, W])."""
         return tuple(k for k, v in self.modalities.items() if isinstance(v, tuple))
 
-    def with_options(self, **changes: Any) -> "AlphaMDFConfig":
+    def with_options(self, **changes: Any) -> AlphaMDFConfig:
         """A copy with ``changes``; dict options (``attention``, ``process``, ``enkf``) are merged."""
         for key in ("attention", "process", "enkf"):
             if key in changes:
@@ -168,7 +192,9 @@ class AlphaMDFConfig:
         return replace(self, **changes)
 
     @classmethod
-    def paper(cls, state_dim: int, modalities: Mapping[str, Any], action_dim: int = 0, **overrides: Any) -> "AlphaMDFConfig":
+    def paper(
+        cls, state_dim: int, modalities: Mapping[str, Any], action_dim: int = 0, **overrides: Any
+    ) -> AlphaMDFConfig:
         """The paper's sizes: d_x 256, E 32, N 3, encoders 128-256-512-d_x, 3 attention layers of 8 heads."""
         options: dict[str, Any] = dict(
             latent_dim=256,
@@ -178,30 +204,46 @@ class AlphaMDFConfig:
             image_encoder="resnet18",
             image_features=2048,
             image_head_hidden=(512,),
-            process={"embed_hidden": (256, 256, 256), "heads": 8, "layers": 3, "feedforward": 1024, "head_hidden": (256, 256)},
+            process={
+                "embed_hidden": (256, 256, 256),
+                "heads": 8,
+                "layers": 3,
+                "feedforward": 1024,
+                "head_hidden": (256, 256),
+            },
             decoder_stem=(256,),
             decoder_hidden=(128, 32),
             auxiliary_hidden=(32, 128, 256),
         )
         options.update(overrides)
-        return cls(state_dim=state_dim, modalities=dict(modalities), action_dim=action_dim, **options)
+        return cls(
+            state_dim=state_dim, modalities=dict(modalities), action_dim=action_dim, **options
+        )
 
     @classmethod
-    def cpu(cls, state_dim: int, modalities: Mapping[str, Any], action_dim: int = 0, **overrides: Any) -> "AlphaMDFConfig":
+    def cpu(
+        cls, state_dim: int, modalities: Mapping[str, Any], action_dim: int = 0, **overrides: Any
+    ) -> AlphaMDFConfig:
         """A small configuration: d_x 32, E 16, N 3, one attention layer of 2 heads (the defaults)."""
-        return cls(state_dim=state_dim, modalities=dict(modalities), action_dim=action_dim, **overrides)
+        return cls(
+            state_dim=state_dim, modalities=dict(modalities), action_dim=action_dim, **overrides
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-serialisable dict of every option (image shapes as lists)."""
         data = asdict(self)
-        data["modalities"] = {k: list(v) if isinstance(v, tuple) else v for k, v in self.modalities.items()}
+        data["modalities"] = {
+            k: list(v) if isinstance(v, tuple) else v for k, v in self.modalities.items()
+        }
         return data
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "AlphaMDFConfig":
+    def from_dict(cls, data: Mapping[str, Any]) -> AlphaMDFConfig:
         """The config from :meth:`to_dict`'s output; unknown keys raise ValueError."""
         known = {f.name for f in fields(cls)}
         unknown = set(data) - known
         if unknown:
-            raise ValueError(f"AlphaMDFConfig: unknown options {sorted(unknown)}; expected some of {sorted(known)}")
+            raise ValueError(
+                f"AlphaMDFConfig: unknown options {sorted(unknown)}; expected some of {sorted(known)}"
+            )
         return cls(**_tuples(dict(data)))

@@ -31,8 +31,12 @@ def plot_attention(
     ``masks`` (default ``result.masks``) say so.
     """
     if "attention_accumulated" not in result.diagnostics:
-        raise ValueError("result: expected diagnostics['attention_accumulated'] (a run with the attention gain)")
-    shares = result.diagnostics["attention_accumulated"][sequence].detach().cpu().float()  # [T, M+1]
+        raise ValueError(
+            "result: expected diagnostics['attention_accumulated'] (a run with the attention gain)"
+        )
+    shares = (
+        result.diagnostics["attention_accumulated"][sequence].detach().cpu().float()
+    )  # [T, M+1]
     if shares.shape[-1] != len(blocks):
         raise ValueError(f"blocks: expected {shares.shape[-1]} names, got {list(blocks)}")
     steps = shares.shape[0]
@@ -45,7 +49,15 @@ def plot_attention(
         if name in masks:
             hidden = (~masks[name][sequence]).cpu()
             for t in hidden.nonzero().flatten().tolist():
-                ax.axvspan(t * dt - 0.5 * dt, t * dt + 0.5 * dt, ymin=0, ymax=0.03, color=f"C{row + 1}", alpha=0.6, lw=0)
+                ax.axvspan(
+                    t * dt - 0.5 * dt,
+                    t * dt + 0.5 * dt,
+                    ymin=0,
+                    ymax=0.03,
+                    color=f"C{row + 1}",
+                    alpha=0.6,
+                    lw=0,
+                )
     ax.set_ylim(0, 1)
     ax.set_xlim(time[0], time[-1] if steps > 1 else time[0] + dt)
     ax.set_ylabel("accumulated attention")
@@ -76,17 +88,37 @@ def plot_decoded(
     time = torch.arange(mean.shape[0]) * dt
     fig, axes = new_figure(dim, 1, sharex=True)
     members = None if result.members is None else result.members[sequence].detach().cpu().float()
-    std = result.covariances[sequence].detach().cpu().float().diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt()
+    std = (
+        result.covariances[sequence]
+        .detach()
+        .cpu()
+        .float()
+        .diagonal(dim1=-2, dim2=-1)
+        .clamp_min(0)
+        .sqrt()
+    )
     for d in range(dim):
         ax = axes[d, 0]
         if truth is not None:
-            ax.plot(time, truth[sequence, :, d].detach().cpu(), color="black", lw=1.5, label="truth")
+            ax.plot(
+                time, truth[sequence, :, d].detach().cpu(), color="black", lw=1.5, label="truth"
+            )
         (line,) = ax.plot(time, mean[:, d], lw=1.2, label="decoded mean")
         if members is not None:
             low = members[:, :, d].quantile(0.05, dim=1)
             high = members[:, :, d].quantile(0.95, dim=1)
-            ax.fill_between(time, low, high, color=line.get_color(), alpha=0.25, lw=0, label="members 5-95 %")
-        ax.fill_between(time, mean[:, d] - 2 * std[:, d], mean[:, d] + 2 * std[:, d], color=line.get_color(), alpha=0.1, lw=0, label="±2σ")
+            ax.fill_between(
+                time, low, high, color=line.get_color(), alpha=0.25, lw=0, label="members 5-95 %"
+            )
+        ax.fill_between(
+            time,
+            mean[:, d] - 2 * std[:, d],
+            mean[:, d] + 2 * std[:, d],
+            color=line.get_color(),
+            alpha=0.1,
+            lw=0,
+            label="±2σ",
+        )
         ax.set_ylabel(state_names[d] if state_names else f"x[{d}]")
     axes[-1, 0].set_xlabel("time [s]" if dt != 1.0 else "step")
     axes[0, 0].legend(loc="upper right", fontsize="small", ncol=4)

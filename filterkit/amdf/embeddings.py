@@ -10,7 +10,9 @@ from torch import Tensor
 from .._checks import check_positive_int
 
 
-def sinusoidal_table(positions: int, dim: int, *, dtype: torch.dtype | None = None, device=None) -> Tensor:
+def sinusoidal_table(
+    positions: int, dim: int, *, dtype: torch.dtype | None = None, device=None
+) -> Tensor:
     """Table [positions, dim]: even columns ``sin(p / 10000^(2k/dim))``, odd columns the cosines.
 
     An odd ``dim`` keeps the sine of the last frequency only.

@@ -52,8 +52,13 @@ class LatentEnsembleEncoder(nn.Module):
 
     @classmethod
     def for_vectors(
-        cls, input_dim: int, latent_dim: int, *, hidden: Sequence[int] = (128, 256, 512), stochastic: str | None = "flipout"
-    ) -> "LatentEnsembleEncoder":
+        cls,
+        input_dim: int,
+        latent_dim: int,
+        *,
+        hidden: Sequence[int] = (128, 256, 512),
+        stochastic: str | None = "flipout",
+    ) -> LatentEnsembleEncoder:
         """α-MDF's low-dimensional encoder: stochastic ``input_dim -> hidden -> latent_dim``."""
         return cls(mlp((input_dim, *hidden, latent_dim), stochastic=stochastic))
 
@@ -67,16 +72,21 @@ class LatentEnsembleEncoder(nn.Module):
         features: int = 256,
         hidden: Sequence[int] = (64,),
         stochastic: str | None = "flipout",
-    ) -> "LatentEnsembleEncoder":
+    ) -> LatentEnsembleEncoder:
         """An image encoder: :func:`image_trunk`, then stochastic ``features -> hidden -> latent_dim``."""
-        return cls(mlp((features, *hidden, latent_dim), stochastic=stochastic), image_trunk(kind, shape, features))
+        return cls(
+            mlp((features, *hidden, latent_dim), stochastic=stochastic),
+            image_trunk(kind, shape, features),
+        )
 
     def forward(self, raw: Tensor, size: int) -> Tensor:
         """Latent observation ensemble [N, size, d] from raw observations [N, ...] (each row drawn ``size`` times)."""
         rows = raw.shape[0]
         features = raw if self.trunk is None else self.trunk(raw)
         if features.dim() != 2:
-            raise ValueError(f"raw: expected vectors [N, D] (or an image trunk), got features of shape {list(features.shape)}")
+            raise ValueError(
+                f"raw: expected vectors [N, D] (or an image trunk), got features of shape {list(features.shape)}"
+            )
         out = repeated_rows(self.head, features, size)
         return out.reshape(rows, size, out.shape[-1])
 
@@ -84,11 +94,15 @@ class LatentEnsembleEncoder(nn.Module):
 class GaussianEncoder(nn.Module):
     """Features [N, F] -> (mean [N, d], variances [N, d]) with ``variances >= min_std^2``."""
 
-    def __init__(self, feature_dim: int, latent_dim: int, *, min_std: float = 1e-3, init_std: float = 0.1) -> None:
+    def __init__(
+        self, feature_dim: int, latent_dim: int, *, min_std: float = 1e-3, init_std: float = 0.1
+    ) -> None:
         super().__init__()
         self.latent_dim = check_positive_int("latent_dim", latent_dim)
         if not 0 < min_std < init_std:
-            raise ValueError(f"min_std, init_std: expected 0 < min_std < init_std, got {min_std!r}, {init_std!r}")
+            raise ValueError(
+                f"min_std, init_std: expected 0 < min_std < init_std, got {min_std!r}, {init_std!r}"
+            )
         self.min_std = float(min_std)
         self.mean = nn.Linear(check_positive_int("feature_dim", feature_dim), latent_dim)
         self.std = nn.Linear(feature_dim, latent_dim)
@@ -102,7 +116,9 @@ class GaussianEncoder(nn.Module):
         return self.mean(features), std.square()
 
 
-def feature_extractor(spec, *, hidden: Sequence[int], kind: str, image_features: int) -> tuple[nn.Module, int]:
+def feature_extractor(
+    spec, *, hidden: Sequence[int], kind: str, image_features: int
+) -> tuple[nn.Module, int]:
     """Deterministic per-modality features for the fusion baselines: (module, feature width).
 
     ``spec`` is a vector size (an MLP with ``hidden`` widths) or [C, H, W] (an image trunk).

@@ -83,7 +83,12 @@ class LatentEnKFGain(UpdateRule):
         self.noise = nn.ModuleDict(
             {
                 name: NoiseModel(
-                    dim, kind="heteroscedastic", input_dim=dim, hidden=noise_hidden, min_std=min_std, init_std=init_std
+                    dim,
+                    kind="heteroscedastic",
+                    input_dim=dim,
+                    hidden=noise_hidden,
+                    min_std=min_std,
+                    init_std=init_std,
                 )
                 for name in self.modalities
             }
@@ -95,16 +100,22 @@ class LatentEnKFGain(UpdateRule):
         """Ensembles are predicted member by member: :class:`~filterkit.SamplePrediction`."""
         return SamplePrediction()
 
-    def initial_belief(self, initial: Gaussian, *, generator: torch.Generator | None = None) -> Ensemble:
+    def initial_belief(
+        self, initial: Gaussian, *, generator: torch.Generator | None = None
+    ) -> Ensemble:
         """Not available: the latent filter builds its own initial ensembles."""
-        raise NotImplementedError("LatentEnKFGain works inside a latent filter, which starts its own ensembles")
+        raise NotImplementedError(
+            "LatentEnKFGain works inside a latent filter, which starts its own ensembles"
+        )
 
     def variances(self, name: str, observed: Tensor, noise: Tensor | None) -> Tensor:
         """diag R [B, d]: ``noise`` if given (variances or a matrix), else the learned model's."""
         if noise is not None:
             return torch.diagonal(noise, dim1=-2, dim2=-1) if noise.dim() == 3 else noise
         if name not in self.noise:
-            raise ValueError(f"noises[{name!r}]: this gain has no learned R for {name!r}; pass its variances")
+            raise ValueError(
+                f"noises[{name!r}]: this gain has no learned R for {name!r}; pass its variances"
+            )
         return torch.diagonal(self.noise[name](observed.mean(dim=1)), dim1=-2, dim2=-1)
 
     def forward(
@@ -129,14 +140,20 @@ class LatentEnKFGain(UpdateRule):
         diagnostics: dict[str, Tensor] = {}
         for name in observations:
             if name not in self.modalities:
-                raise ValueError(f"observations: expected modalities among {list(self.modalities)}, got {name!r}")
+                raise ValueError(
+                    f"observations: expected modalities among {list(self.modalities)}, got {name!r}"
+                )
         for name in self.modalities:
             if name not in observations:
                 continue
             obs = observations[name]
             obs = obs.unsqueeze(1) if obs.dim() == 2 else obs
             mask = masks.get(name)
-            mask = torch.ones(batch, dtype=torch.bool, device=members.device) if mask is None else mask.reshape(batch)
+            mask = (
+                torch.ones(batch, dtype=torch.bool, device=members.device)
+                if mask is None
+                else mask.reshape(batch)
+            )
             keep = mask.reshape(batch, 1, 1)
             obs = torch.where(keep, obs, torch.zeros((), dtype=obs.dtype, device=obs.device))
             variances = self.variances(name, obs, noises.get(name))
@@ -147,6 +164,8 @@ class LatentEnKFGain(UpdateRule):
             diagnostics[f"gain_diagonal/{name}"] = shown
         return UpdateOutput(Ensemble(members), None, diagnostics)
 
-    def update_one(self, *args, **kwargs):  # pragma: no cover - forward handles ensembles of observations
+    def update_one(
+        self, *args, **kwargs
+    ):  # pragma: no cover - forward handles ensembles of observations
         """Not available: :meth:`forward` fuses ensembles of observations."""
         raise NotImplementedError("LatentEnKFGain fuses latent observation ensembles in forward")

@@ -80,20 +80,30 @@ class AlphaMDF(LatentEnsembleFilter):
         if gain is not None:
             config = config.with_options(gain=check_choice("gain", gain, GAINS))
         super().__init__(config, process_model=process_model, decoder=decoder, auxiliary=auxiliary)
-        built = make_latent_encoders(config) if encoders is None or set(encoders) != set(config.modalities) else {}
+        built = (
+            make_latent_encoders(config)
+            if encoders is None or set(encoders) != set(config.modalities)
+            else {}
+        )
         given = dict(encoders or {})
         for key in given:
             if key not in config.modalities:
-                raise ValueError(f"encoders: expected modalities among {list(config.modalities)}, got {key!r}")
+                raise ValueError(
+                    f"encoders: expected modalities among {list(config.modalities)}, got {key!r}"
+                )
         self.encoders = nn.ModuleDict({m: given.get(m, built.get(m)) for m in self.modalities})
         self.custom_encoders = sorted(given)
         if config.gain == "attention":
-            self.gain = AttentionGain(config.latent_dim, config.ensemble_size, self.modalities, **config.attention)
+            self.gain = AttentionGain(
+                config.latent_dim, config.ensemble_size, self.modalities, **config.attention
+            )
         else:
             self.gain = LatentEnKFGain(config.latent_dim, self.modalities, **config.enkf)
         self.name = name or default_name(config)
 
-    def encode(self, observations: Mapping[str, Tensor], masks: Mapping[str, Tensor], *, generator=None) -> Encoded:
+    def encode(
+        self, observations: Mapping[str, Tensor], masks: Mapping[str, Tensor], *, generator=None
+    ) -> Encoded:
         """Latent observation ensembles {m: [B, T, E, d_x]}: each encoder sampled E times per step."""
         latents = {}
         for name in self.modalities:
@@ -101,7 +111,9 @@ class AlphaMDF(LatentEnsembleFilter):
                 continue
             raw = observations[name]
             batch, steps = raw.shape[:2]
-            out = self.encoders[name](raw.reshape(batch * steps, *raw.shape[2:]), self.ensemble_size)
+            out = self.encoders[name](
+                raw.reshape(batch * steps, *raw.shape[2:]), self.ensemble_size
+            )
             latents[name] = out.reshape(batch, steps, self.ensemble_size, -1)
         masks = {m: masks[m] for m in latents}
         return Encoded(observations=latents, masks=masks, latents=latents, latent_masks=masks)
@@ -109,7 +121,11 @@ class AlphaMDF(LatentEnsembleFilter):
     def config(self) -> dict:
         """``{"name", "config", "custom_encoders"}``; :func:`filterkit.amdf.build` rebuilds from it
         (custom encoders must be passed again)."""
-        return {"name": self.name, "config": self.cfg.to_dict(), "custom_encoders": list(self.custom_encoders)}
+        return {
+            "name": self.name,
+            "config": self.cfg.to_dict(),
+            "custom_encoders": list(self.custom_encoders),
+        }
 
 
 def default_name(config: AlphaMDFConfig) -> str:

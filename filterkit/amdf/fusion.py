@@ -66,7 +66,10 @@ class FusionEnKF(LatentEnsembleFilter):
         widths = {}
         for name, spec in config.modalities.items():
             module, width = feature_extractor(
-                spec, hidden=config.encoder_hidden, kind=config.image_encoder, image_features=config.image_features
+                spec,
+                hidden=config.encoder_hidden,
+                kind=config.image_encoder,
+                image_features=config.image_features,
             )
             self.features[name] = module
             widths[name] = width
@@ -74,13 +77,19 @@ class FusionEnKF(LatentEnsembleFilter):
         if fusion == "feature":
             self.heads = nn.ModuleDict({FUSED: GaussianEncoder(total, d, **bounds)})
         else:
-            self.heads = nn.ModuleDict({name: GaussianEncoder(widths[name], d, **bounds) for name in self.modalities})
+            self.heads = nn.ModuleDict(
+                {name: GaussianEncoder(widths[name], d, **bounds) for name in self.modalities}
+            )
         self.beta = nn.Linear(total, len(self.modalities) * d) if fusion == "crossmodal" else None
         self.gain = LatentEnKFGain(d, (FUSED,), learned_noise=False)
         self.name = f"{fusion}-fusion"
-        self.encoder_prefixes = ("features", "heads") + (("beta",) if fusion == "crossmodal" else ())
+        self.encoder_prefixes = ("features", "heads") + (
+            ("beta",) if fusion == "crossmodal" else ()
+        )
 
-    def fuse(self, features: dict[str, Tensor], masks: dict[str, Tensor]) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+    def fuse(
+        self, features: dict[str, Tensor], masks: dict[str, Tensor]
+    ) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
         """Rows of features {m: [R, F_m]} and masks {m: [R]} -> fused (mu [R, d], v [R, d]) and the
         per-modality means {m: [R, d]} for the encoder loss."""
         names = [m for m in self.modalities if m in features]
@@ -89,7 +98,10 @@ class FusionEnKF(LatentEnsembleFilter):
         anyone = available.any(-1, keepdim=True)
         gated = {m: features[m] * masks[m].unsqueeze(-1).to(features[m].dtype) for m in names}
         if self.fusion == "feature":
-            parts = [gated[m] if m in gated else self._zeros(m, rows, features[names[0]]) for m in self.modalities]
+            parts = [
+                gated[m] if m in gated else self._zeros(m, rows, features[names[0]])
+                for m in self.modalities
+            ]
             mean, var = self.heads[FUSED](torch.cat(parts, dim=-1))
             return mean, var, {FUSED: mean}
         stats = {m: self.heads[m](features[m]) for m in names}
@@ -102,7 +114,10 @@ class FusionEnKF(LatentEnsembleFilter):
             var = 1.0 / precision
             mean = var * (allowed.to(means.dtype) * means / variances).sum(1)
         else:
-            parts = [gated[m] if m in gated else self._zeros(m, rows, features[names[0]]) for m in self.modalities]
+            parts = [
+                gated[m] if m in gated else self._zeros(m, rows, features[names[0]])
+                for m in self.modalities
+            ]
             scores = self.beta(torch.cat(parts, dim=-1)).reshape(rows, len(self.modalities), -1)
             index = [self.modalities.index(m) for m in names]
             scores = scores[:, index].masked_fill(~allowed, float("-inf"))
@@ -119,7 +134,9 @@ class FusionEnKF(LatentEnsembleFilter):
             width = self.cfg.encoder_hidden[-1] if self.cfg.encoder_hidden else spec
         return like.new_zeros(rows, width)
 
-    def encode(self, observations: Mapping[str, Tensor], masks: Mapping[str, Tensor], *, generator=None) -> Encoded:
+    def encode(
+        self, observations: Mapping[str, Tensor], masks: Mapping[str, Tensor], *, generator=None
+    ) -> Encoded:
         """One fused latent observation per step: ``observations`` {m: [B, T, ...]} and ``masks``
         {m: [B, T] bool} -> an ensemble of E draws [B, T, E, d] from the fused Gaussian (its
         variances [B, T, d] as the noise), under the modality name ``'fused'``.
@@ -127,7 +144,10 @@ class FusionEnKF(LatentEnsembleFilter):
         names = [m for m in self.modalities if m in observations]
         batch, steps = observations[names[0]].shape[:2]
         rows = batch * steps
-        features = {m: self.features[m](observations[m].reshape(rows, *observations[m].shape[2:])) for m in names}
+        features = {
+            m: self.features[m](observations[m].reshape(rows, *observations[m].shape[2:]))
+            for m in names
+        }
         flat_masks = {m: masks[m].reshape(rows) for m in names}
         mean, var, per_modality = self.fuse(features, flat_masks)
         d, count = self.cfg.latent_dim, self.ensemble_size
@@ -135,7 +155,9 @@ class FusionEnKF(LatentEnsembleFilter):
         samples = mean.unsqueeze(1) + var.sqrt().unsqueeze(1) * eps
         fused_mask = torch.stack([masks[m] for m in names], dim=-1).any(-1)
         latents = {k: v.reshape(batch, steps, 1, d) for k, v in per_modality.items()}
-        latent_masks = {FUSED: fused_mask} if self.fusion == "feature" else {m: masks[m] for m in names}
+        latent_masks = (
+            {FUSED: fused_mask} if self.fusion == "feature" else {m: masks[m] for m in names}
+        )
         return Encoded(
             observations={FUSED: samples.reshape(batch, steps, count, d)},
             masks={FUSED: fused_mask},

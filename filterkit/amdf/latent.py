@@ -102,10 +102,16 @@ class LatentEnsembleFilter(nn.Module):
                 f"got {process_model.state_dim} and {process_model.action_dim}"
             )
         if getattr(process_model, "window", config.window) < config.window:
-            raise ValueError(f"process_model: expected a window of at least {config.window}, got {process_model.window}")
+            raise ValueError(
+                f"process_model: expected a window of at least {config.window}, got {process_model.window}"
+            )
         self.process_model = process_model
         self.decoder = decoder or Decoder(
-            d, config.state_dim, hidden=config.decoder_hidden, stem=config.decoder_stem, stochastic=stochastic
+            d,
+            config.state_dim,
+            hidden=config.decoder_hidden,
+            stem=config.decoder_stem,
+            stochastic=stochastic,
         )
         self.auxiliary = auxiliary or AuxiliaryEncoder(
             config.state_dim, d, hidden=config.auxiliary_hidden, stochastic=stochastic
@@ -114,7 +120,11 @@ class LatentEnsembleFilter(nn.Module):
     # -- to be provided by subclasses ------------------------------------------------------------
 
     def encode(  # pragma: no cover - abstract
-        self, observations: Mapping[str, Tensor], masks: Mapping[str, Tensor], *, generator: torch.Generator | None
+        self,
+        observations: Mapping[str, Tensor],
+        masks: Mapping[str, Tensor],
+        *,
+        generator: torch.Generator | None,
     ) -> Encoded:
         """Sensor outputs for every step; ``observations`` {m: [B, T, ...]}, masked steps already zeroed."""
         raise NotImplementedError
@@ -135,7 +145,10 @@ class LatentEnsembleFilter(nn.Module):
     encoders: ``trainable=(*model.encoder_prefixes, "decoder")``, ``loss_options={"encoders_only": True}``)."""
 
     def prepare(
-        self, observations: Mapping[str, Tensor], masks: Mapping[str, Tensor] | None, actions: Tensor | None
+        self,
+        observations: Mapping[str, Tensor],
+        masks: Mapping[str, Tensor] | None,
+        actions: Tensor | None,
     ) -> tuple[dict[str, Tensor], dict[str, Tensor], int, int]:
         """Check the inputs once; zero masked steps. Returns (observations, full masks, B, T)."""
         if not isinstance(observations, Mapping) or not observations:
@@ -145,34 +158,54 @@ class LatentEnsembleFilter(nn.Module):
         clean, full = {}, {}
         for name, raw in observations.items():
             if name not in self.modalities:
-                raise ValueError(f"observations: expected modalities among {list(self.modalities)}, got {name!r}")
+                raise ValueError(
+                    f"observations: expected modalities among {list(self.modalities)}, got {name!r}"
+                )
             spec = self.cfg.modalities[name]
             expected = (spec,) if isinstance(spec, int) else tuple(spec)
-            if not isinstance(raw, Tensor) or raw.dim() != 2 + len(expected) or tuple(raw.shape[2:]) != expected:
+            if (
+                not isinstance(raw, Tensor)
+                or raw.dim() != 2 + len(expected)
+                or tuple(raw.shape[2:]) != expected
+            ):
                 got = list(raw.shape) if isinstance(raw, Tensor) else type(raw).__name__
-                raise ValueError(f"observations[{name!r}]: expected [B, T, {', '.join(map(str, expected))}], got {got}")
+                raise ValueError(
+                    f"observations[{name!r}]: expected [B, T, {', '.join(map(str, expected))}], got {got}"
+                )
             if shape is None:
                 shape = tuple(raw.shape[:2])
             elif tuple(raw.shape[:2]) != shape:
-                raise ValueError(f"observations[{name!r}]: expected batch and steps {list(shape)}, got {list(raw.shape[:2])}")
+                raise ValueError(
+                    f"observations[{name!r}]: expected batch and steps {list(shape)}, got {list(raw.shape[:2])}"
+                )
             mask = masks.get(name)
             if mask is None:
                 mask = torch.ones(shape, dtype=torch.bool, device=raw.device)
             elif mask.dtype != torch.bool or tuple(mask.shape) != shape:
-                raise ValueError(f"masks[{name!r}]: expected a bool tensor {list(shape)}, got {mask.dtype} {list(mask.shape)}")
+                raise ValueError(
+                    f"masks[{name!r}]: expected a bool tensor {list(shape)}, got {mask.dtype} {list(mask.shape)}"
+                )
             check_finite(f"observations[{name!r}]", raw, mask)
             keep = mask.reshape(shape + (1,) * (raw.dim() - 2))
-            clean[name] = torch.where(keep, raw, torch.zeros((), dtype=raw.dtype, device=raw.device))
+            clean[name] = torch.where(
+                keep, raw, torch.zeros((), dtype=raw.dtype, device=raw.device)
+            )
             full[name] = mask
         for name in masks:
             if name not in observations:
-                raise ValueError(f"masks: expected modalities among {list(observations)}, got {name!r}")
+                raise ValueError(
+                    f"masks: expected modalities among {list(observations)}, got {name!r}"
+                )
         if self.cfg.action_dim:
             if actions is None or tuple(actions.shape) != shape + (self.cfg.action_dim,):
                 got = None if actions is None else list(actions.shape)
-                raise ValueError(f"actions: expected [B, T, {self.cfg.action_dim}] = {list(shape) + [self.cfg.action_dim]}, got {got}")
+                raise ValueError(
+                    f"actions: expected [B, T, {self.cfg.action_dim}] = {list(shape) + [self.cfg.action_dim]}, got {got}"
+                )
         elif actions is not None:
-            raise ValueError(f"actions: this filter takes no action, expected None, got shape {list(actions.shape)}")
+            raise ValueError(
+                f"actions: this filter takes no action, expected None, got shape {list(actions.shape)}"
+            )
         return clean, full, shape[0], shape[1]
 
     def lift_states(self, states: Tensor, *, generator: torch.Generator | None) -> WindowedEnsemble:
@@ -180,7 +213,9 @@ class LatentEnsembleFilter(nn.Module):
         batch, length, dim = states.shape
         states = states.unsqueeze(2).expand(batch, length, self.ensemble_size, dim)
         if self.cfg.init_noise_std > 0:
-            states = states + self.cfg.init_noise_std * draw("normal", tuple(states.shape), states, generator)
+            states = states + self.cfg.init_noise_std * draw(
+                "normal", tuple(states.shape), states, generator
+            )
         return WindowedEnsemble(self.auxiliary(states))
 
     def encoder_window(self, encoded: Encoded) -> WindowedEnsemble:
@@ -191,7 +226,9 @@ class LatentEnsembleFilter(nn.Module):
             total = obs[:, 0] * mask if total is None else total + obs[:, 0] * mask
             count = mask if count is None else count + mask
         if bool((count == 0).any()):
-            raise ValueError("init='encoders': every sequence needs an observation at step 0; some have none")
+            raise ValueError(
+                "init='encoders': every sequence needs an observation at step 0; some have none"
+            )
         return WindowedEnsemble.repeat(total / count, self.cfg.window)
 
     def step(
@@ -205,7 +242,9 @@ class LatentEnsembleFilter(nn.Module):
         """One step: (prior [B, E, d], posterior [B, E, d], the gain's diagnostics)."""
         observations, masks, noises = inputs
         prior = self.process_model.predict(window, action)
-        out = self.gain(Ensemble(prior), observations, masks, None, generator=generator, noises=noises)
+        out = self.gain(
+            Ensemble(prior), observations, masks, None, generator=generator, noises=noises
+        )
         return prior, out.belief.members, out.diagnostics
 
     def forward(
@@ -242,16 +281,27 @@ class LatentEnsembleFilter(nn.Module):
             clean, full, batch, steps = self.prepare(observations, masks, actions)
             if init == "auxiliary":
                 if initial_states is None:
-                    raise ValueError("initial_states: init='auxiliary' lifts true states, expected [B, n, D_s], got None")
+                    raise ValueError(
+                        "initial_states: init='auxiliary' lifts true states, expected [B, n, D_s], got None"
+                    )
                 shape = tuple(initial_states.shape)
-                if len(shape) != 3 or shape[0] != batch or shape[-1] != self.cfg.state_dim or not 1 <= shape[1] <= self.cfg.window:
+                if (
+                    len(shape) != 3
+                    or shape[0] != batch
+                    or shape[-1] != self.cfg.state_dim
+                    or not 1 <= shape[1] <= self.cfg.window
+                ):
                     raise ValueError(
                         f"initial_states: expected [B, n, {self.cfg.state_dim}] with B={batch}, 1 <= n <= {self.cfg.window}, "
                         f"got {list(initial_states.shape)}"
                     )
             start = time.perf_counter()
             encoded = self.encode(clean, full, generator=generator)
-            window = self.lift_states(initial_states, generator=generator) if init == "auxiliary" else self.encoder_window(encoded)
+            window = (
+                self.lift_states(initial_states, generator=generator)
+                if init == "auxiliary"
+                else self.encoder_window(encoded)
+            )
             posteriors, diagnostics = [], {}
             for t in range(steps):
                 action = None if actions is None else actions[:, t]
@@ -294,7 +344,11 @@ class LatentEnsembleFilter(nn.Module):
         dropped = draw("uniform", (batch, 1, count), like, generator) < probability
         keep = available & ~dropped
         emptied = ~keep.any(-1, keepdim=True) & available.any(-1, keepdim=True)
-        scores = draw("uniform", (batch, 1, count), like, generator).expand_as(available).masked_fill(~available, -1.0)
+        scores = (
+            draw("uniform", (batch, 1, count), like, generator)
+            .expand_as(available)
+            .masked_fill(~available, -1.0)
+        )
         chosen = torch.nn.functional.one_hot(scores.argmax(-1), count).bool()
         keep = keep | (emptied & chosen)
         return {m: keep[..., i] for i, m in enumerate(names)}
@@ -307,7 +361,9 @@ class LatentEnsembleFilter(nn.Module):
         """``sum_m ||D(s^m(y^m)) - x||^2`` over the available steps."""
         total = truth.new_zeros(())
         for name, latent in encoded.latents.items():
-            total = total + _masked_mean(self.decoded_error(latent, truth), encoded.latent_masks[name])
+            total = total + _masked_mean(
+                self.decoded_error(latent, truth), encoded.latent_masks[name]
+            )
         return total
 
     def training_loss(
@@ -332,26 +388,40 @@ class LatentEnsembleFilter(nn.Module):
         with sampling_generator(self, generator):
             window, length = self.cfg.window, batch.steps
             if length < window + 2:
-                raise ValueError(f"batch: expected windows of at least N + 2 = {window + 2} steps, got {length}")
+                raise ValueError(
+                    f"batch: expected windows of at least N + 2 = {window + 2} steps, got {length}"
+                )
             states = batch.states
             rows = torch.arange(batch.batch_size, device=states.device).unsqueeze(1)
             like = torch.empty((), device=states.device)
             choices = length - window - 1  # t in N .. W - 2
             uniform = draw("uniform", (batch.batch_size,), like, generator)
             start = window + (uniform * choices).long().clamp_max(choices - 1)
-            times = start.unsqueeze(1) + torch.arange(-window, 2, device=states.device)  # [B, N + 2]
+            times = start.unsqueeze(1) + torch.arange(
+                -window, 2, device=states.device
+            )  # [B, N + 2]
             picked = states[rows, times]
             truth = picked[:, window:]
             steps = times[:, window:]
             observations = {m: obs[rows, steps] for m, obs in batch.observations.items()}
             masks = {m: batch.masks[m][rows, steps] for m in batch.observations}
-            actions = None if batch.actions is None or not self.cfg.action_dim else batch.actions[rows, steps]
+            actions = (
+                None
+                if batch.actions is None or not self.cfg.action_dim
+                else batch.actions[rows, steps]
+            )
             clean, full, _, _ = self.prepare(observations, masks, actions)
-            probability = self.cfg.modality_dropout if modality_dropout is None else modality_dropout
+            probability = (
+                self.cfg.modality_dropout if modality_dropout is None else modality_dropout
+            )
             full = self.drop_modalities(full, probability, generator)
             for name in clean:
                 keep = full[name].reshape(full[name].shape + (1,) * (clean[name].dim() - 2))
-                clean[name] = torch.where(keep, clean[name], torch.zeros((), dtype=clean[name].dtype, device=states.device))
+                clean[name] = torch.where(
+                    keep,
+                    clean[name],
+                    torch.zeros((), dtype=clean[name].dtype, device=states.device),
+                )
             encoded = self.encode(clean, full, generator=generator)
             loss = self.encoder_loss(encoded, truth)
             if encoders_only:
@@ -361,6 +431,9 @@ class LatentEnsembleFilter(nn.Module):
                 action = None if actions is None else actions[:, s]
                 prior, posterior, _ = self.step(belief, action, encoded.at(s), generator=generator)
                 both = torch.stack([prior, posterior], dim=1)  # [B, 2, E, d]
-                loss = loss + self.decoded_error(both, truth[:, s : s + 1].expand(-1, 2, -1)).mean(0).sum()
+                loss = (
+                    loss
+                    + self.decoded_error(both, truth[:, s : s + 1].expand(-1, 2, -1)).mean(0).sum()
+                )
                 belief = belief.push(posterior)
             return loss

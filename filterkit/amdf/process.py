@@ -30,8 +30,20 @@ from .window import WindowedEnsemble
 PROCESS_PRESETS: dict[str, dict] = {
     # The paper's table: 3x stochastic(256, ReLU), positions, 3x self-attention(256, 8 heads),
     # 2x stochastic(256), stochastic(d_x).
-    "paper": {"embed_hidden": (256, 256, 256), "heads": 8, "layers": 3, "head_hidden": (256, 256), "feedforward": 1024},
-    "cpu": {"embed_hidden": (32,), "heads": 2, "layers": 1, "head_hidden": (32,), "feedforward": 64},
+    "paper": {
+        "embed_hidden": (256, 256, 256),
+        "heads": 8,
+        "layers": 3,
+        "head_hidden": (256, 256),
+        "feedforward": 1024,
+    },
+    "cpu": {
+        "embed_hidden": (32,),
+        "heads": 2,
+        "layers": 1,
+        "head_hidden": (32,),
+        "feedforward": 64,
+    },
 }
 
 
@@ -87,7 +99,9 @@ class TransformerProcessModel(ProcessModel):
         self.window = check_positive_int("window", window)
         embed_hidden = tuple(embed_hidden)
         if not embed_hidden:
-            raise ValueError("embed_hidden: expected at least one width (the last is the transformer width), got ()")
+            raise ValueError(
+                "embed_hidden: expected at least one width (the last is the transformer width), got ()"
+            )
         self.width = width = embed_hidden[-1]
         check_positive_int("heads", heads)
         if width % heads:
@@ -95,9 +109,19 @@ class TransformerProcessModel(ProcessModel):
         if not noise_std > 0:
             raise ValueError(f"noise_std: expected a positive number, got {noise_std!r}")
         self.residual = bool(residual)
-        self.state_embed = mlp((latent_dim, *embed_hidden), activation=activation, stochastic=stochastic, final_activation=True)
+        self.state_embed = mlp(
+            (latent_dim, *embed_hidden),
+            activation=activation,
+            stochastic=stochastic,
+            final_activation=True,
+        )
         self.action_embed = (
-            mlp((action_dim, *embed_hidden), activation=activation, stochastic=stochastic, final_activation=True)
+            mlp(
+                (action_dim, *embed_hidden),
+                activation=activation,
+                stochastic=stochastic,
+                final_activation=True,
+            )
             if action_dim
             else None
         )
@@ -105,17 +129,26 @@ class TransformerProcessModel(ProcessModel):
         self.type_embedding = nn.Parameter(0.02 * torch.randn(2, width))
         self.layers = nn.ModuleList(
             nn.TransformerEncoderLayer(
-                width, heads, check_positive_int("feedforward", feedforward), dropout=0.0, activation=activation,
-                batch_first=True, norm_first=True,
+                width,
+                heads,
+                check_positive_int("feedforward", feedforward),
+                dropout=0.0,
+                activation=activation,
+                batch_first=True,
+                norm_first=True,
             )
             for _ in range(check_positive_int("layers", layers))
         )
         self.final_norm = nn.LayerNorm(width)
-        self.head = mlp((width, *head_hidden, latent_dim), activation=activation, stochastic=stochastic)
+        self.head = mlp(
+            (width, *head_hidden, latent_dim), activation=activation, stochastic=stochastic
+        )
         self.register_buffer("noise_std", torch.tensor(float(noise_std)), persistent=False)
 
     @classmethod
-    def preset(cls, name: str, latent_dim: int, action_dim: int = 0, *, window: int = 3, **overrides) -> "TransformerProcessModel":
+    def preset(
+        cls, name: str, latent_dim: int, action_dim: int = 0, *, window: int = 3, **overrides
+    ) -> TransformerProcessModel:
         """The 'paper' or 'cpu' sizes (see ``PROCESS_PRESETS``), with ``overrides`` on top."""
         if name not in PROCESS_PRESETS:
             raise ValueError(f"name: expected one of {sorted(PROCESS_PRESETS)}, got {name!r}")
@@ -125,16 +158,28 @@ class TransformerProcessModel(ProcessModel):
         """Rows of windows ``states`` [R, n, d] (oldest first), ``action`` [R, Da] -> next state [R, d]."""
         rows, length, dim = states.shape
         if dim != self.state_dim or not 1 <= length <= self.window:
-            raise ValueError(f"states: expected [R, n, {self.state_dim}] with 1 <= n <= {self.window}, got {list(states.shape)}")
-        tokens = self.state_embed(states) + self.time_position[:length].to(states.dtype) + self.type_embedding[0]
+            raise ValueError(
+                f"states: expected [R, n, {self.state_dim}] with 1 <= n <= {self.window}, got {list(states.shape)}"
+            )
+        tokens = (
+            self.state_embed(states)
+            + self.time_position[:length].to(states.dtype)
+            + self.type_embedding[0]
+        )
         if self.action_embed is not None:
             if action is None or action.shape != (rows, self.action_dim):
                 got = None if action is None else list(action.shape)
                 raise ValueError(f"action: expected [{rows}, {self.action_dim}], got {got}")
-            act = self.action_embed(action) + self.time_position[length].to(states.dtype) + self.type_embedding[1]
+            act = (
+                self.action_embed(action)
+                + self.time_position[length].to(states.dtype)
+                + self.type_embedding[1]
+            )
             tokens = torch.cat([tokens, act.unsqueeze(1)], dim=1)
         elif action is not None:
-            raise ValueError(f"action: this model takes no action, expected None, got shape {list(action.shape)}")
+            raise ValueError(
+                f"action: this model takes no action, expected None, got shape {list(action.shape)}"
+            )
         for layer in self.layers[:-1]:
             tokens = layer(tokens)
         out = self.head(self.final_norm(last_token_output(self.layers[-1], tokens)))

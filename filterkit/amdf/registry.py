@@ -24,7 +24,14 @@ from .fusion import FusionEnKF
 from .latent import LatentEnsembleFilter
 from .process import TransformerProcessModel
 
-LATENT_FILTERS = ("amdf", "amdf-nomask", "latent-enkf", "feature-fusion", "unimodal-fusion", "crossmodal-fusion")
+LATENT_FILTERS = (
+    "amdf",
+    "amdf-nomask",
+    "latent-enkf",
+    "feature-fusion",
+    "unimodal-fusion",
+    "crossmodal-fusion",
+)
 
 
 def make_latent_filter(
@@ -45,7 +52,9 @@ def make_latent_filter(
     shared = {"process_model": process_model, "decoder": decoder, "auxiliary": auxiliary}
     if name.endswith("-fusion"):
         if encoders:
-            raise ValueError("encoders: the fusion baselines build their own feature extractors, expected None")
+            raise ValueError(
+                "encoders: the fusion baselines build their own feature extractors, expected None"
+            )
         return FusionEnKF(config, name[: -len("-fusion")], **shared)
     if name == "latent-enkf":
         config = config.with_options(gain="enkf")
@@ -54,9 +63,15 @@ def make_latent_filter(
     return AlphaMDF(config, encoders=encoders, name=name, **shared)
 
 
-def build(data: Mapping[str, Any], *, encoders: Mapping[str, nn.Module] | None = None) -> LatentEnsembleFilter:
+def build(
+    data: Mapping[str, Any], *, encoders: Mapping[str, nn.Module] | None = None
+) -> LatentEnsembleFilter:
     """Rebuild an (untrained) latent filter from its ``config()``; pass custom encoders again."""
     missing = set(data.get("custom_encoders", [])) - set(encoders or {})
     if missing:
-        raise ValueError(f"encoders: this model was built with custom encoders for {sorted(missing)}; pass them")
-    return make_latent_filter(data["name"], AlphaMDFConfig.from_dict(data["config"]), encoders=encoders)
+        raise ValueError(
+            f"encoders: this model was built with custom encoders for {sorted(missing)}; pass them"
+        )
+    return make_latent_filter(
+        data["name"], AlphaMDFConfig.from_dict(data["config"]), encoders=encoders
+    )

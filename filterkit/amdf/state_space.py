@@ -78,7 +78,10 @@ class StateSpaceAttentionGain(AttentionGain):
             raise ValueError(f"ensemble_size: expected at least 2 members, got {ensemble_size}")
         self.lift = check_choice("lift", lift, LIFTS)
         self.perturb = bool(perturb)
-        self.observation_dims = {k: check_positive_int(f"observation_dims[{k!r}]", v) for k, v in observation_dims.items()}
+        self.observation_dims = {
+            k: check_positive_int(f"observation_dims[{k!r}]", v)
+            for k, v in observation_dims.items()
+        }
         sensors = dict(sensors or {})
         observed = dict(observed or {})
         index_available = torch.ones(len(self.modalities) + 1, state_dim, dtype=torch.bool)
@@ -86,7 +89,9 @@ class StateSpaceAttentionGain(AttentionGain):
             indices = observed.get(name, _observed_indices(sensors.get(name)))
             if indices is not None:
                 if not indices or any(not 0 <= i < state_dim for i in indices):
-                    raise ValueError(f"observed[{name!r}]: expected state indices in [0, {state_dim}), got {list(indices)}")
+                    raise ValueError(
+                        f"observed[{name!r}]: expected state indices in [0, {state_dim}), got {list(indices)}"
+                    )
                 index_available[row] = False
                 index_available[row, list(indices)] = True
         self.register_buffer("index_available", index_available, persistent=False)
@@ -121,14 +126,24 @@ class StateSpaceAttentionGain(AttentionGain):
             if name not in observations:
                 continue
             z = observations[name]
-            mask = masks[name] if name in masks else torch.ones(batch, dtype=torch.bool, device=z.device)
+            mask = (
+                masks[name]
+                if name in masks
+                else torch.ones(batch, dtype=torch.bool, device=z.device)
+            )
             z = torch.where(mask.unsqueeze(-1), z, torch.zeros_like(z))
             samples = z.unsqueeze(1).expand(batch, count, z.shape[-1])
             sensor = sensors[name] if sensors is not None and name in sensors else None
             if self.perturb:
                 if noises.get(name) is None and sensor is None:
-                    raise ValueError(f"noises[{name!r}]: perturbing needs this step's R or a sensor, got neither")
-                noise = measurement_noise(sensor, prior.mean, noises.get(name)) if sensor is not None else noises[name]
+                    raise ValueError(
+                        f"noises[{name!r}]: perturbing needs this step's R or a sensor, got neither"
+                    )
+                noise = (
+                    measurement_noise(sensor, prior.mean, noises.get(name))
+                    if sensor is not None
+                    else noises[name]
+                )
                 eye = torch.eye(noise.shape[-1], dtype=noise.dtype, device=noise.device)
                 noise = torch.where(mask.reshape(-1, 1, 1), noise, eye)
                 eps = draw("normal", tuple(samples.shape), z, generator)
@@ -159,8 +174,12 @@ class StateSpaceAttentionGain(AttentionGain):
         diagnostics (no log-likelihood).
         """
         masks = dict(masks or {})
-        lifted = self.lifted_ensembles(prior, observations, masks, sensors, generator=generator, noises=dict(noises or {}))
-        posterior, diagnostics = self.fuse(prior.members, lifted, masks, index_available=self.index_available)
+        lifted = self.lifted_ensembles(
+            prior, observations, masks, sensors, generator=generator, noises=dict(noises or {})
+        )
+        posterior, diagnostics = self.fuse(
+            prior.members, lifted, masks, index_available=self.index_available
+        )
         return UpdateOutput(Ensemble(posterior), None, diagnostics)
 
 

@@ -22,7 +22,7 @@ class WindowedEnsemble:
     window: Tensor
 
     @classmethod
-    def repeat(cls, members: Tensor, length: int) -> "WindowedEnsemble":
+    def repeat(cls, members: Tensor, length: int) -> WindowedEnsemble:
         """A window of ``length`` copies of ``members`` [B, E, D] (a start without history)."""
         check_positive_int("length", length)
         return cls(members.unsqueeze(1).expand(-1, length, -1, -1).contiguous())
@@ -66,10 +66,10 @@ class WindowedEnsemble:
         """The newest ensemble as an :class:`~filterkit.Ensemble` [B, E, D]."""
         return Ensemble(self.members)
 
-    def push(self, members: Tensor) -> "WindowedEnsemble":
+    def push(self, members: Tensor) -> WindowedEnsemble:
         """The window shifted by one step, ending with ``members`` [B, E, D]."""
         return WindowedEnsemble(torch.cat([self.window[:, 1:], members.unsqueeze(1)], dim=1))
 
-    def where(self, mask: Tensor, other: "WindowedEnsemble") -> "WindowedEnsemble":
+    def where(self, mask: Tensor, other: WindowedEnsemble) -> WindowedEnsemble:
         """Per batch element: ``self`` where ``mask`` [B] is true, else ``other``."""
         return WindowedEnsemble(torch.where(mask.reshape(-1, 1, 1, 1), self.window, other.window))

@@ -22,7 +22,18 @@ not part of filterkit; every function takes the path of a local copy.
 * :mod:`.benchmark` -- :func:`run_broad_benchmark` and the command line.
 """
 
+from .ensemble import AttentionGainFilter, LearnedNoiseEnKF
+from .features import disturbance_features
 from .filters import ErrorStateFilter, QuaternionEKF, QuaternionUKF, make_quaternion_filter
+from .learned import (
+    LearnedNoiseEKF,
+    LearnedOrientationFilter,
+    NoiseScaleNet,
+    orientation_loss,
+    training_view,
+)
+from .loader import ATTRIBUTION, BroadSequences, BroadTrial, list_trials, load_broad, to_sequences
+from .metric import BroadErrors, broad_errors
 from .models import (
     TUNED_50HZ,
     GravityModel,
@@ -32,13 +43,8 @@ from .models import (
     initial_orientation,
     integrate_gyroscope,
 )
-from .tuning import tune_noise
-from .ensemble import AttentionGainFilter, LearnedNoiseEnKF
-from .features import disturbance_features
-from .learned import LearnedNoiseEKF, LearnedOrientationFilter, NoiseScaleNet, orientation_loss, training_view
-from .loader import ATTRIBUTION, BroadSequences, BroadTrial, list_trials, load_broad, to_sequences
-from .metric import BroadErrors, broad_errors
 from .training import LEARNED, build_learned, train_learned_filter
+from .tuning import tune_noise
 
 __all__ = [
     "ATTRIBUTION",

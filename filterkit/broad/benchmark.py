@@ -33,11 +33,11 @@ import torch
 from torch import Tensor
 
 from .filters import make_quaternion_filter
-from .models import NoiseParameters, initial_orientation, integrate_gyroscope
-from .tuning import tune_noise
 from .loader import ATTRIBUTION, BroadTrial, load_broad, to_sequences
 from .metric import broad_errors
+from .models import NoiseParameters, initial_orientation, integrate_gyroscope
 from .training import DEFAULT_TRAINING, ENSEMBLE_TRAINING, LEARNED, train_learned_filter
+from .tuning import tune_noise
 from .vqf_peer import run_vqf, vqf_available, vqf_version
 
 DEFAULT_TRAIN = (3, 9, 11, 16, 25, 31, 34)
@@ -55,7 +55,14 @@ LABELS = {
 }
 GROUPS = ("undisturbed", "disturbed")
 
-__all__ = ["run_broad_benchmark", "summarize", "markdown_tables", "main", "DEFAULT_TRAIN", "ATTRIBUTION"]
+__all__ = [
+    "run_broad_benchmark",
+    "summarize",
+    "markdown_tables",
+    "main",
+    "DEFAULT_TRAIN",
+    "ATTRIBUTION",
+]
 
 
 def _number(name: str) -> int:
@@ -82,11 +89,24 @@ def _split(trials: Sequence[BroadTrial], train, test) -> tuple[list[BroadTrial],
     return train_set, test_set
 
 
-def _row(filter_name: str, trial: BroadTrial, split: str, errors, index: int, rate_hz: float, seconds: float, raw=None) -> dict:
+def _row(
+    filter_name: str,
+    trial: BroadTrial,
+    split: str,
+    errors,
+    index: int,
+    rate_hz: float,
+    seconds: float,
+    raw=None,
+) -> dict:
     values = errors.as_dict(index)
     extra = {}
     if raw is not None:
-        extra = {f"{k}_no_offset_removal": v for k, v in raw.as_dict(index).items() if k != "heading_offset"}
+        extra = {
+            f"{k}_no_offset_removal": v
+            for k, v in raw.as_dict(index).items()
+            if k != "heading_offset"
+        }
     return {
         "filter": filter_name,
         "trial": trial.name,
@@ -103,26 +123,62 @@ def _row(filter_name: str, trial: BroadTrial, split: str, errors, index: int, ra
     }
 
 
-def _score_rows(name: str, estimate: Tensor, sequences, trials: Sequence[BroadTrial], split_of: Mapping[str, str], seconds: float) -> list[dict]:
+def _score_rows(
+    name: str,
+    estimate: Tensor,
+    sequences,
+    trials: Sequence[BroadTrial],
+    split_of: Mapping[str, str],
+    seconds: float,
+) -> list[dict]:
     """One row per trial of the batched ``estimate`` [B, T, 4+] of the filter ``name`` (``sequences`` of ``trials``)."""
     errors = broad_errors(estimate, sequences.states, sequences.movement, sequences.valid)
-    raw = broad_errors(estimate, sequences.states, sequences.movement, sequences.valid, remove_offset=False)
+    raw = broad_errors(
+        estimate, sequences.states, sequences.movement, sequences.valid, remove_offset=False
+    )
     share = seconds / len(trials)
-    return [_row(name, trial, split_of[trial.name], errors, i, sequences.rate_hz, share, raw) for i, trial in enumerate(trials)]
+    return [
+        _row(name, trial, split_of[trial.name], errors, i, sequences.rate_hz, share, raw)
+        for i, trial in enumerate(trials)
+    ]
 
 
-def _learned_rows(name: str, train: list[BroadTrial], sequences, trials, split_of, trained: dict, *, params, train_seconds: float,
-                  ensemble_size: int, train_ensemble_size: int, seed: int, checkpoint_root, verbose: bool,
-                  start_error: float) -> list[dict]:
+def _learned_rows(
+    name: str,
+    train: list[BroadTrial],
+    sequences,
+    trials,
+    split_of,
+    trained: dict,
+    *,
+    params,
+    train_seconds: float,
+    ensemble_size: int,
+    train_ensemble_size: int,
+    seed: int,
+    checkpoint_root,
+    verbose: bool,
+    start_error: float,
+) -> list[dict]:
     """Train the learned filter ``name`` on ``train`` (into ``trained``), score it on ``sequences``."""
     config = DEFAULT_TRAINING if name == "dekf" else ENSEMBLE_TRAINING
-    config = type(config).from_dict({**config.to_dict(), "max_seconds": float(train_seconds), "progress": verbose})
+    config = type(config).from_dict(
+        {**config.to_dict(), "max_seconds": float(train_seconds), "progress": verbose}
+    )
     folder = None if checkpoint_root is None else f"{checkpoint_root}/{name}-seed{seed}"
-    options = {"start_error": start_error} | ({} if name == "dekf" else {"ensemble_size": train_ensemble_size})
+    options = {"start_error": start_error} | (
+        {} if name == "dekf" else {"ensemble_size": train_ensemble_size}
+    )
     # Cut to the shortest training trial: windows must not fall into padding.
     model, record = train_learned_filter(
-        name, to_sequences(train), params=params, config=config, seed=seed, checkpoint_dir=folder,
-        options=options, start_from=trained.get("dekf") if name != "dekf" else None,
+        name,
+        to_sequences(train),
+        params=params,
+        config=config,
+        seed=seed,
+        checkpoint_dir=folder,
+        options=options,
+        start_from=trained.get("dekf") if name != "dekf" else None,
     )
     trained[name] = model
     if name != "dekf":
@@ -130,9 +186,16 @@ def _learned_rows(name: str, train: list[BroadTrial], sequences, trials, split_o
         model.ensemble_size = record["evaluation_ensemble_size"] = ensemble_size
     started = time.perf_counter()
     with torch.no_grad():
-        result = model(sequences.observations, actions=sequences.actions, masks=sequences.masks, generator=torch.Generator().manual_seed(seed))
+        result = model(
+            sequences.observations,
+            actions=sequences.actions,
+            masks=sequences.masks,
+            generator=torch.Generator().manual_seed(seed),
+        )
     record["evaluation_seconds"] = time.perf_counter() - started
-    rows = _score_rows(name, result.means, sequences, trials, split_of, record["evaluation_seconds"])
+    rows = _score_rows(
+        name, result.means, sequences, trials, split_of, record["evaluation_seconds"]
+    )
     rows[0]["training"] = record
     return rows
 
@@ -200,13 +263,26 @@ def run_broad_benchmark(
     schedules = {"ekf": (0.5, 0.25, 0.125), "ukf": (0.25, 0.125)}
     schedules.update({k: tuple(v) for k, v in (tune_steps or {}).items()})
     if learned and "ekf" not in chosen and tune and "ekf" not in filters:
-        chosen["ekf"], _ = tune_noise("ekf", train_sequences, steps=schedules["ekf"], rounds_per_step=2, verbose=verbose)
+        chosen["ekf"], _ = tune_noise(
+            "ekf", train_sequences, steps=schedules["ekf"], rounds_per_step=2, verbose=verbose
+        )
     for name in filters:
         started = time.perf_counter()
         if name in LEARNED:
             rows += _learned_rows(
-                name, train, sequences, everything, split_of, trained, params=chosen.get("ekf"), train_seconds=train_seconds, ensemble_size=ensemble_size,
-                train_ensemble_size=train_ensemble_size, seed=seed, checkpoint_root=checkpoint_root, verbose=verbose,
+                name,
+                train,
+                sequences,
+                everything,
+                split_of,
+                trained,
+                params=chosen.get("ekf"),
+                train_seconds=train_seconds,
+                ensemble_size=ensemble_size,
+                train_ensemble_size=train_ensemble_size,
+                seed=seed,
+                checkpoint_root=checkpoint_root,
+                verbose=verbose,
                 start_error=start_error,
             )
         elif name in ("ekf", "ukf"):
@@ -215,46 +291,85 @@ def run_broad_benchmark(
                 start = chosen.get("ekf") if name == "ukf" else None
                 rounds = 2 if name == "ekf" else 1
                 chosen[name], history = tune_noise(
-                    name, train_sequences, start=start, steps=schedules[name], rounds_per_step=rounds, verbose=verbose
+                    name,
+                    train_sequences,
+                    start=start,
+                    steps=schedules[name],
+                    rounds_per_step=rounds,
+                    verbose=verbose,
                 )
             filt = make_quaternion_filter(name, rate_hz, chosen.get(name))
             with torch.no_grad():
-                result = filt(sequences.observations, actions=sequences.actions, masks=sequences.masks)
-            rows += _score_rows(name, result.means, sequences, everything, split_of, time.perf_counter() - started)
+                result = filt(
+                    sequences.observations, actions=sequences.actions, masks=sequences.masks
+                )
+            rows += _score_rows(
+                name, result.means, sequences, everything, split_of, time.perf_counter() - started
+            )
             first = rows[-len(everything)]
             first["params"] = asdict(chosen.get(name) or NoiseParameters())
             first["params"] = {k: float(v) for k, v in first["params"].items()}
             if history is not None:
                 first["tuning"] = history
         elif name == "gyro":
-            q0, _ = initial_orientation(sequences.observations["acc"], sequences.observations["mag"], steps=int(rate_hz))
+            q0, _ = initial_orientation(
+                sequences.observations["acc"], sequences.observations["mag"], steps=int(rate_hz)
+            )
             estimate = integrate_gyroscope(sequences.actions, 1.0 / rate_hz, q0)
-            rows += _score_rows(name, estimate, sequences, everything, split_of, time.perf_counter() - started)
+            rows += _score_rows(
+                name, estimate, sequences, everything, split_of, time.perf_counter() - started
+            )
         else:
             if not vqf_available():
                 if verbose:
-                    print(f"[broad] skipping {name}: the 'vqf' package is not installed (pip install vqf)", file=sys.stderr)
+                    print(
+                        f"[broad] skipping {name}: the 'vqf' package is not installed (pip install vqf)",
+                        file=sys.stderr,
+                    )
                 continue
             for trial in everything:
                 t0 = time.perf_counter()
                 estimate = run_vqf(trial, offline=(name == "vqf_offline"))
                 errors = broad_errors(estimate, trial.quat, trial.movement, trial.valid)
-                raw = broad_errors(estimate, trial.quat, trial.movement, trial.valid, remove_offset=False)
-                row = _row(name, trial, split_of[trial.name], errors, 0, rate_hz, time.perf_counter() - t0, raw)
+                raw = broad_errors(
+                    estimate, trial.quat, trial.movement, trial.valid, remove_offset=False
+                )
+                row = _row(
+                    name,
+                    trial,
+                    split_of[trial.name],
+                    errors,
+                    0,
+                    rate_hz,
+                    time.perf_counter() - t0,
+                    raw,
+                )
                 row["vqf_version"] = vqf_version()
                 rows.append(row)
         if verbose:
-            print(f"[broad] {name}: {time.perf_counter() - started:.1f} s", file=sys.stderr, flush=True)
+            print(
+                f"[broad] {name}: {time.perf_counter() - started:.1f} s",
+                file=sys.stderr,
+                flush=True,
+            )
     return rows
 
 
-def summarize(rows: Sequence[dict], *, split: str = "test", groups: Sequence[str] = GROUPS + ("all",)) -> list[dict]:
+def summarize(
+    rows: Sequence[dict], *, split: str = "test", groups: Sequence[str] = GROUPS + ("all",)
+) -> list[dict]:
     """Mean of the per-trial RMSE values per (filter, group) over the trials of ``split``."""
     out = []
     names = list(dict.fromkeys(r["filter"] for r in rows))
     for name in names:
         for group in groups:
-            picked = [r for r in rows if r["filter"] == name and r["split"] == split and (group == "all" or group in r["groups"])]
+            picked = [
+                r
+                for r in rows
+                if r["filter"] == name
+                and r["split"] == split
+                and (group == "all" or group in r["groups"])
+            ]
             if not picked:
                 continue
             out.append(
@@ -262,7 +377,10 @@ def summarize(rows: Sequence[dict], *, split: str = "test", groups: Sequence[str
                     "filter": name,
                     "group": group,
                     "trials": len(picked),
-                    **{k: float(np.mean([r[k] for r in picked])) for k in ("total", "heading", "inclination")},
+                    **{
+                        k: float(np.mean([r[k] for r in picked]))
+                        for k in ("total", "heading", "inclination")
+                    },
                     **{
                         k: float(np.mean([r[k] for r in picked]))
                         for k in ("total_no_offset_removal", "heading_no_offset_removal")
@@ -300,7 +418,11 @@ def markdown_tables(rows: Sequence[dict], *, split: str = "test") -> str:
         cells = []
         for n in names:
             hit = [r for r in rows if r["filter"] == n and r["trial"] == trial]
-            cells.append(f"{hit[0]['total']:.2f} ({hit[0]['heading']:.2f} / {hit[0]['inclination']:.2f})" if hit else "-")
+            cells.append(
+                f"{hit[0]['total']:.2f} ({hit[0]['heading']:.2f} / {hit[0]['inclination']:.2f})"
+                if hit
+                else "-"
+            )
         lines.append(f"| {trial} | " + " | ".join(cells) + " |")
     lines += ["", ATTRIBUTION]
     return "\n".join(lines)
@@ -317,20 +439,42 @@ def main(argv: Sequence[str] | None = None) -> int:
     Returns:
         The exit status, 0.
     """
-    parser = argparse.ArgumentParser(description="Classical filters and VQF on the BROAD benchmark.")
-    parser.add_argument("--data", default="../shared/data/broad", help="BROAD data directory (default: %(default)s)")
-    parser.add_argument("--rate", type=float, default=50.0, help="resampling rate in Hz (default: %(default)s)")
-    parser.add_argument("--train", default=",".join(map(str, DEFAULT_TRAIN)), help="training trial numbers, comma separated")
+    parser = argparse.ArgumentParser(
+        description="Classical filters and VQF on the BROAD benchmark."
+    )
+    parser.add_argument(
+        "--data", default="../shared/data/broad", help="BROAD data directory (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--rate", type=float, default=50.0, help="resampling rate in Hz (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--train",
+        default=",".join(map(str, DEFAULT_TRAIN)),
+        help="training trial numbers, comma separated",
+    )
     parser.add_argument("--test", default=None, help="test trial numbers (default: all others)")
-    parser.add_argument("--filters", default=",".join(FILTERS), help="filters to run (default: %(default)s)")
-    parser.add_argument("--params", default=None, help="JSON file from an earlier run: reuse its tuned parameters")
+    parser.add_argument(
+        "--filters", default=",".join(FILTERS), help="filters to run (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--params", default=None, help="JSON file from an earlier run: reuse its tuned parameters"
+    )
     parser.add_argument("--no-tune", action="store_true", help="use default noise parameters")
-    parser.add_argument("--out", default="broad_results.json", help="JSON output (default: %(default)s)")
+    parser.add_argument(
+        "--out", default="broad_results.json", help="JSON output (default: %(default)s)"
+    )
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
 
     def numbers(text):
-        return None if text is None else [int(x) if x.strip().isdigit() else x.strip() for x in text.split(",") if x.strip()]
+        return (
+            None
+            if text is None
+            else [
+                int(x) if x.strip().isdigit() else x.strip() for x in text.split(",") if x.strip()
+            ]
+        )
 
     params = None
     if args.params:
@@ -367,7 +511,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "rows": rows,
     }
     with open(args.out, "w") as handle:
-        json.dump(payload, handle, indent=1, default=lambda x: x.tolist() if hasattr(x, "tolist") else str(x))
+        json.dump(
+            payload,
+            handle,
+            indent=1,
+            default=lambda x: x.tolist() if hasattr(x, "tolist") else str(x),
+        )
     if not args.quiet:
         print(f"\nwrote {args.out} ({payload['seconds']:.0f} s)", file=sys.stderr)
     return 0

@@ -38,7 +38,12 @@ from . import quaternion as quat
 from .features import FEATURE_COUNT
 from .learned import LearnedOrientationFilter
 
-__all__ = ["EnsembleOrientationFilter", "LearnedNoiseEnKF", "AttentionGainFilter", "tilt_heading_basis"]
+__all__ = [
+    "EnsembleOrientationFilter",
+    "LearnedNoiseEnKF",
+    "AttentionGainFilter",
+    "tilt_heading_basis",
+]
 
 
 def tilt_heading_basis(up: Tensor) -> Tensor:
@@ -90,7 +95,11 @@ class EnsembleOrientationFilter(LearnedOrientationFilter):
 
     def variances(self, z: Tensor, q_bar: Tensor, reference: Tensor) -> dict[str, Tensor]:
         """The classical (adaptive) measurement variances [B] of ``z`` {"acc", "mag": [B, 3]} at ``q̄``."""
-        state = q_bar if not self.base.process.with_bias else torch.cat([q_bar, torch.zeros_like(q_bar[:, :3])], -1)
+        state = (
+            q_bar
+            if not self.base.process.with_bias
+            else torch.cat([q_bar, torch.zeros_like(q_bar[:, :3])], -1)
+        )
         out = {}
         for name in ("acc", "mag"):
             sensor = self.base.sensors[name]
@@ -117,13 +126,22 @@ class EnsembleOrientationFilter(LearnedOrientationFilter):
         up[:, 2] = 1.0
         return quat.rotate_inverse(q_bar, up)
 
-    def update(self, q_bar: Tensor, delta: Tensor, bias: Tensor, step: EnsembleStep) -> tuple[Tensor, Tensor, Tensor, dict[str, Tensor]]:
+    def update(
+        self, q_bar: Tensor, delta: Tensor, bias: Tensor, step: EnsembleStep
+    ) -> tuple[Tensor, Tensor, Tensor, dict[str, Tensor]]:
         """One step's correction of ``q_bar`` [B, 4], ``delta`` and ``bias`` [B, E, 3]; returns
         ``(q̄, δ, b, diagnostics)``."""
         raise NotImplementedError
 
-    def run(self, observations: Mapping[str, Tensor], actions: Tensor, masks: Mapping[str, Tensor], initial: Gaussian,
-            reference: Tensor, generator: torch.Generator | None) -> FilterResult:
+    def run(
+        self,
+        observations: Mapping[str, Tensor],
+        actions: Tensor,
+        masks: Mapping[str, Tensor],
+        initial: Gaussian,
+        reference: Tensor,
+        generator: torch.Generator | None,
+    ) -> FilterResult:
         """Sample the initial ensemble from ``initial`` and run the recursion (module docstring)."""
         batch, steps = actions.shape[:2]
         count, dt = self.ensemble_size, self.base.process.dt
@@ -134,7 +152,10 @@ class EnsembleOrientationFilter(LearnedOrientationFilter):
         # Initial members: the error covariance's Cholesky factor applied to standard normals.
         d = self.error_dim
         chol = torch.linalg.cholesky(initial.covariance.expand(batch, d, d).to(like.dtype))
-        draws = torch.randn(batch, count, d, dtype=like.dtype, device=like.device, generator=generator) @ chol.mT
+        draws = (
+            torch.randn(batch, count, d, dtype=like.dtype, device=like.device, generator=generator)
+            @ chol.mT
+        )
         q_bar = quat.normalize(initial.mean[:, :4].to(like.dtype))
         bias = draws[..., 3:] + (initial.mean[:, None, 4:7].to(like.dtype) if with_bias else 0.0)
         q_bar, delta = _centre(q_bar, draws[..., :3])
@@ -144,17 +165,27 @@ class EnsembleOrientationFilter(LearnedOrientationFilter):
         start = time.perf_counter()
         for t in range(steps):
             rate = actions[:, t].unsqueeze(1) - (bias if with_bias else 0.0)
-            noise = torch.randn(batch, count, 3, dtype=like.dtype, device=like.device, generator=generator)
-            members = quat.multiply(quat.multiply(q_bar.unsqueeze(1), quat.exp(delta)), quat.exp(rate * dt + gyro_std * noise))
+            noise = torch.randn(
+                batch, count, 3, dtype=like.dtype, device=like.device, generator=generator
+            )
+            members = quat.multiply(
+                quat.multiply(q_bar.unsqueeze(1), quat.exp(delta)),
+                quat.exp(rate * dt + gyro_std * noise),
+            )
             mean_rate = rate.mean(1)
             reference_q = quat.normalize(quat.multiply(q_bar, quat.exp(mean_rate * dt)))
             delta = quat.log(quat.multiply(quat.conjugate(reference_q).unsqueeze(1), members))
             q_bar, delta = _centre(reference_q, delta)
             if with_bias:
-                bias = bias + bias_std * torch.randn(batch, count, 3, dtype=like.dtype, device=like.device, generator=generator)
+                bias = bias + bias_std * torch.randn(
+                    batch, count, 3, dtype=like.dtype, device=like.device, generator=generator
+                )
             z = {name: observations[name][:, t] for name in ("acc", "mag")}
             step_masks = {name: masks[name][:, t] for name in ("acc", "mag")}
-            z = {name: torch.where(step_masks[name].unsqueeze(-1), z[name], torch.ones_like(z[name])) for name in z}
+            z = {
+                name: torch.where(step_masks[name].unsqueeze(-1), z[name], torch.ones_like(z[name]))
+                for name in z
+            }
             variances = self.variances(z, q_bar, reference)
             variances = {name: variances[name] * scales[name][:, t] for name in variances}
             step = EnsembleStep(z, step_masks, variances, features[:, t], reference, generator)
@@ -163,7 +194,9 @@ class EnsembleOrientationFilter(LearnedOrientationFilter):
                 kept.setdefault(key, []).append(value)
             means.append(torch.cat([q_bar, bias.mean(1)], -1) if with_bias else q_bar)
         elapsed = time.perf_counter() - start
-        deviations = torch.cat([delta, bias - bias.mean(1, keepdim=True)], -1) if with_bias else delta
+        deviations = (
+            torch.cat([delta, bias - bias.mean(1, keepdim=True)], -1) if with_bias else delta
+        )
         covariance = deviations.mT @ deviations / (count - 1)
         return FilterResult(
             means=torch.stack(means, dim=1),
@@ -178,7 +211,9 @@ class EnsembleOrientationFilter(LearnedOrientationFilter):
         """Dimension d of the error state (6 with the bias, 3 without)."""
         return self.base.error_dim
 
-    def _perturbed(self, z: Tensor, variance: Tensor, shape: torch.Size, generator: torch.Generator | None) -> Tensor:
+    def _perturbed(
+        self, z: Tensor, variance: Tensor, shape: torch.Size, generator: torch.Generator | None
+    ) -> Tensor:
         eps = torch.randn(shape, dtype=z.dtype, device=z.device, generator=generator)
         return z.unsqueeze(1) + variance.sqrt()[:, None, None] * eps
 
@@ -188,7 +223,9 @@ class LearnedNoiseEnKF(EnsembleOrientationFilter):
 
     kind = "denkf"
 
-    def update(self, q_bar: Tensor, delta: Tensor, bias: Tensor, step: EnsembleStep) -> tuple[Tensor, Tensor, Tensor, dict[str, Tensor]]:
+    def update(
+        self, q_bar: Tensor, delta: Tensor, bias: Tensor, step: EnsembleStep
+    ) -> tuple[Tensor, Tensor, Tensor, dict[str, Tensor]]:
         """Sequential perturbed-observation EnKF updates (acc, then mag); no diagnostics."""
         z, masks, variances, _, reference, generator = step
         count = delta.shape[1]
@@ -244,7 +281,12 @@ class AttentionGainFilter(EnsembleOrientationFilter):
     def __init__(self, rate_hz: float, *, gain_hidden: Sequence[int] = (16,), **options) -> None:
         super().__init__(rate_hz, **options)
         self.gain_hidden = tuple(int(h) for h in gain_hidden)
-        self.scores = nn.ModuleDict({name: mlp((FEATURE_COUNT + 3, *self.gain_hidden, 1), activation="tanh") for name in ("acc", "mag")}).double()
+        self.scores = nn.ModuleDict(
+            {
+                name: mlp((FEATURE_COUNT + 3, *self.gain_hidden, 1), activation="tanh")
+                for name in ("acc", "mag")
+            }
+        ).double()
         with torch.no_grad():  # zero correction: the untrained gain is the precision weighting
             for net in self.scores.values():
                 net[-1].weight.zero_()
@@ -255,7 +297,14 @@ class AttentionGainFilter(EnsembleOrientationFilter):
         return {**super().config(), "gain_hidden": list(self.gain_hidden)}
 
     def lifted(
-        self, name: str, q_bar: Tensor, delta: Tensor, z: Tensor, variance: Tensor, reference: Tensor, generator: torch.Generator | None
+        self,
+        name: str,
+        q_bar: Tensor,
+        delta: Tensor,
+        z: Tensor,
+        variance: Tensor,
+        reference: Tensor,
+        generator: torch.Generator | None,
     ) -> Tensor:
         """Per-member corrections ``y_e - x_e`` [B, E, 3] (sensor frame, rad) towards the perturbed reading."""
         predicted = self.predicted(name, q_bar, delta, reference)
@@ -276,24 +325,47 @@ class AttentionGainFilter(EnsembleOrientationFilter):
         log_prior, log_obs = prior_var.clamp_min(1e-16).log(), obs_var.clamp_min(1e-16).log()
         alphas = []
         for index, name in ((0, "acc"), (1, "acc"), (2, "mag")):
-            context = torch.cat([features, log_prior[:, index : index + 1], log_obs[:, index : index + 1], lift[:, index : index + 1].abs() * 100.0], -1)
+            context = torch.cat(
+                [
+                    features,
+                    log_prior[:, index : index + 1],
+                    log_obs[:, index : index + 1],
+                    lift[:, index : index + 1].abs() * 100.0,
+                ],
+                -1,
+            )
             correction = self.scores[name](context)[:, 0]
             # softmax([s_prior, s_obs])[1] = sigmoid(s_obs - s_prior), with s = -log var + correction.
             alphas.append(torch.sigmoid(log_prior[:, index] - log_obs[:, index] + correction))
         return torch.stack(alphas, -1)
 
-    def update(self, q_bar: Tensor, delta: Tensor, bias: Tensor, step: EnsembleStep) -> tuple[Tensor, Tensor, Tensor, dict[str, Tensor]]:
+    def update(
+        self, q_bar: Tensor, delta: Tensor, bias: Tensor, step: EnsembleStep
+    ) -> tuple[Tensor, Tensor, Tensor, dict[str, Tensor]]:
         """Both modalities fused at once by the per-index weights; diagnostics ``attention`` [B, 3]."""
         z, masks, variances, features, reference, generator = step
         count = delta.shape[1]
         basis = tilt_heading_basis(self._vertical(q_bar))  # [B, 3, 3], columns t1, t2, k
         coords = delta @ basis  # [B, E, 3]
-        lifts = {name: self.lifted(name, q_bar, delta, z[name], variances[name], reference, generator) @ basis for name in ("acc", "mag")}
+        lifts = {
+            name: self.lifted(name, q_bar, delta, z[name], variances[name], reference, generator)
+            @ basis
+            for name in ("acc", "mag")
+        }
         gravity = self.base.sensors["acc"].gravity
         horizontal = reference[:, :2].norm(dim=-1).clamp_min(1e-6)
-        obs_var = torch.stack([variances["acc"] / gravity**2, variances["acc"] / gravity**2, variances["mag"] / horizontal**2], -1)
+        obs_var = torch.stack(
+            [
+                variances["acc"] / gravity**2,
+                variances["acc"] / gravity**2,
+                variances["mag"] / horizontal**2,
+            ],
+            -1,
+        )
         prior_var = coords.var(dim=1) + 1e-12
-        lift = torch.stack([lifts["acc"][..., 0], lifts["acc"][..., 1], lifts["mag"][..., 2]], -1)  # [B, E, 3]
+        lift = torch.stack(
+            [lifts["acc"][..., 0], lifts["acc"][..., 1], lifts["mag"][..., 2]], -1
+        )  # [B, E, 3]
         alpha = self.weights(prior_var, obs_var, lift.mean(1), features)
         present = torch.stack([masks["acc"], masks["acc"], masks["mag"]], -1).to(alpha.dtype)
         alpha = alpha * present
@@ -301,10 +373,11 @@ class AttentionGainFilter(EnsembleOrientationFilter):
         if self.base.process.with_bias:
             centred = delta - delta.mean(1, keepdim=True)
             bias_dev = bias - bias.mean(1, keepdim=True)
-            c_dd = centred.mT @ centred / (count - 1) + 1e-12 * torch.eye(3, dtype=delta.dtype, device=delta.device)
+            c_dd = centred.mT @ centred / (count - 1) + 1e-12 * torch.eye(
+                3, dtype=delta.dtype, device=delta.device
+            )
             c_bd = bias_dev.mT @ centred / (count - 1)
             regression = torch.linalg.solve(c_dd, c_bd.mT).mT  # C_bδ C_δδ^-1 (C_δδ symmetric)
             bias = bias + change @ regression.mT
         q_bar, delta = _centre(q_bar, delta + change)
         return q_bar, delta, bias, {"attention": alpha}
-

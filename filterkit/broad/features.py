@@ -27,11 +27,26 @@ from torch import Tensor
 from .._checks import check_tensor
 from .models import GRAVITY
 
-FEATURE_NAMES = ("acc_norm", "acc_norm_avg", "gyro_norm", "mag_norm", "mag_norm_avg", "dip", "dip_avg")
+FEATURE_NAMES = (
+    "acc_norm",
+    "acc_norm_avg",
+    "gyro_norm",
+    "mag_norm",
+    "mag_norm_avg",
+    "dip",
+    "dip_avg",
+)
 FEATURE_UNITS = (1.0, 1.0, 1.0, 5.0, 5.0, 5.0, 5.0)  # m/s², m/s², rad/s, µT, µT, deg, deg
 FEATURE_COUNT = len(FEATURE_NAMES)
 
-__all__ = ["FEATURE_NAMES", "FEATURE_UNITS", "FEATURE_COUNT", "running_mean", "disturbance_features", "reference_norm_and_dip"]
+__all__ = [
+    "FEATURE_NAMES",
+    "FEATURE_UNITS",
+    "FEATURE_COUNT",
+    "running_mean",
+    "disturbance_features",
+    "reference_norm_and_dip",
+]
 
 
 def running_mean(x: Tensor, window: int) -> Tensor:
@@ -39,7 +54,9 @@ def running_mean(x: Tensor, window: int) -> Tensor:
     if window < 1:
         raise ValueError(f"window: expected at least 1 sample, got {window}")
     total = torch.cumsum(x, dim=1)
-    shifted = torch.cat([torch.zeros_like(total[:, :window]), total[:, :-window]], dim=1)[:, : x.shape[1]]
+    shifted = torch.cat([torch.zeros_like(total[:, :window]), total[:, :-window]], dim=1)[
+        :, : x.shape[1]
+    ]
     count = torch.arange(1, x.shape[1] + 1, dtype=x.dtype, device=x.device).clamp(max=window)
     return (total - shifted) / count.reshape(1, -1, *([1] * (x.dim() - 2)))
 
@@ -71,7 +88,9 @@ def disturbance_features(
     """
     for name in ("acc", "mag"):
         if name not in observations:
-            raise ValueError(f"observations: expected the modalities 'acc' and 'mag', got {sorted(observations)}")
+            raise ValueError(
+                f"observations: expected the modalities 'acc' and 'mag', got {sorted(observations)}"
+            )
     sizes: dict[str, int] = {}
     acc = check_tensor("observations['acc']", observations["acc"], ("B", "T", 3), sizes=sizes)
     mag = check_tensor("observations['mag']", observations["mag"], ("B", "T", 3), sizes=sizes)

@@ -35,7 +35,15 @@ from ..updates.base import UpdateRule
 from ..updates.kalman import KalmanUpdate
 from ..updates.unscented import UnscentedUpdate
 from . import quaternion as quat
-from .models import GravityModel, MagneticFieldModel, NoiseParameters, QuaternionProcessModel, eye_like, initial_orientation, per_row
+from .models import (
+    GravityModel,
+    MagneticFieldModel,
+    NoiseParameters,
+    QuaternionProcessModel,
+    eye_like,
+    initial_orientation,
+    per_row,
+)
 
 __all__ = [
     "ErrorStateProcess",
@@ -68,8 +76,12 @@ class ErrorStateProcess(ProcessModel):
         """Set this step's nominal state ``x`` [B, D] and its prediction ``f(x, a)`` [B, D]."""
         self.nominal, self.predicted = nominal, predicted
 
-    def _f(self, delta: Tensor, action: Tensor | None, nominal: Tensor, predicted: Tensor) -> Tensor:
-        return self._process.local(predicted, self._process(self._process.retract(nominal, delta), action))
+    def _f(
+        self, delta: Tensor, action: Tensor | None, nominal: Tensor, predicted: Tensor
+    ) -> Tensor:
+        return self._process.local(
+            predicted, self._process(self._process.retract(nominal, delta), action)
+        )
 
     def forward(self, delta: Tensor, action: Tensor | None = None) -> Tensor:
         """Predicted error [N, d]: ``f(x ⊞ δ, a) ⊟ f(x, a)`` for ``delta`` [N, d], gyroscope ``action`` [N, 3]."""
@@ -79,12 +91,18 @@ class ErrorStateProcess(ProcessModel):
     def linearize(self, delta: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``(f_err(δ) [N, d], F [N, d, d])``: analytic at δ = 0 (``error_linearize``), autodiff otherwise."""
         # The analytic Jacobian holds at δ = 0, where the error-state filters linearise.
-        if hasattr(self._process, "error_linearize") and delta.shape[0] == self.nominal.shape[0] and not bool(delta.any()):
+        if (
+            hasattr(self._process, "error_linearize")
+            and delta.shape[0] == self.nominal.shape[0]
+            and not bool(delta.any())
+        ):
             _, jac = self._process.error_linearize(self.nominal, action)
             return torch.zeros_like(delta), jac
         rows = delta.shape[0]
         # Nominal rows go in as row inputs: autodiff tiles the rows, which per_row cannot know.
-        return autodiff_linearize(self._f, delta, action, per_row(self.nominal, rows), per_row(self.predicted, rows))
+        return autodiff_linearize(
+            self._f, delta, action, per_row(self.nominal, rows), per_row(self.predicted, rows)
+        )
 
     def noise_covariance(self, delta: Tensor, action: Tensor | None = None) -> Tensor:
         """Error-state process noise Q [N | 1, d, d] at the nominal state (``error_noise_covariance``)."""
@@ -126,10 +144,16 @@ class ErrorStateSensor(MeasurementModel):
         """``(h_err(δ) [N, Dz], dh_err/dδ [N, Dz, d])``: the sensor's ``error_linearize`` at δ = 0, else autodiff."""
         analytic = getattr(self._sensor, "error_linearize", None)
         # The analytic Jacobian holds at δ = 0, where the error-state filters linearise.
-        if analytic is not None and delta.shape[0] == self.nominal.shape[0] and not bool(delta.any()):
+        if (
+            analytic is not None
+            and delta.shape[0] == self.nominal.shape[0]
+            and not bool(delta.any())
+        ):
             return analytic(self.nominal, self.state_dim)
         rows = delta.shape[0]
-        inputs = (per_row(self.nominal, rows),) + (() if self.projection is None else (per_row(self.projection, rows),))
+        inputs = (per_row(self.nominal, rows),) + (
+            () if self.projection is None else (per_row(self.projection, rows),)
+        )
         return autodiff_linearize(self._h, delta, *inputs)
 
     def noise_covariance(self, delta: Tensor) -> Tensor:
@@ -183,7 +207,9 @@ class ErrorStateFilter(nn.Module):
         self.sensors = nn.ModuleDict(dict(sensors))
         for name, sensor in self.sensors.items():
             if sensor.state_dim != process.state_dim:
-                raise ValueError(f"sensors[{name!r}]: expected state_dim {process.state_dim}, got {sensor.state_dim}")
+                raise ValueError(
+                    f"sensors[{name!r}]: expected state_dim {process.state_dim}, got {sensor.state_dim}"
+                )
         self.update = update
         self.prediction = prediction if prediction is not None else update.default_prediction()
         self.adaptive = bool(adaptive)
@@ -191,7 +217,9 @@ class ErrorStateFilter(nn.Module):
         self.init_seconds = float(init_seconds)
         self.initial_std = tuple(float(s) for s in initial_std)
         object.__setattr__(self, "_error_process", ErrorStateProcess(process))
-        object.__setattr__(self, "_error_sensor", ErrorStateSensor(next(iter(self.sensors.values())), process))
+        object.__setattr__(
+            self, "_error_sensor", ErrorStateSensor(next(iter(self.sensors.values())), process)
+        )
 
     @property
     def state_dim(self) -> int:
@@ -222,7 +250,11 @@ class ErrorStateFilter(nn.Module):
             mag_in = mag
         q0, reference = initial_orientation(acc, mag_in, mask=mask, steps=steps)
         batch = q0.shape[0]
-        mean = q0 if not self.process.with_bias else torch.cat([q0, torch.zeros(batch, 3, dtype=q0.dtype, device=q0.device)], -1)
+        mean = (
+            q0
+            if not self.process.with_bias
+            else torch.cat([q0, torch.zeros(batch, 3, dtype=q0.dtype, device=q0.device)], -1)
+        )
         return Gaussian(mean, self.initial_covariance(q0)), (reference if mag is not None else None)
 
     def initial_covariance(self, q0: Tensor) -> Tensor:
@@ -230,7 +262,9 @@ class ErrorStateFilter(nn.Module):
         (about the earth vertical, seen in the sensor frame) and bias standard deviations."""
         batch = q0.shape[0]
         tilt, heading, bias = self.initial_std
-        k = quat.rotate_inverse(q0, torch.tensor([0.0, 0.0, 1.0], dtype=q0.dtype, device=q0.device).expand(batch, 3))
+        k = quat.rotate_inverse(
+            q0, torch.tensor([0.0, 0.0, 1.0], dtype=q0.dtype, device=q0.device).expand(batch, 3)
+        )
         kk = k.unsqueeze(-1) * k.unsqueeze(-2)
         p_theta = tilt**2 * (eye_like(3, q0) - kk) + heading**2 * kk
         cov = torch.zeros(batch, self.error_dim, self.error_dim, dtype=q0.dtype, device=q0.device)
@@ -277,24 +311,36 @@ class ErrorStateFilter(nn.Module):
             raise ValueError("observations: expected at least one of 'acc', 'mag'")
         for name in observations:
             if name not in self.sensors:
-                raise ValueError(f"observations: expected modalities among {list(self.sensors)}, got {name!r}")
+                raise ValueError(
+                    f"observations: expected modalities among {list(self.sensors)}, got {name!r}"
+                )
         first = next(iter(observations.values()))
         batch, steps = first.shape[:2]
         if actions is None or actions.shape != (batch, steps, 3):
             got = None if actions is None else list(actions.shape)
-            raise ValueError(f"actions: expected the gyroscope [B, T, 3] = [{batch}, {steps}, 3], got {got}")
+            raise ValueError(
+                f"actions: expected the gyroscope [B, T, 3] = [{batch}, {steps}, 3], got {got}"
+            )
         masks = {
-            name: (masks[name] if masks is not None and name in masks else torch.ones(batch, steps, dtype=torch.bool, device=first.device))
+            name: (
+                masks[name]
+                if masks is not None and name in masks
+                else torch.ones(batch, steps, dtype=torch.bool, device=first.device)
+            )
             for name in observations
         }
         noises = dict(noises or {})
         scales = dict(noise_scales or {})
         for name, scale in scales.items():
             if name not in observations or scale.shape != (batch, steps):
-                raise ValueError(f"noise_scales[{name!r}]: expected an observed modality's [B, T] = [{batch}, {steps}], got {list(scale.shape)}")
+                raise ValueError(
+                    f"noise_scales[{name!r}]: expected an observed modality's [B, T] = [{batch}, {steps}], got {list(scale.shape)}"
+                )
         sensors = dict(self.sensors)
         uses_mag = "mag" in observations and "mag" in sensors
-        needs_reference = uses_mag and mag_reference is None and getattr(sensors["mag"], "reference", 0) is None
+        needs_reference = (
+            uses_mag and mag_reference is None and getattr(sensors["mag"], "reference", 0) is None
+        )
         if initial is None or needs_reference:
             estimated, reference = self.initial_belief(observations, masks)
             initial = estimated if initial is None else initial
@@ -311,17 +357,27 @@ class ErrorStateFilter(nn.Module):
         self._keep_covariances = bool(keep_covariances)
         try:
             if self.fast and not diagnostics and self._fast_applies(sensors):
-                return self._fast_kalman(observations, actions, masks, noises, scales, nominal, cov, sensors)
-            return self._generic(observations, actions, masks, noises, scales, nominal, cov, sensors, diagnostics)
+                return self._fast_kalman(
+                    observations, actions, masks, noises, scales, nominal, cov, sensors
+                )
+            return self._generic(
+                observations, actions, masks, noises, scales, nominal, cov, sensors, diagnostics
+            )
         finally:
             torch.set_num_threads(threads)
 
-    def _generic(self, observations, actions, masks, noises, scales, nominal, cov, sensors, diagnostics) -> FilterResult:
+    def _generic(
+        self, observations, actions, masks, noises, scales, nominal, cov, sensors, diagnostics
+    ) -> FilterResult:
         """The step loop with filterkit's prediction and update rules on the error state."""
         batch, steps = actions.shape[:2]
         zeros = torch.zeros(batch, self.error_dim, dtype=nominal.dtype, device=nominal.device)
         process, error_process, error_sensor = self.process, self._error_process, self._error_sensor
-        means, covs, log_lik = [], [], torch.zeros(batch, dtype=nominal.dtype, device=nominal.device)
+        means, covs, log_lik = (
+            [],
+            [],
+            torch.zeros(batch, dtype=nominal.dtype, device=nominal.device),
+        )
         kept: dict[str, list[Tensor]] = {}
         start = time.perf_counter()
         for t in range(steps):
@@ -387,7 +443,9 @@ class ErrorStateFilter(nn.Module):
             and all(type(m) in (GravityModel, MagneticFieldModel) for m in sensors.values())
         )
 
-    def _fast_kalman(self, observations, actions, masks, noises, scales, nominal, cov, sensors) -> FilterResult:
+    def _fast_kalman(
+        self, observations, actions, masks, noises, scales, nominal, cov, sensors
+    ) -> FilterResult:
         """Fused multiplicative EKF: the generic recursion with the models' Jacobians written out.
 
         Per step: ``q <- q * exp((gyr - b) dt)``, ``P <- F P F^T + Q``; per modality (in order):
@@ -408,7 +466,9 @@ class ErrorStateFilter(nn.Module):
         p = cov.clone()
         q_noise = process.error_noise_covariance(nominal).expand(batch, d, d)
         if bias_on:
-            f_low = torch.cat([torch.zeros(3, 3, dtype=like.dtype, device=like.device), eye3], -1).expand(batch, 3, 6)
+            f_low = torch.cat(
+                [torch.zeros(3, 3, dtype=like.dtype, device=like.device), eye3], -1
+            ).expand(batch, 3, 6)
             f_bias = (-dt * eye3).expand(batch, 3, 3)
         ez = torch.zeros(batch, 3, dtype=like.dtype, device=like.device)
         ez[:, 2] = 1.0
@@ -416,7 +476,13 @@ class ErrorStateFilter(nn.Module):
         for name, sensor in sensors.items():
             if name not in observations:
                 continue
-            entry = {"name": name, "z": observations[name], "mask": masks[name], "noise": noises.get(name), "scale": scales.get(name)}
+            entry = {
+                "name": name,
+                "z": observations[name],
+                "mask": masks[name],
+                "noise": noises.get(name),
+                "scale": scales.get(name),
+            }
             entry["var"] = (per_row(sensor.noise, batch) ** 2).expand(batch)
             entry["adapt"] = (per_row(sensor.adapt, batch)).expand(batch) if self.adaptive else None
             if isinstance(sensor, GravityModel):
@@ -425,7 +491,9 @@ class ErrorStateFilter(nn.Module):
                 ref = sensor._reference_rows(like)
                 entry["kind"], entry["ref"] = "mag", ref
                 entry["ref_norm"] = ref.norm(dim=-1)
-                entry["ref_dip"] = torch.asin((-ref[:, 2] / entry["ref_norm"].clamp_min(1e-9)).clamp(-1.0, 1.0))
+                entry["ref_dip"] = torch.asin(
+                    (-ref[:, 2] / entry["ref_norm"].clamp_min(1e-9)).clamp(-1.0, 1.0)
+                )
                 entry["heading_only"] = sensor.heading_only
             plan.append(entry)
         means, covs = [], []
@@ -462,11 +530,17 @@ class ErrorStateFilter(nn.Module):
                     if entry["adapt"] is not None:
                         norm = z.norm(dim=-1).clamp_min(1e-9)
                         dip = torch.asin((-(z * up).sum(-1) / norm).clamp(-1.0, 1.0))
-                        dev = (norm - entry["ref_norm"]) ** 2 + (entry["ref_norm"] * (dip - entry["ref_dip"])) ** 2
+                        dev = (norm - entry["ref_norm"]) ** 2 + (
+                            entry["ref_norm"] * (dip - entry["ref_dip"])
+                        ) ** 2
                         var = entry["var"] * (1.0 + entry["adapt"] * dev)
                     else:
                         var = entry["var"]
-                noise = entry["noise"][:, t] if entry["noise"] is not None else var[:, None, None] * eye3
+                noise = (
+                    entry["noise"][:, t]
+                    if entry["noise"] is not None
+                    else var[:, None, None] * eye3
+                )
                 if entry["scale"] is not None:
                     noise = noise * entry["scale"][:, t, None, None]
                 residual = z - h
@@ -475,10 +549,23 @@ class ErrorStateFilter(nn.Module):
                 s_inv, log_det = spd_inverse_logdet(s_mat)
                 gain = p_ht @ s_inv
                 delta = (gain @ residual.unsqueeze(-1)).squeeze(-1)
-                i_kh = eye_d - torch.cat([gain @ jac, torch.zeros(batch, d, d - 3, dtype=like.dtype, device=like.device)], -1) if d > 3 else eye_d - gain @ jac
+                i_kh = (
+                    eye_d
+                    - torch.cat(
+                        [
+                            gain @ jac,
+                            torch.zeros(batch, d, d - 3, dtype=like.dtype, device=like.device),
+                        ],
+                        -1,
+                    )
+                    if d > 3
+                    else eye_d - gain @ jac
+                )
                 p_new = i_kh @ p @ i_kh.mT + gain @ noise @ gain.mT
                 if self.reset:
-                    g = eye_d - torch.nn.functional.pad(0.5 * quat.skew(delta[:, :3]), (0, d - 3, 0, d - 3))
+                    g = eye_d - torch.nn.functional.pad(
+                        0.5 * quat.skew(delta[:, :3]), (0, d - 3, 0, d - 3)
+                    )
                     p_new = g @ p_new @ g.mT
                 p_new = symmetrize(p_new)
                 q_new = quat.normalize(quat.multiply(q, quat.exp(delta[:, :3])))
@@ -506,14 +593,28 @@ class ErrorStateFilter(nn.Module):
         return not isinstance(self.prediction, LinearizedPrediction)
 
 
-def _models(rate_hz: float, params: NoiseParameters, *, with_bias: bool, heading_only: bool, learnable: bool):
+def _models(
+    rate_hz: float, params: NoiseParameters, *, with_bias: bool, heading_only: bool, learnable: bool
+):
     dim = 7 if with_bias else 4
     process = QuaternionProcessModel(
-        1.0 / rate_hz, with_bias=with_bias, gyro_noise=params.gyro_noise, bias_noise=params.bias_noise, learnable=learnable
+        1.0 / rate_hz,
+        with_bias=with_bias,
+        gyro_noise=params.gyro_noise,
+        bias_noise=params.bias_noise,
+        learnable=learnable,
     )
     sensors = {
-        "acc": GravityModel(dim, noise=params.acc_noise, adapt=params.acc_adapt, learnable=learnable),
-        "mag": MagneticFieldModel(dim, noise=params.mag_noise, adapt=params.mag_adapt, heading_only=heading_only, learnable=learnable),
+        "acc": GravityModel(
+            dim, noise=params.acc_noise, adapt=params.acc_adapt, learnable=learnable
+        ),
+        "mag": MagneticFieldModel(
+            dim,
+            noise=params.mag_noise,
+            adapt=params.mag_adapt,
+            heading_only=heading_only,
+            learnable=learnable,
+        ),
     }
     return process, sensors
 
@@ -536,7 +637,9 @@ class QuaternionEKF(ErrorStateFilter):
         **options,
     ) -> None:
         params = params or NoiseParameters()
-        process, sensors = _models(rate_hz, params, with_bias=with_bias, heading_only=heading_only, learnable=learnable)
+        process, sensors = _models(
+            rate_hz, params, with_bias=with_bias, heading_only=heading_only, learnable=learnable
+        )
         super().__init__(process, sensors, update=KalmanUpdate(), **options)
         self.params = params
 
@@ -562,13 +665,23 @@ class QuaternionUKF(ErrorStateFilter):
         **options,
     ) -> None:
         params = params or NoiseParameters()
-        process, sensors = _models(rate_hz, params, with_bias=with_bias, heading_only=heading_only, learnable=learnable)
+        process, sensors = _models(
+            rate_hz, params, with_bias=with_bias, heading_only=heading_only, learnable=learnable
+        )
         points = MerweScaledSigmaPoints(process.error_dim, alpha=alpha, beta=beta, kappa=kappa)
-        super().__init__(process, sensors, update=UnscentedUpdate(points), prediction=UnscentedPrediction(points), **options)
+        super().__init__(
+            process,
+            sensors,
+            update=UnscentedUpdate(points),
+            prediction=UnscentedPrediction(points),
+            **options,
+        )
         self.params = params
 
 
-def make_quaternion_filter(kind: str, rate_hz: float, params: NoiseParameters | None = None, **options) -> ErrorStateFilter:
+def make_quaternion_filter(
+    kind: str, rate_hz: float, params: NoiseParameters | None = None, **options
+) -> ErrorStateFilter:
     """``"ekf"`` -> :class:`QuaternionEKF`, ``"ukf"`` -> :class:`QuaternionUKF`."""
     kinds = {"ekf": QuaternionEKF, "ukf": QuaternionUKF}
     if kind.lower() not in kinds:

@@ -39,8 +39,8 @@ from ..sequences import Sequences
 from . import quaternion as quat
 from .features import FEATURE_COUNT, disturbance_features
 from .filters import QuaternionEKF
-from .models import NoiseParameters
 from .loader import BroadSequences
+from .models import NoiseParameters
 
 MODALITIES = ("acc", "mag")
 VIEW_COLUMNS = {"quat": slice(0, 4), "bias": slice(4, 7), "reference": slice(7, 10)}
@@ -107,19 +107,28 @@ def training_view(sequences: BroadSequences, *, init_seconds: float = 1.0) -> Se
     """
     states = sequences.states
     if states.dim() != 3 or states.shape[-1] not in (4, 7):
-        raise ValueError(f"sequences.states: expected BROAD quaternions [B, T, 4] or [B, T, 7], got {list(states.shape)}")
+        raise ValueError(
+            f"sequences.states: expected BROAD quaternions [B, T, 4] or [B, T, 7], got {list(states.shape)}"
+        )
     q = states[..., :4]
     bias = states[..., 4:7] if states.shape[-1] == 7 else torch.zeros_like(states[..., :3])
     valid = ~torch.isnan(q).any(-1)
     steps = max(1, int(round(init_seconds * sequences.rate_hz)))
     first = torch.cumsum(valid.long(), dim=1) <= steps
     use = valid & first
-    safe = torch.where(use.unsqueeze(-1), q, torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=q.dtype, device=q.device))
+    safe = torch.where(
+        use.unsqueeze(-1), q, torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=q.dtype, device=q.device)
+    )
     field = quat.rotate(safe, sequences.observations["mag"])
     weight = use.to(q.dtype).unsqueeze(-1)
     reference = (field * weight).sum(1) / weight.sum(1).clamp_min(1.0)
     view = torch.cat([q, bias, reference[:, None, :].expand_as(bias)], dim=-1)
-    return Sequences(states=view, observations=dict(sequences.observations), actions=sequences.actions, masks=dict(sequences.masks))
+    return Sequences(
+        states=view,
+        observations=dict(sequences.observations),
+        actions=sequences.actions,
+        masks=dict(sequences.masks),
+    )
 
 
 def orientation_loss(estimate: Tensor, truth: Tensor) -> Tensor:
@@ -176,7 +185,9 @@ class LearnedOrientationFilter(nn.Module):
         self.hidden = tuple(int(h) for h in hidden)
         self.window_s = float(window_s)
         self.learn_classical = bool(learn_classical)
-        self.base = QuaternionEKF(self.rate_hz, params=self.params, with_bias=with_bias, learnable=self.learn_classical)
+        self.base = QuaternionEKF(
+            self.rate_hz, params=self.params, with_bias=with_bias, learnable=self.learn_classical
+        )
         # float64 like the data and the classical filters: R factors span orders of magnitude.
         self.noise_net = NoiseScaleNet(hidden=self.hidden, max_log_scale=max_log_scale).double()
 
@@ -194,9 +205,13 @@ class LearnedOrientationFilter(nn.Module):
             "start_error": self.start_error,
         }
 
-    def features(self, observations: Mapping[str, Tensor], actions: Tensor, reference: Tensor) -> Tensor:
+    def features(
+        self, observations: Mapping[str, Tensor], actions: Tensor, reference: Tensor
+    ) -> Tensor:
         """The disturbance features [B, T, F] of the sequences (:func:`~filterkit.broad.features.disturbance_features`)."""
-        features = disturbance_features(observations, actions, reference, rate_hz=self.rate_hz, window_s=self.window_s)
+        features = disturbance_features(
+            observations, actions, reference, rate_hz=self.rate_hz, window_s=self.window_s
+        )
         return features.to(self.noise_net.net[0].weight.dtype)
 
     def forward(
@@ -225,11 +240,20 @@ class LearnedOrientationFilter(nn.Module):
         """
         for name in MODALITIES:
             if name not in observations:
-                raise ValueError(f"observations: expected the modalities {list(MODALITIES)}, got {sorted(observations)}")
+                raise ValueError(
+                    f"observations: expected the modalities {list(MODALITIES)}, got {sorted(observations)}"
+                )
         batch, steps = observations["acc"].shape[:2]
         if actions is None or actions.shape != (batch, steps, 3):
-            raise ValueError(f"actions: expected the gyroscope [B, T, 3] = [{batch}, {steps}, 3], got {None if actions is None else list(actions.shape)}")
-        masks = {name: (masks or {}).get(name, torch.ones(batch, steps, dtype=torch.bool, device=actions.device)) for name in MODALITIES}
+            raise ValueError(
+                f"actions: expected the gyroscope [B, T, 3] = [{batch}, {steps}, 3], got {None if actions is None else list(actions.shape)}"
+            )
+        masks = {
+            name: (masks or {}).get(
+                name, torch.ones(batch, steps, dtype=torch.bool, device=actions.device)
+            )
+            for name in MODALITIES
+        }
         if initial is None or mag_reference is None:
             estimated, reference = self.base.initial_belief(observations, masks)
             initial = estimated if initial is None else initial
@@ -237,7 +261,9 @@ class LearnedOrientationFilter(nn.Module):
         check_tensor("mag_reference", mag_reference, (batch, 3))
         return self.run(observations, actions, masks, initial, mag_reference, generator)
 
-    def window_start(self, batch: Sequences, *, generator: torch.Generator | None = None) -> tuple[Gaussian, Tensor]:
+    def window_start(
+        self, batch: Sequences, *, generator: torch.Generator | None = None
+    ) -> tuple[Gaussian, Tensor]:
         """The initial belief [B, D] / [B, d, d] and reference field [B, 3] of a :func:`training_view` window.
 
         The orientation is the truth at the window's first sample with ground truth (identity if
@@ -251,22 +277,43 @@ class LearnedOrientationFilter(nn.Module):
         first = torch.argmax(valid.to(torch.int8), dim=1)
         rows = torch.arange(q.shape[0], device=q.device)
         q0 = q[rows, first]
-        q0 = torch.where(valid.any(1, keepdim=True), q0, torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=q.dtype, device=q.device))
-        mean = torch.cat([q0, states[:, 0, VIEW_COLUMNS["bias"]]], -1) if self.base.process.with_bias else q0
+        q0 = torch.where(
+            valid.any(1, keepdim=True),
+            q0,
+            torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=q.dtype, device=q.device),
+        )
+        mean = (
+            torch.cat([q0, states[:, 0, VIEW_COLUMNS["bias"]]], -1)
+            if self.base.process.with_bias
+            else q0
+        )
         covariance = self.base.initial_covariance(q0)
         if self.start_error > 0:
             noise = draw("normal", (q0.shape[0], covariance.shape[-1]), q0, generator)
-            error = self.start_error * (torch.linalg.cholesky(covariance) @ noise.unsqueeze(-1)).squeeze(-1)
+            error = self.start_error * (
+                torch.linalg.cholesky(covariance) @ noise.unsqueeze(-1)
+            ).squeeze(-1)
             mean = self.base.process.retract(mean, error)
             covariance = (1.0 + self.start_error**2) * covariance
         return Gaussian(mean, covariance), states[:, 0, VIEW_COLUMNS["reference"]]
 
-    def training_loss(self, batch: Sequences, *, generator: torch.Generator | None = None, **options) -> Tensor:
+    def training_loss(
+        self, batch: Sequences, *, generator: torch.Generator | None = None, **options
+    ) -> Tensor:
         """:func:`orientation_loss` of the filter run over a :func:`training_view` window [B, W, 10]."""
         if options:
-            raise ValueError(f"options: {type(self).__name__}.training_loss takes no loss options, got {sorted(options)}")
+            raise ValueError(
+                f"options: {type(self).__name__}.training_loss takes no loss options, got {sorted(options)}"
+            )
         initial, reference = self.window_start(batch, generator=generator)
-        result = self(batch.observations, actions=batch.actions, masks=batch.masks, initial=initial, mag_reference=reference, generator=generator)
+        result = self(
+            batch.observations,
+            actions=batch.actions,
+            masks=batch.masks,
+            initial=initial,
+            mag_reference=reference,
+            generator=generator,
+        )
         return orientation_loss(result.means, batch.states[..., VIEW_COLUMNS["quat"]])
 
 
@@ -279,9 +326,21 @@ class LearnedNoiseEKF(LearnedOrientationFilter):
 
     kind = "dekf"
 
-    def run(self, observations: Mapping[str, Tensor], actions: Tensor, masks: Mapping[str, Tensor], initial: Gaussian,
-            reference: Tensor, generator: torch.Generator | None) -> FilterResult:
+    def run(
+        self,
+        observations: Mapping[str, Tensor],
+        actions: Tensor,
+        masks: Mapping[str, Tensor],
+        initial: Gaussian,
+        reference: Tensor,
+        generator: torch.Generator | None,
+    ) -> FilterResult:
         """The base EKF's fused recursion with ``noise_scales`` from the features ([B, T] inputs)."""
         scales = self.noise_net(self.features(observations, actions, reference))
-        options = {"masks": masks, "initial": initial, "mag_reference": reference, "keep_covariances": False}
+        options = {
+            "masks": masks,
+            "initial": initial,
+            "mag_reference": reference,
+            "keep_covariances": False,
+        }
         return self.base(observations, actions=actions, noise_scales=scales, **options)

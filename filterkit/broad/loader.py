@@ -43,16 +43,33 @@ ATTRIBUTION = (
     "Data: BROAD (Laidig, Caruso, Cereatti, Seel, Data 6(7) 2021, doi:10.3390/data6070072, "
     "github.com/dlaidig/broad), CC BY 4.0."
 )
-DOWNLOAD_HINT = "download BROAD from github.com/dlaidig/broad (the data_hdf5 folder and trials.json)"
+DOWNLOAD_HINT = (
+    "download BROAD from github.com/dlaidig/broad (the data_hdf5 folder and trials.json)"
+)
 DATASETS = ("imu_gyr", "imu_acc", "imu_mag", "opt_quat", "opt_pos", "movement")
 GROUP_AXES = {
     "disturbance_class": ("undisturbed", "disturbed"),
     "motion": ("rotation", "translation", "combined"),
     "speed": ("slow", "fast"),
-    "disturbance": ("tapping", "vibration", "stationary_magnet", "attached_magnet", "office_environment", "mixed"),
+    "disturbance": (
+        "tapping",
+        "vibration",
+        "stationary_magnet",
+        "attached_magnet",
+        "office_environment",
+        "mixed",
+    ),
 }
 
-__all__ = ["BroadTrial", "BroadSequences", "load_broad", "to_sequences", "list_trials", "ATTRIBUTION", "resample_trial"]
+__all__ = [
+    "BroadTrial",
+    "BroadSequences",
+    "load_broad",
+    "to_sequences",
+    "list_trials",
+    "ATTRIBUTION",
+    "resample_trial",
+]
 
 
 @dataclass
@@ -150,14 +167,16 @@ class BroadSequences(Sequences):
         """[B, T] samples that enter BROAD's RMSE: movement phase with valid ground truth."""
         return self.valid & self.movement
 
-    def select(self, index: Tensor | slice) -> "BroadSequences":
+    def select(self, index: Tensor | slice) -> BroadSequences:
         """The sub-batch ``index`` (a slice or index tensor over the batch axis).
 
         Keeps ``valid``, ``movement``, ``lengths``, ``names`` and ``groups`` of the selected trials
         and the ``rate_hz``.
         """
         base = super().select(index)
-        positions = np.arange(self.batch_size)[index.cpu().numpy() if isinstance(index, Tensor) else index]
+        positions = np.arange(self.batch_size)[
+            index.cpu().numpy() if isinstance(index, Tensor) else index
+        ]
         positions = np.atleast_1d(positions)
         return BroadSequences(
             states=base.states,
@@ -172,7 +191,7 @@ class BroadSequences(Sequences):
             rate_hz=self.rate_hz,
         )
 
-    def window(self, start: int, stop: int) -> "BroadSequences":
+    def window(self, start: int, stop: int) -> BroadSequences:
         """Time steps ``start:stop`` of every trial, ``valid`` and ``movement`` included.
 
         ``lengths`` become the real samples inside the window, ``lengths - start`` clamped to
@@ -198,12 +217,16 @@ def _data_dir(path: str | os.PathLike[str]) -> Path:
     if not root.exists():
         raise FileNotFoundError(f"BROAD data: no such directory {str(root)!r}; {DOWNLOAD_HINT}")
     if root.is_file():
-        raise NotADirectoryError(f"BROAD data: expected the directory holding the trial files, got the file {str(root)!r}")
+        raise NotADirectoryError(
+            f"BROAD data: expected the directory holding the trial files, got the file {str(root)!r}"
+        )
     if not any(root.glob("*.hdf5")):
         sub = root / "data_hdf5"
         if sub.is_dir() and any(sub.glob("*.hdf5")):
             return sub
-        raise FileNotFoundError(f"BROAD data: no *.hdf5 trial files in {str(root)!r}; {DOWNLOAD_HINT}")
+        raise FileNotFoundError(
+            f"BROAD data: no *.hdf5 trial files in {str(root)!r}; {DOWNLOAD_HINT}"
+        )
     return root
 
 
@@ -231,7 +254,9 @@ def _resolve(names: list[str], selection) -> list[str]:
             # The BROAD trial number (the file's two-digit prefix), e.g. 2 -> 02_undisturbed_...
             hits = [n for n in names if re.match(rf"0*{int(item)}_", n)]
         elif isinstance(item, str):
-            hits = [n for n in names if n == item or n == Path(item).stem] or [n for n in names if n.startswith(item + "_")]
+            hits = [n for n in names if n == item or n == Path(item).stem] or [
+                n for n in names if n.startswith(item + "_")
+            ]
         else:
             raise TypeError(f"trials: expected names or trial numbers, got {item!r}")
         if not hits:
@@ -244,7 +269,9 @@ def _read_file(file: Path) -> tuple[float, dict[str, np.ndarray]]:
     try:
         handle = h5py.File(file, "r")
     except OSError as error:
-        raise OSError(f"BROAD data: cannot read {str(file)!r} as HDF5 ({error}); {DOWNLOAD_HINT}") from error
+        raise OSError(
+            f"BROAD data: cannot read {str(file)!r} as HDF5 ({error}); {DOWNLOAD_HINT}"
+        ) from error
     with handle:
         missing = [k for k in DATASETS if k not in handle]
         if missing:
@@ -257,11 +284,21 @@ def _read_file(file: Path) -> tuple[float, dict[str, np.ndarray]]:
         rate = float(handle.attrs["sampling_rate"])
         data = {k: np.asarray(handle[k][()]) for k in DATASETS}
     steps = data["imu_gyr"].shape[0]
-    for key, width in (("imu_gyr", 3), ("imu_acc", 3), ("imu_mag", 3), ("opt_quat", 4), ("opt_pos", 3)):
+    for key, width in (
+        ("imu_gyr", 3),
+        ("imu_acc", 3),
+        ("imu_mag", 3),
+        ("opt_quat", 4),
+        ("opt_pos", 3),
+    ):
         if data[key].shape != (steps, width):
-            raise ValueError(f"BROAD data: {file.name}: expected {key} of shape [{steps}, {width}], got {list(data[key].shape)}")
+            raise ValueError(
+                f"BROAD data: {file.name}: expected {key} of shape [{steps}, {width}], got {list(data[key].shape)}"
+            )
     if data["movement"].shape != (steps,):
-        raise ValueError(f"BROAD data: {file.name}: expected movement of shape [{steps}], got {list(data['movement'].shape)}")
+        raise ValueError(
+            f"BROAD data: {file.name}: expected movement of shape [{steps}], got {list(data['movement'].shape)}"
+        )
     return rate, data
 
 
@@ -447,12 +484,16 @@ def to_sequences(
         raise ValueError("records: expected at least one BROAD trial, got none")
     rates = {round(r.rate_hz, 6) for r in records}
     if len(rates) != 1:
-        raise ValueError(f"records: expected one sampling rate, got {sorted(rates)}; pass rate_hz to load_broad")
+        raise ValueError(
+            f"records: expected one sampling rate, got {sorted(rates)}; pass rate_hz to load_broad"
+        )
     rate = records[0].rate_hz
     if with_bias is None:
         with_bias = all(r.gyr_bias is not None for r in records)
     if with_bias and any(r.gyr_bias is None for r in records):
-        raise ValueError("with_bias: the records carry no gyr_bias; load them with load_broad(..., with_bias=True)")
+        raise ValueError(
+            "with_bias: the records carry no gyr_bias; load them with load_broad(..., with_bias=True)"
+        )
     pieces = []
     for r in records:
         keep = slice(None)
@@ -461,7 +502,9 @@ def to_sequences(
             lo = int(np.searchsorted(r.time, start - 1e-9))
             hi = int(np.searchsorted(r.time, stop - 1e-9))
             keep = slice(lo, hi)
-        pieces.append({k: getattr(r, k)[keep] for k in ("gyr", "acc", "mag", "quat", "movement", "valid")})
+        pieces.append(
+            {k: getattr(r, k)[keep] for k in ("gyr", "acc", "mag", "quat", "movement", "valid")}
+        )
     lengths = [len(p["gyr"]) for p in pieces]
     if min(lengths) == 0:
         raise ValueError(f"crop: {crop} leaves no samples of some trial")
@@ -478,7 +521,9 @@ def to_sequences(
         return np.stack(rows)
 
     options = {"dtype": dtype, "device": device}
-    present = torch.as_tensor(np.arange(steps)[None, :] < np.minimum(lengths, steps)[:, None], device=device)
+    present = torch.as_tensor(
+        np.arange(steps)[None, :] < np.minimum(lengths, steps)[:, None], device=device
+    )
     states = torch.as_tensor(stack("quat", np.nan), **options)
     if with_bias:
         bias = torch.as_tensor(np.stack([r.gyr_bias for r in records]), **options)

@@ -67,7 +67,9 @@ class BroadErrors:
     heading: Tensor
     inclination: Tensor
     heading_offset: Tensor  # [B] degrees, the removed offset delta
-    samples: dict[str, Tensor]  # per-sample angles [B, T] in degrees (NaN outside the scored samples)
+    samples: dict[
+        str, Tensor
+    ]  # per-sample angles [B, T] in degrees (NaN outside the scored samples)
     count: Tensor  # [B] scored samples
 
     def as_dict(self, index: int | None = None) -> dict[str, float]:
@@ -174,14 +176,20 @@ def broad_errors(
     if single:
         est, ref = est.unsqueeze(0), ref.unsqueeze(0)
     if est.shape != ref.shape:
-        raise ValueError(f"estimate: expected the reference's shape {list(ref.shape)}, got {list(est.shape)}")
+        raise ValueError(
+            f"estimate: expected the reference's shape {list(ref.shape)}, got {list(est.shape)}"
+        )
     finite = ~(torch.isnan(est).any(-1) | torch.isnan(ref).any(-1))
     mask = finite
     if valid is not None:
-        v = torch.as_tensor(np.asarray(valid) if not isinstance(valid, Tensor) else valid).to(torch.bool)
+        v = torch.as_tensor(np.asarray(valid) if not isinstance(valid, Tensor) else valid).to(
+            torch.bool
+        )
         mask = mask & (v.unsqueeze(0) if single else v).to(mask.device)
     if movement is not None:
-        m = torch.as_tensor(np.asarray(movement) if not isinstance(movement, Tensor) else movement).to(torch.bool)
+        m = torch.as_tensor(
+            np.asarray(movement) if not isinstance(movement, Tensor) else movement
+        ).to(torch.bool)
         mask = mask & (m.unsqueeze(0) if single else m).to(mask.device)
     angles, offset = error_angles(est, ref, mask, remove_offset=remove_offset)
     count = mask.sum(-1)

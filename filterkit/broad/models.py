@@ -88,7 +88,9 @@ def _scalar_cov(var: Tensor, n: int, like: Tensor) -> Tensor:
     return var[:, None, None] * eye
 
 
-def _log_param(module: nn.Module, name: str, value, learnable: bool, like: torch.dtype = torch.float64) -> None:
+def _log_param(
+    module: nn.Module, name: str, value, learnable: bool, like: torch.dtype = torch.float64
+) -> None:
     tensor = torch.as_tensor(value, dtype=like).clone()
     if (tensor <= 0).any():
         raise ValueError(f"{name}: expected positive values, got {value!r}")
@@ -118,7 +120,10 @@ class NoiseParameters:
 
     def as_dict(self) -> dict[str, float]:
         """``{name: value}`` of every parameter: a float, or a list for a per-sequence tensor [B]."""
-        return {k: float(v) if not isinstance(v, Tensor) or v.dim() == 0 else v.tolist() for k, v in asdict(self).items()}
+        return {
+            k: float(v) if not isinstance(v, Tensor) or v.dim() == 0 else v.tolist()
+            for k, v in asdict(self).items()
+        }
 
     @classmethod
     def names(cls) -> tuple[str, ...]:
@@ -234,14 +239,18 @@ class QuaternionProcessModel(ProcessModel):
         if not self.with_bias:
             return theta
         bias = _scalar_cov(per_row(self.bias_noise, rows) ** 2 * self.dt, 3, state)
-        zeros = torch.zeros(max(theta.shape[0], bias.shape[0]), 3, 3, dtype=state.dtype, device=state.device)
+        zeros = torch.zeros(
+            max(theta.shape[0], bias.shape[0]), 3, 3, dtype=state.dtype, device=state.device
+        )
         theta, bias = theta.expand_as(zeros), bias.expand_as(zeros)
         return torch.cat([torch.cat([theta, zeros], -1), torch.cat([zeros, bias], -1)], -2)
 
     def retract_jacobian(self, state: Tensor) -> Tensor:
         """``d (x ⊞ δ) / d δ`` at δ = 0: [N, D, d] (``q * (0, δθ/2)`` for the quaternion block)."""
         q = quat.normalize(state[:, :4])
-        basis = torch.cat([torch.zeros(3, 1, dtype=q.dtype, device=q.device), 0.5 * eye_like(3, q)], dim=-1)  # [3, 4]
+        basis = torch.cat(
+            [torch.zeros(3, 1, dtype=q.dtype, device=q.device), 0.5 * eye_like(3, q)], dim=-1
+        )  # [3, 4]
         xi = quat.multiply(q[:, None, :], basis[None]).mT  # [N, 4, 3]
         if not self.with_bias:
             return xi
@@ -302,7 +311,9 @@ class GravityModel(MeasurementModel):
         jac[:, :, :3] = quat.skew(h)
         return h, jac
 
-    def observation_noise(self, state: Tensor, observation: Tensor, adaptive: bool = True) -> Tensor:
+    def observation_noise(
+        self, state: Tensor, observation: Tensor, adaptive: bool = True
+    ) -> Tensor:
         """R for this step [N, 3, 3]: σ_a² (1 + κ_a (|a| - g)²) I."""
         var = per_row(self.noise, state.shape[0]) ** 2
         if adaptive:
@@ -345,7 +356,7 @@ class MagneticFieldModel(MeasurementModel):
         """Adaptation gain κ_m (1/µT²) of R_mag × (1 + κ_m ((|m| - |B|)² + (|B| Δdip)²)), [] or [B]."""
         return self.log_adapt.exp()
 
-    def with_reference(self, reference: Tensor) -> "MagneticFieldModel":
+    def with_reference(self, reference: Tensor) -> MagneticFieldModel:
         """A shallow copy with another reference field (shares the noise parameters)."""
         clone = object.__new__(type(self))
         clone.__dict__ = dict(self.__dict__)
@@ -357,7 +368,9 @@ class MagneticFieldModel(MeasurementModel):
 
     def _reference_rows(self, state: Tensor) -> Tensor:
         if self.reference is None:
-            raise ValueError("MagneticFieldModel: no reference field; pass reference= or use ErrorStateFilter")
+            raise ValueError(
+                "MagneticFieldModel: no reference field; pass reference= or use ErrorStateFilter"
+            )
         ref = self.reference.to(state)
         if ref.dim() == 1:
             return ref.expand(state.shape[0], 3)
@@ -394,7 +407,9 @@ class MagneticFieldModel(MeasurementModel):
         if not self.heading_only:
             return None
         k = self.vertical(state)
-        proj = torch.zeros(state.shape[0], error_dim, error_dim, dtype=state.dtype, device=state.device)
+        proj = torch.zeros(
+            state.shape[0], error_dim, error_dim, dtype=state.dtype, device=state.device
+        )
         proj[:, :3, :3] = k.unsqueeze(-1) * k.unsqueeze(-2)
         return proj
 
@@ -406,7 +421,9 @@ class MagneticFieldModel(MeasurementModel):
         proj = self.error_projection(state, error_dim)
         return h, (jac if proj is None else jac @ proj)
 
-    def observation_noise(self, state: Tensor, observation: Tensor, adaptive: bool = True) -> Tensor:
+    def observation_noise(
+        self, state: Tensor, observation: Tensor, adaptive: bool = True
+    ) -> Tensor:
         """R for this step [N, 3, 3]: σ_m² (1 + κ_m ((|m| - |B|)² + (|B| Δdip)²)) I."""
         rows = state.shape[0]
         var = per_row(self.noise, rows) ** 2
@@ -450,11 +467,15 @@ def initial_orientation(
     r_es = torch.stack([east, north, up], dim=-2)  # rows: earth axes in sensor coordinates
     q0 = quat.from_rotation_matrix(r_es.mT)  # sensor -> earth is the transpose of earth -> sensor
     reference = (r_es @ m_mean.unsqueeze(-1)).squeeze(-1)
-    reference = torch.stack([torch.zeros_like(reference[:, 0]), reference[:, 1], reference[:, 2]], dim=-1)
+    reference = torch.stack(
+        [torch.zeros_like(reference[:, 0]), reference[:, 1], reference[:, 2]], dim=-1
+    )
     return q0, reference
 
 
-def integrate_gyroscope(gyr: Tensor, dt: float, initial: Tensor, bias: Tensor | None = None) -> Tensor:
+def integrate_gyroscope(
+    gyr: Tensor, dt: float, initial: Tensor, bias: Tensor | None = None
+) -> Tensor:
     """Gyroscope-only strapdown integration: [B, T, 4] from ``initial`` [B, 4] (the baseline)."""
     q = quat.normalize(initial)
     steps = quat.exp((gyr if bias is None else gyr - bias.unsqueeze(1)) * dt)

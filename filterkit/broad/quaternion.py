@@ -40,7 +40,9 @@ __all__ = [
 _SMALL = 1e-6  # below this angle (rad), Taylor series replace sin(x)/x-type ratios
 
 
-def identity(*batch: int, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None) -> Tensor:
+def identity(
+    *batch: int, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None
+) -> Tensor:
     """The identity rotation ``(1, 0, 0, 0)`` with shape ``[*batch, 4]``."""
     q = torch.zeros(*batch, 4, dtype=dtype, device=device)
     q[..., 0] = 1.0
@@ -101,7 +103,9 @@ def log(q: Tensor) -> Tensor:
     small = norm < _SMALL
     safe_norm = torch.where(small, torch.ones_like(norm), norm)
     # angle / |u| = 2 atan2(|u|, w) / |u|; near zero it tends to 2 / w.
-    scale = torch.where(small, 2.0 / w.clamp_min(_SMALL), 2.0 * torch.atan2(safe_norm, w) / safe_norm)
+    scale = torch.where(
+        small, 2.0 / w.clamp_min(_SMALL), 2.0 * torch.atan2(safe_norm, w) / safe_norm
+    )
     return scale * u
 
 
@@ -187,7 +191,12 @@ def skew(v: Tensor) -> Tensor:
     x, y, z = v.unbind(-1)
     zero = torch.zeros_like(x)
     return torch.stack(
-        [torch.stack([zero, -z, y], -1), torch.stack([z, zero, -x], -1), torch.stack([-y, x, zero], -1)], dim=-2
+        [
+            torch.stack([zero, -z, y], -1),
+            torch.stack([z, zero, -x], -1),
+            torch.stack([-y, x, zero], -1),
+        ],
+        dim=-2,
     )
 
 
@@ -201,14 +210,50 @@ def from_rotation_matrix(matrix: Tensor) -> Tensor:
     trace = m00 + m11 + m22
     candidates = torch.stack(
         [
-            torch.stack([1 + trace, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
-            torch.stack([m[..., 2, 1] - m[..., 1, 2], 1 + m00 - m11 - m22, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], -1),
-            torch.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0], 1 - m00 + m11 - m22, m[..., 1, 2] + m[..., 2, 1]], -1),
-            torch.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m00 - m11 + m22], -1),
+            torch.stack(
+                [
+                    1 + trace,
+                    m[..., 2, 1] - m[..., 1, 2],
+                    m[..., 0, 2] - m[..., 2, 0],
+                    m[..., 1, 0] - m[..., 0, 1],
+                ],
+                -1,
+            ),
+            torch.stack(
+                [
+                    m[..., 2, 1] - m[..., 1, 2],
+                    1 + m00 - m11 - m22,
+                    m[..., 0, 1] + m[..., 1, 0],
+                    m[..., 0, 2] + m[..., 2, 0],
+                ],
+                -1,
+            ),
+            torch.stack(
+                [
+                    m[..., 0, 2] - m[..., 2, 0],
+                    m[..., 0, 1] + m[..., 1, 0],
+                    1 - m00 + m11 - m22,
+                    m[..., 1, 2] + m[..., 2, 1],
+                ],
+                -1,
+            ),
+            torch.stack(
+                [
+                    m[..., 1, 0] - m[..., 0, 1],
+                    m[..., 0, 2] + m[..., 2, 0],
+                    m[..., 1, 2] + m[..., 2, 1],
+                    1 - m00 - m11 + m22,
+                ],
+                -1,
+            ),
         ],
         dim=-2,
     )  # row k is 4 q_k q (up to scale), best conditioned where its k-th entry is largest
-    diag = torch.stack([1 + trace, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
+    diag = torch.stack(
+        [1 + trace, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1
+    )
     best = diag.argmax(-1, keepdim=True)
-    picked = torch.gather(candidates, -2, best.unsqueeze(-1).expand(*best.shape[:-1], 1, 4)).squeeze(-2)
+    picked = torch.gather(
+        candidates, -2, best.unsqueeze(-1).expand(*best.shape[:-1], 1, 4)
+    ).squeeze(-2)
     return canonical(normalize(picked))

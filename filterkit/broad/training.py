@@ -14,11 +14,17 @@ import time
 import torch
 
 from ..training import TrainConfig, Trainer
-from .models import NoiseParameters
-from .loader import BroadSequences
 from .learned import LearnedNoiseEKF, LearnedOrientationFilter, training_view
+from .loader import BroadSequences
+from .models import NoiseParameters
 
-__all__ = ["LEARNED", "build_learned", "train_learned_filter", "DEFAULT_TRAINING", "ENSEMBLE_TRAINING"]
+__all__ = [
+    "LEARNED",
+    "build_learned",
+    "train_learned_filter",
+    "DEFAULT_TRAINING",
+    "ENSEMBLE_TRAINING",
+]
 
 
 def _registry() -> dict[str, type[LearnedOrientationFilter]]:
@@ -31,14 +37,30 @@ def _registry() -> dict[str, type[LearnedOrientationFilter]]:
 LEARNED = ("dekf", "denkf", "attention")
 """Names of the learned filters: dEKF with learned R, dEnKF with learned R, attention gain."""
 
-DEFAULT_TRAINING = TrainConfig(lr=1e-2, max_steps=100_000, max_seconds=120.0, batch_size=64, window=500, grad_clip=1.0, progress=False)
+DEFAULT_TRAINING = TrainConfig(
+    lr=1e-2,
+    max_steps=100_000,
+    max_seconds=120.0,
+    batch_size=64,
+    window=500,
+    grad_clip=1.0,
+    progress=False,
+)
 """The dEKF's training options: 64 windows of 10 s (at 50 Hz) per step for 120 s. Measured on the
 default split (50 Hz, 150 s, lr 1e-2): 10 s windows gave a test total RMSE of 2.24 / 2.58 deg
 (undisturbed / disturbed), 20 s windows 2.21 / 3.00 (fewer steps in the budget), 5 s windows with
 lr 3e-2 5.13 / 5.34 (short windows from the truth reward ignoring the sensors; the benchmark's
 ``start_error=3`` starts them off the truth instead: 1.50 / 2.27 with 10 s windows)."""
 
-ENSEMBLE_TRAINING = TrainConfig(lr=1e-2, max_steps=100_000, max_seconds=120.0, batch_size=16, window=250, grad_clip=1.0, progress=False)
+ENSEMBLE_TRAINING = TrainConfig(
+    lr=1e-2,
+    max_steps=100_000,
+    max_seconds=120.0,
+    batch_size=16,
+    window=250,
+    grad_clip=1.0,
+    progress=False,
+)
 """The ensemble filters' options: a step costs ~10x the dEKF's (E members per window, more
 operations per time step), so fewer and shorter windows (16 of 5 s) per step."""
 

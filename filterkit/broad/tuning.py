@@ -19,7 +19,9 @@ __all__ = ["evaluate_candidates", "tune_noise"]
 # Tuning
 
 
-def _repeat_params(candidates: list[dict[str, float]], trials: int, like: Tensor) -> NoiseParameters:
+def _repeat_params(
+    candidates: list[dict[str, float]], trials: int, like: Tensor
+) -> NoiseParameters:
     """Candidate-major per-row parameters: row ``c * trials + j`` is candidate c on trial j."""
     values = {}
     for name in NoiseParameters.names():
@@ -42,7 +44,9 @@ def evaluate_candidates(
     batch = sequences.batch_size
     reps = len(candidates)
     params = _repeat_params(candidates, batch, sequences.actions)
-    filt = make_quaternion_filter(kind, sequences.rate_hz, params, with_bias=with_bias, heading_only=heading_only)
+    filt = make_quaternion_filter(
+        kind, sequences.rate_hz, params, with_bias=with_bias, heading_only=heading_only
+    )
 
     def tile(x: Tensor) -> Tensor:
         return x.repeat(reps, *([1] * (x.dim() - 1)))
@@ -54,7 +58,9 @@ def evaluate_candidates(
             masks={k: tile(v) for k, v in sequences.masks.items()},
             keep_covariances=False,
         )
-        errors = broad_errors(result.means, tile(sequences.states), tile(sequences.movement), tile(sequences.valid))
+        errors = broad_errors(
+            result.means, tile(sequences.states), tile(sequences.movement), tile(sequences.valid)
+        )
     return errors.total.reshape(reps, batch)
 
 
@@ -80,7 +86,11 @@ def tune_noise(
     ``s`` runs through ``steps``, ``rounds_per_step`` rounds each. Returns the best parameters and
     the history (one entry per round).
     """
-    names = tuple(tune) if tune is not None else tuple(n for n in NoiseParameters.names() if with_bias or n != "bias_noise")
+    names = (
+        tuple(tune)
+        if tune is not None
+        else tuple(n for n in NoiseParameters.names() if with_bias or n != "bias_noise")
+    )
     current = {k: float(v) for k, v in asdict(start or NoiseParameters()).items()}
     history: list[dict] = []
     best_score, best_point = math.inf, dict(current)
@@ -95,7 +105,9 @@ def tune_noise(
                     candidates.append(c)
             if combined is not None and combined != current:
                 candidates.append(combined)
-            scores = evaluate_candidates(kind, sequences, candidates, with_bias=with_bias, heading_only=heading_only)
+            scores = evaluate_candidates(
+                kind, sequences, candidates, with_bias=with_bias, heading_only=heading_only
+            )
             mean = torch.nan_to_num(scores.mean(dim=1), nan=math.inf)
             centre = float(mean[0])
             index = int(mean.argmin())
@@ -108,9 +120,20 @@ def tune_noise(
                 j = int(block.argmin())
                 if float(block[j]) < centre:
                     combined[name] = candidates[1 + width * i + j][name]
-            history.append({"step": s, "centre": centre, "best": best_score, "point": dict(best_point), "evaluated": len(candidates)})
+            history.append(
+                {
+                    "step": s,
+                    "centre": centre,
+                    "best": best_score,
+                    "point": dict(best_point),
+                    "evaluated": len(candidates),
+                }
+            )
             if verbose:
                 shown = {k: round(v, 5) for k, v in best_point.items()}
-                print(f"[tune {kind}] step {s:.2f}: centre {centre:.3f} deg, best {best_score:.3f} deg {shown}", flush=True)
+                print(
+                    f"[tune {kind}] step {s:.2f}: centre {centre:.3f} deg, best {best_score:.3f} deg {shown}",
+                    flush=True,
+                )
             current = dict(best_point)
     return NoiseParameters(**best_point), history

@@ -43,7 +43,9 @@ def _require():
     try:
         import vqf
     except ImportError as error:  # pragma: no cover - exercised where vqf is absent
-        raise ImportError("VQF peer: the 'vqf' package is not installed; pip install vqf") from error
+        raise ImportError(
+            "VQF peer: the 'vqf' package is not installed; pip install vqf"
+        ) from error
     return vqf
 
 
@@ -74,7 +76,11 @@ def run_vqf(
 
 
 def vqf_errors(
-    trials: Sequence[BroadTrial], *, use_mag: bool = True, offline: bool = True, params: Mapping[str, float] | None = None
+    trials: Sequence[BroadTrial],
+    *,
+    use_mag: bool = True,
+    offline: bool = True,
+    params: Mapping[str, float] | None = None,
 ) -> list[BroadErrors]:
     """:class:`BroadErrors` of VQF on every trial (its own length each, no padding)."""
     results = []

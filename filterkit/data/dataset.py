@@ -40,7 +40,7 @@ class Dataset:
         """T of each sequence."""
         return [record.steps for record in self.records]
 
-    def subset(self, indices: Sequence[int]) -> "Dataset":
+    def subset(self, indices: Sequence[int]) -> Dataset:
         """The sequences ``indices`` (e.g. one fold of :func:`~filterkit.data.kfold_splits`), same metadata."""
         return Dataset(self.metadata, [self.records[i] for i in indices])
 
@@ -74,7 +74,9 @@ class Dataset:
         return tensors_to_sequences(stack_tensors(parts))
 
 
-def resolve_records(source: Dataset | Sequence[SequenceRecord]) -> tuple[list[SequenceRecord], tuple[str, ...]]:
+def resolve_records(
+    source: Dataset | Sequence[SequenceRecord],
+) -> tuple[list[SequenceRecord], tuple[str, ...]]:
     """The records and modality names of a :class:`Dataset` or of a list of records.
 
     A list of records has not been through :func:`~filterkit.data.load_dataset`, so it is
@@ -87,7 +89,9 @@ def resolve_records(source: Dataset | Sequence[SequenceRecord]) -> tuple[list[Se
         raise ValueError("records: expected at least one SequenceRecord, got none")
     for index, record in enumerate(records):
         if not isinstance(record, SequenceRecord):
-            raise TypeError(f"records[{index}]: expected a SequenceRecord, got {type(record).__name__}")
+            raise TypeError(
+                f"records[{index}]: expected a SequenceRecord, got {type(record).__name__}"
+            )
     spec = RecordSpec.from_modalities(list(records[0].obs))
     for index, record in enumerate(records):
         check_record(record, spec, where=f"records[{index}]: ")

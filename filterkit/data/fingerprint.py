@@ -13,7 +13,7 @@ from .dataset import Dataset
 from .loader import load_dataset
 
 
-def _update_array(digest: "hashlib._Hash", key: str, array: np.ndarray) -> None:
+def _update_array(digest: hashlib._Hash, key: str, array: np.ndarray) -> None:
     # Name, dtype (little-endian) and shape go in with the bytes, so that a reshaped or retyped
     # array with the same bytes hashes differently.
     array = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
@@ -28,7 +28,9 @@ def fingerprint(path_or_dataset: str | os.PathLike[str] | Dataset) -> str:
     Depends only on content, not on the file's path, timestamps or HDF5 layout, so the same data
     gives the same string on every run and machine, and any changed value, name or unit changes it.
     """
-    dataset = path_or_dataset if isinstance(path_or_dataset, Dataset) else load_dataset(path_or_dataset)
+    dataset = (
+        path_or_dataset if isinstance(path_or_dataset, Dataset) else load_dataset(path_or_dataset)
+    )
     digest = hashlib.sha256()
     digest.update(json.dumps(dataset.metadata.to_dict(), sort_keys=True).encode())
     for index, record in enumerate(dataset.records):

@@ -56,13 +56,17 @@ def record_tensors(
     "obs": {m: [W, ...]}, "mask": {m: [W] bool}}``; a missing mask becomes all true.
     """
     steps = slice(start, stop)
-    out: TensorDict = {"state": torch.from_numpy(np.ascontiguousarray(record.state[steps])).to(dtype)}
+    out: TensorDict = {
+        "state": torch.from_numpy(np.ascontiguousarray(record.state[steps])).to(dtype)
+    }
     if record.action is not None:
         out["action"] = torch.from_numpy(np.ascontiguousarray(record.action[steps])).to(dtype)
     out["obs"] = {m: obs_to_tensor(record.obs[m][steps], dtype=dtype) for m in modalities}
     length = out["state"].shape[0]
     out["mask"] = {
-        m: torch.from_numpy(record.mask[m][steps].copy()) if m in record.mask else torch.ones(length, dtype=torch.bool)
+        m: torch.from_numpy(record.mask[m][steps].copy())
+        if m in record.mask
+        else torch.ones(length, dtype=torch.bool)
         for m in modalities
     }
     return out
@@ -74,7 +78,9 @@ def sequences_to_records(batch: Sequences) -> list[SequenceRecord]:
     Masks that are all true are left out, since a missing mask already means "present at every step".
     """
     if batch.states.dim() != 3 or batch.states.shape[-1] == 0:
-        raise ValueError(f"sequences.states: expected [B, T, Ds] with Ds >= 1, got shape {list(batch.states.shape)}")
+        raise ValueError(
+            f"sequences.states: expected [B, T, Ds] with Ds >= 1, got shape {list(batch.states.shape)}"
+        )
     records = []
     for b in range(batch.batch_size):
         masks = {m: batch.masks[m][b].detach().cpu().numpy() for m in batch.observations}

@@ -88,7 +88,9 @@ def _read_metadata(file: h5py.File, where: str) -> DatasetMetadata:
     version = file.attrs[VERSION_ATTR]
     version = version.item() if isinstance(version, np.generic) else version
     if isinstance(version, bool) or not isinstance(version, int) or version != FORMAT_VERSION:
-        raise ValueError(f"{where}unknown format version {version!r}: expected {VERSION_ATTR} = {FORMAT_VERSION}")
+        raise ValueError(
+            f"{where}unknown format version {version!r}: expected {VERSION_ATTR} = {FORMAT_VERSION}"
+        )
     rate_hz = _attr(file.attrs, "rate_hz", where)
     state_names = _strings(_attr(file.attrs, "state_names", where), "state_names", where)
     optional = {}
@@ -103,7 +105,9 @@ def _read_metadata(file: h5py.File, where: str) -> DatasetMetadata:
         for key in ("names", "units"):
             value = _attr(node.attrs, key, label, required=False)
             fields[key] = None if value is None else tuple(_strings(value, key, label))
-        modalities[name] = ModalityInfo(kind.decode() if isinstance(kind, bytes) else str(kind), **fields)
+        modalities[name] = ModalityInfo(
+            kind.decode() if isinstance(kind, bytes) else str(kind), **fields
+        )
     return check_metadata(
         rate_hz=rate_hz.item() if isinstance(rate_hz, np.generic) else rate_hz,
         state_names=state_names,
@@ -120,7 +124,9 @@ def _sequence_names(group: h5py.Group, where: str) -> list[str]:
     for name in group:
         match = pattern.fullmatch(name)
         if match is None:
-            raise ValueError(f"{where}{SEQUENCES_GROUP}/{name}: expected a name like 'seq_00000', got {name!r}")
+            raise ValueError(
+                f"{where}{SEQUENCES_GROUP}/{name}: expected a name like 'seq_00000', got {name!r}"
+            )
         numbered.append((int(match.group(1)), name))
     if not numbered:
         raise ValueError(f"{where}{SEQUENCES_GROUP}: expected at least one sequence, got none")
@@ -130,7 +136,9 @@ def _sequence_names(group: h5py.Group, where: str) -> list[str]:
 def _read_record(group: h5py.Group, where: str) -> SequenceRecord:
     for key in group:
         if key not in _SEQUENCE_KEYS:
-            raise ValueError(f"{where}unexpected key {key!r}: expected keys among {list(_SEQUENCE_KEYS)}")
+            raise ValueError(
+                f"{where}unexpected key {key!r}: expected keys among {list(_SEQUENCE_KEYS)}"
+            )
     if "state" not in group:
         raise ValueError(f"{where}missing key 'state'")
     obs = _group(group, "obs", where) if "obs" in group else {}

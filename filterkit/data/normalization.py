@@ -72,7 +72,9 @@ class _Moments:
 
     def stats(self, key: str, kind: str, min_std: float) -> FeatureStats:
         if self.mean is None or self.m2 is None:
-            raise ValueError(f"{key}: expected at least one present (unmasked) step in the sequences, got none")
+            raise ValueError(
+                f"{key}: expected at least one present (unmasked) step in the sequences, got none"
+            )
         std = np.sqrt(self.m2 / self.count)
         # A constant feature would divide by ~0; leave it unscaled (its centred value is 0 anyway).
         return FeatureStats(self.mean, np.where(std < min_std, 1.0, std), kind)
@@ -101,7 +103,7 @@ class NormalizationStats:
         *,
         images: str = "channel",
         min_std: float = 1e-6,
-    ) -> "NormalizationStats":
+    ) -> NormalizationStats:
         """Statistics over the sequences ``indices`` of ``source`` (all if None).
 
         Pass the training indices only, so that validation and test data do not leak into the
@@ -126,7 +128,9 @@ class NormalizationStats:
                 obs = record.obs[m] if m not in record.mask else record.obs[m][record.mask[m]]
                 moments[f"obs/{m}"].add(_rows(obs, images))
         kinds = {f"obs/{m}": kind_of(chosen[0].obs[m]) or "vector" for m in modalities}
-        return cls({key: acc.stats(key, kinds.get(key, "vector"), min_std) for key, acc in moments.items()})
+        return cls(
+            {key: acc.stats(key, kinds.get(key, "vector"), min_std) for key, acc in moments.items()}
+        )
 
     def normalize(self, key: str, value: Tensor) -> Tensor:
         """``(value - mean) / std`` for ``value`` [..., F] (vectors) or [..., C, H, W] (images)."""
@@ -142,7 +146,9 @@ class NormalizationStats:
         """``batch`` with states, actions and observations normalised (masks unchanged)."""
         return Sequences(
             states=self.normalize("state", batch.states),
-            observations={m: self.normalize(f"obs/{m}", obs) for m, obs in batch.observations.items()},
+            observations={
+                m: self.normalize(f"obs/{m}", obs) for m, obs in batch.observations.items()
+            },
             actions=None if batch.actions is None else self.normalize("action", batch.actions),
             masks=dict(batch.masks),
         )
@@ -157,12 +163,13 @@ class NormalizationStats:
         return {
             "format": STATS_FORMAT,
             "stats": {
-                key: {"kind": s.kind, "mean": s.mean.tolist(), "std": s.std.tolist()} for key, s in self.stats.items()
+                key: {"kind": s.kind, "mean": s.mean.tolist(), "std": s.std.tolist()}
+                for key, s in self.stats.items()
             },
         }
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "NormalizationStats":
+    def from_dict(cls, data: Mapping[str, Any]) -> NormalizationStats:
         """The inverse of :meth:`to_dict`."""
         if data.get("format") != STATS_FORMAT:
             raise ValueError(f"data['format']: expected {STATS_FORMAT}, got {data.get('format')!r}")
@@ -171,7 +178,11 @@ class NormalizationStats:
             mean = np.asarray(entry["mean"], dtype=np.float64)
             std = np.asarray(entry["std"], dtype=np.float64)
             if mean.ndim != 1 or mean.shape != std.shape or not (std > 0).all():
-                raise ValueError(f"data['stats'][{key!r}]: expected equal-length mean and positive std lists")
-            kind = check_choice(f"data['stats'][{key!r}]['kind']", entry["kind"], ("vector", "image"))
+                raise ValueError(
+                    f"data['stats'][{key!r}]: expected equal-length mean and positive std lists"
+                )
+            kind = check_choice(
+                f"data['stats'][{key!r}]['kind']", entry["kind"], ("vector", "image")
+            )
             stats[key] = FeatureStats(mean, std, kind)
         return cls(stats)

@@ -26,7 +26,9 @@ def kfold_splits(num_sequences: int, k: int, *, seed: int = 0) -> list[tuple[lis
     return [(sorted(everything - set(fold)), fold) for fold in folds]
 
 
-def train_val_split(indices: Sequence[int], val_fraction: float, *, seed: int) -> tuple[list[int], list[int]]:
+def train_val_split(
+    indices: Sequence[int], val_fraction: float, *, seed: int
+) -> tuple[list[int], list[int]]:
     """Split ``indices`` (e.g. the train side of a fold) into ``(train, validation)``.
 
     ``round(val_fraction * len(indices))`` of them, at least one, go to validation, chosen with

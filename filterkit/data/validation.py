@@ -16,12 +16,20 @@ import numpy as np
 from .format import KINDS, DatasetMetadata, ModalityInfo, SequenceRecord, kind_of
 
 
-def check_names(name: str, value: object, *, where: str = "", length: int | None = None) -> tuple[str, ...]:
+def check_names(
+    name: str, value: object, *, where: str = "", length: int | None = None
+) -> tuple[str, ...]:
     """A list of strings, unique, of ``length`` entries if given."""
-    if isinstance(value, str) or not isinstance(value, Sequence) or not all(isinstance(v, str) for v in value):
+    if (
+        isinstance(value, str)
+        or not isinstance(value, Sequence)
+        or not all(isinstance(v, str) for v in value)
+    ):
         raise ValueError(f"{where}{name}: expected a list of str, got {value!r}")
     if length is not None and len(value) != length:
-        raise ValueError(f"{where}{name}: expected {length} entries, got {len(value)}: {list(value)!r}")
+        raise ValueError(
+            f"{where}{name}: expected {length} entries, got {len(value)}: {list(value)!r}"
+        )
     return tuple(value)
 
 
@@ -29,7 +37,9 @@ def check_modality_name(name: object, *, where: str = "") -> str:
     """``name`` if it can be an HDF5 group name (a non-empty str without '/', not '.'), else ValueError."""
     # The name becomes an HDF5 path component, so it may not contain '/' or be '.'.
     if not isinstance(name, str) or not name or "/" in name or name == ".":
-        raise ValueError(f"{where}modality name: expected a non-empty str without '/', got {name!r}")
+        raise ValueError(
+            f"{where}modality name: expected a non-empty str without '/', got {name!r}"
+        )
     return name
 
 
@@ -52,14 +62,24 @@ def check_metadata(
         raise ValueError(f"{where}state_names: expected at least one name, got []")
     if len(set(names)) != len(names):
         raise ValueError(f"{where}state_names: expected unique names, got {list(names)!r}")
-    units = None if state_units is None else check_names("state_units", state_units, where=where, length=len(names))
-    actions = None if action_names is None else check_names("action_names", action_names, where=where)
+    units = (
+        None
+        if state_units is None
+        else check_names("state_units", state_units, where=where, length=len(names))
+    )
+    actions = (
+        None if action_names is None else check_names("action_names", action_names, where=where)
+    )
     for modality, info in modalities.items():
         check_modality_name(modality, where=where)
         if info.kind not in KINDS:
-            raise ValueError(f"{where}modalities[{modality!r}].kind: expected 'vector' or 'image', got {info.kind!r}")
+            raise ValueError(
+                f"{where}modalities[{modality!r}].kind: expected 'vector' or 'image', got {info.kind!r}"
+            )
         if info.kind == "image" and (info.names is not None or info.units is not None):
-            raise ValueError(f"{where}modalities[{modality!r}]: names/units are for vector modalities, not images")
+            raise ValueError(
+                f"{where}modalities[{modality!r}]: names/units are for vector modalities, not images"
+            )
         if info.names is not None:
             check_names(f"modalities[{modality!r}].names", info.names, where=where)
         if info.units is not None:
@@ -85,7 +105,7 @@ class RecordSpec:
     obs_dtypes: dict[str, np.dtype] = field(default_factory=dict)
 
     @classmethod
-    def from_metadata(cls, metadata: DatasetMetadata) -> "RecordSpec":
+    def from_metadata(cls, metadata: DatasetMetadata) -> RecordSpec:
         """The sizes ``metadata`` fixes: D from the state names, Da from the action names, Dz of named vectors."""
         spec = cls(modalities={m: info.kind for m, info in metadata.modalities.items()})
         spec.state_dim = len(metadata.state_names)
@@ -97,12 +117,14 @@ class RecordSpec:
         return spec
 
     @classmethod
-    def from_modalities(cls, modalities: Sequence[str]) -> "RecordSpec":
+    def from_modalities(cls, modalities: Sequence[str]) -> RecordSpec:
         """A spec for records without metadata: kinds come from the arrays' ranks."""
         return cls(modalities={m: None for m in modalities})
 
 
-def _first_nonfinite(array: np.ndarray, steps: np.ndarray | None = None) -> tuple[tuple[int, ...], float] | None:
+def _first_nonfinite(
+    array: np.ndarray, steps: np.ndarray | None = None
+) -> tuple[tuple[int, ...], float] | None:
     bad = ~np.isfinite(array)
     if steps is not None:
         bad &= steps.reshape(steps.shape + (1,) * (array.ndim - 1))
@@ -112,12 +134,16 @@ def _first_nonfinite(array: np.ndarray, steps: np.ndarray | None = None) -> tupl
     return index, float(array[index])
 
 
-def _check_float_matrix(key: str, array: np.ndarray, columns: int | None, steps: int | None, where: str) -> None:
+def _check_float_matrix(
+    key: str, array: np.ndarray, columns: int | None, steps: int | None, where: str
+) -> None:
     if array.ndim != 2 or not np.issubdtype(array.dtype, np.floating):
         got = f"dtype {array.dtype} shape {list(array.shape)}"
         raise ValueError(f"{where}{key}: expected a float array [T, D], got {got}")
     if steps is not None and array.shape[0] != steps:
-        raise ValueError(f"{where}{key}: expected length T={steps} (that of state), got {array.shape[0]}")
+        raise ValueError(
+            f"{where}{key}: expected length T={steps} (that of state), got {array.shape[0]}"
+        )
     if columns is not None and array.shape[1] != columns:
         raise ValueError(f"{where}{key}: expected {columns} columns, got shape {list(array.shape)}")
 
@@ -128,12 +154,16 @@ def check_record(record: SequenceRecord, spec: RecordSpec, *, where: str = "") -
     Binds in ``spec`` what the record is the first to show, so later records must agree with it.
     """
     if record.state.ndim == 2 and record.state.shape[0] == 0:
-        raise ValueError(f"{where}state: expected at least one time step, got shape {list(record.state.shape)}")
+        raise ValueError(
+            f"{where}state: expected at least one time step, got shape {list(record.state.shape)}"
+        )
     _check_float_matrix("state", record.state, spec.state_dim, None, where)
     steps = record.steps
     found = _first_nonfinite(record.state)
     if found is not None:
-        raise ValueError(f"{where}state: expected finite values, got {found[1]} at index {list(found[0])}")
+        raise ValueError(
+            f"{where}state: expected finite values, got {found[1]} at index {list(found[0])}"
+        )
     spec.state_dim = record.state.shape[1]
 
     has_action = record.action is not None
@@ -146,7 +176,9 @@ def check_record(record: SequenceRecord, spec: RecordSpec, *, where: str = "") -
         _check_float_matrix("action", record.action, spec.action_dim, steps, where)
         found = _first_nonfinite(record.action)
         if found is not None:
-            raise ValueError(f"{where}action: expected finite values, got {found[1]} at index {list(found[0])}")
+            raise ValueError(
+                f"{where}action: expected finite values, got {found[1]} at index {list(found[0])}"
+            )
         spec.action_dim = record.action.shape[1]
 
     for m in spec.modalities:
@@ -154,10 +186,14 @@ def check_record(record: SequenceRecord, spec: RecordSpec, *, where: str = "") -
             raise ValueError(f"{where}missing key 'obs/{m}'")
     for m in record.obs:
         if m not in spec.modalities:
-            raise ValueError(f"{where}unexpected key 'obs/{m}': expected modalities {sorted(spec.modalities)}")
+            raise ValueError(
+                f"{where}unexpected key 'obs/{m}': expected modalities {sorted(spec.modalities)}"
+            )
     for m in record.mask:
         if m not in spec.modalities:
-            raise ValueError(f"{where}unexpected key 'mask/{m}': expected modalities {sorted(spec.modalities)}")
+            raise ValueError(
+                f"{where}unexpected key 'mask/{m}': expected modalities {sorted(spec.modalities)}"
+            )
 
     for m, kind in spec.modalities.items():
         _check_mask(m, record.mask.get(m), steps, where)
@@ -170,30 +206,50 @@ def _check_mask(m: str, mask: np.ndarray | None, steps: int, where: str) -> None
     if mask.dtype != np.bool_:
         raise ValueError(f"{where}mask/{m}: expected dtype bool, got {mask.dtype}")
     if mask.shape != (steps,):
-        raise ValueError(f"{where}mask/{m}: expected shape [T={steps}] (T of state), got {list(mask.shape)}")
+        raise ValueError(
+            f"{where}mask/{m}: expected shape [T={steps}] (T of state), got {list(mask.shape)}"
+        )
 
 
 def _check_obs(
-    m: str, obs: np.ndarray, kind: str | None, mask: np.ndarray | None, steps: int, spec: RecordSpec, where: str
+    m: str,
+    obs: np.ndarray,
+    kind: str | None,
+    mask: np.ndarray | None,
+    steps: int,
+    spec: RecordSpec,
+    where: str,
 ) -> None:
     key = f"obs/{m}"
     actual = kind_of(obs)
     if actual is None or (kind is not None and actual != kind):
         want = {"vector": "[T, Dz]", "image": "[T, H, W] or [T, H, W, C]"}
-        expected = f"{want[kind]} ({kind} modality)" if kind is not None else f"{want['vector']}, {want['image']}"
+        expected = (
+            f"{want[kind]} ({kind} modality)"
+            if kind is not None
+            else f"{want['vector']}, {want['image']}"
+        )
         raise ValueError(f"{where}{key}: expected {expected}, got shape {list(obs.shape)}")
     if actual == "vector" and not np.issubdtype(obs.dtype, np.floating):
         raise ValueError(f"{where}{key}: expected a float vector, got dtype {obs.dtype}")
     if actual == "image" and not (obs.dtype == np.uint8 or np.issubdtype(obs.dtype, np.floating)):
-        raise ValueError(f"{where}{key}: expected an image of dtype uint8 or float, got {obs.dtype}")
+        raise ValueError(
+            f"{where}{key}: expected an image of dtype uint8 or float, got {obs.dtype}"
+        )
     if obs.shape[0] != steps:
-        raise ValueError(f"{where}{key}: expected length T={steps} (that of state), got {obs.shape[0]}")
+        raise ValueError(
+            f"{where}{key}: expected length T={steps} (that of state), got {obs.shape[0]}"
+        )
     tail = spec.obs_tails.setdefault(m, tuple(obs.shape[1:]))
     if tuple(obs.shape[1:]) != tail:
-        raise ValueError(f"{where}{key}: expected shape [T, {', '.join(map(str, tail))}], got {list(obs.shape)}")
+        raise ValueError(
+            f"{where}{key}: expected shape [T, {', '.join(map(str, tail))}], got {list(obs.shape)}"
+        )
     dtype = spec.obs_dtypes.setdefault(m, obs.dtype)
     if obs.dtype != dtype:
-        raise ValueError(f"{where}{key}: expected dtype {dtype} (that of earlier sequences), got {obs.dtype}")
+        raise ValueError(
+            f"{where}{key}: expected dtype {dtype} (that of earlier sequences), got {obs.dtype}"
+        )
     if np.issubdtype(obs.dtype, np.floating):
         # Masked steps may hold placeholders such as NaN, so only present steps must be finite.
         found = _first_nonfinite(obs, mask)

@@ -11,7 +11,13 @@ from .._checks import check_positive_int
 from ..sequences import Sequences
 from .dataset import Dataset, resolve_records
 from .format import SequenceRecord
-from .layout import TensorDict, record_tensors, select_modalities, stack_tensors, tensors_to_sequences
+from .layout import (
+    TensorDict,
+    record_tensors,
+    select_modalities,
+    stack_tensors,
+    tensors_to_sequences,
+)
 from .normalization import NormalizationStats
 
 
@@ -54,7 +60,11 @@ class WindowDataset(TorchDataset):
     def __getitem__(self, item: int) -> TensorDict:
         sequence, start = self.index[item]
         out = record_tensors(
-            self.records[sequence], modalities=self.modalities, dtype=self.dtype, start=start, stop=start + self.window
+            self.records[sequence],
+            modalities=self.modalities,
+            dtype=self.dtype,
+            start=start,
+            stop=start + self.window,
         )
         if self.stats is not None:
             out["state"] = self.stats.normalize("state", out["state"])

@@ -53,7 +53,9 @@ def save_dataset(
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"path: {str(path)!r} exists; pass overwrite=True to replace it")
-    records = iter(sequences_to_records(sequences) if isinstance(sequences, Sequences) else sequences)
+    records = iter(
+        sequences_to_records(sequences) if isinstance(sequences, Sequences) else sequences
+    )
     first = next(records, None)
     if first is None:
         raise ValueError("sequences: expected at least one sequence, got none")
@@ -78,25 +80,35 @@ def save_dataset(
 
 def _as_record(record: object, index: int) -> SequenceRecord:
     if not isinstance(record, SequenceRecord):
-        raise TypeError(f"sequences[{index}]: expected a SequenceRecord, got {type(record).__name__}")
+        raise TypeError(
+            f"sequences[{index}]: expected a SequenceRecord, got {type(record).__name__}"
+        )
     return record
 
 
-def _modalities(first: SequenceRecord, info: Mapping[str, ModalityInfo] | None) -> dict[str, ModalityInfo]:
+def _modalities(
+    first: SequenceRecord, info: Mapping[str, ModalityInfo] | None
+) -> dict[str, ModalityInfo]:
     """Per-modality metadata, sorted by name as HDF5 lists groups; kinds not given come from ranks."""
     info = dict(info or {})
     for name, value in info.items():
         if name not in first.obs:
-            raise ValueError(f"modality_info: expected keys among the modalities {list(first.obs)}, got {name!r}")
+            raise ValueError(
+                f"modality_info: expected keys among the modalities {list(first.obs)}, got {name!r}"
+            )
         if not isinstance(value, ModalityInfo):
-            raise TypeError(f"modality_info[{name!r}]: expected a ModalityInfo, got {type(value).__name__}")
+            raise TypeError(
+                f"modality_info[{name!r}]: expected a ModalityInfo, got {type(value).__name__}"
+            )
     modalities = {}
     for name, obs in sorted(first.obs.items()):
         check_modality_name(name)
         kind = kind_of(obs)
         if name not in info and kind is None:
             expected = "[T, Dz], [T, H, W] or [T, H, W, C]"
-            raise ValueError(f"sequences[0]: obs/{name}: expected {expected}, got {list(obs.shape)}")
+            raise ValueError(
+                f"sequences[0]: obs/{name}: expected {expected}, got {list(obs.shape)}"
+            )
         modalities[name] = info.get(name, ModalityInfo(kind or "vector"))
     return modalities
 

@@ -8,7 +8,15 @@ interfaces: :class:`LearnedProcessModel` is a :class:`~filterkit.models.base.Pro
 
 from .decoder import AuxiliaryEncoder, Decoder
 from .features import AngleFeatures
-from .layers import ACTIVATIONS, LAYER_KINDS, StochasticLinear, deterministic, mlp, sampling_generator, stochastic_layers
+from .layers import (
+    ACTIVATIONS,
+    LAYER_KINDS,
+    StochasticLinear,
+    deterministic,
+    mlp,
+    sampling_generator,
+    stochastic_layers,
+)
 from .likelihood import GaussianLikelihood, LearnedLikelihood, MixtureBandwidth, mixture_nll
 from .noise import NoiseModel
 from .process import LearnedProcessModel

@@ -41,7 +41,11 @@ class Decoder(nn.Module):
         self.latent_dim = check_positive_int("latent_dim", latent_dim)
         self.state_dim = check_positive_int("state_dim", state_dim)
         stem = tuple(stem)
-        self.stem = mlp((latent_dim, *stem), activation=activation, final_activation=True) if stem else nn.Identity()
+        self.stem = (
+            mlp((latent_dim, *stem), activation=activation, final_activation=True)
+            if stem
+            else nn.Identity()
+        )
         width = stem[-1] if stem else latent_dim
         self.net = mlp((width, *hidden, state_dim), activation=activation, stochastic=stochastic)
 
@@ -66,7 +70,9 @@ class AuxiliaryEncoder(nn.Module):
         super().__init__()
         self.state_dim = check_positive_int("state_dim", state_dim)
         self.latent_dim = check_positive_int("latent_dim", latent_dim)
-        self.net = mlp((state_dim, *hidden, latent_dim), activation=activation, stochastic=stochastic)
+        self.net = mlp(
+            (state_dim, *hidden, latent_dim), activation=activation, stochastic=stochastic
+        )
 
     def forward(self, state: Tensor) -> Tensor:
         """Latent state [N, d] from true states ``state`` [N, D]."""

@@ -27,9 +27,13 @@ class AngleFeatures(nn.Module):
         super().__init__()
         self.state_dim = check_positive_int("state_dim", state_dim)
         self.angles = angles = check_indices("angles", angles, state_dim)
-        self.register_buffer("_angle_index", torch.tensor(angles, dtype=torch.long), persistent=False)
+        self.register_buffer(
+            "_angle_index", torch.tensor(angles, dtype=torch.long), persistent=False
+        )
         others = [i for i in range(state_dim) if i not in angles]
-        self.register_buffer("_other_index", torch.tensor(others, dtype=torch.long), persistent=False)
+        self.register_buffer(
+            "_other_index", torch.tensor(others, dtype=torch.long), persistent=False
+        )
 
     @property
     def out_dim(self) -> int:
@@ -41,7 +45,9 @@ class AngleFeatures(nn.Module):
         if not self.angles:
             return state
         angle = state.index_select(-1, self._angle_index)
-        return torch.cat([state.index_select(-1, self._other_index), angle.sin(), angle.cos()], dim=-1)
+        return torch.cat(
+            [state.index_select(-1, self._other_index), angle.sin(), angle.cos()], dim=-1
+        )
 
     def extra_repr(self) -> str:
         """The state size and the angle indices shown by ``repr``."""

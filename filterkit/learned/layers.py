@@ -55,7 +55,9 @@ _SIGN_BIT = -(2**31)  # 0x80000000 as an int32
 _FLOAT32_ONE = 0x3F800000  # the bit pattern of 1.0f
 
 
-def _rademacher(shape: torch.Size, like: Tensor, generator: torch.Generator | None = None) -> Tensor:
+def _rademacher(
+    shape: torch.Size, like: Tensor, generator: torch.Generator | None = None
+) -> Tensor:
     """Independent ±1 signs of ``like``'s dtype and device, ``shape`` [..., n].
 
     The CPU generator's cost is per number drawn, so 32 signs come from the bits of each random
@@ -66,7 +68,9 @@ def _rademacher(shape: torch.Size, like: Tensor, generator: torch.Generator | No
     *lead, n = shape
     words = draw("bits", (*lead, (n + 31) // 32), like, generator)
     to_sign_bit = 31 - torch.arange(32, dtype=torch.int32, device=like.device)
-    patterns = (words.unsqueeze(-1) << to_sign_bit).bitwise_and_(_SIGN_BIT).bitwise_or_(_FLOAT32_ONE)
+    patterns = (
+        (words.unsqueeze(-1) << to_sign_bit).bitwise_and_(_SIGN_BIT).bitwise_or_(_FLOAT32_ONE)
+    )
     signs = patterns.flatten(-2)[..., :n].view(torch.float32)
     return signs if like.dtype == torch.float32 else signs.to(like.dtype)
 
@@ -143,7 +147,9 @@ class StochasticLinear(nn.Module):
         bias_noise = draw("normal", tuple(self.bias_rho.shape), self.bias_rho, self.generator)
         perturbation = F.softplus(self.weight_rho) * weight_noise
         bias_perturbation = F.softplus(self.bias_rho) * bias_noise
-        signs = _rademacher(x.shape[:-1] + (self.in_features + self.out_features,), x, self.generator)
+        signs = _rademacher(
+            x.shape[:-1] + (self.in_features + self.out_features,), x, self.generator
+        )
         sign_in, sign_out = signs.split((self.in_features, self.out_features), dim=-1)
         # The bias is a weight on a constant input, so it is flipped with the row's output signs
         # like the weights: each row still sees N(bias, std^2) with one draw for the whole batch.
@@ -167,7 +173,9 @@ class StochasticLinear(nn.Module):
         if self.kind == "dropout":
             return self(x.repeat_interleave(size, dim=0))
         mean = F.linear(x, self.weight, self.bias)
-        variance = F.linear(x.square(), F.softplus(self.weight_rho).square(), F.softplus(self.bias_rho).square())
+        variance = F.linear(
+            x.square(), F.softplus(self.weight_rho).square(), F.softplus(self.bias_rho).square()
+        )
         noise = draw("normal", (*x.shape[:-1], size, self.out_features), x, self.generator)
         out = mean.unsqueeze(-2) + variance.sqrt().unsqueeze(-2) * noise
         return out.reshape(-1, self.out_features)
@@ -180,7 +188,9 @@ class StochasticLinear(nn.Module):
         for mean, rho in ((self.weight, self.weight_rho), (self.bias, self.bias_rho)):
             std = F.softplus(rho)
             ratio = (std / self.prior_std) ** 2
-            total = total + 0.5 * (ratio + (mean / self.prior_std) ** 2 - 1.0 - torch.log(ratio)).sum()
+            total = (
+                total + 0.5 * (ratio + (mean / self.prior_std) ** 2 - 1.0 - torch.log(ratio)).sum()
+            )
         return total
 
     def extra_repr(self) -> str:
@@ -214,11 +224,19 @@ def mlp(
         raise ValueError(f"sizes: expected at least an input and an output size, got {sizes}")
     for size in sizes:
         check_positive_int("sizes", size)
-    kind = "none" if stochastic is None else check_choice("stochastic", stochastic, ("flipout", "dropout"))
+    kind = (
+        "none"
+        if stochastic is None
+        else check_choice("stochastic", stochastic, ("flipout", "dropout"))
+    )
     check_choice("activation", activation, tuple(ACTIVATIONS))
     layers: list[nn.Module] = []
     for index, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
-        layers.append(StochasticLinear(n_in, n_out, kind=kind, prior_std=prior_std, dropout=dropout, init_std=init_std))
+        layers.append(
+            StochasticLinear(
+                n_in, n_out, kind=kind, prior_std=prior_std, dropout=dropout, init_std=init_std
+            )
+        )
         if index < len(sizes) - 2 or final_activation:
             layers.append(activation_module(activation))
     return nn.Sequential(*layers)
@@ -231,7 +249,11 @@ def repeated_rows(network: nn.Module, x: Tensor, size: int) -> Tensor:
     :func:`mlp` builds them), that layer runs through :meth:`StochasticLinear.repeated`, once per
     distinct row; the rest runs on the repeated rows.
     """
-    if isinstance(network, nn.Sequential) and len(network) and isinstance(network[0], StochasticLinear):
+    if (
+        isinstance(network, nn.Sequential)
+        and len(network)
+        and isinstance(network[0], StochasticLinear)
+    ):
         return network[1:](network[0].repeated(x, size))
     return network(x.repeat_interleave(size, dim=0))
 

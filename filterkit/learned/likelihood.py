@@ -32,7 +32,12 @@ class LearnedLikelihood(nn.Module):
     """
 
     def __init__(
-        self, obs_dim: int, state_dim: int, *, hidden: Sequence[int] = (64, 64), activation: str = "relu"
+        self,
+        obs_dim: int,
+        state_dim: int,
+        *,
+        hidden: Sequence[int] = (64, 64),
+        activation: str = "relu",
     ) -> None:
         super().__init__()
         self.obs_dim = check_positive_int("obs_dim", obs_dim)
@@ -60,7 +65,9 @@ class GaussianLikelihood(nn.Module):
     def __init__(self, measurement: MeasurementModel) -> None:
         super().__init__()
         if not isinstance(measurement, MeasurementModel):
-            raise TypeError(f"measurement: expected a MeasurementModel, got {type(measurement).__name__}")
+            raise TypeError(
+                f"measurement: expected a MeasurementModel, got {type(measurement).__name__}"
+            )
         self.measurement = measurement
 
     def log_likelihood(self, z: Tensor, states: Tensor, noise: Tensor | None = None) -> Tensor:
@@ -87,7 +94,9 @@ class GaussianLikelihood(nn.Module):
     forward = log_likelihood
 
 
-def mixture_nll(truth: Tensor, states: Tensor, log_weights: Tensor, bandwidth: Tensor | float) -> Tensor:
+def mixture_nll(
+    truth: Tensor, states: Tensor, log_weights: Tensor, bandwidth: Tensor | float
+) -> Tensor:
     """``-log sum_i w_i N(truth; x_i, S)``: the mixture density over the particles at the truth.
 
     Args:
@@ -119,8 +128,12 @@ def mixture_nll(truth: Tensor, states: Tensor, log_weights: Tensor, bandwidth: T
         whitened = diff / scale
         half_log_det = scale.abs().log().expand(dim).sum()
     else:
-        raise ValueError(f"bandwidth: expected a scalar, [{dim}] or [{dim}, {dim}], got shape {list(scale.shape)}")
-    log_kernel = -0.5 * whitened.square().sum(-1) - half_log_det - 0.5 * dim * math.log(2.0 * math.pi)
+        raise ValueError(
+            f"bandwidth: expected a scalar, [{dim}] or [{dim}, {dim}], got shape {list(scale.shape)}"
+        )
+    log_kernel = (
+        -0.5 * whitened.square().sum(-1) - half_log_det - 0.5 * dim * math.log(2.0 * math.pi)
+    )
     return -torch.logsumexp(torch.log_softmax(log_weights, dim=-1) + log_kernel, dim=-1)
 
 
@@ -136,7 +149,9 @@ class MixtureBandwidth(nn.Module):
         if not min_std > 0:
             raise ValueError(f"min_std: expected a positive number, got {min_std!r}")
         if not init_std > min_std:
-            raise ValueError(f"init_std: expected a number greater than min_std={min_std}, got {init_std!r}")
+            raise ValueError(
+                f"init_std: expected a number greater than min_std={min_std}, got {init_std!r}"
+            )
         self.min_std = float(min_std)
         self.log_std = nn.Parameter(torch.full((dim,), math.log(init_std - min_std)))
 

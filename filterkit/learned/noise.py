@@ -72,12 +72,16 @@ class NoiseModel(nn.Module):
         if not min_std > 0:
             raise ValueError(f"min_std: expected a positive number, got {min_std!r}")
         if not init_std > min_std:
-            raise ValueError(f"init_std: expected a number greater than min_std={min_std}, got {init_std!r}")
+            raise ValueError(
+                f"init_std: expected a number greater than min_std={min_std}, got {init_std!r}"
+            )
         self.min_std = float(min_std)
         num_lower = dim * (dim - 1) // 2 if structure == "full" else 0
         if kind == "constant":
             if input_dim is not None:
-                raise ValueError(f"input_dim: a constant noise model takes no input, expected None, got {input_dim!r}")
+                raise ValueError(
+                    f"input_dim: a constant noise model takes no input, expected None, got {input_dim!r}"
+                )
             self.input_dim = None
             self.log_std = nn.Parameter(torch.full((dim,), math.log(init_std - min_std)))
             self.lower = nn.Parameter(torch.zeros(num_lower)) if num_lower else None
@@ -98,7 +102,9 @@ class NoiseModel(nn.Module):
             lower = None if self.lower is None else self.lower.unsqueeze(0)
             return std.unsqueeze(0), lower
         if inputs is None:
-            raise ValueError(f"inputs: a heteroscedastic noise model needs inputs [N, {self.input_dim}], got None")
+            raise ValueError(
+                f"inputs: a heteroscedastic noise model needs inputs [N, {self.input_dim}], got None"
+            )
         check_tensor("inputs", inputs, (None, self.input_dim))
         out = self.net(inputs)
         std = self.min_std + F.softplus(out[:, : self.dim])

@@ -56,23 +56,33 @@ class LearnedProcessModel(ProcessModel):
         self.architecture = check_choice("architecture", architecture, ARCHITECTURES)
         self.features = AngleFeatures(state_dim, angles)
         if architecture == "linear" and self.features.angles:
-            raise ValueError(f"angles: the 'linear' architecture is affine in the raw state, expected (), got {list(angles)}")
+            raise ValueError(
+                f"angles: the 'linear' architecture is affine in the raw state, expected (), got {list(angles)}"
+            )
         in_dim = self.features.out_dim + action_dim
         if architecture == "linear":
-            kind = "none" if stochastic is None else check_choice("stochastic", stochastic, ("flipout", "dropout"))
+            kind = (
+                "none"
+                if stochastic is None
+                else check_choice("stochastic", stochastic, ("flipout", "dropout"))
+            )
             self.net = StochasticLinear(in_dim, state_dim, kind=kind)
             with torch.no_grad():
                 self.net.weight.zero_()
                 self.net.weight[:, :state_dim] = torch.eye(state_dim)
                 self.net.bias.zero_()
         else:
-            self.net = mlp((in_dim, *hidden, state_dim), activation=activation, stochastic=stochastic)
+            self.net = mlp(
+                (in_dim, *hidden, state_dim), activation=activation, stochastic=stochastic
+            )
         if noise is None:
             noise = NoiseModel(state_dim)
         if not isinstance(noise, NoiseModel):
             raise TypeError(f"noise: expected a NoiseModel or None, got {type(noise).__name__}")
         if noise.dim != state_dim:
-            raise ValueError(f"noise: expected a NoiseModel of dim {state_dim} (state_dim), got dim {noise.dim}")
+            raise ValueError(
+                f"noise: expected a NoiseModel of dim {state_dim} (state_dim), got dim {noise.dim}"
+            )
         if noise.kind == "heteroscedastic" and noise.input_dim != in_dim:
             raise ValueError(
                 f"noise: a heteroscedastic Q takes [features(x), a], expected input_dim {in_dim} "
@@ -87,10 +97,14 @@ class LearnedProcessModel(ProcessModel):
         features = self.features(state)
         if self.action_dim == 0:
             if action is not None:
-                raise ValueError(f"action: this model takes no action, expected None, got shape {list(action.shape)}")
+                raise ValueError(
+                    f"action: this model takes no action, expected None, got shape {list(action.shape)}"
+                )
             return features
         if action is None:
-            raise ValueError(f"action: this model takes a {self.action_dim}-d action, expected [N, {self.action_dim}], got None")
+            raise ValueError(
+                f"action: this model takes a {self.action_dim}-d action, expected [N, {self.action_dim}], got None"
+            )
         check_tensor("action", action, ("N", self.action_dim), sizes=sizes)
         return torch.cat([features, action], dim=-1)
 
@@ -101,7 +115,9 @@ class LearnedProcessModel(ProcessModel):
 
     def noise_covariance(self, state: Tensor, action: Tensor | None = None) -> Tensor:
         """Q: [1, D, D] when constant, [N, D, D] when heteroscedastic."""
-        inputs = self.network_inputs(state, action) if self.noise.kind == "heteroscedastic" else None
+        inputs = (
+            self.network_inputs(state, action) if self.noise.kind == "heteroscedastic" else None
+        )
         return self.noise(inputs)
 
     def linearize(self, state: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import torch
 from torch import Tensor, nn
 
 from .._checks import check_choice, check_floating, check_positive_int, check_tensor
@@ -23,7 +22,11 @@ from .noise import NOISE_STRUCTURES, NoiseModel
 
 
 def _layer_kind(stochastic: str | None) -> str:
-    return "none" if stochastic is None else check_choice("stochastic", stochastic, ("flipout", "dropout"))
+    return (
+        "none"
+        if stochastic is None
+        else check_choice("stochastic", stochastic, ("flipout", "dropout"))
+    )
 
 
 def _check_images(name: str, raw: Tensor, channels: int, size: int | None = None) -> None:
@@ -68,7 +71,12 @@ class MLPEncoder(Encoder):
         self.output_dim = check_positive_int("output_dim", output_dim)
         hidden = tuple(hidden)
         self.body = (
-            mlp((input_dim, *hidden), activation=activation, stochastic=stochastic, final_activation=True)
+            mlp(
+                (input_dim, *hidden),
+                activation=activation,
+                stochastic=stochastic,
+                final_activation=True,
+            )
             if hidden
             else nn.Identity()
         )
@@ -111,11 +119,18 @@ class SmallCNNEncoder(Encoder):
         layers: list[nn.Module] = []
         spatial, previous = size, channels
         for width in widths:
-            layers += [nn.Conv2d(previous, width, kernel_size=3, stride=2, padding=1), activation_module(activation)]
-            spatial, previous = (spatial + 1) // 2, width  # 3x3, stride 2, padding 1: ceil(size / 2)
+            layers += [
+                nn.Conv2d(previous, width, kernel_size=3, stride=2, padding=1),
+                activation_module(activation),
+            ]
+            spatial, previous = (
+                (spatial + 1) // 2,
+                width,
+            )  # 3x3, stride 2, padding 1: ceil(size / 2)
         self.convs = nn.Sequential(*layers, nn.Flatten())
         self.fc = nn.Sequential(
-            StochasticLinear(previous * spatial * spatial, feature_dim, kind=kind), activation_module(activation)
+            StochasticLinear(previous * spatial * spatial, feature_dim, kind=kind),
+            activation_module(activation),
         )
         self.head = StochasticLinear(feature_dim, output_dim, kind=kind)
 
@@ -139,7 +154,8 @@ class _BasicBlock(nn.Module):
         self.shortcut: nn.Module = nn.Identity()
         if stride != 1 or in_channels != out_channels:
             self.shortcut = nn.Sequential(
-                nn.Conv2d(in_channels, out_channels, 1, stride=stride, bias=False), nn.BatchNorm2d(out_channels)
+                nn.Conv2d(in_channels, out_channels, 1, stride=stride, bias=False),
+                nn.BatchNorm2d(out_channels),
             )
 
     def forward(self, x: Tensor) -> Tensor:
@@ -169,7 +185,9 @@ class ResNet18Backbone(nn.Module):
         stages: list[nn.Module] = []
         previous = 64
         for width, stride in ((64, 1), (128, 2), (256, 2), (512, 2)):
-            stages.append(nn.Sequential(_BasicBlock(previous, width, stride), _BasicBlock(width, width, 1)))
+            stages.append(
+                nn.Sequential(_BasicBlock(previous, width, stride), _BasicBlock(width, width, 1))
+            )
             previous = width
         self.stages = nn.Sequential(*stages)
         self.pool = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten())
@@ -206,10 +224,17 @@ class ResNet18Encoder(Encoder):
         self.backbone = ResNet18Backbone(channels)
         fc, stochastic_hidden = tuple(fc), tuple(stochastic_hidden)
         width = ResNet18Backbone.out_features
-        self.fc = mlp((width, *fc), activation=activation, final_activation=True) if fc else nn.Identity()
+        self.fc = (
+            mlp((width, *fc), activation=activation, final_activation=True) if fc else nn.Identity()
+        )
         width = fc[-1] if fc else width
         self.stochastic_hidden = (
-            mlp((width, *stochastic_hidden), activation=activation, stochastic=stochastic, final_activation=True)
+            mlp(
+                (width, *stochastic_hidden),
+                activation=activation,
+                stochastic=stochastic,
+                final_activation=True,
+            )
             if stochastic_hidden
             else nn.Identity()
         )
@@ -263,8 +288,14 @@ class LearnedMeasurementModel(MeasurementModel):
         if noise is None:
             noise = NoiseModel(obs_dim)
         if not isinstance(noise, NoiseModel) or noise.kind != "constant" or noise.dim != obs_dim:
-            got = f"{noise.kind} NoiseModel of dim {noise.dim}" if isinstance(noise, NoiseModel) else type(noise).__name__
-            raise ValueError(f"noise: expected a constant NoiseModel of dim {obs_dim} (obs_dim), got {got}")
+            got = (
+                f"{noise.kind} NoiseModel of dim {noise.dim}"
+                if isinstance(noise, NoiseModel)
+                else type(noise).__name__
+            )
+            raise ValueError(
+                f"noise: expected a constant NoiseModel of dim {obs_dim} (obs_dim), got {got}"
+            )
         self.noise = noise
 
     def forward(self, state: Tensor) -> Tensor:
@@ -311,7 +342,9 @@ class LearnedSensor(nn.Module):
     ) -> None:
         super().__init__()
         if not isinstance(encoder, Encoder):
-            raise TypeError(f"encoder: expected a filterkit.learned Encoder, got {type(encoder).__name__}")
+            raise TypeError(
+                f"encoder: expected a filterkit.learned Encoder, got {type(encoder).__name__}"
+            )
         check_choice("observation_model", observation_model, ("learned", "select"))
         if (observation_model == "select") != (indices is not None):
             raise ValueError(

@@ -40,7 +40,9 @@ def autodiff_linearize(
         repeated_state = state.repeat(out_dim, 1)
         if not repeated_state.requires_grad:
             repeated_state.requires_grad_(True)
-        repeated = [None if x is None else x.repeat(out_dim, *([1] * (x.dim() - 1))) for x in row_inputs]
+        repeated = [
+            None if x is None else x.repeat(out_dim, *([1] * (x.dim() - 1))) for x in row_inputs
+        ]
         out = fn(repeated_state, *repeated).reshape(out_dim, rows, out_dim)
         picked = torch.diagonal(out, dim1=0, dim2=2).sum()  # copy k keeps output k
         (grad,) = torch.autograd.grad(picked, repeated_state, create_graph=differentiable)
@@ -48,7 +50,9 @@ def autodiff_linearize(
     return value, jac
 
 
-def autodiff_jacobian(fn: Callable[..., Tensor], state: Tensor, *row_inputs: Tensor | None) -> Tensor:
+def autodiff_jacobian(
+    fn: Callable[..., Tensor], state: Tensor, *row_inputs: Tensor | None
+) -> Tensor:
     """Jacobian [N, Do, D] of a row-wise ``fn(state [N, D], *row_inputs)`` (see :func:`autodiff_linearize`).
 
     Per-row inputs (such as actions) must be passed in ``row_inputs``, not captured in a closure,
@@ -65,7 +69,11 @@ def _torch_to_numpy_function(module: nn.Module, takes_action: bool) -> Callable[
         xt = torch.as_tensor(np.asarray(x), dtype=dtype).reshape(1, -1)
         with torch.no_grad():
             if takes_action:
-                at = None if a is None else torch.as_tensor(np.asarray(a), dtype=dtype).reshape(1, -1)
+                at = (
+                    None
+                    if a is None
+                    else torch.as_tensor(np.asarray(a), dtype=dtype).reshape(1, -1)
+                )
                 out = module(xt, at)
             else:
                 out = module(xt)
@@ -91,11 +99,15 @@ class ProcessModel(nn.Module):
             raise ValueError(f"action_dim: expected a non-negative integer, got {action_dim!r}")
         self.action_dim = action_dim
 
-    def forward(self, state: Tensor, action: Tensor | None = None) -> Tensor:  # pragma: no cover - abstract
+    def forward(
+        self, state: Tensor, action: Tensor | None = None
+    ) -> Tensor:  # pragma: no cover - abstract
         """Mean of the next state: ``state`` [N, D], ``action`` [N, Da] or None -> [N, D]."""
         raise NotImplementedError
 
-    def noise_covariance(self, state: Tensor, action: Tensor | None = None) -> Tensor:  # pragma: no cover
+    def noise_covariance(
+        self, state: Tensor, action: Tensor | None = None
+    ) -> Tensor:  # pragma: no cover
         """Process noise Q, [N, D, D] or broadcastable to it (e.g. [D, D])."""
         raise NotImplementedError
 
@@ -168,7 +180,9 @@ class FunctionProcessModel(ProcessModel):
         super().__init__(state_dim, action_dim)
         self.fn = fn
         self.numpy_fn = numpy_fn
-        self.register_buffer("Q", _constant_covariance("noise_covariance", noise_covariance, state_dim))
+        self.register_buffer(
+            "Q", _constant_covariance("noise_covariance", noise_covariance, state_dim)
+        )
 
     def forward(self, state: Tensor, action: Tensor | None = None) -> Tensor:
         """``fn(state [N, D], action [N, Da] | None) -> [N, D]``."""
@@ -198,7 +212,9 @@ class FunctionMeasurementModel(MeasurementModel):
         super().__init__(state_dim, obs_dim)
         self.fn = fn
         self.numpy_fn = numpy_fn
-        self.register_buffer("R", _constant_covariance("noise_covariance", noise_covariance, obs_dim))
+        self.register_buffer(
+            "R", _constant_covariance("noise_covariance", noise_covariance, obs_dim)
+        )
 
     def forward(self, state: Tensor) -> Tensor:
         """``fn(state [N, D]) -> [N, Dz]``."""

@@ -34,11 +34,17 @@ def _describe(value: object) -> str:
 def _check_symbol(name: str, value: object) -> int:
     """Raise unless ``value`` is a non-empty casadi symbolic column; return its length."""
     if not isinstance(value, (ca.SX, ca.MX)):
-        raise TypeError(f"{name}: expected a casadi SX or MX symbol such as SX.sym('x', D), got {_describe(value)}")
+        raise TypeError(
+            f"{name}: expected a casadi SX or MX symbol such as SX.sym('x', D), got {_describe(value)}"
+        )
     if not value.is_valid_input():
-        raise ValueError(f"{name}: expected a purely symbolic column such as SX.sym('x', D), got an expression")
+        raise ValueError(
+            f"{name}: expected a purely symbolic column such as SX.sym('x', D), got an expression"
+        )
     if not value.is_column() or value.numel() == 0:
-        raise ValueError(f"{name}: expected a non-empty column vector such as SX.sym('x', D), got {_describe(value)}")
+        raise ValueError(
+            f"{name}: expected a non-empty column vector such as SX.sym('x', D), got {_describe(value)}"
+        )
     return value.numel()
 
 
@@ -46,7 +52,9 @@ def _check_expression_type(expression: object, state: Symbolic) -> None:
     # casadi builds a Function only from one symbolic type throughout (SX or MX)
     if not isinstance(expression, type(state)):
         kind = type(state).__name__
-        raise TypeError(f"expression: expected a casadi {kind} like `state`, got {_describe(expression)}")
+        raise TypeError(
+            f"expression: expected a casadi {kind} like `state`, got {_describe(expression)}"
+        )
 
 
 def _check_function_signature(fn: object, *, process: bool) -> None:
@@ -58,15 +66,21 @@ def _check_function_signature(fn: object, *, process: bool) -> None:
         raise TypeError(f"fn: expected a casadi.Function, got {type(fn).__name__}")
     if fn.n_in() not in ((1, 2) if process else (1,)) or fn.n_out() != 1:
         want = "(x) or (x, a)" if process else "(x)"
-        raise ValueError(f"fn: expected inputs {want} and one output, got {fn.n_in()} inputs and {fn.n_out()} outputs")
+        raise ValueError(
+            f"fn: expected inputs {want} and one output, got {fn.n_in()} inputs and {fn.n_out()} outputs"
+        )
     for i in range(fn.n_in()):
         rows, cols = fn.size_in(i)
         if cols != 1 or rows == 0:
-            raise ValueError(f"fn: expected input {i} to be a non-empty column vector, got shape [{rows}, {cols}]")
+            raise ValueError(
+                f"fn: expected input {i} to be a non-empty column vector, got shape [{rows}, {cols}]"
+            )
     rows, cols = fn.size_out(0)
     if cols != 1 or rows == 0 or (process and rows != fn.size_in(0)[0]):
         want = f"[{fn.size_in(0)[0]}, 1] (the next state)" if process else "[Dz, 1]"
-        raise ValueError(f"fn: expected the output to be a column vector {want}, got shape [{rows}, {cols}]")
+        raise ValueError(
+            f"fn: expected the output to be a column vector {want}, got shape [{rows}, {cols}]"
+        )
 
 
 def _symbolic_call(fn: ca.Function) -> tuple[list[Symbolic], Symbolic]:
@@ -92,7 +106,9 @@ class _Evaluator:
             raise ValueError(
                 f"expression: expected a function of {names} only, got one casadi rejects: {detail}"
             ) from None
-        self.jacobian_fn = ca.Function("jacobian", inputs, [ca.jacobian(expression, x) for x in inputs])
+        self.jacobian_fn = ca.Function(
+            "jacobian", inputs, [ca.jacobian(expression, x) for x in inputs]
+        )
         self.out_dim = expression.numel()
         self._mapped: dict[int, tuple[ca.Function, ca.Function]] = {}
 
@@ -129,7 +145,9 @@ class _Evaluator:
 
     def numpy_function(self) -> Callable[..., Array]:
         fn = self.value_fn
-        return lambda *args: fn.call([np.asarray(a, dtype=float).reshape(-1) for a in args])[0].full().reshape(-1)
+        return lambda *args: (
+            fn.call([np.asarray(a, dtype=float).reshape(-1) for a in args])[0].full().reshape(-1)
+        )
 
 
 class _CasadiCall(torch.autograd.Function):
@@ -164,7 +182,12 @@ class CasadiProcessModel(ProcessModel):
     """
 
     def __init__(
-        self, state: Symbolic, expression: Symbolic, *, action: Symbolic | None = None, noise_covariance: Tensor
+        self,
+        state: Symbolic,
+        expression: Symbolic,
+        *,
+        action: Symbolic | None = None,
+        noise_covariance: Tensor,
     ) -> None:
         dim = _check_symbol("state", state)
         action_dim = 0 if action is None else _check_symbol("action", action)
@@ -178,7 +201,7 @@ class CasadiProcessModel(ProcessModel):
         self.register_buffer("Q", _constant_covariance("noise_covariance", noise_covariance, dim))
 
     @classmethod
-    def from_function(cls, fn: ca.Function, *, noise_covariance: Tensor) -> "CasadiProcessModel":
+    def from_function(cls, fn: ca.Function, *, noise_covariance: Tensor) -> CasadiProcessModel:
         """From a casadi Function ``f(x [D]) -> [D]`` or ``f(x [D], a [Da]) -> [D]``."""
         _check_function_signature(fn, process=True)
         inputs, expression = _symbolic_call(fn)
@@ -191,7 +214,9 @@ class CasadiProcessModel(ProcessModel):
         if self.action_dim == 0:
             return (state,)
         if action is None:
-            raise ValueError(f"action: this model has a {self.action_dim}-d control input, got None")
+            raise ValueError(
+                f"action: this model has a {self.action_dim}-d control input, got None"
+            )
         check_tensor("action", action, ("N", self.action_dim), sizes={"N": state.shape[0]})
         check_floating("action", action)
         return state, action
@@ -239,13 +264,17 @@ class CasadiMeasurementModel(MeasurementModel):
         dim = _check_symbol("state", state)
         _check_expression_type(expression, state)
         if not expression.is_column() or expression.numel() == 0:
-            raise ValueError(f"expression: expected a non-empty column vector [Dz, 1], got {_describe(expression)}")
+            raise ValueError(
+                f"expression: expected a non-empty column vector [Dz, 1], got {_describe(expression)}"
+            )
         super().__init__(dim, expression.numel())
         self._casadi = _Evaluator([state], expression)
-        self.register_buffer("R", _constant_covariance("noise_covariance", noise_covariance, self.obs_dim))
+        self.register_buffer(
+            "R", _constant_covariance("noise_covariance", noise_covariance, self.obs_dim)
+        )
 
     @classmethod
-    def from_function(cls, fn: ca.Function, *, noise_covariance: Tensor) -> "CasadiMeasurementModel":
+    def from_function(cls, fn: ca.Function, *, noise_covariance: Tensor) -> CasadiMeasurementModel:
         """From a casadi Function ``h(x [D]) -> [Dz]``."""
         _check_function_signature(fn, process=False)
         inputs, expression = _symbolic_call(fn)

@@ -25,7 +25,9 @@ def discretize(system: control.StateSpace, dt: float | None, method: str) -> con
         raise TypeError(f"system: expected a control.StateSpace, got {type(system).__name__}")
     if system.isctime():
         if dt is None or dt <= 0:
-            raise ValueError(f"dt: a continuous-time system needs a positive sampling time, got {dt!r}")
+            raise ValueError(
+                f"dt: a continuous-time system needs a positive sampling time, got {dt!r}"
+            )
         return control.c2d(system, dt, method=method)
     if dt is not None and not np.isclose(dt, system.dt):
         raise ValueError(f"dt: the system is already discrete with dt={system.dt}, got dt={dt}")
@@ -37,13 +39,18 @@ class LinearProcessModel(ProcessModel):
 
     is_linear = True
 
-    def __init__(self, transition: Tensor, *, noise_covariance: Tensor, control_matrix: Tensor | None = None) -> None:
+    def __init__(
+        self, transition: Tensor, *, noise_covariance: Tensor, control_matrix: Tensor | None = None
+    ) -> None:
         dim = transition.shape[-1]
         action_dim = 0 if control_matrix is None else control_matrix.shape[-1]
         super().__init__(dim, action_dim)
         check_tensor("transition", transition, (dim, dim))
         self.register_buffer("A", transition)
-        self.register_buffer("Q", _constant_covariance("noise_covariance", noise_covariance.to(transition.dtype), dim))
+        self.register_buffer(
+            "Q",
+            _constant_covariance("noise_covariance", noise_covariance.to(transition.dtype), dim),
+        )
         if control_matrix is not None:
             check_tensor("control_matrix", control_matrix, (dim, None), dtype=transition.dtype)
         self.register_buffer("B", control_matrix)
@@ -57,7 +64,7 @@ class LinearProcessModel(ProcessModel):
         dt: float | None = None,
         method: str = "zoh",
         dtype: torch.dtype = torch.float64,
-    ) -> "LinearProcessModel":
+    ) -> LinearProcessModel:
         """From a python-control system; continuous systems are discretised with ``c2d(method)``.
 
         The system's inputs become the action; Q is given on the discrete-time state.
@@ -65,14 +72,20 @@ class LinearProcessModel(ProcessModel):
         sys_d = discretize(system, dt, method)
         A = _as_tensor("A", sys_d.A, dtype)
         B = _as_tensor("B", sys_d.B, dtype) if sys_d.ninputs > 0 and np.any(sys_d.B) else None
-        return cls(A, noise_covariance=_as_tensor("noise_covariance", noise_covariance, dtype), control_matrix=B)
+        return cls(
+            A,
+            noise_covariance=_as_tensor("noise_covariance", noise_covariance, dtype),
+            control_matrix=B,
+        )
 
     def forward(self, state: Tensor, action: Tensor | None = None) -> Tensor:
         """``A x + B a``: ``state`` [N, D], ``action`` [N, Da] (required when Da > 0) -> [N, D]."""
         out = state @ self.A.mT
         if self.B is not None:
             if action is None:
-                raise ValueError(f"action: this model has a {self.action_dim}-d control input, got None")
+                raise ValueError(
+                    f"action: this model has a {self.action_dim}-d control input, got None"
+                )
             out = out + action @ self.B.mT
         return out
 
@@ -102,11 +115,18 @@ class LinearMeasurementModel(MeasurementModel):
 
     def __init__(self, observation: Tensor, *, noise_covariance: Tensor) -> None:
         if observation.dim() != 2:
-            raise ValueError(f"observation: expected a matrix [Dz, D], got shape {list(observation.shape)}")
+            raise ValueError(
+                f"observation: expected a matrix [Dz, D], got shape {list(observation.shape)}"
+            )
         obs_dim, dim = observation.shape
         super().__init__(dim, obs_dim)
         self.register_buffer("H", observation)
-        self.register_buffer("R", _constant_covariance("noise_covariance", noise_covariance.to(observation.dtype), obs_dim))
+        self.register_buffer(
+            "R",
+            _constant_covariance(
+                "noise_covariance", noise_covariance.to(observation.dtype), obs_dim
+            ),
+        )
 
     @classmethod
     def from_control(
@@ -115,11 +135,16 @@ class LinearMeasurementModel(MeasurementModel):
         *,
         noise_covariance: Tensor | Array,
         dtype: torch.dtype = torch.float64,
-    ) -> "LinearMeasurementModel":
+    ) -> LinearMeasurementModel:
         """The output map C of a python-control system (its feedthrough D must be zero)."""
         if np.any(system.D):
-            raise ValueError("system: expected a zero feedthrough matrix D (measurements depend on the state only)")
-        return cls(_as_tensor("C", system.C, dtype), noise_covariance=_as_tensor("noise_covariance", noise_covariance, dtype))
+            raise ValueError(
+                "system: expected a zero feedthrough matrix D (measurements depend on the state only)"
+            )
+        return cls(
+            _as_tensor("C", system.C, dtype),
+            noise_covariance=_as_tensor("noise_covariance", noise_covariance, dtype),
+        )
 
     def forward(self, state: Tensor) -> Tensor:
         """``H x``: ``state`` [N, D] -> [N, Dz]."""

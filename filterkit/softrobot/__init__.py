@@ -19,7 +19,14 @@ from .rendering import select_gl_backend as _select_gl_backend
 
 _select_gl_backend()  # must run before the imports below bring in mujoco
 
-from .generate import PRESETS, dataset_metadata, default_cache_dir, default_dataset, generate, main_generate  # noqa: E402
+from .generate import (  # noqa: E402
+    PRESETS,
+    dataset_metadata,
+    default_cache_dir,
+    default_dataset,
+    generate,
+    main_generate,
+)
 from .model import (  # noqa: E402
     FRAME_RATE_HZ,
     STATE_NAMES,

@@ -25,7 +25,15 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..data import ModalityInfo, SequenceRecord, save_dataset
-from .model import FRAME_RATE_HZ, STATE_NAMES, STATE_UNITS, ArmConfig, action_names, imu_names, imu_units
+from .model import (
+    FRAME_RATE_HZ,
+    STATE_NAMES,
+    STATE_UNITS,
+    ArmConfig,
+    action_names,
+    imu_names,
+    imu_units,
+)
 from .rendering import check_blend, gl_backend_info
 from .simulator import NoiseConfig, SoftArmSimulator
 
@@ -36,6 +44,7 @@ GENERATOR_VERSION = 1
 @dataclass(frozen=True)
 class Preset:
     """Default sizes of a generated dataset: ``image_size`` (pixels per side) and ``steps_per_trial`` (frames at 30 Hz)."""
+
     image_size: int
     steps_per_trial: int
 
@@ -52,7 +61,11 @@ DEFAULT_TRIALS = 40
 
 def dataset_metadata(config: ArmConfig = ArmConfig(), *, images: bool = True) -> dict[str, object]:
     """Keyword arguments of :func:`filterkit.data.save_dataset` describing a soft-arm file."""
-    modalities = {"imu": ModalityInfo("vector", names=imu_names(config.segments), units=imu_units(config.segments))}
+    modalities = {
+        "imu": ModalityInfo(
+            "vector", names=imu_names(config.segments), units=imu_units(config.segments)
+        )
+    }
     if images:
         modalities.update(rgb=ModalityInfo("image"), depth=ModalityInfo("image"))
     return dict(
@@ -78,7 +91,14 @@ class _ChainJob:
     config: ArmConfig
 
     def simulator_key(self) -> tuple:
-        return (self.image_size, self.images, self.background_blend, self.background_seed, self.noise, self.config)
+        return (
+            self.image_size,
+            self.images,
+            self.background_blend,
+            self.background_seed,
+            self.noise,
+            self.config,
+        )
 
 
 _WORKER_SIMULATOR: tuple[tuple, SoftArmSimulator] | None = None
@@ -174,7 +194,11 @@ def generate(
         raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {preset!r}")
     chosen = PRESETS[preset]
     size = chosen.image_size if size is None else _positive_int("size", size, 8)
-    steps = chosen.steps_per_trial if steps_per_trial is None else _positive_int("steps_per_trial", steps_per_trial, 2)
+    steps = (
+        chosen.steps_per_trial
+        if steps_per_trial is None
+        else _positive_int("steps_per_trial", steps_per_trial, 2)
+    )
     per_chain = _positive_int("trials_per_chain", trials_per_chain)
     workers = _positive_int("workers", workers)
     blend = check_blend(background_blend)
@@ -185,11 +209,27 @@ def generate(
 
         raise RenderBackendError(gl_backend_info().describe() + "; or pass images=False")
     jobs = [
-        _ChainJob(int(seed), c, min(per_chain, trials - c * per_chain), steps, size, bool(images), blend,
-                  int(background_seed), noise, config)
+        _ChainJob(
+            int(seed),
+            c,
+            min(per_chain, trials - c * per_chain),
+            steps,
+            size,
+            bool(images),
+            blend,
+            int(background_seed),
+            noise,
+            config,
+        )
         for c in range((trials + per_chain - 1) // per_chain)
     ]
-    bar = tqdm(total=trials * steps, unit="frame", desc=f"softrobot {size}x{size}", disable=not progress, smoothing=0.1)
+    bar = tqdm(
+        total=trials * steps,
+        unit="frame",
+        desc=f"softrobot {size}x{size}",
+        disable=not progress,
+        smoothing=0.1,
+    )
 
     def records() -> Iterator[SequenceRecord]:
         if workers == 1 or len(jobs) == 1:
@@ -205,14 +245,18 @@ def generate(
             # environment. A forked copy of a process that holds OpenGL state is not safe.
             processes = min(workers, len(jobs))
             threads = max(1, (os.cpu_count() or 1) // processes)
-            with multiprocessing.get_context("spawn").Pool(processes, _worker_init, (threads,)) as pool:
+            with multiprocessing.get_context("spawn").Pool(
+                processes, _worker_init, (threads,)
+            ) as pool:
                 for chain in pool.imap(_run_chain, jobs):
                     for record in chain:
                         bar.update(record.steps)
                         yield record
 
     try:
-        path = save_dataset(out, records(), overwrite=overwrite, **dataset_metadata(config, images=bool(images)))
+        path = save_dataset(
+            out, records(), overwrite=overwrite, **dataset_metadata(config, images=bool(images))
+        )
     finally:
         bar.close()
     return path
@@ -256,8 +300,15 @@ def default_dataset(
     ``workers`` (see :func:`generate`) does not change the data.
     """
     parameters = dict(
-        trials=trials, size=size, seed=seed, steps_per_trial=steps_per_trial, background_blend=background_blend,
-        background_seed=background_seed, trials_per_chain=10, noise=NoiseConfig(), config=ArmConfig(),
+        trials=trials,
+        size=size,
+        seed=seed,
+        steps_per_trial=steps_per_trial,
+        background_blend=background_blend,
+        background_seed=background_seed,
+        trials_per_chain=10,
+        noise=NoiseConfig(),
+        config=ArmConfig(),
     )
     folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     path = folder / f"softrobot-{dataset_key(**parameters)}.h5"
@@ -265,8 +316,16 @@ def default_dataset(
         return path
     folder.mkdir(parents=True, exist_ok=True)
     return generate(
-        trials, size, seed, path, steps_per_trial=steps_per_trial, background_blend=background_blend,
-        background_seed=background_seed, workers=workers, progress=progress, overwrite=True,
+        trials,
+        size,
+        seed,
+        path,
+        steps_per_trial=steps_per_trial,
+        background_blend=background_blend,
+        background_seed=background_seed,
+        workers=workers,
+        progress=progress,
+        overwrite=True,
     )
 
 
@@ -279,16 +338,34 @@ def build_parser(prog: str = "python -m filterkit generate softrobot") -> argpar
         prog=prog,
         description="Simulate the five-segment soft arm (40 pressures, 5 IMUs, front camera) and write a filterkit dataset.",
     )
-    parser.add_argument("--trials", type=int, required=True, help="number of trials (one sequence each)")
-    parser.add_argument("--size", type=int, default=None, help="image side in pixels (default: the preset's, 64 or 224)")
+    parser.add_argument(
+        "--trials", type=int, required=True, help="number of trials (one sequence each)"
+    )
+    parser.add_argument(
+        "--size",
+        type=int,
+        default=None,
+        help="image side in pixels (default: the preset's, 64 or 224)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", required=True, help="output HDF5 path")
-    parser.add_argument("--steps", type=int, default=None, help="frames per trial at 30 Hz (default 90)")
+    parser.add_argument(
+        "--steps", type=int, default=None, help="frames per trial at 30 Hz (default 90)"
+    )
     parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
-    parser.add_argument("--background-blend", type=float, default=0.0, help="0..1: mix of the alternative background")
-    parser.add_argument("--background-seed", type=int, default=1, help="seed of the alternative background picture")
+    parser.add_argument(
+        "--background-blend",
+        type=float,
+        default=0.0,
+        help="0..1: mix of the alternative background",
+    )
+    parser.add_argument(
+        "--background-seed", type=int, default=1, help="seed of the alternative background picture"
+    )
     parser.add_argument("--no-images", action="store_true", help="leave out obs/rgb and obs/depth")
-    parser.add_argument("--workers", type=int, default=1, help="processes simulating chains in parallel")
+    parser.add_argument(
+        "--workers", type=int, default=1, help="processes simulating chains in parallel"
+    )
     parser.add_argument("--trials-per-chain", type=int, default=10)
     parser.add_argument("--overwrite", action="store_true", help="replace an existing file")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -301,10 +378,19 @@ def main_generate(argv: Sequence[str] | None = None) -> int:
     start = time.perf_counter()
     try:
         path = generate(
-            args.trials, args.size, args.seed, args.out, steps_per_trial=args.steps, preset=args.preset,
-            background_blend=args.background_blend, background_seed=args.background_seed,
-            images=not args.no_images, trials_per_chain=args.trials_per_chain, workers=args.workers,
-            progress=not args.quiet, overwrite=args.overwrite,
+            args.trials,
+            args.size,
+            args.seed,
+            args.out,
+            steps_per_trial=args.steps,
+            preset=args.preset,
+            background_blend=args.background_blend,
+            background_seed=args.background_seed,
+            images=not args.no_images,
+            trials_per_chain=args.trials_per_chain,
+            workers=args.workers,
+            progress=not args.quiet,
+            overwrite=args.overwrite,
         )
     except (ValueError, FileExistsError, RuntimeError) as error:
         print(f"error: {error}", file=sys.stderr)
@@ -313,6 +399,7 @@ def main_generate(argv: Sequence[str] | None = None) -> int:
     steps = args.steps or PRESETS[args.preset].steps_per_trial
     frames = args.trials * steps
     backend = gl_backend_info().describe() if not args.no_images else "no images"
-    print(f"wrote {path}: {args.trials} trials x {steps} frames in {elapsed:.1f} s ({frames / elapsed:.0f} frames/s); {backend}")
+    print(
+        f"wrote {path}: {args.trials} trials x {steps} frames in {elapsed:.1f} s ({frames / elapsed:.0f} frames/s); {backend}"
+    )
     return 0
-

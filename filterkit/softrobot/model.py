@@ -211,7 +211,9 @@ def build_mjcf(config: ArmConfig = ArmConfig(), *, width: int = 64, height: int 
             lines.append(f'{indent}  <site name="l{s}_{j}" pos="{_rim(radius, lower, -length)}"/>')
         if s + 1 < c.segments:
             for j, (upper, _) in enumerate(tendon_angles(c)):
-                lines.append(f'{indent}  <site name="u{s + 1}_{j}" pos="{_rim(radius, upper, -length)}"/>')
+                lines.append(
+                    f'{indent}  <site name="u{s + 1}_{j}" pos="{_rim(radius, upper, -length)}"/>'
+                )
         else:
             lines += [
                 f'{indent}  <geom name="palm" type="box" pos="{_vec(0, 0, -length - 0.03)}" size="0.035 0.012 0.024" mass="0.03" material="hand"/>',

@@ -109,7 +109,12 @@ def _probe(backend: str, timeout: float = 60.0) -> str:
     env.pop("PYOPENGL_PLATFORM", None)
     try:
         result = subprocess.run(
-            [sys.executable, "-c", _PROBE], check=False, env=env, capture_output=True, text=True, timeout=timeout
+            [sys.executable, "-c", _PROBE],
+            check=False,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
         )
     except subprocess.TimeoutExpired:
         return f"timed out after {timeout:.0f} s"
@@ -131,7 +136,11 @@ def select_gl_backend() -> GLBackendInfo:
         _INFO = GLBackendInfo(chosen, "environment")
     elif "mujoco" in sys.modules:
         # Too late to choose: mujoco already took its default, GLFW, which needs a display.
-        display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or sys.platform == "darwin"
+        display = (
+            os.environ.get("DISPLAY")
+            or os.environ.get("WAYLAND_DISPLAY")
+            or sys.platform == "darwin"
+        )
         _INFO = GLBackendInfo("glfw" if display else None, "already-imported")
     else:
         tried = []
@@ -173,7 +182,9 @@ def wall_image(size: int = 256) -> np.ndarray:
     yy, xx = np.meshgrid(u, u, indexing="ij")
     base = 0.78 - 0.12 * yy[..., None] + np.array([0.0, 0.01, 0.03])
     panels = ((np.floor(xx * 4) + np.floor(yy * 4)) % 2)[..., None] * np.array([0.05, 0.04, 0.02])
-    grid = ((np.abs((xx * 8) % 1.0 - 0.5) > 0.47) | (np.abs((yy * 8) % 1.0 - 0.5) > 0.47))[..., None]
+    grid = ((np.abs((xx * 8) % 1.0 - 0.5) > 0.47) | (np.abs((yy * 8) % 1.0 - 0.5) > 0.47))[
+        ..., None
+    ]
     image = base + panels - 0.25 * grid
     return (np.clip(image, 0.0, 1.0) * 255).round().astype(np.uint8)
 
@@ -190,7 +201,9 @@ def procedural_image(seed: int, size: int = 256) -> np.ndarray:
     for _ in range(int(rng.integers(6, 12))):
         centre = rng.uniform(0, 1, 2)
         radius = rng.uniform(0.05, 0.25)
-        weight = np.exp(-((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2) / (2 * radius**2))[..., None]
+        weight = np.exp(-((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2) / (2 * radius**2))[
+            ..., None
+        ]
         image = (1 - weight) * image + weight * rng.uniform(0, 1, 3)
     return (np.clip(image, 0.0, 1.0) * 255).round().astype(np.uint8)
 
@@ -219,10 +232,16 @@ def set_wall_texture(model: mujoco.MjModel, image: np.ndarray, name: str = "wall
     texture = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, name)
     if texture < 0:
         raise ValueError(f"name: the model has no texture {name!r}")
-    height, width, channels = (int(model.tex_height[texture]), int(model.tex_width[texture]), int(model.tex_nchannel[texture]))
+    height, width, channels = (
+        int(model.tex_height[texture]),
+        int(model.tex_width[texture]),
+        int(model.tex_nchannel[texture]),
+    )
     image = np.asarray(image)
     if image.shape != (height, width, 3) or image.dtype != np.uint8 or channels != 3:
-        raise ValueError(f"image: expected uint8 [{height}, {width}, 3], got {image.dtype} {list(image.shape)}")
+        raise ValueError(
+            f"image: expected uint8 [{height}, {width}, 3], got {image.dtype} {list(image.shape)}"
+        )
     start = int(model.tex_adr[texture])
     model.tex_data[start : start + height * width * 3] = image.reshape(-1)
 
@@ -258,7 +277,9 @@ class ArmRenderer:
     data (e.g. a new background) to the GL context.
     """
 
-    def __init__(self, model: mujoco.MjModel, width: int, height: int, camera: str = "front") -> None:
+    def __init__(
+        self, model: mujoco.MjModel, width: int, height: int, camera: str = "front"
+    ) -> None:
         _require_backend()
         import mujoco
 
@@ -278,7 +299,9 @@ class ArmRenderer:
         self._context = None
         try:
             if getattr(mujoco, "GLContext", None) is None:
-                raise RenderBackendError(f"mujoco has no GL context class (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}); {INSTALL_HINT}")
+                raise RenderBackendError(
+                    f"mujoco has no GL context class (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}); {INSTALL_HINT}"
+                )
             self._gl = mujoco.GLContext(self.width, self.height)
             self._gl.make_current()
             self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
@@ -293,7 +316,9 @@ class ArmRenderer:
             ) from error
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
         self._context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
-        self._scene = mujoco.MjvScene(model, maxgeom=max(100, 2 * model.ngeom + 2 * model.ntendon + 50))
+        self._scene = mujoco.MjvScene(
+            model, maxgeom=max(100, 2 * model.ngeom + 2 * model.ntendon + 50)
+        )
         self._option = mujoco.MjvOption()
         self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
         self._rgb = np.empty((self.height, self.width, 3), np.uint8)
@@ -318,7 +343,15 @@ class ArmRenderer:
 
         self._check_open()
         self._gl.make_current()
-        mujoco.mjv_updateScene(self._model, data, self._option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+        mujoco.mjv_updateScene(
+            self._model,
+            data,
+            self._option,
+            None,
+            self._camera,
+            mujoco.mjtCatBit.mjCAT_ALL,
+            self._scene,
+        )
         mujoco.mjr_render(self._rect, self._scene, self._context)
         mujoco.mjr_readPixels(self._rgb, self._zbuffer, self._rect, self._context)
         # Reversed-Z depth buffer (1 at the near plane, 0 at the far plane) of a perspective

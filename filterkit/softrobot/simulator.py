@@ -30,7 +30,14 @@ from .model import (
     ArmConfig,
     build_mjcf,
 )
-from .rendering import ArmRenderer, blend_images, check_blend, procedural_image, set_wall_texture, wall_image
+from .rendering import (
+    ArmRenderer,
+    blend_images,
+    check_blend,
+    procedural_image,
+    set_wall_texture,
+    wall_image,
+)
 
 REST_SPEED = 2e-4
 """A posture counts as at rest when every joint speed is below this (rad/s, m/s) ..."""
@@ -59,7 +66,12 @@ class NoiseConfig:
 
     def __post_init__(self) -> None:
         for key, value in asdict(self).items():
-            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value) and value >= 0):
+            if not (
+                isinstance(value, (int, float))
+                and not isinstance(value, bool)
+                and np.isfinite(value)
+                and value >= 0
+            ):
                 raise ValueError(f"{key}: expected a finite non-negative number, got {value!r}")
 
     def imu_std(self, segments: int) -> tuple[np.ndarray, np.ndarray]:
@@ -136,19 +148,29 @@ class SoftArmSimulator:
         background_blend: float = 0.0,
         background_seed: int = 1,
     ) -> None:
-        if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or not 8 <= image_size <= 1024:
+        if (
+            isinstance(image_size, bool)
+            or not isinstance(image_size, (int, np.integer))
+            or not 8 <= image_size <= 1024
+        ):
             raise ValueError(f"image_size: expected an int in [8, 1024], got {image_size!r}")
         self.config = config
         self.noise = noise
         self.image_size = int(image_size)
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(config, width=self.image_size, height=self.image_size))
+        self.model = mujoco.MjModel.from_xml_string(
+            build_mjcf(config, width=self.image_size, height=self.image_size)
+        )
         self.data = mujoco.MjData(self.model)
         self._tip = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, TIP_SITE)
         self._sensor_slices = self._imu_layout()
         self.background_blend = check_blend(background_blend)
         self.background_seed = int(background_seed)
         set_wall_texture(self.model, self._wall(), WALL_TEXTURE)
-        self.renderer = ArmRenderer(self.model, self.image_size, self.image_size, CAMERA_NAME) if render else None
+        self.renderer = (
+            ArmRenderer(self.model, self.image_size, self.image_size, CAMERA_NAME)
+            if render
+            else None
+        )
         self.pressures = np.zeros(self.model.nu)
         """The pressures currently commanded (bar)."""
 
@@ -168,7 +190,9 @@ class SoftArmSimulator:
     def _wall(self) -> np.ndarray:
         texture = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_TEXTURE, WALL_TEXTURE)
         size = int(self.model.tex_width[texture])
-        return blend_images(wall_image(size), procedural_image(self.background_seed, size), self.background_blend)
+        return blend_images(
+            wall_image(size), procedural_image(self.background_seed, size), self.background_blend
+        )
 
     def set_background(self, blend: float, seed: int | None = None) -> None:
         """Change the back wall's mix (and, optionally, the second picture's seed)."""
@@ -193,7 +217,9 @@ class SoftArmSimulator:
     def _check_pressures(self, pressures: np.ndarray) -> np.ndarray:
         pressures = np.asarray(pressures, dtype=np.float64)
         if pressures.shape != (self.model.nu,) or not np.all(np.isfinite(pressures)):
-            raise ValueError(f"pressures: expected {self.model.nu} finite values, got shape {list(pressures.shape)}")
+            raise ValueError(
+                f"pressures: expected {self.model.nu} finite values, got shape {list(pressures.shape)}"
+            )
         if pressures.min() < 0 or pressures.max() > self.config.max_pressure:
             raise ValueError(f"pressures: expected values in [0, {self.config.max_pressure}] bar")
         return pressures
@@ -218,10 +244,15 @@ class SoftArmSimulator:
         """Joint speeds below ``tolerance``, accelerations below ``REST_ACCELERATION`` and the
         chambers at their commanded pressures (needs kinematics current, as after a frame)."""
         pressure_error = np.abs(self.data.act - self.data.ctrl).max() if self.model.na else 0.0
-        still = self.joint_speed() < tolerance and float(np.abs(self.data.qacc).max()) < REST_ACCELERATION
+        still = (
+            self.joint_speed() < tolerance
+            and float(np.abs(self.data.qacc).max()) < REST_ACCELERATION
+        )
         return still and pressure_error < 1e-4
 
-    def settle(self, max_seconds: float = MAX_SETTLE_SECONDS, tolerance: float = REST_SPEED) -> float:
+    def settle(
+        self, max_seconds: float = MAX_SETTLE_SECONDS, tolerance: float = REST_SPEED
+    ) -> float:
         """Step whole frames until at rest (or ``max_seconds``); returns the seconds simulated."""
         frames = 0
         limit = int(round(max_seconds * FRAME_RATE_HZ))
@@ -232,7 +263,9 @@ class SoftArmSimulator:
 
     def reset(self, pressures: np.ndarray | None = None) -> float:
         """Straight arm, chambers already at ``pressures`` (zeros if None), then settle there."""
-        pressures = np.zeros(self.model.nu) if pressures is None else self._check_pressures(pressures)
+        pressures = (
+            np.zeros(self.model.nu) if pressures is None else self._check_pressures(pressures)
+        )
         mujoco.mj_resetData(self.model, self.data)
         self.command(pressures)
         self.data.act[:] = self.pressures
@@ -243,12 +276,16 @@ class SoftArmSimulator:
 
     def tip_pose(self) -> np.ndarray:
         """[x, y, z, qx, qy, qz, qw] of the hand tip in the world frame (qw >= 0)."""
-        return np.concatenate([self.data.site_xpos[self._tip], quaternion_xyzw(self.data.site_xmat[self._tip])])
+        return np.concatenate(
+            [self.data.site_xpos[self._tip], quaternion_xyzw(self.data.site_xmat[self._tip])]
+        )
 
     def tip_speed(self) -> float:
         """Linear speed of the hand tip in the world frame now, m/s."""
         velocity = np.zeros(6)
-        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._tip, velocity, 0)
+        mujoco.mj_objectVelocity(
+            self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._tip, velocity, 0
+        )
         return float(np.linalg.norm(velocity[3:]))
 
     def imu_clean(self) -> np.ndarray:
@@ -264,7 +301,9 @@ class SoftArmSimulator:
 
     # -- trials -------------------------------------------------------------------------------
 
-    def run_trial(self, rng: np.random.Generator, steps: int, desired: np.ndarray | None = None) -> Trial:
+    def run_trial(
+        self, rng: np.random.Generator, steps: int, desired: np.ndarray | None = None
+    ) -> Trial:
         """Record one equilibrium-to-equilibrium trial of ``steps`` frames (see the module doc).
 
         ``desired`` pressures are drawn from ``rng`` when None. When they are given, the 40 numbers
@@ -303,7 +342,9 @@ class SoftArmSimulator:
                 noisy = rgb + rng.standard_normal(rgb.shape) * self.noise.rgb_noise_std
                 rgb = np.clip(np.round(noisy), 0, 255).astype(np.uint8)
             if self.noise.depth_noise_std > 0:
-                depth = (depth + rng.standard_normal(depth.shape) * self.noise.depth_noise_std).astype(np.float32)
+                depth = (
+                    depth + rng.standard_normal(depth.shape) * self.noise.depth_noise_std
+                ).astype(np.float32)
         self.settle()
         return Trial(
             state=state,

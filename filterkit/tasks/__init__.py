@@ -28,7 +28,9 @@ def get_task(name: str, **options: object) -> Task:
     unknown = sorted(set(options) - set(valid))
     if unknown:
         # A ValueError naming the bad and the valid options, rather than Python's bare TypeError.
-        raise ValueError(f"options: task {name!r} takes {', '.join(sorted(valid))}, got unknown {', '.join(unknown)}")
+        raise ValueError(
+            f"options: task {name!r} takes {', '.join(sorted(valid))}, got unknown {', '.join(unknown)}"
+        )
     return factory(**options)
 
 

@@ -79,7 +79,12 @@ class Task:
                     f"sensors[{modality!r}]: expected state_dim {dim} (that of the process model), got {sensor.state_dim}"
                 )
         check_tensor("initial.mean", self.initial.mean, (1, dim))
-        check_tensor("initial.covariance", self.initial.covariance, (1, dim, dim), dtype=self.initial.mean.dtype)
+        check_tensor(
+            "initial.covariance",
+            self.initial.covariance,
+            (1, dim, dim),
+            dtype=self.initial.mean.dtype,
+        )
         self.dt = check_positive_float("dt", self.dt)
         if len(self.state_names) != dim:
             raise ValueError(f"state_names: expected {dim} names, got {len(self.state_names)}")
@@ -133,21 +138,28 @@ class Task:
             generator = torch.Generator(device=mean.device).manual_seed(seed)
         options = {"dtype": mean.dtype, "device": mean.device, "generator": generator}
 
-        with torch.no_grad():  # ground truth is data: no graph through the (possibly learnable) models
+        with (
+            torch.no_grad()
+        ):  # ground truth is data: no graph through the (possibly learnable) models
             state = self.initial_belief(batch_size).sample(1, generator=generator)[:, 0]
             actions = self._actions(batch_size, steps, actions, generator)
             process_noise = torch.randn(batch_size, steps, self.state_dim, **options)
             sensor_noise = {
-                m: torch.randn(batch_size, steps, s.obs_dim, **options) for m, s in self.sensors.items()
+                m: torch.randn(batch_size, steps, s.obs_dim, **options)
+                for m, s in self.sensors.items()
             }
             states, observations = [], {m: [] for m in self.sensors}
             for t in range(steps):
                 action = None if actions is None else actions[:, t]
                 mean_t = self.process_model(state, action)
-                state = _add_noise(mean_t, self.process_model.noise_covariance(state, action), process_noise[:, t])
+                state = _add_noise(
+                    mean_t, self.process_model.noise_covariance(state, action), process_noise[:, t]
+                )
                 states.append(state)
                 for modality, sensor in self.sensors.items():
-                    y = _add_noise(sensor(state), sensor.noise_covariance(state), sensor_noise[modality][:, t])
+                    y = _add_noise(
+                        sensor(state), sensor.noise_covariance(state), sensor_noise[modality][:, t]
+                    )
                     observations[modality].append(y)
         return Sequences(
             states=torch.stack(states, dim=1),
@@ -166,7 +178,15 @@ class Task:
             return None
         if actions is None:
             if self.action_sampler is None:
-                raise ValueError(f"actions: task {self.name!r} has no action sampler, so actions must be given")
+                raise ValueError(
+                    f"actions: task {self.name!r} has no action sampler, so actions must be given"
+                )
             actions = self.action_sampler(batch_size, steps, generator)
-        check_tensor("actions", actions, (batch_size, steps, self.action_dim), dtype=mean.dtype, device=mean.device)
+        check_tensor(
+            "actions",
+            actions,
+            (batch_size, steps, self.action_dim),
+            dtype=mean.dtype,
+            device=mean.device,
+        )
         return actions

@@ -54,7 +54,12 @@ def _random_spd(rng: np.random.Generator, dim: int, scale: float) -> np.ndarray:
 
 
 def _gaussian_actions(
-    batch_size: int, steps: int, generator: torch.Generator | None, *, action_dim: int, dtype: torch.dtype
+    batch_size: int,
+    steps: int,
+    generator: torch.Generator | None,
+    *,
+    action_dim: int,
+    dtype: torch.dtype,
 ) -> Tensor:
     """i.i.d. standard-normal actions [B, T, Da]."""
     return torch.randn(batch_size, steps, action_dim, dtype=dtype, generator=generator)
@@ -84,7 +89,9 @@ def linear_gaussian(
         raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
     radius = check_positive_float("spectral_radius", spectral_radius)
     if radius >= 1.0:
-        raise ValueError(f"spectral_radius: expected a value in (0, 1) for a stable system, got {spectral_radius!r}")
+        raise ValueError(
+            f"spectral_radius: expected a value in (0, 1) for a stable system, got {spectral_radius!r}"
+        )
     check_float_dtype("dtype", dtype)
 
     rng = np.random.default_rng(seed)
@@ -93,7 +100,11 @@ def linear_gaussian(
     Q = _random_spd(rng, state_dim, _PROCESS_NOISE_SCALE)
     R = _random_spd(rng, obs_dim, _MEASUREMENT_NOISE_SCALE)
     # B is drawn last, so adding actions leaves A, H, Q and R of a seed unchanged.
-    B = 0.3 * rng.standard_normal((state_dim, action_dim)) / np.sqrt(action_dim) if action_dim else None
+    B = (
+        0.3 * rng.standard_normal((state_dim, action_dim)) / np.sqrt(action_dim)
+        if action_dim
+        else None
+    )
     P = scipy.linalg.solve_discrete_lyapunov(A, Q)
 
     def tensor(value: np.ndarray) -> Tensor:
@@ -167,7 +178,9 @@ def constant_velocity(
     )
     Q = white_noise_acceleration_covariance(dims=dims, dt=dt, intensity=process_std**2)
     process = LinearProcessModel.from_control(continuous, noise_covariance=Q, dt=dt, dtype=dtype)
-    sensor = LinearMeasurementModel.from_control(continuous, noise_covariance=obs_std**2 * eye, dtype=dtype)
+    sensor = LinearMeasurementModel.from_control(
+        continuous, noise_covariance=obs_std**2 * eye, dtype=dtype
+    )
     state_dim = 2 * dims
     initial = Gaussian.create(
         torch.zeros(state_dim, dtype=dtype), initial_std**2 * torch.eye(state_dim, dtype=dtype)

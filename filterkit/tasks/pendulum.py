@@ -38,7 +38,13 @@ def _acceleration(
 
 
 def _step(
-    state: Tensor, action: Tensor | None, *, dt: float, length: float, gravity: float, damping: float
+    state: Tensor,
+    action: Tensor | None,
+    *,
+    dt: float,
+    length: float,
+    gravity: float,
+    damping: float,
 ) -> Tensor:
     """One semi-implicit Euler step on rows: ``state`` [N, 2], ``action`` [N, 1] or None -> [N, 2].
 
@@ -47,17 +53,27 @@ def _step(
     """
     angle, velocity = state[:, 0], state[:, 1]
     torque = torch.zeros_like(angle) if action is None else action[:, 0]
-    accel = _acceleration(angle, velocity, torque, length=length, gravity=gravity, damping=damping, sin=torch.sin)
+    accel = _acceleration(
+        angle, velocity, torque, length=length, gravity=gravity, damping=damping, sin=torch.sin
+    )
     velocity = velocity + dt * accel
     return torch.stack([angle + dt * velocity, velocity], dim=-1)
 
 
 def _step_numpy(
-    x: np.ndarray, a: np.ndarray | None = None, *, dt: float, length: float, gravity: float, damping: float
+    x: np.ndarray,
+    a: np.ndarray | None = None,
+    *,
+    dt: float,
+    length: float,
+    gravity: float,
+    damping: float,
 ) -> np.ndarray:
     """:func:`_step` on one numpy state [2] and action [1] or None."""
     torque = 0.0 if a is None else float(np.asarray(a).reshape(-1)[0])
-    accel = _acceleration(x[0], x[1], torque, length=length, gravity=gravity, damping=damping, sin=np.sin)
+    accel = _acceleration(
+        x[0], x[1], torque, length=length, gravity=gravity, damping=damping, sin=np.sin
+    )
     velocity = x[1] + dt * accel
     return np.array([x[0] + dt * velocity, velocity])
 
@@ -144,7 +160,9 @@ def pendulum(
         torch.zeros(2, dtype=dtype),
         torch.diag(torch.tensor([_INITIAL_ANGLE_STD**2, _INITIAL_VELOCITY_STD**2], dtype=dtype)),
     )
-    sampler = partial(_smooth_torques, std=torque_std, correlation=math.exp(-dt / torque_timescale), dtype=dtype)
+    sampler = partial(
+        _smooth_torques, std=torque_std, correlation=math.exp(-dt / torque_timescale), dtype=dtype
+    )
     return Task(
         name="pendulum",
         process_model=process,

@@ -41,7 +41,11 @@ def save_torch_atomic(obj: Any, path: str | os.PathLike[str]) -> None:
 
 
 def write_checkpoint(
-    directory: str | os.PathLike[str], *, state: dict[str, Any], config: dict[str, Any], history: dict[str, Any]
+    directory: str | os.PathLike[str],
+    *,
+    state: dict[str, Any],
+    config: dict[str, Any],
+    history: dict[str, Any],
 ) -> None:
     """Write the three files of a checkpoint into ``directory`` (created if missing).
 
@@ -74,7 +78,9 @@ def read_checkpoint(
     """
     directory = _directory(path)
     if not has_checkpoint(directory):
-        raise FileNotFoundError(f"path: expected a checkpoint directory holding {CHECKPOINT_FILE}, got {str(path)!r}")
+        raise FileNotFoundError(
+            f"path: expected a checkpoint directory holding {CHECKPOINT_FILE}, got {str(path)!r}"
+        )
     state = torch.load(directory / CHECKPOINT_FILE, map_location=map_location, weights_only=True)
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(
@@ -106,7 +112,13 @@ def load_checkpoint(
     state, config = read_checkpoint(path, map_location=map_location)
     model = build(config["model"])
     if not isinstance(model, nn.Module):
-        raise TypeError(f"build: expected it to return a torch.nn.Module, got {type(model).__name__}")
-    weights = state["best_model"] if which == "best" and state["best_model"] is not None else state["model"]
+        raise TypeError(
+            f"build: expected it to return a torch.nn.Module, got {type(model).__name__}"
+        )
+    weights = (
+        state["best_model"]
+        if which == "best" and state["best_model"] is not None
+        else state["model"]
+    )
     model.load_state_dict(weights)
     return model.eval()

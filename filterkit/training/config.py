@@ -28,20 +28,24 @@ class CurriculumStage:
     def __post_init__(self) -> None:
         check_positive_int("curriculum stage 'steps'", self.steps)
         if self.trainable is not None:
-            if isinstance(self.trainable, str) or not all(isinstance(p, str) and p for p in self.trainable):
+            if isinstance(self.trainable, str) or not all(
+                isinstance(p, str) and p for p in self.trainable
+            ):
                 raise ValueError(
                     f"curriculum stage 'trainable': expected a list of non-empty parameter-name prefixes, "
                     f"got {self.trainable!r}"
                 )
             object.__setattr__(self, "trainable", tuple(self.trainable))
-        if not isinstance(self.loss_options, Mapping) or not all(isinstance(k, str) for k in self.loss_options):
+        if not isinstance(self.loss_options, Mapping) or not all(
+            isinstance(k, str) for k in self.loss_options
+        ):
             raise ValueError(
                 f"curriculum stage 'loss_options': expected a dict with string keys, got {self.loss_options!r}"
             )
         object.__setattr__(self, "loss_options", dict(self.loss_options))
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "CurriculumStage":
+    def from_dict(cls, data: Mapping[str, Any]) -> CurriculumStage:
         """A stage from ``{'steps': n, 'trainable': [...], 'loss_options': {...}}`` (the last two optional)."""
         unknown = set(data) - {"steps", "trainable", "loss_options"}
         if unknown or "steps" not in data:
@@ -61,7 +65,12 @@ def _check_optional_positive(name: str, value: object, kind: type) -> None:
         return
     if kind is int:
         check_positive_int(name, value)
-    elif isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 or math.isinf(value):
+    elif (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not value > 0
+        or math.isinf(value)
+    ):
         raise ValueError(f"{name}: expected a positive finite number or None, got {value!r}")
 
 
@@ -118,18 +127,28 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("lr", "power"):
             _check_optional_positive(name, getattr(self, name), float)
-        if isinstance(self.weight_decay, bool) or not isinstance(self.weight_decay, (int, float)) or not (
-            0.0 <= self.weight_decay < math.inf
+        if (
+            isinstance(self.weight_decay, bool)
+            or not isinstance(self.weight_decay, (int, float))
+            or not (0.0 <= self.weight_decay < math.inf)
         ):
-            raise ValueError(f"weight_decay: expected a finite number >= 0, got {self.weight_decay!r}")
+            raise ValueError(
+                f"weight_decay: expected a finite number >= 0, got {self.weight_decay!r}"
+            )
         if (
             isinstance(self.min_lr_factor, bool)
             or not isinstance(self.min_lr_factor, (int, float))
             or not 0.0 <= self.min_lr_factor <= 1.0
         ):
-            raise ValueError(f"min_lr_factor: expected a number in [0, 1], got {self.min_lr_factor!r}")
+            raise ValueError(
+                f"min_lr_factor: expected a number in [0, 1], got {self.min_lr_factor!r}"
+            )
         check_choice("schedule", self.schedule, SCHEDULES)
-        if isinstance(self.warmup_steps, bool) or not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
+        if (
+            isinstance(self.warmup_steps, bool)
+            or not isinstance(self.warmup_steps, int)
+            or self.warmup_steps < 0
+        ):
             raise ValueError(f"warmup_steps: expected an integer >= 0, got {self.warmup_steps!r}")
         for name in ("max_steps", "batch_size", "val_every", "log_every"):
             check_positive_int(name, getattr(self, name))
@@ -151,19 +170,24 @@ class TrainConfig:
         """A JSON-serialisable dict (what ``config.json`` stores under ``"train"``)."""
         data = asdict(self)
         data["curriculum"] = [
-            {"steps": s.steps, "trainable": None if s.trainable is None else list(s.trainable),
-             "loss_options": dict(s.loss_options)}
+            {
+                "steps": s.steps,
+                "trainable": None if s.trainable is None else list(s.trainable),
+                "loss_options": dict(s.loss_options),
+            }
             for s in self.curriculum
         ]
         return data
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "TrainConfig":
+    def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
         """The inverse of :meth:`to_dict`; unknown keys are an error (a typo would otherwise be ignored)."""
         known = {f.name for f in fields(cls)}
         unknown = set(data) - known
         if unknown:
-            raise ValueError(f"TrainConfig: unknown options {sorted(unknown)}; expected some of {sorted(known)}")
+            raise ValueError(
+                f"TrainConfig: unknown options {sorted(unknown)}; expected some of {sorted(known)}"
+            )
         options = dict(data)
         options["curriculum"] = tuple(options.get("curriculum", ()))
         return cls(**options)

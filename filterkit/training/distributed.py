@@ -82,7 +82,9 @@ class LossModule(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, batch: Sequences, generator: torch.Generator | None, options: dict[str, Any]) -> Tensor:
+    def forward(
+        self, batch: Sequences, generator: torch.Generator | None, options: dict[str, Any]
+    ) -> Tensor:
         """``model.training_loss(batch, generator=generator, **options)``: a scalar."""
         return self.model.training_loss(batch, generator=generator, **options)
 

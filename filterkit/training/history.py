@@ -60,7 +60,7 @@ class TrainHistory:
         return data
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "TrainHistory":
+    def from_dict(cls, data: Mapping[str, Any]) -> TrainHistory:
         """The inverse of :meth:`to_dict`."""
         history = cls()
         for item in fields(cls):

@@ -12,7 +12,9 @@ __all__ = ["gaussian_nll_loss", "mse_loss"]
 
 def _check_pair(mean: Tensor, truth: Tensor) -> None:
     if mean.shape != truth.shape:
-        raise ValueError(f"truth: expected the shape of mean {list(mean.shape)}, got {list(truth.shape)}")
+        raise ValueError(
+            f"truth: expected the shape of mean {list(mean.shape)}, got {list(truth.shape)}"
+        )
     if mean.dim() < 1:
         raise ValueError("mean: expected [..., D], got a scalar")
 

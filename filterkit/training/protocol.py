@@ -33,7 +33,9 @@ class Trainable(Protocol):
         restores one from ``config.json``.
     """
 
-    def training_loss(self, batch: Sequences, *, generator: torch.Generator | None, **options: Any) -> Tensor:
+    def training_loss(
+        self, batch: Sequences, *, generator: torch.Generator | None, **options: Any
+    ) -> Tensor:
         """A scalar loss of one ``batch`` window [B, W, ...], connected to the trainable parameters."""
         ...
 

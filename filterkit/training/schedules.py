@@ -37,11 +37,15 @@ def lr_factor(
     elif schedule == "polynomial":
         decay = (1.0 - progress) ** power
     else:
-        raise ValueError(f"schedule: expected 'constant', 'cosine' or 'polynomial', got {schedule!r}")
+        raise ValueError(
+            f"schedule: expected 'constant', 'cosine' or 'polynomial', got {schedule!r}"
+        )
     return min_factor + (1.0 - min_factor) * decay
 
 
-def make_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
+def make_scheduler(
+    optimizer: torch.optim.Optimizer, config: TrainConfig
+) -> torch.optim.lr_scheduler.LambdaLR:
     """A ``LambdaLR`` applying :func:`lr_factor` with the options of ``config``.
 
     A ``functools.partial`` rather than a lambda keeps the scheduler's ``state_dict`` free of

@@ -85,14 +85,20 @@ class Trainer:
         if not isinstance(config, TrainConfig):
             raise TypeError(f"config: expected a TrainConfig, got {type(config).__name__}")
         if data_fingerprint is not None and not isinstance(data_fingerprint, str):
-            raise TypeError(f"data_fingerprint: expected a str or None, got {type(data_fingerprint).__name__}")
+            raise TypeError(
+                f"data_fingerprint: expected a str or None, got {type(data_fingerprint).__name__}"
+            )
         try:
             self._model_config = _json_normalised(model.config())
         except TypeError as error:
-            raise TypeError(f"{type(model).__name__}.config(): expected a JSON-serialisable dict ({error})") from None
+            raise TypeError(
+                f"{type(model).__name__}.config(): expected a JSON-serialisable dict ({error})"
+            ) from None
         self._trainable = {name: p.requires_grad for name, p in model.named_parameters()}
         if not any(self._trainable.values()):
-            raise ValueError(f"model: expected parameters that require gradients, {type(model).__name__} has none")
+            raise ValueError(
+                f"model: expected parameters that require gradients, {type(model).__name__} has none"
+            )
         self._check_curriculum(config.curriculum)
 
         first = next(p for p in model.parameters())
@@ -104,7 +110,9 @@ class Trainer:
         self.data_fingerprint = data_fingerprint
 
         self.optimizer = torch.optim.AdamW(
-            [p for p in self.model.parameters() if p.requires_grad], lr=config.lr, weight_decay=config.weight_decay
+            [p for p in self.model.parameters() if p.requires_grad],
+            lr=config.lr,
+            weight_decay=config.weight_decay,
         )
         self.scheduler = make_scheduler(self.optimizer, config)
         self.step = 0
@@ -195,7 +203,9 @@ class Trainer:
             check_positive_int("stop_after", stop_after)
         if resume:
             if self.checkpoint_dir is None:
-                raise ValueError("resume: expected a Trainer with checkpoint_dir, got checkpoint_dir=None")
+                raise ValueError(
+                    "resume: expected a Trainer with checkpoint_dir, got checkpoint_dir=None"
+                )
             if has_checkpoint(self.checkpoint_dir):
                 self.resume()
             elif self.context.is_main:
@@ -221,7 +231,9 @@ class Trainer:
                 self._train_step(train)
                 bar.update(1)
                 ending = self.step >= self.config.max_steps or self._time_up
-                validated = val_shard is not None and (self.step % self.config.val_every == 0 or ending)
+                validated = val_shard is not None and (
+                    self.step % self.config.val_every == 0 or ending
+                )
                 if validated:
                     self._validate(val_shard)
                 reason = self._stop_reason(pause_at)
@@ -230,7 +242,9 @@ class Trainer:
                     self._log(bar)
                 every = self.config.checkpoint_every
                 if self.checkpoint_dir is not None and (
-                    reason is not None or validated or (every is not None and self.step % every == 0)
+                    reason is not None
+                    or validated
+                    or (every is not None and self.step % every == 0)
                 ):
                     self.save()
             self.history.stopped = reason
@@ -261,7 +275,9 @@ class Trainer:
         return self._session_elapsed + time.perf_counter() - self._session_start
 
     def _out_of_time(self) -> bool:
-        return self.config.max_seconds is not None and self._elapsed_now() >= self.config.max_seconds
+        return (
+            self.config.max_seconds is not None and self._elapsed_now() >= self.config.max_seconds
+        )
 
     def _any_process(self, flag: bool) -> bool:
         # Every process must stop at the same step, or the others would wait in a collective forever.
@@ -284,7 +300,10 @@ class Trainer:
             self._apply_stage(index, stage)
         options = {} if stage is None else dict(stage.loss_options)
         batch = sample_windows(
-            train, batch_size=self.config.batch_size, window=self.config.window, generator=self._window_generator
+            train,
+            batch_size=self.config.batch_size,
+            window=self.config.window,
+            generator=self._window_generator,
         )
         batch = to_device(batch, self.device)
         self.model.train()
@@ -338,10 +357,14 @@ class Trainer:
         if shard.batch_size > 0:
             was_training = self.model.training
             self.model.eval()
-            generator = torch.Generator(self.device).manual_seed(_stream_seed(self.config.seed, 0, "validation"))
+            generator = torch.Generator(self.device).manual_seed(
+                _stream_seed(self.config.seed, 0, "validation")
+            )
             with torch.no_grad():
                 for start in range(0, shard.batch_size, self.config.batch_size):
-                    chunk = to_device(shard.select(slice(start, start + self.config.batch_size)), self.device)
+                    chunk = to_device(
+                        shard.select(slice(start, start + self.config.batch_size)), self.device
+                    )
                     loss = self.model.training_loss(chunk, generator=generator)
                     sums[0] += float(loss) * chunk.batch_size
                     sums[1] += chunk.batch_size
@@ -374,7 +397,11 @@ class Trainer:
         else:
             logger.info(
                 "step %d/%d: loss %.4g, lr %.3g, val %s",
-                self.step, self.config.max_steps, loss, lr, "-" if val is None else f"{val:.4g}",
+                self.step,
+                self.config.max_steps,
+                loss,
+                lr,
+                "-" if val is None else f"{val:.4g}",
             )
 
     # -- checkpoints -------------------------------------------------------------------------
@@ -382,7 +409,9 @@ class Trainer:
     def save(self) -> None:
         """Write the checkpoint files to ``checkpoint_dir`` now (rank 0 writes; all ranks must call)."""
         if self.checkpoint_dir is None:
-            raise ValueError("save: expected a Trainer with checkpoint_dir, got checkpoint_dir=None")
+            raise ValueError(
+                "save: expected a Trainer with checkpoint_dir, got checkpoint_dir=None"
+            )
         cuda_state = torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None
         local = {
             "windows": self._window_generator.get_state(),
@@ -412,7 +441,12 @@ class Trainer:
             "rng": {key: [s[key] for s in states] for key in states[0]},
             "history": self.history.to_dict(),
         }
-        write_checkpoint(self.checkpoint_dir, state=state, config=self._run_config(), history=self.history.to_dict())
+        write_checkpoint(
+            self.checkpoint_dir,
+            state=state,
+            config=self._run_config(),
+            history=self.history.to_dict(),
+        )
 
     def _run_config(self) -> dict[str, Any]:
         import filterkit  # at call time: the package may still be initialising when this module loads
@@ -441,7 +475,9 @@ class Trainer:
         the training options differ.
         """
         if self.checkpoint_dir is None:
-            raise ValueError("resume: expected a Trainer with checkpoint_dir, got checkpoint_dir=None")
+            raise ValueError(
+                "resume: expected a Trainer with checkpoint_dir, got checkpoint_dir=None"
+            )
         state, saved = read_checkpoint(self.checkpoint_dir, map_location="cpu")
         if saved["model"] != self._model_config:
             raise ValueError(
@@ -469,7 +505,9 @@ class Trainer:
         self.scheduler.load_state_dict(state["scheduler"])
         self.step = int(state["step"])
         self._best_state = (
-            None if state["best_model"] is None else {k: v.to(self.device) for k, v in state["best_model"].items()}
+            None
+            if state["best_model"] is None
+            else {k: v.to(self.device) for k, v in state["best_model"].items()}
         )
         self._bad_evals = int(state["bad_evals"])
         self._elapsed = float(state["elapsed"])
@@ -490,8 +528,12 @@ class Trainer:
                     UserWarning,
                     stacklevel=3,
                 )
-            self._window_generator.manual_seed(_stream_seed(self.config.seed, rank, f"windows/{self.step}"))
-            self._loss_generator.manual_seed(_stream_seed(self.config.seed, rank, f"loss/{self.step}"))
+            self._window_generator.manual_seed(
+                _stream_seed(self.config.seed, rank, f"windows/{self.step}")
+            )
+            self._loss_generator.manual_seed(
+                _stream_seed(self.config.seed, rank, f"loss/{self.step}")
+            )
             return
         self._window_generator.set_state(rng["windows"][rank])
         self._loss_generator.set_state(rng["loss"][rank])

@@ -6,4 +6,11 @@ from .kalman import KalmanUpdate
 from .particle import ParticleUpdate
 from .unscented import UnscentedUpdate
 
-__all__ = ["UpdateOutput", "UpdateRule", "KalmanUpdate", "UnscentedUpdate", "EnsembleKalmanUpdate", "ParticleUpdate"]
+__all__ = [
+    "UpdateOutput",
+    "UpdateRule",
+    "KalmanUpdate",
+    "UnscentedUpdate",
+    "EnsembleKalmanUpdate",
+    "ParticleUpdate",
+]

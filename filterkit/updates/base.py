@@ -25,9 +25,9 @@ from torch import Tensor, nn
 
 from ..beliefs import Belief, Gaussian
 from ..linalg import spd_inverse_logdet
-from ..rowwise import batched_noise
 from ..models.base import MeasurementModel
 from ..prediction import PredictionRule
+from ..rowwise import batched_noise
 
 
 @dataclass
@@ -55,7 +55,9 @@ class UpdateRule(nn.Module):
         """The prediction rule that matches this update's belief."""
         raise NotImplementedError
 
-    def initial_belief(self, initial: Gaussian, *, generator: torch.Generator | None = None) -> Belief:
+    def initial_belief(
+        self, initial: Gaussian, *, generator: torch.Generator | None = None
+    ) -> Belief:
         """Turn a Gaussian initial belief into this rule's belief type."""
         return initial
 
@@ -77,18 +79,24 @@ class UpdateRule(nn.Module):
         """
         raise NotImplementedError
 
-    def covariance_update(self, prior: Gaussian, sensor: MeasurementModel, *, modality: str = "") -> tuple[Gaussian, Tensor, Tensor]:
+    def covariance_update(
+        self, prior: Gaussian, sensor: MeasurementModel, *, modality: str = ""
+    ) -> tuple[Gaussian, Tensor, Tensor]:
         """The data-independent part of a Gaussian update with a linear sensor.
 
         Returns the posterior (its covariance; the mean is not meaningful), the gain K [B, D, Dz]
         and the innovation covariance S [B, Dz, Dz]. Used by the shared-covariance path; the
         default runs :meth:`update_one` with a zero observation, rules may do less work.
         """
-        zero = torch.zeros(prior.batch_size, sensor.obs_dim, dtype=prior.mean.dtype, device=prior.mean.device)
+        zero = torch.zeros(
+            prior.batch_size, sensor.obs_dim, dtype=prior.mean.dtype, device=prior.mean.device
+        )
         out = self.update_one(prior, zero, sensor, generator=None, modality=modality)
         return out.belief, out.diagnostics["gain"], out.diagnostics["innovation_covariance"]
 
-    def finish(self, posterior: Belief, *, generator: torch.Generator | None) -> tuple[Belief, dict[str, Tensor]]:
+    def finish(
+        self, posterior: Belief, *, generator: torch.Generator | None
+    ) -> tuple[Belief, dict[str, Tensor]]:
         """Hook after all modalities are fused (particle resampling); default: nothing."""
         return posterior, {}
 
@@ -119,8 +127,17 @@ class UpdateRule(nn.Module):
             mask = masks[name]
             # A masked observation may hold NaN; keep it out of the arithmetic so that neither the
             # values nor the gradients of the discarded branch can turn into NaN.
-            observation = torch.where(mask.unsqueeze(-1), observations[name], torch.zeros_like(observations[name]))
-            out = self.update_one(belief, observation, sensor, generator=generator, noise=noises.get(name), modality=name)
+            observation = torch.where(
+                mask.unsqueeze(-1), observations[name], torch.zeros_like(observations[name])
+            )
+            out = self.update_one(
+                belief,
+                observation,
+                sensor,
+                generator=generator,
+                noise=noises.get(name),
+                modality=name,
+            )
             belief = out.belief.where(mask, belief)
             if out.log_likelihood is not None:
                 step = torch.where(mask, out.log_likelihood, torch.zeros_like(out.log_likelihood))
@@ -149,7 +166,9 @@ def gaussian_log_density(residual: Tensor, covariance: Tensor) -> Tensor:
     return log_density_from_inverse(residual, inverse, log_det)
 
 
-def gain_and_log_density(cross: Tensor, innovation_cov: Tensor, residual: Tensor) -> tuple[Tensor, Tensor]:
+def gain_and_log_density(
+    cross: Tensor, innovation_cov: Tensor, residual: Tensor
+) -> tuple[Tensor, Tensor]:
     """Gain ``K = P_xz S^-1`` [B, D, Dz] and log N(residual; 0, S) [B], from one inverse of S."""
     inverse, log_det = spd_inverse_logdet(innovation_cov)
     return cross @ inverse, log_density_from_inverse(residual, inverse, log_det)

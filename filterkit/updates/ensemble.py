@@ -37,7 +37,14 @@ class EnsembleKalmanUpdate(UpdateRule):
         return initial.to_ensemble(self.ensemble_size, generator=generator)
 
     def update_one(
-        self, prior: Ensemble, observation: Tensor, sensor: MeasurementModel, *, generator=None, noise: Tensor | None = None, modality: str = ""
+        self,
+        prior: Ensemble,
+        observation: Tensor,
+        sensor: MeasurementModel,
+        *,
+        generator=None,
+        noise: Tensor | None = None,
+        modality: str = "",
     ) -> UpdateOutput:
         """Perturbed-observation EnKF update of every member [B, E, D] with ``observation`` [B, Dz].
 
@@ -56,7 +63,9 @@ class EnsembleKalmanUpdate(UpdateRule):
         residual = observation - predicted
         gain, log_density = gain_and_log_density(dx.mT @ dz / (count - 1), innovation_cov, residual)
         chol = torch.linalg.cholesky(noise)
-        perturbation = torch.randn(projected.shape, dtype=members.dtype, device=members.device, generator=generator)
+        perturbation = torch.randn(
+            projected.shape, dtype=members.dtype, device=members.device, generator=generator
+        )
         perturbed = observation.unsqueeze(1) + perturbation @ chol.mT
         updated = members + (perturbed - projected) @ gain.mT
         return UpdateOutput(

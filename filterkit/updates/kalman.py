@@ -6,14 +6,19 @@ import torch
 from torch import Tensor
 
 from ..beliefs import Gaussian, symmetrize
+from ..linalg import spd_inverse_logdet
 from ..models.base import MeasurementModel
 from ..prediction import LinearizedPrediction
-from ..linalg import spd_inverse_logdet
 from .base import UpdateOutput, UpdateRule, gain_and_log_density, measurement_noise
 
 
 def joseph_update(
-    prior: Gaussian, residual: Tensor | None, jac: Tensor, noise: Tensor, *, work_dtype: torch.dtype | None = None
+    prior: Gaussian,
+    residual: Tensor | None,
+    jac: Tensor,
+    noise: Tensor,
+    *,
+    work_dtype: torch.dtype | None = None,
 ) -> tuple[Gaussian, Tensor, Tensor, Tensor | None]:
     """One Joseph-form update given residual [B, Dz], H [B, Dz, D] and R [B, Dz, Dz].
 
@@ -60,7 +65,14 @@ class KalmanUpdate(UpdateRule):
         return LinearizedPrediction(covariance_dtype=self.covariance_dtype)
 
     def update_one(
-        self, prior: Gaussian, observation: Tensor, sensor: MeasurementModel, *, generator=None, noise: Tensor | None = None, modality: str = ""
+        self,
+        prior: Gaussian,
+        observation: Tensor,
+        sensor: MeasurementModel,
+        *,
+        generator=None,
+        noise: Tensor | None = None,
+        modality: str = "",
     ) -> UpdateOutput:
         """(Extended) Kalman update with ``observation`` [B, Dz], Joseph-form covariance.
 

@@ -61,7 +61,14 @@ class ParticleUpdate(UpdateRule):
         return initial.to_particles(self.num_particles, generator=generator)
 
     def update_one(
-        self, prior: Particles, observation: Tensor, sensor: MeasurementModel, *, generator=None, noise: Tensor | None = None, modality: str = ""
+        self,
+        prior: Particles,
+        observation: Tensor,
+        sensor: MeasurementModel,
+        *,
+        generator=None,
+        noise: Tensor | None = None,
+        modality: str = "",
     ) -> UpdateOutput:
         """Reweight the particles [B, P, D] by the likelihood of ``observation`` [B, Dz].
 
@@ -75,12 +82,16 @@ class ParticleUpdate(UpdateRule):
             projected = apply_rowwise(sensor, prior.states, with_action=False)  # [B, P, Dz]
             noise = measurement_noise(sensor, prior.mean, noise)
             # One factorisation per batch element, broadcast over its particles.
-            log_lik = gaussian_log_density(observation.unsqueeze(1) - projected, noise.unsqueeze(1))  # [B, P]
+            log_lik = gaussian_log_density(
+                observation.unsqueeze(1) - projected, noise.unsqueeze(1)
+            )  # [B, P]
         joint = prior.log_weights + log_lik
         evidence = torch.logsumexp(joint, dim=1)
         return UpdateOutput(Particles(prior.states, joint - evidence.unsqueeze(1)), evidence)
 
-    def finish(self, posterior: Particles, *, generator=None) -> tuple[Particles, dict[str, Tensor]]:
+    def finish(
+        self, posterior: Particles, *, generator=None
+    ) -> tuple[Particles, dict[str, Tensor]]:
         """Resample where the effective sample size is below ``ess_threshold * P``; diagnostics ``ess`` [B], ``resampled`` [B] bool."""
         ess = posterior.effective_sample_size
         needed = ess < self.ess_threshold * posterior.size

@@ -33,7 +33,13 @@ from numbers import Real
 import torch
 from torch import Tensor
 
-from .._checks import check_choice, check_finite, check_floating, check_same_dtype_device, check_tensor
+from .._checks import (
+    check_choice,
+    check_finite,
+    check_floating,
+    check_same_dtype_device,
+    check_tensor,
+)
 from ..beliefs import Particles
 
 
@@ -78,7 +84,9 @@ def _residual(weights: Tensor, uniforms: Tensor) -> Tensor:
     # Random part: multinomial draws from the fractional remainders fill the other slots. A row
     # with nothing left over has all-zero remainders; the clamp keeps it finite and unused.
     remainder = scaled - copies
-    remainder = remainder / remainder.sum(dim=-1, keepdim=True).clamp_min(torch.finfo(weights.dtype).tiny)
+    remainder = remainder / remainder.sum(dim=-1, keepdim=True).clamp_min(
+        torch.finfo(weights.dtype).tiny
+    )
     drawn = _search(_cumulative(remainder), uniforms)
     tail = drawn.gather(-1, (slots - taken).clamp_min(0))
     return torch.where(slots < taken, fixed, tail)
@@ -97,7 +105,9 @@ def _check_weights(weights: object) -> Tensor:
     check_floating("weights", weights)
     check_finite("weights", weights)
     if bool((weights < 0).any()):
-        raise ValueError(f"weights: expected non-negative values, got minimum {weights.min().item():.3g}")
+        raise ValueError(
+            f"weights: expected non-negative values, got minimum {weights.min().item():.3g}"
+        )
     empty = weights.sum(dim=-1) <= 0
     if bool(empty.any()):
         row = int(empty.nonzero()[0, 0])
@@ -113,18 +123,27 @@ def _check_uniforms(uniforms: object, shape: tuple[int, int], weights: Tensor) -
     outside = (uniforms < 0) | (uniforms >= 1) | uniforms.isnan()
     if bool(outside.any()):
         index = tuple(int(i) for i in outside.nonzero()[0])
-        raise ValueError(f"uniforms: expected values in [0, 1), got {uniforms[index].item()!r} at index {index}")
+        raise ValueError(
+            f"uniforms: expected values in [0, 1), got {uniforms[index].item()!r} at index {index}"
+        )
     return uniforms
 
 
 def _indices(
-    method: str, weights: Tensor, generator: torch.Generator | None, uniforms: Tensor | None, *, checked: bool
+    method: str,
+    weights: Tensor,
+    generator: torch.Generator | None,
+    uniforms: Tensor | None,
+    *,
+    checked: bool,
 ) -> Tensor:
     """Normalise the weights, draw or check the uniforms, run the method's kernel."""
     batch, count = weights.shape[0], weights.shape[-1]
     shape = (batch, 1) if method == "systematic" else (batch, count)
     if uniforms is None:
-        uniforms = torch.rand(shape, generator=generator, dtype=weights.dtype, device=weights.device)
+        uniforms = torch.rand(
+            shape, generator=generator, dtype=weights.dtype, device=weights.device
+        )
     elif checked:
         uniforms = _check_uniforms(uniforms, shape, weights)
     return _KERNELS[method](weights / weights.sum(dim=-1, keepdim=True), uniforms)
@@ -188,7 +207,9 @@ def _gather_states(states: Tensor, indices: Tensor) -> Tensor:
     return states.gather(1, indices.unsqueeze(-1).expand(-1, -1, states.shape[-1]))
 
 
-def resample(particles: Particles, method: str, *, generator: torch.Generator | None = None) -> Particles:
+def resample(
+    particles: Particles, method: str, *, generator: torch.Generator | None = None
+) -> Particles:
     """Resample every batch element with ``method`` (a key of :data:`RESAMPLING_METHODS`).
 
     Returns particles with the selected states [B, P, D] and uniform log-weights ``-log P``.
@@ -200,7 +221,11 @@ def resample(particles: Particles, method: str, *, generator: torch.Generator | 
 
 
 def soft_resample(
-    particles: Particles, alpha: float, *, generator: torch.Generator | None = None, method: str = "multinomial"
+    particles: Particles,
+    alpha: float,
+    *,
+    generator: torch.Generator | None = None,
+    method: str = "multinomial",
 ) -> Particles:
     """Soft resampling (Karkus et al., 2018), differentiable w.r.t. the log-weights.
 

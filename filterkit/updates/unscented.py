@@ -27,7 +27,9 @@ class UnscentedUpdate(UpdateRule):
         if self.sigma_points is None:
             self.sigma_points = MerweScaledSigmaPoints(dim)
         if self.sigma_points.dim != dim:
-            raise ValueError(f"sigma_points: expected points for state dimension {dim}, got {self.sigma_points.dim}")
+            raise ValueError(
+                f"sigma_points: expected points for state dimension {dim}, got {self.sigma_points.dim}"
+            )
         return self.sigma_points
 
     def prepare(self, state_dim: int) -> None:
@@ -37,11 +39,20 @@ class UnscentedUpdate(UpdateRule):
     def default_prediction(self) -> UnscentedPrediction:
         """The matching :class:`~filterkit.UnscentedPrediction` with the same sigma points."""
         if self.sigma_points is None:
-            raise ValueError("sigma_points: UnscentedUpdate needs sigma points to build its prediction; pass them")
+            raise ValueError(
+                "sigma_points: UnscentedUpdate needs sigma points to build its prediction; pass them"
+            )
         return UnscentedPrediction(self.sigma_points)
 
     def update_one(
-        self, prior: Gaussian, observation: Tensor, sensor: MeasurementModel, *, generator=None, noise: Tensor | None = None, modality: str = ""
+        self,
+        prior: Gaussian,
+        observation: Tensor,
+        sensor: MeasurementModel,
+        *,
+        generator=None,
+        noise: Tensor | None = None,
+        modality: str = "",
     ) -> UpdateOutput:
         """Unscented update with ``observation`` [B, Dz]: sigma points through the sensor, then the gain
         from their cross-covariance. Returns the posterior Gaussian, log N(innovation; 0, S) [B] and

@@ -67,19 +67,41 @@ class ExperimentConfig:
     timing_seconds: float = 60.0
 
     def __post_init__(self) -> None:
-        for name in ("folds", "trials", "size", "steps_per_trial", "batch_size", "window", "eval_particles", "timing_steps"):
+        for name in (
+            "folds",
+            "trials",
+            "size",
+            "steps_per_trial",
+            "batch_size",
+            "window",
+            "eval_particles",
+            "timing_steps",
+        ):
             check_positive_int(name, getattr(self, name))
         if self.folds < 2:
             raise ValueError(f"folds: expected at least 2 folds, got {self.folds}")
         if self.trials < 2 * self.folds:
-            raise ValueError(f"trials: expected at least 2 * folds = {2 * self.folds} trials, got {self.trials}")
+            raise ValueError(
+                f"trials: expected at least 2 * folds = {2 * self.folds} trials, got {self.trials}"
+            )
         if self.steps_per_trial < 8:
-            raise ValueError(f"steps_per_trial: expected at least 8 frames (window N + 5), got {self.steps_per_trial}")
+            raise ValueError(
+                f"steps_per_trial: expected at least 8 frames (window N + 5), got {self.steps_per_trial}"
+            )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed: expected an integer >= 0, got {self.seed!r}")
         if self.image_encoder not in ("small_cnn", "resnet18"):
-            raise ValueError(f"image_encoder: expected 'small_cnn' or 'resnet18', got {self.image_encoder!r}")
-        for name in ("pretrain_seconds", "learned_seconds", "latent_imu_seconds", "latent_seconds", "timing_seconds", "lr"):
+            raise ValueError(
+                f"image_encoder: expected 'small_cnn' or 'resnet18', got {self.image_encoder!r}"
+            )
+        for name in (
+            "pretrain_seconds",
+            "learned_seconds",
+            "latent_imu_seconds",
+            "latent_seconds",
+            "timing_seconds",
+            "lr",
+        ):
             _check_seconds(name, getattr(self, name))
         try:
             blends = tuple(check_blend(b) for b in self.blends)
@@ -92,15 +114,22 @@ class ExperimentConfig:
         object.__setattr__(self, "blends", tuple(sorted(set(blends))))
 
     @classmethod
-    def paper(cls, **overrides: Any) -> "ExperimentConfig":
+    def paper(cls, **overrides: Any) -> ExperimentConfig:
         """The paper's protocol: 10 folds, 224x224 images through ResNet-18, ten times the budgets.
 
         200 trials (the paper recorded 12,000): the session holds the whole dataset in memory as
         float32, about 15 GB at this size, and simulating it takes about 5 minutes.
         """
         options: dict[str, Any] = dict(
-            folds=10, trials=200, size=224, image_encoder="resnet18", pretrain_seconds=200.0, learned_seconds=350.0,
-            latent_imu_seconds=450.0, latent_seconds=800.0, batch_size=64,
+            folds=10,
+            trials=200,
+            size=224,
+            image_encoder="resnet18",
+            pretrain_seconds=200.0,
+            learned_seconds=350.0,
+            latent_imu_seconds=450.0,
+            latent_seconds=800.0,
+            batch_size=64,
         )
         options.update(overrides)
         return cls(**options)

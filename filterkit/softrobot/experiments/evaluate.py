@@ -23,7 +23,9 @@ from .session import ExperimentSession, only_modalities
 SCORES = ("ee_mae_cm", "orientation_deg")
 
 
-def run_filter(model: nn.Module, data: Sequences, *, window: int, seed: int) -> tuple[Tensor, FilterResult]:
+def run_filter(
+    model: nn.Module, data: Sequences, *, window: int, seed: int
+) -> tuple[Tensor, FilterResult]:
     """``(estimate [B, T - N, D], result)``: the filter's mean at steps N.. of ``data`` [B, T, ...].
 
     ``window`` is N. The stochastic layers and the particle resampling draw from torch's global
@@ -42,7 +44,9 @@ def run_filter(model: nn.Module, data: Sequences, *, window: int, seed: int) -> 
 def hide(data: Sequences, hidden: Sequence[str]) -> Sequences:
     """``data`` with the modalities ``hidden`` masked out at every step (their values stay, unused)."""
     masks = {m: torch.zeros_like(mask) if m in hidden else mask for m, mask in data.masks.items()}
-    return Sequences(states=data.states, observations=data.observations, actions=data.actions, masks=masks)
+    return Sequences(
+        states=data.states, observations=data.observations, actions=data.actions, masks=masks
+    )
 
 
 def score_on_fold(
@@ -71,6 +75,8 @@ def over_folds(per_fold: Sequence[dict[str, float]]) -> dict:
     """Mean and standard error over folds of every score: ``{score, score_se, ..., 'per_fold'}``."""
     summary: dict = {}
     for key in SCORES:
-        summary[key], summary[f"{key}_se"] = mean_and_standard_error([fold[key] for fold in per_fold])
+        summary[key], summary[f"{key}_se"] = mean_and_standard_error(
+            [fold[key] for fold in per_fold]
+        )
     summary["per_fold"] = list(per_fold)
     return summary

@@ -27,9 +27,13 @@ def _check_poses(estimate: Tensor, truth: Tensor) -> None:
     for name, value in (("estimate", estimate), ("truth", truth)):
         if not isinstance(value, Tensor) or value.dim() < 1 or value.shape[-1] != POSE_DIM:
             got = list(value.shape) if isinstance(value, Tensor) else type(value).__name__
-            raise ValueError(f"{name}: expected poses [..., {POSE_DIM}] (x, y, z, qx, qy, qz, qw), got {got}")
+            raise ValueError(
+                f"{name}: expected poses [..., {POSE_DIM}] (x, y, z, qx, qy, qz, qw), got {got}"
+            )
     if estimate.shape != truth.shape:
-        raise ValueError(f"estimate: expected the shape of truth {list(truth.shape)}, got {list(estimate.shape)}")
+        raise ValueError(
+            f"estimate: expected the shape of truth {list(truth.shape)}, got {list(estimate.shape)}"
+        )
 
 
 def end_effector_error_cm(estimate: Tensor, truth: Tensor) -> Tensor:

@@ -13,7 +13,12 @@ from ...plotting import new_figure, save_figure
 
 PAPER_EE_CM = {
     "table1-imu": {"dekf": 16.38, "dpf": 13.68, "dpf-m-lrn": 12.66, "amdf": 8.99},
-    "table1-all": {"feature-fusion": 8.35, "unimodal-fusion": 2.78, "crossmodal-fusion": 2.14, "amdf": 1.67},
+    "table1-all": {
+        "feature-fusion": 8.35,
+        "unimodal-fusion": 2.78,
+        "crossmodal-fusion": 2.14,
+        "amdf": 1.67,
+    },
     "mask-ablation": {"amdf": 1.67, "amdf-nomask": 5.23},
 }
 PAPER_STEP_S = {"dekf (imu)": 0.047, "dpf (imu)": 0.060, "amdf (imu)": 0.063, "amdf (all)": 0.091}
@@ -28,7 +33,15 @@ LABELS = {
     "unimodal-fusion": "unimodal fusion",
     "crossmodal-fusion": "crossmodal fusion",
 }
-EXPERIMENT_NAMES = ("references", "table1-imu", "table1-all", "table2-subsets", "mask-ablation", "concept-drift", "wallclock")
+EXPERIMENT_NAMES = (
+    "references",
+    "table1-imu",
+    "table1-all",
+    "table2-subsets",
+    "mask-ablation",
+    "concept-drift",
+    "wallclock",
+)
 SCALE = "For scale, the section *scores without a filter* gives the errors of holding the start pose and of the mean pose."
 SECTIONS = {name: f"softrobot-{name}" for name in EXPERIMENT_NAMES}
 """The docs/results.md section of each experiment."""
@@ -68,7 +81,9 @@ def _steps_line(payload: dict, groups: tuple[str, ...]) -> str:
     if not steps:
         return ""
     parts = [f"{_label(name)} {sum(values) / len(values):.0f}" for name, values in steps.items()]
-    return "Optimiser steps per model within its budget (mean over folds): " + ", ".join(parts) + "."
+    return (
+        "Optimiser steps per model within its budget (mean over folds): " + ", ".join(parts) + "."
+    )
 
 
 def _claim(rows: list[dict], challenger: str, label: str) -> str:
@@ -82,7 +97,9 @@ def _claim(rows: list[dict], challenger: str, label: str) -> str:
     if margin > 0:
         verdict = "holds here" + ("" if separated else ", but within the standard errors")
     else:
-        verdict = "does not hold here" + ("" if separated else " (the gap is within the standard errors)")
+        verdict = "does not hold here" + (
+            "" if separated else " (the gap is within the standard errors)"
+        )
     pairs = list(zip(mine["per_fold"], best["per_fold"]))
     wins = sum(a["ee_mae_cm"] < b["ee_mae_cm"] for a, b in pairs)
     return (
@@ -92,7 +109,10 @@ def _claim(rows: list[dict], challenger: str, label: str) -> str:
 
 
 def _score_table(rows: list[dict], paper: dict[str, float], key: str = "filter") -> list[str]:
-    lines = ["| filter | EE MAE (cm) | orientation (deg) | paper EE MAE (cm) |", "|---|---:|---:|---:|"]
+    lines = [
+        "| filter | EE MAE (cm) | orientation (deg) | paper EE MAE (cm) |",
+        "|---|---:|---:|---:|",
+    ]
     for row in rows:
         reference = paper.get(row[key])
         lines.append(
@@ -109,72 +129,120 @@ def markdown(name: str, payload: dict, *, command: str, plot: str | None = None)
     relative to the docs folder.
     """
     rows = payload["rows"]
-    groups = {"references": (), "table1-imu": ("imu-learned", "imu-latent")}.get(name, ("all-latent",))
+    groups = {"references": (), "table1-imu": ("imu-learned", "imu-latent")}.get(
+        name, ("all-latent",)
+    )
     steps = _steps_line(payload, groups)
     head = [_setup_line(payload, command), "", *([steps, ""] if steps else [])]
     if name == "references":
         return "\n".join(
-            ["## Soft robot: scores without a filter (for scale)", "", *head,
-             "The true pose at step 2 (the last one the filters are given) held to the end of the trial, and "
-             "the mean pose of the fold's training trials. A filter that learned anything beats both.", "",
-             *_score_table(rows, {})]
+            [
+                "## Soft robot: scores without a filter (for scale)",
+                "",
+                *head,
+                "The true pose at step 2 (the last one the filters are given) held to the end of the trial, and "
+                "the mean pose of the fold's training trials. A filter that learned anything beats both.",
+                "",
+                *_score_table(rows, {}),
+            ]
         )
     if name == "table1-imu":
         return "\n".join(
-            ["## Soft robot, Table 1: IMU only", "", *head, *_score_table(rows, PAPER_EE_CM[name]), "",
-             _claim(rows, "amdf", "α-MDF beats every differentiable filter with IMUs only"), "", SCALE]
+            [
+                "## Soft robot, Table 1: IMU only",
+                "",
+                *head,
+                *_score_table(rows, PAPER_EE_CM[name]),
+                "",
+                _claim(rows, "amdf", "α-MDF beats every differentiable filter with IMUs only"),
+                "",
+                SCALE,
+            ]
         )
     if name == "table1-all":
         return "\n".join(
-            ["## Soft robot, Table 1: RGB + depth + IMU", "", *head, *_score_table(rows, PAPER_EE_CM[name]), "",
-             _claim(rows, "amdf", "α-MDF beats every fusion baseline with all modalities"), "", SCALE]
+            [
+                "## Soft robot, Table 1: RGB + depth + IMU",
+                "",
+                *head,
+                *_score_table(rows, PAPER_EE_CM[name]),
+                "",
+                _claim(rows, "amdf", "α-MDF beats every fusion baseline with all modalities"),
+                "",
+                SCALE,
+            ]
         )
     if name == "mask-ablation":
         by_name = {row["filter"]: row for row in rows}
         ratio = by_name["amdf-nomask"]["ee_mae_cm"] / by_name["amdf"]["ee_mae_cm"]
         return "\n".join(
-            ["## Soft robot: the attention mask ablation (all modalities)", "", *head,
-             *_score_table(rows, PAPER_EE_CM[name]), "",
-             f"Without the mask the EE error is {ratio:.2f}x that with it (paper: 5.23 / 1.67 = 3.13x)."]
+            [
+                "## Soft robot: the attention mask ablation (all modalities)",
+                "",
+                *head,
+                *_score_table(rows, PAPER_EE_CM[name]),
+                "",
+                f"Without the mask the EE error is {ratio:.2f}x that with it (paper: 5.23 / 1.67 = 3.13x).",
+            ]
         )
     if name == "table2-subsets":
         lines = [
-            "## Soft robot, Table 2: α-MDF with each modality subset", "", *head,
+            "## Soft robot, Table 2: α-MDF with each modality subset",
+            "",
+            *head,
             f"One α-MDF per fold, trained on all modalities with modality dropout {payload['modality_dropout']}, "
-            "tested with the other modalities masked out.", "",
-            "| modalities | EE MAE (cm) | orientation (deg) |", "|---|---:|---:|",
+            "tested with the other modalities masked out.",
+            "",
+            "| modalities | EE MAE (cm) | orientation (deg) |",
+            "|---|---:|---:|",
         ]
         for row in rows:
-            lines.append(f"| {' + '.join(row['modalities'])} | {_pm(row, 'ee_mae_cm')} | {_pm(row, 'orientation_deg')} |")
+            lines.append(
+                f"| {' + '.join(row['modalities'])} | {_pm(row, 'ee_mae_cm')} | {_pm(row, 'orientation_deg')} |"
+            )
         return "\n".join(lines)
     if name == "concept-drift":
         blends = sorted({row["blend"] for row in rows})
         filters = list(dict.fromkeys(row["filter"] for row in rows))
         cell = {(row["filter"], row["blend"]): row for row in rows}
         lines = [
-            "## Soft robot: concept drift (background blend)", "", *head,
+            "## Soft robot: concept drift (background blend)",
+            "",
+            *head,
             "Models trained on the default wall (blend 0), tested on the same test trials re-rendered with "
-            f"the wall blended towards picture {payload['background_seed']} (`docs/softrobot.md`). EE MAE (cm):", "",
-            "| filter | " + " | ".join(f"blend {b:g}" for b in blends) + " |", "|---|" + "---:|" * len(blends),
+            f"the wall blended towards picture {payload['background_seed']} (`docs/softrobot.md`). EE MAE (cm):",
+            "",
+            "| filter | " + " | ".join(f"blend {b:g}" for b in blends) + " |",
+            "|---|" + "---:|" * len(blends),
         ]
         for label in filters:
-            lines.append(f"| {_label(label)} | " + " | ".join(_pm(cell[label, b], "ee_mae_cm") for b in blends) + " |")
+            lines.append(
+                f"| {_label(label)} | "
+                + " | ".join(_pm(cell[label, b], "ee_mae_cm") for b in blends)
+                + " |"
+            )
         if plot:
             lines += ["", f"![EE error against the background blend]({plot})"]
         return "\n".join(lines)
     if name == "wallclock":
         lines = [
-            "## Soft robot: wall-clock per step", "",
+            "## Soft robot: wall-clock per step",
+            "",
             f"Command: `{command}`. The trained models of fold 0, batch 1, {payload['steps']} steps per call "
             f"(encoders, filtering and decoding), {payload['threads']} thread(s), all filters timed in interleaved "
             "rounds (order reversed every other round, `benchmarks/_timing.py`'s `interleaved`); ratios against the dEKF "
-            "of the same run. The paper's times are on its own hardware (GPU); compare the ratios.", "",
+            "of the same run. The paper's times are on its own hardware (GPU); compare the ratios.",
+            "",
             "| filter (modalities) | best ms / step | median ms / step | vs dEKF (best) | paper s / step | paper vs dEKF |",
             "|---|---:|---:|---:|---:|---:|",
         ]
         for row in rows:
             paper = PAPER_STEP_S.get(row["filter"])
-            ref = "- | -" if paper is None else f"{paper:.3f} | {paper / PAPER_STEP_S['dekf (imu)']:.2f}"
+            ref = (
+                "- | -"
+                if paper is None
+                else f"{paper:.3f} | {paper / PAPER_STEP_S['dekf (imu)']:.2f}"
+            )
             lines.append(
                 f"| {_label(row['filter'])} | {1e3 * row['best_s']:.2f} | {1e3 * row['median_s']:.2f} | "
                 f"{row['vs_dekf_best']:.2f} | {ref} |"
@@ -188,9 +256,17 @@ def plot_concept_drift(payload: dict, path: str | Path) -> Path:
     fig, axes = new_figure(1, 1, figsize=(7, 4))
     ax = axes[0, 0]
     for label in dict.fromkeys(row["filter"] for row in payload["rows"]):
-        rows = sorted((row for row in payload["rows"] if row["filter"] == label), key=lambda row: row["blend"])
-        ax.errorbar([r["blend"] for r in rows], [r["ee_mae_cm"] for r in rows], yerr=[r["ee_mae_cm_se"] for r in rows],
-                    marker="o", capsize=3, label=_label(label))
+        rows = sorted(
+            (row for row in payload["rows"] if row["filter"] == label), key=lambda row: row["blend"]
+        )
+        ax.errorbar(
+            [r["blend"] for r in rows],
+            [r["ee_mae_cm"] for r in rows],
+            yerr=[r["ee_mae_cm_se"] for r in rows],
+            marker="o",
+            capsize=3,
+            label=_label(label),
+        )
     ax.set_xlabel("background blend (0: training wall, 1: other picture)")
     ax.set_ylabel("end-effector MAE [cm]")
     ax.set_ylim(bottom=0)

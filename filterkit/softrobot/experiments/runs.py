@@ -27,7 +27,9 @@ from .session import GROUPS, ExperimentSession, only_modalities
 IMU_FILTERS = (*GROUPS["imu-learned"], "amdf")
 FUSION_FILTERS = ("feature-fusion", "unimodal-fusion", "crossmodal-fusion", "amdf")
 SUBSETS = tuple(
-    subset for size in range(1, len(MODALITIES) + 1) for subset in itertools.combinations(MODALITIES, size)
+    subset
+    for size in range(1, len(MODALITIES) + 1)
+    for subset in itertools.combinations(MODALITIES, size)
 )
 """The 7 non-empty modality subsets, smallest first."""
 
@@ -39,12 +41,18 @@ def _folds(session: ExperimentSession, label: str):
 
 
 def _score_filters(
-    session: ExperimentSession, label: str, groups: tuple[str, ...], names: tuple[str, ...], modalities: Sequence[str]
+    session: ExperimentSession,
+    label: str,
+    groups: tuple[str, ...],
+    names: tuple[str, ...],
+    modalities: Sequence[str],
 ) -> dict:
     """``{'rows'}``: the models ``names`` of ``groups``, each fold's, tested with ``modalities``."""
     per_fold: dict[str, list] = {name: [] for name in names}
     for fold in _folds(session, label):
-        models = {name: model for group in groups for name, model in session.models(group, fold).items()}
+        models = {
+            name: model for group in groups for name, model in session.models(group, fold).items()
+        }
         for name in names:
             per_fold[name].append(score_on_fold(session, models[name], fold, modalities=modalities))
     return {"rows": [{"filter": name, **over_folds(per_fold[name])} for name in names]}
@@ -62,7 +70,11 @@ def references(session: ExperimentSession) -> dict:
         states = session.sequences(fold, "test", normalized=False).states  # [B, T, 7]
         truth = states[:, window:]
         held = states[:, window - 1 : window].expand_as(truth)
-        mean = session.sequences(fold, "fit", normalized=False).states.mean(dim=(0, 1)).expand_as(truth)
+        mean = (
+            session.sequences(fold, "fit", normalized=False)
+            .states.mean(dim=(0, 1))
+            .expand_as(truth)
+        )
         per_fold[REFERENCES[0]].append(pose_scores(held, truth))
         per_fold[REFERENCES[1]].append(pose_scores(mean, truth))
     return {"rows": [{"filter": name, **over_folds(per_fold[name])} for name in REFERENCES]}
@@ -70,7 +82,9 @@ def references(session: ExperimentSession) -> dict:
 
 def table1_imu(session: ExperimentSession) -> dict:
     """Table 1, IMU only: dEKF, DPF, dPF-M-lrn, dEnKF and α-MDF, each trained and tested on the IMU alone."""
-    return _score_filters(session, "table1-imu", ("imu-learned", "imu-latent"), IMU_FILTERS, ("imu",))
+    return _score_filters(
+        session, "table1-imu", ("imu-learned", "imu-latent"), IMU_FILTERS, ("imu",)
+    )
 
 
 def table1_all(session: ExperimentSession) -> dict:
@@ -87,14 +101,18 @@ def table2_subsets(session: ExperimentSession) -> dict:
         dropout = model.cfg.modality_dropout
         for subset in SUBSETS:
             hidden = [m for m in MODALITIES if m not in subset]
-            per_fold[subset].append(score_on_fold(session, model, fold, modalities=MODALITIES, hidden=hidden))
+            per_fold[subset].append(
+                score_on_fold(session, model, fold, modalities=MODALITIES, hidden=hidden)
+            )
     rows = [{"modalities": list(subset), **over_folds(per_fold[subset])} for subset in SUBSETS]
     return {"rows": rows, "modality_dropout": dropout}
 
 
 def mask_ablation(session: ExperimentSession) -> dict:
     """α-MDF with and without the diagonal attention mask M~, all modalities, same initialisation and budget."""
-    return _score_filters(session, "mask-ablation", ("all-latent",), ("amdf", "amdf-nomask"), MODALITIES)
+    return _score_filters(
+        session, "mask-ablation", ("all-latent",), ("amdf", "amdf-nomask"), MODALITIES
+    )
 
 
 DRIFT_MODELS = {
@@ -111,19 +129,31 @@ def concept_drift(session: ExperimentSession) -> dict:
     so the drifted data is the session's data with its RGB replaced.
     """
     rows = []
-    for blend in tqdm(session.config.blends, desc="concept-drift", unit="blend", disable=not session.progress):
+    for blend in tqdm(
+        session.config.blends, desc="concept-drift", unit="blend", disable=not session.progress
+    ):
         raw = session.raw
         if blend != 0.0:
             drifted = load_dataset(session.dataset_path(blend)).to_sequences(modalities=["rgb"])
             observations = {**raw.observations, "rgb": drifted.observations["rgb"]}
-            raw = Sequences(states=raw.states, observations=observations, actions=raw.actions, masks=dict(raw.masks))
+            raw = Sequences(
+                states=raw.states,
+                observations=observations,
+                actions=raw.actions,
+                masks=dict(raw.masks),
+            )
         per_fold: dict[str, list] = {name: [] for name in DRIFT_MODELS}
         for fold in range(session.config.folds):
             models = session.models("all-latent", fold)
             for label, (name, hidden) in DRIFT_MODELS.items():
-                scores = score_on_fold(session, models[name], fold, modalities=MODALITIES, hidden=hidden, raw=raw)
+                scores = score_on_fold(
+                    session, models[name], fold, modalities=MODALITIES, hidden=hidden, raw=raw
+                )
                 per_fold[label].append(scores)
-        rows += [{"filter": label, "blend": blend, **over_folds(per_fold[label])} for label in DRIFT_MODELS]
+        rows += [
+            {"filter": label, "blend": blend, **over_folds(per_fold[label])}
+            for label in DRIFT_MODELS
+        ]
     return {"rows": rows, "background_seed": session.config.background_seed}
 
 
@@ -155,7 +185,9 @@ def wallclock(session: ExperimentSession, *, timer: Timer) -> dict:
     window, steps = session.latent_window, session.config.timing_steps
     trial = session.sequences(0, "test").select(slice(0, 1))
     if trial.steps < window + steps:
-        raise ValueError(f"timing_steps: expected at most {trial.steps - window} (trial length - N), got {steps}")
+        raise ValueError(
+            f"timing_steps: expected at most {trial.steps - window} (trial length - N), got {steps}"
+        )
     trial = trial.window(0, window + steps)
     calls: dict[str, Callable[[], Any]] = {}
     for group, label in (("imu-learned", "imu"), ("imu-latent", "imu"), ("all-latent", "all")):
@@ -199,7 +231,9 @@ def run_experiment(name: str, session: ExperimentSession, *, timer: Timer | None
         raise ValueError(f"name: expected one of {', '.join(EXPERIMENTS)}, got {name!r}")
     if name == "wallclock":
         if timer is None:
-            raise ValueError("timer: the 'wallclock' experiment needs a timer(calls, steps), got None")
+            raise ValueError(
+                "timer: the 'wallclock' experiment needs a timer(calls, steps), got None"
+            )
         result = wallclock(session, timer=timer)
     else:
         result = EXPERIMENTS[name](session)

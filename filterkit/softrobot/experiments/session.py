@@ -91,12 +91,16 @@ class ExperimentSession:
         self.log = log or (lambda message: None)
         self.path = self.dataset_path(0.0)
         self.dataset = load_dataset(self.path)
-        self.raw = self.dataset.to_sequences(modalities=MODALITIES)  # [B, T, ...] float32, images [C, H, W]
+        self.raw = self.dataset.to_sequences(
+            modalities=MODALITIES
+        )  # [B, T, ...] float32, images [C, H, W]
         self.splits = kfold_splits(len(self.dataset), config.folds, seed=config.seed)
         self.folds = []
         for k, (train, test) in enumerate(self.splits):
             fit, val = train_val_split(train, 0.1, seed=config.seed + k)
-            self.folds.append(Fold(k, fit, val, test, NormalizationStats.compute(self.dataset, fit)))
+            self.folds.append(
+                Fold(k, fit, val, test, NormalizationStats.compute(self.dataset, fit))
+            )
         self.training_seconds: dict[str, float] = {}
         self.training_runs: dict[str, dict] = {}
         self._models: dict[tuple[str, int], dict[str, nn.Module]] = {}
@@ -105,8 +109,14 @@ class ExperimentSession:
         """The cached dataset of this configuration with the background ``blend`` (same trials, same physics)."""
         cfg = self.config
         return default_dataset(
-            self.cache_dir, trials=cfg.trials, size=cfg.size, seed=cfg.seed, steps_per_trial=cfg.steps_per_trial,
-            background_blend=blend, background_seed=cfg.background_seed, progress=self.progress,
+            self.cache_dir,
+            trials=cfg.trials,
+            size=cfg.size,
+            seed=cfg.seed,
+            steps_per_trial=cfg.steps_per_trial,
+            background_blend=blend,
+            background_seed=cfg.background_seed,
+            progress=self.progress,
         )
 
     @property
@@ -132,12 +142,19 @@ class ExperimentSession:
         """
         cfg = self.config
         return ProtocolConfig(
-            train_seconds=train_seconds, pretrain_seconds=cfg.pretrain_seconds, batch_size=cfg.batch_size,
-            window=min(cfg.window, self.raw.steps), lr=cfg.lr, seed=cfg.seed + fold, eval_particles=cfg.eval_particles,
+            train_seconds=train_seconds,
+            pretrain_seconds=cfg.pretrain_seconds,
+            batch_size=cfg.batch_size,
+            window=min(cfg.window, self.raw.steps),
+            lr=cfg.lr,
+            seed=cfg.seed + fold,
+            eval_particles=cfg.eval_particles,
             progress=self.progress,
         )
 
-    def sequences(self, fold: int, part: str, *, raw: Sequences | None = None, normalized: bool = True) -> Sequences:
+    def sequences(
+        self, fold: int, part: str, *, raw: Sequences | None = None, normalized: bool = True
+    ) -> Sequences:
         """Trials of ``part`` ('fit', 'val' or 'test') of ``fold``, normalised with its statistics.
 
         ``raw`` replaces the session's data (a drifted copy of the same trials); ``normalized=False``
@@ -171,15 +188,27 @@ class ExperimentSession:
             protocol = self.protocol(fold, train_seconds=cfg.learned_seconds)
             # As for the nonlinear built-in tasks: windows start off the truth (normalised units), so
             # the sensor side learns to correct a wrong start.
-            setup = LearnedSetup(state_dim=fit.states.shape[-1], modalities={"imu": fit.observations["imu"].shape[-1]},
-                                 action_dim=fit.actions.shape[-1], initial_error_std=NONLINEAR_INITIAL_ERROR_STD)
-            trained = train_learned_filters(names, setup, fit, val, protocol, checkpoint_root=scratch.name)
-            models: dict[str, nn.Module] = {name: evaluation_view(model, protocol) for name, model in trained.items()}
+            setup = LearnedSetup(
+                state_dim=fit.states.shape[-1],
+                modalities={"imu": fit.observations["imu"].shape[-1]},
+                action_dim=fit.actions.shape[-1],
+                initial_error_std=NONLINEAR_INITIAL_ERROR_STD,
+            )
+            trained = train_learned_filters(
+                names, setup, fit, val, protocol, checkpoint_root=scratch.name
+            )
+            models: dict[str, nn.Module] = {
+                name: evaluation_view(model, protocol) for name, model in trained.items()
+            }
         else:
             seconds = cfg.latent_imu_seconds if group == "imu-latent" else cfg.latent_seconds
             protocol = self.protocol(fold, train_seconds=seconds)
             config = self.latent_config(modalities)
-            models = dict(train_latent_filters(names, config, fit, val, protocol, checkpoint_root=scratch.name))
+            models = dict(
+                train_latent_filters(
+                    names, config, fit, val, protocol, checkpoint_root=scratch.name
+                )
+            )
         elapsed = time.perf_counter() - start
         with scratch:
             for name in names:
@@ -210,4 +239,3 @@ class ExperimentSession:
             "training_seconds": dict(self.training_seconds),
             "training_runs": dict(self.training_runs),
         }
-
