@@ -29,6 +29,8 @@ from .sequences import Sequences
 from .sigma_points import MerweScaledSigmaPoints
 from .tasks import TASKS, Task, get_task
 from .updates import (
+    AttentionGain,
+    AttentionUpdate,
     EnsembleKalmanUpdate,
     KalmanUpdate,
     ParticleUpdate,
@@ -62,6 +64,8 @@ __all__ = [
     "UnscentedUpdate",
     "EnsembleKalmanUpdate",
     "ParticleUpdate",
+    "AttentionUpdate",
+    "AttentionGain",
     "Filter",
     "FilterResult",
     "Sequences",

@@ -26,7 +26,6 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import check_choice
-from .amdf.state_space import StateSpaceAttentionGain
 from .beliefs import Gaussian
 from .data.normalization import NormalizationStats
 from .filter import Filter
@@ -44,7 +43,7 @@ from .models.base import ProcessModel
 from .result import FilterResult
 from .sequences import Sequences
 from .training.losses import gaussian_nll_loss, mse_loss
-from .updates import EnsembleKalmanUpdate, KalmanUpdate, ParticleUpdate
+from .updates import AttentionUpdate, EnsembleKalmanUpdate, KalmanUpdate, ParticleUpdate
 
 LOSSES = ("mse", "nll", "mse+nll", "mixture_nll")
 LEARNED_FILTERS = ("dekf", "denkf", "dpf", "dpf-m-lrn", "dattn")
@@ -278,10 +277,7 @@ def build_learned_filter(
     elif name == "denkf":
         update, default_loss = EnsembleKalmanUpdate(ensemble_size=setup.ensemble_size), "mse+nll"
     elif name == "dattn":
-        obs_dims = {k: setup.obs_dim(k) for k in encoders}
-        update = StateSpaceAttentionGain(
-            setup.state_dim, setup.ensemble_size, obs_dims, sensors=measurement
-        )
+        update = AttentionUpdate(ensemble_size=setup.ensemble_size)
         default_loss = "mse"
     else:
         likelihoods = {

@@ -88,8 +88,11 @@ class Filter(nn.Module):
                     f"got {sensor.state_dim}"
                 )
         self.update = update
+        dtype, device = floating_dtype_device(process_model)
+        update.prepare(
+            process_model.state_dim, sensors=dict(self.sensors), dtype=dtype, device=device
+        )
         if prediction is None:
-            update.prepare(process_model.state_dim)
             prediction = update.default_prediction()
         self.prediction = prediction
         for owner, rule in (("update", self.update), ("prediction", self.prediction)):
@@ -274,8 +277,13 @@ class Filter(nn.Module):
 
     def _check_model_tensors(self, reference: Tensor) -> None:
         """Raise unless the models' floating-point buffers and parameters share the data's dtype and device."""
-        models = [("process_model", self.process_model)] + [
-            (f"sensors[{k!r}]", s) for k, s in self.sensors.items()
+        # The update and prediction rules are parts like the models: a learned gain's parameters
+        # must follow the data's dtype and device too.
+        models = [
+            ("process_model", self.process_model),
+            *((f"sensors[{k!r}]", s) for k, s in self.sensors.items()),
+            ("update", self.update),
+            ("prediction", self.prediction),
         ]
         for owner, model in models:
             for kind, named in (
@@ -397,6 +405,15 @@ class Filter(nn.Module):
             diagnostics={k: torch.stack(v, dim=1) for k, v in diagnostics.items()},
             masks=masks,
         )
+
+
+def floating_dtype_device(module: nn.Module) -> tuple[torch.dtype, torch.device]:
+    """The dtype and device of ``module``'s first floating-point parameter or buffer (the default
+    dtype on the CPU when it has none): what a lazily sized part is built in."""
+    for tensor in (*module.parameters(), *module.buffers()):
+        if tensor.is_floating_point():
+            return tensor.dtype, tensor.device
+    return torch.get_default_dtype(), torch.device("cpu")
 
 
 def first_observation(observations: object) -> tuple[str, Tensor]:

@@ -12,21 +12,18 @@ import json
 import pytest
 import torch
 
-from filterkit import Ensemble, Filter, Gaussian
+from filterkit import AttentionGain, AttentionUpdate, Ensemble, Filter, Gaussian
 from filterkit.amdf import (
     LATENT_FILTERS,
     AlphaMDF,
     AlphaMDFConfig,
-    AttentionGain,
     FusionEnKF,
     LatentEnKFGain,
-    StateSpaceAttentionGain,
     TransformerProcessModel,
     WindowedEnsemble,
     build,
     enkf_update,
     make_latent_filter,
-    state_space_attention_filter,
 )
 from filterkit.amdf.diagnostics import plot_attention, plot_decoded
 from filterkit.learned import LearnedProcessModel, LearnedSensor, MLPEncoder, deterministic
@@ -646,8 +643,9 @@ def test_state_space_attention_gain_replaces_the_kalman_gain_in_a_filter():
         ),
         "vel": LearnedSensor(MLPEncoder(4, 3, hidden=(8,)), 3, measurement_hidden=(8,)),
     }
-    flt = state_space_attention_filter(process, sensors, ensemble_size=6)
-    assert flt.process_model is process and isinstance(flt.update, StateSpaceAttentionGain)
+    measurement = {k: s.measurement for k, s in sensors.items()}
+    flt = Filter(process, measurement, update=AttentionUpdate(ensemble_size=6), encoders=sensors)
+    assert flt.process_model is process and isinstance(flt.update, AttentionUpdate)
     # A selecting sensor's lift starts at the pseudo-inverse of its Jacobian, and its block skips index 2.
     torch.testing.assert_close(flt.update.lifts["pos"].weight, torch.eye(3)[:, :2])
     assert flt.update.index_available.tolist()[1] == [True, True, False]
@@ -669,19 +667,14 @@ def test_state_space_attention_gain_replaces_the_kalman_gain_in_a_filter():
     hidden = ~masks["vel"]
     assert bool((weights[..., 2][hidden] == 0).all())
     result.means.sum().backward()
-    assert process.net[0].weight.grad is not None and flt.update.query.grad is not None
+    assert process.net[0].weight.grad is not None
+    assert flt.update.attention.query.grad is not None
     # The same gain with the 'pinv' lift (h linearised at the prior mean every step).
     pinv = Filter(
         process,
         {k: s.measurement for k, s in sensors.items()},
         encoders=sensors,
-        update=StateSpaceAttentionGain(
-            3,
-            6,
-            {"pos": 2, "vel": 3},
-            lift="pinv",
-            sensors={k: s.measurement for k, s in sensors.items()},
-        ),
+        update=AttentionUpdate(ensemble_size=6, lift="pinv"),
     )
     assert bool(
         torch.isfinite(

@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from filterkit import Filter, KalmanUpdate
 from filterkit.beliefs import Gaussian
-from filterkit.broad import quaternion as Q
+from filterkit import quaternion as Q
 from filterkit.broad.filters import (
     ErrorStateProcess,
     ErrorStateSensor,

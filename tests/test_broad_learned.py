@@ -21,7 +21,7 @@ from filterkit.broad import (
     load_broad,
     to_sequences,
 )
-from filterkit.broad import quaternion as Q
+from filterkit import quaternion as Q
 from filterkit.broad.ensemble import AttentionGainFilter, LearnedNoiseEnKF, tilt_heading_basis
 from filterkit.broad.features import FEATURE_NAMES, disturbance_features, running_mean
 from filterkit.broad.learned import LearnedNoiseEKF, NoiseScaleNet, orientation_loss, training_view

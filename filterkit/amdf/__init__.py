@@ -1,8 +1,8 @@
 """α-MDF (Liu, Zhou, Ikemoto, Ben Amor): attention-gain latent ensemble filtering, and its baselines.
 
-* :class:`AttentionGain` -- the attention that replaces the Kalman gain (latent ensembles).
-* :class:`StateSpaceAttentionGain` / :func:`state_space_attention_filter` -- the same gain in the
-  real state space, inside a normal :class:`~filterkit.Filter` over a shared process model.
+* The attention that replaces the Kalman gain is a core update rule:
+  :class:`~filterkit.AttentionGain` (over given latent ensembles) and
+  :class:`~filterkit.AttentionUpdate` (in the real state space, in any :class:`~filterkit.Filter`).
 * :class:`TransformerProcessModel` -- the windowed transformer transition; :class:`WindowedEnsemble`.
 * :class:`AlphaMDF` -- the latent filter (``gain='attention'`` or ``'enkf'``); :class:`FusionEnKF`
   -- the feature / unimodal / crossmodal fusion baselines on the same pipeline.
@@ -10,7 +10,6 @@
   :func:`build`, :data:`LATENT_FILTERS`.
 """
 
-from .attention import AttentionGain
 from .config import AUTHORS_CODE_ATTENTION, AlphaMDFConfig
 from .encoders import GaussianEncoder, LatentEnsembleEncoder
 from .enkf import LatentEnKFGain, enkf_update
@@ -19,13 +18,9 @@ from .fusion import FUSIONS, FusionEnKF
 from .latent import Encoded, LatentEnsembleFilter
 from .process import PROCESS_PRESETS, TransformerProcessModel
 from .registry import LATENT_FILTERS, build, make_latent_filter
-from .state_space import StateSpaceAttentionGain, state_space_attention_filter
 from .window import WindowedEnsemble
 
 __all__ = [
-    "AttentionGain",
-    "StateSpaceAttentionGain",
-    "state_space_attention_filter",
     "LatentEnKFGain",
     "enkf_update",
     "TransformerProcessModel",

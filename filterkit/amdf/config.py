@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from .._checks import check_choice, check_positive_int
-from .attention import KEY_MODES, POSITIONAL, SCALES
+from ..updates.attention import KEY_MODES, POSITIONAL, SCALES
 
 GAINS = ("attention", "enkf")
 IMAGE_ENCODERS = ("small_cnn", "resnet18")

@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from torch import Tensor, nn
 
 from .._checks import check_choice
-from .attention import AttentionGain
+from ..updates.attention import AttentionGain
 from .config import GAINS, AlphaMDFConfig
 from .encoders import LatentEnsembleEncoder
 from .enkf import LatentEnKFGain

@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from .._checks import check_positive_int
 from ..learned.layers import mlp
 from ..models.base import ProcessModel
-from .embeddings import sinusoidal_table
+from ..positional import sinusoidal_table
 from .window import WindowedEnsemble
 
 PROCESS_PRESETS: dict[str, dict] = {

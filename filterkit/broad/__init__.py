@@ -7,7 +7,7 @@ not part of filterkit; every function takes the path of a local copy.
 
 * :mod:`.loader` -- :func:`load_broad`, :func:`to_sequences` (state = quaternion, action = gyroscope,
   observations ``acc`` and ``mag``).
-* :mod:`.quaternion` -- small torch quaternion toolbox (w, x, y, z).
+* :mod:`filterkit.quaternion` -- the small torch quaternion toolbox (w, x, y, z) it uses.
 * :mod:`.metric` -- :func:`broad_errors`: total / heading / inclination RMSE (degrees).
 * :mod:`.models` -- the quaternion process model, the accelerometer and magnetometer models,
   :class:`NoiseParameters`, :func:`initial_orientation` and :func:`integrate_gyroscope`.

@@ -30,11 +30,11 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
+from .. import quaternion as quat
 from .._checks import check_positive_int
 from ..beliefs import Gaussian
 from ..learned.layers import mlp
 from ..result import FilterResult
-from . import quaternion as quat
 from .features import FEATURE_COUNT
 from .learned import LearnedOrientationFilter
 

@@ -26,6 +26,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
+from .. import quaternion as quat
 from ..beliefs import Gaussian, symmetrize
 from ..models.base import MeasurementModel, ProcessModel, autodiff_linearize
 from ..prediction import LinearizedPrediction, PredictionRule, UnscentedPrediction
@@ -34,7 +35,6 @@ from ..sigma_points import MerweScaledSigmaPoints
 from ..updates.base import UpdateRule
 from ..updates.kalman import KalmanUpdate
 from ..updates.unscented import UnscentedUpdate
-from . import quaternion as quat
 from .models import (
     GravityModel,
     MagneticFieldModel,

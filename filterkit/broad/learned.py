@@ -30,13 +30,13 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor, nn
 
+from .. import quaternion as quat
 from .._checks import check_tensor
 from ..beliefs import Gaussian
 from ..draws import draw
 from ..learned.layers import mlp
 from ..result import FilterResult
 from ..sequences import Sequences
-from . import quaternion as quat
 from .features import FEATURE_COUNT, disturbance_features
 from .filters import QuaternionEKF
 from .loader import BroadSequences

@@ -1,6 +1,6 @@
 """BROAD's orientation error metric: total, heading and inclination RMSE in degrees.
 
-Definitions (quaternions w, x, y, z, sensor-to-earth, see :mod:`filterkit.broad.quaternion`):
+Definitions (quaternions w, x, y, z, sensor-to-earth, see :mod:`filterkit.quaternion`):
 
 1. **Earth-frame error.** For an estimate ``q_est(t)`` (in the IMU filter's earth frame, whose
    north comes from the magnetometer) and the ground truth ``q_ref(t)`` (in the motion-capture ENU
@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import quaternion as quat
+from .. import quaternion as quat
 
 __all__ = [
     "BroadErrors",

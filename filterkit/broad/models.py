@@ -38,9 +38,9 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor, nn
 
+from .. import quaternion as quat
 from ..beliefs import symmetrize
 from ..models.base import MeasurementModel, ProcessModel, autodiff_linearize
-from . import quaternion as quat
 
 GRAVITY = 9.81
 

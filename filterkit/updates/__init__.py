@@ -1,9 +1,11 @@
 """Update rules (gains): one call signature, ``rule(prior, observations, masks, sensors)``."""
 
+from .attention import AttentionGain
 from .base import UpdateOutput, UpdateRule
 from .ensemble import EnsembleKalmanUpdate
 from .kalman import KalmanUpdate
 from .particle import ParticleUpdate
+from .state_attention import AttentionUpdate
 from .unscented import UnscentedUpdate
 
 __all__ = [
@@ -13,4 +15,6 @@ __all__ = [
     "UnscentedUpdate",
     "EnsembleKalmanUpdate",
     "ParticleUpdate",
+    "AttentionUpdate",
+    "AttentionGain",
 ]

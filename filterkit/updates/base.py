@@ -47,9 +47,18 @@ class UpdateRule(nn.Module):
 
     belief_type: type = Gaussian
 
-    def prepare(self, state_dim: int) -> None:
-        """Called by the Filter before :meth:`default_prediction`, with the state dimension, so a
-        rule can build defaults that depend on it (the unscented rule's sigma points)."""
+    def prepare(
+        self,
+        state_dim: int,
+        *,
+        sensors: Mapping[str, MeasurementModel] | None = None,
+        dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
+    ) -> None:
+        """Called by the :class:`~filterkit.Filter` it is given to, before
+        :meth:`default_prediction`, with the state dimension, the sensors {m: h} and the process
+        model's dtype and device, so that a rule can build what depends on them (the unscented
+        rule's sigma points; the attention rule's learned parameters)."""
 
     def default_prediction(self) -> PredictionRule:  # pragma: no cover - abstract
         """The prediction rule that matches this update's belief."""

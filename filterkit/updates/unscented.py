@@ -32,8 +32,9 @@ class UnscentedUpdate(UpdateRule):
             )
         return self.sigma_points
 
-    def prepare(self, state_dim: int) -> None:
-        """Build the default sigma points for ``state_dim`` (D) if none were given; check given ones match."""
+    def prepare(self, state_dim: int, **unused) -> None:
+        """Build the default sigma points for ``state_dim`` (D) if none were given; check given
+        ones match (the sensors, dtype and device the Filter also passes change nothing here)."""
         self._points(state_dim)
 
     def default_prediction(self) -> UnscentedPrediction:

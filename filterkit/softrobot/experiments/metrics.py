@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ...broad.quaternion import angle_between
+from ...quaternion import angle_between
 
 POSE_DIM = 7
 _XYZW_TO_WXYZ = [3, 0, 1, 2]

@@ -7,7 +7,7 @@ import math
 import torch
 from torch import Tensor
 
-from .._checks import check_positive_int
+from ._checks import check_positive_int
 
 
 def sinusoidal_table(

@@ -52,9 +52,9 @@ from torch import Tensor, nn
 
 from .._checks import check_choice, check_positive_int
 from ..beliefs import Ensemble, Gaussian
+from ..positional import sinusoidal_table
 from ..prediction import SamplePrediction
-from ..updates.base import UpdateOutput, UpdateRule
-from .embeddings import sinusoidal_table
+from .base import UpdateOutput, UpdateRule
 
 KEY_MODES = ("sorted", "members")
 POSITIONAL = ("sinusoidal", "concatenated", "learned", "none")
@@ -160,6 +160,30 @@ class AttentionGain(UpdateRule):
         """Block order of the weights: ``('state', *modalities)``."""
         return (STATE_BLOCK, *self.modalities)
 
+    def prepare(
+        self,
+        state_dim: int,
+        *,
+        sensors: Mapping[str, object] | None = None,
+        dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
+    ) -> None:
+        """Check, when given to a :class:`~filterkit.Filter`, that its state and every sensor's
+        observations live in this gain's d-dimensional space (the latent filters' case); other
+        sizes need :class:`~filterkit.AttentionUpdate`, which lifts observations into the state."""
+        sizes = {name: getattr(sensor, "obs_dim", None) for name, sensor in (sensors or {}).items()}
+        if state_dim != self.dim or any(size != self.dim for size in sizes.values()):
+            raise ValueError(
+                f"update: AttentionGain fuses ensembles of dimension d={self.dim}, got state_dim "
+                f"{state_dim} and observation sizes {sizes}; for observations of other sizes use "
+                "AttentionUpdate(ensemble_size=...), which lifts them into the state space"
+            )
+        unknown = [name for name in sizes if name not in self.modalities]
+        if unknown:
+            raise ValueError(
+                f"sensors: expected modalities among {list(self.modalities)}, got {unknown}"
+            )
+
     def default_prediction(self) -> SamplePrediction:
         """Ensembles are predicted member by member: :class:`~filterkit.SamplePrediction`."""
         return SamplePrediction()
@@ -196,9 +220,8 @@ class AttentionGain(UpdateRule):
                 values.append(torch.zeros_like(members))
                 available.append(torch.zeros(batch, dtype=torch.bool, device=members.device))
                 continue
-            obs = observations[name]
-            if obs.dim() == 2:
-                obs = obs.unsqueeze(1)
+            given = observations[name]
+            obs = given.unsqueeze(1) if given.dim() == 2 else given
             if (
                 obs.dim() != 3
                 or obs.shape[0] != batch
@@ -206,7 +229,10 @@ class AttentionGain(UpdateRule):
                 or obs.shape[1] not in (1, count)
             ):
                 raise ValueError(
-                    f"observations[{name!r}]: expected [B, E, d] = [{batch}, {count}, {dim}] or [B, d], got {list(obs.shape)}"
+                    f"observations[{name!r}]: expected ensembles in the gain's {dim}-d space, "
+                    f"[B, E, d] = [{batch}, {count}, {dim}] or [B, d] = [{batch}, {dim}], got "
+                    f"{list(given.shape)} (observations of another size need a lift into that "
+                    "space: use AttentionUpdate in a Filter)"
                 )
             obs = obs.expand(batch, count, dim)
             mask = masks.get(name)
