@@ -43,7 +43,13 @@ from .models.base import ProcessModel
 from .result import FilterResult
 from .sequences import Sequences
 from .training.losses import gaussian_nll_loss, mse_loss
-from .updates import AttentionUpdate, EnsembleKalmanUpdate, KalmanUpdate, ParticleUpdate
+from .updates import (
+    AttentionUpdate,
+    EnsembleKalmanUpdate,
+    KalmanUpdate,
+    ParticleUpdate,
+    UpdateRule,
+)
 
 LOSSES = ("mse", "nll", "mse+nll", "mixture_nll")
 LEARNED_FILTERS = ("dekf", "denkf", "dpf", "dpf-m-lrn", "dattn")
@@ -226,8 +232,15 @@ class DifferentiableFilter(nn.Module):
         return nll if self.loss == "nll" else mse + nll
 
     def config(self) -> dict:
-        """What rebuilds this filter: its name, setup and loss (see :func:`build_learned_filter`)."""
-        return {"name": self.name, "loss": self.loss, "setup": asdict(self.setup)}
+        """Its full configuration: the preset name, the setup, the loss, the update rule (class and
+        options) and the process model's class (see :func:`build_learned_filter`)."""
+        return {
+            "name": self.name,
+            "loss": self.loss,
+            "setup": asdict(self.setup),
+            "update": describe_update(self.filter.update),
+            "process_model": type(self.filter.process_model).__name__,
+        }
 
 
 def make_shared_parts(setup: LearnedSetup) -> tuple[LearnedProcessModel, dict[str, LearnedSensor]]:
@@ -252,57 +265,97 @@ def make_shared_parts(setup: LearnedSetup) -> tuple[LearnedProcessModel, dict[st
     return process, sensors
 
 
+@dataclass(frozen=True)
+class LearnedPreset:
+    """What a learned filter's name fills in: its update rule, its loss and whether it adds a
+    learned heteroscedastic process noise to the shared process model. Each part can be
+    overridden in :func:`build_learned_filter`, so a comparison can vary the update rule alone."""
+
+    update: str
+    loss: str
+    learned_process_noise: bool = False
+
+
+LEARNED_PRESETS: dict[str, LearnedPreset] = {
+    "dekf": LearnedPreset("kalman", "mse+nll"),
+    "denkf": LearnedPreset("ensemble", "mse+nll"),
+    "dpf": LearnedPreset("particle", "mse"),
+    "dpf-m-lrn": LearnedPreset("particle", "mixture_nll", learned_process_noise=True),
+    "dattn": LearnedPreset("attention", "mse"),
+}
+"""The presets of :data:`LEARNED_FILTERS`, by name."""
+
+
+def preset_update(kind: str, setup: LearnedSetup) -> UpdateRule:
+    """A fresh update rule of ``kind`` ('kalman', 'ensemble', 'particle' with learned likelihoods
+    and soft resampling, 'attention') sized by ``setup``."""
+    if kind == "kalman":
+        return KalmanUpdate()
+    if kind == "ensemble":
+        return EnsembleKalmanUpdate(ensemble_size=setup.ensemble_size)
+    if kind == "attention":
+        return AttentionUpdate(ensemble_size=setup.ensemble_size)
+    likelihoods = {
+        k: LearnedLikelihood(setup.obs_dim(k), setup.state_dim, hidden=setup.hidden)
+        for k in setup.modalities
+    }
+    return ParticleUpdate(
+        num_particles=setup.num_particles,
+        resampling="soft",
+        soft_alpha=setup.soft_alpha,
+        ess_threshold=1.0,
+        likelihoods=likelihoods,
+    )
+
+
+def describe_update(update: UpdateRule) -> dict:
+    """A JSON record of an update rule: its class and the options ``repr`` shows."""
+    return {"type": type(update).__name__, "options": update.extra_repr()}
+
+
 def build_learned_filter(
     name: str,
     setup: LearnedSetup,
     *,
     process_model: ProcessModel | None = None,
     sensors: Mapping[str, LearnedSensor] | None = None,
+    update: UpdateRule | None = None,
     loss: str | None = None,
+    learned_process_noise: bool | None = None,
 ) -> DifferentiableFilter:
-    """Build the learned filter ``name`` (one of :data:`LEARNED_FILTERS`) over the given shared parts.
+    """Build the learned filter ``name`` (one of :data:`LEARNED_FILTERS`) from its parts.
 
-    ``process_model`` is used as is (shared, not copied); missing parts are made fresh by
-    :func:`make_shared_parts`. Sensor encoders are copied per filter, since each filter trains its
-    own sensor side.
+    The name is a preset (:data:`LEARNED_PRESETS`) that fills in the parts not given: the update
+    rule, the loss and, for dpf-m-lrn, a learned heteroscedastic process noise on top of the
+    process model. ``process_model`` is used as is (shared, not copied); missing parts are made
+    fresh by :func:`make_shared_parts`. Sensor encoders are copied per filter, since each filter
+    trains its own sensor side. Passing ``update``, ``loss`` and ``learned_process_noise=False``
+    holds everything but the update rule fixed across a comparison.
     """
     check_choice("name", name, LEARNED_FILTERS)
+    preset = LEARNED_PRESETS[name]
+    loss = check_choice("loss", loss or preset.loss, LOSSES)
+    if update is not None and not isinstance(update, UpdateRule):
+        raise TypeError(f"update: expected an UpdateRule, got {type(update).__name__}")
+    # The fresh parts draw their initial weights before the update rule's (a fixed order).
     fresh_process, fresh_sensors = make_shared_parts(setup)
+    update = update if update is not None else preset_update(preset.update, setup)
+    if loss == "mixture_nll" and not isinstance(update, ParticleUpdate):
+        raise ValueError(
+            f"loss: 'mixture_nll' scores a particle set, expected a ParticleUpdate, got "
+            f"{type(update).__name__}"
+        )
     process = process_model if process_model is not None else fresh_process
     encoders = {k: copy.deepcopy(v) for k, v in (sensors or fresh_sensors).items()}
     measurement = {k: enc.measurement for k, enc in encoders.items()}
-    bandwidth = None
-    if name == "dekf":
-        update, default_loss = KalmanUpdate(), "mse+nll"
-    elif name == "denkf":
-        update, default_loss = EnsembleKalmanUpdate(ensemble_size=setup.ensemble_size), "mse+nll"
-    elif name == "dattn":
-        update = AttentionUpdate(ensemble_size=setup.ensemble_size)
-        default_loss = "mse"
-    else:
-        likelihoods = {
-            k: LearnedLikelihood(setup.obs_dim(k), setup.state_dim, hidden=setup.hidden)
-            for k in encoders
-        }
-        update = ParticleUpdate(
-            num_particles=setup.num_particles,
-            resampling="soft",
-            soft_alpha=setup.soft_alpha,
-            ess_threshold=1.0,
-            likelihoods=likelihoods,
+    if preset.learned_process_noise if learned_process_noise is None else learned_process_noise:
+        noise = NoiseModel(
+            setup.state_dim,
+            kind="heteroscedastic",
+            structure="diagonal",
+            input_dim=setup.state_dim + len(setup.angles) + setup.action_dim,
         )
-        default_loss = "mse"
-        if name == "dpf-m-lrn":
-            noise = NoiseModel(
-                setup.state_dim,
-                kind="heteroscedastic",
-                structure="diagonal",
-                input_dim=setup.state_dim + len(setup.angles) + setup.action_dim,
-            )
-            process = WithProcessNoise(process, noise)
-            bandwidth = MixtureBandwidth(setup.state_dim)
-            default_loss = "mixture_nll"
+        process = WithProcessNoise(process, noise)
+    bandwidth = MixtureBandwidth(setup.state_dim) if loss == "mixture_nll" else None
     flt = Filter(process, measurement, update=update, encoders=encoders)
-    return DifferentiableFilter(
-        flt, name=name, setup=setup, loss=loss or default_loss, bandwidth=bandwidth
-    )
+    return DifferentiableFilter(flt, name=name, setup=setup, loss=loss, bandwidth=bandwidth)

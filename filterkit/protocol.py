@@ -23,6 +23,7 @@ from ._checks import check_choice
 from .data.fingerprint import sequences_fingerprint
 from .differentiable import (
     LEARNED_FILTERS,
+    LOSSES,
     DifferentiableFilter,
     LearnedSetup,
     build_learned_filter,
@@ -42,6 +43,9 @@ class ProtocolConfig:
 
     ``train_seconds`` and ``train_steps`` bound each filter's training (whichever ends first);
     ``eval_particles`` is the particle count at evaluation (training uses the setup's, smaller).
+    ``loss`` and ``learned_process_noise`` override every filter's preset (None keeps each
+    preset's): ``loss='mse', learned_process_noise=False`` holds the loss and the process model
+    fixed, so that the filters of a comparison differ in the update rule only.
     """
 
     protocol: str = "frozen-process"
@@ -54,9 +58,13 @@ class ProtocolConfig:
     seed: int = 0
     eval_particles: int = 1000
     progress: bool = False
+    loss: str | None = None
+    learned_process_noise: bool | None = None
 
     def __post_init__(self) -> None:
         check_choice("protocol", self.protocol, PROTOCOLS)
+        if self.loss is not None:
+            check_choice("loss", self.loss, LOSSES)
 
 
 class OneStepObjective(nn.Module):
@@ -141,7 +149,14 @@ def train_learned_filters(
     for index, name in enumerate(names):
         torch.manual_seed(cfg.seed + 1 + index)  # the filter-specific parts (likelihoods, noise)
         shared = process if cfg.protocol == "frozen-process" else copy.deepcopy(process)
-        model = build_learned_filter(name, setup, process_model=shared, sensors=sensors).to(dtype)
+        model = build_learned_filter(
+            name,
+            setup,
+            process_model=shared,
+            sensors=sensors,
+            loss=cfg.loss,
+            learned_process_noise=cfg.learned_process_noise,
+        ).to(dtype)
         directory = None if checkpoint_root is None else Path(checkpoint_root) / name
         trainer = Trainer(
             model,
