@@ -4,7 +4,7 @@ A filter is a process model and an update rule acting on a belief; swapping the 
 argument of :class:`Filter`. See ``docs/concepts.md``.
 """
 
-from .beliefs import Ensemble, Gaussian, Particles
+from .beliefs import Ensemble, Gaussian, Particles, WindowedEnsemble
 from .classical import (
     FilterpyEnsembleKalmanFilter,
     FilterpyExtendedKalmanFilter,
@@ -22,7 +22,13 @@ from .models import (
     ProcessModel,
 )
 from .models.casadi import CasadiMeasurementModel, CasadiProcessModel
-from .prediction import LinearizedPrediction, PredictionRule, SamplePrediction, UnscentedPrediction
+from .prediction import (
+    LinearizedPrediction,
+    PredictionRule,
+    SamplePrediction,
+    UnscentedPrediction,
+    WindowedPrediction,
+)
 from .registry import FILTERS, FilterOptions, make_filter
 from .result import FilterResult
 from .sequences import Sequences
@@ -41,10 +47,14 @@ from .updates import (
 
 __version__ = "0.1.0"
 
+# The order is the API reference's (docs/api/index.md): the filter first, then its parts.
 __all__ = [
+    "Filter",
+    "FilterResult",
     "Gaussian",
     "Ensemble",
     "Particles",
+    "WindowedEnsemble",
     "ProcessModel",
     "MeasurementModel",
     "FunctionProcessModel",
@@ -57,6 +67,7 @@ __all__ = [
     "LinearizedPrediction",
     "UnscentedPrediction",
     "SamplePrediction",
+    "WindowedPrediction",
     "MerweScaledSigmaPoints",
     "UpdateRule",
     "UpdateOutput",
@@ -66,8 +77,6 @@ __all__ = [
     "ParticleUpdate",
     "AttentionUpdate",
     "AttentionGain",
-    "Filter",
-    "FilterResult",
     "Sequences",
     "FilterpyKalmanFilter",
     "FilterpyExtendedKalmanFilter",

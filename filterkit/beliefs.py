@@ -3,6 +3,8 @@
 * :class:`Gaussian` -- mean ``[B, D]`` and covariance ``[B, D, D]`` (EKF, UKF, dEKF).
 * :class:`Ensemble` -- members ``[B, E, D]`` (EnKF, dEnKF, alpha-MDF).
 * :class:`Particles` -- states ``[B, P, D]`` and normalised log-weights ``[B, P]`` (particle filters).
+* :class:`WindowedEnsemble` -- an ensemble with the N - 1 ensembles before it, ``[B, N, E, D]``
+  (windowed process models such as alpha-MDF's transformer predict from the whole window).
 
 Moments and conversions live here so that every update rule can start from any belief.
 """
@@ -129,6 +131,11 @@ class Gaussian:
         """The belief itself (every belief has ``to_gaussian``)."""
         return self
 
+    def after_update(self, posterior):
+        """What the filter carries on with once ``posterior`` was computed from this prior:
+        ``posterior`` itself (a :class:`WindowedEnsemble` keeps its history instead)."""
+        return posterior
+
 
 @dataclass(frozen=True)
 class Ensemble:
@@ -169,6 +176,11 @@ class Ensemble:
     def to_gaussian(self) -> Gaussian:
         """The Gaussian with the sample mean [B, D] and covariance [B, D, D]."""
         return Gaussian(self.mean, self.covariance)
+
+    def after_update(self, posterior):
+        """What the filter carries on with once ``posterior`` was computed from this prior:
+        ``posterior`` itself (a :class:`WindowedEnsemble` keeps its history instead)."""
+        return posterior
 
 
 @dataclass(frozen=True)
@@ -233,6 +245,66 @@ class Particles:
     def to_gaussian(self) -> Gaussian:
         """The Gaussian with the weighted mean [B, D] and covariance [B, D, D]."""
         return Gaussian(self.mean, self.covariance)
+
+    def after_update(self, posterior):
+        """What the filter carries on with once ``posterior`` was computed from this prior:
+        ``posterior`` itself (a :class:`WindowedEnsemble` keeps its history instead)."""
+        return posterior
+
+
+@dataclass(frozen=True)
+class WindowedEnsemble(Ensemble):
+    """An ensemble with its history: ``members`` [B, E, D], the newest ensemble (the one the
+    update rules act on), and ``history`` [B, N - 1, E, D], the ensembles before it, oldest first.
+
+    A windowed prediction (:class:`~filterkit.prediction.WindowedPrediction`) predicts from the
+    whole :attr:`window` and pushes its prediction; the update replaces the newest ensemble
+    (:meth:`after_update`), so the window always holds the N last posteriors between steps.
+    """
+
+    history: Tensor
+
+    @classmethod
+    def from_window(cls, window: Tensor) -> WindowedEnsemble:
+        """From ``window`` [B, N, E, D], oldest first (N >= 1)."""
+        check_tensor("window", window, ("B", "N", "E", "D"))
+        return cls(window[:, -1], window[:, :-1])
+
+    @classmethod
+    def repeat(cls, members: Tensor, length: int) -> WindowedEnsemble:
+        """A window of ``length`` copies of ``members`` [B, E, D] (a start without history)."""
+        check_positive_int("length", length)
+        return cls(members, members.unsqueeze(1).expand(-1, length - 1, -1, -1))
+
+    @property
+    def length(self) -> int:
+        """N, the number of ensembles in the window."""
+        return self.history.shape[1] + 1
+
+    @property
+    def window(self) -> Tensor:
+        """All N ensembles [B, N, E, D], oldest first."""
+        return torch.cat([self.history, self.members.unsqueeze(1)], dim=1)
+
+    def latest(self) -> Ensemble:
+        """The newest ensemble as a plain :class:`Ensemble` [B, E, D]."""
+        return Ensemble(self.members)
+
+    def push(self, members: Tensor) -> WindowedEnsemble:
+        """The window moved on by one step: ``members`` [B, E, D] newest, the oldest dropped."""
+        return WindowedEnsemble(members, self.window[:, 1:])
+
+    def after_update(self, posterior: Ensemble) -> WindowedEnsemble:
+        """This window with its newest ensemble replaced by ``posterior``'s members."""
+        return WindowedEnsemble(posterior.members, self.history)
+
+    def where(self, mask: Tensor, other: Ensemble) -> WindowedEnsemble:
+        """Per batch element: this window where ``mask`` [B] is true, ``other``'s where false."""
+        history = other.history if isinstance(other, WindowedEnsemble) else self.history
+        return WindowedEnsemble(
+            _batched_where(mask, self.members, other.members),
+            _batched_where(mask, self.history, history),
+        )
 
 
 Belief = Gaussian | Ensemble | Particles

@@ -178,9 +178,11 @@ class Filter(nn.Module):
                 name: torch.ones(obs.shape[0], dtype=torch.bool, device=obs.device)
                 for name, obs in observations.items()
             }
-        return prior, self.update(
+        out = self.update(
             prior, observations, masks, self.sensors, generator=generator, noises=noises
         )
+        out.belief = prior.after_update(out.belief)  # a windowed belief keeps its history
+        return prior, out
 
     def encode(
         self, observations: Mapping[str, Tensor], masks: Mapping[str, Tensor] | None = None
@@ -225,10 +227,12 @@ class Filter(nn.Module):
                 raise ValueError(
                     f"observations: expected modalities among {list(self.sensors)}, got {name!r}"
                 )
+            # An ensemble rule may take an observation ensemble per step [B, T, E, Dz].
+            ensemble = obs.dim() == 4 and issubclass(self.update.belief_type, Ensemble)
             check_tensor(
                 f"observations[{name!r}]",
                 obs,
-                ("B", "T", self.sensors[name].obs_dim),
+                ("B", "T", *(("E",) if ensemble else ()), self.sensors[name].obs_dim),
                 dtype=reference.dtype,
                 device=reference.device,
                 sizes=sizes,
@@ -313,16 +317,25 @@ class Filter(nn.Module):
         masks: Mapping[str, Tensor] | None = None,
         generator: torch.Generator | None = None,
         keep_samples: bool = False,
+        noises: Mapping[str, Tensor] | None = None,
+        covariances: bool = True,
     ) -> FilterResult:
         """Filter whole sequences.
 
         Args:
             observations: {modality: [B, T, Dz]}; a subset of the sensors (absent ones never update).
+                Ensemble rules also take observation ensembles {modality: [B, T, E, Dz]} (the
+                latent observation ensembles of α-MDF's encoders).
             initial: belief about the state before step 0 (Gaussian mean [B, D] or [1, D]).
             actions: [B, T, Da]; ``actions[:, t]`` drives the prediction into step t.
             masks: {modality: [B, T] bool}; false skips that modality's update at that step.
             generator: randomness for sampling filters (seed it for reproducible runs).
             keep_samples: also return ensemble members / particles at every step.
+            noises: {modality: [B, T, ...]} this run's measurement noise per step, replacing the
+                sensors' R (what learned encoders predict; their own outputs take precedence).
+            covariances: stack the posterior covariance of every step (False leaves
+                ``result.covariances`` None: a latent filter that decodes its members needs none,
+                and at d = 256 they would be the largest tensor of the run).
         """
         from .shared_kalman import can_share_covariance, shared_covariance_filter
 
@@ -339,7 +352,8 @@ class Filter(nn.Module):
                     )
         belief = self.initial_belief(initial, batch_size=batch, generator=generator)
         reference = _reference(belief)
-        observations, noises = self.encode(observations, masks)
+        observations, encoded_noises = self.encode(observations, masks)
+        noises = {**(noises or {}), **encoded_noises}
         full_masks = self.validate_inputs(observations, actions, masks, reference)
         self._check_model_tensors(reference)
         if not noises and can_share_covariance(self, belief, full_masks):
@@ -352,6 +366,7 @@ class Filter(nn.Module):
             noises=noises,
             generator=generator,
             keep_samples=keep_samples,
+            keep_covariances=covariances,
         )
 
     def _run_sequence(
@@ -364,6 +379,7 @@ class Filter(nn.Module):
         noises: Mapping[str, Tensor],
         generator: torch.Generator | None,
         keep_samples: bool,
+        keep_covariances: bool = True,
     ) -> FilterResult:
         steps = next(iter(observations.values())).shape[1]
         means, covs, samples, log_weights = [], [], [], []
@@ -382,7 +398,8 @@ class Filter(nn.Module):
             )
             belief = out.belief
             means.append(belief.mean)
-            covs.append(belief.covariance)
+            if keep_covariances:
+                covs.append(belief.covariance)
             if keep_samples and isinstance(belief, Ensemble):
                 samples.append(belief.members)
             elif keep_samples and isinstance(belief, Particles):
@@ -396,7 +413,7 @@ class Filter(nn.Module):
         stacked = torch.stack(samples, dim=1) if samples else None
         return FilterResult(
             means=torch.stack(means, dim=1),
-            covariances=torch.stack(covs, dim=1),
+            covariances=torch.stack(covs, dim=1) if covs else None,
             step_time_s=elapsed / max(steps, 1),
             log_likelihood=log_lik,
             members=stacked if isinstance(belief, Ensemble) else None,

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from .beliefs import Belief, Ensemble, Gaussian, Particles, symmetrize
+from .beliefs import Belief, Ensemble, Gaussian, Particles, WindowedEnsemble, symmetrize
 from .models.base import ProcessModel
 from .rowwise import apply_rowwise, batched_noise, flatten_rows
 from .sigma_points import MerweScaledSigmaPoints
@@ -115,3 +115,30 @@ class SamplePrediction(PredictionRule):
                 belief.log_weights,
             )
         return Ensemble(propagate_samples(belief.members, model, action, generator=generator))
+
+
+class WindowedPrediction(PredictionRule):
+    """Prediction from a window of ensembles, for windowed process models (α-MDF's transformer).
+
+    The model's ``predict(window [B, N, E, D], action [B, Da] | None) -> [B, E, D]`` gives every
+    member its prediction from the N last ensembles (with its own draw of the model's stochastic
+    layers); the prior is the window moved on by one step, ending with that prediction.
+    """
+
+    belief_type = WindowedEnsemble
+
+    def forward(
+        self,
+        belief: WindowedEnsemble,
+        model: ProcessModel,
+        action: Tensor | None,
+        *,
+        generator=None,
+    ) -> WindowedEnsemble:
+        """The window [B, N, E, D] pushed by ``model.predict(window, action)`` [B, E, D]."""
+        if not isinstance(belief, WindowedEnsemble):
+            raise TypeError(
+                f"belief: WindowedPrediction predicts from a window, expected a WindowedEnsemble, "
+                f"got {type(belief).__name__}"
+            )
+        return belief.push(model.predict(belief.window, action))

@@ -12,7 +12,8 @@ class FilterResult:
     """A filtered trajectory, batch first.
 
     * ``means`` [B, T, D] and ``covariances`` [B, T, D, D] -- posterior moments at every step (sample
-      moments for ensembles, weighted moments for particles).
+      moments for ensembles, weighted moments for particles); ``covariances`` is None when the
+      run was asked not to keep them (``Filter(...)(..., covariances=False)``).
     * ``members`` [B, T, E, D] (ensembles) or ``particles`` [B, T, P, D] with ``log_weights`` [B, T, P],
       when the filter was asked to keep samples.
     * ``log_likelihood`` [B] -- sum over steps of log p(y_t | y_<t) (exact for the Kalman filter,
@@ -23,7 +24,7 @@ class FilterResult:
     """
 
     means: Tensor
-    covariances: Tensor
+    covariances: Tensor | None
     step_time_s: float
     log_likelihood: Tensor | None = None
     members: Tensor | None = None

@@ -12,7 +12,7 @@ import json
 import pytest
 import torch
 
-from filterkit import AttentionGain, AttentionUpdate, Ensemble, Filter, Gaussian
+from filterkit import AttentionGain, AttentionUpdate, Ensemble, Filter, Gaussian, WindowedEnsemble
 from filterkit.amdf import (
     LATENT_FILTERS,
     AlphaMDF,
@@ -20,7 +20,6 @@ from filterkit.amdf import (
     FusionEnKF,
     LatentEnKFGain,
     TransformerProcessModel,
-    WindowedEnsemble,
     build,
     enkf_update,
     make_latent_filter,
@@ -414,8 +413,7 @@ def test_latent_enkf_swap_shares_the_process_model_and_runs():
     config = tiny_config()
     amdf = AlphaMDF(config)
     enkf = AlphaMDF(
-        config,
-        gain="enkf",
+        config.with_options(gain="enkf"),
         process_model=amdf.process_model,
         decoder=amdf.decoder,
         auxiliary=amdf.auxiliary,

@@ -3,8 +3,10 @@
 * The attention that replaces the Kalman gain is a core update rule:
   :class:`~filterkit.AttentionGain` (over given latent ensembles) and
   :class:`~filterkit.AttentionUpdate` (in the real state space, in any :class:`~filterkit.Filter`).
-* :class:`TransformerProcessModel` -- the windowed transformer transition; :class:`WindowedEnsemble`.
-* :class:`AlphaMDF` -- the latent filter (``gain='attention'`` or ``'enkf'``); :class:`FusionEnKF`
+* :class:`TransformerProcessModel` -- the windowed transformer transition (over a
+  :class:`~filterkit.WindowedEnsemble`, predicted by :class:`~filterkit.WindowedPrediction`).
+* :class:`AlphaMDF` -- the latent filter (its ``update``: the attention gain or the latent EnKF
+  gain; a :class:`~filterkit.Filter` runs it); :class:`FusionEnKF`
   -- the feature / unimodal / crossmodal fusion baselines on the same pipeline.
 * :class:`AlphaMDFConfig` (``.paper(...)``, ``.cpu(...)``), :func:`make_latent_filter`,
   :func:`build`, :data:`LATENT_FILTERS`.
@@ -18,14 +20,12 @@ from .fusion import FUSIONS, FusionEnKF
 from .latent import Encoded, LatentEnsembleFilter
 from .process import PROCESS_PRESETS, TransformerProcessModel
 from .registry import LATENT_FILTERS, build, make_latent_filter
-from .window import WindowedEnsemble
 
 __all__ = [
     "LatentEnKFGain",
     "enkf_update",
     "TransformerProcessModel",
     "PROCESS_PRESETS",
-    "WindowedEnsemble",
     "LatentEnsembleEncoder",
     "GaussianEncoder",
     "LatentEnsembleFilter",

@@ -4,8 +4,9 @@ Per modality m an encoder s^m gives a latent observation ensemble Y^m [E, d_x] (
 stochastic layers); the transformer process model predicts the latent ensemble from the window
 of the N last ones and the action; the attention gain fuses all modalities at once; the decoder D
 maps members to the real state; the auxiliary model A lifts true states into the latent space to
-start the filter. ``gain='enkf'`` swaps the attention for the latent ensemble Kalman gain (with a
-learned diagonal R per modality) and changes nothing else: the controlled comparison.
+start the filter. ``update=LatentEnKFGain(...)`` (or ``config.gain='enkf'``) swaps the attention
+for the latent ensemble Kalman gain (with a learned diagonal R per modality) and changes nothing
+else: the controlled comparison.
 
     model = AlphaMDF(AlphaMDFConfig.cpu(state_dim=7, modalities={"imu": 30}, action_dim=40))
     result = model({"imu": y}, actions=a, initial_states=x[:, :3])   # y [B, T, 30], x [B, T, 7]
@@ -18,9 +19,9 @@ from collections.abc import Mapping
 
 from torch import Tensor, nn
 
-from .._checks import check_choice
 from ..updates.attention import AttentionGain
-from .config import GAINS, AlphaMDFConfig
+from ..updates.base import UpdateRule
+from .config import AlphaMDFConfig
 from .encoders import LatentEnsembleEncoder
 from .enkf import LatentEnKFGain
 from .latent import Encoded, LatentEnsembleFilter
@@ -49,11 +50,14 @@ def make_latent_encoders(config: AlphaMDFConfig) -> dict[str, LatentEnsembleEnco
 
 
 class AlphaMDF(LatentEnsembleFilter):
-    """α-MDF, or with ``gain='enkf'`` the latent EnKF over the same pipeline.
+    """α-MDF, or with the latent ensemble Kalman gain the latent EnKF over the same pipeline.
 
     Args:
         config: :class:`~filterkit.amdf.config.AlphaMDFConfig` (``.paper(...)`` or ``.cpu(...)``).
-        gain: overrides ``config.gain`` ('attention' or 'enkf'); the config records the choice.
+        update: the update rule on latent ensembles [B, E, d_x]; None builds the config's
+            (``config.gain``: the :class:`~filterkit.AttentionGain` with ``config.attention``, or
+            the :class:`LatentEnKFGain` with ``config.enkf``). Any rule taking latent observation
+            ensembles {m: [B, E, d_x]} fits: the swap is this one argument.
         encoders: {modality: module} replacing the built encoders; a module maps raw
             observations [N, ...] and a size E to a latent ensemble [N, E, d_x] (see
             :class:`~filterkit.amdf.encoders.LatentEnsembleEncoder`). Shared as given.
@@ -70,16 +74,23 @@ class AlphaMDF(LatentEnsembleFilter):
         self,
         config: AlphaMDFConfig,
         *,
-        gain: str | None = None,
+        update: UpdateRule | None = None,
         encoders: Mapping[str, nn.Module] | None = None,
         process_model: TransformerProcessModel | None = None,
         decoder: nn.Module | None = None,
         auxiliary: nn.Module | None = None,
         name: str | None = None,
     ) -> None:
-        if gain is not None:
-            config = config.with_options(gain=check_choice("gain", gain, GAINS))
-        super().__init__(config, process_model=process_model, decoder=decoder, auxiliary=auxiliary)
+        if update is not None and not isinstance(update, UpdateRule):
+            raise TypeError(f"update: expected an UpdateRule, got {type(update).__name__}")
+        super().__init__(
+            config,
+            update=update if update is not None else config_update(config),
+            observation_keys=tuple(config.modalities),
+            process_model=process_model,
+            decoder=decoder,
+            auxiliary=auxiliary,
+        )
         built = (
             make_latent_encoders(config)
             if encoders is None or set(encoders) != set(config.modalities)
@@ -93,12 +104,7 @@ class AlphaMDF(LatentEnsembleFilter):
                 )
         self.encoders = nn.ModuleDict({m: given.get(m, built.get(m)) for m in self.modalities})
         self.custom_encoders = sorted(given)
-        if config.gain == "attention":
-            self.gain = AttentionGain(
-                config.latent_dim, config.ensemble_size, self.modalities, **config.attention
-            )
-        else:
-            self.gain = LatentEnKFGain(config.latent_dim, self.modalities, **config.enkf)
+        self.custom_update = update is not None
         self.name = name or default_name(config)
 
     def encode(
@@ -119,13 +125,28 @@ class AlphaMDF(LatentEnsembleFilter):
         return Encoded(observations=latents, masks=masks, latents=latents, latent_masks=masks)
 
     def config(self) -> dict:
-        """``{"name", "config", "custom_encoders"}``; :func:`filterkit.amdf.build` rebuilds from it
-        (custom encoders must be passed again)."""
+        """``{"name", "config", "custom_encoders", "update"}``; :func:`filterkit.amdf.build`
+        rebuilds from it (custom encoders and a custom update rule must be passed again)."""
         return {
             "name": self.name,
             "config": self.cfg.to_dict(),
             "custom_encoders": list(self.custom_encoders),
+            "update": {
+                "type": type(self.gain).__name__,
+                "options": self.gain.extra_repr(),
+                "custom": self.custom_update,
+            },
         }
+
+
+def config_update(config: AlphaMDFConfig) -> UpdateRule:
+    """The update rule ``config`` describes: the attention gain (``gain='attention'``, options
+    ``config.attention``) or the latent ensemble Kalman gain (``'enkf'``, options ``config.enkf``)."""
+    if config.gain == "attention":
+        return AttentionGain(
+            config.latent_dim, config.ensemble_size, tuple(config.modalities), **config.attention
+        )
+    return LatentEnKFGain(config.latent_dim, tuple(config.modalities), **config.enkf)
 
 
 def default_name(config: AlphaMDFConfig) -> str:

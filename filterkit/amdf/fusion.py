@@ -58,8 +58,16 @@ class FusionEnKF(LatentEnsembleFilter):
         decoder: nn.Module | None = None,
         auxiliary: nn.Module | None = None,
     ) -> None:
-        super().__init__(config, process_model=process_model, decoder=decoder, auxiliary=auxiliary)
-        self.fusion = check_choice("fusion", fusion, FUSIONS)
+        check_choice("fusion", fusion, FUSIONS)
+        super().__init__(
+            config,
+            update=LatentEnKFGain(config.latent_dim, (FUSED,), learned_noise=False),
+            observation_keys=(FUSED,),
+            process_model=process_model,
+            decoder=decoder,
+            auxiliary=auxiliary,
+        )
+        self.fusion = fusion
         d = config.latent_dim
         bounds = {"min_std": config.enkf["min_std"], "init_std": config.enkf["init_std"]}
         self.features = nn.ModuleDict()
@@ -81,7 +89,6 @@ class FusionEnKF(LatentEnsembleFilter):
                 {name: GaussianEncoder(widths[name], d, **bounds) for name in self.modalities}
             )
         self.beta = nn.Linear(total, len(self.modalities) * d) if fusion == "crossmodal" else None
-        self.gain = LatentEnKFGain(d, (FUSED,), learned_noise=False)
         self.name = f"{fusion}-fusion"
         self.encoder_prefixes = ("features", "heads") + (
             ("beta",) if fusion == "crossmodal" else ()

@@ -1,14 +1,18 @@
 """The latent ensemble filter pipeline shared by α-MDF, its latent-EnKF swap and the fusion baselines.
 
-    initial window (A(true states) or the encoders) -> for every step t:
-        prior_t     = f(window, a_t)                       transformer process model, [B, E, d]
-        posterior_t = gain(prior_t, encoder outputs at t)  attention / latent EnKF
-        window      = window.push(posterior_t)
-    estimates = D(posterior members)                        decoder, [B, T, E, D_s]
+    initial window (A(true states) or the encoders) -> one :class:`~filterkit.Filter` over the
+    latent space: for every step t
+        prior_t     = f(window, a_t)                     transformer process model, [B, E, d]
+                                                         (:class:`~filterkit.WindowedPrediction`)
+        posterior_t = update(prior_t, encoder outputs)   the update rule passed in: attention or
+                                                         the latent ensemble Kalman gain
+    estimates = D(posterior members)                      decoder, [B, T, E, D_s]
 
-Subclasses decide what the sensors produce (:meth:`LatentEnsembleFilter.encode`) and which gain
-fuses it; the loop, the decoding, the start, and the training loss (the paper's two-step
-curriculum with modality dropout) live here, so every variant is trained and evaluated the same way.
+The filtering loop is the library's one :class:`~filterkit.Filter` (its sensors are the identity
+on the latent space: observations are latent ensembles). Subclasses decide what the sensors
+produce (:meth:`LatentEnsembleFilter.encode`); the decoding, the start and the training loss (the
+paper's two-step curriculum with modality dropout) live here, so every variant is trained and
+evaluated the same way.
 """
 
 from __future__ import annotations
@@ -21,15 +25,18 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import check_choice, check_finite
-from ..beliefs import Ensemble
+from ..beliefs import WindowedEnsemble
 from ..draws import draw
+from ..filter import Filter
 from ..learned.decoder import AuxiliaryEncoder, Decoder
 from ..learned.layers import sampling_generator
+from ..models.linear import LinearMeasurementModel
+from ..prediction import WindowedPrediction
 from ..result import FilterResult
 from ..sequences import Sequences
+from ..updates.base import UpdateRule
 from .config import INITS, AlphaMDFConfig
 from .process import TransformerProcessModel
-from .window import WindowedEnsemble
 
 
 @dataclass
@@ -68,20 +75,25 @@ class LatentEnsembleFilter(nn.Module):
 
     Args:
         config: the sizes and options.
+        update: the update rule on latent ensembles [B, E, d] (an
+            :class:`~filterkit.AttentionGain`, a :class:`~filterkit.amdf.LatentEnKFGain`, ...).
+        observation_keys: the names of the update's inputs (the modalities, or ``('fused',)``).
         process_model: share this process model with another filter (the same object);
             built fresh from ``config`` when None.
         decoder: share this decoder, likewise (None: a new one).
         auxiliary: share this auxiliary encoder, likewise (None: a new one).
 
-    Subclasses set ``self.gain`` and implement :meth:`encode` and :meth:`config`.
+    The filtering runs through ``self.filter``, a :class:`~filterkit.Filter` over the latent
+    space with a :class:`~filterkit.WindowedPrediction`; subclasses implement :meth:`encode` and
+    :meth:`config`.
     """
-
-    gain: nn.Module
 
     def __init__(
         self,
         config: AlphaMDFConfig,
         *,
+        update: UpdateRule,
+        observation_keys: tuple[str, ...],
         process_model: TransformerProcessModel | None = None,
         decoder: nn.Module | None = None,
         auxiliary: nn.Module | None = None,
@@ -105,7 +117,13 @@ class LatentEnsembleFilter(nn.Module):
             raise ValueError(
                 f"process_model: expected a window of at least {config.window}, got {process_model.window}"
             )
-        self.process_model = process_model
+        # Observations are latent ensembles: the sensors are the identity on the latent space
+        # (the update rules that run here use their own R, so the identity's R is never read).
+        eye = torch.eye(d)
+        sensors = {
+            key: LinearMeasurementModel(eye, noise_covariance=eye) for key in observation_keys
+        }
+        self.filter = Filter(process_model, sensors, update=update, prediction=WindowedPrediction())
         self.decoder = decoder or Decoder(
             d,
             config.state_dim,
@@ -116,6 +134,16 @@ class LatentEnsembleFilter(nn.Module):
         self.auxiliary = auxiliary or AuxiliaryEncoder(
             config.state_dim, d, hidden=config.auxiliary_hidden, stochastic=stochastic
         )
+
+    @property
+    def process_model(self) -> TransformerProcessModel:
+        """The transformer process model (the filter's; shared across a comparison)."""
+        return self.filter.process_model
+
+    @property
+    def gain(self) -> UpdateRule:
+        """The update rule on latent ensembles (the filter's)."""
+        return self.filter.update
 
     # -- to be provided by subclasses ------------------------------------------------------------
 
@@ -216,7 +244,7 @@ class LatentEnsembleFilter(nn.Module):
             states = states + self.cfg.init_noise_std * draw(
                 "normal", tuple(states.shape), states, generator
             )
-        return WindowedEnsemble(self.auxiliary(states))
+        return WindowedEnsemble.from_window(self.auxiliary(states))
 
     def encoder_window(self, encoded: Encoded) -> WindowedEnsemble:
         """A window of N copies of the average of the gain's available inputs at step 0."""
@@ -238,14 +266,19 @@ class LatentEnsembleFilter(nn.Module):
         inputs: tuple[dict, dict, dict],
         *,
         generator: torch.Generator | None,
-    ) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
-        """One step: (prior [B, E, d], posterior [B, E, d], the gain's diagnostics)."""
+    ) -> tuple[Tensor, WindowedEnsemble, dict[str, Tensor]]:
+        """One step of the filter (:meth:`filterkit.Filter.step`): the prior members
+        [B, E, d], the posterior window and the update's diagnostics."""
         observations, masks, noises = inputs
-        prior = self.process_model.predict(window, action)
-        out = self.gain(
-            Ensemble(prior), observations, masks, None, generator=generator, noises=noises
+        prior, out = self.filter.step(
+            window,
+            observations=observations,
+            masks=masks,
+            action=action,
+            generator=generator,
+            noises=noises,
         )
-        return prior, out.belief.members, out.diagnostics
+        return prior.members, out.belief, out.diagnostics
 
     def forward(
         self,
@@ -302,29 +335,31 @@ class LatentEnsembleFilter(nn.Module):
                 if init == "auxiliary"
                 else self.encoder_window(encoded)
             )
-            posteriors, diagnostics = [], {}
-            for t in range(steps):
-                action = None if actions is None else actions[:, t]
-                _, posterior, diag = self.step(window, action, encoded.at(t), generator=generator)
-                window = window.push(posterior)
-                posteriors.append(posterior)
-                for key, value in diag.items():
-                    diagnostics.setdefault(key, []).append(value)
-            latent = torch.stack(posteriors, dim=1)  # [B, T, E, d]
+            filtered = self.filter(
+                encoded.observations,
+                initial=window,
+                actions=actions,
+                masks=encoded.masks,
+                noises=encoded.noises,
+                generator=generator,
+                keep_samples=True,
+                covariances=False,
+            )
+            latent = filtered.members  # [B, T, E, d]
             members = self.decoder(latent)
             elapsed = time.perf_counter() - start
             means = members.mean(dim=2)
             centred = members - means.unsqueeze(2)
             covariances = centred.mT @ centred / (self.ensemble_size - 1)
-            stacked = {k: torch.stack(v, dim=1) for k, v in diagnostics.items()}
+            diagnostics = dict(filtered.diagnostics)
             if keep_latent:
-                stacked["latent"] = latent
+                diagnostics["latent"] = latent
             return FilterResult(
                 means=means,
                 covariances=covariances,
                 step_time_s=elapsed / steps,
                 members=members,
-                diagnostics=stacked,
+                diagnostics=diagnostics,
                 masks=full,
             )
 
@@ -429,11 +464,10 @@ class LatentEnsembleFilter(nn.Module):
             belief = self.lift_states(picked[:, :window], generator=generator)
             for s in range(2):
                 action = None if actions is None else actions[:, s]
-                prior, posterior, _ = self.step(belief, action, encoded.at(s), generator=generator)
-                both = torch.stack([prior, posterior], dim=1)  # [B, 2, E, d]
+                prior, belief, _ = self.step(belief, action, encoded.at(s), generator=generator)
+                both = torch.stack([prior, belief.members], dim=1)  # [B, 2, E, d]
                 loss = (
                     loss
                     + self.decoded_error(both, truth[:, s : s + 1].expand(-1, 2, -1)).mean(0).sum()
                 )
-                belief = belief.push(posterior)
             return loss

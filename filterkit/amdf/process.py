@@ -8,7 +8,7 @@ self-attention layers follow, and the output at the last token goes through stoc
 the next latent state (added to the newest one when ``residual``). Members run as independent
 rows, so every member draws its own sample of the stochastic layers.
 
-The window is carried by the filter as a :class:`~filterkit.amdf.window.WindowedEnsemble`
+The window is carried by the filter as a :class:`~filterkit.WindowedEnsemble`
 [B, N, E, d]; :meth:`TransformerProcessModel.predict` takes it (or the tensor) and returns the
 predicted ensemble [B, E, d]. The row interface of :class:`~filterkit.models.base.ProcessModel`
 (``forward(state [R, d] or [R, N, d], action [R, Da])``) treats a single state as a window of one.
@@ -22,10 +22,10 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import check_positive_int
+from ..beliefs import WindowedEnsemble
 from ..learned.layers import mlp
 from ..models.base import ProcessModel
 from ..positional import sinusoidal_table
-from .window import WindowedEnsemble
 
 PROCESS_PRESETS: dict[str, dict] = {
     # The paper's table: 3x stochastic(256, ReLU), positions, 3x self-attention(256, 8 heads),
