@@ -27,6 +27,7 @@ nav:
   - Swapping gains: swapping-gains.md
   - Bring your own data: data-format.md
   - Training: training.md
+  - Smoothing and fitting: smoothing.md
   - Soft robot: softrobot.md
   - Results: results.md
   - Performance:
@@ -41,6 +42,7 @@ nav:
       - filterkit.updates: api/updates.md
       - filterkit.filter: api/filter.md
       - filterkit.result: api/result.md
+      - filterkit.smoothing: api/smoothing.md
       - filterkit.classical: api/classical.md
       - filterkit.tasks: api/tasks.md
       - filterkit.metrics: api/metrics.md

@@ -13,6 +13,7 @@ from .classical import (
 )
 from .compare import compare
 from .filter import Filter
+from .fitting import EMResult, LogLikelihoodObjective, fit_linear_gaussian_em
 from .models import (
     FunctionMeasurementModel,
     FunctionProcessModel,
@@ -33,6 +34,7 @@ from .registry import FILTERS, FilterOptions, make_filter
 from .result import FilterResult
 from .sequences import Sequences
 from .sigma_points import MerweScaledSigmaPoints
+from .smoothing import SmootherResult, smooth
 from .tasks import TASKS, Task, get_task
 from .updates import (
     AttentionGain,
@@ -51,6 +53,11 @@ __version__ = "0.1.0"
 __all__ = [
     "Filter",
     "FilterResult",
+    "smooth",
+    "SmootherResult",
+    "fit_linear_gaussian_em",
+    "EMResult",
+    "LogLikelihoodObjective",
     "Gaussian",
     "Ensemble",
     "Particles",
