@@ -28,9 +28,10 @@ test-slow: setup
 bench: setup
 	$(PY) benchmarks/classical_speed.py
 
-# The documentation site (mkdocs, warnings and broken links are errors) into site/.
+# The documentation site (mkdocs, warnings and broken links are errors) into site/. The tutorials
+# are executed here, so the site shows their outputs and figures (a failing cell fails the build).
 docs: setup
-	$(PY) -m mkdocs build --strict
+	FILTERKIT_DOCS_EXECUTE=true $(PY) -m mkdocs build --strict
 
 clean:
 	rm -rf $(VENV) results .pytest_cache site

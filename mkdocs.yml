@@ -34,26 +34,31 @@ nav:
       - Classical filters: performance.md
       - α-MDF and learned filters: performance-amdf.md
   - Tutorials: []  # filled by mkdocs_hooks.py from notebooks/*.ipynb
+  # Core first (the filter and its parts), then the learned side, alpha-MDF, the applications.
   - API reference:
-      - filterkit: api/index.md
-      - filterkit.beliefs: api/beliefs.md
-      - filterkit.models: api/models.md
-      - filterkit.prediction: api/prediction.md
-      - filterkit.updates: api/updates.md
-      - filterkit.filter: api/filter.md
-      - filterkit.result: api/result.md
-      - filterkit.smoothing: api/smoothing.md
-      - filterkit.classical: api/classical.md
-      - filterkit.tasks: api/tasks.md
-      - filterkit.metrics: api/metrics.md
-      - filterkit.data: api/data.md
-      - filterkit.learned: api/learned.md
-      - filterkit.training: api/training.md
-      - filterkit.differentiable: api/differentiable.md
-      - filterkit.protocol: api/protocol.md
-      - filterkit.amdf: api/amdf.md
-      - filterkit.compare: api/compare.md
-      - filterkit.broad: api/broad.md
+      - Overview: api/index.md
+      - Core:
+          - filterkit.filter: api/filter.md
+          - filterkit.beliefs: api/beliefs.md
+          - filterkit.models: api/models.md
+          - filterkit.prediction: api/prediction.md
+          - filterkit.updates: api/updates.md
+          - filterkit.result: api/result.md
+          - filterkit.smoothing: api/smoothing.md
+          - filterkit.metrics: api/metrics.md
+          - filterkit.classical: api/classical.md
+          - filterkit.tasks: api/tasks.md
+          - filterkit.data: api/data.md
+      - Learned filters:
+          - filterkit.learned: api/learned.md
+          - filterkit.training: api/training.md
+          - filterkit.differentiable: api/differentiable.md
+          - filterkit.protocol: api/protocol.md
+          - filterkit.compare: api/compare.md
+      - α-MDF:
+          - filterkit.amdf: api/amdf.md
+      - Applications:
+          - filterkit.broad: api/broad.md
 
 theme:
   name: material
@@ -74,11 +79,23 @@ markdown_extensions:
   - pymdownx.highlight
   - pymdownx.inlinehilite
   - pymdownx.superfences
+  # Equations: $...$ and $$...$$ in LaTeX, typeset by MathJax in the reader's browser (the build
+  # itself fetches nothing); docs/js/mathjax.js configures it.
+  - pymdownx.arithmatex:
+      generic: true
+
+extra_javascript:
+  - js/mathjax.js
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
 
 plugins:
   - search
   - mkdocs-jupyter:
-      execute: false  # the test suite executes the notebooks (pytest --nbmake notebooks/)
+      # The test suite executes the notebooks (pytest --nbmake notebooks/) and builds the site
+      # without executing them, to stay fast; `make docs` sets FILTERKIT_DOCS_EXECUTE=true, so
+      # the published tutorials show their outputs and figures, and a failing cell fails the build.
+      execute: !ENV [FILTERKIT_DOCS_EXECUTE, false]
+      allow_errors: false
       include: ["*.ipynb"]
       include_source: true
       ignore_h1_titles: false

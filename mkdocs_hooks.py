@@ -3,7 +3,8 @@
 * The notebooks stay in ``notebooks/`` (the test suite executes them there, ``pytest --nbmake``);
   every ``notebooks/*.ipynb`` is added to the site as ``notebooks/<name>/`` and to the nav's
   ``Tutorials`` section, so a new notebook is rendered without editing mkdocs.yml. mkdocs-jupyter
-  renders them as they are saved, without executing them.
+  executes them when ``FILTERKIT_DOCS_EXECUTE=true`` (``make docs``), so the pages show their
+  outputs and figures; the test suite's build renders them as saved (without outputs), to stay fast.
 * :class:`SphinxRoles` turns the Sphinx roles of the docstrings (``:class:`~filterkit.Filter```,
   ``:meth:`update_one```) into cross-references that mkdocstrings resolves. They are *optional*
   references: a role naming something the API pages do not render (a private helper) becomes plain

@@ -6,24 +6,21 @@ calling ``predict`` and then ``update`` once per present modality, and return a
 the choice of users who want the textbook code. Where filterpy needs help to fit the interface it
 is said where it happens (sigma points redrawn between the updates of several modalities, the
 EnKF's observation dimension switched per modality, the global numpy seed of the EnKF).
+
+filterpy (and the scipy.stats it pulls in, about a second) is imported when an adapter first builds
+a filter, not with ``import filterkit``.
 """
 
 from __future__ import annotations
 
 import copy
+import functools
 import time
 from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-from filterpy.kalman import (
-    EnsembleKalmanFilter,
-    ExtendedKalmanFilter,
-    KalmanFilter,
-    MerweScaledSigmaPoints,
-    UnscentedKalmanFilter,
-)
-from filterpy.stats import logpdf
 from torch import Tensor
 
 from ._checks import check_positive_int
@@ -33,6 +30,9 @@ from .models.base import MeasurementModel, ProcessModel
 from .result import FilterResult
 from .sigma_points import MerweScaledSigmaPoints as _CheckedSigmaPoints
 from .updates.kalman import KalmanUpdate
+
+if TYPE_CHECKING:
+    from filterpy.kalman import EnsembleKalmanFilter, KalmanFilter, UnscentedKalmanFilter
 
 Array = np.ndarray
 
@@ -73,6 +73,13 @@ def _numpy_jacobian(
             return model.jacobian(xt)[0].numpy()
 
     return jac
+
+
+def _logpdf(residual: Array, covariance: Array) -> float:
+    """filterpy's Gaussian log-density of the innovation, the log-likelihood its filters report."""
+    from filterpy.stats import logpdf
+
+    return float(logpdf(x=residual, cov=covariance))
 
 
 def _constant_noise(model: ProcessModel | MeasurementModel) -> Array:
@@ -192,6 +199,8 @@ class FilterpyKalmanFilter(FilterpyFilter):
             self.B = self.process_model.B.detach().cpu().numpy()
 
     def _make(self, mean: Array, cov: Array) -> KalmanFilter:
+        from filterpy.kalman import KalmanFilter
+
         first = next(iter(self.sensors.values()))
         kf = KalmanFilter(dim_x=mean.size, dim_z=first.obs_dim, dim_u=self.process_model.action_dim)
         kf.x, kf.P, kf.F, kf.Q = mean, cov, self.F, self.Q
@@ -207,19 +216,26 @@ class FilterpyKalmanFilter(FilterpyFilter):
         return float(flt.log_likelihood)
 
 
-class _NonlinearEKF(ExtendedKalmanFilter):
-    """filterpy's EKF predicts linearly (``F x + B u``); this one predicts with f and sets F = df/dx."""
+@functools.cache
+def _nonlinear_ekf_class() -> type:
+    """filterpy's EKF subclass that predicts with f; built on first use so filterpy loads lazily."""
+    from filterpy.kalman import ExtendedKalmanFilter
 
-    def __init__(self, dim_x: int, dim_z: int, fx: Callable, jac: Callable) -> None:
-        super().__init__(dim_x=dim_x, dim_z=dim_z)
-        self._fx, self._jac = fx, jac
+    class _NonlinearEKF(ExtendedKalmanFilter):
+        """filterpy's EKF predicts linearly (``F x + B u``); this one predicts with f and sets F = df/dx."""
 
-    def predict(self, u=None) -> None:  # noqa: D102 - filterpy's semantics
-        self.F = self._jac(self.x, u)
-        super().predict(u)
+        def __init__(self, dim_x: int, dim_z: int, fx: Callable, jac: Callable) -> None:
+            super().__init__(dim_x=dim_x, dim_z=dim_z)
+            self._fx, self._jac = fx, jac
 
-    def predict_x(self, u=None) -> None:
-        self.x = self._fx(self.x, u)
+        def predict(self, u=None) -> None:  # noqa: D102 - filterpy's semantics
+            self.F = self._jac(self.x, u)
+            super().predict(u)
+
+        def predict_x(self, u=None) -> None:
+            self.x = self._fx(self.x, u)
+
+    return _NonlinearEKF
 
 
 class FilterpyExtendedKalmanFilter(FilterpyFilter):
@@ -230,18 +246,18 @@ class FilterpyExtendedKalmanFilter(FilterpyFilter):
         self.jac_f = _numpy_jacobian(self.process_model, True)
         self.jac_h = {name: _numpy_jacobian(s, False) for name, s in self.sensors.items()}
 
-    def _make(self, mean: Array, cov: Array) -> _NonlinearEKF:
+    def _make(self, mean: Array, cov: Array):
         first = next(iter(self.sensors.values()))
-        ekf = _NonlinearEKF(mean.size, first.obs_dim, self.fx, self.jac_f)
+        ekf = _nonlinear_ekf_class()(mean.size, first.obs_dim, self.fx, self.jac_f)
         ekf.x, ekf.P, ekf.Q = mean, cov, self.Q
         return ekf
 
-    def _predict(self, flt: _NonlinearEKF, action: Array | None) -> None:
+    def _predict(self, flt, action: Array | None) -> None:
         flt.predict(action)
 
-    def _update(self, flt: _NonlinearEKF, name: str, z: Array) -> float:
+    def _update(self, flt, name: str, z: Array) -> float:
         flt.update(z, HJacobian=self.jac_h[name], Hx=self.hx[name], R=self.R[name])
-        return float(logpdf(x=flt.y, cov=flt.S))
+        return _logpdf(flt.y, flt.S)
 
 
 class FilterpyUnscentedKalmanFilter(FilterpyFilter):
@@ -262,6 +278,8 @@ class FilterpyUnscentedKalmanFilter(FilterpyFilter):
         self.alpha, self.beta, self.kappa = alpha, beta, kappa
 
     def _make(self, mean: Array, cov: Array) -> UnscentedKalmanFilter:
+        from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+
         first_name, first = next(iter(self.sensors.items()))
         points = MerweScaledSigmaPoints(
             mean.size, alpha=self.alpha, beta=self.beta, kappa=self.kappa
@@ -288,7 +306,7 @@ class FilterpyUnscentedKalmanFilter(FilterpyFilter):
             flt.sigmas_f = flt.points_fn.sigma_points(flt.x, flt.P)
         flt._fresh_prior = False
         flt.update(z, R=self.R[name], hx=self.hx[name])
-        return float(logpdf(x=flt.y, cov=flt.S))
+        return _logpdf(flt.y, flt.S)
 
 
 class FilterpyEnsembleKalmanFilter(FilterpyFilter):
@@ -318,6 +336,8 @@ class FilterpyEnsembleKalmanFilter(FilterpyFilter):
         return super().__call__(observations, initial=initial, actions=actions, masks=masks)
 
     def _make(self, mean: Array, cov: Array) -> EnsembleKalmanFilter:
+        from filterpy.kalman import EnsembleKalmanFilter
+
         first_name, first = next(iter(self.sensors.items()))
         enkf = EnsembleKalmanFilter(
             x=mean,

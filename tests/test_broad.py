@@ -1,15 +1,15 @@
 """BROAD loader, quaternion toolbox, error metric, quaternion EKF/UKF and the VQF peer.
 
 Data: BROAD (Laidig, Caruso, Cereatti, Seel, Data 6(7) 2021, doi:10.3390/data6070072,
-github.com/dlaidig/broad), CC BY 4.0. The tests read it from /work/shared/data/broad or
-../shared/data/broad (relative to the repository root; or $BROAD_DATA) and skip when it is absent.
+github.com/dlaidig/broad), CC BY 4.0. The tests read it from $FILTERKIT_BROAD, else from
+../shared/data/broad relative to the repository root (:func:`filterkit.broad.broad_data_dir`), and
+skip, saying where to put it, when it is absent.
 The filter tests use 30 s excerpts of two trials at 50 Hz.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -18,8 +18,8 @@ import torch
 from scipy.spatial.transform import Rotation, Slerp
 
 from filterkit import Filter, KalmanUpdate
-from filterkit.beliefs import Gaussian
 from filterkit import quaternion as Q
+from filterkit.beliefs import Gaussian
 from filterkit.broad.filters import (
     ErrorStateProcess,
     ErrorStateSensor,
@@ -27,6 +27,7 @@ from filterkit.broad.filters import (
     QuaternionUKF,
 )
 from filterkit.broad.loader import ATTRIBUTION, load_broad, to_sequences
+from filterkit.broad.location import broad_data_dir, has_broad_data, missing_broad
 from filterkit.broad.metric import broad_errors, error_angles
 from filterkit.broad.models import (
     TUNED_50HZ,
@@ -38,16 +39,10 @@ from filterkit.broad.models import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-_CANDIDATES = [
-    os.environ.get("BROAD_DATA"),
-    "/work/shared/data/broad",
-    str(ROOT.parent / "shared" / "data" / "broad"),
-]
-DATA = next((Path(p) for p in _CANDIDATES if p and (Path(p) / "trials.json").is_file()), None)
-needs_data = pytest.mark.skipif(
-    DATA is None,
-    reason="BROAD data not found (set BROAD_DATA; download from github.com/dlaidig/broad)",
-)
+_FOLDER = broad_data_dir(ROOT)
+DATA = _FOLDER if has_broad_data(_FOLDER) else None
+NO_DATA = missing_broad(_FOLDER)
+needs_data = pytest.mark.skipif(DATA is None, reason=NO_DATA)
 
 # 30 s excerpts (20 s to 50 s) of two undisturbed trials: rest, then the start of the movement.
 EXCERPT_TRIALS = [7, 9]
@@ -223,7 +218,7 @@ def test_metric_known_heading_error_and_masks() -> None:
 @pytest.fixture(scope="module")
 def records():
     if DATA is None:
-        pytest.skip("BROAD data not found (set BROAD_DATA; download from github.com/dlaidig/broad)")
+        pytest.skip(NO_DATA)
     return load_broad(DATA, trials=EXCERPT_TRIALS, rate_hz=50)
 
 
@@ -506,7 +501,7 @@ def test_heteroscedastic_noise_override_changes_the_trust(excerpt) -> None:
 
 @needs_data
 def test_vqf_peer_runs(records) -> None:
-    vqf = pytest.importorskip("vqf", reason="the VQF peer needs 'pip install vqf'")
+    vqf = pytest.importorskip("vqf", reason="the VQF peer needs pip install 'filterkit[broad]'")
     from filterkit.broad.vqf_peer import run_vqf, vqf_errors
 
     estimate = run_vqf(records[0])

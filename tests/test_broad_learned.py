@@ -2,7 +2,8 @@
 
 Synthetic sequences where the data are not needed; the data tests use short excerpts of trials
 07 (undisturbed, fast rotation) and 30 (disturbed, stationary magnet) at 50 Hz and skip when
-BROAD is absent (see tests/test_broad.py for where it is looked for).
+BROAD is absent ($FILTERKIT_BROAD, else ../shared/data/broad beside the repository; see
+tests/test_broad.py).
 """
 
 from __future__ import annotations
@@ -11,8 +12,9 @@ import math
 
 import pytest
 import torch
-from test_broad import DATA, needs_data
+from test_broad import DATA, NO_DATA, needs_data
 
+from filterkit import quaternion as Q
 from filterkit.broad import (
     TUNED_50HZ,
     NoiseParameters,
@@ -21,7 +23,6 @@ from filterkit.broad import (
     load_broad,
     to_sequences,
 )
-from filterkit import quaternion as Q
 from filterkit.broad.ensemble import AttentionGainFilter, LearnedNoiseEnKF, tilt_heading_basis
 from filterkit.broad.features import FEATURE_NAMES, disturbance_features, running_mean
 from filterkit.broad.learned import LearnedNoiseEKF, NoiseScaleNet, orientation_loss, training_view
@@ -51,7 +52,7 @@ def synthetic(
 @pytest.fixture(scope="module")
 def excerpt():
     if DATA is None:
-        pytest.skip("BROAD data not found (set BROAD_DATA; download from github.com/dlaidig/broad)")
+        pytest.skip(NO_DATA)
     records = load_broad(DATA, trials=[7, 30], rate_hz=50, with_bias=True)
     return to_sequences(records, crop=(20.0, 30.0))
 

@@ -7,6 +7,8 @@ not part of filterkit; every function takes the path of a local copy.
 
 * :mod:`.loader` -- :func:`load_broad`, :func:`to_sequences` (state = quaternion, action = gyroscope,
   observations ``acc`` and ``mag``).
+* :mod:`.location` -- :func:`broad_data_dir`: ``$FILTERKIT_BROAD``, else ``../shared/data/broad``
+  beside the repository, where the tests, notebooks and benchmarks look for the data.
 * :mod:`filterkit.quaternion` -- the small torch quaternion toolbox (w, x, y, z) it uses.
 * :mod:`.metric` -- :func:`broad_errors`: total / heading / inclination RMSE (degrees).
 * :mod:`.models` -- the quaternion process model, the accelerometer and magnetometer models,
@@ -33,6 +35,7 @@ from .learned import (
     training_view,
 )
 from .loader import ATTRIBUTION, BroadSequences, BroadTrial, list_trials, load_broad, to_sequences
+from .location import BROAD_ENV, broad_data_dir, has_broad_data, missing_broad
 from .metric import BroadErrors, broad_errors
 from .models import (
     TUNED_50HZ,
@@ -53,6 +56,10 @@ __all__ = [
     "load_broad",
     "list_trials",
     "to_sequences",
+    "BROAD_ENV",
+    "broad_data_dir",
+    "has_broad_data",
+    "missing_broad",
     "BroadErrors",
     "broad_errors",
     "NoiseParameters",

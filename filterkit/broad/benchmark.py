@@ -323,7 +323,7 @@ def run_broad_benchmark(
             if not vqf_available():
                 if verbose:
                     print(
-                        f"[broad] skipping {name}: the 'vqf' package is not installed (pip install vqf)",
+                        f"[broad] skipping {name}: the 'vqf' package is not installed (pip install 'filterkit[broad]')",
                         file=sys.stderr,
                     )
                 continue

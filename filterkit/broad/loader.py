@@ -32,7 +32,6 @@ from collections.abc import Sequence as SequenceType
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import h5py
 import numpy as np
 import torch
 from torch import Tensor
@@ -266,6 +265,8 @@ def _resolve(names: list[str], selection) -> list[str]:
 
 
 def _read_file(file: Path) -> tuple[float, dict[str, np.ndarray]]:
+    import h5py  # imported on use, not with `import filterkit`
+
     try:
         handle = h5py.File(file, "r")
     except OSError as error:

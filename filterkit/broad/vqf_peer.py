@@ -2,7 +2,7 @@
 
 VQF is the classical reference for this benchmark: "VQF: Highly Accurate IMU Orientation Estimation
 with Bias Estimation and Magnetic Disturbance Rejection", Information Fusion 91, 2023,
-doi:10.1016/j.inffus.2022.10.014. Install with ``pip install vqf`` (tested with vqf 2.1.2 and
+doi:10.1016/j.inffus.2022.10.014. Install with ``pip install 'filterkit[broad]'`` (tested with vqf 2.1.2 and
 numpy 2). This module runs its offline (acausal, whole-trial) variant ``vqf.offlineVQF`` with the
 default parameters on the same resampled signals the torch filters see, so the rate is the same.
 The online variant (``vqf.VQF``, causal like the torch filters) is available with ``offline=False``.
@@ -14,6 +14,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from .._optional import require
 from .loader import BroadTrial
 from .metric import BroadErrors, broad_errors
 
@@ -40,13 +41,7 @@ def vqf_version() -> str | None:
 
 
 def _require():
-    try:
-        import vqf
-    except ImportError as error:  # pragma: no cover - exercised where vqf is absent
-        raise ImportError(
-            "VQF peer: the 'vqf' package is not installed; pip install vqf"
-        ) from error
-    return vqf
+    return require("vqf", extra="broad", purpose="the VQF peer (filterkit.broad.vqf_peer)")
 
 
 def run_vqf(

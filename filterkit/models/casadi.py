@@ -7,13 +7,16 @@ vector-Jacobian product, so gradients through the model are casadi's exact deriv
 Only first derivatives are exact and available: the Jacobians returned by :meth:`jacobian` are
 constants to autograd, and the forward cannot be differentiated twice or used under ``torch.func``
 transforms (casadi is not a torch operation).
+
+casadi is imported where a model is built or a casadi object checked, not with ``import filterkit``
+(a caller who builds a model has imported it already).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-import casadi as ca
 import numpy as np
 import torch
 from torch import Tensor
@@ -22,10 +25,15 @@ from torch.autograd.function import once_differentiable
 from .._checks import check_floating, check_tensor
 from .base import Array, MeasurementModel, ProcessModel, _constant_covariance
 
-Symbolic = ca.SX | ca.MX
+if TYPE_CHECKING:
+    import casadi as ca
+
+    Symbolic = ca.SX | ca.MX
 
 
 def _describe(value: object) -> str:
+    import casadi as ca
+
     if isinstance(value, (ca.SX, ca.MX, ca.DM)):
         return f"{type(value).__name__} of shape {list(value.shape)}"
     return type(value).__name__
@@ -33,6 +41,8 @@ def _describe(value: object) -> str:
 
 def _check_symbol(name: str, value: object) -> int:
     """Raise unless ``value`` is a non-empty casadi symbolic column; return its length."""
+    import casadi as ca
+
     if not isinstance(value, (ca.SX, ca.MX)):
         raise TypeError(
             f"{name}: expected a casadi SX or MX symbol such as SX.sym('x', D), got {_describe(value)}"
@@ -62,6 +72,8 @@ def _check_function_signature(fn: object, *, process: bool) -> None:
 
     A process model's output is the next state, so its size must be that of ``x``.
     """
+    import casadi as ca
+
     if not isinstance(fn, ca.Function):
         raise TypeError(f"fn: expected a casadi.Function, got {type(fn).__name__}")
     if fn.n_in() not in ((1, 2) if process else (1,)) or fn.n_out() != 1:
@@ -98,6 +110,8 @@ class _Evaluator:
     """
 
     def __init__(self, inputs: list[Symbolic], expression: Symbolic) -> None:
+        import casadi as ca
+
         try:
             self.value_fn = ca.Function("value", inputs, [expression])
         except RuntimeError as err:

@@ -1,16 +1,23 @@
-"""Linear-Gaussian models, directly from matrices or from a python-control state-space system."""
+"""Linear-Gaussian models, directly from matrices or from a python-control state-space system.
+
+python-control (which loads matplotlib) is imported only to convert a state-space system, not with
+``import filterkit``.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 import torch
 from torch import Tensor
 
 from .._checks import check_tensor
 from .base import Array, MeasurementModel, ProcessModel, _constant_covariance
+
+if TYPE_CHECKING:
+    import control
 
 
 def _as_tensor(name: str, value: Tensor | Array, dtype: torch.dtype | None) -> Tensor:
@@ -21,6 +28,8 @@ def _as_tensor(name: str, value: Tensor | Array, dtype: torch.dtype | None) -> T
 
 def discretize(system: control.StateSpace, dt: float | None, method: str) -> control.StateSpace:
     """Return a discrete-time system: continuous ones are discretised with ``control.c2d``."""
+    import control
+
     if not isinstance(system, control.StateSpace):
         raise TypeError(f"system: expected a control.StateSpace, got {type(system).__name__}")
     if system.isctime():

@@ -13,10 +13,17 @@ truth, at 30 Hz, in trials from one equilibrium posture to the next. See ``docs/
 
 Importing this package chooses MuJoCo's OpenGL backend (``MUJOCO_GL``) before mujoco is imported:
 see :mod:`filterkit.softrobot.rendering`. Import it before anything else imports mujoco.
+Without mujoco, importing it raises ``ModuleNotFoundError`` naming the extra to install
+(``pip install 'filterkit[softrobot]'``).
 """
 
+from .._optional import check_installed as _check_installed
 from .rendering import select_gl_backend as _select_gl_backend
 
+# Checked without importing mujoco, which must wait for the backend choice below.
+_check_installed(
+    "mujoco", extra="softrobot", purpose="filterkit.softrobot (the simulated soft robot)"
+)
 _select_gl_backend()  # must run before the imports below bring in mujoco
 
 from .generate import (  # noqa: E402

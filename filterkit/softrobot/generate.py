@@ -332,8 +332,8 @@ def default_dataset(
 # ----------------------------------------------------------------------------- command line
 
 
-def build_parser(prog: str = "python -m filterkit generate softrobot") -> argparse.ArgumentParser:
-    """The argument parser of ``python -m filterkit generate softrobot``."""
+def build_parser(prog: str = "filterkit generate softrobot") -> argparse.ArgumentParser:
+    """The argument parser of ``filterkit generate softrobot``."""
     parser = argparse.ArgumentParser(
         prog=prog,
         description="Simulate the five-segment soft arm (40 pressures, 5 IMUs, front camera) and write a filterkit dataset.",
@@ -373,7 +373,7 @@ def build_parser(prog: str = "python -m filterkit generate softrobot") -> argpar
 
 
 def main_generate(argv: Sequence[str] | None = None) -> int:
-    """``python -m filterkit generate softrobot --trials N --size 64 --seed S --out PATH``; exit status."""
+    """``filterkit generate softrobot --trials N --size 64 --seed S --out PATH``; exit status."""
     args = build_parser().parse_args(argv)
     start = time.perf_counter()
     try:

@@ -4,9 +4,7 @@ from __future__ import annotations
 
 from functools import partial
 
-import control
 import numpy as np
-import scipy.linalg
 import torch
 from torch import Tensor
 
@@ -43,6 +41,8 @@ def _random_transition(rng: np.random.Generator, dim: int, spectral_radius: floa
         blocks.append(radii[i] * np.array([[c, -s], [s, c]]))
     if dim % 2:
         blocks.append(np.array([[radii[-1] * rng.choice([-1.0, 1.0])]]))
+    import scipy.linalg  # imported on use: scipy is not loaded by `import filterkit`
+
     u = _random_orthogonal(rng, dim)
     return u @ scipy.linalg.block_diag(*blocks) @ u.T
 
@@ -105,6 +105,8 @@ def linear_gaussian(
         if action_dim
         else None
     )
+    import scipy.linalg
+
     P = scipy.linalg.solve_discrete_lyapunov(A, Q)
 
     def tensor(value: np.ndarray) -> Tensor:
@@ -170,6 +172,8 @@ def constant_velocity(
     # d/dt [p, v] = [v, 0] (+ white acceleration noise), y = p. The single all-zero input column is
     # there because python-control 0.10 rejects a zero-input system with one output; from_control
     # drops an all-zero B, so the task has no action.
+    import control  # imported on use: python-control loads matplotlib
+
     continuous = control.ss(
         np.block([[zero, eye], [zero, zero]]),
         np.zeros((2 * dims, 1)),
