@@ -4,6 +4,7 @@ A filter is a process model and an update rule acting on a belief; swapping the 
 argument of :class:`Filter`. See ``docs/concepts.md``.
 """
 
+from ._checks import FilterNumericalError
 from .beliefs import Ensemble, Gaussian, Particles, WindowedEnsemble
 from .classical import (
     FilterpyEnsembleKalmanFilter,
@@ -53,6 +54,7 @@ __version__ = "0.1.0"
 __all__ = [
     "Filter",
     "FilterResult",
+    "FilterNumericalError",
     "smooth",
     "SmootherResult",
     "fit_linear_gaussian_em",

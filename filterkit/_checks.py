@@ -142,3 +142,107 @@ def check_choice(name: str, value: object, choices: Sequence[str]) -> str:
     if value not in choices:
         raise ValueError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
     return value  # type: ignore[return-value]
+
+
+class FilterNumericalError(ValueError):
+    """A filter produced NaN or inf (or lost a positive-definite covariance) during a run.
+
+    ``filter`` names the filter, ``step`` and ``sequence`` are the first (time, batch) index where
+    it happened (None where unknown), ``modality`` the sensor whose update produced it (None for
+    the prediction or the posterior as a whole), ``quantity`` what was non-finite.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        filter: str,
+        step: int | None,
+        sequence: int | None,
+        modality: str | None,
+        quantity: str,
+    ) -> None:
+        super().__init__(message)
+        self.filter, self.step, self.sequence = filter, step, sequence
+        self.modality, self.quantity = modality, quantity
+
+
+def _first_bad(value: Tensor, mask: Tensor | None) -> tuple[int, int] | None:
+    """The first (step, sequence) where ``value`` [B, T, ...] is not finite and ``mask`` [B, T] is true."""
+    bad = ~torch.isfinite(value.reshape(value.shape[0], value.shape[1], -1)).all(dim=-1)
+    if mask is not None:
+        bad = bad & mask
+    if not bool(bad.any()):
+        return None
+    # Earliest step first, then lowest sequence index.
+    step, sequence = (int(i) for i in bad.mT.nonzero()[0])
+    return step, sequence
+
+
+def check_run_finite(
+    filter: str,
+    *,
+    means: Tensor,
+    covariances: Tensor | None,
+    diagnostics: dict[str, Tensor],
+    masks: dict[str, Tensor],
+    log_likelihood: Tensor | None = None,
+) -> None:
+    """Raise :class:`FilterNumericalError` at the first non-finite value of a filtered run.
+
+    ``means`` [B, T, D], ``covariances`` [B, T, D, D], ``diagnostics`` {name: [B, T, ...]} (keys
+    ``<quantity>/<modality>`` are checked only where ``masks[modality]`` [B, T] is true: a masked
+    step's value is discarded) and ``log_likelihood`` [B]. The check costs one reduction per tensor
+    and one host synchronisation for the whole run; only a failing run pays for locating the
+    first bad entry. Per step the modalities' values come before the posterior, so the message
+    names the sensor whose update went wrong first.
+    """
+    # covariances is None for a run that kept none (a latent filter that decodes its members).
+    moments = [means] if covariances is None else [means, covariances]
+    tensors = [*moments, *(v for v in diagnostics.values() if v.is_floating_point())]
+    if log_likelihood is not None:
+        tensors.append(log_likelihood)
+    if bool(torch.stack([torch.isfinite(t).all() for t in tensors]).all()):
+        return
+    found: list[tuple[int, int, int, str, str | None, Tensor]] = []
+    for key, value in diagnostics.items():
+        if not value.is_floating_point():
+            continue
+        quantity, _, modality = key.partition("/")
+        where = _first_bad(value, masks.get(modality) if modality else None)
+        if where is not None:
+            # Modality values first (rank 0), then per-step values without a modality (rank 1).
+            found.append(
+                (where[0], 0 if modality else 1, where[1], quantity, modality or None, value)
+            )
+    for quantity, value in zip(("posterior mean", "posterior covariance"), moments):
+        where = _first_bad(value, None)
+        if where is not None:
+            found.append((where[0], 2, where[1], quantity, None, value))
+    if not found:
+        if log_likelihood is None or bool(torch.isfinite(log_likelihood).all()):
+            return  # only masked-out (discarded) values were non-finite
+        sequence = int((~torch.isfinite(log_likelihood)).nonzero()[0, 0])
+        raise FilterNumericalError(
+            f"{filter}: non-finite log-likelihood {log_likelihood[sequence].item()} for sequence "
+            f"{sequence}",
+            filter=filter,
+            step=None,
+            sequence=sequence,
+            modality=None,
+            quantity="log_likelihood",
+        )
+    step, _, sequence, quantity, modality, value = min(found, key=lambda f: f[:3])
+    entry = value[sequence, step]
+    shown = entry[~torch.isfinite(entry)].flatten()[0].item() if entry.dim() else entry.item()
+    source = f"in the update of modality {modality!r}" if modality else "after the update"
+    raise FilterNumericalError(
+        f"{filter}: non-finite {quantity} ({shown}) at step {step}, sequence {sequence}, {source}; "
+        "a measurement or process model that returns NaN or inf for some states, or a covariance "
+        "that lost positive definiteness, are the usual causes",
+        filter=filter,
+        step=step,
+        sequence=sequence,
+        modality=modality,
+        quantity=quantity,
+    )

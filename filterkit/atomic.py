@@ -26,7 +26,12 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
             os.fsync(handle.fileno())
         os.replace(temporary, path)
     finally:
-        temporary.unlink(missing_ok=True)
+        # The clean-up must not mask the error that brought us here (on a read-only file system
+        # the unlink fails too, and its error would replace the real one).
+        try:
+            temporary.unlink(missing_ok=True)
+        except OSError:
+            pass
 
 
 def write_json_atomic(path: str | os.PathLike[str], payload: object) -> None:

@@ -1,8 +1,9 @@
-"""Command line: ``python -m filterkit demo | compare | train | generate``."""
+"""Command line: ``filterkit demo | compare | train | generate`` (or ``python -m filterkit ...``)."""
 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 import tempfile
@@ -28,6 +29,16 @@ from .tasks import TASKS, get_task
 
 DEMO_FILTERS = ("ekf", "ukf", "enkf", "pf", "filterpy-ekf", "filterpy-ukf")
 ALL_FILTERS = ALL_FILTER_NAMES
+
+# The help text is plain text (argparse prints it as written): no reStructuredText markup.
+DESCRIPTION = "Classical and learned Bayesian filters as interchangeable parts."
+EPILOG = """\
+examples:
+  filterkit demo
+  filterkit compare --task pendulum --filters ekf,ukf,pf
+  filterkit generate softrobot --help
+
+Run 'filterkit COMMAND --help' for the options of a command."""
 
 
 def _names(text: str, valid: Sequence[str]) -> list[str]:
@@ -89,9 +100,17 @@ def _protocol(args: argparse.Namespace) -> ProtocolConfig:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``python -m filterkit`` (subcommands demo, compare, train, generate)."""
-    parser = argparse.ArgumentParser(prog="python -m filterkit", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    """The argument parser of ``filterkit`` (subcommands demo, compare, train, generate).
+
+    Its name is ``filterkit`` however it is started (console script or ``python -m filterkit``).
+    """
+    parser = argparse.ArgumentParser(
+        prog="filterkit",
+        description=DESCRIPTION,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     demo = sub.add_parser(
         "demo", help="compare filters on the nonlinear pendulum; print a table, write a plot"
     )
@@ -143,7 +162,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_training_options(train)
 
-    gen = sub.add_parser("generate", help="generate a simulated dataset (softrobot)")
+    gen = sub.add_parser(
+        "generate",
+        help="generate a simulated dataset (softrobot; needs pip install 'filterkit[softrobot]')",
+    )
     gen.add_argument("dataset", choices=["softrobot"])
     gen.add_argument(
         "rest",
@@ -154,6 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _run_compare(args: argparse.Namespace) -> int:
+    check_output_path("--json", args.json)
+    check_output_path("--plot", args.plot)
     if getattr(args, "data", None):
         table = compare_dataset(
             args.data,
@@ -258,7 +282,7 @@ def _run_broad(argv: Sequence[str]) -> int:
     from .broad.benchmark import markdown_tables, run_broad_benchmark, summarize
 
     parser = argparse.ArgumentParser(
-        prog="python -m filterkit compare --task broad",
+        prog="filterkit compare --task broad",
         description="Orientation filters on the BROAD IMU data.",
     )
     parser.add_argument("--task", choices=["broad"], required=True)
@@ -286,6 +310,7 @@ def _run_broad(argv: Sequence[str]) -> int:
         "--json", metavar="PATH", help="also write the rows and group summaries as JSON"
     )
     args = parser.parse_args(argv[1:])
+    check_output_path("--json", args.json)
     if not Path(args.data).expanduser().is_dir():
         raise ValueError(
             f"--data: expected the BROAD data folder, got {args.data!r}, which is not a directory"
@@ -314,8 +339,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if _is_broad(argv):
         try:
             return _run_broad(argv)
-        except (ValueError, FileNotFoundError, NotADirectoryError) as error:
-            print(f"error: {error}", file=sys.stderr)
+        except (ValueError, OSError) as error:
+            print(f"error: {_one_line(error)}", file=sys.stderr)
             return 2
     args = build_parser().parse_args(argv)
     try:
@@ -326,6 +351,38 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "train":
             return _run_train(args)
         return _run_compare(args)
-    except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
+    except (ValueError, OSError) as error:
+        # Expected failures (bad input, unreadable data, unwritable output, a full disk) end in
+        # one line naming the path and the cause; an OSError's str() carries both.
+        print(f"error: {_one_line(error)}", file=sys.stderr)
         return 2
+
+
+def _one_line(error: Exception) -> str:
+    """The error's message on one line (an HDF5 or OS message may span several)."""
+    return " ".join(str(error).split())
+
+
+def check_output_path(option: str, path: str | None) -> None:
+    """Raise ValueError unless the file ``path`` (given as ``option``) can be written.
+
+    Checked before the long work starts: a run that ends in an unwritable output wastes it. The
+    nearest existing folder above ``path`` must be a writable directory (missing folders below
+    it are created at write time), and ``path`` itself must not be a directory.
+    """
+    if path is None:
+        return
+    target = Path(path).expanduser()
+    if target.is_dir():
+        raise ValueError(f"{option}: cannot write {str(target)!r}: it is a directory")
+    folder = target.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise ValueError(
+            f"{option}: cannot write {str(target)!r}: {str(folder)!r} is not a directory"
+        )
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ValueError(f"{option}: cannot write {str(target)!r}: {str(folder)!r} is not writable")
+    if target.exists() and not os.access(target, os.W_OK):
+        raise ValueError(f"{option}: cannot write {str(target)!r}: the file is not writable")

@@ -9,7 +9,7 @@ import torch
 
 from .amdf import LATENT_FILTERS, AlphaMDFConfig
 from .differentiable import LEARNED_FILTERS, LearnedSetup
-from .metrics import chi2_bounds, mae, nees, rmse
+from .metrics import chi2_bounds, mae, nees_summary, rmse
 from .protocol import (
     ProtocolConfig,
     evaluation_view,
@@ -32,7 +32,10 @@ ALL_FILTER_NAMES = (*FILTERS, *LEARNED_FILTERS, *LATENT_FILTERS)
 class ComparisonRow:
     """One filter's scores: errors in the state's units, mean NEES against its 95% bounds.
 
-    With several folds every score is the mean over folds and ``*_se`` its standard error.
+    ``nees_median`` is the median NEES over all steps and ``nees_collapsed`` the number of steps
+    whose belief collapsed (see :func:`~filterkit.metrics.nees_summary`): one degenerate step can
+    dominate the mean, not the median. With several folds every score is the mean over folds
+    (the collapsed steps are summed) and ``*_se`` its standard error.
     """
 
     filter: str
@@ -47,6 +50,9 @@ class ComparisonRow:
     mae_se: float | None = None
     nees_se: float | None = None
     step_ms_se: float | None = None
+    nees_median: float | None = None
+    nees_collapsed: int = 0
+    nees_median_se: float | None = None
 
 
 @dataclass
@@ -77,27 +83,36 @@ class Comparison:
         }
 
     def to_markdown(self) -> str:
-        """A markdown table; NEES is marked when outside its 95% consistency interval."""
+        """A markdown table; NEES is marked when its mean is outside its 95% consistency interval.
+
+        The NEES column shows the mean and the median over all steps; ``collapsed`` counts the
+        steps whose belief collapsed.
+        """
         folds = f", mean ± s.e. over {self.folds} folds" if self.folds > 1 else ""
         lines = [
             f"Task `{self.task}`: {self.batch_size} test sequences x {self.steps} steps, seed {self.seed}{folds}",
             "",
-            "| filter | RMSE | MAE | NEES (95% bounds) | log-lik / step | ms / step |",
-            "|---|---:|---:|---:|---:|---:|",
+            "| filter | RMSE | MAE | NEES mean (95% bounds) | NEES median | collapsed "
+            "| log-lik / step | ms / step |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for r in self.results:
             flag = "" if r.nees_low <= r.nees <= r.nees_high else " (!)"
             ll = "-" if r.log_likelihood is None else f"{r.log_likelihood:.3f}"
+            median = "-" if r.nees_median is None else _pm(r.nees_median, r.nees_median_se, 2)
             lines.append(
                 f"| {r.filter} | {_pm(r.rmse, r.rmse_se, 4)} | {_pm(r.mae, r.mae_se, 4)} "
                 f"| {_pm(r.nees, r.nees_se, 2)} [{r.nees_low:.2f}, {r.nees_high:.2f}]{flag} "
-                f"| {ll} | {_pm(r.step_ms, r.step_ms_se, 3)} |"
+                f"| {median} | {r.nees_collapsed} | {ll} | {_pm(r.step_ms, r.step_ms_se, 3)} |"
             )
         return "\n".join(lines)
 
 
 def _pm(value: float, error: float | None, digits: int) -> str:
-    return f"{value:.{digits}f}" if error is None else f"{value:.{digits}f} ± {error:.{digits}f}"
+    # An infinite mean over folds has no meaningful standard error (inf - inf is NaN).
+    if error is None or not math.isfinite(value):
+        return f"{value:.{digits}f}"
+    return f"{value:.{digits}f} ± {error:.{digits}f}"
 
 
 def run_filter(name: str, task: Task, data: Sequences, options: FilterOptions) -> FilterResult:
@@ -121,16 +136,12 @@ def score(name: str, result: FilterResult, data: Sequences) -> ComparisonRow:
     """Score one filter's ``result`` against the true states of ``data``.
 
     RMSE and MAE are in the state's units over all sequences, steps and components; NEES is the
-    mean over B*T steps against its 95% chi-square bounds (``inf`` when a covariance is singular);
+    mean over B*T steps against its 95% chi-square bounds (``inf`` when a covariance is singular),
+    with its median and the count of collapsed steps (:func:`~filterkit.metrics.nees_summary`);
     the log-likelihood is per step (None if not finite); ``step_ms`` is the result's time per step.
     """
     low, high = chi2_bounds(data.states.shape[-1], data.batch_size * data.steps)
-    try:
-        mean_nees = float(nees(data.states, result.means, result.covariances).mean())
-    except ValueError:
-        # A collapsed (singular) posterior covariance, e.g. a degenerate particle set: the
-        # filter claims certainty it does not have, which is infinitely inconsistent.
-        mean_nees = math.inf
+    consistency = nees_summary(data.states, result.means, result.covariances)
     ll = None
     if result.log_likelihood is not None:
         ll = float(result.log_likelihood.mean()) / data.steps
@@ -138,9 +149,11 @@ def score(name: str, result: FilterResult, data: Sequences) -> ComparisonRow:
         filter=name,
         rmse=float(rmse(result.means, data.states)),
         mae=float(mae(result.means, data.states)),
-        nees=mean_nees,
+        nees=consistency["mean"],
         nees_low=float(low),
         nees_high=float(high),
+        nees_median=consistency["median"],
+        nees_collapsed=consistency["collapsed"],
         log_likelihood=ll if ll is None or math.isfinite(ll) else None,
         step_ms=1e3 * result.step_time_s,
     )
@@ -157,6 +170,8 @@ def aggregate(rows: list[ComparisonRow]) -> ComparisonRow:
     (r_mean, r_se), (m_mean, m_se), (n_mean, n_se), (t_mean, t_se) = map(
         stat, ("rmse", "mae", "nees", "step_ms")
     )
+    medians = [r.nees_median for r in rows]
+    median, median_se = (None, None) if None in medians else mean_and_standard_error(medians)
     lls = [r.log_likelihood for r in rows]
     return ComparisonRow(
         filter=rows[0].filter,
@@ -171,6 +186,9 @@ def aggregate(rows: list[ComparisonRow]) -> ComparisonRow:
         mae_se=m_se,
         nees_se=n_se,
         step_ms_se=t_se,
+        nees_median=median,
+        nees_collapsed=sum(r.nees_collapsed for r in rows),
+        nees_median_se=median_se,
     )
 
 

@@ -18,7 +18,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_finite, check_tensor
+from ._checks import FilterNumericalError, check_finite, check_run_finite, check_tensor
 from .beliefs import Belief, Ensemble, Gaussian, Particles
 from .models.base import MeasurementModel, ProcessModel
 from .prediction import PredictionRule
@@ -357,7 +357,9 @@ class Filter(nn.Module):
         full_masks = self.validate_inputs(observations, actions, masks, reference)
         self._check_model_tensors(reference)
         if not noises and can_share_covariance(self, belief, full_masks):
-            return shared_covariance_filter(self, belief, observations, actions, full_masks)
+            result = shared_covariance_filter(self, belief, observations, actions, full_masks)
+            self._check_finite(result)
+            return result
         return self._run_sequence(
             belief,
             observations,
@@ -388,14 +390,19 @@ class Filter(nn.Module):
         step = self._stepper()
         start = time.perf_counter()
         for t in range(steps):
-            _, out = step(
-                belief,
-                observations={k: v[:, t] for k, v in observations.items()},
-                masks={k: v[:, t] for k, v in masks.items()},
-                action=None if actions is None else actions[:, t],
-                generator=generator,
-                noises={k: v[:, t] for k, v in noises.items()},
-            )
+            try:
+                _, out = step(
+                    belief,
+                    observations={k: v[:, t] for k, v in observations.items()},
+                    masks={k: v[:, t] for k, v in masks.items()},
+                    action=None if actions is None else actions[:, t],
+                    generator=generator,
+                    noises={k: v[:, t] for k, v in noises.items()},
+                )
+            except torch.linalg.LinAlgError as error:
+                # A factorisation failed on a covariance that went NaN or indefinite earlier:
+                # name where it first went wrong instead of the bare LAPACK message.
+                self._raise_failed_step(error, t, belief, means, covs, diagnostics, masks)
             belief = out.belief
             means.append(belief.mean)
             if keep_covariances:
@@ -411,7 +418,7 @@ class Filter(nn.Module):
                 diagnostics.setdefault(key, []).append(value)
         elapsed = time.perf_counter() - start
         stacked = torch.stack(samples, dim=1) if samples else None
-        return FilterResult(
+        result = FilterResult(
             means=torch.stack(means, dim=1),
             covariances=torch.stack(covs, dim=1) if covs else None,
             step_time_s=elapsed / max(steps, 1),
@@ -422,6 +429,61 @@ class Filter(nn.Module):
             diagnostics={k: torch.stack(v, dim=1) for k, v in diagnostics.items()},
             masks=masks,
         )
+        self._check_finite(result)
+        return result
+
+    @property
+    def _name(self) -> str:
+        return f"Filter(update={type(self.update).__name__})"
+
+    def _check_finite(self, result: FilterResult) -> None:
+        """Raise :class:`~filterkit._checks.FilterNumericalError` at the run's first non-finite value."""
+        check_run_finite(
+            self._name,
+            means=result.means,
+            covariances=result.covariances,
+            diagnostics=result.diagnostics,
+            masks=result.masks,
+            log_likelihood=result.log_likelihood,
+        )
+
+    def _raise_failed_step(
+        self,
+        error: Exception,
+        t: int,
+        belief: Belief,
+        means: list[Tensor],
+        covs: list[Tensor],
+        diagnostics: dict[str, list[Tensor]],
+        masks: dict[str, Tensor],
+    ) -> None:
+        """Turn a factorisation error at step ``t`` into a :class:`FilterNumericalError`."""
+        if means:
+            done = {k: v[:, :t] for k, v in masks.items()}
+            stacked = {k: torch.stack(v, dim=1) for k, v in diagnostics.items()}
+            try:
+                check_run_finite(
+                    self._name,
+                    means=torch.stack(means, dim=1),
+                    covariances=torch.stack(covs, dim=1),
+                    diagnostics=stacked,
+                    masks=done,
+                )
+            except FilterNumericalError as located:
+                raise located from error
+        _, info = torch.linalg.cholesky_ex(belief.covariance)
+        failed = (info != 0).nonzero()
+        sequence = int(failed[0, 0]) if len(failed) else None
+        raise FilterNumericalError(
+            f"{self._name}: a covariance lost positive definiteness at step {t}"
+            + ("" if sequence is None else f", sequence {sequence}")
+            + f" (the belief entering the step); {error}",
+            filter=self._name,
+            step=t,
+            sequence=sequence,
+            modality=None,
+            quantity="covariance",
+        ) from error
 
 
 def floating_dtype_device(module: nn.Module) -> tuple[torch.dtype, torch.device]:

@@ -10,11 +10,11 @@ import math
 from collections.abc import Sequence
 
 import torch
-from scipy.stats import chi2
 from torch import Tensor
 
 from ._checks import (
     check_covariance,
+    check_finite,
     check_floating,
     check_positive_int,
     check_same_dtype_device,
@@ -155,6 +155,8 @@ def chi2_bounds(dof: int, count: int, *, confidence: float = 0.95) -> tuple[floa
     check_positive_int("dof", dof)
     check_positive_int("count", count)
     tail = 0.5 * (1.0 - _check_confidence(confidence))
+    from scipy.stats import chi2  # imported on use: scipy.stats takes about a second to load
+
     low, high = chi2.ppf([tail, 1.0 - tail], dof * count) / count
     return float(low), float(high)
 
@@ -177,3 +179,67 @@ def consistency(
     count = values.shape[0] if per_step else values.numel()
     low, high = chi2_bounds(dof, count, confidence=confidence)
     return {"mean": mean, "low": low, "high": high, "consistent": (mean >= low) & (mean <= high)}
+
+
+COLLAPSE_PROBABILITY = 1e-6
+"""Tail probability beyond which one step's NEES counts as a collapsed belief (see :func:`nees_summary`)."""
+
+
+def nees_or_inf(truth: Tensor, mean: Tensor, covariance: Tensor) -> Tensor:
+    """NEES [B, T] as :func:`nees`, with ``inf`` at the steps whose covariance is not positive definite.
+
+    ``truth``, ``mean`` [B, T, D]; ``covariance`` [B, T, D, D] (finite, any definiteness). A
+    singular covariance claims a certainty the filter does not have: infinitely inconsistent at
+    that step, without hiding the others behind an error.
+    """
+    _check_trajectories(mean=mean, truth=truth)
+    check_tensor("covariance", covariance, tuple(mean.shape) + (mean.shape[-1],))
+    check_same_dtype_device("covariance", covariance, mean, "mean")
+    check_finite("covariance", covariance)
+    factor, info = torch.linalg.cholesky_ex(covariance)
+    singular = info != 0
+    # A failed row's factor is partial; the identity keeps its solve finite, the value is replaced.
+    eye = torch.eye(mean.shape[-1], dtype=mean.dtype, device=mean.device)
+    factor = torch.where(singular[..., None, None], eye, factor)
+    whitened = torch.linalg.solve_triangular(
+        factor, (truth - mean).unsqueeze(-1), upper=False
+    ).squeeze(-1)
+    values = whitened.square().sum(dim=-1)
+    return values.masked_fill(singular, math.inf)
+
+
+def nees_summary(
+    truth: Tensor,
+    mean: Tensor,
+    covariance: Tensor,
+    *,
+    collapse_probability: float = COLLAPSE_PROBABILITY,
+) -> dict[str, float | int]:
+    """Mean and median NEES over all B*T steps and the number of collapsed steps.
+
+    A step is collapsed where its covariance is not positive definite or its NEES exceeds the
+    chi-square (D degrees of freedom) quantile ``1 - collapse_probability`` (27.6 for D = 2 at the
+    default 1e-6): a value a consistent filter shows about once in a million steps. The median (the
+    lower middle value for an even count) is robust to such steps; the mean is not, which is why
+    both are reported. Returns ``mean``,
+    ``median``, ``collapsed`` (int), ``steps`` (B*T) and ``threshold``.
+    """
+    if (
+        isinstance(collapse_probability, bool)
+        or not isinstance(collapse_probability, (int, float))
+        or not 0.0 < collapse_probability < 1.0
+    ):
+        raise ValueError(
+            f"collapse_probability: expected a probability in (0, 1), got {collapse_probability!r}"
+        )
+    from scipy.stats import chi2  # imported on use: scipy.stats takes about a second to load
+
+    values = nees_or_inf(truth, mean, covariance)
+    threshold = float(chi2.isf(collapse_probability, truth.shape[-1]))
+    return {
+        "mean": float(values.mean()),
+        "median": float(values.flatten().median()),
+        "collapsed": int((values > threshold).sum()),
+        "steps": values.numel(),
+        "threshold": threshold,
+    }

@@ -5,8 +5,8 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import h5py
 import numpy as np
 
 from .dataset import Dataset
@@ -22,6 +22,9 @@ from .format import (
 )
 from .validation import RecordSpec, check_metadata, check_record
 
+if TYPE_CHECKING:
+    import h5py
+
 _SEQUENCE_KEYS = ("state", "action", "obs", "mask")
 
 
@@ -33,9 +36,22 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
     ``state``, NaN or inf in states or actions, a mask that is not ``bool [T]``, and the other rules
     listed in :mod:`filterkit.data.format`.
     """
+    import h5py  # imported on use, not with `import filterkit`
+
     path = Path(path)
     where = f"{path}: "
-    with h5py.File(path, "r") as file:
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path}: expected a filterkit dataset file, got "
+            + ("a directory" if path.is_dir() else "no such file")
+        )
+    try:
+        handle = h5py.File(path, "r")
+    except OSError as error:
+        raise ValueError(
+            f"{where}not a readable HDF5 file (truncated, corrupted or another format): {error}"
+        ) from error
+    with handle as file:
         metadata = _read_metadata(file, where)
         spec = RecordSpec.from_metadata(metadata)
         sequences = _group(file, SEQUENCES_GROUP, where)
@@ -49,6 +65,8 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
 
 
 def _group(parent: h5py.Group, key: str, where: str) -> h5py.Group:
+    import h5py
+
     node = parent.get(key)
     if node is None:
         raise ValueError(f"{where}missing key {key!r}")
@@ -58,10 +76,20 @@ def _group(parent: h5py.Group, key: str, where: str) -> h5py.Group:
 
 
 def _array(parent: h5py.Group, key: str, where: str, prefix: str = "") -> np.ndarray:
+    import h5py
+
     node = parent[key]
     if not isinstance(node, h5py.Dataset):
         raise ValueError(f"{where}{prefix}{key}: expected an array, got a group")
-    array = node[()]
+    try:
+        array = node[()]
+    except OSError as error:
+        # HDF5 verifies the Fletcher-32 checksum written with every array on read; a mismatch
+        # (a flipped bit) or a truncated file surfaces here as a failed read.
+        raise ValueError(
+            f"{where}{prefix}{key}: cannot read the array, the file is corrupted or truncated "
+            f"(checksum mismatch or missing data): {error}"
+        ) from error
     if not isinstance(array, np.ndarray):
         raise ValueError(f"{where}{prefix}{key}: expected an array, got a scalar {array!r}")
     # torch.from_numpy needs native byte order; a file written on another machine may differ.

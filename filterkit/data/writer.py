@@ -6,8 +6,8 @@ import itertools
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import h5py
 import numpy as np
 
 from ..atomic import atomic_path
@@ -25,6 +25,9 @@ from .format import (
 )
 from .layout import sequences_to_records
 from .validation import RecordSpec, check_metadata, check_modality_name, check_record
+
+if TYPE_CHECKING:
+    import h5py
 
 
 def save_dataset(
@@ -67,6 +70,8 @@ def save_dataset(
         modalities=_modalities(_as_record(first, 0), modality_info),
     )
     spec = RecordSpec.from_metadata(metadata)
+    import h5py  # imported on use, not with `import filterkit`
+
     with atomic_path(path) as temporary:
         with h5py.File(temporary, "x") as file:
             _write_metadata(file, metadata)
@@ -114,6 +119,8 @@ def _modalities(
 
 
 def _string_array(values: Sequence[str]) -> np.ndarray:
+    import h5py
+
     return np.array(list(values), dtype=h5py.string_dtype())
 
 
@@ -136,13 +143,24 @@ def _write_metadata(file: h5py.File, metadata: DatasetMetadata) -> None:
 
 
 def _write_record(group: h5py.Group, record: SequenceRecord) -> None:
-    group.create_dataset("state", data=record.state)
+    _write_array(group, "state", record.state)
     if record.action is not None:
-        group.create_dataset("action", data=record.action)
+        _write_array(group, "action", record.action)
     obs = group.create_group("obs")
     for name, value in record.obs.items():
-        obs.create_dataset(name, data=value)
+        _write_array(obs, name, value)
     if record.mask:
         masks = group.create_group("mask")
         for name, value in record.mask.items():
-            masks.create_dataset(name, data=value)
+            _write_array(masks, name, value)
+
+
+def _write_array(group: h5py.Group, key: str, value: np.ndarray) -> None:
+    """One array with a Fletcher-32 checksum per chunk, so that a corrupted file fails on read.
+
+    HDF5 filters need a chunked layout, which an empty array cannot have: those are stored plain.
+    """
+    if value.size == 0:
+        group.create_dataset(key, data=value)
+    else:
+        group.create_dataset(key, data=value, fletcher32=True)

@@ -13,7 +13,12 @@ from ..models.base import MeasurementModel
 from ..prediction import SamplePrediction
 from ..rowwise import apply_rowwise
 from .base import UpdateOutput, UpdateRule, gaussian_log_density, measurement_noise
-from .resampling import RESAMPLING_METHODS, resample, soft_resample
+from .regularization import optimal_bandwidth, regularize, unique_ancestors
+from .resampling import (
+    RESAMPLING_METHODS,
+    resample_with_ancestors,
+    soft_resample_with_ancestors,
+)
 
 
 class ParticleUpdate(UpdateRule):
@@ -28,6 +33,14 @@ class ParticleUpdate(UpdateRule):
     ``soft_alpha * w + (1 - soft_alpha) / P``, importance weights kept, so gradients reach the
     weights). ``ess_threshold=1`` resamples every step, 0 never. The step's log-likelihood is the
     log of the weighted mean likelihood (the particle filter's marginal estimate).
+
+    ``regularize`` (the regularised particle filter, see :mod:`filterkit.updates.regularization`)
+    jitters every resampled particle with a Gaussian kernel shaped by the weighted covariance
+    before resampling, so that a degenerate step (a few ancestors left) does not leave a cloud of
+    coincident copies with a singular covariance. It defaults to on for the hard resampling
+    methods and off for 'soft', whose importance weights already keep the set's spread.
+    ``bandwidth`` is the kernel's ``h``; None uses the optimal rule
+    ``(4 / (D + 2))^(1 / (D + 4)) * P^(-1 / (D + 4))``.
     """
 
     belief_type = Particles
@@ -40,6 +53,8 @@ class ParticleUpdate(UpdateRule):
         ess_threshold: float = 0.5,
         soft_alpha: float = 0.05,
         likelihoods: Mapping[str, nn.Module] | None = None,
+        regularize: bool | None = None,
+        bandwidth: float | None = None,
     ) -> None:
         super().__init__()
         self.num_particles = check_positive_int("num_particles", num_particles)
@@ -51,6 +66,16 @@ class ParticleUpdate(UpdateRule):
         self.ess_threshold = float(ess_threshold)
         self.soft_alpha = float(soft_alpha)
         self.likelihoods = nn.ModuleDict(dict(likelihoods or {}))
+        if regularize is not None and not isinstance(regularize, bool):
+            raise ValueError(f"regularize: expected True, False or None, got {regularize!r}")
+        self.regularize = self.resampling != "soft" if regularize is None else regularize
+        if bandwidth is not None and (
+            isinstance(bandwidth, bool)
+            or not isinstance(bandwidth, (int, float))
+            or not 0.0 <= bandwidth < float("inf")
+        ):
+            raise ValueError(f"bandwidth: expected a finite number >= 0 or None, got {bandwidth!r}")
+        self.bandwidth = None if bandwidth is None else float(bandwidth)
 
     def default_prediction(self) -> SamplePrediction:
         """Particles are propagated one by one: :class:`~filterkit.SamplePrediction`."""
@@ -87,16 +112,43 @@ class ParticleUpdate(UpdateRule):
             )  # [B, P]
         joint = prior.log_weights + log_lik
         evidence = torch.logsumexp(joint, dim=1)
-        return UpdateOutput(Particles(prior.states, joint - evidence.unsqueeze(1)), evidence)
+        # Per modality, so that a non-finite likelihood can be traced to its sensor after the run.
+        return UpdateOutput(
+            Particles(prior.states, joint - evidence.unsqueeze(1)),
+            evidence,
+            {"log_likelihood": evidence},
+        )
 
     def finish(
         self, posterior: Particles, *, generator=None
     ) -> tuple[Particles, dict[str, Tensor]]:
-        """Resample where the effective sample size is below ``ess_threshold * P``; diagnostics ``ess`` [B], ``resampled`` [B] bool."""
+        """Resample where the effective sample size is below ``ess_threshold * P``, then regularise.
+
+        Diagnostics [B]: ``ess`` (before resampling), ``resampled`` (bool) and
+        ``unique_particles``, the number of distinct ancestors the resampling kept (``P`` where
+        it did not resample; counted before the regularising jitter, which makes every particle
+        distinct).
+        """
         ess = posterior.effective_sample_size
         needed = ess < self.ess_threshold * posterior.size
         if self.resampling == "soft":
-            resampled = soft_resample(posterior, self.soft_alpha, generator=generator)
+            resampled, ancestors = soft_resample_with_ancestors(
+                posterior, self.soft_alpha, generator=generator
+            )
         else:
-            resampled = resample(posterior, self.resampling, generator=generator)
-        return resampled.where(needed, posterior), {"ess": ess, "resampled": needed}
+            resampled, ancestors = resample_with_ancestors(
+                posterior, self.resampling, generator=generator
+            )
+        if self.regularize:
+            bandwidth = self.bandwidth
+            if bandwidth is None:
+                bandwidth = optimal_bandwidth(posterior.size, posterior.dim)
+            resampled = regularize(posterior, resampled, bandwidth=bandwidth, generator=generator)
+        unique = torch.where(
+            needed, unique_ancestors(ancestors), torch.full_like(ancestors[:, 0], posterior.size)
+        )
+        return resampled.where(needed, posterior), {
+            "ess": ess,
+            "resampled": needed,
+            "unique_particles": unique,
+        }

@@ -146,7 +146,11 @@ def _indices(
         )
     elif checked:
         uniforms = _check_uniforms(uniforms, shape, weights)
-    return _KERNELS[method](weights / weights.sum(dim=-1, keepdim=True), uniforms)
+    indices = _KERNELS[method](weights / weights.sum(dim=-1, keepdim=True), uniforms)
+    # NaN or inf weights (a non-finite likelihood inside a filter) would send positions past the
+    # end (index P) and fail in the gather with an index error; the clamp keeps the gather in
+    # bounds and the sequence call reports the non-finite weights by step, sequence and modality.
+    return indices if checked else indices.clamp_max(count - 1)
 
 
 def multinomial_indices(
@@ -215,9 +219,16 @@ def resample(
     Returns particles with the selected states [B, P, D] and uniform log-weights ``-log P``.
     """
     check_choice("method", method, tuple(RESAMPLING_METHODS))
+    return resample_with_ancestors(particles, method, generator=generator)[0]
+
+
+def resample_with_ancestors(
+    particles: Particles, method: str, *, generator: torch.Generator | None = None
+) -> tuple[Particles, Tensor]:
+    """:func:`resample`, also returning the ancestor indices [B, P] (``method`` is trusted)."""
     indices = _indices(method, particles.weights, generator, None, checked=False)
     log_weights = torch.full_like(particles.log_weights, -math.log(particles.size))
-    return Particles(_gather_states(particles.states, indices), log_weights)
+    return Particles(_gather_states(particles.states, indices), log_weights), indices
 
 
 def soft_resample(
@@ -238,6 +249,17 @@ def soft_resample(
     if isinstance(alpha, bool) or not isinstance(alpha, Real) or not 0.0 < alpha <= 1.0:
         raise ValueError(f"alpha: expected a number in (0, 1], got {alpha!r}")
     check_choice("method", method, tuple(RESAMPLING_METHODS))
+    return soft_resample_with_ancestors(particles, alpha, generator=generator, method=method)[0]
+
+
+def soft_resample_with_ancestors(
+    particles: Particles,
+    alpha: float,
+    *,
+    generator: torch.Generator | None = None,
+    method: str = "multinomial",
+) -> tuple[Particles, Tensor]:
+    """:func:`soft_resample`, also returning the ancestor indices [B, P] (arguments are trusted)."""
     log_w = particles.log_weights
     if alpha == 1.0:
         log_q = log_w  # log(1 - alpha) would be -inf; the mixture is the weights themselves
@@ -248,4 +270,4 @@ def soft_resample(
     indices = _indices(method, log_q.detach().exp(), generator, None, checked=False)
     log_ratio = (log_w - log_q).gather(1, indices)
     log_ratio = log_ratio - torch.logsumexp(log_ratio, dim=1, keepdim=True)
-    return Particles(_gather_states(particles.states, indices), log_ratio)
+    return Particles(_gather_states(particles.states, indices), log_ratio), indices
