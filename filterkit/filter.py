@@ -317,6 +317,7 @@ class Filter(nn.Module):
         masks: Mapping[str, Tensor] | None = None,
         generator: torch.Generator | None = None,
         keep_samples: bool = False,
+        keep_priors: bool = False,
         noises: Mapping[str, Tensor] | None = None,
         covariances: bool = True,
     ) -> FilterResult:
@@ -331,6 +332,8 @@ class Filter(nn.Module):
             masks: {modality: [B, T] bool}; false skips that modality's update at that step.
             generator: randomness for sampling filters (seed it for reproducible runs).
             keep_samples: also return ensemble members / particles at every step.
+            keep_priors: also return the predicted ensemble members of every step
+                (``result.prior_members``; what the ensemble RTS smoother needs).
             noises: {modality: [B, T, ...]} this run's measurement noise per step, replacing the
                 sensors' R (what learned encoders predict; their own outputs take precedence).
             covariances: stack the posterior covariance of every step (False leaves
@@ -368,6 +371,7 @@ class Filter(nn.Module):
             noises=noises,
             generator=generator,
             keep_samples=keep_samples,
+            keep_priors=keep_priors,
             keep_covariances=covariances,
         )
 
@@ -381,17 +385,18 @@ class Filter(nn.Module):
         noises: Mapping[str, Tensor],
         generator: torch.Generator | None,
         keep_samples: bool,
+        keep_priors: bool = False,
         keep_covariances: bool = True,
     ) -> FilterResult:
         steps = next(iter(observations.values())).shape[1]
-        means, covs, samples, log_weights = [], [], [], []
+        means, covs, samples, log_weights, priors = [], [], [], [], []
         diagnostics: dict[str, list[Tensor]] = {}
         log_lik = None
         step = self._stepper()
         start = time.perf_counter()
         for t in range(steps):
             try:
-                _, out = step(
+                prior, out = step(
                     belief,
                     observations={k: v[:, t] for k, v in observations.items()},
                     masks={k: v[:, t] for k, v in masks.items()},
@@ -404,6 +409,8 @@ class Filter(nn.Module):
                 # name where it first went wrong instead of the bare LAPACK message.
                 self._raise_failed_step(error, t, belief, means, covs, diagnostics, masks)
             belief = out.belief
+            if keep_priors and isinstance(prior, Ensemble):
+                priors.append(prior.members)
             means.append(belief.mean)
             if keep_covariances:
                 covs.append(belief.covariance)
@@ -424,6 +431,7 @@ class Filter(nn.Module):
             step_time_s=elapsed / max(steps, 1),
             log_likelihood=log_lik,
             members=stacked if isinstance(belief, Ensemble) else None,
+            prior_members=torch.stack(priors, dim=1) if priors else None,
             particles=stacked if isinstance(belief, Particles) else None,
             log_weights=torch.stack(log_weights, dim=1) if log_weights else None,
             diagnostics={k: torch.stack(v, dim=1) for k, v in diagnostics.items()},

@@ -15,7 +15,8 @@ class FilterResult:
       moments for ensembles, weighted moments for particles); ``covariances`` is None when the
       run was asked not to keep them (``Filter(...)(..., covariances=False)``).
     * ``members`` [B, T, E, D] (ensembles) or ``particles`` [B, T, P, D] with ``log_weights`` [B, T, P],
-      when the filter was asked to keep samples.
+      when the filter was asked to keep samples; ``prior_members`` [B, T, E, D], the predicted
+      members of every step, when it was asked to keep priors.
     * ``log_likelihood`` [B] -- sum over steps of log p(y_t | y_<t) (exact for the Kalman filter,
       the Gaussian approximation for EKF/UKF/EnKF, the marginal estimate for particle filters).
     * ``step_time_s`` -- wall-clock seconds per time step for the whole batch.
@@ -30,6 +31,7 @@ class FilterResult:
     members: Tensor | None = None
     particles: Tensor | None = None
     log_weights: Tensor | None = None
+    prior_members: Tensor | None = None
     diagnostics: dict[str, Tensor] = field(default_factory=dict)
     masks: dict[str, Tensor] = field(default_factory=dict)
 

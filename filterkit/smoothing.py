@@ -28,15 +28,19 @@ import torch
 from torch import Tensor
 
 from ._checks import check_tensor
-from .beliefs import Gaussian, symmetrize
+from .beliefs import Ensemble, Gaussian, symmetrize
 from .filter import Filter
 from .models.base import ProcessModel
-from .prediction import LinearizedPrediction, SamplePrediction, UnscentedPrediction
+from .prediction import (
+    LinearizedPrediction,
+    SamplePrediction,
+    UnscentedPrediction,
+)
 from .result import FilterResult
 from .rowwise import apply_rowwise, batched_noise
 from .sigma_points import MerweScaledSigmaPoints
 
-METHODS = ("auto", "extended", "unscented")
+METHODS = ("auto", "extended", "unscented", "ensemble")
 
 
 @dataclass
@@ -52,7 +56,8 @@ class SmootherResult:
       predictions of x_{t+1} from the filtered x_t that the recursion used.
     * ``initial``: the smoothed belief about x_{-1} (when the filter's initial belief was given),
       with ``initial_gain`` [B, D, D] and ``initial_cross_covariance`` [B, D, D] = Cov(x_0, x_{-1} | all).
-    * ``method``: ``"extended"`` or ``"unscented"``, the form that ran.
+    * ``method``: ``"extended"``, ``"unscented"`` or ``"ensemble"``, the form that ran.
+    * ``members`` [B, T, E, D]: the smoothed ensemble (the ensemble form only).
 
     Where the filter shared one covariance recursion over the batch, the covariance-like tensors
     are expanded views of one [1, ...] recursion (read them, do not write into them).
@@ -68,6 +73,7 @@ class SmootherResult:
     initial: Gaussian | None = None
     initial_gain: Tensor | None = None
     initial_cross_covariance: Tensor | None = None
+    members: Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -94,9 +100,11 @@ def _resolve(
                 sigma_points = sigma_points or prediction.sigma_points
             elif isinstance(prediction, LinearizedPrediction):
                 method = "extended"
+            elif isinstance(prediction, SamplePrediction) and model.update.belief_type is Ensemble:
+                method = "ensemble"
             elif isinstance(prediction, SamplePrediction):
                 raise ValueError(
-                    "model: an ensemble or particle filter has no Gaussian prediction to smooth with; "
+                    "model: a particle filter has no Gaussian prediction to smooth with; "
                     "pass method='extended' or 'unscented' to smooth its moments with the process model"
                 )
             else:
@@ -235,8 +243,10 @@ def smooth(
             smoothed too (``SmootherResult.initial``).
         method: ``"extended"`` (the Kalman RTS smoother for linear models, the extended RTS
             smoother linearised at the filtered means otherwise), ``"unscented"`` (Särkkä's
-            unscented RTS smoother) or ``"auto"``: the form matching the filter's prediction rule,
-            ``"extended"`` for a bare process model.
+            unscented RTS smoother), ``"ensemble"`` (the ensemble RTS smoother over the filtered
+            and predicted members; run the filter with ``keep_samples=True, keep_priors=True``) or
+            ``"auto"``: the form matching the filter's prediction rule (ensemble filters get the
+            ensemble form), ``"extended"`` for a bare process model.
         sigma_points: the unscented form's points (default: the filter's, else Merwe's defaults).
 
     Returns:
@@ -245,6 +255,13 @@ def smooth(
     """
     process, method, points = _resolve(model, method, sigma_points)
     initial = _check_inputs(process, result, actions, initial)
+    if method == "ensemble":
+        if initial is not None:
+            raise ValueError(
+                "initial: the ensemble smoother smooths the kept members x_0..x_{T-1}; x_{-1} has "
+                "none, expected None"
+            )
+        return _ensemble_smooth(process, result)
     means, covs = result.means, result.covariances
     batch, steps, dim = means.shape
     # The transitions the recursion smooths across: t -> t+1 inside the result, and x_{-1} -> x_0
@@ -334,4 +351,56 @@ def smooth(
         initial=smoothed_initial,
         initial_gain=initial_gain,
         initial_cross_covariance=initial_cross,
+    )
+
+
+def _ensemble_smooth(process: ProcessModel, result: FilterResult) -> SmootherResult:
+    """The ensemble RTS smoother (Raanes 2016) over the filtered members [B, T, E, D].
+
+    Backwards from the last step: ``X^s_t = X^a_t + (X^s_{t+1} - X^f_{t+1}) J_t^T`` with the
+    filter's own forecast members ``X^f_{t+1}`` of the analysed ``X^a_t`` (member e's forecast is
+    what member e's analysis at t+1 started from, which keeps the correction member-wise coherent)
+    and the gain ``J_t = C_t P_{t+1}^+`` from the sample cross-covariance of ``X^a_t`` and
+    ``X^f_{t+1}`` and the forecast's sample covariance (a pseudo-inverse when E <= D).
+    """
+    members, forecast = result.members, result.prior_members
+    if members is None or forecast is None:
+        raise ValueError(
+            "result.members / result.prior_members: the ensemble smoother needs the filtered and "
+            "the predicted members; run the filter with keep_samples=True, keep_priors=True"
+        )
+    sizes: dict[str, int] = {}
+    batch, steps, count, dim = check_tensor(
+        "result.members", members, ("B", "T", "E", process.state_dim), sizes=sizes
+    ).shape
+    check_tensor("result.prior_members", forecast, ("B", "T", "E", dim), sizes=sizes)
+    if count < 2:
+        raise ValueError(f"result.members: expected at least 2 members, got {count}")
+    links = steps - 1
+    analysed, forecast = members[:, :-1], forecast[:, 1:]  # X^a_t and its forecast X^f_{t+1}
+    a_anom = analysed - analysed.mean(dim=2, keepdim=True)
+    f_anom = forecast - forecast.mean(dim=2, keepdim=True)
+    cross = a_anom.mT @ f_anom / (count - 1)  # [B, L, D, D]
+    pred_cov = f_anom.mT @ f_anom / (count - 1)
+    gains = cross @ torch.linalg.pinv(pred_cov, hermitian=True)
+    smoothed = members[:, -1]
+    out = [smoothed]
+    for k in range(links - 1, -1, -1):
+        smoothed = analysed[:, k] + (smoothed - forecast[:, k]) @ gains[:, k].mT
+        out.append(smoothed)
+    out.reverse()
+    smoothed_members = torch.stack(out, dim=1)  # [B, T, E, D]
+    means = smoothed_members.mean(dim=2)
+    centred = smoothed_members - means.unsqueeze(2)
+    covs = centred.mT @ centred / (count - 1)
+    lag_one = centred[:, 1:].mT @ centred[:, :-1] / (count - 1)  # Cov(x_{t+1}, x_t | all)
+    return SmootherResult(
+        means=means,
+        covariances=covs,
+        gains=gains,
+        cross_covariances=lag_one,
+        predicted_means=forecast.mean(dim=2),
+        predicted_covariances=pred_cov,
+        method="ensemble",
+        members=smoothed_members,
     )

@@ -390,5 +390,37 @@ def test_bad_input():
     with pytest.raises(ValueError, match="result.means"):
         smooth(kf, bad, actions=seq.actions)
     enkf = Filter(task.process_model, task.sensors, update=EnsembleKalmanUpdate(ensemble_size=8))
-    with pytest.raises(ValueError, match="ensemble or particle filter"):
+    with pytest.raises(ValueError, match="keep_samples=True"):
         smooth(enkf, result, actions=seq.actions)
+
+
+def test_ensemble_rts_smoother_approaches_the_kalman_smoother_with_many_members():
+    # On a linear-Gaussian system the ensemble RTS smoother estimates the RTS smoother: with 4,000
+    # members its means agree to Monte Carlo error and it beats the ensemble filter as RTS beats KF.
+    task = get_task("linear", state_dim=2, obs_dim=1)
+    seq = task.sample(4, 25, seed=3)
+    kf = Filter(task.process_model, task.sensors, update=KalmanUpdate())
+    exact = smooth(
+        kf, kf(seq.observations, initial=task.initial, actions=seq.actions), actions=seq.actions
+    )
+    enkf = Filter(task.process_model, task.sensors, update=EnsembleKalmanUpdate(ensemble_size=4000))
+    filtered = enkf(
+        seq.observations,
+        initial=task.initial,
+        actions=seq.actions,
+        generator=torch.Generator().manual_seed(0),
+        keep_samples=True,
+        keep_priors=True,
+    )
+    smoothed = smooth(enkf, filtered, actions=seq.actions)
+    assert smoothed.method == "ensemble" and smoothed.members.shape == (4, 25, 4000, 2)
+    scale = exact.covariances.diagonal(dim1=-2, dim2=-1).sqrt()  # smoothed std per component
+    assert float(((smoothed.means - exact.means).abs() / scale).max()) < 0.15
+    torch.testing.assert_close(smoothed.covariances, exact.covariances, rtol=0.15, atol=0.02)
+
+    def mse(means):
+        return float((means - seq.states).square().mean())
+
+    assert mse(smoothed.means) < mse(filtered.means)
+    # The last step is the filter's own; masks need nothing (a masked step is prediction only).
+    torch.testing.assert_close(smoothed.members[:, -1], filtered.members[:, -1])
