@@ -43,6 +43,7 @@ nav:
           - filterkit.models: api/models.md
           - filterkit.prediction: api/prediction.md
           - filterkit.updates: api/updates.md
+          - filterkit.manifold: api/manifold.md
           - filterkit.result: api/result.md
           - filterkit.smoothing: api/smoothing.md
           - filterkit.metrics: api/metrics.md

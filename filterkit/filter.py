@@ -536,6 +536,7 @@ def first_observation(observations: object) -> tuple[str, Tensor]:
 
 
 def _reference(belief: Belief) -> Tensor:
-    if isinstance(belief, Gaussian):
-        return belief.mean
-    return belief.members if isinstance(belief, Ensemble) else belief.states
+    if isinstance(belief, Ensemble):
+        return belief.members
+    # Particles have states; Gaussians and manifold Gaussians (error-state filters) a mean.
+    return belief.states if isinstance(belief, Particles) else belief.mean

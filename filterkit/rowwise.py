@@ -29,3 +29,16 @@ def apply_rowwise(
 def batched_noise(noise: Tensor, batch: int) -> Tensor:
     """Broadcast a noise covariance ([D, D] or [B, D, D]) to [B, D, D]."""
     return noise.expand(batch, *noise.shape[-2:])
+
+
+def per_row(value: Tensor, rows: int) -> Tensor:
+    """A per-sequence tensor [B, ...] (or a scalar) broadcast to ``rows`` batch-major rows.
+
+    filterkit flattens sets of points (sigma points, ensemble members) batch-major, ``[B, K] ->
+    [B*K]``, so row ``n`` belongs to sequence ``n // K``.
+    """
+    if value.dim() == 0 or value.shape[0] == rows:
+        return value
+    if rows % value.shape[0]:
+        raise ValueError(f"per-sequence value of batch {value.shape[0]} cannot serve {rows} rows")
+    return value.repeat_interleave(rows // value.shape[0], dim=0)

@@ -20,12 +20,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from filterkit import Filter, KalmanUpdate
 from filterkit import quaternion as Q
 from filterkit.beliefs import Gaussian
-from filterkit.broad.filters import (
-    ErrorStateProcess,
-    ErrorStateSensor,
-    QuaternionEKF,
-    QuaternionUKF,
-)
+from filterkit.broad.filters import QuaternionEKF, QuaternionUKF
 from filterkit.broad.loader import ATTRIBUTION, load_broad, to_sequences
 from filterkit.broad.location import broad_data_dir, has_broad_data, missing_broad
 from filterkit.broad.metric import broad_errors, error_angles
@@ -37,6 +32,7 @@ from filterkit.broad.models import (
     initial_orientation,
     integrate_gyroscope,
 )
+from filterkit.manifold import ErrorStateProcess, ErrorStateSensor
 
 ROOT = Path(__file__).resolve().parents[1]
 _FOLDER = broad_data_dir(ROOT)
@@ -363,8 +359,7 @@ def test_error_state_jacobians_match_autodiff() -> None:
     # Analytic error Jacobians (taken at δ = 0) against the autodiff fallback (taken when δ is not
     # exactly zero), which must also route the per-sequence nominal rows through autodiff's row copies.
     tiny = torch.full((4, 6), 1e-300, dtype=torch.float64)
-    wrapper = ErrorStateProcess(process)
-    wrapper.set(state, process(state, action))
+    wrapper = ErrorStateProcess(process, state, process(state, action))
     _, analytic = wrapper.linearize(zero, action)
     _, auto = wrapper.linearize(tiny, action)
     torch.testing.assert_close(analytic[:, :3, :3], auto[:, :3, :3])
@@ -372,8 +367,7 @@ def test_error_state_jacobians_match_autodiff() -> None:
         analytic, auto, atol=1e-3, rtol=0
     )  # -dt I vs -dt J_r(ω dt), ω dt ~ 0.05
     for sensor in sensors:
-        wrap = ErrorStateSensor(sensor, process)
-        wrap.set(sensor, state)
+        wrap = ErrorStateSensor(sensor, process, state)
         value, jac = wrap.linearize(zero)
         auto_value, auto_jac = wrap.linearize(tiny)
         torch.testing.assert_close(value, auto_value)
@@ -381,8 +375,7 @@ def test_error_state_jacobians_match_autodiff() -> None:
     # Sigma-point style rows (batch-major, K per sequence) see their own sequence's nominal state.
     points = 0.01 * torch.randn(4, 13, 6, dtype=torch.float64, generator=gen)
     rows = wrapper(points.reshape(52, 6), action.repeat_interleave(13, 0)).reshape(4, 13, 6)
-    single = ErrorStateProcess(process)
-    single.set(state[2:3], process(state[2:3], action[2:3]))
+    single = ErrorStateProcess(process, state[2:3], process(state[2:3], action[2:3]))
     torch.testing.assert_close(rows[2], single(points[2], action[2:3].expand(13, 3)))
     # retract / local are inverse; the full-state Q is PSD with the quaternion's radial direction empty.
     delta = 0.1 * torch.randn(4, 6, dtype=torch.float64, generator=gen)

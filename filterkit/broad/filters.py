@@ -2,19 +2,19 @@
 
 The models are in :mod:`filterkit.broad.models`, the noise tuning in :mod:`filterkit.broad.tuning`.
 
-Why a separate filter class: filterkit's :class:`~filterkit.Filter` adds the update ``K r`` to the
-mean and keeps a covariance in the same coordinates as the state. A unit quaternion lives on a
-3-d manifold: the belief is a nominal quaternion plus a Gaussian over a 3-d rotation error (+ 3
-bias), the update must be *injected* multiplicatively (``q <- q * exp(δθ)``) and the error reset to
-zero after each update. :class:`ErrorStateFilter` does that bookkeeping and, at every step, hands
-filterkit's own rules a Gaussian over the error state ``N(0, P)`` with the models wrapped as
-error-state models (:class:`ErrorStateProcess`, :class:`ErrorStateSensor`). Any Gaussian
-prediction/update rule plugs in -- :class:`~filterkit.KalmanUpdate` gives the multiplicative EKF
-(MEKF), :class:`~filterkit.UnscentedUpdate` the error-state UKF (sigma points on the error, mapped
-through ``x ⊞ δ``, in the spirit of USQUE), and a learned Gaussian update rule (attention gain,
-heteroscedastic R through ``noises``) can reuse the same parts. The call is the filter's:
-``(observations, *, initial, actions, masks, noises) -> FilterResult``, with ``means`` the full
-state [B, T, D] (unit quaternions) and ``covariances`` the *error-state* covariance [B, T, d, d].
+A unit quaternion lives on a 3-d manifold: the belief is a nominal quaternion plus a Gaussian over a
+3-d rotation error (+ 3 bias), the update is *injected* multiplicatively (``q <- q * exp(δθ)``) and
+the error reset after each update. That bookkeeping is the library's (:mod:`filterkit.manifold`):
+:class:`ErrorStateFilter` runs one :class:`~filterkit.Filter` with a
+:class:`~filterkit.manifold.ErrorStateUpdate` around any Gaussian update rule --
+:class:`~filterkit.KalmanUpdate` gives the multiplicative EKF (MEKF),
+:class:`~filterkit.UnscentedUpdate` the error-state UKF (sigma points on the error, mapped through
+``x ⊞ δ``, in the spirit of USQUE) -- and adds what the IMU application needs: the start from the
+first seconds of data, the magnetometer's reference field, the observation-dependent R and a fused
+implementation of the same MEKF recursion for speed (``fast=True``, tested equal to the Filter's).
+The call is the filter's: ``(observations, *, initial, actions, masks, noises) -> FilterResult``,
+with ``means`` the full state [B, T, D] (unit quaternions) and ``covariances`` the *error-state*
+covariance [B, T, d, d].
 """
 
 from __future__ import annotations
@@ -28,9 +28,12 @@ from torch import Tensor, nn
 
 from .. import quaternion as quat
 from ..beliefs import Gaussian, symmetrize
-from ..models.base import MeasurementModel, ProcessModel, autodiff_linearize
+from ..filter import Filter
+from ..manifold import ErrorStatePrediction, ErrorStateUpdate, ManifoldGaussian
+from ..models.base import MeasurementModel
 from ..prediction import LinearizedPrediction, PredictionRule, UnscentedPrediction
 from ..result import FilterResult
+from ..rowwise import per_row
 from ..sigma_points import MerweScaledSigmaPoints
 from ..updates.base import UpdateRule
 from ..updates.kalman import KalmanUpdate
@@ -42,123 +45,14 @@ from .models import (
     QuaternionProcessModel,
     eye_like,
     initial_orientation,
-    per_row,
 )
 
 __all__ = [
-    "ErrorStateProcess",
-    "ErrorStateSensor",
     "ErrorStateFilter",
     "QuaternionEKF",
     "QuaternionUKF",
     "make_quaternion_filter",
 ]
-
-
-# --------------------------------------------------------------------------------------------
-# Error-state wrappers: filterkit models over δ at the current nominal state
-
-
-class ErrorStateProcess(ProcessModel):
-    """The process over the error state δ around a nominal state (set per step by the filter).
-
-    ``f_err(δ, a) = f(x ⊞ δ, a) ⊟ f(x, a)``; ``linearize`` uses the model's analytic
-    ``error_linearize`` when it has one, autodiff otherwise.
-    """
-
-    def __init__(self, process: QuaternionProcessModel) -> None:
-        super().__init__(process.error_dim, process.action_dim)
-        object.__setattr__(self, "_process", process)  # not a submodule: no duplicate parameters
-        self.nominal: Tensor | None = None
-        self.predicted: Tensor | None = None
-
-    def set(self, nominal: Tensor, predicted: Tensor) -> None:
-        """Set this step's nominal state ``x`` [B, D] and its prediction ``f(x, a)`` [B, D]."""
-        self.nominal, self.predicted = nominal, predicted
-
-    def _f(
-        self, delta: Tensor, action: Tensor | None, nominal: Tensor, predicted: Tensor
-    ) -> Tensor:
-        return self._process.local(
-            predicted, self._process(self._process.retract(nominal, delta), action)
-        )
-
-    def forward(self, delta: Tensor, action: Tensor | None = None) -> Tensor:
-        """Predicted error [N, d]: ``f(x ⊞ δ, a) ⊟ f(x, a)`` for ``delta`` [N, d], gyroscope ``action`` [N, 3]."""
-        rows = delta.shape[0]
-        return self._f(delta, action, per_row(self.nominal, rows), per_row(self.predicted, rows))
-
-    def linearize(self, delta: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """``(f_err(δ) [N, d], F [N, d, d])``: analytic at δ = 0 (``error_linearize``), autodiff otherwise."""
-        # The analytic Jacobian holds at δ = 0, where the error-state filters linearise.
-        if (
-            hasattr(self._process, "error_linearize")
-            and delta.shape[0] == self.nominal.shape[0]
-            and not bool(delta.any())
-        ):
-            _, jac = self._process.error_linearize(self.nominal, action)
-            return torch.zeros_like(delta), jac
-        rows = delta.shape[0]
-        # Nominal rows go in as row inputs: autodiff tiles the rows, which per_row cannot know.
-        return autodiff_linearize(
-            self._f, delta, action, per_row(self.nominal, rows), per_row(self.predicted, rows)
-        )
-
-    def noise_covariance(self, delta: Tensor, action: Tensor | None = None) -> Tensor:
-        """Error-state process noise Q [N | 1, d, d] at the nominal state (``error_noise_covariance``)."""
-        return self._process.error_noise_covariance(per_row(self.nominal, delta.shape[0]), action)
-
-
-class ErrorStateSensor(MeasurementModel):
-    """A measurement model over δ: ``h_err(δ) = h(x ⊞ Π δ)`` around the nominal state ``x``.
-
-    Π is the sensor's ``error_projection`` (heading-only magnetometer) or the identity.
-    """
-
-    def __init__(self, sensor: MeasurementModel, process: QuaternionProcessModel) -> None:
-        super().__init__(process.error_dim, sensor.obs_dim)
-        object.__setattr__(self, "_sensor", sensor)
-        object.__setattr__(self, "_process", process)
-        self.nominal: Tensor | None = None
-        self.projection: Tensor | None = None
-
-    def set(self, sensor: MeasurementModel, nominal: Tensor) -> None:
-        """Set the wrapped ``sensor`` and the nominal state ``x`` [B, D]; computes the projection Π."""
-        object.__setattr__(self, "_sensor", sensor)
-        self.nominal = nominal
-        project = getattr(sensor, "error_projection", None)
-        self.projection = project(nominal, self.state_dim) if project is not None else None
-
-    def _h(self, delta: Tensor, nominal: Tensor, projection: Tensor | None = None) -> Tensor:
-        if projection is not None:
-            delta = (projection @ delta.unsqueeze(-1)).squeeze(-1)
-        return self._sensor(self._process.retract(nominal, delta))
-
-    def forward(self, delta: Tensor) -> Tensor:
-        """Predicted observation [N, Dz]: ``h(x ⊞ Π δ)`` for ``delta`` [N, d]."""
-        rows = delta.shape[0]
-        projection = None if self.projection is None else per_row(self.projection, rows)
-        return self._h(delta, per_row(self.nominal, rows), projection)
-
-    def linearize(self, delta: Tensor) -> tuple[Tensor, Tensor]:
-        """``(h_err(δ) [N, Dz], dh_err/dδ [N, Dz, d])``: the sensor's ``error_linearize`` at δ = 0, else autodiff."""
-        analytic = getattr(self._sensor, "error_linearize", None)
-        # The analytic Jacobian holds at δ = 0, where the error-state filters linearise.
-        if (
-            analytic is not None
-            and delta.shape[0] == self.nominal.shape[0]
-            and not bool(delta.any())
-        ):
-            return analytic(self.nominal, self.state_dim)
-        rows = delta.shape[0]
-        inputs = (per_row(self.nominal, rows),) + (
-            () if self.projection is None else (per_row(self.projection, rows),)
-        )
-        return autodiff_linearize(self._h, delta, *inputs)
-
-    def noise_covariance(self, delta: Tensor) -> Tensor:
-        """The wrapped sensor's R [N | 1, Dz, Dz] at the nominal state."""
-        return self._sensor.noise_covariance(per_row(self.nominal, delta.shape[0]))
 
 
 # --------------------------------------------------------------------------------------------
@@ -216,10 +110,6 @@ class ErrorStateFilter(nn.Module):
         self.reset = bool(reset)
         self.init_seconds = float(init_seconds)
         self.initial_std = tuple(float(s) for s in initial_std)
-        object.__setattr__(self, "_error_process", ErrorStateProcess(process))
-        object.__setattr__(
-            self, "_error_sensor", ErrorStateSensor(next(iter(self.sensors.values())), process)
-        )
 
     @property
     def state_dim(self) -> int:
@@ -369,71 +259,31 @@ class ErrorStateFilter(nn.Module):
     def _generic(
         self, observations, actions, masks, noises, scales, nominal, cov, sensors, diagnostics
     ) -> FilterResult:
-        """The step loop with filterkit's prediction and update rules on the error state."""
-        batch, steps = actions.shape[:2]
-        zeros = torch.zeros(batch, self.error_dim, dtype=nominal.dtype, device=nominal.device)
-        process, error_process, error_sensor = self.process, self._error_process, self._error_sensor
-        means, covs, log_lik = (
-            [],
-            [],
-            torch.zeros(batch, dtype=nominal.dtype, device=nominal.device),
+        """The library's :class:`~filterkit.Filter` with the error-state rules around this
+        filter's prediction and update (the sensors carry this call's magnetometer reference)."""
+        flt = Filter(
+            self.process,
+            sensors,
+            update=ErrorStateUpdate(self.update, reset=self.reset, adaptive=self.adaptive),
+            prediction=ErrorStatePrediction(self.prediction),
         )
-        kept: dict[str, list[Tensor]] = {}
-        start = time.perf_counter()
-        for t in range(steps):
-            action = actions[:, t]
-            predicted = process(nominal, action)
-            error_process.set(nominal, predicted)
-            prior = self.prediction(Gaussian(zeros, cov), error_process, action)
-            nominal = process.retract(predicted, prior.mean) if self._moves(prior) else predicted
-            cov = prior.covariance
-            for name, sensor in sensors.items():
-                if name not in observations:
-                    continue
-                z = observations[name][:, t]
-                mask = masks[name][:, t]
-                z = torch.where(mask.unsqueeze(-1), z, torch.zeros_like(z))
-                if name in noises:
-                    noise = noises[name][:, t]
-                elif hasattr(sensor, "observation_noise"):
-                    noise = sensor.observation_noise(nominal, z, self.adaptive)
-                else:
-                    noise = None
-                if name in scales:
-                    base = noise if noise is not None else sensor.noise_covariance(nominal)
-                    noise = base * scales[name][:, t, None, None]
-                error_sensor.set(sensor, nominal)
-                out = self.update(
-                    Gaussian(zeros, cov),
-                    {name: z},
-                    {name: mask},
-                    {name: error_sensor},
-                    noises=None if noise is None else {name: noise},
-                )
-                delta = out.belief.mean
-                nominal = process.retract(nominal, delta)
-                cov = out.belief.covariance
-                if self.reset:
-                    g = eye_like(self.error_dim, cov).expand(batch, -1, -1).clone()
-                    g[:, :3, :3] = g[:, :3, :3] - 0.5 * quat.skew(delta[:, :3])
-                    cov = symmetrize(g @ cov @ g.mT)
-                if out.log_likelihood is not None:
-                    log_lik = log_lik + out.log_likelihood
-                if diagnostics:
-                    for key, value in out.diagnostics.items():
-                        kept.setdefault(key, []).append(value)
-            means.append(nominal)
-            if self._keep_covariances or t == steps - 1:
-                covs.append(cov)
-        elapsed = time.perf_counter() - start
-        return FilterResult(
-            means=torch.stack(means, dim=1),
-            covariances=torch.stack(covs, dim=1),
-            step_time_s=elapsed / max(steps, 1),
-            log_likelihood=log_lik,
-            diagnostics={k: torch.stack(v, dim=1) for k, v in kept.items()},
+        # A [B, T] scale reaches the error-state update as a per-step [B] factor on R; with a
+        # given R as well, the two multiply into that R.
+        per_step = dict(noises)
+        for name, scale in scales.items():
+            per_step[name] = noises[name] * scale[..., None, None] if name in noises else scale
+        result = flt(
+            observations,
+            initial=ManifoldGaussian(nominal, cov, self.process),
+            actions=actions,
             masks=masks,
+            noises=per_step,
         )
+        if not self._keep_covariances:
+            result.covariances = result.covariances[:, -1:]
+        if not diagnostics:
+            result.diagnostics = {}
+        return result
 
     def _fast_applies(self, sensors: Mapping[str, MeasurementModel]) -> bool:
         return (
@@ -587,10 +437,6 @@ class ErrorStateFilter(nn.Module):
             log_likelihood=log_lik,
             masks=masks,
         )
-
-    def _moves(self, prior: Gaussian) -> bool:
-        """Whether the prediction rule shifts the error mean (sigma-point rules do, linearised do not)."""
-        return not isinstance(self.prediction, LinearizedPrediction)
 
 
 def _models(

@@ -41,6 +41,7 @@ from torch import Tensor, nn
 from .. import quaternion as quat
 from ..beliefs import symmetrize
 from ..models.base import MeasurementModel, ProcessModel, autodiff_linearize
+from ..rowwise import per_row
 
 GRAVITY = 9.81
 
@@ -53,26 +54,12 @@ __all__ = [
     "MagneticFieldModel",
     "initial_orientation",
     "integrate_gyroscope",
-    "per_row",
     "eye_like",
 ]
 
 
 # --------------------------------------------------------------------------------------------
 # Helpers
-
-
-def per_row(value: Tensor, rows: int) -> Tensor:
-    """A per-sequence tensor [B, ...] (or a scalar) broadcast to ``rows`` batch-major rows.
-
-    filterkit flattens sets of points (sigma points, ensemble members) batch-major, ``[B, K] ->
-    [B*K]``, so row ``n`` belongs to sequence ``n // K``.
-    """
-    if value.dim() == 0 or value.shape[0] == rows:
-        return value
-    if rows % value.shape[0]:
-        raise ValueError(f"per-sequence value of batch {value.shape[0]} cannot serve {rows} rows")
-    return value.repeat_interleave(rows // value.shape[0], dim=0)
 
 
 def eye_like(n: int, like: Tensor) -> Tensor:
@@ -244,6 +231,13 @@ class QuaternionProcessModel(ProcessModel):
         )
         theta, bias = theta.expand_as(zeros), bias.expand_as(zeros)
         return torch.cat([torch.cat([theta, zeros], -1), torch.cat([zeros, bias], -1)], -2)
+
+    def error_reset(self, delta: Tensor) -> Tensor:
+        """The covariance reset ``G`` [B, d, d] after injecting ``delta`` [B, d]: ``I - skew(δθ/2)``
+        on the rotation block (the error is re-expressed about the corrected nominal quaternion)."""
+        eye = eye_like(self.error_dim, delta).expand(delta.shape[0], -1, -1)
+        skew = 0.5 * quat.skew(delta[:, :3])
+        return eye - torch.nn.functional.pad(skew, (0, self.error_dim - 3, 0, self.error_dim - 3))
 
     def retract_jacobian(self, state: Tensor) -> Tensor:
         """``d (x ⊞ δ) / d δ`` at δ = 0: [N, D, d] (``q * (0, δθ/2)`` for the quaternion block)."""
