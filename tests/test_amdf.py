@@ -15,6 +15,7 @@ import torch
 from filterkit import AttentionGain, AttentionUpdate, Ensemble, Filter, Gaussian, WindowedEnsemble
 from filterkit.amdf import (
     LATENT_FILTERS,
+    PAPER_ATTENTION,
     AlphaMDF,
     AlphaMDFConfig,
     FusionEnKF,
@@ -603,6 +604,15 @@ def test_configs_presets_round_trip_and_rebuild():
         and paper.process["layers"] == 3
     )
     assert paper.image_modalities == ("rgb",)
+    # The paper's attention is its equation: keys in member order, positions over X ⊕ Y, no block
+    # embedding, one head at 1/sqrt(E); an attention override merges into it.
+    assert paper.attention == PAPER_ATTENTION
+    assert paper.unroll == 2 and paper.calibration_weight == 0.0  # the paper's loss
+    assert AlphaMDFConfig.paper(7, {"imu": 30}, attention={"heads": 4}).attention == {
+        **PAPER_ATTENTION,
+        "heads": 4,
+    }
+    assert AlphaMDFConfig.cpu(7, {"imu": 30}).attention["keys"] == "sorted"
     for name in LATENT_FILTERS:
         model = make_latent_filter(name, tiny_config())
         data = json.loads(json.dumps(model.config()))

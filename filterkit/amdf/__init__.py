@@ -12,7 +12,7 @@
   :func:`build`, :data:`LATENT_FILTERS`.
 """
 
-from .config import AUTHORS_CODE_ATTENTION, AlphaMDFConfig
+from .config import AUTHORS_CODE_ATTENTION, PAPER_ATTENTION, AlphaMDFConfig
 from .encoders import GaussianEncoder, LatentEnsembleEncoder
 from .enkf import LatentEnKFGain, enkf_update
 from .filter import AlphaMDF
@@ -35,6 +35,7 @@ __all__ = [
     "FUSIONS",
     "AlphaMDFConfig",
     "AUTHORS_CODE_ATTENTION",
+    "PAPER_ATTENTION",
     "LATENT_FILTERS",
     "make_latent_filter",
     "build",

@@ -27,6 +27,22 @@ _ATTENTION_DEFAULTS = {
     "positional": "sinusoidal",
     "block_embedding": True,
 }
+PAPER_ATTENTION = {
+    "heads": 1,
+    "scale": "paper",
+    "layer_norm": False,
+    "diagonal_mask": True,
+    "project_qk": False,
+    "keys": "members",
+    "positional": "concatenated",
+    "block_embedding": False,
+}
+"""The paper's equation, exactly: ``softmax(Q (X' ⊕ Y')^T / sqrt(E) ∘ M~) (X ⊕ Y)`` with one head,
+the learned query Q [d_x, E] dotted with the zero-centred keys in member order, sinusoidal
+positional embeddings added to Q and to the keys over their positions in X ⊕ Y^1 ⊕ ..., and no
+learned block embedding. :meth:`AlphaMDFConfig.paper` uses it; the library's default differs in
+``keys='sorted'`` (member-order invariant weights), ``positional='sinusoidal'`` (positions within
+a block) and ``block_embedding=True`` (see docs/softrobot.md)."""
 AUTHORS_CODE_ATTENTION = {
     "heads": 4,
     "scale": "per_head",
@@ -86,11 +102,16 @@ class AlphaMDFConfig:
         ``decoder_hidden`` (D: plain stem, stochastic layers); ``auxiliary_hidden`` (A).
     Gain
         ``gain`` 'attention' (options ``attention``, see
-        :class:`~filterkit.amdf.attention.AttentionGain`) or 'enkf' (``enkf``: the R models).
+        :class:`~filterkit.AttentionGain`) or 'enkf' (``enkf``: the R models).
     Training and start
         ``modality_dropout``: per-sample probability of hiding each modality in training (one
         modality is always kept); ``init_noise_std``: standard deviation of the noise added to
-        the true states before the auxiliary model lifts them (training and ``init='auxiliary'``).
+        the true states before the auxiliary model lifts them (training and ``init='auxiliary'``);
+        ``unroll``: filtered steps per training window after the N lifted ones (None: the whole
+        window; 2: the paper's two-step curriculum, see
+        :meth:`~filterkit.amdf.latent.LatentEnsembleFilter.training_loss`);
+        ``calibration_weight``: weight of the ensemble NLL term that trains the spread (0: the
+        paper's loss, on the ensemble mean only).
     """
 
     state_dim: int
@@ -113,6 +134,8 @@ class AlphaMDFConfig:
     enkf: dict[str, Any] = field(default_factory=dict)
     modality_dropout: float = 0.2
     init_noise_std: float = 0.0
+    unroll: int | None = None
+    calibration_weight: float = 1.0
 
     def __post_init__(self) -> None:
         check_positive_int("state_dim", self.state_dim)
@@ -178,6 +201,16 @@ class AlphaMDFConfig:
             )
         if not self.init_noise_std >= 0.0:
             raise ValueError(f"init_noise_std: expected a number >= 0, got {self.init_noise_std!r}")
+        if self.unroll is not None and (
+            isinstance(self.unroll, bool) or not isinstance(self.unroll, int) or self.unroll < 2
+        ):
+            raise ValueError(
+                f"unroll: expected None (the whole window) or an integer >= 2, got {self.unroll!r}"
+            )
+        if not self.calibration_weight >= 0.0:
+            raise ValueError(
+                f"calibration_weight: expected a number >= 0, got {self.calibration_weight!r}"
+            )
 
     @property
     def image_modalities(self) -> tuple[str, ...]:
@@ -195,8 +228,16 @@ class AlphaMDFConfig:
     def paper(
         cls, state_dim: int, modalities: Mapping[str, Any], action_dim: int = 0, **overrides: Any
     ) -> AlphaMDFConfig:
-        """The paper's sizes: d_x 256, E 32, N 3, encoders 128-256-512-d_x, 3 attention layers of 8 heads."""
+        """The paper's sizes (d_x 256, E 32, N 3, encoders 128-256-512-d_x, 3 attention layers of 8
+        heads), its attention gain exactly (:data:`PAPER_ATTENTION`) and its training loss (the
+        two-step unroll on the decoded ensemble mean, no spread term); ``overrides`` on top (an
+        ``attention`` dict is merged into the paper's)."""
+        overrides = dict(overrides)
+        attention = {**PAPER_ATTENTION, **dict(overrides.pop("attention", {}))}
         options: dict[str, Any] = dict(
+            attention=attention,
+            unroll=2,
+            calibration_weight=0.0,
             latent_dim=256,
             ensemble_size=32,
             window=3,
@@ -224,7 +265,8 @@ class AlphaMDFConfig:
     def cpu(
         cls, state_dim: int, modalities: Mapping[str, Any], action_dim: int = 0, **overrides: Any
     ) -> AlphaMDFConfig:
-        """A small configuration: d_x 32, E 16, N 3, one attention layer of 2 heads (the defaults)."""
+        """A small configuration: d_x 32, E 16, N 3, one attention layer of 2 heads, and the
+        library's default attention (sorted keys, block embedding; see :data:`PAPER_ATTENTION`)."""
         return cls(
             state_dim=state_dim, modalities=dict(modalities), action_dim=action_dim, **overrides
         )

@@ -11,7 +11,8 @@
 The filtering loop is the library's one :class:`~filterkit.Filter` (its sensors are the identity
 on the latent space: observations are latent ensembles). Subclasses decide what the sensors
 produce (:meth:`LatentEnsembleFilter.encode`); the decoding, the start and the training loss (the
-paper's two-step curriculum with modality dropout) live here, so every variant is trained and
+paper's loss with modality dropout, unrolled over the whole window or, as in the paper, over two
+steps) live here, so every variant is trained and
 evaluated the same way.
 """
 
@@ -34,6 +35,7 @@ from ..models.linear import LinearMeasurementModel
 from ..prediction import WindowedPrediction
 from ..result import FilterResult
 from ..sequences import Sequences
+from ..training.losses import gaussian_nll_loss
 from ..updates.base import UpdateRule
 from .config import INITS, AlphaMDFConfig
 from .process import TransformerProcessModel
@@ -409,32 +411,46 @@ class LatentEnsembleFilter(nn.Module):
         encoders_only: bool = False,
         modality_dropout: float | None = None,
     ) -> Tensor:
-        """The paper's loss on a random two-step unroll of each window.
+        """The paper's loss on an unroll of U filtered steps of each window.
 
-        For every window a step t is drawn (N <= t <= W - 2); the N true states before it are
-        lifted by the auxiliary model into the latent window, and the filter runs steps t and
-        t + 1. ``L = sum_{s in t, t+1} ||D(f(X)) - x_s||^2 + ||D(X_hat) - x_s||^2 +
-        sum_m ||D(s^m(y^m_s)) - x_s||^2`` (squared errors averaged over state dimensions and
-        windows; the decoded quantity is the mean of the decoded members; hidden modalities are
-        left out). ``modality_dropout`` (default: the config's) hides modalities per window.
-        ``encoders_only`` returns the encoder term alone (for pre-training the encoders).
-        Windows must hold at least N + 2 steps.
+        The N true states before the first filtered step t are lifted by the auxiliary model into
+        the latent window, and the filter runs steps t .. t + U - 1 on its own posteriors.
+        ``L = sum_m mean_s ||D(s^m(y^m_s)) - x_s||^2 + (2 / U) sum_s (||D(f(X)) - x_s||^2 +
+        ||D(X_hat) - x_s||^2)`` (squared errors averaged over state dimensions and windows; the
+        decoded quantity is the mean of the decoded members; hidden modalities are left out):
+        with ``config.unroll = 2`` and t drawn at random (N <= t <= W - 2) it is the paper's
+        two-step loss exactly; with ``unroll=None`` (the default) t = N and U = W - N, every step
+        of the window. The long unroll is what the filter faces at test time, where it runs on
+        its own posteriors for hundreds of steps: trained on two steps from lifted true states
+        only, the latent window drifts off what the decoder has seen and the error grows without
+        bound (docs/results.md, "α-MDF learning curves"). On whole validation sequences the
+        default loss is the filtering error of the whole sequence, so keeping the best validated
+        model keeps the best filter. With ``config.calibration_weight`` > 0 the loss adds that
+        weight times the Gaussian NLL of x_s under the decoded posterior members' sample mean
+        and covariance (:func:`ensemble_nll`), which trains the ensemble's spread.
+        ``modality_dropout`` (default: the config's) hides
+        modalities per window. ``encoders_only`` returns the encoder term alone (for
+        pre-training the encoders). Windows must hold at least N + max(U, 2) steps.
         """
         with sampling_generator(self, generator):
             window, length = self.cfg.window, batch.steps
-            if length < window + 2:
+            unroll = self.cfg.unroll
+            needed = window + (2 if unroll is None else unroll)
+            if length < needed:
                 raise ValueError(
-                    f"batch: expected windows of at least N + 2 = {window + 2} steps, got {length}"
+                    f"batch: expected windows of at least N + {'2' if unroll is None else 'unroll'}"
+                    f" = {needed} steps, got {length}"
                 )
+            unroll = length - window if unroll is None else unroll
             states = batch.states
             rows = torch.arange(batch.batch_size, device=states.device).unsqueeze(1)
             like = torch.empty((), device=states.device)
-            choices = length - window - 1  # t in N .. W - 2
+            choices = length - window - unroll + 1  # t in N .. W - U
             uniform = draw("uniform", (batch.batch_size,), like, generator)
             start = window + (uniform * choices).long().clamp_max(choices - 1)
             times = start.unsqueeze(1) + torch.arange(
-                -window, 2, device=states.device
-            )  # [B, N + 2]
+                -window, unroll, device=states.device
+            )  # [B, N + U]
             picked = states[rows, times]
             truth = picked[:, window:]
             steps = times[:, window:]
@@ -462,12 +478,27 @@ class LatentEnsembleFilter(nn.Module):
             if encoders_only:
                 return loss
             belief = self.lift_states(picked[:, :window], generator=generator)
-            for s in range(2):
+            filtered = []
+            for s in range(unroll):
                 action = None if actions is None else actions[:, s]
                 prior, belief, _ = self.step(belief, action, encoded.at(s), generator=generator)
-                both = torch.stack([prior, belief.members], dim=1)  # [B, 2, E, d]
-                loss = (
-                    loss
-                    + self.decoded_error(both, truth[:, s : s + 1].expand(-1, 2, -1)).mean(0).sum()
-                )
+                filtered.append(torch.stack([prior, belief.members], dim=1))  # [B, 2, E, d]
+            members = self.decoder(torch.stack(filtered, dim=1))  # [B, U, 2, E, D_s]
+            errors = (members.mean(dim=3) - truth.unsqueeze(2)).square().mean(dim=-1)  # [B, U, 2]
+            loss = loss + errors.mean(0).sum() * (2.0 / unroll)
+            if self.cfg.calibration_weight > 0:
+                loss = loss + self.cfg.calibration_weight * ensemble_nll(members[:, :, 1], truth)
             return loss
+
+
+def ensemble_nll(members: Tensor, truth: Tensor, *, jitter: float = 1e-2) -> Tensor:
+    """Mean Gaussian NLL of ``truth`` [..., D] under the members' [..., E, D] sample mean and
+    covariance (plus ``jitter`` I): the term that trains the ensemble's spread, which a loss on
+    the ensemble mean alone leaves free (and which then collapses, an overconfident filter).
+    The jitter (in squared state units) bounds the term for the collapsed ensembles of an
+    untrained filter, whose NLL would otherwise swamp the error terms."""
+    mean = members.mean(dim=-2)
+    centred = members - mean.unsqueeze(-2)
+    covariance = centred.mT @ centred / (members.shape[-2] - 1)
+    eye = torch.eye(members.shape[-1], dtype=members.dtype, device=members.device)
+    return gaussian_nll_loss(mean, covariance + jitter * eye, truth)

@@ -133,7 +133,16 @@ class ExperimentSession:
         }
         spec = {m: shapes[m] for m in modalities}
         states, actions = self.raw.states.shape[-1], self.raw.actions.shape[-1]
-        return AlphaMDFConfig.cpu(states, spec, actions, image_encoder=self.config.image_encoder)
+        # The paper's two-step loss on the ensemble mean: the training the results in
+        # docs/results.md were measured with (the library default trains on whole windows).
+        return AlphaMDFConfig.cpu(
+            states,
+            spec,
+            actions,
+            image_encoder=self.config.image_encoder,
+            unroll=2,
+            calibration_weight=0.0,
+        )
 
     def protocol(self, fold: int, *, train_seconds: float) -> ProtocolConfig:
         """The training protocol of ``fold`` (seed ``seed + fold``) with a per-model budget.

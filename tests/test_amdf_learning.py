@@ -1,0 +1,186 @@
+"""The latent filters' training loss: the unroll over the window, the calibration term, the checks.
+
+References are computed by hand from the filter's own parts (lift, step, decode), on models
+without stochastic layers, so that every quantity is deterministic.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from filterkit.amdf import AlphaMDFConfig, make_latent_filter
+from filterkit.amdf.latent import ensemble_nll
+from filterkit.draws import draw
+from filterkit.sequences import Sequences
+
+WINDOW = 2
+
+
+def config(**changes) -> AlphaMDFConfig:
+    options = dict(
+        latent_dim=6,
+        ensemble_size=5,
+        window=WINDOW,
+        stochastic=None,
+        encoder_hidden=(8,),
+        process={"embed_hidden": (8,), "heads": 2, "feedforward": 8, "head_hidden": (8,)},
+        decoder_stem=(8,),
+        decoder_hidden=(8,),
+        auxiliary_hidden=(8,),
+        modality_dropout=0.0,
+    )
+    options.update(changes)
+    return AlphaMDFConfig(state_dim=2, modalities={"y": 3}, action_dim=1, **options)
+
+
+def data(steps: int, batch: int = 4) -> Sequences:
+    g = torch.Generator().manual_seed(11)
+    states = torch.randn(batch, steps, 2, generator=g, dtype=torch.float64)
+    obs = {"y": torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)}
+    actions = torch.randn(batch, steps, 1, generator=g, dtype=torch.float64)
+    return Sequences(states, obs, actions)
+
+
+def by_hand(model, batch: Sequences, start: int, unroll: int, seed: int = 0):
+    """Encoder term, filter term (prior and posterior errors summed per step) and the posterior
+    members' NLL, from the model's parts, for the unroll of ``unroll`` steps from ``start``.
+
+    The generator replays the loss's draws: the start times, then the lift's noise."""
+    generator = torch.Generator().manual_seed(seed)
+    draw("uniform", (batch.batch_size,), torch.empty(()), generator)
+    rest = batch.window(start, start + unroll)
+    truth = rest.states
+    encoded = model.encode(rest.observations, rest.masks)
+    encoder = model.encoder_loss(encoded, truth)
+    belief = model.lift_states(batch.states[:, start - WINDOW : start], generator=generator)
+    terms, nll = [], []
+    for s in range(unroll):
+        prior, belief, _ = model.step(belief, rest.actions[:, s], encoded.at(s), generator=None)
+        for latent in (prior, belief.members):
+            decoded = model.decoder(latent)  # [B, E, D]
+            terms.append((decoded.mean(1) - truth[:, s]).square().mean(-1).mean())
+        # ensemble_nll is checked against torch's MultivariateNormal below; an untrained
+        # filter's ensemble is too narrow for a second, independent factorisation to agree
+        # to 1e-10.
+        nll.append(ensemble_nll(model.decoder(belief.members), truth[:, s]))
+    return encoder, torch.stack(terms).sum(), torch.stack(nll).mean()
+
+
+def test_two_step_unroll_is_the_papers_loss():
+    torch.manual_seed(0)
+    model = make_latent_filter(
+        "amdf", config(unroll=2, calibration_weight=0.0, init_noise_std=0.3)
+    ).double()
+    batch = data(WINDOW + 2)  # one choice of t: t = N
+    loss = model.training_loss(batch, generator=torch.Generator().manual_seed(0))
+    encoder, filtered, _ = by_hand(model, batch, WINDOW, 2)
+    torch.testing.assert_close(loss, encoder + filtered, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["amdf", "latent-enkf"])
+def test_the_default_unroll_covers_the_whole_window_with_the_calibration_term(name):
+    torch.manual_seed(1)
+    # Noise on the lifted start gives the (otherwise deterministic) ensemble its spread.
+    cfg = config(calibration_weight=0.7, init_noise_std=0.3)
+    assert cfg.unroll is None
+    model = make_latent_filter(name, cfg).double()
+    steps = 7
+    batch = data(WINDOW + steps)
+    loss = model.training_loss(batch, generator=torch.Generator().manual_seed(0))
+    encoder, filtered, nll = by_hand(model, batch, WINDOW, steps)
+    expected = encoder + filtered * 2.0 / steps + 0.7 * nll
+    torch.testing.assert_close(loss, expected, rtol=1e-10, atol=1e-10)
+
+
+def test_the_unrolled_posterior_error_is_the_filtering_error_of_a_run():
+    # On whole sequences the default loss measures what evaluation measures: the filter's error
+    # on every step after the N it starts from, so keeping the best validated model keeps the
+    # best filter.
+    torch.manual_seed(2)
+    model = make_latent_filter("amdf", config(calibration_weight=0.0)).double()
+    batch = data(WINDOW + 6)
+    rest = batch.window(WINDOW, batch.steps)
+    result = model(rest.observations, actions=rest.actions, initial_states=batch.states[:, :WINDOW])
+    posterior = (result.means - rest.states).square().mean(-1).mean(0)  # [T]
+    encoded = model.encode(rest.observations, rest.masks)
+    belief = model.lift_states(batch.states[:, :WINDOW], generator=None)
+    by_step = []
+    for s in range(6):
+        _, belief, _ = model.step(belief, rest.actions[:, s], encoded.at(s), generator=None)
+        decoded = model.decoder(belief.members).mean(1)
+        by_step.append((decoded - rest.states[:, s]).square().mean(-1).mean())
+    torch.testing.assert_close(torch.stack(by_step), posterior, rtol=1e-12, atol=1e-12)
+
+
+def test_a_random_start_keeps_the_unroll_inside_the_window():
+    torch.manual_seed(3)
+    model = make_latent_filter("amdf", config(unroll=3, calibration_weight=0.0)).double()
+    batch = data(WINDOW + 3, batch=1)
+    longer = Sequences(
+        torch.cat([batch.states, torch.full((1, 4, 2), float("nan"), dtype=torch.float64)], 1),
+        {"y": torch.cat([batch.observations["y"], torch.zeros(1, 4, 3, dtype=torch.float64)], 1)},
+        torch.cat([batch.actions, torch.zeros(1, 4, 1, dtype=torch.float64)], 1),
+    )
+    # With U = 3 and W = N + 7, t ranges over N .. N + 4; only t = N avoids the NaN tail.
+    losses = [
+        model.training_loss(longer, generator=torch.Generator().manual_seed(seed))
+        for seed in range(20)
+    ]
+    finite = [loss for loss in losses if torch.isfinite(loss)]
+    assert 0 < len(finite) < len(losses)
+    reference = model.training_loss(batch, generator=torch.Generator().manual_seed(0))
+    for loss in finite:
+        torch.testing.assert_close(loss, reference, rtol=1e-12, atol=1e-12)
+
+
+def test_ensemble_nll_matches_the_multivariate_normal():
+    g = torch.Generator().manual_seed(4)
+    members = torch.randn(3, 7, 16, 4, generator=g, dtype=torch.float64)
+    truth = torch.randn(3, 7, 4, generator=g, dtype=torch.float64)
+    mean = members.mean(-2)
+    cov = torch.stack([torch.cov(members[b, t].T) for b in range(3) for t in range(7)]).reshape(
+        3, 7, 4, 4
+    )
+    dist = torch.distributions.MultivariateNormal(
+        mean, cov + 1e-2 * torch.eye(4, dtype=torch.float64)
+    )
+    torch.testing.assert_close(
+        ensemble_nll(members, truth), -dist.log_prob(truth).mean(), rtol=1e-12, atol=1e-12
+    )
+    # The term trains the spread: for a fixed error it is smallest at the matching spread.
+    centred = members - mean.unsqueeze(-2)
+    scaled = [ensemble_nll(mean.unsqueeze(-2) + c * centred, mean + 1.0) for c in (0.3, 3.0)]
+    assert math.isfinite(float(scaled[0])) and float(scaled[0]) > float(scaled[1])
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        ({"unroll": 1}, "unroll"),
+        ({"unroll": True}, "unroll"),
+        ({"unroll": 2.5}, "unroll"),
+        ({"calibration_weight": -0.1}, "calibration_weight"),
+        ({"calibration_weight": float("nan")}, "calibration_weight"),
+    ],
+)
+def test_bad_training_options_are_rejected(changes, match):
+    with pytest.raises(ValueError, match=match):
+        config(**changes)
+
+
+def test_windows_too_short_for_the_unroll_are_rejected():
+    model = make_latent_filter("amdf", config(unroll=4)).double()
+    with pytest.raises(ValueError, match="N \\+ unroll = 6 steps, got 5"):
+        model.training_loss(data(WINDOW + 3))
+    default = make_latent_filter("amdf", config()).double()
+    with pytest.raises(ValueError, match="N \\+ 2 = 4 steps, got 3"):
+        default.training_loss(data(WINDOW + 1))
+
+
+def test_the_options_survive_a_round_trip():
+    cfg = config(unroll=5, calibration_weight=0.25)
+    again = AlphaMDFConfig.from_dict(cfg.to_dict())
+    assert again == cfg and again.unroll == 5 and again.calibration_weight == 0.25
