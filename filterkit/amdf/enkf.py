@@ -27,25 +27,21 @@ from ..beliefs import Ensemble, Gaussian
 from ..learned.noise import NoiseModel
 from ..prediction import SamplePrediction
 from ..updates.base import UpdateOutput, UpdateRule
+from ..updates.ensemble import ensemble_kalman_correction
 
 
 def enkf_update(members: Tensor, observed: Tensor, variances: Tensor) -> tuple[Tensor, Tensor]:
-    """One EnKF step with h = identity and diagonal R.
+    """One EnKF step with h = identity and diagonal R: the library's
+    :func:`~filterkit.updates.ensemble.ensemble_kalman_correction` on latent ensembles.
 
     ``members`` [B, E, d], ``observed`` [B, E, d] (perturbed observations, or [B, 1, d]),
     ``variances`` [B, d] (diag R). Returns the updated members [B, E, d] and diag(K) [B, d].
     """
-    count = members.shape[1]
-    centred = (members - members.mean(dim=1, keepdim=True)) / (count - 1) ** 0.5  # C [B, E, d]
-    scaled = centred / variances.unsqueeze(1)  # C R^-1
-    eye = torch.eye(count, dtype=members.dtype, device=members.device)
-    factor = torch.linalg.cholesky(eye + scaled @ centred.mT)  # G = I + C R^-1 C^T
-    innovation = observed - members  # [B, E, d] (broadcasts [B, 1, d])
-    projected = (innovation / variances.unsqueeze(1)) @ centred.mT  # [B, E_in, E]
-    solved = torch.cholesky_solve(projected.mT, factor)  # G^-1 (...)^T: [B, E, E_in]
-    updated = members + solved.mT @ centred
-    gain_diagonal = (centred * torch.cholesky_solve(centred, factor)).sum(dim=1) / variances
-    return updated, gain_diagonal
+    anomalies = members - members.mean(dim=1, keepdim=True)
+    corrections, gain_diagonal, _ = ensemble_kalman_correction(
+        anomalies, anomalies, observed - members, variances, gain="diagonal"
+    )
+    return members + corrections, gain_diagonal
 
 
 class LatentEnKFGain(UpdateRule):

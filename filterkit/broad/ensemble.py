@@ -35,6 +35,7 @@ from .._checks import check_positive_int
 from ..beliefs import Gaussian
 from ..learned.layers import mlp
 from ..result import FilterResult
+from ..updates.ensemble import ensemble_kalman_correction
 from .features import FEATURE_COUNT
 from .learned import LearnedOrientationFilter
 
@@ -228,19 +229,18 @@ class LearnedNoiseEnKF(EnsembleOrientationFilter):
     ) -> tuple[Tensor, Tensor, Tensor, dict[str, Tensor]]:
         """Sequential perturbed-observation EnKF updates (acc, then mag); no diagnostics."""
         z, masks, variances, _, reference, generator = step
-        count = delta.shape[1]
         with_bias = self.base.process.with_bias
         for name in ("acc", "mag"):
             predicted = self.predicted(name, q_bar, delta, reference)
             state = torch.cat([delta, bias], -1) if with_bias else delta
-            anomalies = state - state.mean(1, keepdim=True)
-            spread = predicted - predicted.mean(1, keepdim=True)
-            eye = torch.eye(3, dtype=delta.dtype, device=delta.device)
-            innovation_cov = spread.mT @ spread / (count - 1) + variances[name][:, None, None] * eye
-            cross = anomalies.mT @ spread / (count - 1)  # [B, d, 3]
-            gain = torch.linalg.solve(innovation_cov, cross.mT).mT  # symmetric S: K = P_xz S^-1
             perturbed = self._perturbed(z[name], variances[name], predicted.shape, generator)
-            change = (perturbed - predicted) @ gain.mT
+            change, _, _ = ensemble_kalman_correction(
+                state - state.mean(1, keepdim=True),
+                predicted - predicted.mean(1, keepdim=True),
+                perturbed - predicted,
+                variances[name].unsqueeze(-1).expand(-1, 3),  # isotropic R as its diagonal
+                gain="none",
+            )
             change = torch.where(masks[name][:, None, None], change, torch.zeros_like(change))
             delta = delta + change[..., :3]
             if with_bias:

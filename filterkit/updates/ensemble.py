@@ -1,4 +1,6 @@
-"""The ensemble Kalman update with perturbed observations (EnKF)."""
+"""The ensemble Kalman update with perturbed observations (EnKF), and the one correction every
+ensemble Kalman gain applies (:func:`ensemble_kalman_correction`: this rule, the latent EnKF of
+α-MDF's comparison, the BROAD dEnKF on quaternion members)."""
 
 from __future__ import annotations
 
@@ -10,7 +12,57 @@ from ..beliefs import Ensemble, Gaussian, symmetrize
 from ..models.base import MeasurementModel
 from ..prediction import SamplePrediction
 from ..rowwise import apply_rowwise
-from .base import UpdateOutput, UpdateRule, gain_and_log_density, measurement_noise
+from .base import UpdateOutput, UpdateRule, gaussian_log_density, measurement_noise
+
+
+def ensemble_kalman_correction(
+    anomalies: Tensor,
+    spread: Tensor,
+    innovations: Tensor,
+    noise: Tensor,
+    *,
+    gain: str = "full",
+) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    """The ensemble Kalman correction of every member.
+
+    Args:
+        anomalies: the members minus their mean [B, E, D] (the state part the gain corrects).
+        spread: their predicted observations h(x_e) minus the mean prediction [B, E, Dz].
+        innovations: each member's perturbed observation minus its prediction [B, E, Dz] (or
+            [B, 1, Dz] when every member sees the same).
+        noise: R as [B, Dz, Dz], or its diagonal [B, Dz].
+        gain: return the gain 'full' [B, D, Dz], its 'diagonal' [B, D] (D = Dz) or 'none'.
+
+    ``K = P_xz (P_zz + R)^-1`` with ``P_xz = A^T HA / (E-1)``, ``P_zz = HA^T HA / (E-1)``; the
+    corrections are ``innovations K^T`` [B, E, D]. With a diagonal R and no more members than
+    observation dimensions, the Woodbury identity ``K = C_x^T G^-1 C_z R^-1`` with
+    ``C = A / sqrt(E-1)`` and ``G = I_E + C_z R^-1 C_z^T`` (E x E, eigenvalues >= 1, a Cholesky
+    that cannot fail) replaces the Dz x Dz solve: O(E^2 Dz) per step. Returns the corrections,
+    the gain (None for 'none') and the innovation covariance ``P_zz + R`` [B, Dz, Dz] (None on the
+    Woodbury path, which never forms it).
+    """
+    count = anomalies.shape[1]
+    c_x = anomalies / (count - 1) ** 0.5
+    c_z = spread / (count - 1) ** 0.5
+    if noise.dim() == 2 and count <= spread.shape[-1]:
+        scaled = c_z / noise.unsqueeze(1)  # C_z R^-1
+        eye = torch.eye(count, dtype=c_z.dtype, device=c_z.device)
+        factor = torch.linalg.cholesky(eye + scaled @ c_z.mT)  # G
+        projected = (innovations / noise.unsqueeze(1)) @ c_z.mT  # [B, E_in, E]
+        solved = torch.cholesky_solve(projected.mT, factor)  # G^-1 (...)^T: [B, E, E_in]
+        corrections = solved.mT @ c_x
+        if gain == "none":
+            return corrections, None, None
+        if gain == "diagonal":
+            return corrections, (c_x * torch.cholesky_solve(scaled, factor)).sum(dim=1), None
+        return corrections, c_x.mT @ torch.cholesky_solve(scaled, factor), None
+    covariance = torch.diag_embed(noise) if noise.dim() == 2 else noise
+    innovation_cov = symmetrize(c_z.mT @ c_z + covariance)
+    full = torch.linalg.solve(innovation_cov, (c_x.mT @ c_z).mT).mT  # symmetric S: K = P_xz S^-1
+    kept = (
+        None if gain == "none" else full.diagonal(dim1=-2, dim2=-1) if gain == "diagonal" else full
+    )
+    return innovations @ full.mT, kept, innovation_cov
 
 
 class EnsembleKalmanUpdate(UpdateRule):
@@ -53,23 +105,23 @@ class EnsembleKalmanUpdate(UpdateRule):
         ``innovation_covariance`` [B, Dz, Dz] and ``gain`` [B, D, Dz].
         """
         members = prior.members
-        count = prior.size
         projected = apply_rowwise(sensor, members, with_action=False)  # [B, E, Dz]
         noise = measurement_noise(sensor, prior.mean, noise)
-        dx = members - members.mean(1, keepdim=True)
         predicted = projected.mean(1)
-        dz = projected - predicted.unsqueeze(1)
-        innovation_cov = symmetrize(dz.mT @ dz / (count - 1) + noise)
-        residual = observation - predicted
-        gain, log_density = gain_and_log_density(dx.mT @ dz / (count - 1), innovation_cov, residual)
         chol = torch.linalg.cholesky(noise)
         perturbation = torch.randn(
             projected.shape, dtype=members.dtype, device=members.device, generator=generator
         )
         perturbed = observation.unsqueeze(1) + perturbation @ chol.mT
-        updated = members + (perturbed - projected) @ gain.mT
+        corrections, gain, innovation_cov = ensemble_kalman_correction(
+            members - members.mean(1, keepdim=True),
+            projected - predicted.unsqueeze(1),
+            perturbed - projected,
+            noise,
+        )
+        residual = observation - predicted
         return UpdateOutput(
-            Ensemble(updated),
-            log_density,
+            Ensemble(members + corrections),
+            gaussian_log_density(residual, innovation_cov),
             {"innovation": residual, "innovation_covariance": innovation_cov, "gain": gain},
         )
