@@ -10,7 +10,11 @@ Rows:
   smoothed on its own: what a nonlinear or per-sequence-masked filter gives);
 * filterpy ``rts_smoother`` on the same filtered moments, one sequence after the other;
 * pykalman ``KalmanFilter.smooth`` (filter and smoother together, it has no smoother-only call)
-  against filterkit's filter plus smoother.
+  against filterkit's filter plus smoother;
+* dynamax ``lgssm_smoother`` (JAX, jit + vmap over the batch; filter and smoother together) in its
+  own virtual environment: ``--dynamax-python`` names its interpreter (default
+  ``build/dynvenv/bin/python``), ``--create-dynamax-env`` creates that environment first
+  (``pip install dynamax==1.0.3``; dynamax is never a dependency of filterkit).
 
 Looped peers run on ``--subset`` sequences and are scaled linearly to the batch. Prints a markdown
 table and writes ``benchmarks/results/smoother_speed.json``.
@@ -21,6 +25,10 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import subprocess
+import sys
+import tempfile
+import textwrap
 import time
 from pathlib import Path
 
@@ -34,7 +42,89 @@ from filterkit.result import FilterResult
 from filterkit.smoothing import smooth
 from filterkit.tasks import get_task
 
+ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results" / "smoother_speed.json"
+DYNAMAX_PYTHON = ROOT / "build" / "dynvenv" / "bin" / "python"
+DYNAMAX_VERSION = "1.0.3"
+
+# dynamax's smoother, run in its own environment (numpy + jax only), fed through an .npz.
+_DYNAMAX_WORKER = textwrap.dedent(
+    """
+    import json, sys, time
+    import numpy as np
+
+    def main(data_path, out_json, out_npz):
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        import jax.numpy as jnp
+        import dynamax
+        from dynamax.linear_gaussian_ssm import (
+            ParamsLGSSM, ParamsLGSSMDynamics, ParamsLGSSMEmissions, ParamsLGSSMInitial, lgssm_smoother)
+
+        d = np.load(data_path)
+        params = ParamsLGSSM(
+            initial=ParamsLGSSMInitial(mean=jnp.asarray(d["m1"]), cov=jnp.asarray(d["P1"])),
+            dynamics=ParamsLGSSMDynamics(weights=jnp.asarray(d["F"]), bias=None, input_weights=None,
+                                         cov=jnp.asarray(d["Q"])),
+            emissions=ParamsLGSSMEmissions(weights=jnp.asarray(d["H"]), bias=None, input_weights=None,
+                                           cov=jnp.asarray(d["R"])),
+        )
+        z = jnp.asarray(d["z"])
+        batched = jax.jit(jax.vmap(lgssm_smoother, in_axes=(None, 0)))
+
+        def timed():
+            start = time.perf_counter()
+            post = batched(params, z)
+            post.smoothed_means.block_until_ready()
+            post.smoothed_covariances.block_until_ready()
+            return time.perf_counter() - start, post
+
+        first_s, post = timed()
+        runs = [timed()[0] for _ in range(int(d["repeats"]))]
+        np.savez(out_npz, means=np.asarray(post.smoothed_means[: int(d["subset"])]))
+        json.dump({"first_call_s": first_s, "runs_s": runs, "best_s": min(runs),
+                   "versions": {"jax": jax.__version__, "dynamax": getattr(dynamax, "__version__", None)}},
+                  open(out_json, "w"))
+
+    main(*sys.argv[1:4])
+    """
+)
+
+
+def create_dynamax_env(python: Path) -> None:
+    """A virtual environment with dynamax at ``python``'s location (``build/`` is git-ignored)."""
+    env = python.parent.parent
+    subprocess.run([sys.executable, "-m", "venv", str(env)], check=True)
+    subprocess.run(
+        [str(python), "-m", "pip", "install", "--quiet", f"dynamax=={DYNAMAX_VERSION}"], check=True
+    )
+
+
+def run_dynamax(python: Path, arrays: dict, repeats: int, subset: int) -> dict:
+    """dynamax's ``lgssm_smoother`` over the batch (jit + vmap) in a subprocess of its environment."""
+    if not python.exists():
+        return {
+            "status": "not run",
+            "reason": f"no dynamax environment at {python.relative_to(ROOT) if python.is_relative_to(ROOT) else python.name} "
+            "(pass --create-dynamax-env)",
+        }
+    with tempfile.TemporaryDirectory(prefix="filterkit-bench-dynamax-") as tmp:
+        data, out_json, out_npz, worker = (
+            Path(tmp) / n for n in ("data.npz", "out.json", "out.npz", "worker.py")
+        )
+        np.savez(data, repeats=repeats, subset=subset, **arrays)
+        worker.write_text(_DYNAMAX_WORKER)
+        proc = subprocess.run(
+            [str(python), str(worker), str(data), str(out_json), str(out_npz)],
+            capture_output=True,
+            text=True,
+        )
+        if proc.returncode != 0:
+            return {"status": "failed", "reason": (proc.stderr or proc.stdout).strip()[-500:]}
+        result = json.loads(out_json.read_text())
+        result["means"] = np.load(out_npz)["means"]
+    result["status"] = "ok"
+    return result
 
 
 def best_of(fn, repeats: int) -> float:
@@ -56,7 +146,11 @@ def main() -> None:
     parser.add_argument("--subset", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--dynamax-python", type=Path, default=DYNAMAX_PYTHON)
+    parser.add_argument("--create-dynamax-env", action="store_true")
     args = parser.parse_args()
+    if args.create_dynamax_env and not args.dynamax_python.exists():
+        create_dynamax_env(args.dynamax_python)
     torch.set_num_threads(args.threads)
 
     task = get_task("cv")
@@ -112,6 +206,12 @@ def main() -> None:
         ),
         "pykalman smooth (filter + smoother), looped": best_of(pykalman_loop, args.repeats) * scale,
     }
+    dynamax = run_dynamax(
+        args.dynamax_python,
+        {"F": A, "Q": Q, "H": H, "R": R, "z": obs, "m1": m_prior, "P1": P_prior},
+        args.repeats,
+        subset,
+    )
     reference = np.stack(filterpy_loop())
     pk_means = np.stack(pykalman_loop())
     diffs = {
@@ -119,6 +219,12 @@ def main() -> None:
         "filterkit smooth (per-sequence covariances)": ours_general.means[:subset].numpy(),
         "pykalman smooth (filter + smoother), looped": pk_means,
     }
+    if dynamax["status"] == "ok":
+        name = "dynamax lgssm_smoother (filter + smoother), jit + vmap"
+        rows[name] = dynamax["best_s"]
+        diffs[name] = dynamax.pop("means")
+    else:
+        print(f"dynamax: {dynamax['status']} ({dynamax['reason']})")
     scale_ref = np.abs(reference).max()
     print(
         f"B = {args.batch}, T = {args.steps}, float64, {args.threads} thread(s); "
@@ -145,6 +251,7 @@ def main() -> None:
                 "python": platform.python_version(),
                 "torch": torch.__version__,
                 "rows": out,
+                "dynamax": dynamax,
             },
             indent=2,
         )
