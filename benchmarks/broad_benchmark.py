@@ -5,7 +5,11 @@ learned R, dEnKF, attention gain) on windows of the same trials, runs VQF and th
 integration, and scores every filter on the held-out trials with BROAD's RMSE (heading offset
 removed), one table per trial group (undisturbed, disturbed):
 
-    python benchmarks/broad_benchmark.py --data ../shared/data/broad --write-docs
+    python benchmarks/broad_benchmark.py --write-docs
+
+``--data`` defaults to :func:`filterkit.broad.location.broad_data_dir`: the folder named by the
+``FILTERKIT_BROAD`` environment variable if set, else ``../shared/data/broad`` beside the
+repository (the tests and the notebook look in the same place).
 
 A second seed, reusing the tuned parameters, and the section re-rendered with it:
 
@@ -42,6 +46,7 @@ from filterkit.broad.benchmark import (
     run_broad_benchmark,
     summarize,
 )
+from filterkit.broad.location import broad_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -142,7 +147,9 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument(
-        "--data", default=str(ROOT.parent / "shared" / "data" / "broad"), help="BROAD data folder"
+        "--data",
+        default=str(broad_data_dir(ROOT)),
+        help="BROAD data folder (default: $FILTERKIT_BROAD, else ../shared/data/broad beside the repo)",
     )
     parser.add_argument("--rate", type=float, default=50.0)
     parser.add_argument("--filters", default=",".join(FILTERS))

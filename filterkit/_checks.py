@@ -98,9 +98,12 @@ def check_covariance(name: str, value: Tensor, *, atol_scale: float = 1e3) -> No
         raise ValueError(
             f"{name}: expected a symmetric matrix, got relative asymmetry {asym.item():.3g}"
         )
-    _, info = torch.linalg.cholesky_ex(value)
+    # Factorise in float64 where the device has it: float32's Cholesky rejects positive-definite
+    # matrices beyond condition number ~1e7, e.g. a filter's own float32 results (restarts).
+    precise = value if value.device.type in ("mps", "meta") else value.to(torch.float64)
+    _, info = torch.linalg.cholesky_ex(precise)
     if bool((info != 0).any()):
-        eigmin = torch.linalg.eigvalsh(0.5 * (value + value.mT)).amin().item()
+        eigmin = torch.linalg.eigvalsh(0.5 * (precise + precise.mT)).amin().item()
         raise ValueError(
             f"{name}: expected a positive-definite matrix, got smallest eigenvalue {eigmin:.3g}"
         )

@@ -76,7 +76,7 @@ class Gaussian:
             sizes["B"] = batch_size
         check_tensor(mean_name, mean, ("B", "D"), sizes=sizes)
         check_tensor(cov_name, covariance, ("B", "D", "D"), device=mean.device, sizes=sizes)
-        # The covariance may be kept more precise than the mean (KalmanUpdate(covariance_dtype=...)),
+        # The covariance may be kept more precise than the mean (the Gaussian rules' covariance_dtype),
         # never less.
         if (
             not covariance.is_floating_point()

@@ -427,7 +427,9 @@ class Filter(nn.Module):
         stacked = torch.stack(samples, dim=1) if samples else None
         result = FilterResult(
             means=torch.stack(means, dim=1),
-            covariances=torch.stack(covs, dim=1) if covs else None,
+            # Gaussian rules may carry the covariance more precisely than the data (float64 for
+            # float32 data, KalmanUpdate(covariance_dtype=...)); results are in the data's dtype.
+            covariances=torch.stack(covs, dim=1).to(means[0].dtype) if covs else None,
             step_time_s=elapsed / max(steps, 1),
             log_likelihood=log_lik,
             members=stacked if isinstance(belief, Ensemble) else None,

@@ -44,3 +44,21 @@ def spd_inverse_logdet(matrix: Tensor) -> tuple[Tensor, Tensor]:
         inverse = chol_inv.mT @ chol_inv
         log_det = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
     return 0.5 * (inverse + inverse.mT), log_det
+
+
+def covariance_work_dtype(requested: torch.dtype | None, like: Tensor) -> torch.dtype:
+    """The precision a Gaussian rule keeps its covariance in, for data like ``like``.
+
+    ``requested`` None (the rules' default) gives float64 for less precise floating-point data
+    on devices with float64 arithmetic (not MPS), else the data's dtype: a float32 covariance
+    with a condition number beyond 1/eps (8e6) loses positive definiteness to round-off, a
+    float64 one only beyond ~1e15. A given dtype is used unless it is less precise than the data.
+    """
+    data = like.dtype
+    if requested is None:
+        if like.device.type == "mps":
+            return data
+        requested = torch.float64
+    if torch.finfo(requested).eps > torch.finfo(data).eps:
+        return data
+    return requested

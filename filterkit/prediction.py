@@ -10,6 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from .beliefs import Belief, Ensemble, Gaussian, Particles, WindowedEnsemble, symmetrize
+from .linalg import covariance_work_dtype
 from .models.base import ProcessModel
 from .rowwise import apply_rowwise, batched_noise, flatten_rows
 from .sigma_points import MerweScaledSigmaPoints
@@ -38,10 +39,11 @@ class PredictionRule(nn.Module):
 class LinearizedPrediction(PredictionRule):
     """EKF prediction: ``m' = f(m, a)``, ``P' = F P F^T + Q`` with ``F`` the Jacobian at the mean.
 
-    For linear models this is the Kalman filter's prediction exactly. ``covariance_dtype`` (e.g.
-    ``torch.float64``) keeps the covariance in that precision while the mean stays in the data's:
-    in float32, covariances whose condition number exceeds ~1/eps (8e6) lose positive
-    definiteness, both in the arithmetic and when rounded for storage.
+    For linear models this is the Kalman filter's prediction exactly. ``covariance_dtype`` keeps
+    the covariance in that precision while the mean stays in the data's; the default (None) is
+    float64 for float32 data: in float32, covariances whose condition number exceeds ~1/eps
+    (8e6) lose positive definiteness, both in the arithmetic and when rounded for storage (see
+    :func:`~filterkit.linalg.covariance_work_dtype`).
     """
 
     def __init__(self, *, covariance_dtype: torch.dtype | None = None) -> None:
@@ -54,28 +56,40 @@ class LinearizedPrediction(PredictionRule):
         """EKF prediction: mean ``f(m, a)`` [B, D], covariance ``F P F^T + Q`` [B, D, D]."""
         mean, jac = model.linearize(belief.mean, action)
         noise = model.noise_covariance(belief.mean, action)
-        work = self.covariance_dtype or belief.covariance.dtype
+        work = covariance_work_dtype(self.covariance_dtype, belief.mean)
         jac = jac.to(work)
         cov = jac @ belief.covariance.to(work) @ jac.mT + noise.to(work)
         return Gaussian(mean, symmetrize(cov))
 
 
 class UnscentedPrediction(PredictionRule):
-    """UKF prediction: sigma points through ``f``, then the unscented transform plus Q."""
+    """UKF prediction: sigma points through ``f``, then the unscented transform plus Q.
 
-    def __init__(self, points: MerweScaledSigmaPoints) -> None:
+    ``covariance_dtype`` as in :class:`LinearizedPrediction` (default: float64 for float32 data).
+    The sigma points are drawn in that precision and rounded to the data's dtype for ``f`` (the
+    model runs in its own dtype); the moments are taken in that precision, so the covariance, a
+    positively weighted sum of outer products plus Q, stays positive definite for the default
+    points (all covariance weights >= 0).
+    """
+
+    def __init__(
+        self, points: MerweScaledSigmaPoints, *, covariance_dtype: torch.dtype | None = None
+    ) -> None:
         super().__init__()
         self.sigma_points = points
+        self.covariance_dtype = covariance_dtype
 
     def forward(
         self, belief: Gaussian, model: ProcessModel, action: Tensor | None, *, generator=None
     ) -> Gaussian:
         """Unscented prediction: sigma points through ``f``, then their weighted mean [B, D] and covariance + Q [B, D, D]."""
-        sigmas = self.sigma_points.points(belief.mean, belief.covariance)
-        propagated = apply_rowwise(model, sigmas, action, with_action=True)
+        dtype = belief.mean.dtype
+        work = covariance_work_dtype(self.covariance_dtype, belief.mean)
+        sigmas = self.sigma_points.points(belief.mean.to(work), belief.covariance.to(work))
+        propagated = apply_rowwise(model, sigmas.to(dtype), action, with_action=True).to(work)
         noise = batched_noise(model.noise_covariance(belief.mean, action), belief.batch_size)
-        mean, cov, _ = self.sigma_points.transform(propagated, noise=noise)
-        return Gaussian(mean, symmetrize(cov))
+        mean, cov, _ = self.sigma_points.transform(propagated, noise=noise.to(work))
+        return Gaussian(mean.to(dtype), symmetrize(cov))
 
 
 def propagate_samples(

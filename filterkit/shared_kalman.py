@@ -151,7 +151,8 @@ def shared_covariance_filter(
         record = recursion.step(cov, pattern[t])
         if t % _STEADY_CHECK_EVERY == 0 and t > 0 and pattern[t] == pattern[t - 1]:
             change = (record["cov"] - cov).abs().max()
-            scale = record["cov"].abs().max() * torch.finfo(cov.dtype).eps * _STEADY_RTOL
+            # Converged at the data's precision: results and gains come back in its dtype.
+            scale = record["cov"].abs().max() * torch.finfo(dtype).eps * _STEADY_RTOL
             steady = record if bool(change <= scale) else None
         else:
             steady = None
@@ -207,7 +208,9 @@ def shared_covariance_filter(
         diagnostics[f"innovation/{name}"] = innovation
         diagnostics[f"innovation_covariance/{name}"] = s.unsqueeze(0).expand(batch, -1, -1, -1)
         diagnostics[f"gain/{name}"] = gains.unsqueeze(0).expand(batch, -1, -1, -1)
-    covariances = torch.stack([r["cov"][0] for r in records])  # kept in the recursion's precision
+    # The recursion may run in more precision than the data (the rules' covariance_dtype): the
+    # results come back in the data's dtype, as on the general path.
+    covariances = torch.stack([r["cov"][0] for r in records]).to(dtype)
     elapsed = time.perf_counter() - start
     return FilterResult(
         means=means_t,

@@ -10,19 +10,21 @@ even positive definite). The stored posteriors then have condition numbers 3e7..
 Checked at every one of the 10^4 steps: finite, exactly symmetric (``P == P^T`` bit for bit),
 eigenvalues (``eigvalsh`` in float64 of the stored covariances) positive, and the values equal an
 independent float64 numpy recursion (so a filter returning, say, identity matrices cannot pass).
-The KF runs through the shared path (linear models) and the general path (the same models behind
-``as_nonlinear``); the EKF on a nonlinear model whose Jacobians share Q's eigenbasis (so the
-ill-conditioning persists). The sequence is filtered in chunks of 250 steps, each restarted from
-the previous posterior (the filter is Markov, so the values are those of one long run), which
-lets a broken run stop at its first bad chunk.
+The KF and the UKF run through the shared-covariance path (linear models) and the general path
+(the KF: the same models behind ``as_nonlinear``; the UKF: a nonlinear model); the EKF and the
+UKF on a nonlinear model whose Jacobians share Q's eigenbasis (so the ill-conditioning persists).
+The sequence is filtered in chunks of 250 steps, each restarted from the previous posterior (the
+filter is Markov, so the values are those of one long run, up to the rounding of the restart to
+the data's dtype), which lets a broken run stop at its first bad chunk.
 
 In plain float32 arithmetic this system loses positive definiteness within the first 10 steps
 (KF: smallest eigenvalue -8.2e-10 where float64 has 1.6e-8; EKF: -3.3e-8): the condition number
-is beyond float32's 1/eps = 8.4e6, so neither the float32 arithmetic nor float32 storage of the
-covariance can keep it positive definite. ``KalmanUpdate(covariance_dtype=torch.float64)`` keeps
-the covariance in float64 while the means stay float32, and passes; the plain float32 cases are
-kept as ``xfail(strict=True)`` on a dedicated exception to show why the option exists (they fail
-the suite if they start passing, and any other assertion still fails them).
+is beyond float32's 1/eps = 8.4e6. So the Gaussian rules' default for float32 data is float64
+covariance arithmetic (``covariance_dtype=None``): the filter carries the covariance in float64
+from step to step and returns it, like the means, in float32. The plain float32 cases
+(``covariance_dtype=torch.float32``) are kept as ``xfail(strict=True)`` on a dedicated exception
+to show why the default is what it is (they fail the suite if they start passing, and any other
+assertion still fails them).
 """
 
 from __future__ import annotations
@@ -42,8 +44,11 @@ from filterkit import (
     KalmanUpdate,
     LinearMeasurementModel,
     LinearProcessModel,
+    MerweScaledSigmaPoints,
+    UnscentedUpdate,
 )
 from filterkit.registry import as_nonlinear
+from filterkit.shared_kalman import can_share_covariance
 
 STEPS, CHUNK, BATCH = 10_000, 250, 2
 L_FACTOR = np.array([[1.0, 0.0], [0.375, 2.0**-13]])
@@ -84,10 +89,15 @@ def _nonlinear(x, u):
 
 
 def build(kind: str, dtype: torch.dtype, covariance_dtype: torch.dtype | None = None) -> Filter:
-    update = KalmanUpdate(covariance_dtype=covariance_dtype)
+    """``kind``: ``{kf,ukf}-shared`` (linear models), ``kf-general`` (the same behind
+    ``as_nonlinear``), ``ekf`` or ``ukf`` (the nonlinear models)."""
+    if kind.startswith("ukf"):
+        update = UnscentedUpdate(MerweScaledSigmaPoints(2), covariance_dtype=covariance_dtype)
+    else:
+        update = KalmanUpdate(covariance_dtype=covariance_dtype)
     Q, R = torch.as_tensor(Q_ILL, dtype=dtype), torch.as_tensor(R_EYE, dtype=dtype)
     eye = torch.eye(2, dtype=dtype)
-    if kind == "ekf":
+    if kind in ("ekf", "ukf"):
         u = torch.as_tensor(U_BIG, dtype=dtype)
         process = FunctionProcessModel(
             lambda x, a=None: 0.5 * x + _nonlinear(x, u), state_dim=2, noise_covariance=Q
@@ -103,35 +113,79 @@ def build(kind: str, dtype: torch.dtype, covariance_dtype: torch.dtype | None = 
     return Filter(process, {"y": sensor}, update=update)
 
 
+def _f(x: np.ndarray) -> np.ndarray:
+    """The nonlinear transition on rows [..., 2]."""
+    return 0.5 * x + 0.1 * np.sin(x @ U_BIG)[..., None] * U_BIG
+
+
+def _h(x: np.ndarray) -> np.ndarray:
+    """The nonlinear measurement on rows [..., 2]."""
+    return x + 0.1 * np.sin(x @ U_BIG)[..., None] * U_BIG
+
+
+def _ukf_reference() -> tuple[np.ndarray, np.ndarray]:
+    """float64 numpy UKF (Merwe alpha=1, beta=2, kappa=0 on n=2: lambda=0, weights 0 | 2 for the
+    centre, 1/4 for the others), vectorised over the batch."""
+    ys = observations()
+    wm = np.array([0.0, 0.25, 0.25, 0.25, 0.25])
+    wc = np.array([2.0, 0.25, 0.25, 0.25, 0.25])
+    means, covs = np.zeros((BATCH, STEPS, 2)), np.zeros((BATCH, STEPS, 2, 2))
+
+    def sigma(m, P):
+        L = np.linalg.cholesky(2.0 * P)  # (n + lambda) P, columns are the offsets
+        cols = np.swapaxes(L, -1, -2)
+        return np.concatenate([m[:, None], m[:, None] + cols, m[:, None] - cols], axis=1)
+
+    def moments(points):
+        mean = np.einsum("s,bsd->bd", wm, points)
+        dev = points - mean[:, None]
+        return mean, np.einsum("s,bsi,bsj->bij", wc, dev, dev), dev
+
+    m, P = np.zeros((BATCH, 2)), np.broadcast_to(Q_ILL, (BATCH, 2, 2)).copy()
+    for t in range(STEPS):
+        m, P, _ = moments(_f(sigma(m, P)))
+        P = P + Q_ILL
+        points = sigma(m, P)
+        zhat, S, dz = moments(_h(points))
+        S = S + R_EYE
+        cross = np.einsum("s,bsi,bsj->bij", wc, points - m[:, None], dz)
+        K = cross @ np.linalg.inv(S)
+        m = m + np.einsum("bij,bj->bi", K, ys[:, t] - zhat)
+        P = P - K @ S @ np.swapaxes(K, -1, -2)
+        means[:, t], covs[:, t] = m, P
+    return means, covs
+
+
 @functools.cache
 def reference(kind: str) -> tuple[np.ndarray, np.ndarray]:
-    """float64 numpy: means [B, T, 2] and covariances [B, T, 2, 2] (analytic Jacobians for the EKF)."""
+    """float64 numpy: means [B, T, 2] and covariances [B, T, 2, 2] (analytic Jacobians for the EKF).
+
+    The UKF on linear models is exact, so ``ukf-shared`` has the KF's reference."""
+    if kind == "ukf":
+        return _ukf_reference()
     ys = observations()
-    means = np.zeros((BATCH, STEPS, 2))
-    covs = np.zeros((BATCH, STEPS, 2, 2))
-    uu = np.outer(U_BIG, U_BIG)
-    for b in range(BATCH):
-        m, P = np.zeros(2), Q_ILL.copy()
-        for t in range(STEPS):
-            if kind == "ekf":
-                s = np.sin(U_BIG @ m)
-                F = 0.5 * np.eye(2) + 0.1 * np.cos(U_BIG @ m) * uu
-                m = 0.5 * m + 0.1 * s * U_BIG
-            else:
-                F = 0.5 * np.eye(2)
-                m = F @ m
-            P = F @ P @ F.T + Q_ILL
-            if kind == "ekf":
-                H = np.eye(2) + 0.1 * np.cos(U_BIG @ m) * uu
-                predicted = m + 0.1 * np.sin(U_BIG @ m) * U_BIG
-            else:
-                H, predicted = np.eye(2), m
-            S = H @ P @ H.T + R_EYE
-            K = P @ H.T @ np.linalg.inv(S)
-            m = m + K @ (ys[b, t] - predicted)
-            I_KH = np.eye(2) - K @ H
-            P = I_KH @ P @ I_KH.T + K @ R_EYE @ K.T
-            means[b, t], covs[b, t] = m, P
+    means, covs = np.zeros((BATCH, STEPS, 2)), np.zeros((BATCH, STEPS, 2, 2))
+    uu, eye = np.outer(U_BIG, U_BIG), np.eye(2)
+    m, P = np.zeros((BATCH, 2)), np.broadcast_to(Q_ILL, (BATCH, 2, 2)).copy()
+    for t in range(STEPS):  # vectorised over the batch
+        if kind == "ekf":
+            F = 0.5 * eye + 0.1 * np.cos(m @ U_BIG)[:, None, None] * uu
+            m = _f(m)
+        else:
+            F = np.broadcast_to(0.5 * eye, (BATCH, 2, 2))
+            m = 0.5 * m
+        P = F @ P @ np.swapaxes(F, -1, -2) + Q_ILL
+        if kind == "ekf":
+            H = eye + 0.1 * np.cos(m @ U_BIG)[:, None, None] * uu
+            predicted = _h(m)
+        else:
+            H, predicted = np.broadcast_to(eye, (BATCH, 2, 2)), m
+        Ht = np.swapaxes(H, -1, -2)
+        K = P @ Ht @ np.linalg.inv(H @ P @ Ht + R_EYE)
+        m = m + np.einsum("bij,bj->bi", K, ys[:, t] - predicted)
+        I_KH = eye - K @ H
+        P = I_KH @ P @ np.swapaxes(I_KH, -1, -2) + K @ R_EYE @ np.swapaxes(K, -1, -2)
+        means[:, t], covs[:, t] = m, P
     return means, covs
 
 
@@ -141,23 +195,32 @@ FLOAT32_REASON = (
 )
 
 
-@pytest.mark.parametrize("kind", ["kf-shared", "kf-general", "ekf"])
-@pytest.mark.parametrize(
-    "dtype, covariance_dtype",
-    [
-        (torch.float64, None),
-        # float32 data, covariance arithmetic in float64 (KalmanUpdate(covariance_dtype=...)),
-        # covariances stored in float32: the supported way to filter this system in float32.
-        (torch.float32, torch.float64),
-        # Plain float32 arithmetic cannot: kept to show why the option exists.
-        pytest.param(
-            torch.float32,
-            None,
-            marks=pytest.mark.xfail(raises=NotPositiveDefinite, strict=True, reason=FLOAT32_REASON),
-        ),
-    ],
-    ids=["float64", "float32-with-float64-covariance-arithmetic", "float32-plain"],
-)
+def _cases() -> list:
+    """(kind, dtype, covariance_dtype) for every kind: float64; float32 with the rules' default
+    (covariance arithmetic in float64, results in float32); plain float32 arithmetic, which
+    cannot keep this system positive definite (kept to show why the default is what it is)."""
+    cases = []
+    for kind in ("kf-shared", "ukf-shared", "kf-general", "ekf", "ukf"):
+        # The general path is a Python loop of 10^4 steps (~1 ms each, several under load): its
+        # float64 runs, which test nothing the float32 ones do not, go to the slow suite.
+        slow = () if kind.endswith("-shared") else (pytest.mark.slow,)
+        cases += [
+            pytest.param(kind, torch.float64, None, marks=slow, id=f"float64-{kind}"),
+            pytest.param(kind, torch.float32, None, id=f"float32-{kind}"),
+            pytest.param(
+                kind,
+                torch.float32,
+                torch.float32,
+                marks=pytest.mark.xfail(
+                    raises=NotPositiveDefinite, strict=True, reason=FLOAT32_REASON
+                ),
+                id=f"float32-plain-arithmetic-{kind}",
+            ),
+        ]
+    return cases
+
+
+@pytest.mark.parametrize("kind, dtype, covariance_dtype", _cases())
 def test_covariances_stay_symmetric_positive_definite(kind, dtype, covariance_dtype):
     filt = build(kind, dtype, covariance_dtype)
     ys = torch.as_tensor(observations(), dtype=dtype)
@@ -169,15 +232,19 @@ def test_covariances_stay_symmetric_positive_definite(kind, dtype, covariance_dt
         torch.zeros(BATCH, 2, dtype=dtype),
         torch.as_tensor(Q_ILL, dtype=dtype).expand(BATCH, -1, -1),
     )
+    masks = {"y": torch.ones(BATCH, CHUNK, dtype=torch.bool)}
+    assert can_share_covariance(filt, belief, masks) == kind.endswith("-shared")
     smallest = np.inf
     with torch.no_grad():
         for start in range(0, STEPS, CHUNK):
             try:
                 result = filt({"y": ys[:, start : start + CHUNK]}, initial=belief)
-            except ValueError as err:  # the filter's own check rejected the restart covariance
+            # The filter's own check rejected the restart covariance (ValueError), or a sigma-point
+            # factorisation failed on an indefinite one (LinAlgError, on the shared path).
+            except (ValueError, torch.linalg.LinAlgError) as err:
                 raise NotPositiveDefinite(f"step {start}: {err}") from err
             covs = result.covariances
-            assert covs.dtype == (covariance_dtype or dtype) and result.means.dtype == dtype
+            assert covs.dtype == dtype and result.means.dtype == dtype
             assert torch.isfinite(covs).all() and torch.isfinite(result.means).all()
             assert torch.equal(covs, covs.mT), (
                 f"asymmetric covariance in steps {start}..{start + CHUNK}"

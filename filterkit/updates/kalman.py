@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from ..beliefs import Gaussian, symmetrize
-from ..linalg import spd_inverse_logdet
+from ..linalg import covariance_work_dtype, spd_inverse_logdet
 from ..models.base import MeasurementModel
 from ..prediction import LinearizedPrediction
 from .base import UpdateOutput, UpdateRule, gain_and_log_density, measurement_noise
@@ -24,10 +24,11 @@ def joseph_update(
 
     Returns the posterior, the gain K [B, D, Dz], the innovation covariance S [B, Dz, Dz] and the
     log-density of the residual under S [B]. With ``residual=None`` only the covariance and gain
-    are updated (the mean is returned unchanged, the log-density is None). The Joseph form ``(I - K H) P (I - K H)^T + K R K^T``
-    stays positive definite under round-off, unlike ``P - K S K^T``. ``work_dtype`` runs the
-    covariance arithmetic in another precision and keeps the posterior covariance in it; the mean,
-    gain, S and log-density come back in the mean's dtype.
+    are updated (the mean is returned unchanged, the log-density is None). The Joseph form
+    ``(I - K H) P (I - K H)^T + K R K^T`` stays positive definite under round-off, unlike
+    ``P - K S K^T``. ``work_dtype`` (default: the prior covariance's) runs the covariance
+    arithmetic in another precision and keeps the posterior covariance in it; the mean, gain, S
+    and log-density come back in the mean's dtype.
     """
     dtype = prior.mean.dtype
     work = work_dtype or prior.covariance.dtype
@@ -51,9 +52,13 @@ def joseph_update(
 class KalmanUpdate(UpdateRule):
     """Analytic Kalman gain; with nonlinear sensors, the EKF update (Jacobian at the prior mean).
 
-    ``covariance_dtype`` (e.g. ``torch.float64``) keeps the covariance, in this update and in the
-    default prediction, in that precision while means stay in the data's dtype: what keeps
-    float32 filters positive definite on ill-conditioned systems (condition number > ~1e7).
+    ``covariance_dtype`` is the precision of the covariance arithmetic, in this update and in the
+    default prediction, while means, gains and log-likelihoods stay in the data's dtype. The
+    default (None) is float64 for float32 (or coarser) data, which keeps covariances positive
+    definite up to condition numbers ~1e15 where float32 loses them beyond ~1e7; the
+    :class:`~filterkit.Filter` carries the covariance in that precision from step to step and
+    returns it in the data's dtype. ``torch.float32`` asks for plain float32 arithmetic (faster
+    on GPUs with slow float64). See :func:`~filterkit.linalg.covariance_work_dtype`.
     """
 
     def __init__(self, *, covariance_dtype: torch.dtype | None = None) -> None:
@@ -84,7 +89,11 @@ class KalmanUpdate(UpdateRule):
         noise = measurement_noise(sensor, prior.mean, noise)
         residual = observation - predicted
         posterior, gain, innovation_cov, log_density = joseph_update(
-            prior, residual, jac, noise, work_dtype=self.covariance_dtype
+            prior,
+            residual,
+            jac,
+            noise,
+            work_dtype=covariance_work_dtype(self.covariance_dtype, prior.mean),
         )
         return UpdateOutput(
             posterior,

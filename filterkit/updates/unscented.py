@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor
 
 from ..beliefs import Gaussian, symmetrize
+from ..linalg import covariance_work_dtype
 from ..models.base import MeasurementModel
 from ..prediction import UnscentedPrediction
 from ..rowwise import apply_rowwise
@@ -17,11 +19,20 @@ class UnscentedUpdate(UpdateRule):
 
     ``sigma_points`` defaults to Merwe's scaled points (alpha=1, beta=2, kappa=0) on the state dimension
     the first time the rule sees a belief; pass your own for other parameters.
+    ``covariance_dtype`` is the precision of the covariance arithmetic, here and in the default
+    prediction, as in :class:`~filterkit.KalmanUpdate` (default: float64 for float32 data; the
+    sensor still runs in the data's dtype; means, gains and log-likelihoods come back in it).
     """
 
-    def __init__(self, sigma_points: MerweScaledSigmaPoints | None = None) -> None:
+    def __init__(
+        self,
+        sigma_points: MerweScaledSigmaPoints | None = None,
+        *,
+        covariance_dtype: torch.dtype | None = None,
+    ) -> None:
         super().__init__()
         self.sigma_points = sigma_points
+        self.covariance_dtype = covariance_dtype
 
     def _points(self, dim: int) -> MerweScaledSigmaPoints:
         if self.sigma_points is None:
@@ -43,7 +54,7 @@ class UnscentedUpdate(UpdateRule):
             raise ValueError(
                 "sigma_points: UnscentedUpdate needs sigma points to build its prediction; pass them"
             )
-        return UnscentedPrediction(self.sigma_points)
+        return UnscentedPrediction(self.sigma_points, covariance_dtype=self.covariance_dtype)
 
     def update_one(
         self,
@@ -59,21 +70,31 @@ class UnscentedUpdate(UpdateRule):
         from their cross-covariance. Returns the posterior Gaussian, log N(innovation; 0, S) [B] and
         the diagnostics ``innovation`` [B, Dz], ``innovation_covariance`` [B, Dz, Dz], ``gain`` [B, D, Dz].
         """
+        dtype = prior.mean.dtype
+        work = covariance_work_dtype(self.covariance_dtype, prior.mean)
         points = self._points(prior.dim)
-        sigmas = points.points(prior.mean, prior.covariance)
-        projected = apply_rowwise(sensor, sigmas, with_action=False)
-        noise = measurement_noise(sensor, prior.mean, noise)
+        mean_work = prior.mean.to(work)
+        sigmas = points.points(mean_work, prior.covariance.to(work))
+        projected = apply_rowwise(sensor, sigmas.to(dtype), with_action=False).to(work)
+        noise = measurement_noise(sensor, prior.mean, noise).to(work)
         predicted, innovation_cov, dz = points.transform(projected, noise=noise)
         innovation_cov = symmetrize(innovation_cov)
-        _, wc = points.weights(sigmas)
-        dx = sigmas - prior.mean.unsqueeze(1)
+        _, wc = points.weights(projected)
+        # Deviations of the unrounded points: their weighted outer products are exactly P, so
+        # P - K S K^T is the Schur complement of a positive semi-definite joint covariance.
+        dx = sigmas - mean_work.unsqueeze(1)
         cross = (dx * wc[:, None]).mT @ dz
-        residual = observation - predicted
-        gain, log_density = gain_and_log_density(cross, innovation_cov, residual)
+        residual = observation - predicted.to(dtype)
+        gain, log_density = gain_and_log_density(cross, innovation_cov, residual.to(work))
+        cov = symmetrize(prior.covariance.to(work) - gain @ innovation_cov @ gain.mT)
+        gain = gain.to(dtype)
         mean = prior.mean + (gain @ residual.unsqueeze(-1)).squeeze(-1)
-        cov = symmetrize(prior.covariance - gain @ innovation_cov @ gain.mT)
         return UpdateOutput(
             Gaussian(mean, cov),
-            log_density,
-            {"innovation": residual, "innovation_covariance": innovation_cov, "gain": gain},
+            log_density.to(dtype),
+            {
+                "innovation": residual,
+                "innovation_covariance": innovation_cov.to(dtype),
+                "gain": gain,
+            },
         )
