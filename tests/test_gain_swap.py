@@ -21,6 +21,8 @@ RULES = {
     "ensemble": lambda: fk.EnsembleKalmanUpdate(ensemble_size=16),
     "particle": lambda: fk.ParticleUpdate(num_particles=64, resampling="soft"),
     "attention": lambda: fk.AttentionUpdate(ensemble_size=16),
+    # α-MDF's latent gain on encoder outputs of the state's size (latent_obs_dim = D = 2).
+    "latent attention": lambda: fk.AttentionGain(2, 16, ["y"]),
 }
 
 
@@ -41,7 +43,12 @@ def shared_parts(setup: LearnedSetup):
 
 def test_every_update_rule_trains_through_one_filter_over_the_same_parts(recording):
     setup = LearnedSetup(
-        state_dim=2, modalities={"y": 1}, hidden=(8,), encoder_hidden=(8,), ensemble_size=16
+        state_dim=2,
+        modalities={"y": 1},
+        latent_obs_dim=2,
+        hidden=(8,),
+        encoder_hidden=(8,),
+        ensemble_size=16,
     )
     process, sensors = shared_parts(setup)
     before = [p.clone() for p in process.parameters()]
@@ -74,6 +81,7 @@ def test_every_update_rule_trains_through_one_filter_over_the_same_parts(recordi
         "EnsembleKalmanUpdate",
         "ParticleUpdate",
         "AttentionUpdate",
+        "AttentionGain",
     }
     assert {c["loss"] for c in configs.values()} == {"mse"}
     assert {c["process_model"] for c in configs.values()} == {"LearnedProcessModel"}
