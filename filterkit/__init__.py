@@ -12,7 +12,7 @@ from .classical import (
     FilterpyKalmanFilter,
     FilterpyUnscentedKalmanFilter,
 )
-from .compare import compare
+from .compare import compare, compare_dataset
 from .filter import Filter
 from .fitting import EMResult, LogLikelihoodObjective, fit_linear_gaussian_em
 from .models import (
@@ -98,4 +98,5 @@ __all__ = [
     "FilterOptions",
     "make_filter",
     "compare",
+    "compare_dataset",
 ]

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
+import signal
 import sys
 import tempfile
 from collections.abc import Sequence
@@ -14,11 +16,10 @@ from pathlib import Path
 from .atomic import write_json_atomic
 from .compare import (
     ALL_FILTER_NAMES,
+    DATASET_FILTERS,
     compare,
     compare_dataset,
-    dataset_sequences,
     learned_setup_for,
-    observation_statistics,
 )
 from .data import load_dataset
 from .differentiable import LEARNED_FILTERS, LearnedSetup
@@ -64,8 +65,18 @@ def _add_run_options(parser: argparse.ArgumentParser, *, batch: int, steps: int)
         "--batch", type=_positive, default=batch, help="number of simulated test sequences"
     )
     parser.add_argument("--steps", type=_positive, default=steps, help="time steps per sequence")
-    parser.add_argument("--ensemble-size", type=_positive, default=200)
-    parser.add_argument("--particles", type=_positive, default=2000)
+    parser.add_argument(
+        "--ensemble-size",
+        type=_positive,
+        help="ensemble members (tasks: the EnKF, default 200; data: dEnKF, dattn and the latent "
+        "filters, default their setup's)",
+    )
+    parser.add_argument(
+        "--particles",
+        type=_positive,
+        help="particles (tasks: the PF, default 2000; data: the learned particle filters at "
+        "evaluation, default 1000)",
+    )
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON")
     parser.add_argument("--plot", metavar="PATH", help="write a plot of one sequence (PNG)")
 
@@ -78,25 +89,66 @@ def _add_training_options(parser: argparse.ArgumentParser) -> None:
         help="how learned filters are trained",
     )
     parser.add_argument(
-        "--train-seconds", type=float, default=150.0, help="training budget per learned filter"
+        "--train-steps",
+        type=_positive,
+        help="optimiser-step budget per learned filter (and for the process-model pre-training); "
+        "without --train-seconds it is the only budget, and a seeded CPU run repeats bitwise",
     )
     parser.add_argument(
-        "--pretrain-seconds", type=float, default=30.0, help="process-model pre-training budget"
+        "--train-seconds",
+        type=float,
+        help="wall-clock budget per learned filter (default 150 without --train-steps)",
+    )
+    parser.add_argument(
+        "--pretrain-seconds",
+        type=float,
+        help="process-model pre-training budget (default 30 without --train-steps)",
     )
     parser.add_argument(
         "--train-sequences", type=_positive, default=256, help="simulated training sequences"
     )
-    parser.add_argument("--progress", action="store_true", help="show training progress bars")
+    parser.add_argument(
+        "--progress",
+        action="store_true",
+        help="show training progress bars (a line per filter and fold is shown on a terminal anyway)",
+    )
+
+
+def _add_trial_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--trial-window",
+        type=_positive,
+        metavar="STEPS",
+        help="with --data: cut every recording into trials of this many steps",
+    )
+    parser.add_argument(
+        "--trial-stride",
+        type=_positive,
+        metavar="STEPS",
+        help="with --trial-window: steps between trial starts (default: the window)",
+    )
 
 
 def _protocol(args: argparse.Namespace) -> ProtocolConfig:
+    """The training budget: a step budget alone when only --train-steps is given."""
+    steps = args.train_steps
+    seconds = args.train_seconds if args.train_seconds is not None or steps else 150.0
+    pretrain = args.pretrain_seconds if args.pretrain_seconds is not None or steps else 30.0
     return ProtocolConfig(
         protocol=args.protocol,
-        train_seconds=args.train_seconds,
-        pretrain_seconds=args.pretrain_seconds,
+        train_seconds=seconds,
+        train_steps=steps or ProtocolConfig.train_steps,
+        pretrain_seconds=pretrain,
         seed=args.seed,
         progress=args.progress,
     )
+
+
+def _progress_printer(args: argparse.Namespace):
+    """A line printer to stderr when asked for (--progress) or when stderr is a terminal."""
+    if not (args.progress or sys.stderr.isatty()):
+        return None
+    return lambda line: print(line, file=sys.stderr, flush=True)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -125,7 +177,10 @@ def build_parser() -> argparse.ArgumentParser:
     source = cmp.add_mutually_exclusive_group(required=True)
     source.add_argument("--task", choices=sorted(TASKS))
     source.add_argument(
-        "--data", metavar="PATH", help="a dataset in filterkit's HDF5 format (learned filters only)"
+        "--data",
+        metavar="PATH",
+        help="a dataset in filterkit's HDF5 format (docs/data-format.md); learned and latent "
+        f"filters ({', '.join(DATASET_FILTERS)}) are trained on it fold by fold",
     )
     cmp.add_argument(
         "--filters",
@@ -142,10 +197,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--folds",
         type=_positive,
         default=1,
-        help="k folds (dataset: split by sequence; task: independent draws)",
+        help="k folds (dataset: by sequence, 1 = one train/test split with a fifth for testing; "
+        "task: independent draws)",
+    )
+    cmp.add_argument(
+        "--smooth",
+        action="store_true",
+        help="with --task: also score each torch Gaussian filter (kf, ekf, ukf) smoothed by its "
+        "RTS smoother, as a row '<name>-rts'",
     )
     _add_run_options(cmp, batch=32, steps=200)
     _add_training_options(cmp)
+    _add_trial_options(cmp)
 
     train = sub.add_parser("train", help="train one learned filter and save its checkpoint")
     source = train.add_mutually_exclusive_group(required=True)
@@ -160,7 +223,23 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--out", metavar="DIR", help="checkpoint folder (default models/<filter>-<task>-seed<S>)"
     )
+    train.add_argument(
+        "--ensemble-size", type=_positive, help="ensemble members of denkf and dattn"
+    )
+    train.add_argument(
+        "--checkpoint-every",
+        type=_positive,
+        default=25,
+        metavar="STEPS",
+        help="also write a checkpoint every this many steps (default %(default)s)",
+    )
+    train.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the interrupted run whose checkpoint is in --out (same data and options)",
+    )
     _add_training_options(train)
+    _add_trial_options(train)
 
     gen = sub.add_parser(
         "generate",
@@ -179,27 +258,49 @@ def _run_compare(args: argparse.Namespace) -> int:
     check_output_path("--json", args.json)
     check_output_path("--plot", args.plot)
     if getattr(args, "data", None):
+        if args.plot:
+            raise ValueError("--plot: plots are for built-in tasks; with --data use --json")
+        if args.smooth:
+            raise ValueError(
+                "--smooth: smoothed rows need a built-in task's classical filters, not --data"
+            )
         table = compare_dataset(
             args.data,
             args.filters,
             modalities=args.modalities,
-            folds=max(args.folds, 2),
+            folds=args.folds,
             seed=args.seed,
             protocol=_protocol(args),
+            ensemble_size=args.ensemble_size,
+            particles=args.particles,
+            trial_window=args.trial_window,
+            trial_stride=args.trial_stride,
+            progress=_progress_printer(args),
         )
         print(table.to_markdown())
         if args.json:
             write_json_atomic(args.json, table.to_dict())
+            print(f"\nwrote {args.json}")
         return 0
+    if getattr(args, "trial_window", None) or getattr(args, "trial_stride", None):
+        raise ValueError("--trial-window/--trial-stride: expected them with --data, not --task")
     task_name = "pendulum" if args.command == "demo" else args.task
     filters = list(DEMO_FILTERS) if args.command == "demo" else args.filters
     task = get_task(task_name)
     options = FilterOptions(
-        ensemble_size=args.ensemble_size, num_particles=args.particles, seed=args.seed
+        ensemble_size=args.ensemble_size or 200,
+        num_particles=args.particles or 2000,
+        seed=args.seed,
     )
     protocol = _protocol(args) if args.command == "compare" else None
     extra = (
-        {"folds": args.folds, "protocol": protocol, "train_sequences": args.train_sequences}
+        {
+            "folds": args.folds,
+            "protocol": protocol,
+            "train_sequences": args.train_sequences,
+            "progress": _progress_printer(args),
+            "smooth": args.smooth,
+        }
         if protocol
         else {}
     )
@@ -222,45 +323,137 @@ def _run_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dataset_training(args: argparse.Namespace):
+    """Training and validation windows of a dataset file and the setup with its statistics.
+
+    Validation holds the first tenth of the sequences (at least one); states, actions and
+    observations are normalised with the statistics of the others, saved in the setup.
+    """
+    from .data import NormalizationStats, cut_trials, window_batch
+    from .data.layout import select_modalities
+
+    dataset = load_dataset(args.data)
+    if args.trial_window is not None:
+        dataset = cut_trials(dataset, args.trial_window, stride=args.trial_stride)
+    if len(dataset) < 2:
+        raise ValueError(
+            f"--data: expected at least 2 sequences (training and validation), got {len(dataset)}; "
+            "cut a long recording with --trial-window"
+        )
+    names = select_modalities(dataset.modalities, args.modalities)
+    cut = max(1, len(dataset) // 10)
+    fit_idx, val_idx = list(range(cut, len(dataset))), list(range(cut))
+    protocol = _protocol(args)
+    window = min(protocol.window, max(dataset.lengths))  # short recordings: whole sequences
+    protocol = replace(protocol, window=window)
+    train = window_batch(dataset, fit_idx, window, stride=max(1, window // 4), modalities=names)
+    val = window_batch(dataset, val_idx, window, stride=window, modalities=names)
+    first = dataset.records[0]
+    keys = ["state", "action", *(f"obs/{m}" for m in names)]
+    setup = LearnedSetup(
+        state_dim=first.state.shape[1],
+        modalities={m: first.obs[m].shape[1] for m in names},
+        action_dim=0 if first.action is None else first.action.shape[1],
+        normalization=NormalizationStats.compute(dataset, fit_idx).subset(keys).to_dict(),
+        **({} if args.ensemble_size is None else {"ensemble_size": args.ensemble_size}),
+    )
+    skipped = sorted(train.skipped + val.skipped)
+    if skipped:
+        print(
+            f"note: sequences {skipped} are shorter than the training window of {window} steps "
+            "and train nothing",
+            file=sys.stderr,
+        )
+    return train.data, val.data, setup, protocol
+
+
+_COMPLETE = ("checkpoint.pt", "config.json", "history.json")
+
+
+class _Interrupted(Exception):
+    """SIGINT or SIGTERM arrived during training."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_interrupted(signum: int, frame) -> None:
+    raise _Interrupted(signum)
+
+
 def _run_train(args: argparse.Namespace) -> int:
     if args.data:
-        data = dataset_sequences(args.data, modalities=args.modalities)
-        cut = max(1, data.batch_size // 10)
-        train, val = data.select(slice(cut, None)), data.select(slice(0, cut))
-        modalities = {m: o.shape[-1] for m, o in data.observations.items()}
-        setup = LearnedSetup(
-            state_dim=data.states.shape[-1],
-            modalities=modalities,
-            action_dim=0 if data.actions is None else data.actions.shape[-1],
-            # Statistics of the training sequences only, saved with the checkpoint's setup.
-            normalization=observation_statistics(
-                load_dataset(args.data), list(range(cut, data.batch_size)), list(modalities)
-            ),
-        )
+        train, val, setup, protocol = _dataset_training(args)
         source = Path(args.data).stem
-        protocol = replace(
-            _protocol(args), window=min(_protocol(args).window, data.steps)
-        )  # short recordings
     else:
+        if args.trial_window or args.trial_stride:
+            raise ValueError("--trial-window/--trial-stride: expected them with --data, not --task")
         task = get_task(args.task)
         train = task.sample(args.train_sequences, args.steps, seed=10_000 + args.seed)
         val = task.sample(max(args.train_sequences // 10, 2), args.steps, seed=10_001 + args.seed)
         setup, source = learned_setup_for(task), args.task
         protocol = _protocol(args)
+    protocol = replace(protocol, checkpoint_every=args.checkpoint_every)
     out = Path(args.out or f"models/{args.filter}-{source}-seed{args.seed}")
+    has_checkpoint = (out / "checkpoint.pt").is_file()
+    if args.resume and not has_checkpoint:
+        raise ValueError(f"--resume: expected a checkpoint in {str(out)!r} to continue, found none")
+    if has_checkpoint and not args.resume:
+        raise ValueError(
+            f"--out: {str(out)!r} holds a checkpoint; pass --resume to continue it or choose "
+            "another folder"
+        )
     out.parent.mkdir(parents=True, exist_ok=True)
-    # Train into a staging folder and move the finished checkpoint into place only at the end,
-    # so an interrupted or failed run leaves nothing half-written under ``out``.
+    # Train into a staging folder and move a complete checkpoint into place at the end or on
+    # SIGINT/SIGTERM (the last one the trainer wrote, at a validation), so ``out`` holds either
+    # a complete checkpoint or nothing, and no staging folder outlives the run.
     staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}-staging-"))
+    handlers = {
+        sig: signal.signal(sig, _raise_interrupted) for sig in (signal.SIGINT, signal.SIGTERM)
+    }
+    interrupted: _Interrupted | None = None
     try:
-        model = train_learned_filters(
-            [args.filter], setup, train, val, protocol, checkpoint_root=staging
-        )[args.filter]
-        out.mkdir(exist_ok=True)
-        for item in (staging / args.filter).iterdir():
-            item.replace(out / item.name)
+        if args.resume:
+            shutil.copytree(out, staging / args.filter)
+        try:
+            model = train_learned_filters(
+                [args.filter],
+                setup,
+                train,
+                val,
+                protocol,
+                checkpoint_root=staging,
+                resume=args.resume,
+            )[args.filter]
+        except _Interrupted as error:
+            interrupted = error
+        # No second signal may cut the move short.
+        for sig in handlers:
+            signal.signal(sig, signal.SIG_IGN)
+        written = staging / args.filter
+        if all((written / name).is_file() for name in _COMPLETE):
+            out.mkdir(exist_ok=True)
+            for item in written.iterdir():
+                item.replace(out / item.name)
     finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
         shutil.rmtree(staging, ignore_errors=True)
+    if interrupted is not None:
+        if (out / "checkpoint.pt").is_file():
+            step = json.loads((out / "history.json").read_text()).get("step", [0])
+            print(
+                f"interrupted by {interrupted}; checkpoint of step {step[-1] if step else 0} in "
+                f"{out}; continue with --resume",
+                file=sys.stderr,
+            )
+        else:
+            print(
+                f"interrupted by {interrupted} before the first checkpoint; nothing written",
+                file=sys.stderr,
+            )
+        return 128 + interrupted.signum
     with_val = model.training_loss(val).item()
     print(f"trained {args.filter} on {source}; validation loss {with_val:.4f}; checkpoint in {out}")
     return 0
@@ -342,6 +535,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (ValueError, OSError) as error:
             print(f"error: {_one_line(error)}", file=sys.stderr)
             return 2
+        except ImportError as error:
+            return _missing_extra(error)
     args = build_parser().parse_args(argv)
     try:
         if args.command == "generate":
@@ -356,6 +551,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         # one line naming the path and the cause; an OSError's str() carries both.
         print(f"error: {_one_line(error)}", file=sys.stderr)
         return 2
+    except ImportError as error:
+        return _missing_extra(error)
+
+
+def _missing_extra(error: ImportError) -> int:
+    """Exit status 2 with one line for a missing optional dependency; re-raise any other
+    ImportError (a broken installation or a bug, where the traceback is what helps)."""
+    # filterkit._optional's message names the extra that installs the package.
+    if not (isinstance(error, ModuleNotFoundError) and "pip install 'filterkit[" in str(error)):
+        raise error
+    print(f"error: {_one_line(error)}", file=sys.stderr)
+    return 2
 
 
 def _one_line(error: Exception) -> str:

@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import asdict, dataclass, replace
 
 import torch
+from torch import Tensor
 
 from .amdf import LATENT_FILTERS, AlphaMDFConfig
 from .differentiable import LEARNED_FILTERS, LearnedSetup
+from .filter import Filter
 from .metrics import chi2_bounds, mae, nees_summary, rmse
+from .prediction import LinearizedPrediction, UnscentedPrediction
 from .protocol import (
     ProtocolConfig,
     evaluation_view,
@@ -22,6 +26,7 @@ from .protocol import (
 from .registry import FILTERS, FilterOptions, make_filter
 from .result import FilterResult
 from .sequences import Sequences
+from .smoothing import smooth as smooth_trajectory
 from .tasks import get_task
 from .tasks.base import Task
 
@@ -36,6 +41,11 @@ class ComparisonRow:
     whose belief collapsed (see :func:`~filterkit.metrics.nees_summary`): one degenerate step can
     dominate the mean, not the median. With several folds every score is the mean over folds
     (the collapsed steps are summed) and ``*_se`` its standard error.
+
+    On a dataset, ``scores`` holds the errors by the file's state layout
+    (:func:`~filterkit.data.layout_errors`, with ``scores_se``), ``reference`` marks the
+    reference rows and ``beats_references`` says whether a filter beats both of them (NEES is
+    NaN for rows without covariances).
     """
 
     filter: str
@@ -53,6 +63,10 @@ class ComparisonRow:
     nees_median: float | None = None
     nees_collapsed: int = 0
     nees_median_se: float | None = None
+    scores: dict[str, float] | None = None
+    scores_se: dict[str, float] | None = None
+    reference: bool = False
+    beats_references: bool | None = None
 
 
 @dataclass
@@ -69,18 +83,22 @@ class Comparison:
     results: list[ComparisonRow]
     folds: int = 1
     training: dict | None = None
+    details: dict | None = None
 
     def to_dict(self) -> dict:
-        """A JSON-serialisable dict of every field, the rows as dicts."""
-        return {
+        """A JSON-serialisable dict of every field, the rows as dicts (NaN becomes None)."""
+        out = {
             "task": self.task,
             "batch_size": self.batch_size,
             "steps": self.steps,
             "seed": self.seed,
             "folds": self.folds,
             "training": self.training,
-            "results": [asdict(r) for r in self.results],
+            "results": [_finite_or_none(asdict(r)) for r in self.results],
         }
+        if self.details is not None:
+            out["details"] = self.details
+        return out
 
     def to_markdown(self) -> str:
         """A markdown table; NEES is marked when its mean is outside its 95% consistency interval.
@@ -88,6 +106,8 @@ class Comparison:
         The NEES column shows the mean and the median over all steps; ``collapsed`` counts the
         steps whose belief collapsed.
         """
+        if self.details is not None:
+            return self._dataset_markdown()
         folds = f", mean ± s.e. over {self.folds} folds" if self.folds > 1 else ""
         lines = [
             f"Task `{self.task}`: {self.batch_size} test sequences x {self.steps} steps, seed {self.seed}{folds}",
@@ -106,6 +126,86 @@ class Comparison:
                 f"| {median} | {r.nees_collapsed} | {ll} | {_pm(r.step_ms, r.step_ms_se, 3)} |"
             )
         return "\n".join(lines)
+
+    def _dataset_markdown(self) -> str:
+        """The dataset table: scores by the state layout, references first, flags."""
+        d = self.details or {}
+        lengths = d["lengths"]
+        folds = (
+            f"{self.folds} folds of {'/'.join(map(str, d['test_sequences']))} test sequences, "
+            "mean ± s.e. over folds"
+            if self.folds > 1
+            else f"one train/test split, {d['test_sequences'][0]} test sequences"
+        )
+        trials = (
+            f" (cut from {len(d['recordings'])} recording(s) into trials of "
+            f"{d['trial_window']} steps, stride {d['trial_stride']})"
+            if d.get("trial_window")
+            else ""
+        )
+        unit = (d["layout"] or {}).get("position_unit")
+        keys = [k for k in (self.results[0].scores or {})]
+        headers = [_score_header(k, unit) for k in keys]
+        lines = [
+            f"Dataset `{self.task}`: {d['sequences']} sequences of {min(lengths)}-{max(lengths)} "
+            f"steps{trials}; {folds}; scored from step {d['scored_from_step']} in the file's units",
+            "",
+            "| filter | " + " | ".join(headers) + " | NEES mean (95% bounds) | ms / step |",
+            "|---|" + "---:|" * (len(keys) + 2),
+        ]
+        for r in self.results:
+            se = r.scores_se or {}
+            cells = [_pm(r.scores[k], se.get(k), 4) for k in keys]  # type: ignore[index]
+            nees = (
+                "-"
+                if math.isnan(r.nees)
+                else f"{_pm(r.nees, r.nees_se, 2)} [{r.nees_low:.2f}, {r.nees_high:.2f}]"
+            )
+            name = f"*{r.filter}* (reference)" if r.reference else r.filter
+            if r.beats_references is False:
+                name += " (!)"
+            ms = "-" if r.reference else _pm(r.step_ms, r.step_ms_se, 3)
+            lines.append(f"| {name} | " + " | ".join(cells) + f" | {nees} | {ms} |")
+        if any(r.beats_references is False for r in self.results):
+            lines += [
+                "",
+                f"(!) does not beat both references on {_score_header(d['primary_score'], unit)}.",
+            ]
+        skipped = sorted({i for fold in d["skipped_short_sequences"] for i in fold})
+        if skipped:
+            lines += [
+                "",
+                f"Sequences {skipped} are shorter than the training window of "
+                f"{d['train_window']} steps: they are tested where they fall in a test fold but "
+                "train nothing.",
+            ]
+        return "\n".join(lines)
+
+
+def _score_header(key: str, unit: str | None) -> str:
+    if key == "position_error":
+        return f"position error ({unit or 'file units'})"
+    if key == "position_error_cm":
+        return "position error (cm)"
+    if key == "orientation_error_deg":
+        return "orientation error (deg)"
+    if key in ("rmse", "mae"):
+        return f"{key.upper()} (angles and other columns)"
+    kind, _, column = key.partition("/")
+    return f"{'RMSE' if kind != 'mae' else 'MAE'} {column}" + (
+        " (wrapped)" if kind == "angle_rmse" else ""
+    )
+
+
+def _finite_or_none(value):
+    """``value`` with NaN floats (in nested dicts and lists) as None: JSON has no NaN."""
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite_or_none(v) for v in value]
+    return value
 
 
 def _pm(value: float, error: float | None, digits: int) -> str:
@@ -130,6 +230,27 @@ def _run(flt, name: str, initial, data: Sequences, seed: int) -> FilterResult:
             masks=data.masks,
             generator=generator,
         )
+
+
+def _has_gaussian_smoother(flt) -> bool:
+    """Whether ``flt`` is a torch filter with a linearised or unscented prediction (an RTS form)."""
+    return isinstance(flt, Filter) and isinstance(
+        flt.prediction, (LinearizedPrediction, UnscentedPrediction)
+    )
+
+
+def _smoothed(flt: Filter, result: FilterResult, data: Sequences) -> FilterResult:
+    """``result`` smoothed by the filter's RTS form; its time per step adds the smoothing."""
+    start = time.perf_counter()
+    with torch.no_grad():
+        smoothed = smooth_trajectory(flt, result, actions=data.actions)
+    extra = (time.perf_counter() - start) / max(data.steps, 1)
+    return FilterResult(
+        means=smoothed.means,
+        covariances=smoothed.covariances,
+        step_time_s=result.step_time_s + extra,
+        masks=result.masks,
+    )
 
 
 def score(name: str, result: FilterResult, data: Sequences) -> ComparisonRow:
@@ -239,14 +360,22 @@ def compare(
     protocol: ProtocolConfig | None = None,
     train_sequences: int = 256,
     train_steps: int = 100,
+    progress=None,
+    smooth: bool = False,
 ) -> tuple[Comparison, Sequences, dict[str, FilterResult]]:
     """Simulate test sequences of ``task`` and run every filter on the same data.
+
+    ``smooth`` adds, after every torch Gaussian filter (kf, ekf, ukf), a row ``<name>-rts``: its
+    trajectory smoothed by the matching RTS smoother (:func:`filterkit.smooth`; the offline
+    estimate, scored on the same data, its time per step including the filtering).
 
     Learned filters (:data:`~filterkit.differentiable.LEARNED_FILTERS`) are first trained under
     ``protocol`` on ``train_sequences`` simulated sequences of ``train_steps`` steps (validation:
     a tenth of that). With ``folds`` > 1 each fold is an independent draw of training and test
-    data (seeds ``seed + fold``), and scores are mean ± standard error over folds. Returns the
-    table, and the test data and outputs of the last fold (for plots).
+    data (seeds ``seed + fold``), and scores are mean ± standard error over folds;
+    ``training['per_fold']`` records the optimiser steps and seconds each filter trained;
+    ``progress`` (e.g. ``print``) is called with a line per fold's training and per filter.
+    Returns the table, and the test data and outputs of the last fold (for plots).
     """
     task = get_task(task) if isinstance(task, str) else task
     options = options or FilterOptions(seed=seed)
@@ -259,8 +388,12 @@ def compare(
     latent = [f for f in filters if f in LATENT_FILTERS]
     protocol = protocol or ProtocolConfig(seed=seed)
     per_filter: dict[str, list[ComparisonRow]] = {name: [] for name in filters}
+    smoothed_names: dict[str, str] = {}
+    records_per_fold: list[dict] = []
     for fold in range(folds):
         fold_seed = seed + fold
+        records: dict[str, dict] = {}
+        records_per_fold.append(records)
         data = task.sample(batch_size, steps, seed=fold_seed)
         models: dict = {}
         latent_models: dict = {}
@@ -270,16 +403,20 @@ def compare(
                 max(train_sequences // 10, 2), train_steps, seed=10_001 + 2 * fold_seed
             )
             fold_protocol = replace(protocol, seed=protocol.seed + fold)
+        say = progress or (lambda line: None)
+        label = f"fold {fold + 1}/{folds}"
+        if learned or latent:
+            say(f"{label}: training {', '.join(learned + latent)} on {train_sequences} sequences")
         if learned:
             trained = train_learned_filters(
-                learned, learned_setup_for(task), train, val, fold_protocol
+                learned, learned_setup_for(task), train, val, fold_protocol, records=records
             )
             models = {
                 name: evaluation_view(model, fold_protocol) for name, model in trained.items()
             }
         if latent:
             latent_models = train_latent_filters(
-                latent, latent_config_for(task), train, val, fold_protocol
+                latent, latent_config_for(task), train, val, fold_protocol, records=records
             )
         outputs = {}
         for name in filters:
@@ -289,6 +426,7 @@ def compare(
                         latent_models[name], data, generator=torch.Generator().manual_seed(seed)
                     )
                 per_filter[name].append(score(name, outputs[name], truth))
+                say(f"{label}: {name} rmse {per_filter[name][-1].rmse:.4g}")
                 continue
             flt = (
                 models[name]
@@ -297,8 +435,20 @@ def compare(
             )
             outputs[name] = _run(flt, name, task.initial, data, options.seed + fold)
             per_filter[name].append(score(name, outputs[name], data))
-    rows = [aggregate(per_filter[name]) for name in filters]
-    training = protocol_summary(protocol, learned_setup_for(task)) if learned or latent else None
+            say(f"{label}: {name} rmse {per_filter[name][-1].rmse:.4g}")
+            if smooth and _has_gaussian_smoother(flt):
+                rts = smoothed_names.setdefault(name, f"{name}-rts")
+                outputs[rts] = _smoothed(flt, outputs[name], data)
+                per_filter.setdefault(rts, []).append(score(rts, outputs[rts], data))
+    names = [n for name in filters for n in (name, smoothed_names.get(name)) if n is not None]
+    rows = [aggregate(per_filter[name]) for name in names]
+    training = None
+    if learned or latent:
+        # Steps and seconds each filter trained, per fold: what a step budget makes repeatable.
+        training = {
+            **protocol_summary(protocol, learned_setup_for(task)),
+            "per_fold": records_per_fold,
+        }
     return (
         Comparison(task.name, batch_size, steps, seed, rows, folds=folds, training=training),
         data,
@@ -306,101 +456,385 @@ def compare(
     )
 
 
-def observation_statistics(dataset, indices: list[int], modalities: list[str]) -> dict:
-    """The observation statistics of the training sequences ``indices`` (JSON, for a LearnedSetup)."""
-    from .data import NormalizationStats
-
-    stats = NormalizationStats.compute(dataset, indices).to_dict()
-    keep = {f"obs/{m}" for m in modalities}
-    return {**stats, "stats": {key: value for key, value in stats["stats"].items() if key in keep}}
-
-
 def dataset_sequences(
     path: str, *, modalities: list[str] | None = None, dtype: torch.dtype = torch.float32
 ) -> Sequences:
-    """A dataset file (docs/data-format.md) as one batch, cropped to its shortest sequence."""
+    """A dataset file (docs/data-format.md) of equal-length sequences as one batch.
+
+    Sequences of unequal length are refused (nothing is cropped): use
+    :func:`~filterkit.data.padded_sequences` or :func:`~filterkit.data.window_batch`, or
+    :func:`compare_dataset`, which handles them.
+    """
     from .data import load_dataset
 
-    dataset = load_dataset(path)
-    if modalities:
-        missing = [m for m in modalities if m not in dataset.modalities]
-        if missing:
-            raise ValueError(
-                f"modalities: expected names among {list(dataset.modalities)}, got {missing}"
-            )
-    return dataset.to_sequences(modalities=modalities, dtype=dtype, crop_to_shortest=True)
+    return load_dataset(path).to_sequences(modalities=modalities, dtype=dtype)
+
+
+DATASET_FILTERS = (*LEARNED_FILTERS, *LATENT_FILTERS)
+"""The filters that run on a dataset file: their models are learned from it."""
+
+REFERENCES = ("hold-start", "mean-train-state")
+"""The reference rows of every dataset comparison: the first true state held for the whole
+sequence, and the mean state of the training split."""
+
+TRAIN_WINDOW_STRIDE_DIVISOR = 4
+"""Training windows start every ``window // 4`` steps (validation windows do not overlap)."""
+
+HOLDOUT_FOLDS = 5
+"""``folds=1`` is a train/test split: the first fold of a 5-fold split (a fifth of the sequences
+for testing)."""
+
+
+@dataclass
+class DatasetSplit:
+    """The sequences of one fold: training (fit), validation and test indices into the dataset."""
+
+    fit: list[int]
+    val: list[int]
+    test: list[int]
+
+
+def dataset_splits(num_sequences: int, folds: int, *, seed: int) -> list[DatasetSplit]:
+    """Folds by whole sequence: ``folds`` >= 2 gives k-fold cross-validation (every sequence is
+    tested once), ``folds=1`` one train/test split (:data:`HOLDOUT_FOLDS`); a tenth of each
+    training side (at least one sequence) is held out for validation."""
+    from .data import kfold_splits, train_val_split
+
+    if isinstance(folds, bool) or not isinstance(folds, int) or folds < 1:
+        raise ValueError(f"folds: expected a positive integer, got {folds!r}")
+    if folds > num_sequences:
+        raise ValueError(
+            f"folds: expected at most the number of sequences ({num_sequences}), got {folds}"
+        )
+    if num_sequences < 3:
+        raise ValueError(
+            f"dataset: expected at least 3 sequences (training, validation and test), got "
+            f"{num_sequences}; cut a long recording into trials (trial_window, --trial-window)"
+        )
+    pairs = (
+        kfold_splits(num_sequences, min(HOLDOUT_FOLDS, num_sequences), seed=seed)[:1]
+        if folds == 1
+        else kfold_splits(num_sequences, folds, seed=seed)
+    )
+    out = []
+    for fold, (train_idx, test_idx) in enumerate(pairs):
+        fit, val = train_val_split(train_idx, 0.1, seed=seed + fold)
+        out.append(DatasetSplit(fit, val, test_idx))
+    return out
+
+
+def _primary(scores: dict) -> str:
+    for key in ("position_error", "orientation_error_deg", "rmse"):
+        if key in scores:
+            return key
+    raise ValueError("scores: expected a position, orientation or component score, got none")
+
+
+def _score_dataset_row(
+    name: str,
+    means: Tensor,
+    covariances: Tensor | None,
+    truth: Tensor,
+    valid: Tensor,
+    layout,
+    step_ms: float,
+) -> ComparisonRow:
+    """A row from estimates [B, T, D] (file units) against ``truth`` over the ``valid`` steps."""
+    from .data import layout_errors
+
+    scores = layout_errors(means, truth, valid, layout)
+    count = int(valid.sum())
+    dim = truth.shape[-1]
+    low, high = chi2_bounds(dim, count)
+    nees = median = math.nan
+    collapsed = 0
+    if covariances is not None:
+        consistency = nees_summary(
+            truth[valid].unsqueeze(0), means[valid].unsqueeze(0), covariances[valid].unsqueeze(0)
+        )
+        nees, median, collapsed = (
+            consistency["mean"],
+            consistency["median"],
+            consistency["collapsed"],
+        )
+    flat_error = (means - truth)[valid]
+    return ComparisonRow(
+        filter=name,
+        rmse=float(flat_error.square().mean().sqrt()),
+        mae=float(flat_error.abs().mean()),
+        nees=nees,
+        nees_low=float(low),
+        nees_high=float(high),
+        log_likelihood=None,
+        step_ms=step_ms,
+        nees_median=median,
+        nees_collapsed=collapsed,
+        scores=scores,
+    )
+
+
+def _flag_references(rows: list[ComparisonRow]) -> None:
+    """Mark every filter row that does not beat both reference rows on the primary score."""
+    references = [r for r in rows if r.reference]
+    if not references:
+        return
+    key = _primary(references[0].scores or {})
+    for row in rows:
+        if not row.reference and row.scores is not None:
+            row.beats_references = all(row.scores[key] < ref.scores[key] for ref in references)
 
 
 def compare_dataset(
-    path: str,
+    path,
     filters: list[str],
     *,
     modalities: list[str] | None = None,
     folds: int = 5,
     seed: int = 0,
     protocol: ProtocolConfig | None = None,
+    ensemble_size: int | None = None,
+    particles: int | None = None,
+    trial_window: int | None = None,
+    trial_stride: int | None = None,
+    progress=None,
+    dtype: torch.dtype = torch.float32,
 ) -> Comparison:
-    """k-fold comparison of learned filters on a dataset file, split by sequence.
+    """Cross-validated comparison of learned and latent filters on a dataset file, by sequence.
 
-    Each fold trains every filter under ``protocol`` on the other folds (a tenth held out for
-    validation) and scores it on its own sequences, started from their first true state.
+    ``path`` is a file in filterkit's format (or a loaded :class:`~filterkit.data.Dataset`);
+    ``trial_window`` / ``trial_stride`` first cut every recording into trials
+    (:func:`~filterkit.data.cut_trials`). Folds: see :func:`dataset_splits`. In each fold,
+    states, actions and observations are normalised with the training split's statistics (saved
+    in each learned filter's setup; the latent filters see normalised data too), every filter
+    is trained under ``protocol`` on windows of the training sequences (a sequence shorter than
+    the window trains nothing and is reported in ``details``) and run on the whole test
+    sequences, padded to the longest and scored on their own steps only, from their first true
+    state. Scores are in the file's units, by the state layout the file declares
+    (:func:`~filterkit.data.layout_errors`), from step 1 (step N of the latent window when a
+    latent filter takes part, for every row alike). Two reference rows (:data:`REFERENCES`) come
+    first; a filter that does not beat both on the primary score (position error, else
+    orientation error, else RMSE) is flagged. ``ensemble_size`` sets the ensemble of dEnKF,
+    dattn and the latent filters, ``particles`` the particle filters' count at evaluation.
+    ``progress`` is called with one line per filter and fold (e.g. ``print``).
     """
-    from .data import kfold_splits, load_dataset, train_val_split
+    from .data import (
+        Dataset,
+        NormalizationStats,
+        StateLayout,
+        cut_trials,
+        load_dataset,
+        padded_sequences,
+        window_batch,
+    )
+    from .data.layout import select_modalities
 
-    not_learned = [f for f in filters if f not in LEARNED_FILTERS]
-    if not_learned:
-        raise ValueError(
-            f"filters: on a dataset only learned filters can run (their models are learned), "
-            f"expected names among {', '.join(LEARNED_FILTERS)}, got {not_learned}"
+    unknown = [f for f in filters if f not in DATASET_FILTERS]
+    if unknown:
+        classical = [f for f in unknown if f in FILTERS]
+        why = (
+            f"{classical} need the analytic model of a built-in task (use --task); "
+            if classical
+            else ""
         )
-    data = dataset_sequences(path, modalities=modalities)
-    vector = {m: obs.shape[-1] for m, obs in data.observations.items() if obs.dim() == 3}
-    if len(vector) != len(data.observations):
-        images = sorted(set(data.observations) - set(vector))
         raise ValueError(
-            f"modalities: these learned filters take vector modalities, got images {images}; select others"
+            f"filters: on a dataset the filters' models are learned from it; {why}expected "
+            f"names among {', '.join(DATASET_FILTERS)}, got {unknown}"
         )
-    if folds < 2 or folds > data.batch_size:
+    if not filters:
+        raise ValueError("filters: expected at least one filter name, got none")
+    say = progress or (lambda line: None)
+    dataset = path if isinstance(path, Dataset) else load_dataset(path)
+    recordings = dataset.lengths
+    if trial_window is not None:
+        dataset = cut_trials(dataset, trial_window, stride=trial_stride)
+    elif trial_stride is not None:
+        raise ValueError("trial_stride: expected it together with trial_window, got no window")
+    names = select_modalities(dataset.modalities, modalities)
+    images = [m for m in names if dataset.metadata.modalities[m].kind != "vector"]
+    if images:
         raise ValueError(
-            f"folds: expected 2 <= folds <= {data.batch_size} (the number of sequences), got {folds}"
+            f"modalities: the filters that learn from a dataset take vector modalities, got "
+            f"images {images}; select others with --modalities"
         )
+    first = dataset.records[0]
     setup = LearnedSetup(
-        state_dim=data.states.shape[-1],
-        modalities=vector,
-        action_dim=0 if data.actions is None else data.actions.shape[-1],
+        state_dim=first.state.shape[1],
+        modalities={m: first.obs[m].shape[1] for m in names},
+        action_dim=0 if first.action is None else first.action.shape[1],
+        initial_error_std=0.0,
+        **({} if ensemble_size is None else {"ensemble_size": ensemble_size}),
+    )
+    learned = [f for f in filters if f in LEARNED_FILTERS]
+    latent = [f for f in filters if f in LATENT_FILTERS]
+    if "denkf" in learned and setup.ensemble_size <= setup.state_dim:
+        raise ValueError(
+            f"ensemble_size: dEnKF's Gaussian NLL needs a non-singular sample covariance, so more "
+            f"members than state columns ({setup.state_dim}), got {setup.ensemble_size}"
+        )
+    latent_config = (
+        AlphaMDFConfig.cpu(
+            setup.state_dim,
+            setup.modalities,
+            setup.action_dim,
+            **({} if ensemble_size is None else {"ensemble_size": ensemble_size}),
+        )
+        if latent
+        else None
     )
     protocol = protocol or ProtocolConfig(seed=seed)
-    protocol = replace(
-        protocol, window=min(protocol.window, data.steps)
-    )  # short recordings: whole sequences
-    per_filter: dict[str, list[ComparisonRow]] = {name: [] for name in filters}
-    dataset = load_dataset(path)
-    for fold, (train_idx, test_idx) in enumerate(kfold_splits(data.batch_size, folds, seed=seed)):
-        fit_idx, val_idx = train_val_split(train_idx, 0.1, seed=seed + fold)
-        index = lambda ids: torch.as_tensor(ids, dtype=torch.long)  # noqa: E731
+    if particles is not None:
+        protocol = replace(protocol, eval_particles=particles)
+    # Short recordings train on whole sequences; the latent unroll needs N + 2 steps.
+    window = min(protocol.window, max(dataset.lengths))
+    if latent_config is not None:
+        window = max(window, latent_config.window + 2)
+    protocol = replace(protocol, window=window)
+    scored_from = latent_config.window if latent_config is not None else 1
+    layout = StateLayout.from_metadata(dataset.metadata)
+    splits = dataset_splits(len(dataset), folds, seed=seed)
+    keys = ["state", "action", *(f"obs/{m}" for m in names)]
+    per_row: dict[str, list[ComparisonRow]] = {name: [] for name in (*REFERENCES, *filters)}
+    training: list[dict] = []
+    skipped: list[list[int]] = []
+    for fold, split in enumerate(splits):
+        stats = NormalizationStats.compute(dataset, split.fit).subset(keys)
+        fit = window_batch(
+            dataset,
+            split.fit,
+            window,
+            stride=max(1, window // TRAIN_WINDOW_STRIDE_DIVISOR),
+            modalities=names,
+            dtype=dtype,
+        )
+        val = window_batch(dataset, split.val, window, stride=window, modalities=names, dtype=dtype)
+        skipped.append(sorted(fit.skipped + val.skipped))
+        test = padded_sequences(dataset, split.test, modalities=names, dtype=dtype)
+        truth = test.data.states[:, scored_from:]
+        valid = test.valid[:, scored_from:]
+        if not valid.any():
+            raise ValueError(
+                f"fold {fold}: its test sequences (lengths {test.lengths}) have no step after "
+                f"step {scored_from - 1} to score"
+            )
         fold_protocol = replace(protocol, seed=protocol.seed + fold)
-        fold_setup = replace(
-            setup, normalization=observation_statistics(dataset, fit_idx, list(vector))
-        )
-        trained = train_learned_filters(
-            filters,
-            fold_setup,
-            data.select(index(fit_idx)),
-            data.select(index(val_idx)),
-            fold_protocol,
-        )
-        test = data.select(index(test_idx))
-        for name, model in trained.items():
-            with torch.no_grad():
-                result, _ = evaluation_view(model, fold_protocol).run_window(test)
-            per_filter[name].append(score(name, result, test.window(1, test.steps)))
-    rows = [aggregate(per_filter[name]) for name in filters]
+        label = f"fold {fold + 1}/{len(splits)}"
+        start = test.data.states[:, :1].expand_as(truth)
+        mean_state = torch.as_tensor(stats.stats["state"].mean, dtype=truth.dtype)
+        for name, estimate in (
+            ("hold-start", start),
+            ("mean-train-state", mean_state.expand_as(truth)),
+        ):
+            row = _score_dataset_row(name, estimate, None, truth, valid, layout, 0.0)
+            row.reference = True
+            per_row[name].append(row)
+        records: dict[str, dict] = {}
+        if learned:
+            say(
+                f"{label}: training {', '.join(learned)} on {fit.data.batch_size} windows of "
+                f"{window} steps ({len(split.fit)} sequences)"
+            )
+            fold_setup = replace(setup, normalization=stats.to_dict())
+            trained = train_learned_filters(
+                learned, fold_setup, fit.data, val.data, fold_protocol, records=records
+            )
+            for name, model in trained.items():
+                with torch.no_grad():
+                    result, _ = evaluation_view(model, fold_protocol).run_window(
+                        test.data, generator=torch.Generator().manual_seed(seed + fold)
+                    )
+                offset = scored_from - 1
+                row = _score_dataset_row(
+                    name,
+                    result.means[:, offset:],
+                    None if result.covariances is None else result.covariances[:, offset:],
+                    truth,
+                    valid,
+                    layout,
+                    1e3 * result.step_time_s,
+                )
+                per_row[name].append(row)
+                say(f"{label}: {name} {_summary(row, records.get(name))}")
+        if latent:
+            assert latent_config is not None
+            say(f"{label}: training {', '.join(latent)} on {fit.data.batch_size} windows")
+            normalized = stats.normalize_sequences
+            models = train_latent_filters(
+                latent,
+                latent_config,
+                normalized(fit.data),
+                normalized(val.data),
+                fold_protocol,
+                records=records,
+            )
+            for name, model in models.items():
+                model.eval()
+                with torch.no_grad():
+                    result, _ = run_latent_filter(
+                        model,
+                        normalized(test.data),
+                        generator=torch.Generator().manual_seed(seed + fold),
+                    )
+                result = stats.denormalize_result(result)
+                row = _score_dataset_row(
+                    name,
+                    result.means,
+                    result.covariances,
+                    truth,
+                    valid,
+                    layout,
+                    1e3 * result.step_time_s,
+                )
+                per_row[name].append(row)
+                say(f"{label}: {name} {_summary(row, records.get(name))}")
+        training.append(records)
+    rows = [aggregate_dataset(per_row[name]) for name in (*REFERENCES, *filters)]
+    _flag_references(rows)
+    details = {
+        "sequences": len(dataset),
+        "lengths": dataset.lengths,
+        "recordings": recordings,
+        "trial_window": trial_window,
+        "trial_stride": trial_stride if trial_window is None else (trial_stride or trial_window),
+        "modalities": list(names),
+        "test_sequences": [len(split.test) for split in splits],
+        "splits": [asdict(split) for split in splits],
+        "train_window": window,
+        "skipped_short_sequences": skipped,
+        "scored_from_step": scored_from,
+        "layout": layout.to_dict(),
+        "units": None if layout.units is None else list(layout.units),
+        "state_names": list(layout.names),
+        "primary_score": _primary(rows[0].scores or {}),
+        "training_per_fold": training,
+    }
+    summary = protocol_summary(protocol, setup)
+    if latent_config is not None:
+        summary["latent_config"] = latent_config.to_dict()
     return Comparison(
-        str(path),
-        len(test_idx),
-        data.steps - 1,
+        str(path) if not isinstance(path, Dataset) else "dataset",
+        sum(len(split.test) for split in splits),
+        max(dataset.lengths) - scored_from,
         seed,
         rows,
         folds=folds,
-        training=protocol_summary(protocol, setup),
+        training=summary,
+        details=details,
     )
+
+
+def _summary(row: ComparisonRow, record: dict | None) -> str:
+    key = _primary(row.scores or {})
+    trained = "" if record is None else f" after {record['steps']} steps, {record['seconds']:.1f} s"
+    return f"{key} {row.scores[key]:.4g}{trained}"
+
+
+def aggregate_dataset(rows: list[ComparisonRow]) -> ComparisonRow:
+    """:func:`aggregate` plus the layout scores (means and standard errors over folds)."""
+    row = aggregate(rows)
+    row = replace(row, reference=rows[0].reference)
+    if rows[0].scores is not None:
+        keys = rows[0].scores
+        pairs = {k: mean_and_standard_error([r.scores[k] for r in rows]) for k in keys}
+        row.scores = {k: v[0] for k, v in pairs.items()}
+        row.scores_se = {k: v[1] for k, v in pairs.items()} if len(rows) > 1 else None
+    return row

@@ -70,9 +70,12 @@ class LearnedSetup:
     ``angles`` are the state indices that are angles (radians): the process model's networks (f
     and a heteroscedastic Q) read their (sin, cos) (:class:`~filterkit.learned.AngleFeatures`);
     the sensor side reads the raw state, since a sensor may measure the unwrapped angle.
-    ``normalization`` holds the training data's observation statistics
-    (:meth:`filterkit.data.NormalizationStats.to_dict`): observations are normalised with them
-    before the encoders, and they are saved with every checkpoint as part of the setup.
+    ``normalization`` holds the training data's statistics
+    (:meth:`filterkit.data.NormalizationStats.to_dict`, keys ``obs/<m>``, ``action``, ``state``),
+    saved with every checkpoint as part of the setup: observations and actions with statistics
+    are normalised before the networks; with ``state`` statistics the filter runs on normalised
+    states inside (so the loss weighs every component alike whatever its unit) and takes and
+    returns beliefs in the data's own units (see :class:`DifferentiableFilter`).
     """
 
     state_dim: int
@@ -132,6 +135,9 @@ class DifferentiableFilter(nn.Module):
 
     Training windows start from the window's first true state ``x_0``: the filter's initial belief
     is :meth:`initial_from_state` and it filters steps 1..W-1, scored against the true states there.
+    With ``setup.normalization`` (statistics of the training data) everything inside runs on
+    normalised values and the loss is computed there; :meth:`forward` and :meth:`run_window`
+    take and return values in the data's own units.
     """
 
     def __init__(
@@ -175,6 +181,9 @@ class DifferentiableFilter(nn.Module):
             state = state + error_std * noise
         return Gaussian(state, cov.expand(state.shape[0], -1, -1))
 
+    def _normalized(self, key: str) -> bool:
+        return self._stats is not None and key in self._stats.stats
+
     def forward(
         self,
         observations: Mapping[str, Tensor],
@@ -185,14 +194,55 @@ class DifferentiableFilter(nn.Module):
         generator: torch.Generator | None = None,
         keep_samples: bool = False,
     ) -> FilterResult:
-        """Filter sequences (same call as :meth:`Filter.forward`); raw observations in their units."""
-        if self._stats is not None:
-            observations = {
-                m: self._stats.normalize(f"obs/{m}", obs)
-                if f"obs/{m}" in self._stats.stats
-                else obs
-                for m, obs in observations.items()
-            }
+        """Filter sequences (same call as :meth:`Filter.forward`), everything in the data's units.
+
+        With ``setup.normalization`` the observations and actions are normalised before the
+        networks, the ``initial`` belief is moved into normalised state space and the result
+        (means, covariances, samples) back into the data's units.
+        """
+        if self._normalized("state"):
+            assert self._stats is not None
+            initial = Gaussian(
+                self._stats.normalize("state", initial.mean),
+                self._stats.scale_covariance("state", initial.covariance, inverse=True),
+            )
+        result = self._filter_normalized(
+            self._normalize_inputs(observations),
+            initial=initial,
+            actions=None if actions is None else self._normalize_actions(actions),
+            masks=masks,
+            generator=generator,
+            keep_samples=keep_samples,
+        )
+        if self._normalized("state"):
+            assert self._stats is not None
+            return self._stats.denormalize_result(result)
+        return result
+
+    def _normalize_inputs(self, observations: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        if self._stats is None:
+            return dict(observations)
+        return {
+            m: self._stats.normalize(f"obs/{m}", obs) if self._normalized(f"obs/{m}") else obs
+            for m, obs in observations.items()
+        }
+
+    def _normalize_actions(self, actions: Tensor) -> Tensor:
+        if not self._normalized("action"):
+            return actions
+        assert self._stats is not None
+        return self._stats.normalize("action", actions)
+
+    def _filter_normalized(
+        self,
+        observations: Mapping[str, Tensor],
+        *,
+        initial: Gaussian,
+        actions: Tensor | None,
+        masks: Mapping[str, Tensor] | None,
+        generator: torch.Generator | None,
+        keep_samples: bool,
+    ) -> FilterResult:
         with sampling_generator(self, generator):
             return self.filter(
                 observations,
@@ -206,9 +256,24 @@ class DifferentiableFilter(nn.Module):
     def run_window(
         self, batch: Sequences, *, generator: torch.Generator | None = None
     ) -> tuple[FilterResult, Tensor]:
-        """Filter steps 1.. of ``batch`` from its first true state; returns the result and the truth."""
+        """Filter steps 1.. of ``batch`` from its first true state, started exactly as in training
+        (:meth:`initial_from_state` in normalised units when the setup normalises states);
+        returns the result and the truth, both in the data's units."""
+        result, _ = self._run_window_normalized(batch, generator=generator)
+        if self._normalized("state"):
+            assert self._stats is not None
+            result = self._stats.denormalize_result(result)
+        return result, batch.states[:, 1:]
+
+    def _run_window_normalized(
+        self, batch: Sequences, *, generator: torch.Generator | None
+    ) -> tuple[FilterResult, Tensor]:
+        """:meth:`run_window` with states, actions and observations normalised throughout (the
+        start too): what the loss is computed on, so that no unit dominates it."""
+        if self._stats is not None:
+            batch = self._stats.normalize_sequences(batch)
         rest = batch.window(1, batch.steps)
-        result = self(
+        result = self._filter_normalized(
             rest.observations,
             initial=self.initial_from_state(batch.states[:, 0], generator=generator),
             actions=rest.actions,
@@ -221,8 +286,9 @@ class DifferentiableFilter(nn.Module):
     def training_loss(
         self, batch: Sequences, *, generator: torch.Generator | None = None
     ) -> Tensor:
-        """The scalar loss on one batch of windows [B, W, ...]."""
-        result, truth = self.run_window(batch, generator=generator)
+        """The scalar loss on one batch of windows [B, W, ...] (in normalised units when the
+        setup has state statistics)."""
+        result, truth = self._run_window_normalized(batch, generator=generator)
         if self.loss == "mixture_nll":
             return mixture_nll(truth, result.particles, result.log_weights, self.bandwidth()).mean()
         mse = mse_loss(result.means, truth)

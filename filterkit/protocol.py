@@ -21,6 +21,7 @@ from torch import Tensor, nn
 
 from ._checks import check_choice
 from .data.fingerprint import sequences_fingerprint
+from .data.normalization import NormalizationStats
 from .differentiable import (
     LEARNED_FILTERS,
     LOSSES,
@@ -41,17 +42,22 @@ PROTOCOLS = ("frozen-process", "end-to-end")
 class ProtocolConfig:
     """Budget and options shared by every learned filter of one comparison.
 
-    ``train_seconds`` and ``train_steps`` bound each filter's training (whichever ends first);
+    ``train_seconds`` and ``train_steps`` bound each filter's training (whichever ends first;
+    ``train_seconds=None`` and ``pretrain_seconds=None`` leave the optimiser-step budget alone,
+    with which a seeded CPU run repeats bitwise: a wall-clock budget stops at a step that
+    depends on the machine's load);
     ``eval_particles`` is the particle count at evaluation (training uses the setup's, smaller).
+    ``checkpoint_every`` writes a checkpoint every that many steps as well as at every
+    validation (when a checkpoint folder is given), so an interrupted run loses little.
     ``loss`` and ``learned_process_noise`` override every filter's preset (None keeps each
     preset's): ``loss='mse', learned_process_noise=False`` holds the loss and the process model
     fixed, so that the filters of a comparison differ in the update rule only.
     """
 
     protocol: str = "frozen-process"
-    train_seconds: float = 150.0
+    train_seconds: float | None = 150.0
     train_steps: int = 100_000
-    pretrain_seconds: float = 30.0
+    pretrain_seconds: float | None = 30.0
     batch_size: int = 32
     window: int = 20
     lr: float = 3e-3
@@ -60,6 +66,7 @@ class ProtocolConfig:
     progress: bool = False
     loss: str | None = None
     learned_process_noise: bool | None = None
+    checkpoint_every: int | None = None
 
     def __post_init__(self) -> None:
         check_choice("protocol", self.protocol, PROTOCOLS)
@@ -93,7 +100,7 @@ class OneStepObjective(nn.Module):
         return {"kind": "one-step-process"}
 
 
-def _train_config(cfg: ProtocolConfig, *, seconds: float, seed_offset: int) -> TrainConfig:
+def _train_config(cfg: ProtocolConfig, *, seconds: float | None, seed_offset: int) -> TrainConfig:
     return TrainConfig(
         lr=cfg.lr,
         max_steps=cfg.train_steps,
@@ -105,17 +112,33 @@ def _train_config(cfg: ProtocolConfig, *, seconds: float, seed_offset: int) -> T
         patience=20,
         seed=cfg.seed + seed_offset,
         progress=cfg.progress,
+        checkpoint_every=cfg.checkpoint_every,
     )
+
+
+def training_record(trainer: Trainer) -> dict:
+    """What a results file says about one training run: optimiser steps, seconds (training and
+    validation, summed over resumed sessions), why it stopped and the best validation step."""
+    history = trainer.history
+    return {
+        "steps": trainer.step,
+        "seconds": round(history.time[-1], 3) if history.time else 0.0,
+        "stopped": history.stopped,
+        "best_step": history.best_step,
+    }
 
 
 def pretrain_process_model(
     process: ProcessModel, train: Sequences, val: Sequences, cfg: ProtocolConfig
-) -> None:
-    """Fit the process model (f and Q) by one-step prediction, in place."""
-    Trainer(
+) -> dict:
+    """Fit the process model (f and Q) by one-step prediction, in place; returns its
+    :func:`training_record`."""
+    trainer = Trainer(
         OneStepObjective(process),
         _train_config(cfg, seconds=cfg.pretrain_seconds, seed_offset=1000),
-    ).fit(train, val)
+    )
+    trainer.fit(train, val)
+    return training_record(trainer)
 
 
 def train_learned_filters(
@@ -127,12 +150,17 @@ def train_learned_filters(
     *,
     checkpoint_root: str | Path | None = None,
     dtype: torch.dtype | None = None,
+    records: dict | None = None,
+    resume: bool = False,
 ) -> dict[str, DifferentiableFilter]:
     """Train every learned filter in ``names`` under the protocol; returns them by name.
 
     Under 'frozen-process' all filters hold the same process-model object (frozen); under
     'end-to-end' each holds an exact copy of one initialisation. Checkpoints go to
-    ``checkpoint_root/<name>`` when given.
+    ``checkpoint_root/<name>`` when given; ``resume`` continues each from its checkpoint there
+    (the process-model pre-training is deterministic, so it is repeated). ``records``, when
+    given, receives a :func:`training_record` per name (and ``'process_model'`` for the
+    pre-training).
     """
     for name in names:
         check_choice("filters", name, LEARNED_FILTERS)
@@ -143,8 +171,15 @@ def train_learned_filters(
     for sensor in sensors.values():
         sensor.to(dtype)
     if cfg.protocol == "frozen-process":
-        pretrain_process_model(process, train, val, cfg)
+        # The filters run their process model on normalised states when the setup has state
+        # statistics (DifferentiableFilter), so it is fitted on the same normalised data.
+        stats = NormalizationStats.from_dict(setup.normalization) if setup.normalization else None
+        normalized = (lambda b: b) if stats is None else stats.normalize_sequences
+        record = pretrain_process_model(process, normalized(train), normalized(val), cfg)
+        if records is not None:
+            records["process_model"] = record
         process.requires_grad_(False)
+        process.zero_grad(set_to_none=True)  # no stale gradient from the pre-training
     trained: dict[str, DifferentiableFilter] = {}
     for index, name in enumerate(names):
         torch.manual_seed(cfg.seed + 1 + index)  # the filter-specific parts (likelihoods, noise)
@@ -164,7 +199,9 @@ def train_learned_filters(
             checkpoint_dir=directory,
             data_fingerprint=sequences_fingerprint(train),
         )
-        trainer.fit(train, val)
+        trainer.fit(train, val, resume=resume and directory is not None)
+        if records is not None:
+            records[name] = training_record(trainer)
         trained[name] = model
     return trained
 
@@ -201,6 +238,7 @@ def train_latent_filters(
     cfg: ProtocolConfig,
     *,
     checkpoint_root: str | Path | None = None,
+    records: dict | None = None,
 ) -> dict[str, nn.Module]:
     """Train latent filters (α-MDF, its ablations and the fusion baselines) from one initialisation.
 
@@ -209,7 +247,8 @@ def train_latent_filters(
     fusion baselines, which have their own feature extractors) encoders: the controlled
     comparison, where only the gain or the fusion differs, with the same seed, data and budget. The
     latent pipeline is trained end to end with α-MDF's loss under either protocol (it has no
-    state-space process model to pre-train).
+    state-space process model to pre-train). ``records``, when given, receives a
+    :func:`training_record` per name.
     """
     from .amdf import LATENT_FILTERS, make_latent_filter
 
@@ -237,6 +276,8 @@ def train_latent_filters(
             data_fingerprint=sequences_fingerprint(train),
         )
         trainer.fit(train, val)
+        if records is not None:
+            records[name] = training_record(trainer)
         trained[name] = model
     return trained
 

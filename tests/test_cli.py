@@ -193,7 +193,7 @@ def test_errors_name_what_was_wrong(tmp_path: Path, capsys) -> None:
     path = tmp_path / "data.h5"
     save_dataset(path, task.sample(4, 5, seed=0), rate_hz=10.0, state_names=["a", "b"])
     assert main(["compare", "--data", str(path), "--filters", "kf", "--folds", "2"]) == 2
-    assert "only learned filters" in capsys.readouterr().err
+    assert "need the analytic model of a built-in task" in capsys.readouterr().err
 
 
 def test_training_on_a_dataset_saves_its_normalisation_with_the_checkpoint(tmp_path: Path) -> None:

@@ -112,12 +112,13 @@ def test_generate_softrobot_without_mujoco_names_the_extra() -> None:
         "import sys\n"
         "sys.modules['mujoco'] = None\n"
         "from filterkit.cli import main\n"
-        "main(['generate', 'softrobot', '--help'])\n"
+        "sys.exit(main(['generate', 'softrobot', '--help']))\n"
     )
     run = _python(code)
-    assert run.returncode != 0
+    # One line naming the extra, exit status 2 (tests/test_cli_optional.py checks main() itself).
+    assert run.returncode == 2
     assert "pip install 'filterkit[softrobot]'" in run.stderr
-    assert "ModuleNotFoundError" in run.stderr
+    assert "Traceback" not in run.stderr
 
 
 @pytest.mark.parametrize("argv", [[], ["compare"], ["generate"]])

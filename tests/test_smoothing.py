@@ -424,3 +424,34 @@ def test_ensemble_rts_smoother_approaches_the_kalman_smoother_with_many_members(
     assert mse(smoothed.means) < mse(filtered.means)
     # The last step is the filter's own; masks need nothing (a masked step is prediction only).
     torch.testing.assert_close(smoothed.members[:, -1], filtered.members[:, -1])
+
+
+def test_compare_adds_smoothed_rows_on_request(capsys):
+    from filterkit.cli import main
+
+    assert (
+        main(
+            [
+                "compare",
+                "--task",
+                "pendulum",
+                "--filters",
+                "ekf,ukf,enkf",
+                "--batch",
+                "4",
+                "--steps",
+                "40",
+                "--smooth",
+            ]
+        )
+        == 0
+    )
+    table = capsys.readouterr().out
+    assert "| ekf-rts |" in table and "| ukf-rts |" in table and "enkf-rts" not in table
+    from filterkit.compare import compare
+
+    result, _, outputs = compare("pendulum", ["ekf"], batch_size=4, steps=40, smooth=True)
+    rows = {r.filter: r for r in result.results}
+    assert list(rows) == ["ekf", "ekf-rts"]
+    assert rows["ekf-rts"].rmse < rows["ekf"].rmse  # the offline estimate uses every observation
+    assert main(["compare", "--data", "x.h5", "--filters", "dekf", "--smooth"]) == 2

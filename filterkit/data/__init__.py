@@ -9,6 +9,9 @@
   windows for a ``torch.utils.data.DataLoader``.
 * :func:`kfold_splits`, :func:`train_val_split` -- splits by whole sequence.
 * :func:`fingerprint`, :func:`sequences_fingerprint` -- content hashes to store with a checkpoint.
+* :class:`StateLayout`, :func:`layout_errors` -- what the state columns are, and the scores by them.
+* :func:`cut_trials`, :func:`padded_sequences`, :func:`window_batch`, :func:`valid_steps` --
+  recordings of any length as trials, padded test batches and training windows.
 """
 
 from .dataset import Dataset
@@ -17,6 +20,15 @@ from .format import FORMAT_VERSION, DatasetMetadata, ModalityInfo, SequenceRecor
 from .loader import load_dataset
 from .normalization import FeatureStats, NormalizationStats
 from .splits import kfold_splits, train_val_split
+from .state_layout import LENGTH_UNITS_CM, StateLayout, layout_errors
+from .trials import (
+    PaddedSequences,
+    WindowBatch,
+    cut_trials,
+    padded_sequences,
+    valid_steps,
+    window_batch,
+)
 from .windows import WindowDataset, collate_windows, windows_to_sequences
 from .writer import save_dataset
 
@@ -25,6 +37,15 @@ __all__ = [
     "Dataset",
     "DatasetMetadata",
     "FeatureStats",
+    "LENGTH_UNITS_CM",
+    "PaddedSequences",
+    "StateLayout",
+    "WindowBatch",
+    "cut_trials",
+    "layout_errors",
+    "padded_sequences",
+    "valid_steps",
+    "window_batch",
     "ModalityInfo",
     "NormalizationStats",
     "SequenceRecord",

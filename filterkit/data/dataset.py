@@ -68,7 +68,8 @@ class Dataset:
         if len(lengths) > 1 and not crop_to_shortest:
             raise ValueError(
                 f"indices: expected sequences of equal length, got lengths {lengths}; "
-                "pass crop_to_shortest=True or use WindowDataset"
+                "use padded_sequences (whole sequences, with their lengths), WindowDataset or "
+                "window_batch, or crop_to_shortest=True"
             )
         parts = [record_tensors(r, modalities=names, dtype=dtype, stop=lengths[0]) for r in chosen]
         return tensors_to_sequences(stack_tensors(parts))

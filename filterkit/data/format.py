@@ -8,14 +8,18 @@ Layout of a file::
                                      state_names       [str]   one name per state column (Ds of them)
                                      state_units       [str]   optional, one unit per state column
                                      action_names      [str]   optional, one name per action column
+                                     state_position    [str]   optional, the state columns of a position
+                                     state_quaternion  [str]   optional, the 4 columns of a unit quaternion
+                                     state_quaternion_order str  'xyzw' or 'wxyz': the order of those 4
+                                     state_angles      [str]   optional, the state columns that are angles
     /modalities/<m>                one empty group per observation modality, attributes:
                                      kind              str     'vector' or 'image'
                                      names             [str]   optional, vectors only, one per column
                                      units             [str]   optional, vectors only, one per column
     /sequences/seq_00000           one group per sequence, numbered from 0 (the number orders them):
         state                        [T, Ds]             float   ground-truth state per step, finite
-        action                       [T, Da]             float   optional; present in all sequences or none
-        obs/<m>                      [T, Dz]             float   a vector modality
+        action                       [T, Da]             float or int   optional; in all sequences or none
+        obs/<m>                      [T, Dz]             float or int   a vector modality
                                      [T, H, W]           uint8 or float   a single-channel image
                                      [T, H, W, C]        uint8 or float   a multi-channel image
         mask/<m>                     [T]                 bool    optional; false where <m> is missing
@@ -27,7 +31,13 @@ sequence share the first axis T; ``Ds``, ``Da``, ``Dz`` and image shapes and dty
 sequences; ``state`` and ``action`` are finite everywhere and float observations are finite where
 their mask is true (a masked step may hold anything, e.g. NaN for a dropped sample); a missing
 ``mask/<m>`` means the modality is present at every step. ``action[t]`` is the action that drives
-the transition into step t, as in :class:`filterkit.sequences.Sequences`.
+the transition into step t, as in :class:`filterkit.sequences.Sequences`. Integer actions and
+vector observations (pressures in counts, encoder ticks) are converted to the float dtype asked
+for when tensors are built; states are float.
+
+The state layout (``state_position``, ``state_quaternion`` with its order, ``state_angles``)
+names state columns; every name must be one of ``state_names`` and no column may be in two of
+them. The comparison scores by it (:class:`filterkit.data.StateLayout`).
 
 Files store images channels last, as cameras and image libraries produce them; tensors built from
 a file (``Dataset.to_sequences``, ``WindowDataset``) hold them channels first, ``[T, C, H, W]``,
@@ -47,6 +57,8 @@ MODALITIES_GROUP = "modalities"
 SEQUENCES_GROUP = "sequences"
 SEQUENCE_PREFIX = "seq_"
 KINDS = ("vector", "image")
+LAYOUT_ATTRS = ("state_position", "state_quaternion", "state_quaternion_order", "state_angles")
+QUATERNION_ORDERS = ("xyzw", "wxyz")
 
 
 def sequence_name(index: int) -> str:
@@ -92,10 +104,18 @@ class DatasetMetadata:
     state_units: tuple[str, ...] | None = None
     action_names: tuple[str, ...] | None = None
     modalities: dict[str, ModalityInfo] = field(default_factory=dict)
+    state_position: tuple[str, ...] | None = None
+    state_quaternion: tuple[str, ...] | None = None
+    state_quaternion_order: str | None = None
+    state_angles: tuple[str, ...] | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-serialisable view (also what :func:`~filterkit.data.fingerprint` hashes)."""
-        return {
+        """A JSON-serialisable view (also what :func:`~filterkit.data.fingerprint` hashes).
+
+        The state-layout keys appear only when declared, so that files without them keep the
+        fingerprint they had before the layout existed.
+        """
+        out: dict[str, Any] = {
             "format": FORMAT_VERSION,
             "rate_hz": self.rate_hz,
             "state_names": list(self.state_names),
@@ -103,6 +123,11 @@ class DatasetMetadata:
             "action_names": None if self.action_names is None else list(self.action_names),
             "modalities": {name: info.to_dict() for name, info in self.modalities.items()},
         }
+        for key in LAYOUT_ATTRS:
+            value = getattr(self, key)
+            if value is not None:
+                out[key] = value if isinstance(value, str) else list(value)
+        return out
 
 
 @dataclass

@@ -121,10 +121,18 @@ def _read_metadata(file: h5py.File, where: str) -> DatasetMetadata:
         )
     rate_hz = _attr(file.attrs, "rate_hz", where)
     state_names = _strings(_attr(file.attrs, "state_names", where), "state_names", where)
-    optional = {}
-    for key in ("state_units", "action_names"):
+    optional: dict[str, object] = {}
+    for key in (
+        "state_units",
+        "action_names",
+        "state_position",
+        "state_quaternion",
+        "state_angles",
+    ):
         value = _attr(file.attrs, key, where, required=False)
         optional[key] = None if value is None else _strings(value, key, where)
+    order = _attr(file.attrs, "state_quaternion_order", where, required=False)
+    optional["state_quaternion_order"] = order.decode() if isinstance(order, bytes) else order
     modalities = {}
     for name, node in _group(file, MODALITIES_GROUP, where).items():
         label = f"{where}{MODALITIES_GROUP}/{name}: "

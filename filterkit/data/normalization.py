@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 from .._checks import check_choice
+from ..result import FilterResult
 from ..sequences import Sequences
 from .dataset import Dataset, resolve_records
 from .format import SequenceRecord, kind_of
@@ -143,15 +144,54 @@ class NormalizationStats:
         return value * std + mean
 
     def normalize_sequences(self, batch: Sequences) -> Sequences:
-        """``batch`` with states, actions and observations normalised (masks unchanged)."""
+        """``batch`` with states, actions and observations normalised (masks unchanged).
+
+        Keys without statistics are left as they are (e.g. observations normalised elsewhere).
+        """
+
+        def apply(key: str, value: Tensor) -> Tensor:
+            return self.normalize(key, value) if key in self.stats else value
+
         return Sequences(
-            states=self.normalize("state", batch.states),
-            observations={
-                m: self.normalize(f"obs/{m}", obs) for m, obs in batch.observations.items()
-            },
-            actions=None if batch.actions is None else self.normalize("action", batch.actions),
+            states=apply("state", batch.states),
+            observations={m: apply(f"obs/{m}", obs) for m, obs in batch.observations.items()},
+            actions=None if batch.actions is None else apply("action", batch.actions),
             masks=dict(batch.masks),
         )
+
+    def scale_covariance(self, key: str, covariance: Tensor, *, inverse: bool = False) -> Tensor:
+        """``covariance`` [..., F, F] of normalised values in the original units
+        (``S C S`` with ``S = diag(std)``), or the other way with ``inverse``."""
+        _, std = self._get(key)._shaped(covariance[..., 0])
+        scale = 1.0 / std if inverse else std
+        return covariance * scale.unsqueeze(-1) * scale.unsqueeze(-2)
+
+    def denormalize_result(self, result: FilterResult, key: str = "state") -> FilterResult:
+        """A :class:`~filterkit.FilterResult` of a filter run on normalised states, in the
+        original units: means, covariances, ensemble members and particles (log-weights,
+        log-likelihoods and diagnostics stay as they were)."""
+        if key not in self.stats:
+            return result
+
+        def back(value: Tensor | None) -> Tensor | None:
+            return None if value is None else self.denormalize(key, value)
+
+        covariances = result.covariances
+        return FilterResult(
+            means=self.denormalize(key, result.means),
+            covariances=None if covariances is None else self.scale_covariance(key, covariances),
+            step_time_s=result.step_time_s,
+            log_likelihood=result.log_likelihood,
+            members=back(result.members),
+            particles=back(result.particles),
+            log_weights=result.log_weights,
+            diagnostics=result.diagnostics,
+            masks=result.masks,
+        )
+
+    def subset(self, keys: Sequence[str]) -> NormalizationStats:
+        """The statistics of ``keys`` only (those present)."""
+        return NormalizationStats({k: v for k, v in self.stats.items() if k in keys})
 
     def _get(self, key: str) -> FeatureStats:
         if key not in self.stats:

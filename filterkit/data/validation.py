@@ -13,7 +13,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .format import KINDS, DatasetMetadata, ModalityInfo, SequenceRecord, kind_of
+from .format import (
+    KINDS,
+    QUATERNION_ORDERS,
+    DatasetMetadata,
+    ModalityInfo,
+    SequenceRecord,
+    kind_of,
+)
 
 
 def check_names(
@@ -50,6 +57,10 @@ def check_metadata(
     state_units: object = None,
     action_names: object = None,
     modalities: Mapping[str, ModalityInfo],
+    state_position: object = None,
+    state_quaternion: object = None,
+    state_quaternion_order: object = None,
+    state_angles: object = None,
     where: str = "",
 ) -> DatasetMetadata:
     """Validate the file-wide attributes and return them as :class:`DatasetMetadata`."""
@@ -85,7 +96,56 @@ def check_metadata(
         if info.units is not None:
             length = None if info.names is None else len(info.names)
             check_names(f"modalities[{modality!r}].units", info.units, where=where, length=length)
-    return DatasetMetadata(float(rate_hz), names, units, actions, dict(modalities))
+    layout = _check_layout(
+        names, state_position, state_quaternion, state_quaternion_order, state_angles, where
+    )
+    return DatasetMetadata(float(rate_hz), names, units, actions, dict(modalities), **layout)
+
+
+def _check_layout(
+    names: tuple[str, ...],
+    position: object,
+    quaternion: object,
+    order: object,
+    angles: object,
+    where: str,
+) -> dict:
+    """The state-layout attributes, each a list of state column names (see the format)."""
+    layout: dict = {}
+    seen: dict[str, str] = {}
+    for key, value, length in (
+        ("state_position", position, None),
+        ("state_quaternion", quaternion, 4),
+        ("state_angles", angles, None),
+    ):
+        if value is None:
+            layout[key] = None
+            continue
+        columns = check_names(key, value, where=where, length=length)
+        if not columns:
+            raise ValueError(f"{where}{key}: expected at least one state column name, got []")
+        for column in columns:
+            if column not in names:
+                raise ValueError(
+                    f"{where}{key}: expected names among state_names {list(names)}, got {column!r}"
+                )
+            if column in seen:
+                raise ValueError(
+                    f"{where}{key}: column {column!r} is already declared in {seen[column]}"
+                )
+            seen[column] = key
+        layout[key] = columns
+    if (quaternion is None) != (order is None):
+        raise ValueError(
+            f"{where}state_quaternion_order: expected it together with state_quaternion "
+            f"(one of {list(QUATERNION_ORDERS)}), got order {order!r} and columns {quaternion!r}"
+        )
+    if order is not None and order not in QUATERNION_ORDERS:
+        raise ValueError(
+            f"{where}state_quaternion_order: expected one of {list(QUATERNION_ORDERS)}, got {order!r}"
+        )
+    layout["state_quaternion_order"] = order
+    return layout
 
 
 @dataclass
@@ -134,12 +194,25 @@ def _first_nonfinite(
     return index, float(array[index])
 
 
+def is_numeric(dtype: np.dtype) -> bool:
+    """Whether arrays of ``dtype`` may hold actions or vector observations: float or integer (not bool)."""
+    return bool(np.issubdtype(dtype, np.floating) or np.issubdtype(dtype, np.integer))
+
+
 def _check_float_matrix(
-    key: str, array: np.ndarray, columns: int | None, steps: int | None, where: str
+    key: str,
+    array: np.ndarray,
+    columns: int | None,
+    steps: int | None,
+    where: str,
+    *,
+    integers: bool = False,
 ) -> None:
-    if array.ndim != 2 or not np.issubdtype(array.dtype, np.floating):
+    ok = is_numeric(array.dtype) if integers else np.issubdtype(array.dtype, np.floating)
+    if array.ndim != 2 or not ok:
         got = f"dtype {array.dtype} shape {list(array.shape)}"
-        raise ValueError(f"{where}{key}: expected a float array [T, D], got {got}")
+        want = "a float or integer array" if integers else "a float array"
+        raise ValueError(f"{where}{key}: expected {want} [T, D], got {got}")
     if steps is not None and array.shape[0] != steps:
         raise ValueError(
             f"{where}{key}: expected length T={steps} (that of state), got {array.shape[0]}"
@@ -173,7 +246,7 @@ def check_record(record: SequenceRecord, spec: RecordSpec, *, where: str = "") -
         raise ValueError(f"{where}missing key 'action'")
     spec.has_action = has_action
     if record.action is not None:
-        _check_float_matrix("action", record.action, spec.action_dim, steps, where)
+        _check_float_matrix("action", record.action, spec.action_dim, steps, where, integers=True)
         found = _first_nonfinite(record.action)
         if found is not None:
             raise ValueError(
@@ -230,8 +303,8 @@ def _check_obs(
             else f"{want['vector']}, {want['image']}"
         )
         raise ValueError(f"{where}{key}: expected {expected}, got shape {list(obs.shape)}")
-    if actual == "vector" and not np.issubdtype(obs.dtype, np.floating):
-        raise ValueError(f"{where}{key}: expected a float vector, got dtype {obs.dtype}")
+    if actual == "vector" and not is_numeric(obs.dtype):
+        raise ValueError(f"{where}{key}: expected a float or integer vector, got dtype {obs.dtype}")
     if actual == "image" and not (obs.dtype == np.uint8 or np.issubdtype(obs.dtype, np.floating)):
         raise ValueError(
             f"{where}{key}: expected an image of dtype uint8 or float, got {obs.dtype}"

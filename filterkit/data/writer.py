@@ -39,6 +39,10 @@ def save_dataset(
     state_units: Sequence[str] | None = None,
     action_names: Sequence[str] | None = None,
     modality_info: Mapping[str, ModalityInfo] | None = None,
+    state_position: Sequence[str] | None = None,
+    state_quaternion: Sequence[str] | None = None,
+    state_quaternion_order: str | None = None,
+    state_angles: Sequence[str] | None = None,
     overwrite: bool = False,
 ) -> Path:
     """Write ``sequences`` to ``path`` as a format-1 HDF5 file and return the path.
@@ -47,7 +51,9 @@ def save_dataset(
     batch :class:`~filterkit.sequences.Sequences` ``[B, T, ...]`` (images ``[B, T, C, H, W]`` are
     stored channels last). ``modality_info`` gives kind and vector names/units per modality; a
     modality without an entry gets its kind from its rank. Every record is validated as it is
-    written, with the same checks as :func:`load_dataset`.
+    written, with the same checks as :func:`load_dataset`. ``state_position``,
+    ``state_quaternion`` (four names, in ``state_quaternion_order`` 'xyzw' or 'wxyz') and
+    ``state_angles`` declare the state layout by column name (docs/data-format.md).
 
     The file is written under a temporary name in the same folder and renamed over ``path`` only
     once complete, so an error or interruption leaves either no file or the previous one intact.
@@ -68,6 +74,10 @@ def save_dataset(
         state_units=state_units,
         action_names=action_names,
         modalities=_modalities(_as_record(first, 0), modality_info),
+        state_position=state_position,
+        state_quaternion=state_quaternion,
+        state_quaternion_order=state_quaternion_order,
+        state_angles=state_angles,
     )
     spec = RecordSpec.from_metadata(metadata)
     import h5py  # imported on use, not with `import filterkit`
@@ -132,6 +142,11 @@ def _write_metadata(file: h5py.File, metadata: DatasetMetadata) -> None:
         file.attrs["state_units"] = _string_array(metadata.state_units)
     if metadata.action_names is not None:
         file.attrs["action_names"] = _string_array(metadata.action_names)
+    for key in ("state_position", "state_quaternion", "state_angles"):
+        if getattr(metadata, key) is not None:
+            file.attrs[key] = _string_array(getattr(metadata, key))
+    if metadata.state_quaternion_order is not None:
+        file.attrs["state_quaternion_order"] = metadata.state_quaternion_order
     group = file.create_group(MODALITIES_GROUP)
     for name, info in metadata.modalities.items():
         entry = group.create_group(name)

@@ -74,6 +74,10 @@ def dataset_metadata(config: ArmConfig = ArmConfig(), *, images: bool = True) ->
         state_units=STATE_UNITS,
         action_names=action_names(config.segments),
         modality_info=modalities,
+        # The state layout the comparison and the experiments score by (docs/data-format.md).
+        state_position=STATE_NAMES[:3],
+        state_quaternion=STATE_NAMES[3:],
+        state_quaternion_order="xyzw",
     )
 
 

@@ -307,7 +307,10 @@ class Trainer:
         )
         batch = to_device(batch, self.device)
         self.model.train()
-        self.optimizer.zero_grad(set_to_none=True)
+        # Every parameter, not only the optimiser's: a frozen part (a pre-trained process model)
+        # may carry a stale gradient from its own training, which would join the clipping norm
+        # (and be rescaled by it at every step, so that a resumed run would differ).
+        self.model.zero_grad(set_to_none=True)
         assert self._loss_module is not None
         loss = self._loss_module(batch, self._loss_generator, options)
         self._check_loss(loss)

@@ -1,7 +1,8 @@
 """The two scores of the soft-robot experiments, defined once.
 
 The state is the hand tip's pose ``[x, y, z, qx, qy, qz, qw]`` (metres, unit quaternion with the
-scalar last, as :data:`filterkit.softrobot.STATE_NAMES`).
+scalar last, as :data:`filterkit.softrobot.STATE_NAMES`), the layout generated files declare in
+their attributes (:data:`POSE_LAYOUT`; any file's own declaration can be passed instead).
 
 * **End-effector error** (cm): the Euclidean distance between the estimated and the true tip
   position, ``100 * ||p_hat - p||``; its mean over steps and sequences is the *EE MAE* of the
@@ -17,10 +18,20 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ...data import StateLayout, layout_errors
 from ...quaternion import angle_between
+from ..model import STATE_NAMES, STATE_UNITS
 
 POSE_DIM = 7
-_XYZW_TO_WXYZ = [3, 0, 1, 2]
+POSE_LAYOUT = StateLayout(
+    names=STATE_NAMES,
+    units=STATE_UNITS,
+    position=(0, 1, 2),
+    position_unit="m",
+    quaternion=(6, 3, 4, 5),
+)
+"""The tip pose's layout as generated files declare it (position in m, quaternion x, y, z, w);
+both scores read the state through it, as :func:`filterkit.data.layout_errors` does."""
 
 
 def _check_poses(estimate: Tensor, truth: Tensor) -> None:
@@ -39,7 +50,8 @@ def _check_poses(estimate: Tensor, truth: Tensor) -> None:
 def end_effector_error_cm(estimate: Tensor, truth: Tensor) -> Tensor:
     """Tip position error in cm, ``[...]``, of poses ``estimate`` and ``truth`` ``[..., 7]`` (metres)."""
     _check_poses(estimate, truth)
-    return 100.0 * (estimate[..., :3] - truth[..., :3]).norm(dim=-1)
+    index = list(POSE_LAYOUT.position)
+    return 100.0 * (estimate[..., index] - truth[..., index]).norm(dim=-1)
 
 
 def orientation_error_deg(estimate: Tensor, truth: Tensor) -> Tensor:
@@ -49,16 +61,31 @@ def orientation_error_deg(estimate: Tensor, truth: Tensor) -> Tensor:
     too, which changes nothing for unit quaternions).
     """
     _check_poses(estimate, truth)
-    angle = angle_between(estimate[..., 3:][..., _XYZW_TO_WXYZ], truth[..., 3:][..., _XYZW_TO_WXYZ])
-    return torch.rad2deg(angle)
+    index = list(POSE_LAYOUT.quaternion)
+    return torch.rad2deg(angle_between(estimate[..., index], truth[..., index]))
 
 
-def pose_scores(estimate: Tensor, truth: Tensor) -> dict[str, float]:
+def pose_scores(
+    estimate: Tensor, truth: Tensor, *, layout: StateLayout | None = None
+) -> dict[str, float]:
     """``{'ee_mae_cm', 'orientation_deg'}``: both errors averaged over every sequence and step.
 
-    ``estimate`` and ``truth`` are ``[B, T, 7]`` (or any ``[..., 7]``), in metres.
+    ``estimate`` and ``truth`` are ``[B, T, 7]`` (or any ``[..., 7]``), in metres, laid out as
+    :data:`POSE_LAYOUT` unless ``layout`` (e.g. :meth:`StateLayout.from_metadata` of a file)
+    says otherwise; the scores are :func:`filterkit.data.layout_errors`' position error in cm and
+    orientation error.
     """
+    _check_poses(estimate, truth)
+    layout = layout or POSE_LAYOUT
+    if not layout.position or not layout.quaternion or layout.position_unit is None:
+        raise ValueError(
+            "layout: expected a position with a length unit and a quaternion, got "
+            f"{layout.to_dict()}"
+        )
+    flat = estimate.reshape(1, -1, estimate.shape[-1]), truth.reshape(1, -1, truth.shape[-1])
+    valid = torch.ones(flat[1].shape[:2], dtype=torch.bool, device=truth.device)
+    scores = layout_errors(*flat, valid, layout)
     return {
-        "ee_mae_cm": float(end_effector_error_cm(estimate, truth).mean()),
-        "orientation_deg": float(orientation_error_deg(estimate, truth).mean()),
+        "ee_mae_cm": scores["position_error_cm"],
+        "orientation_deg": scores["orientation_error_deg"],
     }
