@@ -109,6 +109,9 @@ def _train_config(cfg: ProtocolConfig, *, seconds: float | None, seed_offset: in
         window=cfg.window,
         grad_clip=10.0,
         val_every=50,
+        # Also at log-spaced steps, so that a longer budget can keep a model at least as good (on
+        # validation) as a shorter one: the same seed trains the same first steps.
+        val_at=(10, 30, 100, 300),
         patience=20,
         seed=cfg.seed + seed_offset,
         progress=cfg.progress,

@@ -473,3 +473,31 @@ def test_losses() -> None:
         gaussian_nll_loss(mean, covariance[..., :1], truth)
     with pytest.raises(ValueError, match="truth"):
         mse_loss(mean, truth[..., :1])
+
+
+class AR1WithValidationMetric(AR1):
+    """AR1 whose validation metric differs from its training loss (a penalty only in training)."""
+
+    def training_loss(self, batch, *, generator=None, **options):
+        return super().training_loss(batch, generator=generator) + 10.0 * self.offset.square()
+
+    def validation_loss(self, batch, *, generator=None):
+        return super().training_loss(batch, generator=generator)
+
+
+def test_validation_uses_the_models_metric_at_the_requested_steps():
+    train = ar1_sequences(8, 20, coef=0.8, seed=1)
+    val = ar1_sequences(4, 20, coef=0.8, seed=2)
+    model = AR1WithValidationMetric()
+    config = TrainConfig(
+        max_steps=12, val_every=100, val_at=(3, 7), batch_size=4, lr=0.05, progress=False
+    )
+    history = Trainer(model, config).fit(train, val)
+    assert history.val_step == [3, 7, 12]  # the requested steps and the end
+    with torch.no_grad():  # the best weights are restored: their metric, without the penalty
+        expected = AR1.training_loss(model, val)
+    assert history.best_val_loss == pytest.approx(float(expected), rel=1e-12)
+    penalised = float(expected + 10.0 * model.offset.detach().square())
+    assert model.offset.abs() > 0 and history.best_val_loss < penalised
+    with pytest.raises(ValueError, match="val_at"):
+        TrainConfig(val_at=(0,))

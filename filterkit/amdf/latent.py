@@ -403,6 +403,16 @@ class LatentEnsembleFilter(nn.Module):
             )
         return total
 
+    def validation_loss(
+        self, batch: Sequences, *, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """The decoded posterior's mean squared error over the unrolled windows, without modality
+        dropout, encoder or spread terms: the filtering error model selection should compare
+        (the trainer validates with it)."""
+        return self.training_loss(
+            batch, generator=generator, modality_dropout=0.0, posterior_error_only=True
+        )
+
     def training_loss(
         self,
         batch: Sequences,
@@ -410,8 +420,12 @@ class LatentEnsembleFilter(nn.Module):
         generator: torch.Generator | None = None,
         encoders_only: bool = False,
         modality_dropout: float | None = None,
+        posterior_error_only: bool = False,
     ) -> Tensor:
         """The paper's loss on an unroll of U filtered steps of each window.
+
+        ``posterior_error_only`` returns the mean squared error of the decoded posterior alone
+        (:meth:`validation_loss`: what model selection compares).
 
         The N true states before the first filtered step t are lifted by the auxiliary model into
         the latent window, and the filter runs steps t .. t + U - 1 on its own posteriors.
@@ -485,6 +499,8 @@ class LatentEnsembleFilter(nn.Module):
                 filtered.append(torch.stack([prior, belief.members], dim=1))  # [B, 2, E, d]
             members = self.decoder(torch.stack(filtered, dim=1))  # [B, U, 2, E, D_s]
             errors = (members.mean(dim=3) - truth.unsqueeze(2)).square().mean(dim=-1)  # [B, U, 2]
+            if posterior_error_only:
+                return errors[:, :, 1].mean()
             loss = loss + errors.mean(0).sum() * (2.0 / unroll)
             if self.cfg.calibration_weight > 0:
                 loss = loss + self.cfg.calibration_weight * ensemble_nll(members[:, :, 1], truth)

@@ -93,7 +93,9 @@ class TrainConfig:
         through time. None uses whole sequences.
     Regularisation and stopping
         ``grad_clip``: clip the global gradient norm to this (None: no clipping). Every
-        ``val_every`` steps (and when training ends) the validation loss is computed; after
+        ``val_every`` steps, at the steps in ``val_at`` and when training ends the validation
+        loss is computed (the model's ``validation_loss`` when it has one: the metric that
+        matters, e.g. the filtering error without a training-only regulariser); after
         ``patience`` evaluations without a new best, training stops (None: never early). The best
         weights are restored at the end whenever validation data was given.
     Bookkeeping
@@ -117,6 +119,7 @@ class TrainConfig:
     window: int | None = None
     grad_clip: float | None = None
     val_every: int = 100
+    val_at: tuple[int, ...] = ()
     patience: int | None = None
     seed: int = 0
     log_every: int = 50
@@ -152,6 +155,10 @@ class TrainConfig:
             raise ValueError(f"warmup_steps: expected an integer >= 0, got {self.warmup_steps!r}")
         for name in ("max_steps", "batch_size", "val_every", "log_every"):
             check_positive_int(name, getattr(self, name))
+        val_at = tuple(self.val_at)
+        if any(isinstance(s, bool) or not isinstance(s, int) or s < 1 for s in val_at):
+            raise ValueError(f"val_at: expected optimiser steps (integers >= 1), got {val_at!r}")
+        object.__setattr__(self, "val_at", tuple(sorted(set(val_at))))
         for name in ("window", "patience", "checkpoint_every"):
             _check_optional_positive(name, getattr(self, name), int)
         for name in ("max_seconds", "grad_clip"):

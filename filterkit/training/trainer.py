@@ -232,7 +232,9 @@ class Trainer:
                 bar.update(1)
                 ending = self.step >= self.config.max_steps or self._time_up
                 validated = val_shard is not None and (
-                    self.step % self.config.val_every == 0 or ending
+                    self.step % self.config.val_every == 0
+                    or self.step in self.config.val_at
+                    or ending
                 )
                 if validated:
                     self._validate(val_shard)
@@ -355,6 +357,11 @@ class Trainer:
                 f"(at step {self.step + 1}, curriculum stage {self._stage_index})"
             )
 
+    def _validation_loss(self, batch: Sequences, *, generator: torch.Generator) -> Tensor:
+        # The model's own validation metric when it has one, else its training loss.
+        score = getattr(self.model, "validation_loss", None) or self.model.training_loss
+        return score(batch, generator=generator)
+
     def _validate(self, shard: Sequences) -> float:
         sums = torch.zeros(2, dtype=torch.float64)
         if shard.batch_size > 0:
@@ -368,7 +375,7 @@ class Trainer:
                     chunk = to_device(
                         shard.select(slice(start, start + self.config.batch_size)), self.device
                     )
-                    loss = self.model.training_loss(chunk, generator=generator)
+                    loss = self._validation_loss(chunk, generator=generator)
                     sums[0] += float(loss) * chunk.batch_size
                     sums[1] += chunk.batch_size
             self.model.train(was_training)
