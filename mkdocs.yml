@@ -59,7 +59,7 @@ nav:
       - α-MDF:
           - filterkit.amdf: api/amdf.md
       - Applications:
-          - filterkit.broad: api/broad.md
+          - filterkit.apps.broad: api/broad.md
 
 theme:
   name: material

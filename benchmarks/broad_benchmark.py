@@ -7,7 +7,7 @@ removed), one table per trial group (undisturbed, disturbed):
 
     python benchmarks/broad_benchmark.py --write-docs
 
-``--data`` defaults to :func:`filterkit.broad.location.broad_data_dir`: the folder named by the
+``--data`` defaults to :func:`filterkit.apps.broad.location.broad_data_dir`: the folder named by the
 ``FILTERKIT_BROAD`` environment variable if set, else ``../shared/data/broad`` beside the
 repository (the tests and the notebook look in the same place).
 
@@ -36,9 +36,8 @@ from pathlib import Path
 import torch
 from results_page import replace_section
 
-from filterkit.atomic import write_json_atomic
-from filterkit.broad import ATTRIBUTION, NoiseParameters
-from filterkit.broad.benchmark import (
+from filterkit.apps.broad import ATTRIBUTION, NoiseParameters
+from filterkit.apps.broad.benchmark import (
     DEFAULT_TRAIN,
     FILTERS,
     LABELS,
@@ -46,7 +45,8 @@ from filterkit.broad.benchmark import (
     run_broad_benchmark,
     summarize,
 )
-from filterkit.broad.location import broad_data_dir
+from filterkit.apps.broad.location import broad_data_dir
+from filterkit.atomic import write_json_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 

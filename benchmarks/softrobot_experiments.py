@@ -34,8 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _timing import interleaved  # noqa: E402
 from results_page import replace_section  # noqa: E402
 
-from filterkit.atomic import write_json_atomic  # noqa: E402
-from filterkit.softrobot.experiments import (  # noqa: E402
+from filterkit.apps.softrobot.experiments import (  # noqa: E402
     EXPERIMENTS,
     SECTIONS,
     ExperimentConfig,
@@ -44,6 +43,7 @@ from filterkit.softrobot.experiments import (  # noqa: E402
     plot_concept_drift,
     run_experiment,
 )
+from filterkit.atomic import write_json_atomic  # noqa: E402
 
 COMMAND = "python benchmarks/softrobot_experiments.py"
 OPTIONS = {  # flag -> ExperimentConfig field

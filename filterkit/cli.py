@@ -471,8 +471,8 @@ def _is_broad(argv: Sequence[str]) -> bool:
 
 def _run_broad(argv: Sequence[str]) -> int:
     """``compare --task broad``: tune/train on BROAD's training trials, print the tables per group."""
-    from .broad.benchmark import FILTERS as BROAD_FILTERS
-    from .broad.benchmark import markdown_tables, run_broad_benchmark, summarize
+    from .apps.broad.benchmark import FILTERS as BROAD_FILTERS
+    from .apps.broad.benchmark import markdown_tables, run_broad_benchmark, summarize
 
     parser = argparse.ArgumentParser(
         prog="filterkit compare --task broad",
@@ -540,7 +540,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.command == "generate":
-            from .softrobot import main_generate  # lazy: mujoco only when asked for
+            from .apps.softrobot import main_generate  # lazy: mujoco only when asked for
 
             return main_generate(args.rest)
         if args.command == "train":

@@ -1,6 +1,6 @@
 """Unit quaternions in torch, scalar first ``(w, x, y, z)``, batched over leading axes.
 
-Convention used throughout :mod:`filterkit.broad`: a quaternion ``q`` maps coordinates from the
+Convention used throughout :mod:`filterkit.apps.broad`: a quaternion ``q`` maps coordinates from the
 sensor frame S to the earth frame E, ``v_E = q * v_S * conj(q)`` (the convention of the BROAD
 ground truth and of VQF). Composition is the Hamilton product; ``q_AC = q_AB * q_BC``.
 

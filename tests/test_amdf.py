@@ -565,7 +565,7 @@ def test_transformer_process_model_samples_per_member():
 
 @pytest.mark.parametrize("layers", [1, 2])
 def test_process_model_last_layer_computes_only_the_last_token_exactly(layers):
-    from filterkit.amdf.process import last_token_output
+    from filterkit.amdf.transformer import last_token_output
 
     torch.manual_seed(3)
     model = TransformerProcessModel(

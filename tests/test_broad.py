@@ -2,7 +2,7 @@
 
 Data: BROAD (Laidig, Caruso, Cereatti, Seel, Data 6(7) 2021, doi:10.3390/data6070072,
 github.com/dlaidig/broad), CC BY 4.0. The tests read it from $FILTERKIT_BROAD, else from
-../shared/data/broad relative to the repository root (:func:`filterkit.broad.broad_data_dir`), and
+../shared/data/broad relative to the repository root (:func:`filterkit.apps.broad.broad_data_dir`), and
 skip, saying where to put it, when it is absent.
 The filter tests use 30 s excerpts of two trials at 50 Hz.
 """
@@ -19,12 +19,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from filterkit import Filter, KalmanUpdate
 from filterkit import quaternion as Q
-from filterkit.beliefs import Gaussian
-from filterkit.broad.filters import QuaternionEKF, QuaternionUKF
-from filterkit.broad.loader import ATTRIBUTION, load_broad, to_sequences
-from filterkit.broad.location import broad_data_dir, has_broad_data, missing_broad
-from filterkit.broad.metric import broad_errors, error_angles
-from filterkit.broad.models import (
+from filterkit.apps.broad.imu_models import (
     TUNED_50HZ,
     GravityModel,
     MagneticFieldModel,
@@ -32,6 +27,11 @@ from filterkit.broad.models import (
     initial_orientation,
     integrate_gyroscope,
 )
+from filterkit.apps.broad.loader import ATTRIBUTION, load_broad, to_sequences
+from filterkit.apps.broad.location import broad_data_dir, has_broad_data, missing_broad
+from filterkit.apps.broad.metric import broad_errors, error_angles
+from filterkit.apps.broad.orientation_filters import QuaternionEKF, QuaternionUKF
+from filterkit.beliefs import Gaussian
 from filterkit.manifold import ErrorStateProcess, ErrorStateSensor
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -495,7 +495,7 @@ def test_heteroscedastic_noise_override_changes_the_trust(excerpt) -> None:
 @needs_data
 def test_vqf_peer_runs(records) -> None:
     vqf = pytest.importorskip("vqf", reason="the VQF peer needs pip install 'filterkit[broad]'")
-    from filterkit.broad.vqf_peer import run_vqf, vqf_errors
+    from filterkit.apps.broad.vqf_peer import run_vqf, vqf_errors
 
     estimate = run_vqf(records[0])
     assert estimate.shape == (records[0].steps, 4)

@@ -15,7 +15,7 @@ import torch
 from test_broad import DATA, NO_DATA, needs_data
 
 from filterkit import quaternion as Q
-from filterkit.broad import (
+from filterkit.apps.broad import (
     TUNED_50HZ,
     NoiseParameters,
     QuaternionEKF,
@@ -23,10 +23,15 @@ from filterkit.broad import (
     load_broad,
     to_sequences,
 )
-from filterkit.broad.ensemble import AttentionGainFilter, LearnedNoiseEnKF, tilt_heading_basis
-from filterkit.broad.features import FEATURE_NAMES, disturbance_features, running_mean
-from filterkit.broad.learned import LearnedNoiseEKF, NoiseScaleNet, orientation_loss, training_view
-from filterkit.broad.training import build_learned, train_learned_filter
+from filterkit.apps.broad.ensemble import AttentionGainFilter, LearnedNoiseEnKF, tilt_heading_basis
+from filterkit.apps.broad.features import FEATURE_NAMES, disturbance_features, running_mean
+from filterkit.apps.broad.learned import (
+    LearnedNoiseEKF,
+    NoiseScaleNet,
+    orientation_loss,
+    training_view,
+)
+from filterkit.apps.broad.training import build_learned, train_learned_filter
 from filterkit.training import TrainConfig
 
 REFERENCE = torch.tensor([[0.0, 16.0, -41.0]], dtype=torch.float64)  # µT, ENU, like BROAD's lab

@@ -99,7 +99,7 @@ def test_require_passes_through_a_broken_dependency(tmp_path, monkeypatch) -> No
 
 
 def test_vqf_peer_names_the_broad_extra(monkeypatch) -> None:
-    from filterkit.broad import vqf_peer
+    from filterkit.apps.broad import vqf_peer
 
     monkeypatch.setitem(sys.modules, "vqf", None)
     assert not vqf_peer.vqf_available()

@@ -7,13 +7,12 @@ import importlib.util
 import numpy as np
 import pytest
 
-# Not importorskip: importing mujoco here, before filterkit.softrobot picks MUJOCO_GL, would fix
+# Not importorskip: importing mujoco here, before filterkit.apps.softrobot picks MUJOCO_GL, would fix
 # its OpenGL backend to the default (GLFW, which needs a display).
 if importlib.util.find_spec("mujoco") is None:
     pytest.skip("mujoco is not installed (pip install mujoco==3.14.0)", allow_module_level=True)
 
-from filterkit.data import load_dataset  # noqa: E402
-from filterkit.softrobot import (  # noqa: E402
+from filterkit.apps.softrobot import (  # noqa: E402
     STATE_NAMES,
     ArmConfig,
     NoiseConfig,
@@ -27,6 +26,7 @@ from filterkit.softrobot import (  # noqa: E402
     quaternion_xyzw,
     rendering_available,
 )
+from filterkit.data import load_dataset  # noqa: E402
 
 needs_rendering = pytest.mark.skipif(
     not rendering_available(),

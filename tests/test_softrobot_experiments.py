@@ -16,8 +16,8 @@ import torch
 if importlib.util.find_spec("mujoco") is None:
     pytest.skip("mujoco is not installed (pip install mujoco==3.14.0)", allow_module_level=True)
 
-from filterkit.softrobot import gl_backend_info, rendering_available  # noqa: E402  (picks MUJOCO_GL first)
-from filterkit.softrobot.experiments import (  # noqa: E402
+from filterkit.apps.softrobot import gl_backend_info, rendering_available  # noqa: E402  (picks MUJOCO_GL first)
+from filterkit.apps.softrobot.experiments import (  # noqa: E402
     EXPERIMENTS,
     SECTIONS,
     SUBSETS,

@@ -12,14 +12,14 @@
   :func:`build`, :data:`LATENT_FILTERS`.
 """
 
+from .alpha_mdf import AlphaMDF
 from .config import AUTHORS_CODE_ATTENTION, PAPER_ATTENTION, AlphaMDFConfig
 from .encoders import GaussianEncoder, LatentEnsembleEncoder
 from .enkf import LatentEnKFGain, enkf_update
-from .filter import AlphaMDF
 from .fusion import FUSIONS, FusionEnKF
 from .latent import Encoded, LatentEnsembleFilter
-from .process import PROCESS_PRESETS, TransformerProcessModel
-from .registry import LATENT_FILTERS, build, make_latent_filter
+from .presets import LATENT_FILTERS, build, make_latent_filter
+from .transformer import PROCESS_PRESETS, TransformerProcessModel
 
 __all__ = [
     "LatentEnKFGain",

@@ -98,7 +98,7 @@ class AlphaMDFConfig:
         ``encoder_hidden`` (vector encoders: stochastic MLP to d_x), ``image_encoder``
         ('small_cnn' or 'resnet18') with ``image_features`` (its deterministic output width) and
         ``image_head_hidden`` (stochastic layers to d_x); ``process`` (options of
-        :class:`~filterkit.amdf.process.TransformerProcessModel`); ``decoder_stem`` and
+        :class:`~filterkit.amdf.transformer.TransformerProcessModel`); ``decoder_stem`` and
         ``decoder_hidden`` (D: plain stem, stochastic layers); ``auxiliary_hidden`` (A).
     Gain
         ``gain`` 'attention' (options ``attention``, see

@@ -31,7 +31,7 @@ from .config import AlphaMDFConfig
 from .encoders import GaussianEncoder, feature_extractor
 from .enkf import LatentEnKFGain
 from .latent import Encoded, LatentEnsembleFilter
-from .process import TransformerProcessModel
+from .transformer import TransformerProcessModel
 
 FUSIONS = ("feature", "unimodal", "crossmodal")
 FUSED = "fused"

@@ -38,7 +38,7 @@ from ..sequences import Sequences
 from ..training.losses import gaussian_nll_loss
 from ..updates.base import UpdateRule
 from .config import INITS, AlphaMDFConfig
-from .process import TransformerProcessModel
+from .transformer import TransformerProcessModel
 
 
 @dataclass

@@ -12,13 +12,13 @@
 """
 
 from .checkpoint import load_checkpoint
-from .config import CurriculumStage, TrainConfig
 from .history import TrainHistory
 from .losses import gaussian_nll_loss, mse_loss
-from .protocol import Trainable
 from .schedules import lr_factor
+from .train_config import CurriculumStage, TrainConfig
+from .trainable import Trainable
 from .trainer import Trainer
-from .windows import sample_windows
+from .window_sampling import sample_windows
 
 __all__ = [
     "CurriculumStage",

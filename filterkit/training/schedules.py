@@ -7,7 +7,7 @@ import math
 
 import torch
 
-from .config import TrainConfig
+from .train_config import TrainConfig
 
 
 def lr_factor(

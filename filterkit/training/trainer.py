@@ -21,11 +21,11 @@ from .._checks import check_positive_int
 from ..sequences import Sequences
 from . import distributed
 from .checkpoint import CHECKPOINT_FORMAT, has_checkpoint, read_checkpoint, write_checkpoint
-from .config import CurriculumStage, TrainConfig
 from .history import TrainHistory
-from .protocol import Trainable
 from .schedules import make_scheduler
-from .windows import sample_windows, to_device
+from .train_config import CurriculumStage, TrainConfig
+from .trainable import Trainable
+from .window_sampling import sample_windows, to_device
 
 logger = logging.getLogger("filterkit.training")
 

@@ -13,10 +13,10 @@ import time
 
 import torch
 
-from ..training import TrainConfig, Trainer
+from ...training import TrainConfig, Trainer
+from .imu_models import NoiseParameters
 from .learned import LearnedNoiseEKF, LearnedOrientationFilter, training_view
 from .loader import BroadSequences
-from .models import NoiseParameters
 
 __all__ = [
     "LEARNED",
@@ -92,7 +92,7 @@ def train_learned_filter(
 
     Args:
         kind: one of :data:`LEARNED`.
-        train: :class:`~filterkit.broad.BroadSequences` of the training trials (cut to one length,
+        train: :class:`~filterkit.apps.broad.BroadSequences` of the training trials (cut to one length,
             ideally loaded ``with_bias=True`` so windows start with the reference bias).
         params: the tuned classical parameters the filter starts from.
         config: the :class:`~filterkit.training.TrainConfig`; its ``seed`` is replaced by ``seed``.

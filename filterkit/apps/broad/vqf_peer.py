@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from .._optional import require
+from ..._optional import require
 from .loader import BroadTrial
 from .metric import BroadErrors, broad_errors
 
@@ -41,7 +41,7 @@ def vqf_version() -> str | None:
 
 
 def _require():
-    return require("vqf", extra="broad", purpose="the VQF peer (filterkit.broad.vqf_peer)")
+    return require("vqf", extra="broad", purpose="the VQF peer (filterkit.apps.broad.vqf_peer)")
 
 
 def run_vqf(

@@ -25,7 +25,7 @@ from .config import AlphaMDFConfig
 from .encoders import LatentEnsembleEncoder
 from .enkf import LatentEnKFGain
 from .latent import Encoded, LatentEnsembleFilter
-from .process import TransformerProcessModel
+from .transformer import TransformerProcessModel
 
 
 def make_latent_encoders(config: AlphaMDFConfig) -> dict[str, LatentEnsembleEncoder]:

@@ -7,7 +7,7 @@ One environment variable, one default location:
 * otherwise ``../shared/data/broad`` relative to the root of the filterkit checkout, i.e. a folder
   ``shared/data/broad`` beside the repository.
 
-The library's own functions (:func:`~filterkit.broad.load_broad`, the benchmark) take a path;
+The library's own functions (:func:`~filterkit.apps.broad.load_broad`, the benchmark) take a path;
 only these helpers read the variable, so that scripts and tests agree on it and say the same
 thing when the data is absent.
 """

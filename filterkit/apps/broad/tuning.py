@@ -9,8 +9,8 @@ from dataclasses import asdict
 import torch
 from torch import Tensor
 
-from .filters import make_quaternion_filter
-from .models import NoiseParameters
+from .imu_models import NoiseParameters
+from .orientation_filters import make_quaternion_filter
 
 __all__ = ["evaluate_candidates", "tune_noise"]
 

@@ -20,14 +20,19 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ...amdf import AlphaMDFConfig
-from ...compare import NONLINEAR_INITIAL_ERROR_STD
-from ...data import NormalizationStats, kfold_splits, load_dataset, train_val_split
-from ...differentiable import LearnedSetup
-from ...protocol import ProtocolConfig, evaluation_view, train_latent_filters, train_learned_filters
-from ...sequences import Sequences
+from ....amdf import AlphaMDFConfig
+from ....compare import NONLINEAR_INITIAL_ERROR_STD
+from ....data import NormalizationStats, kfold_splits, load_dataset, train_val_split
+from ....differentiable import LearnedSetup
+from ....protocol import (
+    ProtocolConfig,
+    evaluation_view,
+    train_latent_filters,
+    train_learned_filters,
+)
+from ....sequences import Sequences
 from ..generate import default_dataset
-from .config import MODALITIES, ExperimentConfig
+from .experiment_config import MODALITIES, ExperimentConfig
 
 GROUPS: dict[str, tuple[str, ...]] = {
     "imu-learned": ("dekf", "dpf", "dpf-m-lrn", "denkf"),
@@ -70,7 +75,7 @@ class ExperimentSession:
 
     Args:
         config: the shared options.
-        cache_dir: where datasets are cached (default :func:`~filterkit.softrobot.default_cache_dir`).
+        cache_dir: where datasets are cached (default :func:`~filterkit.apps.softrobot.default_cache_dir`).
         progress: tqdm bars while simulating and training.
         log: called with one line per event (training started and finished); None is silent.
     """

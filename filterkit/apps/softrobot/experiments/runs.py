@@ -1,6 +1,6 @@
 """The six soft-robot experiments, one function each; every one returns a JSON-serialisable dict.
 
-Each takes an :class:`~filterkit.softrobot.experiments.ExperimentSession` (which trains the models
+Each takes an :class:`~filterkit.apps.softrobot.experiments.ExperimentSession` (which trains the models
 a fold needs on first use, so experiments run in one process share them) and returns
 ``{'rows': ...}`` plus what else its table needs; :func:`run_experiment` adds the session's
 record (options, seed, folds, training seconds).
@@ -15,12 +15,12 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
-from ...data import load_dataset
-from ...differentiable import DifferentiableFilter
-from ...protocol import run_latent_filter
-from ...sequences import Sequences
-from .config import MODALITIES
+from ....data import load_dataset
+from ....differentiable import DifferentiableFilter
+from ....protocol import run_latent_filter
+from ....sequences import Sequences
 from .evaluate import over_folds, score_on_fold
+from .experiment_config import MODALITIES
 from .metrics import pose_scores
 from .session import GROUPS, ExperimentSession, only_modalities
 

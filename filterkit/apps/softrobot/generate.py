@@ -24,8 +24,8 @@ import mujoco
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..data import ModalityInfo, SequenceRecord, save_dataset
-from .model import (
+from ...data import ModalityInfo, SequenceRecord, save_dataset
+from .arm_model import (
     FRAME_RATE_HZ,
     STATE_NAMES,
     STATE_UNITS,

@@ -8,8 +8,8 @@
 * :func:`markdown`, :func:`plot_concept_drift`, :data:`SECTIONS` -- the docs/results.md sections.
 """
 
-from .config import MODALITIES, ExperimentConfig
 from .evaluate import over_folds, run_filter, score_on_fold
+from .experiment_config import MODALITIES, ExperimentConfig
 from .metrics import end_effector_error_cm, orientation_error_deg, pose_scores
 from .report import SECTIONS, markdown, plot_concept_drift
 from .runs import EXPERIMENTS, SUBSETS, run_experiment

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ...plotting import new_figure, save_figure
+from ....plotting import new_figure, save_figure
 
 PAPER_EE_CM = {
     "table1-imu": {"dekf": 16.38, "dpf": 13.68, "dpf-m-lrn": 12.66, "amdf": 8.99},

@@ -9,7 +9,7 @@ orientation to first order). Per step:
    ``b_e <- b_e + σ_b √dt ε'`` with ``ε, ε' ~ N(0, I)`` from the filter's generator; σ_g, σ_b are the
    base EKF's (tuned) densities.
 2. **Update** with the accelerometer and the magnetometer, R = the classical R times the learned
-   factor of :class:`~filterkit.broad.learned.NoiseScaleNet` (isotropic, from the disturbance
+   factor of :class:`~filterkit.apps.broad.learned.NoiseScaleNet` (isotropic, from the disturbance
    features); the magnetometer sees only the heading part ``Π δ = k (k · δ)`` of a member's
    deviation (k the vertical in the sensor frame), as the EKF's ``heading_only`` magnetometer.
 
@@ -30,12 +30,12 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from .. import quaternion as quat
-from .._checks import check_positive_int
-from ..beliefs import Gaussian
-from ..learned.layers import mlp
-from ..result import FilterResult
-from ..updates.ensemble import ensemble_kalman_correction
+from ... import quaternion as quat
+from ..._checks import check_positive_int
+from ...beliefs import Gaussian
+from ...learned.layers import mlp
+from ...result import FilterResult
+from ...updates.ensemble import ensemble_kalman_correction
 from .features import FEATURE_COUNT
 from .learned import LearnedOrientationFilter
 
@@ -81,7 +81,7 @@ class EnsembleOrientationFilter(LearnedOrientationFilter):
     Args:
         rate_hz: sampling rate.
         ensemble_size: E, members per sequence.
-        **options: see :class:`~filterkit.broad.learned.LearnedOrientationFilter`.
+        **options: see :class:`~filterkit.apps.broad.learned.LearnedOrientationFilter`.
     """
 
     def __init__(self, rate_hz: float, *, ensemble_size: int = 32, **options) -> None:

@@ -20,8 +20,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from ..data import SequenceRecord
-from .model import (
+from ...data import SequenceRecord
+from .arm_model import (
     CAMERA_NAME,
     FRAME_RATE_HZ,
     IMU_AXES,
@@ -135,7 +135,7 @@ class SoftArmSimulator:
 
     ``image_size`` is the side of the square RGB and depth images; ``render=False`` skips the
     camera (no OpenGL needed). ``background_blend`` in [0, 1] mixes the back wall's default
-    picture with :func:`~filterkit.softrobot.rendering.procedural_image` of ``background_seed``.
+    picture with :func:`~filterkit.apps.softrobot.rendering.procedural_image` of ``background_seed``.
     """
 
     def __init__(

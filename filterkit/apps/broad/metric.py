@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .. import quaternion as quat
+from ... import quaternion as quat
 
 __all__ = [
     "BroadErrors",

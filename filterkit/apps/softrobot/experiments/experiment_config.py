@@ -11,7 +11,7 @@ import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from ..._checks import check_positive_int
+from ...._checks import check_positive_int
 from ..rendering import check_blend
 
 MODALITIES = ("rgb", "depth", "imu")
@@ -30,7 +30,7 @@ class ExperimentConfig:
 
     Data
         ``trials`` trials of ``steps_per_trial`` frames at ``size`` x ``size`` pixels, simulated
-        with ``seed`` (:func:`~filterkit.softrobot.default_dataset`, cached);
+        with ``seed`` (:func:`~filterkit.apps.softrobot.default_dataset`, cached);
         ``image_encoder`` 'small_cnn' or 'resnet18' for α-MDF and the fusion baselines.
     Folds
         ``folds`` (k) splits by whole trial (:func:`~filterkit.data.kfold_splits` with ``seed``);

@@ -13,10 +13,10 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from ...differentiable import DifferentiableFilter
-from ...protocol import mean_and_standard_error, run_latent_filter
-from ...result import FilterResult
-from ...sequences import Sequences
+from ....differentiable import DifferentiableFilter
+from ....protocol import mean_and_standard_error, run_latent_filter
+from ....result import FilterResult
+from ....sequences import Sequences
 from .metrics import pose_scores
 from .session import ExperimentSession, only_modalities
 

@@ -24,8 +24,8 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
-from .._checks import check_tensor
-from .models import GRAVITY
+from ..._checks import check_tensor
+from .imu_models import GRAVITY
 
 FEATURE_NAMES = (
     "acc_norm",
@@ -82,7 +82,7 @@ def disturbance_features(
         observations: {"acc": [B, T, 3] (m/s²), "mag": [B, T, 3] (µT)}.
         actions: gyroscope [B, T, 3] (rad/s).
         reference: the earth-frame magnetic field [B, 3] (µT) of each sequence, e.g. from
-            :func:`~filterkit.broad.models.initial_orientation`.
+            :func:`~filterkit.apps.broad.imu_models.initial_orientation`.
         rate_hz: sampling rate (for the running windows).
         window_s: length of the running windows in seconds.
     """

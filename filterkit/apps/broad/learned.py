@@ -2,18 +2,18 @@
 
 The process model stays the known gyroscope integration; what is learned is how much to trust
 each modality at each step. :class:`NoiseScaleNet` maps the causal disturbance features of
-:mod:`filterkit.broad.features` to one positive factor per modality and step,
+:mod:`filterkit.apps.broad.features` to one positive factor per modality and step,
 
     R_m(t) = R_m^classical(t) * exp(s_m(t)),   s_m(t) = S tanh(MLP(features_t)_m / S),
 
-where ``R^classical`` is the tuned (adaptive) R of :class:`~filterkit.broad.QuaternionEKF` and
+where ``R^classical`` is the tuned (adaptive) R of :class:`~filterkit.apps.broad.QuaternionEKF` and
 ``S = max_log_scale`` bounds the correction smoothly. The network's last layer starts at zero, so
 an untrained model *is* the tuned EKF, and training can only start from the classical filter.
 
 :class:`LearnedOrientationFilter` holds what every learned BROAD filter shares (the base EKF whose
 process and sensor models and noise parameters it uses, the noise network, the loss and the
 Trainer contract); :class:`LearnedNoiseEKF` is the dEKF. The ensemble filters live in
-:mod:`filterkit.broad.ensemble`.
+:mod:`filterkit.apps.broad.ensemble`.
 
 Training (:class:`~filterkit.training.Trainer`): windows of :func:`training_view` sequences,
 whose ``states`` carry the ground truth and what a window needs to start a filter (see there).
@@ -30,17 +30,17 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor, nn
 
-from .. import quaternion as quat
-from .._checks import check_tensor
-from ..beliefs import Gaussian
-from ..draws import draw
-from ..learned.layers import mlp
-from ..result import FilterResult
-from ..sequences import Sequences
+from ... import quaternion as quat
+from ..._checks import check_tensor
+from ...beliefs import Gaussian
+from ...draws import draw
+from ...learned.layers import mlp
+from ...result import FilterResult
+from ...sequences import Sequences
 from .features import FEATURE_COUNT, disturbance_features
-from .filters import QuaternionEKF
+from .imu_models import NoiseParameters
 from .loader import BroadSequences
-from .models import NoiseParameters
+from .orientation_filters import QuaternionEKF
 
 MODALITIES = ("acc", "mag")
 VIEW_COLUMNS = {"quat": slice(0, 4), "bias": slice(4, 7), "reference": slice(7, 10)}
@@ -208,7 +208,7 @@ class LearnedOrientationFilter(nn.Module):
     def features(
         self, observations: Mapping[str, Tensor], actions: Tensor, reference: Tensor
     ) -> Tensor:
-        """The disturbance features [B, T, F] of the sequences (:func:`~filterkit.broad.features.disturbance_features`)."""
+        """The disturbance features [B, T, F] of the sequences (:func:`~filterkit.apps.broad.features.disturbance_features`)."""
         features = disturbance_features(
             observations, actions, reference, rate_hz=self.rate_hz, window_s=self.window_s
         )
@@ -224,7 +224,7 @@ class LearnedOrientationFilter(nn.Module):
         mag_reference: Tensor | None = None,
         generator: torch.Generator | None = None,
     ) -> FilterResult:
-        """Filter whole sequences, called like :class:`~filterkit.broad.QuaternionEKF`.
+        """Filter whole sequences, called like :class:`~filterkit.apps.broad.QuaternionEKF`.
 
         Args:
             observations: {"acc": [B, T, 3], "mag": [B, T, 3]}.
@@ -321,7 +321,7 @@ class LearnedNoiseEKF(LearnedOrientationFilter):
     """dEKF: the multiplicative EKF with R multiplied by the learned factors of :class:`NoiseScaleNet`.
 
     Same options as :class:`LearnedOrientationFilter`; with the network's output at zero (as
-    built) it equals :class:`~filterkit.broad.QuaternionEKF` with ``params``.
+    built) it equals :class:`~filterkit.apps.broad.QuaternionEKF` with ``params``.
     """
 
     kind = "dekf"

@@ -26,7 +26,15 @@ not part of filterkit; every function takes the path of a local copy.
 
 from .ensemble import AttentionGainFilter, LearnedNoiseEnKF
 from .features import disturbance_features
-from .filters import ErrorStateFilter, QuaternionEKF, QuaternionUKF, make_quaternion_filter
+from .imu_models import (
+    TUNED_50HZ,
+    GravityModel,
+    MagneticFieldModel,
+    NoiseParameters,
+    QuaternionProcessModel,
+    initial_orientation,
+    integrate_gyroscope,
+)
 from .learned import (
     LearnedNoiseEKF,
     LearnedOrientationFilter,
@@ -37,14 +45,11 @@ from .learned import (
 from .loader import ATTRIBUTION, BroadSequences, BroadTrial, list_trials, load_broad, to_sequences
 from .location import BROAD_ENV, broad_data_dir, has_broad_data, missing_broad
 from .metric import BroadErrors, broad_errors
-from .models import (
-    TUNED_50HZ,
-    GravityModel,
-    MagneticFieldModel,
-    NoiseParameters,
-    QuaternionProcessModel,
-    initial_orientation,
-    integrate_gyroscope,
+from .orientation_filters import (
+    ErrorStateFilter,
+    QuaternionEKF,
+    QuaternionUKF,
+    make_quaternion_filter,
 )
 from .training import LEARNED, build_learned, train_learned_filter
 from .tuning import tune_noise

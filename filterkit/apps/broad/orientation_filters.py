@@ -1,6 +1,6 @@
 """Classical quaternion filters for IMU orientation: error-state (multiplicative) EKF and UKF.
 
-The models are in :mod:`filterkit.broad.models`, the noise tuning in :mod:`filterkit.broad.tuning`.
+The models are in :mod:`filterkit.apps.broad.imu_models`, the noise tuning in :mod:`filterkit.apps.broad.tuning`.
 
 A unit quaternion lives on a 3-d manifold: the belief is a nominal quaternion plus a Gaussian over a
 3-d rotation error (+ 3 bias), the update is *injected* multiplicatively (``q <- q * exp(δθ)``) and
@@ -26,19 +26,19 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
-from .. import quaternion as quat
-from ..beliefs import Gaussian, symmetrize
-from ..filter import Filter
-from ..manifold import ErrorStatePrediction, ErrorStateUpdate, ManifoldGaussian
-from ..models.base import MeasurementModel
-from ..prediction import LinearizedPrediction, PredictionRule, UnscentedPrediction
-from ..result import FilterResult
-from ..rowwise import per_row
-from ..sigma_points import MerweScaledSigmaPoints
-from ..updates.base import UpdateRule
-from ..updates.kalman import KalmanUpdate
-from ..updates.unscented import UnscentedUpdate
-from .models import (
+from ... import quaternion as quat
+from ...beliefs import Gaussian, symmetrize
+from ...filter import Filter
+from ...manifold import ErrorStatePrediction, ErrorStateUpdate, ManifoldGaussian
+from ...models.base import MeasurementModel
+from ...prediction import LinearizedPrediction, PredictionRule, UnscentedPrediction
+from ...result import FilterResult
+from ...rowwise import per_row
+from ...sigma_points import MerweScaledSigmaPoints
+from ...updates.base import UpdateRule
+from ...updates.kalman import KalmanUpdate
+from ...updates.unscented import UnscentedUpdate
+from .imu_models import (
     GravityModel,
     MagneticFieldModel,
     NoiseParameters,
@@ -302,8 +302,8 @@ class ErrorStateFilter(nn.Module):
         ``H = [skew(h) (Π), 0]``, Joseph update of P, injection ``q <- q * exp(δθ)``, ``b <- b + δb``
         and the reset ``P <- G P G^T``. Same operations as the generic path, fewer tensor calls.
         """
-        from ..linalg import spd_inverse_logdet
-        from ..updates.base import log_density_from_inverse
+        from ...linalg import spd_inverse_logdet
+        from ...updates.base import log_density_from_inverse
 
         process = self.process
         batch, steps = actions.shape[:2]

@@ -12,29 +12,21 @@ truth, at 30 Hz, in trials from one equilibrium posture to the next. See ``docs/
 * :func:`gl_backend_info` -- which offscreen OpenGL backend MuJoCo uses, and why.
 
 Importing this package chooses MuJoCo's OpenGL backend (``MUJOCO_GL``) before mujoco is imported:
-see :mod:`filterkit.softrobot.rendering`. Import it before anything else imports mujoco.
+see :mod:`filterkit.apps.softrobot.rendering`. Import it before anything else imports mujoco.
 Without mujoco, importing it raises ``ModuleNotFoundError`` naming the extra to install
 (``pip install 'filterkit[softrobot]'``).
 """
 
-from .._optional import check_installed as _check_installed
+from ..._optional import check_installed as _check_installed
 from .rendering import select_gl_backend as _select_gl_backend
 
 # Checked without importing mujoco, which must wait for the backend choice below.
 _check_installed(
-    "mujoco", extra="softrobot", purpose="filterkit.softrobot (the simulated soft robot)"
+    "mujoco", extra="softrobot", purpose="filterkit.apps.softrobot (the simulated soft robot)"
 )
 _select_gl_backend()  # must run before the imports below bring in mujoco
 
-from .generate import (  # noqa: E402
-    PRESETS,
-    dataset_metadata,
-    default_cache_dir,
-    default_dataset,
-    generate,
-    main_generate,
-)
-from .model import (  # noqa: E402
+from .arm_model import (  # noqa: E402
     FRAME_RATE_HZ,
     STATE_NAMES,
     STATE_UNITS,
@@ -44,6 +36,14 @@ from .model import (  # noqa: E402
     build_mjcf,
     imu_names,
     imu_units,
+)
+from .generate import (  # noqa: E402
+    PRESETS,
+    dataset_metadata,
+    default_cache_dir,
+    default_dataset,
+    generate,
+    main_generate,
 )
 from .rendering import (  # noqa: E402
     ArmRenderer,

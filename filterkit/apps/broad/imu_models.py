@@ -19,7 +19,7 @@ Parts, reusable on their own:
 
 All three are filterkit models: ``Filter(process, {"acc": ..., "mag": ...}, update=KalmanUpdate())``
 runs (an additive EKF on the 4-d quaternion, renormalised at every prediction). The *error-state*
-filters of :mod:`filterkit.broad.filters` are the proper formulation and the ones benchmarked.
+filters of :mod:`filterkit.apps.broad.orientation_filters` are the proper formulation and the ones benchmarked.
 
 Noise parameters (:class:`NoiseParameters`) -- tuned on training trials by :func:`tune_noise`:
 ``gyro_noise`` σ_g (rad/s/√Hz: Q_θ = σ_g² dt I), ``bias_noise`` σ_b (rad/s/√s: Q_b = σ_b² dt I),
@@ -38,10 +38,10 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor, nn
 
-from .. import quaternion as quat
-from ..beliefs import symmetrize
-from ..models.base import MeasurementModel, ProcessModel, autodiff_linearize
-from ..rowwise import per_row
+from ... import quaternion as quat
+from ...beliefs import symmetrize
+from ...models.base import MeasurementModel, ProcessModel, autodiff_linearize
+from ...rowwise import per_row
 
 GRAVITY = 9.81
 
@@ -93,7 +93,7 @@ class NoiseParameters:
     """Noise densities and adaptation gains of the quaternion filters (see the module docstring).
 
     The defaults come from a first run of :func:`tune_noise` (EKF, 50 Hz, the default training
-    trials of :mod:`filterkit.broad.benchmark`, started from σ_g = 0.01, σ_b = 1e-4, σ_a = 0.5,
+    trials of :mod:`filterkit.apps.broad.benchmark`, started from σ_g = 0.01, σ_b = 1e-4, σ_a = 0.5,
     σ_m = 2, κ_a = 1, κ_m = 0.02 with log-steps 1, 0.5, 0.25 and moves ±1, ±2 -- a mean training
     total RMSE of 15.6 deg before and 3.13 deg after); the benchmark refines them further.
     """
@@ -126,7 +126,7 @@ TUNED_50HZ = NoiseParameters(
     acc_adapt=102.0,
     mag_adapt=0.4017,
 )
-"""EKF noise parameters from ``python -m filterkit.broad.benchmark --rate 50`` (:func:`tune_noise`
+"""EKF noise parameters from ``python -m filterkit.apps.broad.benchmark --rate 50`` (:func:`tune_noise`
 at 50 Hz on the default training trials ``DEFAULT_TRAIN``, starting from the defaults): mean
 training total RMSE 2.99 deg. A good start for the UKF, other rates and learned filters."""
 

@@ -15,10 +15,10 @@ and gravity.
 Sensors: an IMU (accelerometer and gyroscope, in the frame of a site at the centre of each plate)
 per link, a fixed camera in front of the arm looking at it, and the site ``tip`` at the hand whose
 world pose is the ground-truth state. Contacts are disabled: the arm hangs in free space in front
-of a textured back wall, whose texture :mod:`filterkit.softrobot.rendering` fills in.
+of a textured back wall, whose texture :mod:`filterkit.apps.softrobot.rendering` fills in.
 
-Nothing here imports mujoco: :class:`~filterkit.softrobot.simulator.SoftArmSimulator` compiles the
-text, after :mod:`filterkit.softrobot` has chosen the OpenGL backend.
+Nothing here imports mujoco: :class:`~filterkit.apps.softrobot.simulator.SoftArmSimulator` compiles the
+text, after :mod:`filterkit.apps.softrobot` has chosen the OpenGL backend.
 """
 
 from __future__ import annotations

@@ -1,15 +1,15 @@
 """The BROAD benchmark: tune/train on training trials, score classical, learned and VQF on test trials.
 
-    python -m filterkit.broad.benchmark --data ../shared/data/broad --rate 50 --out broad_results.json
+    python -m filterkit.apps.broad.benchmark --data ../shared/data/broad --rate 50 --out broad_results.json
 
 Protocol: all trials are resampled to ``rate_hz``. The noise parameters of the EKF and the UKF are
-tuned by :func:`filterkit.broad.tuning.tune_noise` on the training trials only (mean total RMSE
+tuned by :func:`filterkit.apps.broad.tuning.tune_noise` on the training trials only (mean total RMSE
 as objective; the UKF search starts from the EKF's optimum with smaller steps); VQF runs with its
 default parameters. The learned filters (``dekf``, ``denkf``, ``attention``, see
-:mod:`filterkit.broad.learned` and :mod:`filterkit.broad.ensemble`) start from the EKF's tuned
-parameters and are trained by :func:`filterkit.broad.training.train_learned_filter` on windows of
+:mod:`filterkit.apps.broad.learned` and :mod:`filterkit.apps.broad.ensemble`) start from the EKF's tuned
+parameters and are trained by :func:`filterkit.apps.broad.training.train_learned_filter` on windows of
 the same training trials, each for ``train_seconds`` of wall-clock time. Every filter is then run on every trial and scored with
-:func:`filterkit.broad.metric.broad_errors` (RMSE over the movement phase, after removing the
+:func:`filterkit.apps.broad.metric.broad_errors` (RMSE over the movement phase, after removing the
 heading offset between the IMU's and the motion capture's earth frames). The tables average the
 per-trial RMSE values over the *test* trials of each group. The last column scores without removing
 the heading offset, as BROAD's own evaluation code does (the published ground truth is already
@@ -32,10 +32,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .filters import make_quaternion_filter
+from .imu_models import NoiseParameters, initial_orientation, integrate_gyroscope
 from .loader import ATTRIBUTION, BroadTrial, load_broad, to_sequences
 from .metric import broad_errors
-from .models import NoiseParameters, initial_orientation, integrate_gyroscope
+from .orientation_filters import make_quaternion_filter
 from .training import DEFAULT_TRAINING, ENSEMBLE_TRAINING, LEARNED, train_learned_filter
 from .tuning import tune_noise
 from .vqf_peer import run_vqf, vqf_available, vqf_version
@@ -238,7 +238,7 @@ def run_broad_benchmark(
         checkpoint_root: a folder (e.g. ``models/broad``) for the learned filters' checkpoints,
             one sub-folder per filter; None writes none.
         start_error: the learned filters' ``start_error`` (training windows start off the truth by
-            that many initial standard deviations; see :class:`~filterkit.broad.learned.LearnedOrientationFilter`).
+            that many initial standard deviations; see :class:`~filterkit.apps.broad.learned.LearnedOrientationFilter`).
 
     Rows: ``filter, trial, groups, split ("train"/"test"), rate_hz, total, heading, inclination``
     (RMSE, degrees), ``heading_offset`` (deg), ``scored_samples``, ``seconds`` (run time) and, in

@@ -18,11 +18,11 @@ from typing import Any
 from torch import nn
 
 from .._checks import check_choice
+from .alpha_mdf import AlphaMDF
 from .config import AlphaMDFConfig
-from .filter import AlphaMDF
 from .fusion import FusionEnKF
 from .latent import LatentEnsembleFilter
-from .process import TransformerProcessModel
+from .transformer import TransformerProcessModel
 
 LATENT_FILTERS = (
     "amdf",

@@ -1,7 +1,7 @@
 """The two scores of the soft-robot experiments, defined once.
 
 The state is the hand tip's pose ``[x, y, z, qx, qy, qz, qw]`` (metres, unit quaternion with the
-scalar last, as :data:`filterkit.softrobot.STATE_NAMES`), the layout generated files declare in
+scalar last, as :data:`filterkit.apps.softrobot.STATE_NAMES`), the layout generated files declare in
 their attributes (:data:`POSE_LAYOUT`; any file's own declaration can be passed instead).
 
 * **End-effector error** (cm): the Euclidean distance between the estimated and the true tip
@@ -18,9 +18,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ...data import StateLayout, layout_errors
-from ...quaternion import angle_between
-from ..model import STATE_NAMES, STATE_UNITS
+from ....data import StateLayout, layout_errors
+from ....quaternion import angle_between
+from ..arm_model import STATE_NAMES, STATE_UNITS
 
 POSE_DIM = 7
 POSE_LAYOUT = StateLayout(

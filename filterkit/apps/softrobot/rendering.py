@@ -3,7 +3,7 @@
 MuJoCo fixes its OpenGL backend when it is first imported, from the environment variable
 ``MUJOCO_GL`` (``egl``: headless EGL, GPU or Mesa's CPU renderer; ``osmesa``: Mesa's software
 renderer; ``glfw``: needs a display). :func:`select_gl_backend` runs before anything in
-:mod:`filterkit.softrobot` imports mujoco:
+:mod:`filterkit.apps.softrobot` imports mujoco:
 
 * ``MUJOCO_GL`` already set: it is used as it is (``source='environment'``);
 * otherwise ``egl`` then ``osmesa`` are tried, each in a short-lived subprocess that creates a
@@ -87,12 +87,12 @@ class GLBackendInfo:
         elif self.source == "environment":
             text = (
                 f"MuJoCo rendering is off: MUJOCO_GL={self.backend!r} in the environment; unset it to let "
-                f"filterkit.softrobot probe, or set it to egl or osmesa. If neither works: {INSTALL_HINT}"
+                f"filterkit.apps.softrobot probe, or set it to egl or osmesa. If neither works: {INSTALL_HINT}"
             )
         elif self.source == "already-imported":
             text = (
-                "no MuJoCo OpenGL backend: mujoco was imported before filterkit.softrobot with MUJOCO_GL "
-                "unset, so it took GLFW, which needs a display; import filterkit.softrobot first or set "
+                "no MuJoCo OpenGL backend: mujoco was imported before filterkit.apps.softrobot with MUJOCO_GL "
+                "unset, so it took GLFW, which needs a display; import filterkit.apps.softrobot first or set "
                 "MUJOCO_GL=egl (or osmesa) before importing mujoco"
             )
         else:
@@ -158,7 +158,7 @@ def select_gl_backend() -> GLBackendInfo:
 
 
 def gl_backend_info() -> GLBackendInfo:
-    """The backend in use (chosen on first call if :mod:`filterkit.softrobot` has not done so)."""
+    """The backend in use (chosen on first call if :mod:`filterkit.apps.softrobot` has not done so)."""
     return select_gl_backend()
 
 

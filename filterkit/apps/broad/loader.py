@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..sequences import Sequences
+from ...sequences import Sequences
 
 ATTRIBUTION = (
     "Data: BROAD (Laidig, Caruso, Cereatti, Seel, Data 6(7) 2021, doi:10.3390/data6070072, "
