@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 
 def _shape_str(shape: Sequence[int | str | None]) -> str:
@@ -249,3 +249,12 @@ def check_run_finite(
         modality=modality,
         quantity=quantity,
     )
+
+
+def floating_dtype_device(module: nn.Module) -> tuple[torch.dtype, torch.device]:
+    """The dtype and device of ``module``'s first floating-point parameter or buffer (the default
+    dtype on the CPU when it has none): what a lazily sized part is built in."""
+    for tensor in (*module.parameters(), *module.buffers()):
+        if tensor.is_floating_point():
+            return tensor.dtype, tensor.device
+    return torch.get_default_dtype(), torch.device("cpu")

@@ -304,7 +304,7 @@ class DifferentiableFilter(nn.Module):
             "name": self.name,
             "loss": self.loss,
             "setup": asdict(self.setup),
-            "update": describe_update(self.filter.update),
+            "update": self.filter.update.describe(),
             "process_model": type(self.filter.process_model).__name__,
         }
 
@@ -372,11 +372,6 @@ def preset_update(kind: str, setup: LearnedSetup) -> UpdateRule:
         ess_threshold=1.0,
         likelihoods=likelihoods,
     )
-
-
-def describe_update(update: UpdateRule) -> dict:
-    """A JSON record of an update rule: its class and the options ``repr`` shows."""
-    return {"type": type(update).__name__, "options": update.extra_repr()}
 
 
 def build_learned_filter(

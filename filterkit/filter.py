@@ -18,7 +18,13 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
-from ._checks import FilterNumericalError, check_finite, check_run_finite, check_tensor
+from ._checks import (
+    FilterNumericalError,
+    check_finite,
+    check_run_finite,
+    check_tensor,
+    floating_dtype_device,
+)
 from .beliefs import Belief, Ensemble, Gaussian, Particles
 from .models.base import MeasurementModel, ProcessModel
 from .prediction import PredictionRule
@@ -494,15 +500,6 @@ class Filter(nn.Module):
             modality=None,
             quantity="covariance",
         ) from error
-
-
-def floating_dtype_device(module: nn.Module) -> tuple[torch.dtype, torch.device]:
-    """The dtype and device of ``module``'s first floating-point parameter or buffer (the default
-    dtype on the CPU when it has none): what a lazily sized part is built in."""
-    for tensor in (*module.parameters(), *module.buffers()):
-        if tensor.is_floating_point():
-            return tensor.dtype, tensor.device
-    return torch.get_default_dtype(), torch.device("cpu")
 
 
 def first_observation(observations: object) -> tuple[str, Tensor]:

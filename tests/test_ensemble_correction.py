@@ -3,6 +3,7 @@ Woodbury path (diagonal R, E <= Dz) equals the dense K = P_xz (P_zz + R)^-1."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from filterkit.updates.ensemble import ensemble_kalman_correction
@@ -41,3 +42,5 @@ def test_woodbury_and_dense_paths_agree_with_the_textbook_gain():
     )
     torch.testing.assert_close(diagonal, full.diagonal(dim1=-2, dim2=-1), rtol=1e-10, atol=1e-12)
     assert ensemble_kalman_correction(a, s, targets - projected, variances, gain="none")[1] is None
+    with pytest.raises(ValueError, match="gain"):
+        ensemble_kalman_correction(a, s, targets - projected, variances, gain="diag")

@@ -131,11 +131,7 @@ class AlphaMDF(LatentEnsembleFilter):
             "name": self.name,
             "config": self.cfg.to_dict(),
             "custom_encoders": list(self.custom_encoders),
-            "update": {
-                "type": type(self.gain).__name__,
-                "options": self.gain.extra_repr(),
-                "custom": self.custom_update,
-            },
+            "update": {**self.gain.describe(), "custom": self.custom_update},
         }
 
 

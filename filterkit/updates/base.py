@@ -103,6 +103,11 @@ class UpdateRule(nn.Module):
         out = self.update_one(prior, zero, sensor, generator=None, modality=modality)
         return out.belief, out.diagnostics["gain"], out.diagnostics["innovation_covariance"]
 
+    def describe(self) -> dict:
+        """A JSON record of this rule for results and checkpoints: its class and the options
+        ``repr`` shows."""
+        return {"type": type(self).__name__, "options": self.extra_repr()}
+
     def finish(
         self, posterior: Belief, *, generator: torch.Generator | None
     ) -> tuple[Belief, dict[str, Tensor]]:

@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .._checks import check_positive_int
+from .._checks import check_choice, check_positive_int
 from ..beliefs import Ensemble, Gaussian, symmetrize
 from ..models.base import MeasurementModel
 from ..prediction import SamplePrediction
@@ -41,6 +41,7 @@ def ensemble_kalman_correction(
     the gain (None for 'none') and the innovation covariance ``P_zz + R`` [B, Dz, Dz] (None on the
     Woodbury path, which never forms it).
     """
+    check_choice("gain", gain, ("full", "diagonal", "none"))
     count = anomalies.shape[1]
     c_x = anomalies / (count - 1) ** 0.5
     c_z = spread / (count - 1) ** 0.5

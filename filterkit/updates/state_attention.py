@@ -30,7 +30,7 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor, nn
 
-from .._checks import check_choice, check_positive_int
+from .._checks import check_choice, check_positive_int, floating_dtype_device
 from ..beliefs import Ensemble, Gaussian
 from ..draws import draw
 from ..models.base import MeasurementModel
@@ -250,11 +250,8 @@ def _pseudo_inverse_lift(sensor: MeasurementModel, obs_dim: int, state_dim: int)
     """An affine map Dz -> D, started at the pseudo-inverse of a linear h's Jacobian (else random)."""
     layer = nn.Linear(obs_dim, state_dim)
     if sensor.is_linear:
-        dtype = next(
-            (t.dtype for t in (*sensor.parameters(), *sensor.buffers()) if t.is_floating_point()),
-            torch.get_default_dtype(),
-        )
-        zero = torch.zeros(1, state_dim, dtype=dtype)
+        dtype, device = floating_dtype_device(sensor)
+        zero = torch.zeros(1, state_dim, dtype=dtype, device=device)
         jac = sensor.jacobian(zero)[0].detach().to(layer.weight.dtype)
         with torch.no_grad():
             layer.weight.copy_(torch.linalg.pinv(jac))
