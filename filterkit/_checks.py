@@ -182,6 +182,16 @@ def _first_bad(value: Tensor, mask: Tensor | None) -> tuple[int, int] | None:
     return step, sequence
 
 
+def _unbroadcast(value: Tensor) -> Tensor:
+    """``value`` without the axes it was expanded along (stride 0): the same values, checked once
+    (the shared-covariance path returns one covariance per step expanded over the batch)."""
+    index = tuple(
+        slice(0, 1) if stride == 0 and size > 1 else slice(None)
+        for size, stride in zip(value.shape, value.stride())
+    )
+    return value[index]
+
+
 def check_run_finite(
     filter: str,
     *,
@@ -205,7 +215,7 @@ def check_run_finite(
     tensors = [*moments, *(v for v in diagnostics.values() if v.is_floating_point())]
     if log_likelihood is not None:
         tensors.append(log_likelihood)
-    if bool(torch.stack([torch.isfinite(t).all() for t in tensors]).all()):
+    if bool(torch.stack([torch.isfinite(_unbroadcast(t)).all() for t in tensors]).all()):
         return
     found: list[tuple[int, int, int, str, str | None, Tensor]] = []
     for key, value in diagnostics.items():

@@ -19,10 +19,13 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from . import riccati
 from .beliefs import Gaussian
+from .linalg import covariance_work_dtype
 from .prediction import LinearizedPrediction, UnscentedPrediction
 from .result import FilterResult
 from .updates.base import gaussian_log_density
@@ -34,6 +37,10 @@ from .updates.unscented import UnscentedUpdate
 _STEADY_RTOL = 16.0
 # Convergence is tested every few steps only: each test reads a value back to the host.
 _STEADY_CHECK_EVERY = 8
+# Batch x state size up to which the mean recursion runs as a prefix scan rather than a loop.
+_SCAN_MAX_WIDTH = 256
+# Steps per closed-form chunk of a constant mean map (a [K D, K D] Toeplitz product each).
+_CHUNK_STEPS = 16
 
 
 SHARED_RULES = ((KalmanUpdate, LinearizedPrediction), (UnscentedUpdate, UnscentedPrediction))
@@ -111,11 +118,213 @@ class _SharedRecursion:
 
 
 def _stack_per_sensor(
-    records: list[dict], key: str, name: str, shape: tuple[int, int], like: Tensor, fill: float
+    records: list[dict], key: str, name: str, shape: tuple[int, int], fill: float
 ) -> Tensor:
     """[T, *shape]: the per-step matrices of ``name`` under ``key``, ``fill`` where it was absent."""
-    blank = torch.full(shape, fill, dtype=records[0]["cov"].dtype, device=like.device)
-    return torch.stack([r[key].get(name, blank) for r in records]).to(like.dtype)
+    like = records[0]["cov"]
+    blank = torch.full(shape, fill, dtype=like.dtype, device=like.device)
+    return torch.stack([r[key].get(name, blank) for r in records])
+
+
+def _torch_recursion(
+    recursion: _SharedRecursion,
+    initial_covariance: Tensor,
+    pattern: list[tuple[bool, ...]],
+    steady_tolerance: float,
+) -> dict:
+    """The recursion as the rules' own torch operators on a batch of one (differentiable).
+
+    Returns {"covariances", "mean_maps", "control_maps": [T, D, D]; "gains", "innovation_covs",
+    "obs_maps": {sensor: [T, ...]}}, in the rules' covariance precision, and "constant_from", the
+    first step from which every record is the same (T if none).
+    """
+    records: list[dict] = []
+    cov = initial_covariance
+    steady: dict | None = None
+    constant_from = len(pattern)
+    for t in range(len(pattern)):
+        if steady is not None and pattern[t] == pattern[t - 1]:
+            constant_from = min(constant_from, t - 1)
+            records.append(steady)
+            continue
+        constant_from = len(pattern)
+        record = recursion.step(cov, pattern[t])
+        if t % _STEADY_CHECK_EVERY == 0 and t > 0 and pattern[t] == pattern[t - 1]:
+            change = (record["cov"] - cov).abs().max()
+            steady = (
+                record if bool(change <= steady_tolerance * record["cov"].abs().max()) else None
+            )
+        else:
+            steady = None
+        cov = record["cov"]
+        records.append(record)
+    out = {
+        "covariances": torch.stack([r["cov"][0] for r in records]),
+        "mean_maps": torch.stack([r["mean_map"] for r in records]),
+        "control_maps": torch.stack([r["control_map"] for r in records]),
+        "gains": {},
+        "innovation_covs": {},
+        "obs_maps": {},
+        "constant_from": constant_from,
+    }
+    dim = recursion.dim
+    for name, sensor in recursion.sensors.items():
+        z = sensor.obs_dim
+        out["gains"][name] = _stack_per_sensor(records, "gains", name, (dim, z), 0.0)
+        out["innovation_covs"][name] = _stack_per_sensor(
+            records, "innovation_covs", name, (z, z), float("nan")
+        )
+        out["obs_maps"][name] = _stack_per_sensor(records, "obs_maps", name, (dim, z), 0.0)
+    return out
+
+
+def _host_matrices(recursion: _SharedRecursion) -> list[Tensor]:
+    """A, Q and, per sensor, H and R of the shared linear models (2-d tensors)."""
+    process, zero, dim = recursion.filt.process_model, recursion.zero, recursion.dim
+    matrices = [
+        recursion.transition,
+        process.noise_covariance(zero, recursion.action).reshape(-1, dim, dim)[0],
+    ]
+    matrices += list(recursion.obs_matrix.values())
+    for sensor in recursion.sensors.values():
+        z = sensor.obs_dim
+        matrices.append(sensor.noise_covariance(zero).reshape(-1, z, z)[0])
+    return matrices
+
+
+def _host_recursion_possible(
+    filt, recursion: _SharedRecursion, matrices: list[Tensor], initial_covariance: Tensor
+) -> bool:
+    """The casadi recursion gives the torch one's numbers when it runs in the rules' precision
+    (float64), is small enough to be worth it and nothing asks for a gradient through it."""
+    work = {
+        covariance_work_dtype(rule.covariance_dtype, recursion.zero)
+        for rule in (filt.update, filt.prediction)
+    }
+    if work != {torch.float64}:
+        return False
+    if not riccati.supports(recursion.dim, tuple(s.obs_dim for s in recursion.sensors.values())):
+        return False
+    if torch.is_grad_enabled() and any(m.requires_grad for m in (*matrices, initial_covariance)):
+        return False
+    return True
+
+
+def _host_recursion(
+    recursion: _SharedRecursion,
+    matrices: list[Tensor],
+    initial_covariance: Tensor,
+    pattern: list[tuple[bool, ...]],
+    steady_tolerance: float,
+) -> dict:
+    """The recursion evaluated by casadi on the host (see :mod:`filterkit.riccati`); same keys
+    as :func:`_torch_recursion`, float64 tensors on the data's device."""
+    k = len(recursion.sensors)
+    arrays = [m.detach().to("cpu", torch.float64).numpy() for m in matrices]
+    system = riccati.LinearGaussianMatrices(
+        arrays[0], arrays[1], tuple(arrays[2 : 2 + k]), tuple(arrays[2 + k :])
+    )
+    initial = initial_covariance[0].detach().to("cpu", torch.float64).numpy()
+    result = riccati.kalman_covariance_recursion(
+        system, initial, pattern, steady_tolerance=steady_tolerance
+    )
+    device = recursion.zero.device
+
+    def tensor(array):
+        return torch.from_numpy(np.ascontiguousarray(array)).to(device)
+
+    names = list(recursion.sensors)
+    return {
+        "covariances": tensor(result.covariances),
+        "mean_maps": tensor(result.mean_maps),
+        "control_maps": tensor(result.control_maps),
+        "gains": {n: tensor(a) for n, a in zip(names, result.gains)},
+        "innovation_covs": {n: tensor(a) for n, a in zip(names, result.innovation_covs)},
+        "obs_maps": {n: tensor(a) for n, a in zip(names, result.obs_maps)},
+        "constant_from": result.constant_from,
+    }
+
+
+def per_step_product(maps: Tensor, values: Tensor, constant_from: int) -> Tensor:
+    """``maps[t] @ values[:, t]`` for every step: [T, D, K] x [B, T, K] -> [B, T, D].
+
+    From ``constant_from`` on all maps are the same, so those steps are one matrix product; the
+    steps before are one batched product over time.
+    """
+    head = constant_from
+    parts = []
+    if head > 0:
+        parts.append(torch.bmm(values[:, :head].transpose(0, 1), maps[:head].mT).transpose(0, 1))
+    if head < values.shape[1]:
+        parts.append(values[:, head:] @ maps[head].mT)
+    return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+
+
+def affine_recursion(initial: Tensor, maps: Tensor, offsets: Tensor, constant_from: int) -> Tensor:
+    """All of ``m_t = maps[t] m_{t-1} + offsets[:, t]`` from ``initial`` [B, D]: [B, T, D].
+
+    ``maps`` [T, D, D] are shared by the batch, and all equal from step ``constant_from`` on.
+    A small batch runs the whole recursion as a prefix scan over the affine maps (log2 T rounds
+    of batched products over all steps), where a step-by-step loop would spend its time
+    dispatching T tiny products. A large batch loops over the steps before ``constant_from``
+    (the fewest flops) and evaluates the constant stretch in closed form, a chunk of steps per
+    matrix product (:func:`_constant_map_chunks`).
+    """
+    batch, steps, dim = offsets.shape
+    if batch * dim <= _SCAN_MAX_WIDTH:
+        return _prefix_scan(initial, maps, offsets)
+    mean, means = initial, []
+    for t in range(constant_from):
+        mean = torch.addmm(offsets[:, t], mean, maps[t].mT)
+        means.append(mean.unsqueeze(1))
+    if constant_from < steps:
+        means.append(_constant_map_chunks(mean, maps[constant_from], offsets[:, constant_from:]))
+    return torch.cat(means, dim=1)
+
+
+def _prefix_scan(initial: Tensor, maps: Tensor, offsets: Tensor) -> Tensor:
+    """Hillis-Steele scan: after round r every step holds the composition of the 2^r maps
+    ending there, applied to the offsets they act on; the start folds into the first offset."""
+    steps = offsets.shape[1]
+    first = offsets[:, :1] + (initial @ maps[0].mT).unsqueeze(1)
+    values = torch.cat([first, offsets[:, 1:]], dim=1)
+    spans, shift = maps, 1
+    while shift < steps:
+        reached = torch.einsum("tij,btj->bti", spans[shift:], values[:, :-shift])
+        values = torch.cat([values[:, :shift], values[:, shift:] + reached], dim=1)
+        spans = torch.cat([spans[:shift], spans[shift:] @ spans[:-shift]], dim=0)
+        shift *= 2
+    return values
+
+
+def _constant_map_chunks(start: Tensor, transition: Tensor, offsets: Tensor) -> Tensor:
+    """``m_t = M m_{t-1} + o_t`` for a constant M [D, D] from ``start`` [B, D]: [B, T, D].
+
+    Within a chunk of K steps ``m_{s+k} = M^(k+1) m_{s-1} + sum_{j<=k} M^(k-j) o_{s+j}``: one
+    product with the block lower-triangular Toeplitz matrix of the powers of M, one with the
+    stacked powers, per chunk instead of K.
+    """
+    batch, steps, dim = offsets.shape
+    chunk = min(_CHUNK_STEPS, steps)
+    # Powers M^0 .. M^chunk by doubling.
+    powers = torch.stack([torch.eye(dim, dtype=transition.dtype, device=transition.device)])
+    while powers.shape[0] <= chunk:
+        powers = torch.cat(
+            [powers, powers @ torch.linalg.matrix_power(transition, powers.shape[0])]
+        )
+    lag = torch.arange(chunk).unsqueeze(1) - torch.arange(chunk).unsqueeze(0)  # [K, K], i - j
+    blocks = powers[lag.clamp(min=0)] * (lag >= 0).to(transition.dtype)[..., None, None]
+    toeplitz = blocks.permute(0, 2, 1, 3).reshape(chunk * dim, chunk * dim)
+    carry = powers[1 : chunk + 1].reshape(chunk * dim, dim)  # [M; M^2; ...; M^K]
+    mean, out = start, []
+    for begin in range(0, steps, chunk):
+        k = min(chunk, steps - begin)
+        flat = offsets[:, begin : begin + k].reshape(batch, k * dim)
+        block = flat @ toeplitz[: k * dim, : k * dim].T + mean @ carry[: k * dim].T
+        block = block.reshape(batch, k, dim)
+        out.append(block)
+        mean = block[:, -1]
+    return torch.cat(out, dim=1)
 
 
 def shared_covariance_filter(
@@ -138,69 +347,52 @@ def shared_covariance_filter(
     }
     start = time.perf_counter()
     dtype = belief.mean.dtype
+    device = belief.mean.device
     recursion = _SharedRecursion(
         filt, belief.mean, names, None if actions is None else actions[:1, 0]
     )
-    records: list[dict] = []
-    cov = belief.covariance[:1]
-    steady: dict | None = None
-    for t in range(steps):
-        if steady is not None and pattern[t] == pattern[t - 1]:
-            records.append(steady)
-            continue
-        record = recursion.step(cov, pattern[t])
-        if t % _STEADY_CHECK_EVERY == 0 and t > 0 and pattern[t] == pattern[t - 1]:
-            change = (record["cov"] - cov).abs().max()
-            # Converged at the data's precision: results and gains come back in its dtype.
-            scale = record["cov"].abs().max() * torch.finfo(dtype).eps * _STEADY_RTOL
-            steady = record if bool(change <= scale) else None
-        else:
-            steady = None
-        cov = record["cov"]
-        records.append(record)
+    # Converged at the data's precision: results and gains come back in its dtype.
+    steady_tolerance = _STEADY_RTOL * torch.finfo(dtype).eps
+    initial_cov = belief.covariance[:1]
+    matrices = _host_matrices(recursion)
+    if _host_recursion_possible(filt, recursion, matrices, initial_cov):
+        rec = _host_recursion(recursion, matrices, initial_cov, pattern, steady_tolerance)
+    else:
+        rec = _torch_recursion(recursion, initial_cov, pattern, steady_tolerance)
 
     # The data terms of every step's affine mean map, in one batched product each.
     dim = recursion.dim
-    like = belief.mean
-    offsets = torch.zeros(belief.mean.shape[0], steps, dim, dtype=dtype, device=cov.device)
+    batch = belief.mean.shape[0]
+    constant_from = rec["constant_from"]
+    offsets = None
     for name in names:
-        sensor = recursion.sensors[name]
-        maps = _stack_per_sensor(records, "obs_maps", name, (dim, sensor.obs_dim), like, 0.0)
-        offsets = offsets + torch.einsum("tdz,btz->btd", maps, obs[name])
+        term = per_step_product(rec["obs_maps"][name].to(dtype), obs[name], constant_from)
+        offsets = term if offsets is None else offsets + term
     if actions is not None and recursion.control is not None:
-        control = (
-            torch.stack([r["control_map"] for r in records]).to(dtype) @ recursion.control
-        )  # [T, D, Da]
-        offsets = offsets + torch.einsum("tdk,btk->btd", control, actions)
-    mean_maps = torch.stack([r["mean_map"] for r in records]).to(dtype)  # [T, D, D]
-    mean = belief.mean
-    means = [mean]
-    for t in range(steps):
-        mean = torch.addmm(offsets[:, t], mean, mean_maps[t].T)
-        means.append(mean)
-    with_initial = torch.stack(means, dim=1)  # [B, T + 1, D]: one copy serves means and priors
-    means_t = with_initial[:, 1:]
+        control = rec["control_maps"].to(dtype) @ recursion.control  # [T, D, Da]
+        offsets = offsets + per_step_product(control, actions, constant_from)
+    means_t = affine_recursion(
+        belief.mean, rec["mean_maps"].to(dtype), offsets, constant_from
+    )  # [B, T, D]
 
     # Innovations of every sensor at every step, from the priors (vectorised over time).
-    batch = means_t.shape[0]
-    previous = with_initial[:, :-1].reshape(batch * steps, dim)
+    previous = torch.cat([belief.mean.unsqueeze(1), means_t[:, :-1]], dim=1)
+    previous = previous.reshape(batch * steps, dim)
     step_actions = None if actions is None else actions.reshape(batch * steps, -1)
     running = filt.process_model(previous, step_actions).reshape(batch, steps, dim)
     diagnostics: dict[str, Tensor] = {}
-    log_lik = torch.zeros(batch, dtype=dtype, device=cov.device)
-    for name in names:
+    log_lik = torch.zeros(batch, dtype=dtype, device=device)
+    for i, name in enumerate(names):
         sensor = recursion.sensors[name]
         innovation = obs[name] - sensor(running.reshape(batch * steps, dim)).reshape(
             batch, steps, -1
         )
-        gains = _stack_per_sensor(records, "gains", name, (dim, sensor.obs_dim), like, 0.0)
-        s = _stack_per_sensor(
-            records, "innovation_covs", name, (sensor.obs_dim, sensor.obs_dim), like, float("nan")
-        )
-        running = running + torch.einsum("tdz,btz->btd", gains, innovation)
+        gains = rec["gains"][name].to(dtype)
+        s = rec["innovation_covs"][name].to(dtype)
+        running = running + per_step_product(gains, innovation, constant_from)
         # Masked steps hold NaN innovation covariances; give the density a harmless identity there.
-        here = torch.tensor([p[names.index(name)] for p in pattern], device=cov.device)
-        eye = torch.eye(sensor.obs_dim, dtype=dtype, device=cov.device)
+        here = torch.tensor([p[i] for p in pattern], device=device)
+        eye = torch.eye(sensor.obs_dim, dtype=dtype, device=device)
         step_ll = gaussian_log_density(
             innovation, torch.where(here.reshape(-1, 1, 1), s, eye).unsqueeze(0)
         )
@@ -210,7 +402,7 @@ def shared_covariance_filter(
         diagnostics[f"gain/{name}"] = gains.unsqueeze(0).expand(batch, -1, -1, -1)
     # The recursion may run in more precision than the data (the rules' covariance_dtype): the
     # results come back in the data's dtype, as on the general path.
-    covariances = torch.stack([r["cov"][0] for r in records]).to(dtype)
+    covariances = rec["covariances"].to(dtype)
     elapsed = time.perf_counter() - start
     return FilterResult(
         means=means_t,

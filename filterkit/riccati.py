@@ -1,0 +1,288 @@
+"""The Kalman covariance recursion of a linear-Gaussian model, evaluated on the host by casadi.
+
+On the shared-covariance path (:mod:`filterkit.shared_kalman`) the covariances and gains do not
+depend on the data, so they are computed once for the whole batch. Run as torch operators on a
+batch of one, each step costs a few dozen dispatches of microseconds each for a handful of flops:
+at small batches that recursion is most of the filter's time. Here one step (prediction, then a
+Joseph-form update per sensor, skipped where the sensor is absent) is a casadi expression over
+the model's matrices, built once per shape and evaluated for a chunk of steps in one call
+(``Function.mapaccum``), in float64, in microseconds per step.
+
+It is the Kalman filter's own arithmetic, so it serves both rules that are exact on linear models:
+the Kalman rule, and the unscented rule, whose transform is exact there (its covariances agree
+with the Kalman form to round-off). It has no gradients: the shared path uses it only when no
+model matrix, no initial covariance and no mode needs one.
+"""
+
+from __future__ import annotations
+
+import functools
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+# Steps evaluated per casadi call: long enough to amortise the call, short enough that little
+# work is wasted past the steady state (the recursion stops there).
+CHUNK = 16
+# The symbolic step grows as D^3; beyond this size the torch recursion is as fast.
+MAX_DIM = 12
+
+
+@dataclass(frozen=True)
+class LinearGaussianMatrices:
+    """A [D, D], Q [D, D] and, per sensor in fusion order, H [Dz, D] and R [Dz, Dz] (float64)."""
+
+    transition: np.ndarray
+    process_noise: np.ndarray
+    observation: tuple[np.ndarray, ...]
+    measurement_noise: tuple[np.ndarray, ...]
+
+    @property
+    def dim(self) -> int:
+        return self.transition.shape[0]
+
+    @property
+    def obs_dims(self) -> tuple[int, ...]:
+        return tuple(h.shape[0] for h in self.observation)
+
+
+@dataclass
+class CovarianceRecursion:
+    """Per step t of the run (all [T, ...], float64): what the shared path's mean recursion needs.
+
+    ``covariances`` P_t, ``mean_maps`` T_t (m_t = T_t m_{t-1} + ...), ``control_maps`` C_t (the
+    action enters as C_t B a_t), and per sensor ``gains`` K_t, ``innovation_covs`` S_t and
+    ``obs_maps`` G_t (y_t enters as G_t y_t); gains and obs maps are zero and innovation
+    covariances NaN at steps where the sensor is absent. ``constant_from`` is the first step from
+    which every record is the same (the converged one), ``T`` if the last steps differ.
+    """
+
+    covariances: np.ndarray
+    mean_maps: np.ndarray
+    control_maps: np.ndarray
+    gains: tuple[np.ndarray, ...]
+    innovation_covs: tuple[np.ndarray, ...]
+    obs_maps: tuple[np.ndarray, ...]
+    constant_from: int
+
+
+def supports(dim: int, obs_dims: tuple[int, ...]) -> bool:
+    """Whether the casadi step is worth building for these sizes."""
+    return dim <= MAX_DIM and all(z <= MAX_DIM for z in obs_dims)
+
+
+def _record_sizes(dim: int, obs_dims: tuple[int, ...]) -> list[tuple[int, int]]:
+    """The matrices packed into one step's output column, in order (shapes)."""
+    sizes = [(dim, dim)]  # posterior covariance
+    for z in obs_dims:
+        sizes += [(dim, z), (z, z)]  # gain, innovation covariance
+    return sizes
+
+
+def _matrices_key(matrices: LinearGaussianMatrices) -> tuple:
+    arrays = (
+        matrices.transition,
+        matrices.process_noise,
+        *matrices.observation,
+        *matrices.measurement_noise,
+    )
+    return tuple((a.shape, a.tobytes()) for a in arrays)
+
+
+@functools.lru_cache(maxsize=32)
+def _chunk_function(key: tuple, with_absences: bool):
+    """casadi Function: (P0 [D, D], present [k, CHUNK]) -> records [L, CHUNK] of CHUNK steps.
+
+    The model's matrices are numeric constants of the expression (``key`` holds their bytes),
+    so casadi drops every product with a structural zero or one: the selection matrices and
+    sparse transitions of typical models cost a fraction of the dense arithmetic. Covariances
+    are formed from their upper triangle (symmetric by construction, half the products), and
+    the update is ``P - K (P H^T)^T``, exact for the optimal gain. Without ``with_absences``
+    every sensor updates at every step and the presence input is ignored.
+    """
+    import casadi as ca
+
+    arrays = [np.frombuffer(raw).reshape(shape) for shape, raw in key]
+    A, Q = (ca.DM(a) for a in arrays[:2])
+    k = (len(arrays) - 2) // 2
+    Hs = [ca.DM(a) for a in arrays[2 : 2 + k]]
+    Rs = [ca.DM(a) for a in arrays[2 + k :]]
+    dim = arrays[0].shape[0]
+    P = ca.SX.sym("P", dim, dim)
+    present = ca.SX.sym("present", k, 1)
+
+    def symmetric(m):
+        # Only the upper triangle is computed; the lower one mirrors it.
+        return ca.triu(m) + ca.triu(m, False).T
+
+    cov = symmetric(ca.mtimes([A, symmetric(P), A.T]) + Q)
+    packed = []
+    for i, (H, R) in enumerate(zip(Hs, Rs)):
+        p_ht = ca.mtimes(cov, H.T)
+        s = symmetric(ca.mtimes(H, p_ht) + R)
+        gain = ca.mtimes(p_ht, ca.inv(s))
+        updated = symmetric(cov - ca.mtimes(gain, p_ht.T))
+        if with_absences:
+            # An absent sensor leaves the covariance as it was: select, never blend.
+            updated = ca.if_else(present[i], updated, cov)
+            gain = ca.if_else(present[i], gain, ca.SX.zeros(gain.shape))
+        cov = updated
+        packed += [gain, s]
+    record = ca.vertcat(ca.vec(cov), *(ca.vec(m) for m in packed))
+    step = ca.Function("kalman_covariance_step", [P, present], [cov, record])
+    return step.mapaccum("kalman_covariance_chunk", CHUNK).expand()
+
+
+class _ChunkEvaluators:
+    """The chunk functions of one model bound to arrays they read and write in place.
+
+    ``cov`` [D, D] and ``flags`` [k, CHUNK] are the inputs of both functions (every sensor
+    present, or some absent); ``run(with_absences)`` evaluates one chunk into an output
+    [L, CHUNK]. casadi then converts nothing: it reads and writes through pointers.
+    """
+
+    def __init__(self, key: tuple, dim: int, sensors: int) -> None:
+        self.key = key
+        self.cov = np.zeros((dim, dim), order="F")
+        self.flags = np.zeros((sensors, CHUNK), order="F")
+        self.lock = threading.Lock()
+        self._bound: dict[bool, tuple] = {}
+
+    def run(self, with_absences: bool) -> np.ndarray:
+        if with_absences not in self._bound:
+            function = _chunk_function(self.key, with_absences)
+            buffer, evaluate = function.buffer()
+            accumulated = np.zeros(function.size_out(0), order="F")
+            out = np.zeros(function.size_out(1), order="F")
+            # Flat buffers: the transposes of Fortran-ordered arrays are C-contiguous.
+            buffer.set_arg(0, memoryview(self.cov.T))
+            buffer.set_arg(1, memoryview(self.flags.T))
+            buffer.set_res(0, memoryview(accumulated.T))
+            buffer.set_res(1, memoryview(out.T))
+            # The buffer holds only pointers: keep the arrays alive beside it.
+            self._bound[with_absences] = (buffer, evaluate, accumulated, out)
+        _, evaluate, _, out = self._bound[with_absences]
+        evaluate()
+        return out
+
+
+@functools.lru_cache(maxsize=32)
+def _evaluators(key: tuple, dim: int, sensors: int) -> _ChunkEvaluators:
+    return _ChunkEvaluators(key, dim, sensors)
+
+
+def _unpack(records: np.ndarray, dim: int, obs_dims: tuple[int, ...]) -> list[np.ndarray]:
+    """Packed columns [L, T] -> the matrices of ``_record_sizes``, each [T, rows, cols]."""
+    out, row = [], 0
+    steps = records.shape[1]
+    for rows, cols in _record_sizes(dim, obs_dims):
+        block = records[row : row + rows * cols]  # column-major vec, as casadi's vec
+        out.append(block.T.reshape(steps, cols, rows).transpose(0, 2, 1))
+        row += rows * cols
+    return out
+
+
+def _mean_maps(
+    matrices: LinearGaussianMatrices, gains: tuple[np.ndarray, ...]
+) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
+    """Per step [T, ...]: the mean map, the control map and each sensor's observation map.
+
+    After the prediction, each update multiplies what came before by its contraction I - K H
+    (the identity where the sensor was absent, whose gain is zero) and adds K y.
+    """
+    steps, dim = gains[0].shape[0], matrices.dim
+    eye = np.broadcast_to(np.eye(dim), (steps, dim, dim))
+    mean_map = np.broadcast_to(matrices.transition, (steps, dim, dim))
+    control_map = eye
+    obs_maps: list[np.ndarray] = []
+    for gain, H in zip(gains, matrices.observation):
+        contraction = eye - gain @ H
+        mean_map, control_map = contraction @ mean_map, contraction @ control_map
+        obs_maps = [contraction @ m for m in obs_maps] + [gain]
+    return mean_map, control_map, tuple(obs_maps)
+
+
+def _run_chunks(
+    evaluators: _ChunkEvaluators,
+    initial_covariance: np.ndarray,
+    pattern: list[tuple[bool, ...]],
+    flags: np.ndarray,
+    steady_tolerance: float,
+) -> tuple[np.ndarray, int]:
+    """Packed records [L, T] of every step, and the first step from which they are constant."""
+    cov, chunk_flags = evaluators.cov, evaluators.flags
+    dim, steps = cov.shape[0], len(pattern)
+    cov[:] = initial_covariance
+    records = None
+    done, constant_from = 0, steps
+    while done < steps:
+        taken = min(CHUNK, steps - done)
+        chunk_flags[:, :taken] = flags[:, done : done + taken]
+        chunk_flags[:, taken:] = flags[:, done + taken - 1 : done + taken]  # padding, dropped
+        out = evaluators.run(not chunk_flags.all())
+        if records is None:
+            records = np.empty((out.shape[0], steps), order="F")
+        records[:, done : done + taken] = out[:, :taken]
+        cov[:] = out[: dim * dim, taken - 1].reshape(dim, dim, order="F")
+        done += taken
+        if taken < 2 or done >= steps:
+            continue
+        last, before = out[: dim * dim, taken - 1], out[: dim * dim, taken - 2]
+        same_pattern = pattern[done] == pattern[done - 1] == pattern[done - 2]
+        if same_pattern and np.abs(last - before).max() <= steady_tolerance * np.abs(last).max():
+            # The converged record serves every later step with the same pattern.
+            run = done
+            while run < steps and pattern[run] == pattern[done - 1]:
+                run += 1
+            records[:, done:run] = out[:, taken - 1 : taken]
+            if run == steps:
+                constant_from = done - 1
+            done = run
+    return records, constant_from
+
+
+def kalman_covariance_recursion(
+    matrices: LinearGaussianMatrices,
+    initial_covariance: np.ndarray,
+    pattern: list[tuple[bool, ...]],
+    *,
+    steady_tolerance: float,
+) -> CovarianceRecursion:
+    """The recursion from posterior covariance ``initial_covariance`` [D, D] over the steps of
+    ``pattern`` (which sensors update at each step), stopping once it has converged.
+
+    Converged means: two consecutive posterior covariances under one pattern differ by at most
+    ``steady_tolerance`` times the covariance's scale (a few units of the data's round-off); from
+    there on, as long as the pattern stays the same, each step's record is the converged one.
+    """
+    dim, obs_dims = matrices.dim, matrices.obs_dims
+    key = _matrices_key(matrices)
+    steps = len(pattern)
+    flags = np.asarray(pattern, dtype=float).reshape(steps, len(obs_dims)).T  # [k, T]
+    evaluators = _evaluators(key, dim, len(obs_dims))
+    with evaluators.lock:  # the bound arrays serve one recursion at a time
+        records, constant_from = _run_chunks(
+            evaluators, initial_covariance, pattern, flags, steady_tolerance
+        )
+    parts = _unpack(records, dim, obs_dims)
+    covariances, gains = parts[0], tuple(parts[1::2])
+    innovation_covs = tuple(
+        np.where(flags.T[:, i, None, None] > 0, s, np.nan) for i, s in enumerate(parts[2::2])
+    )
+    # The maps are constant from constant_from on: compute them up to there and repeat.
+    head = min(constant_from + 1, steps)
+    maps = _mean_maps(matrices, tuple(g[:head] for g in gains))
+    mean_maps, control_maps, *obs_maps = (
+        np.concatenate([m, np.broadcast_to(m[-1], (steps - head, *m.shape[1:]))])
+        for m in (maps[0], maps[1], *maps[2])
+    )
+    return CovarianceRecursion(
+        covariances,
+        mean_maps,
+        control_maps,
+        gains,
+        innovation_covs,
+        tuple(obs_maps),
+        constant_from,
+    )

@@ -1,0 +1,175 @@
+"""The shared-covariance path's fast parts against independent references.
+
+* ``riccati.kalman_covariance_recursion`` (casadi, on the host) against a textbook numpy Kalman
+  filter in Joseph form, with two sensors and absent steps; its steady state against
+  python-control's discrete Riccati solution (``dlqe``).
+* The shared path with the casadi recursion against the same path with the rules' own torch
+  recursion (taken when a model matrix needs a gradient), and its gradients.
+* ``affine_recursion``'s prefix scan and closed-form chunks against a plain loop.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from _kalman_reference import assert_rel_close
+from _problems import data
+
+from filterkit import Filter, Gaussian, KalmanUpdate, UnscentedUpdate, riccati
+from filterkit.models import LinearMeasurementModel, LinearProcessModel
+from filterkit.shared_kalman import affine_recursion
+
+EPS = np.finfo(np.float64).eps
+
+
+def _random_system(seed: int, dim: int = 3, obs_dims: tuple[int, ...] = (1, 2)):
+    rng = np.random.default_rng(seed)
+    A = 0.9 * np.linalg.qr(rng.standard_normal((dim, dim)))[0] + 0.05 * rng.standard_normal(
+        (dim, dim)
+    )
+
+    def spd(n, scale):
+        m = rng.standard_normal((n, n))
+        return scale * (m @ m.T + n * np.eye(n))
+
+    Hs = tuple(rng.standard_normal((z, dim)) for z in obs_dims)
+    Rs = tuple(spd(z, 0.1) for z in obs_dims)
+    return riccati.LinearGaussianMatrices(A, spd(dim, 0.01), Hs, Rs), spd(dim, 1.0)
+
+
+def _textbook(matrices, initial, pattern):
+    """Covariances and gains of the numpy Kalman filter, Joseph form, one sensor after another."""
+    A, Q = matrices.transition, matrices.process_noise
+    P, covs, gains = initial, [], [[] for _ in matrices.observation]
+    for present in pattern:
+        P = A @ P @ A.T + Q
+        for i, (H, R, here) in enumerate(
+            zip(matrices.observation, matrices.measurement_noise, present)
+        ):
+            if not here:
+                gains[i].append(np.zeros((A.shape[0], H.shape[0])))
+                continue
+            K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+            IKH = np.eye(A.shape[0]) - K @ H
+            P = IKH @ P @ IKH.T + K @ R @ K.T
+            gains[i].append(K)
+        covs.append(P)
+    return np.stack(covs), [np.stack(g) for g in gains]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_recursion_matches_textbook_kalman_filter_with_absent_steps(seed):
+    matrices, initial = _random_system(seed)
+    rng = np.random.default_rng(100 + seed)
+    pattern = [tuple(bool(b) for b in rng.random(2) < 0.6) for _ in range(70)]
+    result = riccati.kalman_covariance_recursion(
+        matrices, initial, pattern, steady_tolerance=16 * EPS
+    )
+    covs, gains = _textbook(matrices, initial, pattern)
+    np.testing.assert_allclose(result.covariances, covs, rtol=0, atol=1e-12 * np.abs(covs).max())
+    for got, want in zip(result.gains, gains):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.abs(want).max())
+    # Absent steps: NaN innovation covariance and zero gain.
+    absent = np.array([not p[0] for p in pattern])
+    assert np.isnan(result.innovation_covs[0][absent]).all()
+    assert not np.isnan(result.innovation_covs[0][~absent]).any()
+
+
+def test_recursion_reaches_the_riccati_steady_state():
+    control = pytest.importorskip("control")
+    matrices, initial = _random_system(3, obs_dims=(2,))
+    pattern = [(True,)] * 400
+    result = riccati.kalman_covariance_recursion(
+        matrices, initial, pattern, steady_tolerance=16 * EPS
+    )
+    A, Q = matrices.transition, matrices.process_noise
+    H, R = matrices.observation[0], matrices.measurement_noise[0]
+    _, prior, _ = control.dlqe(A, np.eye(3), H, Q, R)  # steady-state prior covariance
+    posterior = prior - prior @ H.T @ np.linalg.inv(H @ prior @ H.T + R) @ H @ prior
+    assert result.constant_from < 400
+    np.testing.assert_allclose(result.covariances[-1], posterior, rtol=1e-9)
+    # From constant_from on, every record is the converged one.
+    tail = result.covariances[result.constant_from :]
+    assert (tail == tail[0]).all()
+    # The mean map is (I - K H) A there.
+    K = result.gains[0][-1]
+    np.testing.assert_allclose(result.mean_maps[-1], (np.eye(3) - K @ H) @ A, rtol=1e-12)
+
+
+def _linear_filter(matrices, update, dtype=torch.float64):
+    process = LinearProcessModel(
+        torch.tensor(matrices.transition, dtype=dtype),
+        noise_covariance=torch.tensor(matrices.process_noise, dtype=dtype),
+    )
+    sensors = {
+        f"s{i}": LinearMeasurementModel(
+            torch.tensor(H, dtype=dtype), noise_covariance=torch.tensor(R, dtype=dtype)
+        )
+        for i, (H, R) in enumerate(zip(matrices.observation, matrices.measurement_noise))
+    }
+    return Filter(process, sensors, update=update)
+
+
+@pytest.mark.parametrize("batch", [2, 300], ids=["scan", "loop-and-chunks"])
+@pytest.mark.parametrize("rule", ["kalman", "unscented"])
+def test_host_recursion_equals_torch_recursion(batch, rule):
+    matrices, initial = _random_system(4)
+    update = KalmanUpdate() if rule == "kalman" else UnscentedUpdate()
+    filt = _linear_filter(matrices, update)
+    gen = torch.Generator().manual_seed(0)
+    steps = 90
+    obs = {
+        name: torch.randn(batch, steps, s.obs_dim, generator=gen, dtype=torch.float64)
+        for name, s in filt.sensors.items()
+    }
+    masks = {name: (torch.rand(1, steps, generator=gen) < 0.7).expand(batch, -1) for name in obs}
+    start = Gaussian(
+        torch.randn(batch, 3, generator=gen, dtype=torch.float64),
+        torch.tensor(initial).expand(batch, -1, -1),
+    )
+    with torch.no_grad():
+        fast = filt(obs, initial=start, masks=masks)
+    # A matrix that needs a gradient takes the rules' torch recursion.
+    filt.process_model.A.requires_grad_(True)
+    slow = filt(obs, initial=start, masks=masks)
+    for what in ("means", "covariances", "log_likelihood"):
+        assert_rel_close(getattr(fast, what), getattr(slow, what).detach(), 1e-12, what)
+    for key in slow.diagnostics:
+        # Absent steps hold NaN innovation covariances on both paths.
+        got, want = fast.diagnostics[key], slow.diagnostics[key].detach()
+        assert torch.equal(got.isnan(), want.isnan()), key
+        here = ~want.isnan()
+        assert_rel_close(got[here], want[here], 1e-12, key)
+
+
+def test_gradients_through_the_host_recursion():
+    """Observations and the initial mean keep their gradients (the maps are constants)."""
+    task, seq, masks, initial = data("cv", batch=2, steps=30, shared_masks=True)
+    filt = Filter(task.process_model, task.sensors, update=KalmanUpdate())
+    obs = {k: v.clone().requires_grad_(True) for k, v in seq.observations.items()}
+    mean = initial.mean.clone().requires_grad_(True)
+    out = filt(obs, initial=Gaussian(mean, initial.covariance), masks=masks)
+    grads = torch.autograd.grad(out.log_likelihood.sum(), [*obs.values(), mean])
+    filt.process_model.A.requires_grad_(True)  # forces the torch recursion
+    ref = filt(obs, initial=Gaussian(mean, initial.covariance), masks=masks)
+    ref_grads = torch.autograd.grad(ref.log_likelihood.sum(), [*obs.values(), mean])
+    for got, want in zip(grads, ref_grads):
+        assert_rel_close(got, want, 1e-11, "gradient")
+
+
+@pytest.mark.parametrize("batch", [1, 3, 200])
+@pytest.mark.parametrize("constant_from", [0, 37, 100])
+def test_affine_recursion_matches_a_loop(batch, constant_from):
+    gen = torch.Generator().manual_seed(batch + constant_from)
+    steps, dim = 100, 4
+    maps = 0.3 * torch.randn(steps, dim, dim, generator=gen, dtype=torch.float64)
+    maps[constant_from:] = maps[min(constant_from, steps - 1)]
+    offsets = torch.randn(batch, steps, dim, generator=gen, dtype=torch.float64)
+    start = torch.randn(batch, dim, generator=gen, dtype=torch.float64)
+    mean, want = start, []
+    for t in range(steps):
+        mean = mean @ maps[t].T + offsets[:, t]
+        want.append(mean)
+    got = affine_recursion(start, maps, offsets, min(constant_from, steps))
+    assert_rel_close(got, torch.stack(want, dim=1), 1e-12, "means")
