@@ -374,3 +374,28 @@ def test_inconsistent_task_is_rejected():
         Task(**{**base, "initial": task.initial_belief(2)}, sensors=task.sensors)
     with pytest.raises(ValueError, match="actions"):
         Task(sensors=task.sensors, **base).sample(2, 3)  # needs actions but has no sampler
+
+
+def test_pendulum_closed_form_jacobians_match_finite_differences():
+    """The pendulum's linearize_fn (used by the EKF instead of autodiff) against central
+    differences of the step itself, and the angle sensor's against its selection row."""
+    task = pendulum(dt=0.05, length=1.3, gravity=9.81, damping=0.2)
+    gen = torch.Generator().manual_seed(3)
+    state = 3.0 * torch.randn(40, 2, generator=gen, dtype=torch.float64)
+    action = torch.randn(40, 1, generator=gen, dtype=torch.float64)
+    value, jac = task.process_model.linearize(state, action)
+    torch.testing.assert_close(value, task.process_model(state, action), rtol=0, atol=0)
+    h = 1e-6
+    columns = []
+    for j in range(2):
+        step = torch.zeros(2, dtype=torch.float64)
+        step[j] = h
+        forward = task.process_model(state + step, action)
+        backward = task.process_model(state - step, action)
+        columns.append((forward - backward) / (2 * h))
+    torch.testing.assert_close(jac, torch.stack(columns, dim=-1), rtol=1e-8, atol=1e-9)
+    sensor = task.sensors["angle"]
+    value, jac = sensor.linearize(state)
+    torch.testing.assert_close(value, state[:, :1], rtol=0, atol=0)
+    expected = torch.tensor([[[1.0, 0.0]]], dtype=torch.float64).expand(40, 1, 2)
+    torch.testing.assert_close(jac, expected, rtol=0, atol=0)

@@ -166,6 +166,8 @@ class FunctionProcessModel(ProcessModel):
 
     ``noise_covariance`` is a constant Q [D, D]. ``numpy_fn`` optionally gives the same function on
     numpy arrays ``(x [D], a [Da] | None) -> [D]`` so the filterpy adapters run at numpy speed.
+    ``linearize_fn`` optionally gives ``(f(x, a) [N, D], d f / d x [N, D, D])`` in closed form, in
+    place of autodiff (a few elementwise kernels instead of a backward pass per step).
     """
 
     def __init__(
@@ -176,10 +178,12 @@ class FunctionProcessModel(ProcessModel):
         noise_covariance: Tensor,
         action_dim: int = 0,
         numpy_fn: Callable[[Array, Array | None], Array] | None = None,
+        linearize_fn: Callable[[Tensor, Tensor | None], tuple[Tensor, Tensor]] | None = None,
     ) -> None:
         super().__init__(state_dim, action_dim)
         self.fn = fn
         self.numpy_fn = numpy_fn
+        self.linearize_fn = linearize_fn
         self.register_buffer(
             "Q", _constant_covariance("noise_covariance", noise_covariance, state_dim)
         )
@@ -192,13 +196,23 @@ class FunctionProcessModel(ProcessModel):
         """The constant Q [D, D]."""
         return self.Q
 
+    def linearize(self, state: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``linearize_fn(state, action)`` if given, else autodiff: ``([N, D], [N, D, D])``."""
+        if self.linearize_fn is not None:
+            return self.linearize_fn(state, action)
+        return autodiff_linearize(self, state, action)
+
     def numpy_function(self) -> Callable[[Array, Array | None], Array]:
         """``numpy_fn`` if given, else ``fn`` wrapped for numpy arrays ``(x [D], a [Da] | None) -> [D]``."""
         return self.numpy_fn if self.numpy_fn is not None else super().numpy_function()
 
 
 class FunctionMeasurementModel(MeasurementModel):
-    """A measurement model from a torch function ``fn(state [N, D]) -> [N, Dz]`` and constant R."""
+    """A measurement model from a torch function ``fn(state [N, D]) -> [N, Dz]`` and constant R.
+
+    ``numpy_fn`` and ``linearize_fn`` (``(h(x) [N, Dz], d h / d x [N, Dz, D])`` in closed form)
+    are optional, as for :class:`FunctionProcessModel`.
+    """
 
     def __init__(
         self,
@@ -208,10 +222,12 @@ class FunctionMeasurementModel(MeasurementModel):
         obs_dim: int,
         noise_covariance: Tensor,
         numpy_fn: Callable[[Array], Array] | None = None,
+        linearize_fn: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None,
     ) -> None:
         super().__init__(state_dim, obs_dim)
         self.fn = fn
         self.numpy_fn = numpy_fn
+        self.linearize_fn = linearize_fn
         self.register_buffer(
             "R", _constant_covariance("noise_covariance", noise_covariance, obs_dim)
         )
@@ -223,6 +239,12 @@ class FunctionMeasurementModel(MeasurementModel):
     def noise_covariance(self, state: Tensor) -> Tensor:
         """The constant R [Dz, Dz]."""
         return self.R
+
+    def linearize(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        """``linearize_fn(state)`` if given, else autodiff: ``([N, Dz], [N, Dz, D])``."""
+        if self.linearize_fn is not None:
+            return self.linearize_fn(state)
+        return autodiff_linearize(self, state)
 
     def numpy_function(self) -> Callable[[Array], Array]:
         """``numpy_fn`` if given, else ``fn`` wrapped for numpy arrays ``x [D] -> [Dz]``."""

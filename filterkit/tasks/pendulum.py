@@ -60,6 +60,29 @@ def _step(
     return torch.stack([angle + dt * velocity, velocity], dim=-1)
 
 
+def _step_linearized(
+    state: Tensor,
+    action: Tensor | None,
+    *,
+    dt: float,
+    length: float,
+    gravity: float,
+    damping: float,
+) -> tuple[Tensor, Tensor]:
+    """:func:`_step` and its Jacobian [N, 2, 2] in closed form.
+
+    With ``v' = v + dt a(q, v)`` and ``q' = q + dt v'``: ``dv'/dq = -dt (g/l) cos q``,
+    ``dv'/dv = 1 - dt c``, and the angle row is ``e_q + dt`` times the velocity row.
+    """
+    angle = state[:, 0]
+    dv_dq = (-dt * gravity / length) * torch.cos(angle)
+    dv_dv = torch.full_like(angle, 1.0 - dt * damping)
+    velocity_row = torch.stack([dv_dq, dv_dv], dim=-1)
+    angle_row = velocity_row * dt + torch.tensor([1.0, 0.0], dtype=state.dtype, device=state.device)
+    value = _step(state, action, dt=dt, length=length, gravity=gravity, damping=damping)
+    return value, torch.stack([angle_row, velocity_row], dim=-2)
+
+
 def _step_numpy(
     x: np.ndarray,
     a: np.ndarray | None = None,
@@ -80,6 +103,12 @@ def _step_numpy(
 
 def _angle(state: Tensor) -> Tensor:
     return state[:, :1]
+
+
+def _angle_linearized(state: Tensor) -> tuple[Tensor, Tensor]:
+    """The measured angle and its (constant) Jacobian [[1, 0]] expanded to [N, 1, 2]."""
+    jac = torch.tensor([[1.0, 0.0]], dtype=state.dtype, device=state.device)
+    return state[:, :1], jac.expand(state.shape[0], 1, 2)
 
 
 def _angle_numpy(x: np.ndarray) -> np.ndarray:
@@ -148,6 +177,7 @@ def pendulum(
         action_dim=1,
         noise_covariance=Q,
         numpy_fn=partial(_step_numpy, dt=dt, **physics),
+        linearize_fn=partial(_step_linearized, dt=dt, **physics),
     )
     sensor = FunctionMeasurementModel(
         _angle,
@@ -155,6 +185,7 @@ def pendulum(
         obs_dim=1,
         noise_covariance=torch.tensor([[angle_std**2]], dtype=dtype),
         numpy_fn=_angle_numpy,
+        linearize_fn=_angle_linearized,
     )
     initial = Gaussian.create(
         torch.zeros(2, dtype=dtype),
