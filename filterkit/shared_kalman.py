@@ -284,17 +284,19 @@ def affine_recursion(initial: Tensor, maps: Tensor, offsets: Tensor, constant_fr
 
 def _prefix_scan(initial: Tensor, maps: Tensor, offsets: Tensor) -> Tensor:
     """Hillis-Steele scan: after round r every step holds the composition of the 2^r maps
-    ending there, applied to the offsets they act on; the start folds into the first offset."""
+    ending there, applied to the offsets they act on; the start folds into the first offset.
+    Time leads ([T, B, D]) inside, so each round is two batched products over the steps."""
     steps = offsets.shape[1]
-    first = offsets[:, :1] + (initial @ maps[0].mT).unsqueeze(1)
-    values = torch.cat([first, offsets[:, 1:]], dim=1)
+    values = offsets.transpose(0, 1)  # [T, B, D]
+    first = values[:1] + (initial @ maps[0].mT).unsqueeze(0)
+    values = torch.cat([first, values[1:]])
     spans, shift = maps, 1
     while shift < steps:
-        reached = torch.einsum("tij,btj->bti", spans[shift:], values[:, :-shift])
-        values = torch.cat([values[:, :shift], values[:, shift:] + reached], dim=1)
-        spans = torch.cat([spans[:shift], spans[shift:] @ spans[:-shift]], dim=0)
+        reached = torch.bmm(values[:-shift], spans[shift:].mT)
+        values = torch.cat([values[:shift], values[shift:] + reached])
+        spans = torch.cat([spans[:shift], torch.bmm(spans[shift:], spans[:-shift])])
         shift *= 2
-    return values
+    return values.transpose(0, 1)
 
 
 def _constant_map_chunks(start: Tensor, transition: Tensor, offsets: Tensor) -> Tensor:
