@@ -245,88 +245,118 @@ def _host_recursion(
     }
 
 
+def _tracked(*tensors: Tensor) -> bool:
+    """Whether autograd records operations on any of ``tensors``."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
 def per_step_product(maps: Tensor, values: Tensor, constant_from: int) -> Tensor:
-    """``maps[t] @ values[:, t]`` for every step: [T, D, K] x [B, T, K] -> [B, T, D].
+    """``maps[t] @ values[t, b]`` for every step and sequence: [T, D, K] x [T, B, K] -> [T, B, D].
 
     From ``constant_from`` on all maps are the same, so those steps are one matrix product; the
-    steps before are one batched product over time.
+    steps before are one batched product over time. Time leads, so both write whole blocks.
     """
+    steps, batch, _ = values.shape
     head = constant_from
-    parts = []
+    if _tracked(values, maps):  # out= has no autograd: the same products, concatenated
+        parts = [torch.bmm(values[:head], maps[:head].mT)] if head > 0 else []
+        if head < steps:
+            parts.append(values[head:] @ maps[head].mT)
+        return torch.cat(parts)
+    out = values.new_empty(steps, batch, maps.shape[1])
     if head > 0:
-        parts.append(torch.bmm(values[:, :head].transpose(0, 1), maps[:head].mT).transpose(0, 1))
-    if head < values.shape[1]:
-        parts.append(values[:, head:] @ maps[head].mT)
-    return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+        torch.bmm(values[:head], maps[:head].mT, out=out[:head])
+    if head < steps:
+        torch.matmul(values[head:], maps[head].mT, out=out[head:])
+    return out
 
 
 def affine_recursion(initial: Tensor, maps: Tensor, offsets: Tensor, constant_from: int) -> Tensor:
-    """All of ``m_t = maps[t] m_{t-1} + offsets[:, t]`` from ``initial`` [B, D]: [B, T, D].
+    """All of ``m_t = maps[t] m_{t-1} + offsets[t]`` from ``initial`` [B, D]: [T, B, D].
 
-    ``maps`` [T, D, D] are shared by the batch, and all equal from step ``constant_from`` on.
+    ``maps`` [T, D, D] are shared by the batch, and all equal from step ``constant_from`` on;
+    ``offsets`` [T, B, D] (time leads, so every step reads and writes one contiguous block).
     A small batch runs the whole recursion as a prefix scan over the affine maps (log2 T rounds
     of batched products over all steps), where a step-by-step loop would spend its time
     dispatching T tiny products. A large batch loops over the steps before ``constant_from``
     (the fewest flops) and evaluates the constant stretch in closed form, a chunk of steps per
     matrix product (:func:`_constant_map_chunks`).
     """
-    batch, steps, dim = offsets.shape
+    steps, batch, dim = offsets.shape
     if batch * dim <= _SCAN_MAX_WIDTH:
         return _prefix_scan(initial, maps, offsets)
-    mean, means = initial, []
+    if _tracked(initial, maps, offsets):  # out= has no autograd: stack the steps instead
+        mean, steps_out = initial, []
+        for t in range(constant_from):
+            mean = torch.addmm(offsets[t], mean, maps[t].mT)
+            steps_out.append(mean.unsqueeze(0))
+        if constant_from < steps:
+            steps_out.append(
+                _constant_map_chunks(mean, maps[constant_from], offsets[constant_from:], out=None)
+            )
+        return torch.cat(steps_out)
+    means = torch.empty_like(offsets)
+    mean = initial
     for t in range(constant_from):
-        mean = torch.addmm(offsets[:, t], mean, maps[t].mT)
-        means.append(mean.unsqueeze(1))
+        mean = torch.addmm(offsets[t], mean, maps[t].mT, out=means[t])
     if constant_from < steps:
-        means.append(_constant_map_chunks(mean, maps[constant_from], offsets[:, constant_from:]))
-    return torch.cat(means, dim=1)
+        _constant_map_chunks(
+            mean, maps[constant_from], offsets[constant_from:], out=means[constant_from:]
+        )
+    return means
 
 
 def _prefix_scan(initial: Tensor, maps: Tensor, offsets: Tensor) -> Tensor:
     """Hillis-Steele scan: after round r every step holds the composition of the 2^r maps
     ending there, applied to the offsets they act on; the start folds into the first offset.
-    Time leads ([T, B, D]) inside, so each round is two batched products over the steps."""
-    steps = offsets.shape[1]
-    values = offsets.transpose(0, 1)  # [T, B, D]
-    first = values[:1] + (initial @ maps[0].mT).unsqueeze(0)
-    values = torch.cat([first, values[1:]])
+    Each round is two batched products over the steps."""
+    steps = offsets.shape[0]
+    first = offsets[:1] + (initial @ maps[0].mT).unsqueeze(0)
+    values = torch.cat([first, offsets[1:]])
     spans, shift = maps, 1
     while shift < steps:
         reached = torch.bmm(values[:-shift], spans[shift:].mT)
         values = torch.cat([values[:shift], values[shift:] + reached])
         spans = torch.cat([spans[:shift], torch.bmm(spans[shift:], spans[:-shift])])
         shift *= 2
-    return values.transpose(0, 1)
+    return values
 
 
-def _constant_map_chunks(start: Tensor, transition: Tensor, offsets: Tensor) -> Tensor:
-    """``m_t = M m_{t-1} + o_t`` for a constant M [D, D] from ``start`` [B, D]: [B, T, D].
+def _constant_map_chunks(
+    start: Tensor, transition: Tensor, offsets: Tensor, *, out: Tensor
+) -> None:
+    """``m_t = M m_{t-1} + o_t`` for a constant M [D, D] from ``start`` [B, D] into ``out``
+    [T, B, D], with ``offsets`` [T, B, D].
 
     Within a chunk of K steps ``m_{s+k} = M^(k+1) m_{s-1} + sum_{j<=k} M^(k-j) o_{s+j}``: one
     product with the block lower-triangular Toeplitz matrix of the powers of M, one with the
     stacked powers, per chunk instead of K.
     """
-    batch, steps, dim = offsets.shape
+    steps, batch, dim = offsets.shape
     chunk = min(_CHUNK_STEPS, steps)
     # Powers M^0 .. M^chunk by doubling.
-    powers = torch.stack([torch.eye(dim, dtype=transition.dtype, device=transition.device)])
+    powers = torch.eye(dim, dtype=transition.dtype, device=transition.device).unsqueeze(0)
     while powers.shape[0] <= chunk:
         powers = torch.cat(
             [powers, powers @ torch.linalg.matrix_power(transition, powers.shape[0])]
         )
-    lag = torch.arange(chunk).unsqueeze(1) - torch.arange(chunk).unsqueeze(0)  # [K, K], i - j
+    index = torch.arange(chunk, device=transition.device)
+    lag = index.unsqueeze(1) - index.unsqueeze(0)  # [K, K], i - j
     blocks = powers[lag.clamp(min=0)] * (lag >= 0).to(transition.dtype)[..., None, None]
     toeplitz = blocks.permute(0, 2, 1, 3).reshape(chunk * dim, chunk * dim)
     carry = powers[1 : chunk + 1].reshape(chunk * dim, dim)  # [M; M^2; ...; M^K]
-    mean, out = start, []
+    mean, blocks_out = start, []
     for begin in range(0, steps, chunk):
         k = min(chunk, steps - begin)
-        flat = offsets[:, begin : begin + k].reshape(batch, k * dim)
-        block = flat @ toeplitz[: k * dim, : k * dim].T + mean @ carry[: k * dim].T
-        block = block.reshape(batch, k, dim)
-        out.append(block)
-        mean = block[:, -1]
-    return torch.cat(out, dim=1)
+        flat = offsets[begin : begin + k].transpose(0, 1).reshape(batch, k * dim)
+        block = torch.addmm(mean @ carry[: k * dim].T, flat, toeplitz[: k * dim, : k * dim].T)
+        block = block.reshape(batch, k, dim).transpose(0, 1)
+        if out is None:
+            blocks_out.append(block)
+        else:
+            out[begin : begin + k] = block
+        mean = block[-1]
+    return torch.cat(blocks_out) if out is None else out
 
 
 def shared_covariance_filter(
@@ -362,44 +392,43 @@ def shared_covariance_filter(
     else:
         rec = _torch_recursion(recursion, initial_cov, pattern, steady_tolerance)
 
-    # The data terms of every step's affine mean map, in one batched product each.
+    # The data terms of every step's affine mean map, in one batched product each. Time leads
+    # ([T, B, ...]) from here on: every step is then one contiguous block.
     dim = recursion.dim
     batch = belief.mean.shape[0]
     constant_from = rec["constant_from"]
+    obs_t = {name: value.transpose(0, 1) for name, value in obs.items()}
     offsets = None
     for name in names:
-        term = per_step_product(rec["obs_maps"][name].to(dtype), obs[name], constant_from)
-        offsets = term if offsets is None else offsets + term
+        term = per_step_product(rec["obs_maps"][name].to(dtype), obs_t[name], constant_from)
+        offsets = term if offsets is None else offsets.add_(term)
     if actions is not None and recursion.control is not None:
         control = rec["control_maps"].to(dtype) @ recursion.control  # [T, D, Da]
-        offsets = offsets + per_step_product(control, actions, constant_from)
-    means_t = affine_recursion(
-        belief.mean, rec["mean_maps"].to(dtype), offsets, constant_from
-    )  # [B, T, D]
+        offsets.add_(per_step_product(control, actions.transpose(0, 1), constant_from))
+    means = affine_recursion(belief.mean, rec["mean_maps"].to(dtype), offsets, constant_from)
 
     # Innovations of every sensor at every step, from the priors (vectorised over time).
-    previous = torch.cat([belief.mean.unsqueeze(1), means_t[:, :-1]], dim=1)
-    previous = previous.reshape(batch * steps, dim)
-    step_actions = None if actions is None else actions.reshape(batch * steps, -1)
-    running = filt.process_model(previous, step_actions).reshape(batch, steps, dim)
+    previous = torch.cat([belief.mean.unsqueeze(0), means[:-1]]).reshape(steps * batch, dim)
+    step_actions = None if actions is None else actions.transpose(0, 1).reshape(steps * batch, -1)
+    running = filt.process_model(previous, step_actions).reshape(steps, batch, dim)
     diagnostics: dict[str, Tensor] = {}
     log_lik = torch.zeros(batch, dtype=dtype, device=device)
     for i, name in enumerate(names):
         sensor = recursion.sensors[name]
-        innovation = obs[name] - sensor(running.reshape(batch * steps, dim)).reshape(
-            batch, steps, -1
-        )
+        predicted = sensor(running.reshape(steps * batch, dim)).reshape(steps, batch, -1)
+        innovation = obs_t[name] - predicted
         gains = rec["gains"][name].to(dtype)
         s = rec["innovation_covs"][name].to(dtype)
-        running = running + per_step_product(gains, innovation, constant_from)
+        if i + 1 < len(names):  # the next sensor's prior; the last one's posterior is ``means``
+            running = running + per_step_product(gains, innovation, constant_from)
         # Masked steps hold NaN innovation covariances; give the density a harmless identity there.
         here = torch.tensor([p[i] for p in pattern], device=device)
         eye = torch.eye(sensor.obs_dim, dtype=dtype, device=device)
         step_ll = gaussian_log_density(
-            innovation, torch.where(here.reshape(-1, 1, 1), s, eye).unsqueeze(0)
-        )
-        log_lik = log_lik + torch.where(here, step_ll, torch.zeros_like(step_ll)).sum(dim=1)
-        diagnostics[f"innovation/{name}"] = innovation
+            innovation, torch.where(here.reshape(-1, 1, 1), s, eye).unsqueeze(1)
+        )  # [T, B]
+        log_lik = log_lik + torch.where(here.unsqueeze(1), step_ll, 0.0).sum(dim=0)
+        diagnostics[f"innovation/{name}"] = innovation.transpose(0, 1)
         diagnostics[f"innovation_covariance/{name}"] = s.unsqueeze(0).expand(batch, -1, -1, -1)
         diagnostics[f"gain/{name}"] = gains.unsqueeze(0).expand(batch, -1, -1, -1)
     # The recursion may run in more precision than the data (the rules' covariance_dtype): the
@@ -407,7 +436,8 @@ def shared_covariance_filter(
     covariances = rec["covariances"].to(dtype)
     elapsed = time.perf_counter() - start
     return FilterResult(
-        means=means_t,
+        # Batch first, contiguous, as on the general path.
+        means=means.transpose(0, 1).contiguous(),
         covariances=covariances.unsqueeze(0).expand(batch, -1, -1, -1),
         step_time_s=elapsed / max(steps, 1),
         log_likelihood=log_lik,

@@ -171,5 +171,5 @@ def test_affine_recursion_matches_a_loop(batch, constant_from):
     for t in range(steps):
         mean = mean @ maps[t].T + offsets[:, t]
         want.append(mean)
-    got = affine_recursion(start, maps, offsets, min(constant_from, steps))
-    assert_rel_close(got, torch.stack(want, dim=1), 1e-12, "means")
+    got = affine_recursion(start, maps, offsets.transpose(0, 1), min(constant_from, steps))
+    assert_rel_close(got, torch.stack(want), 1e-12, "means")
