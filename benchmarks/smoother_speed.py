@@ -14,7 +14,8 @@ Rows:
 * dynamax ``lgssm_smoother`` (JAX, jit + vmap over the batch; filter and smoother together) in its
   own virtual environment: ``--dynamax-python`` names its interpreter (default
   ``build/dynvenv/bin/python``), ``--create-dynamax-env`` creates that environment first
-  (``pip install dynamax==1.0.3``; dynamax is never a dependency of filterkit).
+  (``pip install dynamax==1.0.3``; dynamax is never a dependency of filterkit). Both options are
+  shared with ``classical_speed.py`` (``speed/dynamax_env.py``).
 
 Looped peers run on ``--subset`` sequences and are scaled linearly to the batch. Prints a markdown
 table and writes ``benchmarks/results/smoother_speed.json``.
@@ -37,6 +38,13 @@ import torch
 from filterpy.kalman import rts_smoother
 from pykalman import KalmanFilter as PyKalmanFilter
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from speed.dynamax_env import (  # noqa: E402
+    DEFAULT_DYNAMAX_PYTHON,
+    add_dynamax_arguments,
+    create_dynamax_env,
+)
+
 from filterkit import Filter, KalmanUpdate
 from filterkit.result import FilterResult
 from filterkit.smoothing import smooth
@@ -44,8 +52,7 @@ from filterkit.tasks import get_task
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results" / "smoother_speed.json"
-DYNAMAX_PYTHON = ROOT / "build" / "dynvenv" / "bin" / "python"
-DYNAMAX_VERSION = "1.0.3"
+DYNAMAX_PYTHON = DEFAULT_DYNAMAX_PYTHON  # build/dynvenv/bin/python (build/ is git-ignored)
 
 # dynamax's smoother, run in its own environment (numpy + jax only), fed through an .npz.
 _DYNAMAX_WORKER = textwrap.dedent(
@@ -89,15 +96,6 @@ _DYNAMAX_WORKER = textwrap.dedent(
     main(*sys.argv[1:4])
     """
 )
-
-
-def create_dynamax_env(python: Path) -> None:
-    """A virtual environment with dynamax at ``python``'s location (``build/`` is git-ignored)."""
-    env = python.parent.parent
-    subprocess.run([sys.executable, "-m", "venv", str(env)], check=True)
-    subprocess.run(
-        [str(python), "-m", "pip", "install", "--quiet", f"dynamax=={DYNAMAX_VERSION}"], check=True
-    )
 
 
 def run_dynamax(python: Path, arrays: dict, repeats: int, subset: int) -> dict:
@@ -146,10 +144,9 @@ def main() -> None:
     parser.add_argument("--subset", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--dynamax-python", type=Path, default=DYNAMAX_PYTHON)
-    parser.add_argument("--create-dynamax-env", action="store_true")
+    add_dynamax_arguments(parser)
     args = parser.parse_args()
-    if args.create_dynamax_env and not args.dynamax_python.exists():
+    if args.create_dynamax_env:
         create_dynamax_env(args.dynamax_python)
     torch.set_num_threads(args.threads)
 
