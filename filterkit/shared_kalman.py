@@ -16,6 +16,7 @@ Both the Kalman rule and the unscented rule qualify: the recursion runs the filt
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Mapping
 
@@ -25,10 +26,9 @@ from torch import Tensor
 
 from . import riccati
 from .beliefs import Gaussian
-from .linalg import covariance_work_dtype
+from .linalg import covariance_work_dtype, spd_inverse_logdet
 from .prediction import LinearizedPrediction, UnscentedPrediction
 from .result import FilterResult
-from .updates.base import gaussian_log_density
 from .updates.kalman import KalmanUpdate
 from .updates.unscented import UnscentedUpdate
 
@@ -359,6 +359,17 @@ def _constant_map_chunks(
     return torch.cat(blocks_out) if out is None else out
 
 
+def _prior_prediction(initial: Tensor, means: Tensor, matrix: Tensor) -> Tensor:
+    """``matrix @ m_{t-1}`` for every step [T, B, Z], from ``initial`` [B, D] and the posterior
+    means [T, B, D] (written block by block, no shifted copy of the means)."""
+    if _tracked(initial, means, matrix):
+        return torch.cat([(initial @ matrix.mT).unsqueeze(0), means[:-1] @ matrix.mT])
+    out = means.new_empty(means.shape[0], means.shape[1], matrix.shape[0])
+    torch.matmul(initial, matrix.mT, out=out[0])
+    torch.matmul(means[:-1], matrix.mT, out=out[1:])
+    return out
+
+
 def shared_covariance_filter(
     filt,
     belief: Gaussian,
@@ -394,7 +405,6 @@ def shared_covariance_filter(
 
     # The data terms of every step's affine mean map, in one batched product each. Time leads
     # ([T, B, ...]) from here on: every step is then one contiguous block.
-    dim = recursion.dim
     batch = belief.mean.shape[0]
     constant_from = rec["constant_from"]
     obs_t = {name: value.transpose(0, 1) for name, value in obs.items()}
@@ -407,26 +417,33 @@ def shared_covariance_filter(
         offsets.add_(per_step_product(control, actions.transpose(0, 1), constant_from))
     means = affine_recursion(belief.mean, rec["mean_maps"].to(dtype), offsets, constant_from)
 
-    # Innovations of every sensor at every step, from the priors (vectorised over time).
-    previous = torch.cat([belief.mean.unsqueeze(0), means[:-1]]).reshape(steps * batch, dim)
-    step_actions = None if actions is None else actions.transpose(0, 1).reshape(steps * batch, -1)
-    running = filt.process_model(previous, step_actions).reshape(steps, batch, dim)
+    # Innovations of every sensor at every step, from the priors (vectorised over time): with
+    # p_t = A m_{t-1} + B a_t, sensor i predicts H_i p_t plus the earlier sensors' corrections
+    # H_i K_j e_j, so each prediction is one product with H_i A, never a pass over [T, B, D].
+    transition = recursion.transition.to(dtype)
     diagnostics: dict[str, Tensor] = {}
     log_lik = torch.zeros(batch, dtype=dtype, device=device)
+    innovations: dict[str, Tensor] = {}
     for i, name in enumerate(names):
         sensor = recursion.sensors[name]
-        predicted = sensor(running.reshape(steps * batch, dim)).reshape(steps, batch, -1)
+        H = recursion.obs_matrix[name].to(dtype)
+        predicted = _prior_prediction(belief.mean, means, H @ transition)
+        if actions is not None and recursion.control is not None:
+            predicted.add_(actions.transpose(0, 1) @ (H @ recursion.control).mT)
+        for earlier, innovation in innovations.items():
+            coupling = H @ rec["gains"][earlier].to(dtype)  # [T, Z_i, Z_j]
+            predicted.add_(per_step_product(coupling, innovation, constant_from))
         innovation = obs_t[name] - predicted
+        innovations[name] = innovation
         gains = rec["gains"][name].to(dtype)
         s = rec["innovation_covs"][name].to(dtype)
-        if i + 1 < len(names):  # the next sensor's prior; the last one's posterior is ``means``
-            running = running + per_step_product(gains, innovation, constant_from)
         # Masked steps hold NaN innovation covariances; give the density a harmless identity there.
         here = torch.tensor([p[i] for p in pattern], device=device)
         eye = torch.eye(sensor.obs_dim, dtype=dtype, device=device)
-        step_ll = gaussian_log_density(
-            innovation, torch.where(here.reshape(-1, 1, 1), s, eye).unsqueeze(1)
-        )  # [T, B]
+        inverse, log_det = spd_inverse_logdet(torch.where(here.reshape(-1, 1, 1), s, eye))
+        whitened = per_step_product(inverse, innovation, constant_from)
+        maha = (whitened * innovation).sum(-1)  # [T, B]
+        step_ll = -0.5 * (maha + log_det.unsqueeze(1) + sensor.obs_dim * math.log(2.0 * math.pi))
         log_lik = log_lik + torch.where(here.unsqueeze(1), step_ll, 0.0).sum(dim=0)
         diagnostics[f"innovation/{name}"] = innovation.transpose(0, 1)
         diagnostics[f"innovation_covariance/{name}"] = s.unsqueeze(0).expand(batch, -1, -1, -1)
@@ -436,8 +453,7 @@ def shared_covariance_filter(
     covariances = rec["covariances"].to(dtype)
     elapsed = time.perf_counter() - start
     return FilterResult(
-        # Batch first, contiguous, as on the general path.
-        means=means.transpose(0, 1).contiguous(),
+        means=means.transpose(0, 1),  # [B, T, D], a view of the time-major recursion
         covariances=covariances.unsqueeze(0).expand(batch, -1, -1, -1),
         step_time_s=elapsed / max(steps, 1),
         log_likelihood=log_lik,
