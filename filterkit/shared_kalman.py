@@ -3,15 +3,20 @@
 With linear models, constant noise, one initial covariance and the same mask pattern for every
 sequence, the covariances and gains do not depend on the data. So:
 
-1. the covariance recursion runs once, on a batch of one, and stops recomputing once it has
-   reached its steady state (the posterior covariance no longer changes beyond round-off);
+1. the covariance recursion runs once for the batch and stops recomputing once it has reached
+   its steady state (the posterior covariance no longer changes beyond round-off). Where nothing
+   needs a gradient through it, it is the Kalman filter's arithmetic evaluated by casadi on the
+   host, a chunk of steps per call (:mod:`filterkit.riccati`); otherwise the filter's own
+   prediction and update rules run on a batch of one, differentiably;
 2. each step's posterior mean is an affine map of the previous one,
    ``m_t = T_t m_{t-1} + sum_m G_t^m y_t^m + L_t B a_t``, whose data terms are computed for all
-   steps in one batched product, leaving one matrix product per step in the recursion;
+   steps in one batched product; the recursion itself is a prefix scan (small batches) or one
+   product per step up to the steady state and closed-form chunks after it (large batches);
 3. innovations and the log-likelihood are evaluated for all steps at once afterwards.
 
-The numbers are those of the general path (to round-off), from a small fraction of the kernels.
-Both the Kalman rule and the unscented rule qualify: the recursion runs the filter's own rules.
+Time leads inside ([T, B, ...]), so each step's block is contiguous. The numbers are those of the
+general path (to round-off). Both the Kalman rule and the unscented rule qualify: the unscented
+transform is exact for linear models, so both rules' covariances are the Kalman filter's.
 """
 
 from __future__ import annotations
