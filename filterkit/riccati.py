@@ -40,10 +40,12 @@ class LinearGaussianMatrices:
 
     @property
     def dim(self) -> int:
+        """D, the state dimension."""
         return self.transition.shape[0]
 
     @property
     def obs_dims(self) -> tuple[int, ...]:
+        """Dz of each sensor, in fusion order."""
         return tuple(h.shape[0] for h in self.observation)
 
 
