@@ -5,6 +5,7 @@
     python benchmarks/softrobot_experiments.py table1-imu      # one experiment (trains what it needs)
     python benchmarks/softrobot_experiments.py all --preset paper   # 10 folds, 224x224, ResNet-18, 10x budgets
     python benchmarks/softrobot_experiments.py all --docs-only      # re-render docs/results.md from the JSON
+    python benchmarks/softrobot_experiments.py table1-imu --data my_arm.h5 --results-dir out --no-docs
 
 Experiments: ``references`` (errors without a filter, for scale), ``table1-imu`` (dEKF, DPF, dPF-M-lrn, dEnKF, α-MDF on the IMU), ``table1-all``
 (feature / unimodal / crossmodal fusion and α-MDF on RGB + depth + IMU), ``table2-subsets``
@@ -13,6 +14,12 @@ Experiments: ``references`` (errors without a filter, for scale), ``table1-imu``
 and ``wallclock`` (time per step of every trained filter). Each writes
 ``benchmarks/results/softrobot_<name>.json`` (seed, options, fold splits, training seconds) and
 its section of ``docs/results.md``. Experiments run in one process share the trained models.
+
+Budgets are optimiser steps per model and fold (``--learned-steps`` ...), so that a seeded run
+repeats; ``--*-seconds`` add wall-clock caps. ``--data FILE`` runs the experiments on a dataset
+file in filterkit's format (``docs/data-format.md``) instead of the simulated arm, with the
+modalities it holds (or ``--modalities``) and scores by the state layout it declares;
+``concept-drift`` needs the simulated arm.
 """
 
 from __future__ import annotations
@@ -22,7 +29,6 @@ import json
 import os
 import sys
 import time
-from dataclasses import fields
 from pathlib import Path
 
 import torch
@@ -46,19 +52,24 @@ from filterkit.apps.softrobot.experiments import (  # noqa: E402
 from filterkit.atomic import write_json_atomic  # noqa: E402
 
 COMMAND = "python benchmarks/softrobot_experiments.py"
-OPTIONS = {  # flag -> ExperimentConfig field
-    "--folds": "folds",
-    "--seed": "seed",
-    "--trials": "trials",
-    "--size": "size",
-    "--steps": "steps_per_trial",
-    "--pretrain-seconds": "pretrain_seconds",
-    "--learned-seconds": "learned_seconds",
-    "--latent-imu-seconds": "latent_imu_seconds",
-    "--latent-seconds": "latent_seconds",
-    "--batch-size": "batch_size",
-    "--timing-steps": "timing_steps",
-    "--timing-seconds": "timing_seconds",
+OPTIONS = {  # flag -> (ExperimentConfig field, type)
+    "--folds": ("folds", int),
+    "--seed": ("seed", int),
+    "--trials": ("trials", int),
+    "--size": ("size", int),
+    "--steps": ("steps_per_trial", int),
+    "--data": ("data", str),
+    "--pretrain-steps": ("pretrain_steps", int),
+    "--learned-steps": ("learned_steps", int),
+    "--latent-imu-steps": ("latent_imu_steps", int),
+    "--latent-steps": ("latent_steps", int),
+    "--pretrain-seconds": ("pretrain_seconds", float),
+    "--learned-seconds": ("learned_seconds", float),
+    "--latent-imu-seconds": ("latent_imu_seconds", float),
+    "--latent-seconds": ("latent_seconds", float),
+    "--batch-size": ("batch_size", int),
+    "--timing-steps": ("timing_steps", int),
+    "--timing-seconds": ("timing_seconds", float),
 }
 
 
@@ -67,12 +78,15 @@ def build_parser() -> argparse.ArgumentParser:
         prog=COMMAND, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("experiment", choices=[*EXPERIMENTS, "all"])
-    types = {f.name: f.type for f in fields(ExperimentConfig)}
-    for flag, name in OPTIONS.items():
-        kind = float if types[name] in ("float", float) else int
+    for flag, (name, kind) in OPTIONS.items():
         parser.add_argument(
             flag, dest=name, type=kind, default=None, help=f"ExperimentConfig.{name}"
         )
+    parser.add_argument(
+        "--modalities",
+        default=None,
+        help="comma-separated modalities to use (default: all in the data), e.g. imu",
+    )
     parser.add_argument(
         "--blends", default=None, help="comma-separated background blends, e.g. 0,0.5,1"
     )
@@ -106,8 +120,10 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from(args: argparse.Namespace) -> ExperimentConfig:
     """The ExperimentConfig of the preset with the given flags on top (checked by ExperimentConfig)."""
     changes = {
-        name: getattr(args, name) for name in OPTIONS.values() if getattr(args, name) is not None
+        name: getattr(args, name) for name, _ in OPTIONS.values() if getattr(args, name) is not None
     }
+    if args.modalities is not None:
+        changes["modalities"] = tuple(m for m in args.modalities.split(",") if m)
     if args.blends is not None:
         try:
             changes["blends"] = tuple(float(b) for b in args.blends.split(","))
@@ -149,6 +165,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     torch.set_num_threads(args.threads)
     names = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
+    if config.data is not None and args.experiment == "all":
+        # The background blends re-render the simulated arm; a file has none.
+        names.remove("concept-drift")
     if args.docs_only:
         for name in names:
             saved = args.results_dir / f"softrobot_{name.replace('-', '_')}.json"
@@ -157,7 +176,14 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     command = " ".join([COMMAND, *argv])
     start = time.perf_counter()
-    session = ExperimentSession(config, cache_dir=args.cache_dir, progress=not args.quiet, log=log)
+    try:
+        session = ExperimentSession(
+            config, cache_dir=args.cache_dir, progress=not args.quiet, log=log
+        )
+    except (ValueError, OSError) as error:  # a bad --data file or --modalities: one line
+        print(f"{COMMAND}: {error}", file=sys.stderr)
+        return 2
+
     log(f"dataset {session.path} ({len(session.dataset)} trials), {config.folds} folds")
 
     def timer(calls, steps):

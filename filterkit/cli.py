@@ -95,6 +95,12 @@ def _add_training_options(parser: argparse.ArgumentParser) -> None:
         "without --train-seconds it is the only budget, and a seeded CPU run repeats bitwise",
     )
     parser.add_argument(
+        "--pretrain-steps",
+        type=_positive,
+        help="optimiser-step budget of the process-model pre-training (default: --train-steps); "
+        "one of its steps costs a fraction of a filter's",
+    )
+    parser.add_argument(
         "--train-seconds",
         type=float,
         help="wall-clock budget per learned filter (default 150 without --train-steps)",
@@ -103,6 +109,12 @@ def _add_training_options(parser: argparse.ArgumentParser) -> None:
         "--pretrain-seconds",
         type=float,
         help="process-model pre-training budget (default 30 without --train-steps)",
+    )
+    parser.add_argument(
+        "--batch-size",
+        type=_positive,
+        default=ProtocolConfig.batch_size,
+        help="training windows per optimiser step (default %(default)s)",
     )
     parser.add_argument(
         "--train-sequences", type=_positive, default=256, help="simulated training sequences"
@@ -130,15 +142,21 @@ def _add_trial_options(parser: argparse.ArgumentParser) -> None:
 
 
 def _protocol(args: argparse.Namespace) -> ProtocolConfig:
-    """The training budget: a step budget alone when only --train-steps is given."""
+    """The training budget: step budgets alone when only --train-steps (and --pretrain-steps)
+    are given; a wall-clock default only where no step budget is."""
     steps = args.train_steps
     seconds = args.train_seconds if args.train_seconds is not None or steps else 150.0
-    pretrain = args.pretrain_seconds if args.pretrain_seconds is not None or steps else 30.0
+    pretrain_budget = steps or args.pretrain_steps
+    pretrain = (
+        args.pretrain_seconds if args.pretrain_seconds is not None or pretrain_budget else 30.0
+    )
     return ProtocolConfig(
         protocol=args.protocol,
         train_seconds=seconds,
         train_steps=steps or ProtocolConfig.train_steps,
         pretrain_seconds=pretrain,
+        pretrain_steps=args.pretrain_steps,
+        batch_size=args.batch_size,
         seed=args.seed,
         progress=args.progress,
     )
@@ -323,13 +341,28 @@ def _run_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+VALIDATION_FRACTION = 0.1
+"""The share of a dataset's sequences that ``train --data`` validates on."""
+
+
 def _dataset_training(args: argparse.Namespace):
     """Training and validation windows of a dataset file and the setup with its statistics.
 
-    Validation holds the first tenth of the sequences (at least one); states, actions and
-    observations are normalised with the statistics of the others, saved in the setup.
+    Validation holds a tenth of the sequences (at least one), drawn with ``--seed``
+    (:func:`~filterkit.data.train_val_split`: a recording's order often follows a session, so
+    its first tenth would not be like the rest); states, actions and observations are
+    normalised with the statistics of the others, declared angles are filtered as (sin, cos)
+    pairs. The statistics, the validation sequences and the angle map are saved in the setup
+    (``normalization`` and ``extra``).
     """
-    from .data import NormalizationStats, cut_trials, window_batch
+    from .data import (
+        AngleEmbedding,
+        NormalizationStats,
+        StateLayout,
+        cut_trials,
+        train_val_split,
+        window_batch,
+    )
     from .data.layout import select_modalities
 
     dataset = load_dataset(args.data)
@@ -340,9 +373,10 @@ def _dataset_training(args: argparse.Namespace):
             f"--data: expected at least 2 sequences (training and validation), got {len(dataset)}; "
             "cut a long recording with --trial-window"
         )
+    embedding = AngleEmbedding.from_layout(StateLayout.from_metadata(dataset.metadata))
+    dataset = embedding.embed_dataset(dataset)
     names = select_modalities(dataset.modalities, args.modalities)
-    cut = max(1, len(dataset) // 10)
-    fit_idx, val_idx = list(range(cut, len(dataset))), list(range(cut))
+    fit_idx, val_idx = train_val_split(range(len(dataset)), VALIDATION_FRACTION, seed=args.seed)
     protocol = _protocol(args)
     window = min(protocol.window, max(dataset.lengths))  # short recordings: whole sequences
     protocol = replace(protocol, window=window)
@@ -350,11 +384,21 @@ def _dataset_training(args: argparse.Namespace):
     val = window_batch(dataset, val_idx, window, stride=window, modalities=names)
     first = dataset.records[0]
     keys = ["state", "action", *(f"obs/{m}" for m in names)]
+    stats = embedding.fix_stats(NormalizationStats.compute(dataset, fit_idx).subset(keys))
     setup = LearnedSetup(
         state_dim=first.state.shape[1],
         modalities={m: first.obs[m].shape[1] for m in names},
         action_dim=0 if first.action is None else first.action.shape[1],
-        normalization=NormalizationStats.compute(dataset, fit_idx).subset(keys).to_dict(),
+        normalization=stats.to_dict(),
+        extra={
+            "validation": {
+                "sequences": val_idx,
+                "seed": args.seed,
+                "fraction": VALIDATION_FRACTION,
+            },
+            "state_columns": list(dataset.metadata.state_names),
+            "angle_embedding": embedding.to_dict(),
+        },
         **({} if args.ensemble_size is None else {"ensemble_size": args.ensemble_size}),
     )
     skipped = sorted(train.skipped + val.skipped)
@@ -455,7 +499,18 @@ def _run_train(args: argparse.Namespace) -> int:
             )
         return 128 + interrupted.signum
     with_val = model.training_loss(val).item()
-    print(f"trained {args.filter} on {source}; validation loss {with_val:.4f}; checkpoint in {out}")
+    held_out = setup.extra.get("validation")
+    which = ""
+    if held_out:
+        count = len(held_out["sequences"])
+        which = (
+            f" on {count} sequence{'' if count == 1 else 's'} drawn with seed "
+            f"{held_out['seed']} (listed in config.json)"
+        )
+    print(
+        f"trained {args.filter} on {source}; validation loss {with_val:.4f}{which}; "
+        f"checkpoint in {out}"
+    )
     return 0
 
 

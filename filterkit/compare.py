@@ -539,25 +539,29 @@ def _score_dataset_row(
     layout,
     step_ms: float,
 ) -> ComparisonRow:
-    """A row from estimates [B, T, D] (file units) against ``truth`` over the ``valid`` steps."""
-    from .data import layout_errors
+    """A row from estimates [B, T, D] (file units) against ``truth`` over the ``valid`` steps;
+    angle errors are wrapped in every score, NEES included."""
+    from .data import layout_errors, state_error
 
     scores = layout_errors(means, truth, valid, layout)
+    error = state_error(means, truth, layout)
     count = int(valid.sum())
     dim = truth.shape[-1]
     low, high = chi2_bounds(dim, count)
     nees = median = math.nan
     collapsed = 0
     if covariances is not None:
+        # NEES reads truth - mean: the truth nearest the mean modulo 2 pi in angle columns.
+        near = means - error if layout.angles else truth
         consistency = nees_summary(
-            truth[valid].unsqueeze(0), means[valid].unsqueeze(0), covariances[valid].unsqueeze(0)
+            near[valid].unsqueeze(0), means[valid].unsqueeze(0), covariances[valid].unsqueeze(0)
         )
         nees, median, collapsed = (
             consistency["mean"],
             consistency["median"],
             consistency["collapsed"],
         )
-    flat_error = (means - truth)[valid]
+    flat_error = error[valid]
     return ComparisonRow(
         filter=name,
         rmse=float(flat_error.square().mean().sqrt()),
@@ -605,7 +609,9 @@ def compare_dataset(
     ``trial_window`` / ``trial_stride`` first cut every recording into trials
     (:func:`~filterkit.data.cut_trials`). Folds: see :func:`dataset_splits`. In each fold,
     states, actions and observations are normalised with the training split's statistics (saved
-    in each learned filter's setup; the latent filters see normalised data too), every filter
+    in each learned filter's setup; the latent filters see normalised data too), every declared
+    angle is filtered as its (sin, cos) pair (:class:`~filterkit.data.AngleEmbedding`: the loss
+    and the scores wrap it; ``details['filtered_state']`` names the columns), every filter
     is trained under ``protocol`` on windows of the training sequences (a sequence shorter than
     the window trains nothing and is reported in ``details``) and run on the whole test
     sequences, padded to the longest and scored on their own steps only, from their first true
@@ -618,6 +624,7 @@ def compare_dataset(
     ``progress`` is called with one line per filter and fold (e.g. ``print``).
     """
     from .data import (
+        AngleEmbedding,
         Dataset,
         NormalizationStats,
         StateLayout,
@@ -649,6 +656,10 @@ def compare_dataset(
         dataset = cut_trials(dataset, trial_window, stride=trial_stride)
     elif trial_stride is not None:
         raise ValueError("trial_stride: expected it together with trial_window, got no window")
+    layout = StateLayout.from_metadata(dataset.metadata)
+    # The filters see every declared angle as (sin, cos); estimates come back as angles.
+    embedding = AngleEmbedding.from_layout(layout)
+    dataset = embedding.embed_dataset(dataset)
     names = select_modalities(dataset.modalities, modalities)
     images = [m for m in names if dataset.metadata.modalities[m].kind != "vector"]
     if images:
@@ -690,14 +701,14 @@ def compare_dataset(
         window = max(window, latent_config.window + 2)
     protocol = replace(protocol, window=window)
     scored_from = latent_config.window if latent_config is not None else 1
-    layout = StateLayout.from_metadata(dataset.metadata)
     splits = dataset_splits(len(dataset), folds, seed=seed)
     keys = ["state", "action", *(f"obs/{m}" for m in names)]
     per_row: dict[str, list[ComparisonRow]] = {name: [] for name in (*REFERENCES, *filters)}
     training: list[dict] = []
     skipped: list[list[int]] = []
     for fold, split in enumerate(splits):
-        stats = NormalizationStats.compute(dataset, split.fit).subset(keys)
+        computed = NormalizationStats.compute(dataset, split.fit).subset(keys)
+        stats = embedding.fix_stats(computed)
         fit = window_batch(
             dataset,
             split.fit,
@@ -709,7 +720,7 @@ def compare_dataset(
         val = window_batch(dataset, split.val, window, stride=window, modalities=names, dtype=dtype)
         skipped.append(sorted(fit.skipped + val.skipped))
         test = padded_sequences(dataset, split.test, modalities=names, dtype=dtype)
-        truth = test.data.states[:, scored_from:]
+        truth = embedding.restore(test.data.states[:, scored_from:])
         valid = test.valid[:, scored_from:]
         if not valid.any():
             raise ValueError(
@@ -718,8 +729,11 @@ def compare_dataset(
             )
         fold_protocol = replace(protocol, seed=protocol.seed + fold)
         label = f"fold {fold + 1}/{len(splits)}"
-        start = test.data.states[:, :1].expand_as(truth)
-        mean_state = torch.as_tensor(stats.stats["state"].mean, dtype=truth.dtype)
+        start = embedding.restore(test.data.states[:, :1]).expand_as(truth)
+        # The mean of the (sin, cos) columns restores to the circular mean of an angle.
+        mean_state = embedding.restore(
+            torch.as_tensor(computed.stats["state"].mean, dtype=truth.dtype)
+        )
         for name, estimate in (
             ("hold-start", start),
             ("mean-train-state", mean_state.expand_as(truth)),
@@ -743,10 +757,16 @@ def compare_dataset(
                         test.data, generator=torch.Generator().manual_seed(seed + fold)
                     )
                 offset = scored_from - 1
+                means = result.means[:, offset:]
+                covariances = (
+                    None
+                    if result.covariances is None
+                    else embedding.restore_covariance(means, result.covariances[:, offset:])
+                )
                 row = _score_dataset_row(
                     name,
-                    result.means[:, offset:],
-                    None if result.covariances is None else result.covariances[:, offset:],
+                    embedding.restore(means),
+                    covariances,
                     truth,
                     valid,
                     layout,
@@ -775,10 +795,15 @@ def compare_dataset(
                         generator=torch.Generator().manual_seed(seed + fold),
                     )
                 result = stats.denormalize_result(result)
+                covariances = (
+                    None
+                    if result.covariances is None
+                    else embedding.restore_covariance(result.means, result.covariances)
+                )
                 row = _score_dataset_row(
                     name,
-                    result.means,
-                    result.covariances,
+                    embedding.restore(result.means),
+                    covariances,
                     truth,
                     valid,
                     layout,
@@ -802,6 +827,7 @@ def compare_dataset(
         "skipped_short_sequences": skipped,
         "scored_from_step": scored_from,
         "layout": layout.to_dict(),
+        "filtered_state": list(dataset.metadata.state_names),
         "units": None if layout.units is None else list(layout.units),
         "state_names": list(layout.names),
         "primary_score": _primary(rows[0].scores or {}),

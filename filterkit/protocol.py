@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_choice
+from ._checks import check_choice, check_positive_int
 from .data.fingerprint import sequences_fingerprint
 from .data.normalization import NormalizationStats
 from .differentiable import (
@@ -45,7 +45,8 @@ class ProtocolConfig:
     ``train_seconds`` and ``train_steps`` bound each filter's training (whichever ends first;
     ``train_seconds=None`` and ``pretrain_seconds=None`` leave the optimiser-step budget alone,
     with which a seeded CPU run repeats bitwise: a wall-clock budget stops at a step that
-    depends on the machine's load);
+    depends on the machine's load); ``pretrain_steps`` bounds the process-model pre-training
+    (None: ``train_steps``, as for the filters);
     ``eval_particles`` is the particle count at evaluation (training uses the setup's, smaller).
     ``checkpoint_every`` writes a checkpoint every that many steps as well as at every
     validation (when a checkpoint folder is given), so an interrupted run loses little.
@@ -67,9 +68,12 @@ class ProtocolConfig:
     loss: str | None = None
     learned_process_noise: bool | None = None
     checkpoint_every: int | None = None
+    pretrain_steps: int | None = None
 
     def __post_init__(self) -> None:
         check_choice("protocol", self.protocol, PROTOCOLS)
+        if self.pretrain_steps is not None:
+            check_positive_int("pretrain_steps", self.pretrain_steps)
         if self.loss is not None:
             check_choice("loss", self.loss, LOSSES)
 
@@ -100,10 +104,12 @@ class OneStepObjective(nn.Module):
         return {"kind": "one-step-process"}
 
 
-def _train_config(cfg: ProtocolConfig, *, seconds: float | None, seed_offset: int) -> TrainConfig:
+def _train_config(
+    cfg: ProtocolConfig, *, seconds: float | None, seed_offset: int, steps: int | None = None
+) -> TrainConfig:
     return TrainConfig(
         lr=cfg.lr,
-        max_steps=cfg.train_steps,
+        max_steps=cfg.train_steps if steps is None else steps,
         max_seconds=seconds,
         batch_size=cfg.batch_size,
         window=cfg.window,
@@ -128,6 +134,7 @@ def training_record(trainer: Trainer) -> dict:
         "seconds": round(history.time[-1], 3) if history.time else 0.0,
         "stopped": history.stopped,
         "best_step": history.best_step,
+        "best_val_loss": history.best_val_loss,
     }
 
 
@@ -138,7 +145,9 @@ def pretrain_process_model(
     :func:`training_record`."""
     trainer = Trainer(
         OneStepObjective(process),
-        _train_config(cfg, seconds=cfg.pretrain_seconds, seed_offset=1000),
+        _train_config(
+            cfg, seconds=cfg.pretrain_seconds, seed_offset=1000, steps=cfg.pretrain_steps
+        ),
     )
     trainer.fit(train, val)
     return training_record(trainer)

@@ -217,11 +217,11 @@ def test_training_on_a_dataset_saves_its_normalisation_with_the_checkpoint(tmp_p
         str(target),
     ]
     assert main(args) == 0
-    stats = json.loads((target / "config.json").read_text())["model"]["setup"]["normalization"][
-        "stats"
-    ]["obs/y"]
-    train_obs = data.observations["y"][1:].reshape(
-        -1
-    )  # the first sequence is held out for validation
+    setup = json.loads((target / "config.json").read_text())["model"]["setup"]
+    stats = setup["normalization"]["stats"]["obs/y"]
+    held_out = setup["extra"]["validation"]["sequences"]
+    assert len(held_out) == 1  # a tenth of 10 sequences
+    fit = [i for i in range(10) if i not in held_out]
+    train_obs = data.observations["y"][fit].reshape(-1)
     assert stats["mean"][0] == pytest.approx(float(train_obs.mean()), rel=1e-6)
     assert stats["std"][0] == pytest.approx(float(train_obs.std(unbiased=False)), rel=1e-3)

@@ -20,6 +20,9 @@ from filterkit.amdf import LATENT_FILTERS
 from filterkit.cli import main
 from filterkit.compare import compare_dataset, dataset_sequences
 from filterkit.data import (
+    AngleEmbedding,
+    Dataset,
+    NormalizationStats,
     SequenceRecord,
     StateLayout,
     cut_trials,
@@ -28,6 +31,7 @@ from filterkit.data import (
     padded_sequences,
     save_dataset,
 )
+from filterkit.data.format import DatasetMetadata
 from filterkit.differentiable import LEARNED_FILTERS
 from filterkit.protocol import ProtocolConfig
 from filterkit.training import Trainer
@@ -370,3 +374,184 @@ def test_every_learned_filter_beats_both_references_on_a_pendulum_saved_as_a_fil
     table = compare_dataset(path, list(LEARNED_FILTERS), folds=2, protocol=protocol, particles=200)
     assert table.details["primary_score"] == "rmse"
     assert all(row.beats_references for row in table.results if not row.reference)
+
+
+def _train_split(data: Path, out: Path, seed: int) -> dict:
+    args = ["train", "--data", str(data), "--filter", "dekf", "--trial-window", "15"]
+    args += ["--train-steps", "1", "--seed", str(seed), "--out", str(out)]
+    assert main(args) == 0
+    return json.loads((out / "config.json").read_text())["model"]["setup"]
+
+
+def test_train_validates_on_a_seeded_shuffled_tenth_recorded_in_the_checkpoint(
+    recording: Path, tmp_path: Path, capsys
+) -> None:
+    """Not the first tenth (a log's order follows its session): a tenth drawn with --seed,
+    listed in config.json, and the normalisation comes from the other sequences only."""
+    setups = {seed: _train_split(recording, tmp_path / f"s{seed}", seed) for seed in (0, 1, 2)}
+    assert "on 2 sequences drawn with seed 2 (listed in config.json)" in capsys.readouterr().out
+    held = {seed: setup["extra"]["validation"] for seed, setup in setups.items()}
+    assert all(h["seed"] == seed and len(h["sequences"]) == 2 for seed, h in held.items())
+    # 20 trials of 15 steps: two of them validate; the seeds draw different pairs.
+    assert len({tuple(h["sequences"]) for h in held.values()}) == 3
+    assert any(h["sequences"] != [0, 1] for h in held.values())
+    again = _train_split(recording, tmp_path / "again", 1)
+    assert again["extra"]["validation"] == held[1]
+    trials = cut_trials(load_dataset(recording), 15)
+    for setup in setups.values():
+        fit = [i for i in range(20) if i not in setup["extra"]["validation"]["sequences"]]
+        mean = np.concatenate([trials[i].state for i in fit]).mean(axis=0)
+        state = setup["normalization"]["stats"]["state"]
+        assert state["mean"] == pytest.approx(mean.tolist(), rel=1e-9)
+
+
+# ----------------------------------------------------------------------------- angles
+
+
+def test_an_angle_is_filtered_as_sin_cos_so_the_loss_wraps() -> None:
+    """By hand: 0.1 rad either side of +-pi is 0.2 rad apart; the squared error of the pair the
+    filters see is the chordal distance 2 - 2 cos(0.2), not (2 pi - 0.2)^2."""
+    embedding = AngleEmbedding(3, (1,))
+    states = np.array(
+        [[5.0, np.pi - 0.1, 2.0], [5.0, -np.pi + 0.1, 2.0], [5.0, 5 * np.pi + 0.1, 2.0]]
+    )
+    embedded = embedding.embed(states)
+    assert embedded.shape == (3, 4)
+    assert embedded[0].tolist() == pytest.approx([5.0, np.sin(0.1), 2.0, -np.cos(0.1)])
+    assert np.allclose(embedded[1], embedded[2])  # -pi + 0.1 and 5 pi + 0.1: the same angle
+    squared = ((embedded[0] - embedded[1]) ** 2).sum()
+    assert squared == pytest.approx(2 - 2 * np.cos(0.2), rel=1e-12)  # 0.0399, not 36.9
+    # The pair keeps its unit-circle values through the normalisation (the other columns do not).
+    records = [SequenceRecord(state=np.stack([states[i % 3] + [i, 0, i] for i in range(6)]))]
+    dataset = Dataset(
+        DatasetMetadata(rate_hz=1.0, state_names=("x", "yaw", "v"), state_angles=("yaw",)),
+        records,
+    )
+    stats = embedding.fix_stats(NormalizationStats.compute(embedding.embed_dataset(dataset)))
+    normalized = stats.normalize("state", torch.from_numpy(embedded))
+    assert torch.equal(normalized[:, [1, 3]], torch.from_numpy(embedded[:, [1, 3]]))
+    assert normalized[:, 0].abs().max() > 0 and not torch.equal(
+        normalized[:, 0], torch.full((3,), 5.0, dtype=torch.float64)
+    )
+    # Back to one angle in [-pi, pi], and the variance of the pair to that of the angle.
+    restored = embedding.restore(torch.from_numpy(embedded))
+    assert restored[:, 1].tolist() == pytest.approx([np.pi - 0.1, -np.pi + 0.1, -np.pi + 0.1])
+    at = torch.tensor([[0.0, 0.0, 0.0, 1.0], [0.0, 1.0, 0.0, 0.0]], dtype=torch.float64)
+    covariance = torch.diag(torch.tensor([4.0, 0.25, 9.0, 0.16], dtype=torch.float64)).expand(
+        2, 4, 4
+    )
+    restored_cov = embedding.restore_covariance(at, covariance)
+    assert restored_cov[0].diagonal().tolist() == pytest.approx(
+        [4.0, 0.25, 9.0]
+    )  # at 0: d theta = d sin
+    assert restored_cov[1].diagonal().tolist() == pytest.approx(
+        [4.0, 0.16, 9.0]
+    )  # at pi/2: = -d cos
+
+
+def _pendulum_file(path: Path, *, unwrap: bool) -> Path:
+    """Pendulum swings with the angle measured from the top (theta + pi), so that every swing
+    through the bottom crosses +-pi; stored wrapped to [-pi, pi) or unwrapped (plus 2 pi b in
+    sequence b)."""
+    from filterkit.tasks import get_task
+
+    task = get_task("pendulum")
+    data = task.sample(8, 40, seed=3)
+    records = []
+    for b in range(data.batch_size):
+        state = data.states[b].double().numpy().copy()
+        wrapped = np.remainder(state[:, 0] + 2 * np.pi, 2 * np.pi) - np.pi  # theta + pi, wrapped
+        state[:, 0] = np.unwrap(wrapped) + 2 * np.pi * b if unwrap else wrapped
+        records.append(
+            SequenceRecord(
+                state=state,
+                action=None if data.actions is None else data.actions[b].numpy(),
+                obs={m: obs[b].numpy() for m, obs in data.observations.items()},
+            )
+        )
+    return save_dataset(
+        path,
+        records,
+        rate_hz=1 / task.dt,
+        state_names=list(task.state_names),
+        state_units=["rad", "rad/s"],
+        state_angles=["angle"],
+        overwrite=True,
+    )
+
+
+def test_an_angle_stored_wrapped_or_unwrapped_gives_the_same_training_and_scores(
+    tmp_path: Path,
+) -> None:
+    """The filters learn from (sin, cos): the same swings stored wrapped at +-pi or unwrapped
+    (with 2 pi k offsets per sequence) train the same filters and score the same, NEES included;
+    the hold-start reference's wrapped angle RMSE matches numpy on the raw file."""
+    wrapped = _pendulum_file(tmp_path / "wrapped.h5", unwrap=False)
+    unwrapped = _pendulum_file(tmp_path / "unwrapped.h5", unwrap=True)
+    protocol = ProtocolConfig(train_steps=3, train_seconds=None, pretrain_seconds=None)
+    tables = [
+        compare_dataset(path, ["dekf"], folds=2, protocol=protocol, dtype=torch.float64)
+        for path in (wrapped, unwrapped)
+    ]
+    assert tables[0].details["filtered_state"] == ["sin(angle)", "angular_velocity", "cos(angle)"]
+    for a, b in zip(*(t.results for t in tables)):
+        assert a.scores == pytest.approx(b.scores, rel=1e-9, abs=1e-12), a.filter
+        assert a.nees == pytest.approx(b.nees, rel=1e-9, nan_ok=True)
+    raw = load_dataset(wrapped)
+    errors = []
+    for split in tables[0].details["splits"]:
+        error = np.concatenate([raw[i].state[1:, 0] - raw[i].state[0, 0] for i in split["test"]])
+        error = np.remainder(error + np.pi, 2 * np.pi) - np.pi
+        errors.append(np.sqrt(np.mean(error**2)))
+    hold = tables[0].results[0]
+    assert hold.filter == "hold-start"
+    assert hold.scores["angle_rmse/angle"] == pytest.approx(np.mean(errors), rel=1e-9)
+    jumps = [np.abs(np.diff(record.state[:, 0])).max() for record in raw.records]
+    assert min(jumps) > np.pi  # every sequence of the file crosses +-pi
+
+
+def test_pretraining_steps_and_batch_size_are_honoured(recording: Path, tmp_path: Path) -> None:
+    out = tmp_path / "budget.json"
+    args = ["compare", "--data", str(recording), "--filters", "dekf", "--trial-window", "30"]
+    args += ["--folds", "2", "--train-steps", "2", "--pretrain-steps", "5", "--batch-size", "4"]
+    assert main([*args, "--json", str(out)]) == 0
+    payload = _payload(out)
+    assert [fold["process_model"]["steps"] for fold in payload["details"]["training_per_fold"]] == [
+        5,
+        5,
+    ]
+    assert [fold["dekf"]["steps"] for fold in payload["details"]["training_per_fold"]] == [2, 2]
+    protocol = payload["training"]["protocol"]
+    assert protocol["batch_size"] == 4 and protocol["pretrain_seconds"] is None
+
+
+@pytest.mark.slow
+def test_every_learned_filter_beats_holding_the_start_on_a_generated_soft_robot_file(
+    tmp_path: Path,
+) -> None:
+    """The user's path on the simulated arm: an IMU-only file from the simulator (no rendering
+    needed), ``compare --data`` through the CLI with every learned and latent filter; each must
+    track the tip better than holding its start pose (about 12 min on a loaded 2-core machine).
+
+    Not α-MDF without its attention mask (``amdf-nomask``), an ablation: on this file its
+    validation loss stops improving at step 30 and it stays at 9.32 cm against the hold-start's
+    8.80 cm with 120 and with 300 steps (α-MDF with the mask: 8.08 and 4.06 cm).
+    """
+    pytest.importorskip(
+        "mujoco", reason="the soft-robot simulator needs mujoco (pip install mujoco)"
+    )
+    from filterkit.apps.softrobot import generate
+
+    path = generate(
+        40, 16, 1, tmp_path / "arm.h5", steps_per_trial=90, images=False, progress=False
+    )
+    out = tmp_path / "arm.json"
+    filters = [*LEARNED_FILTERS, *(f for f in LATENT_FILTERS if f != "amdf-nomask")]
+    args = ["compare", "--data", str(path), "--filters", ",".join(filters), "--modalities", "imu"]
+    args += ["--folds", "1", "--seed", "0", "--train-steps", "200", "--pretrain-steps", "200"]
+    args += ["--batch-size", "16", "--ensemble-size", "16", "--particles", "100"]
+    assert main([*args, "--json", str(out)]) == 0
+    rows = {row["filter"]: row["scores"] for row in _payload(out)["results"]}
+    hold = rows["hold-start"]["position_error_cm"]
+    tracked = {name: rows[name]["position_error_cm"] for name in filters}
+    assert all(error < hold for error in tracked.values()), (hold, tracked)

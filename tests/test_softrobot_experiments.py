@@ -1,6 +1,6 @@
 """The soft-robot experiments: the scores on hand-made poses, the folds, a tiny end-to-end run,
-atomic outputs and clear errors. A tiny dataset (6 trials x 12 frames, 16x16) and sub-second
-training budgets keep every test to a few seconds; the numbers are not meant to be good."""
+atomic outputs and clear errors. A tiny dataset (6 trials x 12 frames, 16x16) and budgets of two
+optimiser steps keep every test to a few seconds; the numbers are not meant to be good."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import math
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -27,7 +28,9 @@ from filterkit.apps.softrobot.experiments import (  # noqa: E402
     orientation_error_deg,
     pose_scores,
     run_experiment,
+    score_on_fold,
 )
+from filterkit.data import SequenceRecord, load_dataset, save_dataset  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -42,10 +45,10 @@ TINY = dict(
     size=16,
     steps_per_trial=12,
     folds=2,
-    pretrain_seconds=0.2,
-    learned_seconds=0.2,
-    latent_imu_seconds=0.2,
-    latent_seconds=0.2,
+    pretrain_steps=2,
+    learned_steps=2,
+    latent_imu_steps=2,
+    latent_steps=2,
     timing_steps=4,
     timing_seconds=0.5,
     blends=(0.0, 1.0),
@@ -59,14 +62,14 @@ TINY_FLAGS = [
     "12",
     "--folds",
     "2",
-    "--pretrain-seconds",
-    "0.2",
-    "--learned-seconds",
-    "0.2",
-    "--latent-imu-seconds",
-    "0.2",
-    "--latent-seconds",
-    "0.2",
+    "--pretrain-steps",
+    "2",
+    "--learned-steps",
+    "2",
+    "--latent-imu-steps",
+    "2",
+    "--latent-steps",
+    "2",
     "--quiet",
 ]
 
@@ -122,6 +125,11 @@ def test_scores_name_the_bad_argument():
         ({"folds": 1}, "folds"),
         ({"trials": 3}, "trials"),
         ({"learned_seconds": -1.0}, "learned_seconds"),
+        ({"learned_steps": 0}, "learned_steps"),
+        ({"latent_steps": 2.5}, "latent_steps"),
+        ({"initial_error_std": -0.1}, "initial_error_std"),
+        ({"modalities": "imu"}, "modalities"),
+        ({"data": 3}, "data"),
         ({"blends": (0.5, 1.0)}, "blends"),
         ({"blends": (0.0, 2.0)}, "blends"),
         ({"image_encoder": "vgg"}, "image_encoder"),
@@ -186,9 +194,9 @@ def test_session_errors_name_the_argument(session):
         session.sequences(0, "train")
 
 
-def _finite_rows(rows):
+def _finite_rows(rows, scores=("ee_mae_cm", "orientation_deg")):
     for row in rows:
-        for key in ("ee_mae_cm", "ee_mae_cm_se", "orientation_deg", "orientation_deg_se"):
+        for key in (*scores, *(f"{score}_se" for score in scores)):
             assert math.isfinite(row[key]) and row[key] >= 0, (row, key)
         assert len(row["per_fold"]) == 2
 
@@ -289,7 +297,7 @@ def test_script_writes_json_and_its_section(cache, tmp_path):
     assert script.main(["mask-ablation", *flags]) == 0
     payload = json.loads((results / "softrobot_mask_ablation.json").read_text())
     assert payload["experiment"] == "mask-ablation" and payload["seed"] == 0
-    assert len(payload["folds"]) == 2 and payload["config"]["latent_seconds"] == 0.2
+    assert len(payload["folds"]) == 2 and payload["config"]["latent_steps"] == 2
     assert set(payload["training_seconds"]) == {"all-latent/fold0", "all-latent/fold1"}
     _finite_rows(payload["rows"])
     text = docs.read_text()
@@ -337,3 +345,176 @@ def test_a_failure_leaves_nothing_half_written(cache, tmp_path, monkeypatch):
 
 def test_every_experiment_has_a_section():
     assert set(SECTIONS) == set(EXPERIMENTS)
+
+
+# ----------------------------------------------------------------------------- a dataset file
+
+
+STEPS_ONLY = dict(folds=2, pretrain_steps=2, learned_steps=2, latent_imu_steps=2, latent_steps=2)
+
+
+@pytest.fixture(scope="module")
+def imu_file(tmp_path_factory) -> Path:
+    """A generated arm with the IMU alone (no rendering needed): 8 trials x 12 frames."""
+    from filterkit.apps.softrobot import generate
+
+    folder = tmp_path_factory.mktemp("imu-file")
+    return generate(
+        8, 16, 4, folder / "arm_imu.h5", steps_per_trial=12, images=False, progress=False
+    )
+
+
+def test_the_harness_runs_on_a_file_with_the_modalities_it_holds(imu_file, tmp_path):
+    session = ExperimentSession(ExperimentConfig(data=str(imu_file), **STEPS_ONLY), progress=False)
+    assert session.modalities == ("imu",) and session.raw.observations.keys() == {"imu"}
+    table = run_experiment("table1-imu", session)
+    assert [row["filter"] for row in table["rows"]] == ["dekf", "dpf", "dpf-m-lrn", "denkf", "amdf"]
+    _finite_rows(table["rows"])
+    # Every training run's optimiser steps and seconds, the pre-training included.
+    runs = table["training_runs"]
+    names = ["process_model", "dekf", "dpf", "dpf-m-lrn", "denkf"]
+    expected = {f"imu-learned/fold{k}/{n}" for k in (0, 1) for n in names}
+    expected |= {f"imu-latent/fold{k}/amdf" for k in (0, 1)}
+    assert set(runs) == expected
+    assert all(run["steps"] == 2 and run["seconds"] > 0 for run in runs.values())
+    # The report names the file and its attributes, not the simulated arm.
+    source = table["source"]
+    assert source["kind"] == "file" and source["path"] == str(imu_file)
+    assert source["modalities"] == {"imu": [30]} and source["rate_hz"] == 30.0
+    text = script.markdown("table1-imu", table, command="cmd")
+    assert f"Dataset file `{imu_file}`: 8 trials x 12 steps at 30 Hz, modalities imu [30]" in text
+    assert "Simulated soft arm" not in text and "images" not in text
+    assert "2 shared process-model pre-training + 2 each" in text
+    # The harness scores the generated arm's pose as the file declares it: the same EE error by hand.
+    references = {row["filter"]: row for row in run_experiment("references", session)["rows"]}
+    errors = []
+    for fold in session.folds:
+        tested = [session.dataset[i].state for i in fold.test]
+        held = [np.linalg.norm(s[3:, :3] - s[2, :3], axis=1) for s in tested]
+        errors.append(100 * np.concatenate(held).mean())
+    assert references["hold the start pose"]["ee_mae_cm"] == pytest.approx(
+        np.mean(errors), rel=1e-5
+    )
+    with pytest.raises(ValueError, match="^concept-drift: expected the simulated arm"):
+        run_experiment("concept-drift", session)
+    with pytest.raises(ValueError, match=r"^modalities: expected names among \['imu'\]"):
+        ExperimentSession(
+            ExperimentConfig(data=str(imu_file), modalities=("rgb",), **STEPS_ONLY),
+            progress=False,
+        )
+
+
+def test_a_seeded_step_budget_repeats_the_harness_bitwise(imu_file):
+    """Two sessions with the same seed and step budgets train and score every IMU model of a
+    fold identically (pre-training, particles and stochastic layers included)."""
+    runs = []
+    for _ in range(2):
+        session = ExperimentSession(
+            ExperimentConfig(data=str(imu_file), **STEPS_ONLY), progress=False
+        )
+        models = {**session.models("imu-learned", 1), **session.models("imu-latent", 1)}
+        runs.append(
+            {name: score_on_fold(session, m, 1, modalities=("imu",)) for name, m in models.items()}
+        )
+    assert runs[0] == runs[1] and len(runs[0]) == 5
+
+
+def _yaw_file(path: Path) -> Path:
+    """A planar robot: position x (m), yaw (rad, wrapped, crossing +-pi), v; an 'imu' of 3 values."""
+    rng = np.random.default_rng(0)
+    records = []
+    for _ in range(6):
+        t = np.arange(15) / 10.0
+        yaw = np.remainder(rng.uniform(-np.pi, np.pi) + 1.5 * t + np.pi, 2 * np.pi) - np.pi
+        x = np.cumsum(np.cos(yaw)) * 0.1
+        v = rng.normal(size=15)
+        imu = np.stack([np.sin(yaw), np.cos(yaw), v], axis=1) + 0.05 * rng.normal(size=(15, 3))
+        records.append(
+            SequenceRecord(state=np.stack([x, yaw, v], axis=1), obs={"imu": imu.astype(np.float32)})
+        )
+    return save_dataset(
+        path,
+        records,
+        rate_hz=10.0,
+        state_names=["x", "yaw", "v"],
+        state_units=["m", "rad", "m/s"],
+        state_position=["x"],
+        state_angles=["yaw"],
+    )
+
+
+def test_a_file_with_a_declared_angle_is_scored_by_its_layout(tmp_path):
+    """No quaternion, no rgb or depth: the harness filters (sin yaw, cos yaw) and scores a wrapped
+    yaw RMSE and the RMSE of the other column, checked by hand for the start held."""
+    path = _yaw_file(tmp_path / "yaw.h5")
+    session = ExperimentSession(ExperimentConfig(data=str(path), **STEPS_ONLY), progress=False)
+    assert session.dataset.metadata.state_names == ("x", "sin(yaw)", "v", "cos(yaw)")
+    rows = {row["filter"]: row for row in run_experiment("references", session)["rows"]}
+    raw = load_dataset(path)
+    yaw, other = [], []
+    for fold in session.folds:
+        error = np.concatenate([raw[i].state[3:] - raw[i].state[2] for i in fold.test])
+        wrapped = np.remainder(error[:, 1] + np.pi, 2 * np.pi) - np.pi
+        yaw.append(np.sqrt(np.mean(wrapped**2)))
+        other.append(np.sqrt(np.mean(np.stack([wrapped, error[:, 2]]) ** 2)))
+    held = rows["hold the start pose"]
+    assert list(held)[1:5] == ["ee_mae_cm", "ee_mae_cm_se", "angle_rmse/yaw", "angle_rmse/yaw_se"]
+    assert held["angle_rmse/yaw"] == pytest.approx(np.mean(yaw), rel=1e-5)
+    assert held["rmse"] == pytest.approx(np.mean(other), rel=1e-5)
+    table = run_experiment("table1-all", session)  # every latent model on the file's modalities
+    _finite_rows(table["rows"], ("ee_mae_cm", "angle_rmse/yaw", "rmse"))
+    text = script.markdown("table1-all", table, command="cmd")
+    assert "RMSE yaw (rad, wrapped)" in text and "angles yaw (filtered as sin, cos)" in text
+
+
+def test_script_takes_a_data_file(imu_file, tmp_path):
+    results, docs = tmp_path / "results", tmp_path / "results.md"
+    flags = ["--data", str(imu_file), "--folds", "2", "--quiet", "--results-dir", str(results)]
+    flags += ["--docs", str(docs), "--pretrain-steps", "2", "--learned-steps", "2"]
+    flags += ["--latent-imu-steps", "2"]
+    assert script.main(["table1-imu", *flags]) == 0
+    payload = json.loads((results / "softrobot_table1_imu.json").read_text())
+    assert payload["config"]["data"] == str(imu_file) and payload["source"]["kind"] == "file"
+    assert f"Dataset file `{imu_file}`" in docs.read_text()
+    assert script.main(["table1-imu", *flags, "--modalities", "depth"]) == 2
+
+
+def test_the_table1_data_benchmark_renders_its_saved_result(tmp_path):
+    """The saved run of benchmarks/softrobot_table1_data.py: its section re-renders from the JSON,
+    and every 'agree' is the stated rule applied to the recorded numbers."""
+    import softrobot_table1_data as bench
+
+    saved = ROOT / "benchmarks" / "results" / "softrobot_table1_data.json"
+    payload = json.loads(saved.read_text())
+    assert payload["same_folds"]
+    for row in payload["rows"]:
+        for score in ("ee", "orientation"):
+            r = row[score]
+            assert r["agree"] == (
+                abs(r["compare"] - r["harness"]) <= r["compare_se"] + r["harness_se"]
+            )
+        steps = {run["steps"] for path in ("compare", "harness") for run in row["training"][path]}
+        assert steps == {payload["settings"]["train_steps"]}
+    docs = tmp_path / "results.md"
+    args = ["--docs-only", "--results-dir", str(saved.parent), "--docs", str(docs)]
+    assert bench.main(args) == 0
+    text = docs.read_text()
+    assert f"<!-- BEGIN {bench.SECTION} -->" in text and "| dEKF |" in text
+    assert bench.main(["--folds", "1"]) == 2 and bench.main(["--train-steps", "0"]) == 2
+
+
+@pytest.mark.parametrize(
+    ("lengths", "message"),
+    [
+        ([12, 12, 12, 10], r"^data: expected trials of equal length in .* got lengths \[10, 12\]"),
+        ([6, 6, 6, 6], r"^data: expected trials of at least 8 steps .* got 6"),
+        ([12, 12, 12], r"^data: expected at least 2 \* folds = 4 trials in .* got 3"),
+    ],
+)
+def test_a_file_the_harness_cannot_use_is_refused_by_name(tmp_path, lengths, message):
+    records = [
+        SequenceRecord(state=np.zeros((n, 2)), obs={"imu": np.zeros((n, 3))}) for n in lengths
+    ]
+    path = save_dataset(tmp_path / "bad.h5", records, rate_hz=10.0, state_names=["a", "b"])
+    with pytest.raises(ValueError, match=message):
+        ExperimentSession(ExperimentConfig(data=str(path), **STEPS_ONLY), progress=False)

@@ -9,18 +9,21 @@
   windows for a ``torch.utils.data.DataLoader``.
 * :func:`kfold_splits`, :func:`train_val_split` -- splits by whole sequence.
 * :func:`fingerprint`, :func:`sequences_fingerprint` -- content hashes to store with a checkpoint.
-* :class:`StateLayout`, :func:`layout_errors` -- what the state columns are, and the scores by them.
+* :class:`StateLayout`, :func:`layout_errors`, :func:`state_error` -- what the state columns are,
+  and the scores by them.
+* :class:`AngleEmbedding` -- declared angles as (sin, cos) pairs for the filters that learn.
 * :func:`cut_trials`, :func:`padded_sequences`, :func:`window_batch`, :func:`valid_steps` --
   recordings of any length as trials, padded test batches and training windows.
 """
 
+from .angles import AngleEmbedding
 from .dataset import Dataset
 from .fingerprint import fingerprint, sequences_fingerprint
 from .format import FORMAT_VERSION, DatasetMetadata, ModalityInfo, SequenceRecord
 from .loader import load_dataset
 from .normalization import FeatureStats, NormalizationStats
 from .splits import kfold_splits, train_val_split
-from .state_layout import LENGTH_UNITS_CM, StateLayout, layout_errors
+from .state_layout import LENGTH_UNITS_CM, StateLayout, layout_errors, state_error
 from .trials import (
     PaddedSequences,
     WindowBatch,
@@ -33,6 +36,7 @@ from .windows import WindowDataset, collate_windows, windows_to_sequences
 from .writer import save_dataset
 
 __all__ = [
+    "AngleEmbedding",
     "FORMAT_VERSION",
     "Dataset",
     "DatasetMetadata",
@@ -43,6 +47,7 @@ __all__ = [
     "WindowBatch",
     "cut_trials",
     "layout_errors",
+    "state_error",
     "padded_sequences",
     "valid_steps",
     "window_batch",

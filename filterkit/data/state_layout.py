@@ -76,6 +76,17 @@ class StateLayout:
         }
 
 
+def state_error(estimate: Tensor, truth: Tensor, layout: StateLayout) -> Tensor:
+    """``estimate - truth`` [..., D] with the angle columns wrapped to [-pi, pi): the error an
+    angle's period allows (an estimate of -3.1 for a truth of 3.1 is 0.083 rad off, not 6.2)."""
+    error = estimate - truth
+    if layout.angles:
+        index = list(layout.angles)
+        error = error.clone()
+        error[..., index] = torch.remainder(error[..., index] + math.pi, 2 * math.pi) - math.pi
+    return error
+
+
 def _mean(values: Tensor, valid: Tensor) -> float:
     return float(values[valid].mean())
 
@@ -114,12 +125,12 @@ def layout_errors(
         angle = torch.rad2deg(angle_between(estimate[..., index], truth[..., index]))
         out["orientation_error_deg"] = _mean(angle, valid)
     errors = []
+    wrapped = state_error(estimate, truth, layout)
     for i in layout.angles:
-        error = torch.remainder(estimate[..., i] - truth[..., i] + math.pi, 2 * math.pi) - math.pi
-        errors.append(error)
-        out[f"angle_rmse/{layout.names[i]}"] = math.sqrt(_mean(error.square(), valid))
+        errors.append(wrapped[..., i])
+        out[f"angle_rmse/{layout.names[i]}"] = math.sqrt(_mean(wrapped[..., i].square(), valid))
     for i in layout.others:
-        error = estimate[..., i] - truth[..., i]
+        error = wrapped[..., i]  # unchanged: not an angle
         errors.append(error)
         out[f"rmse/{layout.names[i]}"] = math.sqrt(_mean(error.square(), valid))
         out[f"mae/{layout.names[i]}"] = _mean(error.abs(), valid)

@@ -1,4 +1,4 @@
-"""Running a trained filter on a fold's test trials and scoring it in metres and degrees.
+"""Running a trained filter on a fold's test trials and scoring it in the data's units.
 
 Every filter is scored on the same steps: from step N (the latent filters' window) to the end of
 each trial. The latent filters start from the first N true states (lifted by their auxiliary
@@ -17,10 +17,7 @@ from ....differentiable import DifferentiableFilter
 from ....protocol import mean_and_standard_error, run_latent_filter
 from ....result import FilterResult
 from ....sequences import Sequences
-from .metrics import pose_scores
 from .session import ExperimentSession, only_modalities
-
-SCORES = ("ee_mae_cm", "orientation_deg")
 
 
 def run_filter(
@@ -58,7 +55,8 @@ def score_on_fold(
     hidden: Sequence[str] = (),
     raw: Sequences | None = None,
 ) -> dict[str, float]:
-    """EE MAE (cm) and orientation error (degrees) of ``model`` on the test trials of ``fold``.
+    """The scores of ``model`` on the test trials of ``fold`` (:meth:`ExperimentSession.scores`:
+    EE MAE in cm and orientation error in degrees for the arm's pose).
 
     The model sees ``modalities`` with ``hidden`` ones masked out; ``raw`` replaces the session's
     data (the same trials re-rendered, for concept drift). Seeded with ``seed + fold``.
@@ -66,15 +64,14 @@ def score_on_fold(
     window = session.latent_window
     data = hide(only_modalities(session.sequences(fold, "test", raw=raw), modalities), hidden)
     estimate, _ = run_filter(model, data, window=window, seed=session.config.seed + fold)
-    estimate = session.folds[fold].stats.denormalize("state", estimate)
     truth = session.sequences(fold, "test", raw=raw, normalized=False).states[:, window:]
-    return pose_scores(estimate, truth)
+    return session.scores(session.states(estimate, fold=fold), session.states(truth))
 
 
 def over_folds(per_fold: Sequence[dict[str, float]]) -> dict:
     """Mean and standard error over folds of every score: ``{score, score_se, ..., 'per_fold'}``."""
     summary: dict = {}
-    for key in SCORES:
+    for key in per_fold[0]:
         summary[key], summary[f"{key}_se"] = mean_and_standard_error(
             [fold[key] for fold in per_fold]
         )

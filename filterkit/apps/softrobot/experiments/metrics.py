@@ -1,4 +1,4 @@
-"""The two scores of the soft-robot experiments, defined once.
+"""The scores of the soft-robot experiments, defined once.
 
 The state is the hand tip's pose ``[x, y, z, qx, qy, qz, qw]`` (metres, unit quaternion with the
 scalar last, as :data:`filterkit.apps.softrobot.STATE_NAMES`), the layout generated files declare in
@@ -11,6 +11,11 @@ their attributes (:data:`POSE_LAYOUT`; any file's own declaration can be passed 
   the true tip orientation, ``2 atan2(|v|, |w|)`` for ``(w, v) = q_hat * conj(q)``, after the
   estimate is normalised to unit length (learned filters do not keep it unit). It lies in
   [0, 180] and does not depend on the sign of either quaternion.
+
+On a dataset file the scores follow the layout the file declares (:func:`layout_scores`): the
+two above when it has a position in a length unit and a quaternion, the position error in the
+file's unit when that unit is not a length, a wrapped RMSE per angle and an RMSE over the
+other columns.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ....data import StateLayout, layout_errors
+from ....data import LENGTH_UNITS_CM, StateLayout, layout_errors
 from ....quaternion import angle_between
 from ..arm_model import STATE_NAMES, STATE_UNITS
 
@@ -65,6 +70,36 @@ def orientation_error_deg(estimate: Tensor, truth: Tensor) -> Tensor:
     return torch.rad2deg(angle_between(estimate[..., index], truth[..., index]))
 
 
+def layout_scores(estimate: Tensor, truth: Tensor, *, layout: StateLayout) -> dict[str, float]:
+    """The experiments' scores of states ``[..., D]`` laid out as ``layout`` (file units),
+    averaged over every sequence and step.
+
+    ``ee_mae_cm`` (position in a length unit) or ``position_error`` (the file's unit);
+    ``orientation_deg`` (a quaternion); ``angle_rmse/<name>`` per angle (radians, wrapped);
+    ``rmse`` over the angles and the columns in no role, when there are other columns. The
+    first key is what a table ranks by.
+    """
+    if estimate.shape != truth.shape or estimate.shape[-1:] != (len(layout.names),):
+        raise ValueError(
+            f"estimate: expected states [..., {len(layout.names)}] of the truth's shape "
+            f"{list(truth.shape)}, got {list(estimate.shape)}"
+        )
+    flat = estimate.reshape(1, -1, estimate.shape[-1]), truth.reshape(1, -1, truth.shape[-1])
+    valid = torch.ones(flat[1].shape[:2], dtype=torch.bool, device=truth.device)
+    errors = layout_errors(*flat, valid, layout)
+    out: dict[str, float] = {}
+    if "position_error_cm" in errors:
+        out["ee_mae_cm"] = errors["position_error_cm"]
+    elif "position_error" in errors:
+        out["position_error"] = errors["position_error"]
+    if "orientation_error_deg" in errors:
+        out["orientation_deg"] = errors["orientation_error_deg"]
+    out.update({key: value for key, value in errors.items() if key.startswith("angle_rmse/")})
+    if layout.others:
+        out["rmse"] = errors["rmse"]
+    return out
+
+
 def pose_scores(
     estimate: Tensor, truth: Tensor, *, layout: StateLayout | None = None
 ) -> dict[str, float]:
@@ -77,15 +112,10 @@ def pose_scores(
     """
     _check_poses(estimate, truth)
     layout = layout or POSE_LAYOUT
-    if not layout.position or not layout.quaternion or layout.position_unit is None:
+    if not layout.position or not layout.quaternion or layout.position_unit not in LENGTH_UNITS_CM:
         raise ValueError(
             "layout: expected a position with a length unit and a quaternion, got "
             f"{layout.to_dict()}"
         )
-    flat = estimate.reshape(1, -1, estimate.shape[-1]), truth.reshape(1, -1, truth.shape[-1])
-    valid = torch.ones(flat[1].shape[:2], dtype=torch.bool, device=truth.device)
-    scores = layout_errors(*flat, valid, layout)
-    return {
-        "ee_mae_cm": scores["position_error_cm"],
-        "orientation_deg": scores["orientation_error_deg"],
-    }
+    scores = layout_scores(estimate, truth, layout=layout)
+    return {key: scores[key] for key in ("ee_mae_cm", "orientation_deg")}

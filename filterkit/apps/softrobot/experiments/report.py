@@ -32,6 +32,7 @@ LABELS = {
     "feature-fusion": "feature fusion",
     "unimodal-fusion": "unimodal fusion",
     "crossmodal-fusion": "crossmodal fusion",
+    "process_model": "shared process model (pre-training)",
 }
 EXPERIMENT_NAMES = (
     "references",
@@ -56,18 +57,99 @@ def _pm(row: dict, key: str) -> str:
     return f"{row[key]:.2f} ± {row[key + '_se']:.2f}"
 
 
+def score_keys(row: dict) -> list[str]:
+    """The scores of a result row, in its order (every key with a standard error beside it)."""
+    return [key for key in row if not key.endswith("_se") and f"{key}_se" in row]
+
+
+def _header(key: str, unit: str | None) -> str:
+    if key == "ee_mae_cm":
+        return "EE MAE (cm)"
+    if key == "orientation_deg":
+        return "orientation (deg)"
+    if key == "position_error":
+        return f"position error ({unit or 'file units'})"
+    if key == "rmse":
+        return "RMSE (other columns)"
+    return f"RMSE {key.partition('/')[2]} (rad, wrapped)"  # angle_rmse/<name>
+
+
+def _source_text(payload: dict) -> str:
+    """Where the data came from: the simulated arm with its sizes, or the file with its attributes.
+
+    Results written before the harness took files have no ``source``: they are the simulated arm.
+    """
+    cfg, source = payload["config"], payload.get("source", {"kind": "simulated"})
+    if source["kind"] == "simulated":
+        return (
+            f"Simulated soft arm (`docs/softrobot.md`): {payload['trials']} trials x "
+            f"{cfg['steps_per_trial']} frames, {cfg['size']}x{cfg['size']} images, seed {payload['seed']}"
+        )
+    units = source["state_units"] or ["-"] * len(source["state_names"])
+    columns = ", ".join(f"{n} ({u})" for n, u in zip(source["state_names"], units))
+    modalities = ", ".join(
+        f"{m} [{'x'.join(map(str, shape))}]" for m, shape in source["modalities"].items()
+    )
+    layout = source["layout"]
+    roles = [
+        f"position {', '.join(layout['position'])} ({layout['position_unit']})"
+        if layout["position"]
+        else "",
+        f"quaternion {', '.join(layout['quaternion_wxyz'])} (w first)"
+        if layout["quaternion_wxyz"]
+        else "",
+        f"angles {', '.join(layout['angles'])} (filtered as sin, cos)" if layout["angles"] else "",
+    ]
+    declared = "; ".join(r for r in roles if r) or "no roles: RMSE per column"
+    return (
+        f"Dataset file `{source['path']}`: {source['sequences']} trials x {source['steps']} steps at "
+        f"{source['rate_hz']:g} Hz, modalities {modalities}; state {columns}; declared layout: "
+        f"{declared}; seed {payload['seed']}"
+    )
+
+
+def _budget_text(cfg: dict) -> str:
+    """The training budgets per model and fold: optimiser steps with optional wall-clock caps, or
+    (results written before step budgets) the wall-clock seconds they had."""
+    if "learned_steps" not in cfg:
+        return (
+            f"differentiable filters {cfg['pretrain_seconds']:.0f} s shared process-model pre-training + "
+            f"{cfg['learned_seconds']:.0f} s each; α-MDF (IMU) {cfg['latent_imu_seconds']:.0f} s; "
+            f"all-modality latent filters {cfg['latent_seconds']:.0f} s each"
+        )
+    caps = [
+        f"{what} {cfg[key]:g} s"
+        for what, key in (
+            ("pre-training", "pretrain_seconds"),
+            ("differentiable filters", "learned_seconds"),
+            ("α-MDF (IMU)", "latent_imu_seconds"),
+            ("all-modality latent filters", "latent_seconds"),
+        )
+        if cfg[key] is not None
+    ]
+    return (
+        f"optimiser steps: differentiable filters {cfg['pretrain_steps']} shared process-model "
+        f"pre-training + {cfg['learned_steps']} each; α-MDF (IMU) {cfg['latent_imu_steps']}; "
+        f"all-modality latent filters {cfg['latent_steps']} each; "
+        + (f"wall-clock caps {', '.join(caps)}" if caps else "no wall-clock cap")
+    )
+
+
 def _setup_line(payload: dict, command: str) -> str:
     cfg = payload["config"]
     train_s = sum(payload["training_seconds"].values())
+    simulated = payload.get("source", {"kind": "simulated"})["kind"] == "simulated"
+    scores = (
+        "EE = tip position error (cm), orientation = geodesic angle (degrees)"
+        if simulated
+        else "scores by the file's declared layout, in its units"
+    )
     return (
-        f"Command: `{command}`. Simulated soft arm (`docs/softrobot.md`): {payload['trials']} trials x "
-        f"{cfg['steps_per_trial']} frames, {cfg['size']}x{cfg['size']} images, seed {payload['seed']}; "
+        f"Command: `{command}`. {_source_text(payload)}; "
         f"{cfg['folds']}-fold cross-validation by trial (a tenth of each training side for validation), "
-        f"mean ± standard error over folds. Budgets per model and fold: differentiable filters "
-        f"{cfg['pretrain_seconds']:.0f} s shared process-model pre-training + {cfg['learned_seconds']:.0f} s each; "
-        f"α-MDF (IMU) {cfg['latent_imu_seconds']:.0f} s; all-modality latent filters {cfg['latent_seconds']:.0f} s each "
+        f"mean ± standard error over folds. Budgets per model and fold in {_budget_text(cfg)} "
         f"(batch {cfg['batch_size']}, AdamW lr {cfg['lr']}, one CPU thread; {train_s:.0f} s of training behind this run). "
-        f"Scored from step 3 of every test trial. EE = tip position error (cm), orientation = geodesic angle (degrees)."
+        f"Scored from step 3 of every test trial. {scores[0].upper()}{scores[1:]}."
     )
 
 
@@ -86,14 +168,16 @@ def _steps_line(payload: dict, groups: tuple[str, ...]) -> str:
     )
 
 
-def _claim(rows: list[dict], challenger: str, label: str) -> str:
-    """One sentence: does ``challenger`` have the lowest mean EE error, and by more than the standard errors?"""
+def _claim(rows: list[dict], challenger: str, label: str, unit: str | None) -> str:
+    """One sentence: does ``challenger`` have the lowest mean primary score (EE error on the arm),
+    and by more than the standard errors?"""
+    key = score_keys(rows[0])[0]
     by_name = {row["filter"]: row for row in rows}
     mine = by_name[challenger]
     others = [row for row in rows if row["filter"] != challenger]
-    best = min(others, key=lambda row: row["ee_mae_cm"])
-    margin = best["ee_mae_cm"] - mine["ee_mae_cm"]
-    separated = abs(margin) > mine["ee_mae_cm_se"] + best["ee_mae_cm_se"]
+    best = min(others, key=lambda row: row[key])
+    margin = best[key] - mine[key]
+    separated = abs(margin) > mine[f"{key}_se"] + best[f"{key}_se"]
     if margin > 0:
         verdict = "holds here" + ("" if separated else ", but within the standard errors")
     else:
@@ -101,25 +185,32 @@ def _claim(rows: list[dict], challenger: str, label: str) -> str:
             "" if separated else " (the gap is within the standard errors)"
         )
     pairs = list(zip(mine["per_fold"], best["per_fold"]))
-    wins = sum(a["ee_mae_cm"] < b["ee_mae_cm"] for a, b in pairs)
+    wins = sum(a[key] < b[key] for a, b in pairs)
+    what = _header(key, unit)
     return (
-        f"**Paper's claim ({label}): {verdict}.** α-MDF {_pm(mine, 'ee_mae_cm')} cm against the best other "
-        f"filter, {_label(best['filter'])}, {_pm(best, 'ee_mae_cm')} cm; α-MDF is lower in {wins} of {len(pairs)} folds."
+        f"**Paper's claim ({label}): {verdict}.** α-MDF {_pm(mine, key)} ({what}) against the best other "
+        f"filter, {_label(best['filter'])}, {_pm(best, key)}; α-MDF is lower in {wins} of {len(pairs)} folds."
     )
 
 
-def _score_table(rows: list[dict], paper: dict[str, float], key: str = "filter") -> list[str]:
-    lines = [
-        "| filter | EE MAE (cm) | orientation (deg) | paper EE MAE (cm) |",
-        "|---|---:|---:|---:|",
-    ]
+def _score_table(rows: list[dict], paper: dict[str, float], unit: str | None) -> list[str]:
+    """Rows by filter with every score; the paper's EE MAE beside them when the scores have one."""
+    keys = score_keys(rows[0])
+    with_paper = "ee_mae_cm" in keys
+    headers = [_header(k, unit) for k in keys] + (["paper EE MAE (cm)"] if with_paper else [])
+    lines = ["| filter | " + " | ".join(headers) + " |", "|---|" + "---:|" * len(headers)]
     for row in rows:
-        reference = paper.get(row[key])
-        lines.append(
-            f"| {_label(row[key])} | {_pm(row, 'ee_mae_cm')} | {_pm(row, 'orientation_deg')} | "
-            f"{'-' if reference is None else f'{reference:.2f}'} |"
-        )
+        cells = [_pm(row, k) for k in keys]
+        if with_paper:
+            reference = paper.get(row["filter"])
+            cells.append("-" if reference is None else f"{reference:.2f}")
+        lines.append(f"| {_label(row['filter'])} | " + " | ".join(cells) + " |")
     return lines
+
+
+def _unit(payload: dict) -> str | None:
+    """The unit of a file's position (None for the simulated arm, whose scores are in cm)."""
+    return payload.get("source", {}).get("layout", {}).get("position_unit")
 
 
 def markdown(name: str, payload: dict, *, command: str, plot: str | None = None) -> str:
@@ -129,6 +220,7 @@ def markdown(name: str, payload: dict, *, command: str, plot: str | None = None)
     relative to the docs folder.
     """
     rows = payload["rows"]
+    unit = _unit(payload)
     groups = {"references": (), "table1-imu": ("imu-learned", "imu-latent")}.get(
         name, ("all-latent",)
     )
@@ -143,7 +235,7 @@ def markdown(name: str, payload: dict, *, command: str, plot: str | None = None)
                 "The true pose at step 2 (the last one the filters are given) held to the end of the trial, and "
                 "the mean pose of the fold's training trials. A filter that learned anything beats both.",
                 "",
-                *_score_table(rows, {}),
+                *_score_table(rows, {}, unit),
             ]
         )
     if name == "table1-imu":
@@ -152,9 +244,11 @@ def markdown(name: str, payload: dict, *, command: str, plot: str | None = None)
                 "## Soft robot, Table 1: IMU only",
                 "",
                 *head,
-                *_score_table(rows, PAPER_EE_CM[name]),
+                *_score_table(rows, PAPER_EE_CM[name], unit),
                 "",
-                _claim(rows, "amdf", "α-MDF beats every differentiable filter with IMUs only"),
+                _claim(
+                    rows, "amdf", "α-MDF beats every differentiable filter with IMUs only", unit
+                ),
                 "",
                 SCALE,
             ]
@@ -165,24 +259,26 @@ def markdown(name: str, payload: dict, *, command: str, plot: str | None = None)
                 "## Soft robot, Table 1: RGB + depth + IMU",
                 "",
                 *head,
-                *_score_table(rows, PAPER_EE_CM[name]),
+                *_score_table(rows, PAPER_EE_CM[name], unit),
                 "",
-                _claim(rows, "amdf", "α-MDF beats every fusion baseline with all modalities"),
+                _claim(rows, "amdf", "α-MDF beats every fusion baseline with all modalities", unit),
                 "",
                 SCALE,
             ]
         )
     if name == "mask-ablation":
         by_name = {row["filter"]: row for row in rows}
-        ratio = by_name["amdf-nomask"]["ee_mae_cm"] / by_name["amdf"]["ee_mae_cm"]
+        key = score_keys(rows[0])[0]
+        ratio = by_name["amdf-nomask"][key] / by_name["amdf"][key]
         return "\n".join(
             [
                 "## Soft robot: the attention mask ablation (all modalities)",
                 "",
                 *head,
-                *_score_table(rows, PAPER_EE_CM[name]),
+                *_score_table(rows, PAPER_EE_CM[name], unit),
                 "",
-                f"Without the mask the EE error is {ratio:.2f}x that with it (paper: 5.23 / 1.67 = 3.13x).",
+                f"Without the mask the {_header(key, unit)} is {ratio:.2f}x that with it "
+                "(paper, EE error: 5.23 / 1.67 = 3.13x).",
             ]
         )
     if name == "table2-subsets":
@@ -193,13 +289,19 @@ def markdown(name: str, payload: dict, *, command: str, plot: str | None = None)
             f"One α-MDF per fold, trained on all modalities with modality dropout {payload['modality_dropout']}, "
             "tested with the other modalities masked out.",
             "",
-            "| modalities | EE MAE (cm) | orientation (deg) |",
-            "|---|---:|---:|",
+        ]
+        keys = score_keys(rows[0])
+        lines += [
+            "| modalities | " + " | ".join(_header(k, unit) for k in keys) + " |",
+            "|---|" + "---:|" * len(keys),
         ]
         for row in rows:
             lines.append(
-                f"| {' + '.join(row['modalities'])} | {_pm(row, 'ee_mae_cm')} | {_pm(row, 'orientation_deg')} |"
+                f"| {' + '.join(row['modalities'])} | "
+                + " | ".join(_pm(row, k) for k in keys)
+                + " |"
             )
+
         return "\n".join(lines)
     if name == "concept-drift":
         blends = sorted({row["blend"] for row in rows})

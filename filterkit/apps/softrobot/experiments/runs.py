@@ -21,17 +21,23 @@ from ....protocol import run_latent_filter
 from ....sequences import Sequences
 from .evaluate import over_folds, score_on_fold
 from .experiment_config import MODALITIES
-from .metrics import pose_scores
-from .session import GROUPS, ExperimentSession, only_modalities
+from .session import GROUPS, IMU, ExperimentSession, only_modalities
 
 IMU_FILTERS = (*GROUPS["imu-learned"], "amdf")
 FUSION_FILTERS = ("feature-fusion", "unimodal-fusion", "crossmodal-fusion", "amdf")
-SUBSETS = tuple(
-    subset
-    for size in range(1, len(MODALITIES) + 1)
-    for subset in itertools.combinations(MODALITIES, size)
-)
-"""The 7 non-empty modality subsets, smallest first."""
+
+
+def subsets(modalities: Sequence[str]) -> tuple[tuple[str, ...], ...]:
+    """The non-empty subsets of ``modalities``, smallest first, each in the given order."""
+    return tuple(
+        subset
+        for size in range(1, len(modalities) + 1)
+        for subset in itertools.combinations(modalities, size)
+    )
+
+
+SUBSETS = subsets(MODALITIES)
+"""The soft robot's 7 non-empty modality subsets, smallest first."""
 
 Timer = Callable[[dict[str, Callable[[], Any]], int], dict[str, dict]]
 
@@ -63,55 +69,56 @@ REFERENCES = ("hold the start pose", "mean training pose")
 
 def references(session: ExperimentSession) -> dict:
     """Scores without any filter, for scale: the true pose at step N - 1 (the last one a filter is
-    given) held for the rest of the trial, and the mean pose of the fold's training trials."""
+    given) held for the rest of the trial, and the mean pose of the fold's training trials (the
+    circular mean for a declared angle: the mean of its (sin, cos) pair, restored)."""
     window = session.latent_window
     per_fold: dict[str, list] = {name: [] for name in REFERENCES}
     for fold in range(session.config.folds):
-        states = session.sequences(fold, "test", normalized=False).states  # [B, T, 7]
-        truth = states[:, window:]
-        held = states[:, window - 1 : window].expand_as(truth)
-        mean = (
-            session.sequences(fold, "fit", normalized=False)
-            .states.mean(dim=(0, 1))
-            .expand_as(truth)
-        )
-        per_fold[REFERENCES[0]].append(pose_scores(held, truth))
-        per_fold[REFERENCES[1]].append(pose_scores(mean, truth))
+        states = session.sequences(fold, "test", normalized=False).states  # [B, T, D + k]
+        truth = session.states(states[:, window:])
+        held = session.states(states[:, window - 1 : window]).expand_as(truth)
+        fit = session.sequences(fold, "fit", normalized=False).states
+        mean = session.states(fit.mean(dim=(0, 1))).expand_as(truth)
+        per_fold[REFERENCES[0]].append(session.scores(held, truth))
+        per_fold[REFERENCES[1]].append(session.scores(mean, truth))
     return {"rows": [{"filter": name, **over_folds(per_fold[name])} for name in REFERENCES]}
 
 
 def table1_imu(session: ExperimentSession) -> dict:
     """Table 1, IMU only: dEKF, DPF, dPF-M-lrn, dEnKF and α-MDF, each trained and tested on the IMU alone."""
-    return _score_filters(
-        session, "table1-imu", ("imu-learned", "imu-latent"), IMU_FILTERS, ("imu",)
-    )
+    return _score_filters(session, "table1-imu", ("imu-learned", "imu-latent"), IMU_FILTERS, (IMU,))
 
 
 def table1_all(session: ExperimentSession) -> dict:
-    """Table 1, RGB + depth + IMU: feature, unimodal and crossmodal fusion, and α-MDF."""
-    return _score_filters(session, "table1-all", ("all-latent",), FUSION_FILTERS, MODALITIES)
+    """Table 1, all modalities (RGB + depth + IMU on the arm): feature, unimodal and crossmodal
+    fusion, and α-MDF."""
+    return _score_filters(
+        session, "table1-all", ("all-latent",), FUSION_FILTERS, session.modalities
+    )
 
 
 def table2_subsets(session: ExperimentSession) -> dict:
-    """Table 2: the all-modality α-MDF (trained with modality dropout) tested with each of the 7 subsets."""
-    per_fold: dict[tuple[str, ...], list] = {subset: [] for subset in SUBSETS}
+    """Table 2: the all-modality α-MDF (trained with modality dropout) tested with each non-empty
+    subset of the session's modalities (7 on the arm)."""
+    chosen = subsets(session.modalities)
+    per_fold: dict[tuple[str, ...], list] = {subset: [] for subset in chosen}
     dropout = None
     for fold in _folds(session, "table2-subsets"):
         model = session.models("all-latent", fold)["amdf"]
         dropout = model.cfg.modality_dropout
-        for subset in SUBSETS:
-            hidden = [m for m in MODALITIES if m not in subset]
+        for subset in chosen:
+            hidden = [m for m in session.modalities if m not in subset]
             per_fold[subset].append(
-                score_on_fold(session, model, fold, modalities=MODALITIES, hidden=hidden)
+                score_on_fold(session, model, fold, modalities=session.modalities, hidden=hidden)
             )
-    rows = [{"modalities": list(subset), **over_folds(per_fold[subset])} for subset in SUBSETS]
+    rows = [{"modalities": list(subset), **over_folds(per_fold[subset])} for subset in chosen]
     return {"rows": rows, "modality_dropout": dropout}
 
 
 def mask_ablation(session: ExperimentSession) -> dict:
     """α-MDF with and without the diagonal attention mask M~, all modalities, same initialisation and budget."""
     return _score_filters(
-        session, "mask-ablation", ("all-latent",), ("amdf", "amdf-nomask"), MODALITIES
+        session, "mask-ablation", ("all-latent",), ("amdf", "amdf-nomask"), session.modalities
     )
 
 
@@ -126,8 +133,14 @@ def concept_drift(session: ExperimentSession) -> dict:
     """The all-modality models, trained at blend 0, on the same test trials re-rendered at each blend.
 
     Only the wall pixels of the RGB images change with the blend (depth, IMU and the arm do not),
-    so the drifted data is the session's data with its RGB replaced.
+    so the drifted data is the session's data with its RGB replaced. Simulated data only.
     """
+    if not session.is_simulated or "rgb" not in session.modalities:
+        raise ValueError(
+            "concept-drift: expected the simulated arm with its rgb camera (the experiment "
+            f"re-renders the test trials' background), got data {str(session.path)!r} with "
+            f"modalities {list(session.modalities)}"
+        )
     rows = []
     for blend in tqdm(
         session.config.blends, desc="concept-drift", unit="blend", disable=not session.progress
@@ -147,7 +160,12 @@ def concept_drift(session: ExperimentSession) -> dict:
             models = session.models("all-latent", fold)
             for label, (name, hidden) in DRIFT_MODELS.items():
                 scores = score_on_fold(
-                    session, models[name], fold, modalities=MODALITIES, hidden=hidden, raw=raw
+                    session,
+                    models[name],
+                    fold,
+                    modalities=session.modalities,
+                    hidden=hidden,
+                    raw=raw,
                 )
                 per_fold[label].append(scores)
         rows += [
@@ -191,7 +209,8 @@ def wallclock(session: ExperimentSession, *, timer: Timer) -> dict:
     trial = trial.window(0, window + steps)
     calls: dict[str, Callable[[], Any]] = {}
     for group, label in (("imu-learned", "imu"), ("imu-latent", "imu"), ("all-latent", "all")):
-        data = only_modalities(trial, ("imu",) if label == "imu" else MODALITIES)
+        data = only_modalities(trial, session.group_modalities(group))
+
         for name, model in session.models(group, 0).items():
             calls[f"{name} ({label})"] = _timed_call(model, data, window)
     timings = timer(calls, steps)
