@@ -1,7 +1,8 @@
 """Orientation filters on the real BROAD IMU data; writes the "broad" section of docs/results.md.
 
 Tunes the EKF and the UKF (Q, R) on the training trials, trains the learned gains (dEKF with
-learned R, dEnKF, attention gain) on windows of the same trials, runs VQF and the gyroscope-only
+learned R, dEnKF, learned per-axis weighting) on windows of the same trials, each for its budget of
+optimiser steps (``TRAIN_STEPS``; wall clock only caps it), runs VQF and the gyroscope-only
 integration, and scores every filter on the held-out trials with BROAD's RMSE (heading offset
 removed), one table per trial group (undisturbed, disturbed):
 
@@ -14,7 +15,7 @@ repository (the tests and the notebook look in the same place).
 A second seed, reusing the tuned parameters, and the section re-rendered with it:
 
     python benchmarks/broad_benchmark.py --params benchmarks/results/broad.json --seed 1 \
-        --filters ekf,dekf,denkf,attention,vqf --json benchmarks/results/broad_seed1.json
+        --filters ekf,dekf,denkf,weighting,vqf --json benchmarks/results/broad_seed1.json
     python benchmarks/broad_benchmark.py --render benchmarks/results/broad.json \
         --also benchmarks/results/broad_seed1.json --write-docs
 
@@ -46,6 +47,7 @@ from filterkit.apps.broad.benchmark import (
     summarize,
 )
 from filterkit.apps.broad.location import broad_data_dir
+from filterkit.apps.broad.training import LEARNED, TRAIN_STEPS
 from filterkit.atomic import write_json_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,7 +57,7 @@ def reading(rows: list[dict]) -> str:
     """One line per learned filter: its test-group means against the EKF's and VQF's, from the numbers."""
     means = {(s["filter"], s["group"]): s["total"] for s in summarize(rows, split="test")}
     lines = []
-    for name in (f for f in ("dekf", "denkf", "attention") if (f, "disturbed") in means):
+    for name in (f for f in LEARNED if (f, "disturbed") in means):
         parts = []
         for peer in (p for p in ("ekf", "vqf") if (p, "disturbed") in means):
             cells = []
@@ -114,14 +116,17 @@ def section(
     head = [
         "## Orientation estimation on real IMU data (BROAD)",
         "",
-        f"`{command}` (total {seconds / 60:.1f} min on one CPU thread of this machine).",
+        f"`{command}` (total {seconds / 60:.1f} min on one CPU thread of this machine; wall-clock "
+        "times depend on its load, the results do not: the training budgets are optimiser steps).",
         "",
         f"Training trials (tuning and training only): BROAD numbers {', '.join(map(str, DEFAULT_TRAIN))}; "
         f"{len(test)} held-out test trials. The EKF/UKF noise parameters are tuned by a batched pattern "
         "search on the training trials' mean total RMSE; the learned filters start from the tuned EKF "
         "and learn R per step and modality from disturbance features (dEKF, dEnKF) and, for the "
-        f"attention gain, a per-dimension trust weight ({budget}; the ensemble filters start from the trained "
-        f"dEKF's learned R, train with 16 members and run with {ensemble_size}; training windows of 10 s, 5 s for "
+        "per-axis weighting, a learned trust weight per rotation axis (not α-MDF's attention gain; budgets "
+        f"in optimiser steps, wall clock only a cap: {budget}; all three run through the library's Filter, the "
+        f"ensemble ones over a manifold ensemble of quaternions, starting from the trained dEKF's learned R, "
+        f"with 16 members in training and {ensemble_size} in the test; training windows of 10 s, 5 s for "
         f"the ensemble filters, start {start_error:g} initial standard deviations off the true orientation, "
         "so that the learned R must let the sensors pull a wrong start back). With `--params` the EKF/UKF "
         "parameters come from the tuning run (`benchmarks/results/broad_tuning.json`). VQF runs with its default "
@@ -154,7 +159,10 @@ def main() -> None:
     parser.add_argument("--rate", type=float, default=50.0)
     parser.add_argument("--filters", default=",".join(FILTERS))
     parser.add_argument(
-        "--train-seconds", type=float, default=120.0, help="training budget per learned filter"
+        "--max-train-seconds",
+        type=float,
+        default=1800.0,
+        help="wall-clock cap per learned filter (the budget is TRAIN_STEPS optimiser steps)",
     )
     parser.add_argument("--ensemble-size", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
@@ -220,7 +228,7 @@ def main() -> None:
         args.data,
         rate_hz=args.rate,
         filters=[f for f in args.filters.split(",") if f],
-        train_seconds=args.train_seconds,
+        train_seconds=args.max_train_seconds,
         ensemble_size=args.ensemble_size,
         seed=args.seed,
         checkpoint_root=args.checkpoints,
@@ -236,7 +244,8 @@ def main() -> None:
         "rate_hz": args.rate,
         "seed": args.seed,
         "train_trials": list(DEFAULT_TRAIN),
-        "train_seconds": args.train_seconds,
+        "train_steps": TRAIN_STEPS,
+        "max_train_seconds": args.max_train_seconds,
         "start_error": args.start_error,
         "ensemble_size": args.ensemble_size,
         "seconds": seconds,

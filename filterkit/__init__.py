@@ -15,6 +15,14 @@ from .classical import (
 from .compare import compare, compare_dataset
 from .filter import Filter
 from .fitting import EMResult, LogLikelihoodObjective, fit_linear_gaussian_em
+from .manifold import (
+    ErrorStateEnsembleUpdate,
+    ErrorStatePrediction,
+    ErrorStateSamplePrediction,
+    ErrorStateUpdate,
+    ManifoldEnsemble,
+    ManifoldGaussian,
+)
 from .models import (
     FunctionMeasurementModel,
     FunctionProcessModel,
@@ -64,6 +72,8 @@ __all__ = [
     "Ensemble",
     "Particles",
     "WindowedEnsemble",
+    "ManifoldGaussian",
+    "ManifoldEnsemble",
     "ProcessModel",
     "MeasurementModel",
     "FunctionProcessModel",
@@ -77,6 +87,8 @@ __all__ = [
     "UnscentedPrediction",
     "SamplePrediction",
     "WindowedPrediction",
+    "ErrorStatePrediction",
+    "ErrorStateSamplePrediction",
     "MerweScaledSigmaPoints",
     "UpdateRule",
     "UpdateOutput",
@@ -86,6 +98,8 @@ __all__ = [
     "ParticleUpdate",
     "AttentionUpdate",
     "AttentionGain",
+    "ErrorStateUpdate",
+    "ErrorStateEnsembleUpdate",
     "Sequences",
     "FilterpyKalmanFilter",
     "FilterpyExtendedKalmanFilter",

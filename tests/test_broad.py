@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _orientation_reference import reference_mekf
 from scipy.spatial.transform import Rotation, Slerp
 
 from filterkit import Filter, KalmanUpdate
@@ -459,20 +460,54 @@ def test_ekf_and_ukf_agree(filtered) -> None:
 
 
 @needs_data
-def test_fast_ekf_equals_the_generic_error_state_path(excerpt) -> None:
+def test_error_state_ekf_equals_an_independent_mekf(excerpt) -> None:
+    """The Filter with the error-state Kalman rules is the textbook MEKF (numpy, one sequence at a time)."""
     seqs = excerpt.window(0, 200)
     masks = {k: v.clone() for k, v in seqs.masks.items()}
-    masks["mag"][:, 50:80] = False  # masked steps skip the update in both paths
+    masks["mag"][:, 50:80] = False  # masked steps skip the update
+    masks["acc"][1, 120:130] = False
+    ekf = QuaternionEKF(50, params=TUNED_50HZ)
     with torch.no_grad():
-        fast = QuaternionEKF(50, params=TUNED_50HZ)(
-            seqs.observations, actions=seqs.actions, masks=masks
+        got = ekf(seqs.observations, actions=seqs.actions, masks=masks)
+    initial, reference = ekf.initial_belief(seqs.observations, masks)
+    ones = {k: np.ones(seqs.steps) for k in masks}
+    for i in range(2):
+        means, covs, log_lik = reference_mekf(
+            *(seqs.observations[k][i].numpy() for k in ("acc", "mag")),
+            seqs.actions[i].numpy(),
+            {k: v[i].numpy() for k, v in masks.items()},
+            ones,
+            initial.mean[i].numpy(),
+            initial.covariance[i].numpy(),
+            reference[i].numpy(),
+            TUNED_50HZ.as_dict(),
+            1 / 50,
         )
-        slow = QuaternionEKF(50, params=TUNED_50HZ, fast=False)(
-            seqs.observations, actions=seqs.actions, masks=masks
-        )
-    torch.testing.assert_close(fast.means, slow.means, atol=1e-10, rtol=0)
-    torch.testing.assert_close(fast.covariances, slow.covariances, atol=1e-12, rtol=1e-8)
-    torch.testing.assert_close(fast.log_likelihood, slow.log_likelihood)
+        np.testing.assert_allclose(got.means[i].numpy(), means, atol=1e-10, rtol=0)
+        np.testing.assert_allclose(got.covariances[i].numpy(), covs, atol=1e-12, rtol=1e-8)
+        np.testing.assert_allclose(float(got.log_likelihood[i]), log_lik, rtol=1e-10)
+
+
+def test_gyroscope_noise_enters_the_rate_with_the_error_state_q() -> None:
+    """``sample_transition``: mean f(x, a), and the spread of its local error is the error-state Q."""
+    process = QuaternionProcessModel(0.02, with_bias=True, gyro_noise=0.05, bias_noise=0.01)
+    q = _torch(Rotation.random(1, random_state=3))
+    state = torch.cat([q, torch.tensor([[0.01, -0.02, 0.005]], dtype=torch.float64)], -1)
+    action = torch.tensor([[0.3, -0.2, 0.5]], dtype=torch.float64)
+    count = 200_000
+    rows = state.expand(count, 7)
+    moved = process.sample_transition(
+        rows, action.expand(count, 3), generator=torch.Generator().manual_seed(0)
+    )
+    errors = process.local(process(rows, action.expand(count, 3)), moved)
+    # The rotation error of a rate perturbation w is exp(-ω dt) w to first order in w: Q exactly,
+    # since exp(-ω dt) is a rotation; the bias error is the walk itself.
+    expected = process.error_noise_covariance(state)[0]
+    covariance = errors.mT @ errors / count
+    # Sampling error of each entry: about sqrt(Q_ii Q_jj / N); allow five of them.
+    sd = (expected.diagonal().outer(expected.diagonal()) / count).sqrt()
+    assert bool(((covariance - expected).abs() <= 5 * sd).all()), (covariance - expected) / sd
+    assert bool((errors.mean(0).abs() <= 5 * (expected.diagonal() / count).sqrt()).all())
 
 
 @needs_data

@@ -1,4 +1,4 @@
-"""Learned gains on BROAD: dEKF with learned R, dEnKF, attention gain, features, training, CLI.
+"""Learned gains on BROAD: dEKF with learned R, dEnKF, learned per-axis weighting, features, training, CLI.
 
 Synthetic sequences where the data are not needed; the data tests use short excerpts of trials
 07 (undisturbed, fast rotation) and 30 (disturbed, stationary magnet) at 50 Hz and skip when
@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
+from _orientation_reference import reference_ensemble, reference_mekf
 from test_broad import DATA, NO_DATA, needs_data
 
 from filterkit import quaternion as Q
@@ -23,7 +25,7 @@ from filterkit.apps.broad import (
     load_broad,
     to_sequences,
 )
-from filterkit.apps.broad.ensemble import AttentionGainFilter, LearnedNoiseEnKF, tilt_heading_basis
+from filterkit.apps.broad.ensemble import AxisWeightingFilter, LearnedNoiseEnKF, tilt_heading_basis
 from filterkit.apps.broad.features import FEATURE_NAMES, disturbance_features, running_mean
 from filterkit.apps.broad.learned import (
     LearnedNoiseEKF,
@@ -127,18 +129,34 @@ def test_untrained_dekf_is_the_tuned_ekf_and_a_constant_factor_is_a_scaled_r() -
     assert float(Q.angle_between(scaled.means[..., :4], classical.means[..., :4]).max()) > 1e-6
 
 
-def test_noise_scales_agree_between_the_fused_and_the_generic_ekf() -> None:
+def test_noise_scales_multiply_the_adaptive_r_as_in_an_independent_mekf() -> None:
     obs, gyr, _ = synthetic(steps=30, batch=2)
     gen = torch.Generator().manual_seed(4)
     scales = {
         k: torch.exp(2.0 * torch.randn(2, 30, dtype=torch.float64, generator=gen)) for k in obs
     }
+    masks = {k: torch.ones(2, 30, dtype=torch.bool) for k in obs}
+    masks["acc"][0, 10:14] = False
+    ekf = QuaternionEKF(50, params=TUNED_50HZ)
     with torch.no_grad():
-        fast = QuaternionEKF(50, params=TUNED_50HZ)(obs, actions=gyr, noise_scales=scales)
-        slow = QuaternionEKF(50, params=TUNED_50HZ, fast=False)(
-            obs, actions=gyr, noise_scales=scales
+        got = ekf(obs, actions=gyr, masks=masks, noise_scales=scales)
+    initial, reference = ekf.initial_belief(obs, masks)
+    for i in range(2):
+        means, covs, log_lik = reference_mekf(
+            obs["acc"][i].numpy(),
+            obs["mag"][i].numpy(),
+            gyr[i].numpy(),
+            {k: v[i].numpy() for k, v in masks.items()},
+            {k: v[i].numpy() for k, v in scales.items()},
+            initial.mean[i].numpy(),
+            initial.covariance[i].numpy(),
+            reference[i].numpy(),
+            TUNED_50HZ.as_dict(),
+            0.02,
         )
-    torch.testing.assert_close(fast.means, slow.means, atol=1e-10, rtol=0)
+        np.testing.assert_allclose(got.means[i].numpy(), means, atol=1e-10, rtol=0)
+        np.testing.assert_allclose(got.covariances[i].numpy(), covs, atol=1e-12, rtol=1e-8)
+        np.testing.assert_allclose(float(got.log_likelihood[i]), log_lik, rtol=1e-10)
 
 
 def test_learned_r_path_passes_gradcheck() -> None:
@@ -269,12 +287,12 @@ def test_tilt_heading_basis_is_orthonormal_with_the_vertical_last() -> None:
     torch.testing.assert_close(basis[..., 2], up)
 
 
-def test_attention_weights_are_convex_precision_weights_and_masks_zero_them() -> None:
+def test_axis_weights_are_convex_precision_weights_and_masks_zero_them() -> None:
     obs, gyr, _ = synthetic(steps=40, batch=2)
-    model = AttentionGainFilter(50, params=TUNED_50HZ, ensemble_size=8)
+    model = AxisWeightingFilter(50, params=TUNED_50HZ, ensemble_size=8)
     prior = torch.tensor([[1e-4, 4e-4, 1e-2]], dtype=torch.float64)
     noise = torch.tensor([[3e-4, 4e-4, 1e-4]], dtype=torch.float64)
-    alpha = model.weights(
+    alpha = model.weighting.weights(
         prior,
         noise,
         torch.zeros(1, 3, dtype=torch.float64),
@@ -286,14 +304,66 @@ def test_attention_weights_are_convex_precision_weights_and_masks_zero_them() ->
     masks = {"acc": torch.ones(2, 40, dtype=torch.bool), "mag": torch.ones(2, 40, dtype=torch.bool)}
     masks["mag"][:, 10:20] = False
     with torch.no_grad():
-        model.scores["acc"][-1].bias.fill_(
+        model.weighting.scores["acc"][-1].bias.fill_(
             5.0
         )  # trust the accelerometer far more than precision says
         out = model(obs, actions=gyr, masks=masks, generator=torch.Generator().manual_seed(0))
-    weights = out.diagnostics["attention"]
+    weights = out.diagnostics["weights"]
     assert weights.shape == (2, 40, 3) and bool(((weights >= 0) & (weights <= 1)).all())
     assert bool((weights[:, 10:20, 2] == 0).all()) and bool((weights[:, 20:, 2] > 0).all())
     assert float(weights[..., :2].min()) > 0.5
+
+
+def _randomized(model: torch.nn.Module, seed: int) -> torch.nn.Module:
+    """Every learned weight drawn at random (the built models start at the classical filter)."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for parameter in model.parameters():
+            if parameter.requires_grad:
+                parameter.copy_(
+                    0.3 * torch.randn(parameter.shape, dtype=parameter.dtype, generator=gen)
+                )
+    return model
+
+
+@pytest.mark.parametrize("kind", ["denkf", "weighting"])
+def test_ensemble_filters_equal_an_independent_recursion(kind) -> None:
+    """The Filter-run ensemble filters against a numpy recursion on member deviations, with the
+    same learned weights and the same random numbers (drawn in the documented order)."""
+    obs, gyr, _ = synthetic(steps=30, batch=2, seed=1)
+    masks = {k: torch.ones(2, 30, dtype=torch.bool) for k in obs}
+    masks["mag"][:, 8:14] = False
+    masks["acc"][1, 20:24] = False
+    cls = LearnedNoiseEnKF if kind == "denkf" else AxisWeightingFilter
+    model = _randomized(cls(50, params=TUNED_50HZ, ensemble_size=8), seed=2)
+    with torch.no_grad():
+        got = model(obs, actions=gyr, masks=masks, generator=torch.Generator().manual_seed(9))
+        initial, reference = model.base.initial_belief(obs, masks)
+        features = model.features(obs, gyr, reference)
+        scales = model.noise_net(features)
+
+    def correction(name: str, context: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return model.weighting.scores[name](torch.from_numpy(context))[:, 0].numpy()
+
+    expected = reference_ensemble(
+        kind,
+        obs["acc"].numpy(),
+        obs["mag"].numpy(),
+        gyr.numpy(),
+        {k: v.numpy() for k, v in masks.items()},
+        {**{k: v.numpy() for k, v in scales.items()}, "features": features.numpy()},
+        initial.mean.numpy(),
+        initial.covariance.numpy(),
+        reference.numpy(),
+        TUNED_50HZ.as_dict(),
+        0.02,
+        8,
+        torch.Generator().manual_seed(9),
+        correction if kind == "weighting" else None,
+    )
+    assert float(scales["acc"].log().abs().min()) > 0  # the learned R factors are not 1
+    np.testing.assert_allclose(got.means.numpy(), expected, atol=1e-10, rtol=0)
 
 
 # ---------------------------------------------------------------------------------------- training, errors

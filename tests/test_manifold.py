@@ -1,5 +1,5 @@
 """Error-state filtering on a manifold in the one Filter: on a Euclidean "manifold" (x ⊞ δ = x + δ)
-the error-state EKF and UKF are the plain EKF and UKF, to float64 precision."""
+the error-state EKF, UKF and EnKF are the plain EKF, UKF and EnKF, to float64 precision."""
 
 from __future__ import annotations
 
@@ -7,7 +7,14 @@ import pytest
 import torch
 
 import filterkit as fk
-from filterkit.manifold import ErrorStatePrediction, ErrorStateUpdate, ManifoldGaussian
+from filterkit.manifold import (
+    ErrorStateEnsembleUpdate,
+    ErrorStatePrediction,
+    ErrorStateSamplePrediction,
+    ErrorStateUpdate,
+    ManifoldEnsemble,
+    ManifoldGaussian,
+)
 
 
 class Euclidean(fk.ProcessModel):
@@ -71,4 +78,69 @@ def test_default_prediction_and_errors():
     flt = fk.Filter(Euclidean(task.process_model), task.sensors, update=rule)
     data = task.sample(1, 3, seed=0)
     with pytest.raises(TypeError, match="ManifoldGaussian"):
+        flt(data.observations, initial=task.initial, actions=data.actions)
+
+
+def test_error_state_enkf_on_a_euclidean_manifold_is_the_plain_enkf():
+    """Members propagated on the manifold and corrected in local coordinates around the nominal
+    are the plain EnKF's members when ⊞ adds: same random numbers, same estimates."""
+    task = fk.get_task("pendulum")
+    data = task.sample(3, 40, seed=2)
+    masks = {"angle": torch.rand(3, 40, generator=torch.Generator().manual_seed(0)) > 0.2}
+    plain = fk.Filter(
+        task.process_model, task.sensors, update=fk.EnsembleKalmanUpdate(ensemble_size=16)
+    )
+    manifold = Euclidean(task.process_model)
+    error_state = fk.Filter(
+        manifold,
+        task.sensors,
+        update=ErrorStateEnsembleUpdate(fk.EnsembleKalmanUpdate(ensemble_size=16)),
+    )
+    assert isinstance(error_state.prediction, ErrorStateSamplePrediction)
+    initial = fk.Gaussian.create(task.initial.mean, task.initial.covariance, batch_size=3)
+    expected = plain(
+        data.observations,
+        initial=initial,
+        actions=data.actions,
+        masks=masks,
+        generator=torch.Generator().manual_seed(5),
+    )
+    generator = torch.Generator().manual_seed(5)  # the initial draws, then the filter's
+    start = ManifoldGaussian(initial.mean, initial.covariance, manifold).to_ensemble(
+        16, generator=generator
+    )
+    got = error_state(
+        data.observations, initial=start, actions=data.actions, masks=masks, generator=generator
+    )
+    torch.testing.assert_close(got.means, expected.means, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(got.covariances, expected.covariances, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(got.log_likelihood, expected.log_likelihood, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(
+        got.diagnostics["gain/angle"], expected.diagnostics["gain/angle"], rtol=1e-10, atol=1e-10
+    )
+
+
+def test_manifold_ensemble_is_centred_and_checks_its_inputs():
+    manifold = Euclidean(fk.get_task("pendulum").process_model)
+    errors = torch.randn(2, 5, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    nominal = torch.zeros(2, 2, dtype=torch.float64)
+    belief = ManifoldEnsemble.create(nominal, errors, manifold)
+    torch.testing.assert_close(belief.errors.mean(1), torch.zeros(2, 2, dtype=torch.float64))
+    torch.testing.assert_close(belief.members, nominal.unsqueeze(1) + errors)  # members unchanged
+    torch.testing.assert_close(belief.mean, errors.mean(1))
+    torch.testing.assert_close(belief.covariance, fk.Ensemble(errors).covariance)
+    with pytest.raises(ValueError, match="errors"):
+        ManifoldEnsemble.create(nominal, errors[:, :, :1], manifold)
+    with pytest.raises(ValueError, match="at least 2 members"):
+        ManifoldEnsemble.create(nominal, errors[:, :1], manifold)
+    with pytest.raises(TypeError, match="manifold"):
+        ManifoldEnsemble.create(nominal, errors, object())
+    with pytest.raises(TypeError, match="ensemble UpdateRule"):
+        ErrorStateEnsembleUpdate(fk.KalmanUpdate())
+    task = fk.get_task("pendulum")
+    flt = fk.Filter(
+        manifold, task.sensors, update=ErrorStateEnsembleUpdate(fk.EnsembleKalmanUpdate())
+    )
+    data = task.sample(1, 3, seed=0)
+    with pytest.raises(TypeError, match="ManifoldEnsemble"):
         flt(data.observations, initial=task.initial, actions=data.actions)

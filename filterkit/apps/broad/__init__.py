@@ -11,20 +11,21 @@ not part of filterkit; every function takes the path of a local copy.
   beside the repository, where the tests, notebooks and benchmarks look for the data.
 * :mod:`filterkit.quaternion` -- the small torch quaternion toolbox (w, x, y, z) it uses.
 * :mod:`.metric` -- :func:`broad_errors`: total / heading / inclination RMSE (degrees).
-* :mod:`.models` -- the quaternion process model, the accelerometer and magnetometer models,
+* :mod:`.imu_models` -- the quaternion process model, the accelerometer and magnetometer models,
   :class:`NoiseParameters`, :func:`initial_orientation` and :func:`integrate_gyroscope`.
-* :mod:`.filters` -- :class:`QuaternionEKF` and :class:`QuaternionUKF` (error-state filters).
+* :mod:`.orientation_filters` -- :class:`QuaternionEKF` and :class:`QuaternionUKF` (error-state filters).
 * :mod:`.tuning` -- :func:`tune_noise`: the noise parameters from training trials.
 * :mod:`.features` -- :func:`disturbance_features`: causal per-sample cues of disturbances.
 * :mod:`.learned` -- :class:`LearnedNoiseEKF` (dEKF with a learned heteroscedastic R) and the
   parts every learned BROAD filter shares (:class:`NoiseScaleNet`, :func:`training_view`).
-* :mod:`.ensemble` -- :class:`LearnedNoiseEnKF` (dEnKF) and :class:`AttentionGainFilter`.
+* :mod:`.ensemble` -- :class:`LearnedNoiseEnKF` (dEnKF) and :class:`AxisWeightingFilter` (a learned
+  per-axis weighting), both one :class:`~filterkit.Filter` over a manifold ensemble.
 * :mod:`.training` -- :func:`train_learned_filter` and :func:`build_learned`.
 * :mod:`.vqf_peer` -- VQF (PyPI ``vqf``) on the same trials.
 * :mod:`.benchmark` -- :func:`run_broad_benchmark` and the command line.
 """
 
-from .ensemble import AttentionGainFilter, LearnedNoiseEnKF
+from .ensemble import AxisWeightingFilter, AxisWeightingUpdate, LearnedNoiseEnKF
 from .features import disturbance_features
 from .imu_models import (
     TUNED_50HZ,
@@ -84,7 +85,8 @@ __all__ = [
     "LearnedOrientationFilter",
     "LearnedNoiseEKF",
     "LearnedNoiseEnKF",
-    "AttentionGainFilter",
+    "AxisWeightingFilter",
+    "AxisWeightingUpdate",
     "training_view",
     "orientation_loss",
     "LEARNED",

@@ -5,10 +5,11 @@
 Protocol: all trials are resampled to ``rate_hz``. The noise parameters of the EKF and the UKF are
 tuned by :func:`filterkit.apps.broad.tuning.tune_noise` on the training trials only (mean total RMSE
 as objective; the UKF search starts from the EKF's optimum with smaller steps); VQF runs with its
-default parameters. The learned filters (``dekf``, ``denkf``, ``attention``, see
+default parameters. The learned filters (``dekf``, ``denkf``, ``weighting``, see
 :mod:`filterkit.apps.broad.learned` and :mod:`filterkit.apps.broad.ensemble`) start from the EKF's tuned
 parameters and are trained by :func:`filterkit.apps.broad.training.train_learned_filter` on windows of
-the same training trials, each for ``train_seconds`` of wall-clock time. Every filter is then run on every trial and scored with
+the same training trials, each for its budget of optimiser steps
+(:data:`~filterkit.apps.broad.training.TRAIN_STEPS`; ``train_seconds`` of wall clock is a cap). Every filter is then run on every trial and scored with
 :func:`filterkit.apps.broad.metric.broad_errors` (RMSE over the movement phase, after removing the
 heading offset between the IMU's and the motion capture's earth frames). The tables average the
 per-trial RMSE values over the *test* trials of each group. The last column scores without removing
@@ -36,7 +37,13 @@ from .imu_models import NoiseParameters, initial_orientation, integrate_gyroscop
 from .loader import ATTRIBUTION, BroadTrial, load_broad, to_sequences
 from .metric import broad_errors
 from .orientation_filters import make_quaternion_filter
-from .training import DEFAULT_TRAINING, ENSEMBLE_TRAINING, LEARNED, train_learned_filter
+from .training import (
+    DEFAULT_TRAINING,
+    ENSEMBLE_TRAINING,
+    LEARNED,
+    TRAIN_STEPS,
+    train_learned_filter,
+)
 from .tuning import tune_noise
 from .vqf_peer import run_vqf, vqf_available, vqf_version
 
@@ -48,7 +55,7 @@ LABELS = {
     "ukf": "UKF (error-state)",
     "dekf": "dEKF, learned R",
     "denkf": "dEnKF, learned R",
-    "attention": "attention gain, learned R",
+    "weighting": "per-axis weighting, learned R",
     "vqf": "VQF (online)",
     "vqf_offline": "VQF (offline)",
     "gyro": "gyro only",
@@ -152,6 +159,7 @@ def _learned_rows(
     trained: dict,
     *,
     params,
+    train_steps: Mapping[str, int],
     train_seconds: float,
     ensemble_size: int,
     train_ensemble_size: int,
@@ -163,7 +171,12 @@ def _learned_rows(
     """Train the learned filter ``name`` on ``train`` (into ``trained``), score it on ``sequences``."""
     config = DEFAULT_TRAINING if name == "dekf" else ENSEMBLE_TRAINING
     config = type(config).from_dict(
-        {**config.to_dict(), "max_seconds": float(train_seconds), "progress": verbose}
+        {
+            **config.to_dict(),
+            "max_steps": int(train_steps[name]),
+            "max_seconds": float(train_seconds),
+            "progress": verbose,
+        }
     )
     folder = None if checkpoint_root is None else f"{checkpoint_root}/{name}-seed{seed}"
     options = {"start_error": start_error} | (
@@ -210,7 +223,8 @@ def run_broad_benchmark(
     params: Mapping[str, NoiseParameters] | None = None,
     tune: bool = True,
     tune_steps: Mapping[str, Sequence[float]] | None = None,
-    train_seconds: float = 120.0,
+    train_steps: Mapping[str, int] | None = None,
+    train_seconds: float = 1800.0,
     ensemble_size: int = 32,
     train_ensemble_size: int = 16,
     seed: int = 0,
@@ -224,14 +238,17 @@ def run_broad_benchmark(
         path: the BROAD data directory.
         rate_hz: the rate every trial is resampled to.
         train_trials / test_trials: BROAD numbers or names; test defaults to every other trial.
-        filters: among ``"ekf"``, ``"ukf"``, ``"dekf"``, ``"denkf"``, ``"attention"``, ``"vqf"``
+        filters: among ``"ekf"``, ``"ukf"``, ``"dekf"``, ``"denkf"``, ``"weighting"``, ``"vqf"``
             (online), ``"vqf_offline"``, ``"gyro"``.
         params: given noise parameters per filter (skips tuning that filter); the learned
             filters start from ``params["ekf"]`` (tuned first when the EKF is not listed).
         tune: tune the EKF/UKF (else defaults or ``params``).
         tune_steps: log-step schedules per filter for :func:`tune_noise`.
-        train_seconds: training budget of each learned filter (wall clock).
-        ensemble_size: members of the dEnKF and the attention filter at evaluation.
+        train_steps: optimiser steps of each learned filter, {name: steps} (default and missing
+            names: :data:`~filterkit.apps.broad.training.TRAIN_STEPS`).
+        train_seconds: wall-clock cap of each learned filter's training (the record says when it
+            stopped a run before its steps).
+        ensemble_size: members of the dEnKF and the per-axis weighting filter at evaluation.
         train_ensemble_size: their members while training (a step's cost grows with it). The
             ensemble filters start from the trained dEKF's learned R when the dEKF runs first.
         seed: seed of the learned filters' initialisation, training windows and ensemble noise.
@@ -248,6 +265,9 @@ def run_broad_benchmark(
     unknown = [f for f in filters if f not in FILTERS]
     if unknown:
         raise ValueError(f"filters: expected names among {FILTERS}, got {unknown}")
+    strange = sorted(set(train_steps or {}) - set(LEARNED))
+    if strange:
+        raise ValueError(f"train_steps: expected names among {LEARNED}, got {strange}")
     trials = load_broad(path, rate_hz=rate_hz, with_bias=True)
     train, test = _split(trials, train_trials, test_trials)
     learned = [f for f in filters if f in LEARNED]
@@ -277,6 +297,7 @@ def run_broad_benchmark(
                 split_of,
                 trained,
                 params=chosen.get("ekf"),
+                train_steps={**TRAIN_STEPS, **dict(train_steps or {})},
                 train_seconds=train_seconds,
                 ensemble_size=ensemble_size,
                 train_ensemble_size=train_ensemble_size,
@@ -381,6 +402,12 @@ def summarize(
                         k: float(np.mean([r[k] for r in picked]))
                         for k in ("total", "heading", "inclination")
                     },
+                    # Standard error of the mean over the trials (0 for a single trial).
+                    "total_se": float(
+                        np.std([r["total"] for r in picked], ddof=1) / np.sqrt(len(picked))
+                    )
+                    if len(picked) > 1
+                    else 0.0,
                     **{
                         k: float(np.mean([r[k] for r in picked]))
                         for k in ("total_no_offset_removal", "heading_no_offset_removal")
@@ -398,16 +425,18 @@ def markdown_tables(rows: Sequence[dict], *, split: str = "test") -> str:
     rate = rows[0]["rate_hz"]
     lines = [
         f"BROAD orientation error, RMSE in degrees over the movement phases ({split} trials, {rate:g} Hz, "
-        "mean of per-trial RMSE; heading offset between the earth frames removed).",
+        "mean of per-trial RMSE with its standard error over the trials; heading offset between the earth "
+        "frames removed).",
         "",
-        "| filter | group | trials | total | heading | inclination | total, no offset removal |",
+        "| filter | group | trials | total (± s.e.) | heading | inclination | total, no offset removal |",
         "|---|---|---:|---:|---:|---:|---:|",
     ]
     for s in summarize(rows, split=split):
         raw = s.get("total_no_offset_removal")
         lines.append(
             f"| {LABELS.get(s['filter'], s['filter'])} | {s['group']} | {s['trials']} | "
-            f"{s['total']:.2f} | {s['heading']:.2f} | {s['inclination']:.2f} | {'-' if raw is None else f'{raw:.2f}'} |"
+            f"{s['total']:.2f} ± {s['total_se']:.2f} | {s['heading']:.2f} | {s['inclination']:.2f} | "
+            f"{'-' if raw is None else f'{raw:.2f}'} |"
         )
     names = list(dict.fromkeys(r["filter"] for r in rows))
     trials = list(dict.fromkeys(r["trial"] for r in rows if r["split"] == split))

@@ -33,6 +33,7 @@ gyro-only baseline).
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
 
 import torch
@@ -40,6 +41,7 @@ from torch import Tensor, nn
 
 from ... import quaternion as quat
 from ...beliefs import symmetrize
+from ...draws import draw
 from ...models.base import MeasurementModel, ProcessModel, autodiff_linearize
 from ...rowwise import per_row
 
@@ -67,12 +69,22 @@ def eye_like(n: int, like: Tensor) -> Tensor:
     return torch.eye(n, dtype=like.dtype, device=like.device)
 
 
+def _row_column(value: Tensor) -> Tensor:
+    """A scalar [] as is, per-row values [N] as a column [N, 1] (to scale rows [N, k])."""
+    return value if value.dim() == 0 else value.unsqueeze(-1)
+
+
 def _scalar_cov(var: Tensor, n: int, like: Tensor) -> Tensor:
     """``var`` ([] or [N]) times the identity: [1, n, n] or [N, n, n]."""
     eye = eye_like(n, like)
     if var.dim() == 0:
         return (var * eye).unsqueeze(0)
     return var[:, None, None] * eye
+
+
+def _rotation_block(jac: Tensor, error_dim: int) -> Tensor:
+    """An observation's Jacobian [N, 3, 3] on the rotation error, padded with the zero bias block: [N, 3, d]."""
+    return torch.nn.functional.pad(jac, (0, error_dim - 3))
 
 
 def _log_param(
@@ -185,6 +197,29 @@ class QuaternionProcessModel(ProcessModel):
         moved = quat.multiply(q, quat.exp(self._rate(state, action) * self.dt))
         return torch.cat([moved, state[:, 4:]], dim=-1)
 
+    def sample_transition(
+        self, state: Tensor, action: Tensor, *, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """One draw of the stochastic transition [N, D] of ``state`` [N, D] with the gyroscope ``action`` [N, 3].
+
+        The gyroscope's white noise enters the rate, ``q' = q * exp((a - b) dt + σ_g √dt ε)``,
+        and the bias walks, ``b' = b + σ_b √dt ε'``, with ``ε`` then ``ε'`` [N, 3] standard
+        normal from ``generator`` (the error-state Q of :meth:`error_noise_covariance`, entering
+        where the sensor's noise does rather than after the rotation).
+        """
+        rows = state.shape[0]
+        scale = math.sqrt(self.dt)
+        gyro = _row_column(per_row(self.gyro_noise, rows)) * scale
+        turn = self._rate(state, action) * self.dt + gyro * draw(
+            "normal", (rows, 3), state, generator
+        )
+        q = quat.multiply(quat.normalize(state[:, :4]), quat.exp(turn))
+        if not self.with_bias:
+            return q
+        bias = _row_column(per_row(self.bias_noise, rows)) * scale
+        walked = state[:, 4:7] + bias * draw("normal", (rows, 3), state, generator)
+        return torch.cat([q, walked], dim=-1)
+
     # Error-state geometry -------------------------------------------------------------------
 
     def retract(self, state: Tensor, delta: Tensor) -> Tensor:
@@ -206,38 +241,36 @@ class QuaternionProcessModel(ProcessModel):
 
         ``δθ' = exp(-ω dt) δθ - dt δb`` (first order), ``δb' = δb``, with ``ω = a - b``.
         """
-        step = self._rate(state, action) * self.dt
-        rot_t = quat.to_rotation_matrix(quat.exp(step)).mT  # [N, 3, 3] rotation by -ω dt
-        moved = self.forward(state, action)
+        # One exp serves the prediction and its Jacobian (the error-state EKF's hot path).
+        dq = quat.exp(self._rate(state, action) * self.dt)
+        moved = torch.cat([quat.multiply(quat.normalize(state[:, :4]), dq), state[:, 4:]], dim=-1)
+        rot_t = quat.to_rotation_matrix(dq).mT  # [N, 3, 3] rotation by -ω dt
         if not self.with_bias:
             return moved, rot_t
         rows = state.shape[0]
-        jac = torch.zeros(rows, 6, 6, dtype=state.dtype, device=state.device)
-        jac[:, :3, :3] = rot_t
-        jac[:, :3, 3:] = -self.dt * eye_like(3, state)
-        jac[:, 3:, 3:] = eye_like(3, state)
-        return moved, jac
+        eye = eye_like(3, state)
+        top = torch.cat([rot_t, (-self.dt * eye).expand(rows, 3, 3)], dim=-1)
+        bottom = torch.cat([torch.zeros_like(eye), eye], dim=-1).expand(rows, 3, 6)
+        return moved, torch.cat([top, bottom], dim=-2)
 
     def error_noise_covariance(self, state: Tensor, action: Tensor | None = None) -> Tensor:
         """Q over the error state [N | 1, d, d]: ``diag(σ_g² dt I, σ_b² dt I)``."""
         rows = state.shape[0]
         gyro = per_row(self.gyro_noise, rows) ** 2 * self.dt
-        theta = _scalar_cov(gyro, 3, state)
         if not self.with_bias:
-            return theta
-        bias = _scalar_cov(per_row(self.bias_noise, rows) ** 2 * self.dt, 3, state)
-        zeros = torch.zeros(
-            max(theta.shape[0], bias.shape[0]), 3, 3, dtype=state.dtype, device=state.device
-        )
-        theta, bias = theta.expand_as(zeros), bias.expand_as(zeros)
-        return torch.cat([torch.cat([theta, zeros], -1), torch.cat([zeros, bias], -1)], -2)
+            return _scalar_cov(gyro, 3, state)
+        bias = per_row(self.bias_noise, rows) ** 2 * self.dt
+        gyro, bias = torch.broadcast_tensors(gyro.to(state.dtype), bias.to(state.dtype))
+        cov = torch.diag_embed(torch.stack([gyro, gyro, gyro, bias, bias, bias], dim=-1))
+        return cov if cov.dim() == 3 else cov.unsqueeze(0)
 
     def error_reset(self, delta: Tensor) -> Tensor:
         """The covariance reset ``G`` [B, d, d] after injecting ``delta`` [B, d]: ``I - skew(δθ/2)``
         on the rotation block (the error is re-expressed about the corrected nominal quaternion)."""
-        eye = eye_like(self.error_dim, delta).expand(delta.shape[0], -1, -1)
-        skew = 0.5 * quat.skew(delta[:, :3])
-        return eye - torch.nn.functional.pad(skew, (0, self.error_dim - 3, 0, self.error_dim - 3))
+        pad = self.error_dim - 3
+        return eye_like(self.error_dim, delta) - torch.nn.functional.pad(
+            quat.skew(0.5 * delta[:, :3]), (0, pad, 0, pad)
+        )
 
     def retract_jacobian(self, state: Tensor) -> Tensor:
         """``d (x ⊞ δ) / d δ`` at δ = 0: [N, D, d] (``q * (0, δθ/2)`` for the quaternion block)."""
@@ -259,6 +292,16 @@ class QuaternionProcessModel(ProcessModel):
         g = self.retract_jacobian(state)
         q_err = self.error_noise_covariance(state, action)
         return symmetrize(g @ q_err @ g.mT) + self.jitter * eye_like(self.state_dim, state)
+
+
+def _field_norm_dip(reference: Tensor) -> tuple[Tensor, Tensor]:
+    """Norm |B| and dip angle of an earth-frame field ``reference`` [3] or [B, 3]: ``[]`` or ``[B]`` each.
+
+    Constant over a run, so a model with a reference computes them once, not at every step.
+    """
+    norm = reference.norm(dim=-1)
+    dip = torch.asin((-reference[..., 2] / norm.clamp_min(1e-9)).clamp(-1.0, 1.0))
+    return norm, dip
 
 
 class GravityModel(MeasurementModel):
@@ -301,9 +344,7 @@ class GravityModel(MeasurementModel):
     def error_linearize(self, state: Tensor, error_dim: int) -> tuple[Tensor, Tensor]:
         """``(h [N, 3], dh/dδ [N, 3, d])`` at ``state`` (δ = 0): ``dh/dδθ = skew(h)``."""
         h = self.forward(state)
-        jac = torch.zeros(state.shape[0], 3, error_dim, dtype=state.dtype, device=state.device)
-        jac[:, :, :3] = quat.skew(h)
-        return h, jac
+        return h, _rotation_block(quat.skew(h), error_dim)
 
     def observation_noise(
         self, state: Tensor, observation: Tensor, adaptive: bool = True
@@ -337,6 +378,7 @@ class MagneticFieldModel(MeasurementModel):
         super().__init__(state_dim, 3)
         self.heading_only = bool(heading_only)
         self.reference = reference
+        self._field = None if reference is None else _field_norm_dip(reference)
         _log_param(self, "noise", noise, learnable)
         _log_param(self, "adapt", adapt, learnable)
 
@@ -358,9 +400,11 @@ class MagneticFieldModel(MeasurementModel):
         clone._buffers = self._buffers
         clone._modules = self._modules
         clone.reference = reference
+        clone._field = _field_norm_dip(reference)
         return clone
 
-    def _reference_rows(self, state: Tensor) -> Tensor:
+    def reference_rows(self, state: Tensor) -> Tensor:
+        """The earth-frame reference field per row of ``state`` [N, D]: [N, 3] (a ValueError without one)."""
         if self.reference is None:
             raise ValueError(
                 "MagneticFieldModel: no reference field; pass reference= or use ErrorStateFilter"
@@ -379,12 +423,12 @@ class MagneticFieldModel(MeasurementModel):
 
         Raises ValueError when no ``reference`` is set.
         """
-        return self._h(state, self._reference_rows(state))
+        return self._h(state, self.reference_rows(state))
 
     def linearize(self, state: Tensor) -> tuple[Tensor, Tensor]:
         """``(h(state) [N, 3], dh/dx [N, 3, D])`` over the full state, by autodiff."""
         # The per-row reference goes in as a row input so that autodiff's row copies keep it aligned.
-        return autodiff_linearize(self._h, state, self._reference_rows(state))
+        return autodiff_linearize(self._h, state, self.reference_rows(state))
 
     def noise_covariance(self, state: Tensor) -> Tensor:
         """Constant R = σ_m² I, [1, 3, 3] (or [N, 3, 3] per sequence); adaptive R: ``observation_noise``."""
@@ -410,10 +454,11 @@ class MagneticFieldModel(MeasurementModel):
     def error_linearize(self, state: Tensor, error_dim: int) -> tuple[Tensor, Tensor]:
         """``(h [N, 3], dh/dδ [N, 3, d])`` at δ = 0, projected on the heading with ``heading_only``."""
         h = self.forward(state)
-        jac = torch.zeros(state.shape[0], 3, error_dim, dtype=state.dtype, device=state.device)
-        jac[:, :, :3] = quat.skew(h)
-        proj = self.error_projection(state, error_dim)
-        return h, (jac if proj is None else jac @ proj)
+        jac = quat.skew(h)
+        if self.heading_only:
+            k = self.vertical(state)
+            jac = jac @ (k.unsqueeze(-1) * k.unsqueeze(-2))  # the heading block of the projection
+        return h, _rotation_block(jac, error_dim)
 
     def observation_noise(
         self, state: Tensor, observation: Tensor, adaptive: bool = True
@@ -422,12 +467,12 @@ class MagneticFieldModel(MeasurementModel):
         rows = state.shape[0]
         var = per_row(self.noise, rows) ** 2
         if adaptive:
-            ref = self._reference_rows(state)
-            ref_norm = ref.norm(dim=-1)
+            if self._field is None:
+                self.reference_rows(state)  # raises: no reference field
+            ref_norm, ref_dip = (per_row(v.to(state), rows) for v in self._field)
             norm = observation.norm(dim=-1).clamp_min(1e-9)
             up = self.vertical(state)
             dip = torch.asin((-(observation * up).sum(-1) / norm).clamp(-1.0, 1.0))
-            ref_dip = torch.asin((-ref[:, 2] / ref_norm.clamp_min(1e-9)).clamp(-1.0, 1.0))
             deviation = (norm - ref_norm) ** 2 + (ref_norm * (dip - ref_dip)) ** 2
             var = var * (1.0 + per_row(self.adapt, rows) * deviation)
         return _scalar_cov(var.expand(rows) if var.dim() == 0 else var, 3, state)

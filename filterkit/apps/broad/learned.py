@@ -335,7 +335,7 @@ class LearnedNoiseEKF(LearnedOrientationFilter):
         reference: Tensor,
         generator: torch.Generator | None,
     ) -> FilterResult:
-        """The base EKF's fused recursion with ``noise_scales`` from the features ([B, T] inputs)."""
+        """The base EKF (one Filter with the error-state Kalman rules) with ``noise_scales`` [B, T] from the features."""
         scales = self.noise_net(self.features(observations, actions, reference))
         options = {
             "masks": masks,

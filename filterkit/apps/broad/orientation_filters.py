@@ -10,8 +10,10 @@ the error reset after each update. That bookkeeping is the library's (:mod:`filt
 :class:`~filterkit.KalmanUpdate` gives the multiplicative EKF (MEKF),
 :class:`~filterkit.UnscentedUpdate` the error-state UKF (sigma points on the error, mapped through
 ``x ⊞ δ``, in the spirit of USQUE) -- and adds what the IMU application needs: the start from the
-first seconds of data, the magnetometer's reference field, the observation-dependent R and a fused
-implementation of the same MEKF recursion for speed (``fast=True``, tested equal to the Filter's).
+first seconds of data, the magnetometer's reference field and the observation-dependent R. The
+Filter is the only per-step loop: no fused copy of the recursion (measured against the hand-fused
+loop it replaced, CPU time on one thread: 1.41x for the benchmark's evaluation batch of 22 trials,
+1.32x for a training step of 64 windows with its backward pass, about 1.6x for a single sequence).
 The call is the filter's: ``(observations, *, initial, actions, masks, noises) -> FilterResult``,
 with ``means`` the full state [B, T, D] (unit quaternions) and ``covariances`` the *error-state*
 covariance [B, T, d, d].
@@ -20,20 +22,18 @@ covariance [B, T, d, d].
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Mapping
 
 import torch
 from torch import Tensor, nn
 
 from ... import quaternion as quat
-from ...beliefs import Gaussian, symmetrize
+from ...beliefs import Gaussian
 from ...filter import Filter
 from ...manifold import ErrorStatePrediction, ErrorStateUpdate, ManifoldGaussian
 from ...models.base import MeasurementModel
-from ...prediction import LinearizedPrediction, PredictionRule, UnscentedPrediction
+from ...prediction import PredictionRule, UnscentedPrediction
 from ...result import FilterResult
-from ...rowwise import per_row
 from ...sigma_points import MerweScaledSigmaPoints
 from ...updates.base import UpdateRule
 from ...updates.kalman import KalmanUpdate
@@ -73,9 +73,6 @@ class ErrorStateFilter(nn.Module):
         reset: apply the covariance reset ``P <- G P G^T``, ``G = I - skew(δθ/2)``, after injection.
         init_seconds: seconds of data for the initial orientation and the reference field.
         initial_std: ``(tilt, heading, bias)`` standard deviations of the initial error (rad, rad/s).
-        fast: with :class:`~filterkit.KalmanUpdate`, the library's process and sensor models and
-            no diagnostics, run a fused implementation of the same recursion (several times
-            fewer tensor operations per step; equal to the generic path to round-off, see the tests).
         num_threads: torch CPU threads while filtering (restored afterwards). Tiny batched LAPACK
             calls (Cholesky of [B, 6, 6]) can be 100x slower with several threads on a busy CPU.
     """
@@ -91,11 +88,9 @@ class ErrorStateFilter(nn.Module):
         reset: bool = True,
         init_seconds: float = 1.0,
         initial_std: tuple[float, float, float] = (math.radians(2.0), math.radians(5.0), 0.01),
-        fast: bool = True,
         num_threads: int | None = 1,
     ) -> None:
         super().__init__()
-        self.fast = bool(fast)
         self.num_threads = num_threads
         self.process = process
         self.sensors = nn.ModuleDict(dict(sensors))
@@ -190,8 +185,8 @@ class ErrorStateFilter(nn.Module):
                 that leaves the classical filter unchanged where it is 1.
             mag_reference: the earth-frame field [B, 3]; default: the sensor's or estimated.
             diagnostics: keep per-step innovations, their covariances and gains.
-            keep_covariances: False keeps only the last step's covariance ([B, 1, d, d]; saves
-                memory in large tuning batches).
+            keep_covariances: False keeps no covariances (``covariances`` None; saves memory in
+                large tuning batches).
 
         Returns:
             :class:`~filterkit.FilterResult` with ``means`` [B, T, D] (unit quaternion first),
@@ -241,30 +236,12 @@ class ErrorStateFilter(nn.Module):
 
         nominal = initial.mean.expand(batch, self.state_dim)
         cov = initial.covariance.expand(batch, self.error_dim, self.error_dim)
-        threads = torch.get_num_threads()
-        if self.num_threads is not None and first.device.type == "cpu":
-            torch.set_num_threads(self.num_threads)
-        self._keep_covariances = bool(keep_covariances)
-        try:
-            if self.fast and not diagnostics and self._fast_applies(sensors):
-                return self._fast_kalman(
-                    observations, actions, masks, noises, scales, nominal, cov, sensors
-                )
-            return self._generic(
-                observations, actions, masks, noises, scales, nominal, cov, sensors, diagnostics
-            )
-        finally:
-            torch.set_num_threads(threads)
-
-    def _generic(
-        self, observations, actions, masks, noises, scales, nominal, cov, sensors, diagnostics
-    ) -> FilterResult:
-        """The library's :class:`~filterkit.Filter` with the error-state rules around this
-        filter's prediction and update (the sensors carry this call's magnetometer reference)."""
         flt = Filter(
             self.process,
             sensors,
-            update=ErrorStateUpdate(self.update, reset=self.reset, adaptive=self.adaptive),
+            update=ErrorStateUpdate(
+                self.update, reset=self.reset, adaptive=self.adaptive, diagnostics=diagnostics
+            ),
             prediction=ErrorStatePrediction(self.prediction),
         )
         # A [B, T] scale reaches the error-state update as a per-step [B] factor on R; with a
@@ -272,171 +249,20 @@ class ErrorStateFilter(nn.Module):
         per_step = dict(noises)
         for name, scale in scales.items():
             per_step[name] = noises[name] * scale[..., None, None] if name in noises else scale
-        result = flt(
-            observations,
-            initial=ManifoldGaussian(nominal, cov, self.process),
-            actions=actions,
-            masks=masks,
-            noises=per_step,
-        )
-        if not self._keep_covariances:
-            result.covariances = result.covariances[:, -1:]
-        if not diagnostics:
-            result.diagnostics = {}
-        return result
-
-    def _fast_applies(self, sensors: Mapping[str, MeasurementModel]) -> bool:
-        return (
-            type(self.update) is KalmanUpdate
-            and type(self.prediction) is LinearizedPrediction
-            and type(self.process) is QuaternionProcessModel
-            and all(type(m) in (GravityModel, MagneticFieldModel) for m in sensors.values())
-        )
-
-    def _fast_kalman(
-        self, observations, actions, masks, noises, scales, nominal, cov, sensors
-    ) -> FilterResult:
-        """Fused multiplicative EKF: the generic recursion with the models' Jacobians written out.
-
-        Per step: ``q <- q * exp((gyr - b) dt)``, ``P <- F P F^T + Q``; per modality (in order):
-        ``H = [skew(h) (Π), 0]``, Joseph update of P, injection ``q <- q * exp(δθ)``, ``b <- b + δb``
-        and the reset ``P <- G P G^T``. Same operations as the generic path, fewer tensor calls.
-        """
-        from ...linalg import spd_inverse_logdet
-        from ...updates.base import log_density_from_inverse
-
-        process = self.process
-        batch, steps = actions.shape[:2]
-        d, dt, bias_on = self.error_dim, process.dt, process.with_bias
-        like = nominal
-        eye_d = eye_like(d, like)
-        eye3 = eye_like(3, like)
-        q = quat.normalize(nominal[:, :4])
-        b = nominal[:, 4:7] if bias_on else None
-        p = cov.clone()
-        q_noise = process.error_noise_covariance(nominal).expand(batch, d, d)
-        if bias_on:
-            f_low = torch.cat(
-                [torch.zeros(3, 3, dtype=like.dtype, device=like.device), eye3], -1
-            ).expand(batch, 3, 6)
-            f_bias = (-dt * eye3).expand(batch, 3, 3)
-        ez = torch.zeros(batch, 3, dtype=like.dtype, device=like.device)
-        ez[:, 2] = 1.0
-        plan = []
-        for name, sensor in sensors.items():
-            if name not in observations:
-                continue
-            entry = {
-                "name": name,
-                "z": observations[name],
-                "mask": masks[name],
-                "noise": noises.get(name),
-                "scale": scales.get(name),
-            }
-            entry["var"] = (per_row(sensor.noise, batch) ** 2).expand(batch)
-            entry["adapt"] = (per_row(sensor.adapt, batch)).expand(batch) if self.adaptive else None
-            if isinstance(sensor, GravityModel):
-                entry["kind"], entry["g"] = "acc", sensor.gravity
-            else:
-                ref = sensor._reference_rows(like)
-                entry["kind"], entry["ref"] = "mag", ref
-                entry["ref_norm"] = ref.norm(dim=-1)
-                entry["ref_dip"] = torch.asin(
-                    (-ref[:, 2] / entry["ref_norm"].clamp_min(1e-9)).clamp(-1.0, 1.0)
-                )
-                entry["heading_only"] = sensor.heading_only
-            plan.append(entry)
-        means, covs = [], []
-        log_lik = torch.zeros(batch, dtype=like.dtype, device=like.device)
-        start = time.perf_counter()
-        for t in range(steps):
-            rate = actions[:, t] if b is None else actions[:, t] - b
-            dq = quat.exp(rate * dt)
-            q = quat.normalize(quat.multiply(q, dq))
-            rot_t = quat.to_rotation_matrix(dq).mT
-            if bias_on:
-                f = torch.cat([torch.cat([rot_t, f_bias], -1), f_low], -2)
-            else:
-                f = rot_t
-            p = f @ p @ f.mT + q_noise
-            for entry in plan:
-                z = entry["z"][:, t]
-                mask = entry["mask"][:, t]
-                z = torch.where(mask.unsqueeze(-1), z, torch.zeros_like(z))
-                up = quat.rotate_inverse(q, ez)
-                if entry["kind"] == "acc":
-                    h = entry["g"] * up
-                    jac = quat.skew(h)
-                    if entry["adapt"] is not None:
-                        excess = z.norm(dim=-1) - entry["g"]
-                        var = entry["var"] * (1.0 + entry["adapt"] * excess * excess)
-                    else:
-                        var = entry["var"]
-                else:
-                    h = quat.rotate_inverse(q, entry["ref"])
-                    jac = quat.skew(h)
-                    if entry["heading_only"]:
-                        jac = jac @ (up.unsqueeze(-1) * up.unsqueeze(-2))
-                    if entry["adapt"] is not None:
-                        norm = z.norm(dim=-1).clamp_min(1e-9)
-                        dip = torch.asin((-(z * up).sum(-1) / norm).clamp(-1.0, 1.0))
-                        dev = (norm - entry["ref_norm"]) ** 2 + (
-                            entry["ref_norm"] * (dip - entry["ref_dip"])
-                        ) ** 2
-                        var = entry["var"] * (1.0 + entry["adapt"] * dev)
-                    else:
-                        var = entry["var"]
-                noise = (
-                    entry["noise"][:, t]
-                    if entry["noise"] is not None
-                    else var[:, None, None] * eye3
-                )
-                if entry["scale"] is not None:
-                    noise = noise * entry["scale"][:, t, None, None]
-                residual = z - h
-                p_ht = p[:, :, :3] @ jac.mT  # [B, d, 3]
-                s_mat = symmetrize(jac @ p_ht[:, :3, :] + noise)
-                s_inv, log_det = spd_inverse_logdet(s_mat)
-                gain = p_ht @ s_inv
-                delta = (gain @ residual.unsqueeze(-1)).squeeze(-1)
-                i_kh = (
-                    eye_d
-                    - torch.cat(
-                        [
-                            gain @ jac,
-                            torch.zeros(batch, d, d - 3, dtype=like.dtype, device=like.device),
-                        ],
-                        -1,
-                    )
-                    if d > 3
-                    else eye_d - gain @ jac
-                )
-                p_new = i_kh @ p @ i_kh.mT + gain @ noise @ gain.mT
-                if self.reset:
-                    g = eye_d - torch.nn.functional.pad(
-                        0.5 * quat.skew(delta[:, :3]), (0, d - 3, 0, d - 3)
-                    )
-                    p_new = g @ p_new @ g.mT
-                p_new = symmetrize(p_new)
-                q_new = quat.normalize(quat.multiply(q, quat.exp(delta[:, :3])))
-                keep = mask.unsqueeze(-1)
-                q = torch.where(keep, q_new, q)
-                if bias_on:
-                    b = torch.where(keep, b + delta[:, 3:6], b)
-                p = torch.where(keep.unsqueeze(-1), p_new, p)
-                ll = log_density_from_inverse(residual, s_inv, log_det)
-                log_lik = log_lik + torch.where(mask, ll, torch.zeros_like(ll))
-            means.append(q if b is None else torch.cat([q, b], -1))
-            if self._keep_covariances or t == steps - 1:
-                covs.append(p)
-        elapsed = time.perf_counter() - start
-        return FilterResult(
-            means=torch.stack(means, dim=1),
-            covariances=torch.stack(covs, dim=1),
-            step_time_s=elapsed / max(steps, 1),
-            log_likelihood=log_lik,
-            masks=masks,
-        )
+        threads = torch.get_num_threads()
+        if self.num_threads is not None and first.device.type == "cpu":
+            torch.set_num_threads(self.num_threads)
+        try:
+            return flt(
+                observations,
+                initial=ManifoldGaussian(nominal, cov, self.process),
+                actions=actions,
+                masks=masks,
+                noises=per_step,
+                covariances=keep_covariances,
+            )
+        finally:
+            torch.set_num_threads(threads)
 
 
 def _models(

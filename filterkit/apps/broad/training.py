@@ -2,7 +2,7 @@
 
 :func:`train_learned_filter` builds a filter by name (:data:`LEARNED`), starts it at the tuned
 classical noise parameters and trains it on random windows of the training trials (truncated
-back-propagation through time, AdamW, a wall-clock budget); :func:`build_learned` rebuilds one
+back-propagation through time, AdamW, a budget of optimiser steps with a wall-clock cap); :func:`build_learned` rebuilds one
 from its ``config()`` (what a checkpoint's ``config.json`` stores under ``"model"``).
 """
 
@@ -20,6 +20,7 @@ from .loader import BroadSequences
 
 __all__ = [
     "LEARNED",
+    "TRAIN_STEPS",
     "build_learned",
     "train_learned_filter",
     "DEFAULT_TRAINING",
@@ -29,40 +30,48 @@ __all__ = [
 
 def _registry() -> dict[str, type[LearnedOrientationFilter]]:
     # Imported here: the ensemble module imports learned, which must not import it back.
-    from .ensemble import AttentionGainFilter, LearnedNoiseEnKF
+    from .ensemble import AxisWeightingFilter, LearnedNoiseEnKF
 
-    return {"dekf": LearnedNoiseEKF, "denkf": LearnedNoiseEnKF, "attention": AttentionGainFilter}
+    return {"dekf": LearnedNoiseEKF, "denkf": LearnedNoiseEnKF, "weighting": AxisWeightingFilter}
 
 
-LEARNED = ("dekf", "denkf", "attention")
-"""Names of the learned filters: dEKF with learned R, dEnKF with learned R, attention gain."""
+LEARNED = ("dekf", "denkf", "weighting")
+"""Names of the learned filters: dEKF with learned R, dEnKF with learned R, learned per-axis weighting."""
+
+TRAIN_STEPS = {"dekf": 31, "denkf": 64, "weighting": 53}
+"""Optimiser steps of each learned filter in the benchmark: what the earlier budget of 120 s of
+wall clock gave on the default split (seed 0; ``benchmarks/results/broad.json`` before the
+ensemble filters ran through the Filter). Fixed in steps, a result no longer depends on the
+machine's load; wall clock (``max_seconds``) is only a cap."""
 
 DEFAULT_TRAINING = TrainConfig(
     lr=1e-2,
-    max_steps=100_000,
-    max_seconds=120.0,
+    max_steps=TRAIN_STEPS["dekf"],
+    max_seconds=1800.0,
     batch_size=64,
     window=500,
     grad_clip=1.0,
     progress=False,
 )
-"""The dEKF's training options: 64 windows of 10 s (at 50 Hz) per step for 120 s. Measured on the
-default split (50 Hz, 150 s, lr 1e-2): 10 s windows gave a test total RMSE of 2.24 / 2.58 deg
-(undisturbed / disturbed), 20 s windows 2.21 / 3.00 (fewer steps in the budget), 5 s windows with
-lr 3e-2 5.13 / 5.34 (short windows from the truth reward ignoring the sensors; the benchmark's
-``start_error=3`` starts them off the truth instead: 1.50 / 2.27 with 10 s windows)."""
+"""The dEKF's training options: 64 windows of 10 s (at 50 Hz) per step, 31 steps (a 30 min cap).
+Measured on the default split (50 Hz, 150 s of training, lr 1e-2): 10 s windows gave a test
+total RMSE of 2.24 / 2.58 deg (undisturbed / disturbed), 20 s windows 2.21 / 3.00 (fewer steps in
+the budget), 5 s windows with lr 3e-2 5.13 / 5.34 (short windows from the truth reward ignoring
+the sensors; the benchmark's ``start_error=3`` starts them off the truth instead: 1.50 / 2.27
+with 10 s windows)."""
 
 ENSEMBLE_TRAINING = TrainConfig(
     lr=1e-2,
-    max_steps=100_000,
-    max_seconds=120.0,
+    max_steps=TRAIN_STEPS["denkf"],
+    max_seconds=1800.0,
     batch_size=16,
     window=250,
     grad_clip=1.0,
     progress=False,
 )
 """The ensemble filters' options: a step costs ~10x the dEKF's (E members per window, more
-operations per time step), so fewer and shorter windows (16 of 5 s) per step."""
+operations per time step), so fewer and shorter windows (16 of 5 s) per step; the benchmark
+sets each filter's steps from :data:`TRAIN_STEPS`."""
 
 
 def build_learned(config: dict) -> LearnedOrientationFilter:
