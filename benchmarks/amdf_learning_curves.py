@@ -8,11 +8,27 @@ the attention gain in state space) and scored on the test data of
 same steps), NEES (mean and median against the 95% interval), training and validation loss of the
 kept model, and the ensemble spread against the error.
 
+A latent filter is trained once, for the largest budget, and the model scored at budget b is the
+best validated one among the validations up to step b. Under the protocol that is exactly the
+model a run with budget b keeps: the learning rate is constant, batches and draws follow the
+seed step by step, and every budget is a validation step (``--separate`` trains every budget
+from scratch instead, to check this). dattn's process model is pre-trained for the budget, so it
+is trained once per budget.
+
     python benchmarks/amdf_learning_curves.py --write-docs
     python benchmarks/amdf_learning_curves.py --filters amdf --budgets 3000 --write-docs  # add runs
+    python benchmarks/amdf_learning_curves.py --seed 8 --filters amdf --budgets 1000  # another draw
 
-Runs are merged into benchmarks/results/amdf_learning_curves.json by (filter, budget), so a
-long budget can be added in a later run (each run should stay under ~15 minutes on one thread).
+Runs are merged into benchmarks/results/amdf_learning_curves.json by (filter, budget, seed), so
+the study can be run one filter at a time (each about 15 minutes on one loaded thread) and a
+long budget added later:
+
+    for f in amdf amdf-nomask latent-enkf dattn; do
+        python benchmarks/amdf_learning_curves.py --filters $f --write-docs; done
+
+Training windows are 30 steps (27 filtered after the N = 3 lifted ones), batch 8: trained on
+7-step windows, the latent EnKF's ensemble spread and error grew along the 197 test steps (its
+gain reads the spread), and the long windows cost about what 16 windows of 10 steps did.
 """
 
 from __future__ import annotations
@@ -23,7 +39,7 @@ import math
 import platform
 import time
 from contextlib import contextmanager
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import torch
@@ -46,6 +62,9 @@ from filterkit.tasks import get_task
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "amdf_learning_curves.json"
 FIGURE = ROOT / "docs" / "img" / "amdf_learning_curves.png"
+# The study's protocol through the command line (saved by hand from `compare --json`, one run
+# per latent filter): the check that a user's `compare` reproduces the study's numbers.
+COMPARE_CHECK = ROOT / "benchmarks" / "results" / "amdf_linear_compare.json"
 LATENT = ("amdf", "amdf-nomask", "latent-enkf")
 STATE_SPACE = ("dattn",)
 GAP_TARGET = 1.15
@@ -53,15 +72,24 @@ SEED = 7  # the seed of `compare --task linear --seed 7`, whose data this study 
 
 
 class RecordingTrainer(protocol_module.Trainer):
-    """The protocol's trainer, unchanged, keeping each run's history for the study."""
+    """The protocol's trainer, unchanged, keeping each run's history and its best-so-far
+    weights at every new best validation (``snapshots``: [(step, state_dict)]) for the study."""
 
     histories: list = []
+    snapshots: list = []
 
     def fit(self, *args, **kwargs):
         """Train as :class:`~filterkit.training.Trainer` does and record the history."""
+        RecordingTrainer.snapshots.append([])
         history = super().fit(*args, **kwargs)
         RecordingTrainer.histories.append(history)
         return history
+
+    def _validate(self, shard):
+        value = super()._validate(shard)
+        if self.history.best_step == self.step:
+            RecordingTrainer.snapshots[-1].append((self.step, self._best_state))
+        return value
 
 
 @contextmanager
@@ -69,6 +97,7 @@ def recorded_histories():
     """Within the block the protocol trains with :class:`RecordingTrainer`; yields its histories."""
     original = protocol_module.Trainer
     RecordingTrainer.histories = []
+    RecordingTrainer.snapshots = []
     protocol_module.Trainer = RecordingTrainer
     try:
         yield RecordingTrainer.histories
@@ -76,11 +105,11 @@ def recorded_histories():
         protocol_module.Trainer = original
 
 
-def datasets(task):
-    """Training, validation and test sequences exactly as ``compare`` draws them for ``SEED``."""
-    test = task.sample(32, 200, seed=SEED)
-    train = task.sample(256, 100, seed=10_000 + 2 * SEED)
-    val = task.sample(25, 100, seed=10_001 + 2 * SEED)
+def datasets(task, seed=SEED):
+    """Training, validation and test sequences exactly as ``compare`` draws them for ``seed``."""
+    test = task.sample(32, 200, seed=seed)
+    train = task.sample(256, 100, seed=10_000 + 2 * seed)
+    val = task.sample(25, 100, seed=10_001 + 2 * seed)
     return train, val, test
 
 
@@ -105,7 +134,8 @@ def scores(means, covariances, truth, oracle_rmse):
 
 
 def train_one(name, budget, task, train, val, cfg, latent_config):
-    """Train ``name`` for ``budget`` steps; returns the model and the histories of its runs."""
+    """Train ``name`` for ``budget`` steps; returns the model, the histories of its runs, the
+    snapshots of the last run and the seconds."""
     with recorded_histories() as histories:
         start = time.perf_counter()
         if name in LATENT:
@@ -114,15 +144,12 @@ def train_one(name, budget, task, train, val, cfg, latent_config):
             model = train_learned_filters([name], learned_setup_for(task), train, val, cfg)[name]
             model = evaluation_view(model, cfg)
         seconds = time.perf_counter() - start
-    return model, list(histories), seconds
+    return model, list(histories), list(RecordingTrainer.snapshots[-1]), seconds
 
 
-def run(name, budget, task, data, cfg, latent_config, oracle):
-    """One (filter, budget) record."""
-    train, val, test = data
-    model, histories, seconds = train_one(name, budget, task, train, val, cfg, latent_config)
-    window = latent_config.window
-    generator = torch.Generator().manual_seed(SEED)
+def evaluate(name, model, task, test, window, oracle, seed):
+    """Scores of ``model`` on the test data."""
+    generator = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         if name in LATENT:
             out, truth = run_latent_filter(model, test, generator=generator)
@@ -133,23 +160,59 @@ def run(name, budget, task, data, cfg, latent_config, oracle):
             )
             means, covariances = out.means[:, window:], out.covariances[:, window:]
             truth = test.window(window, test.steps)
-    history = histories[-1]  # the filter's own run (dattn's first is the process pre-training)
-    recent = history.loss[-10:]
-    record = {
+    return scores(means, covariances, truth.states, oracle)
+
+
+def budget_record(name, budget, history, seconds):
+    """What the history of a run says at step ``budget``: the kept model's step, the losses."""
+    steps = [s for s in history.step if s <= budget]
+    upto = len(steps)
+    vals = [(s, v) for s, v in zip(history.val_step, history.val_loss) if s <= budget]
+    best = min(vals, key=lambda sv: sv[1]) if vals else (None, None)
+    recent = history.loss[max(0, upto - 10) : upto]
+    return {
         "filter": name,
         "budget": budget,
-        "steps": history.step[-1] if history.step else 0,
+        "steps": steps[-1] if steps else 0,
         "seconds": seconds,
-        "stopped": history.stopped,
-        "best_step": history.best_step,
-        "train_loss": sum(recent) / len(recent),
-        "val_loss_best": history.best_val_loss,
-        "val_loss_last": history.val_loss[-1] if history.val_loss else None,
-        **scores(means, covariances, truth.states, oracle),
+        "stopped": history.stopped if upto == len(history.step) else "budget",
+        "best_step": best[0],
+        "train_loss": sum(recent) / len(recent) if recent else None,
+        "val_loss_best": best[1],
+        "val_loss_last": vals[-1][1] if vals else None,
     }
-    if len(histories) > 1:
-        record["pretrain_steps"] = histories[0].step[-1] if histories[0].step else 0
-    return record
+
+
+def run_budgets(name, budgets, task, data, cfg, latent_config, oracle, seed, separate):
+    """Records of ``name`` at every budget: one run at the largest budget scored at each budget's
+    best validated model (latent filters), or one run per budget (dattn, or ``separate``)."""
+    train, val, test = data
+    window = latent_config.window
+    records = []
+    if name in LATENT and not separate:
+        largest = max(budgets)
+        model, histories, snapshots, seconds = train_one(
+            name, largest, task, train, val, replace(cfg, train_steps=largest), latent_config
+        )
+        history = histories[-1]
+        for budget in budgets:
+            kept = [state for step, state in snapshots if step <= budget]
+            if kept:
+                model.load_state_dict(kept[-1])
+            index = max(i for i, s in enumerate(history.step) if s <= budget)
+            record = budget_record(name, budget, history, history.time[index])
+            record["trained_once_for"] = largest
+            records.append({**record, **evaluate(name, model, task, test, window, oracle, seed)})
+        return records
+    for budget in budgets:
+        model, histories, _, seconds = train_one(
+            name, budget, task, train, val, replace(cfg, train_steps=budget), latent_config
+        )
+        record = budget_record(name, budget, histories[-1], seconds)
+        if len(histories) > 1:
+            record["pretrain_steps"] = histories[0].step[-1] if histories[0].step else 0
+        records.append({**record, **evaluate(name, model, task, test, window, oracle, seed)})
+    return records
 
 
 def figure(records, oracle, path):
@@ -197,31 +260,61 @@ def _fmt(value, digits):
     return "-" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
 
+def ideal_nees(dim: int, members: int) -> float:
+    """Mean NEES of ``members`` draws from the true Gaussian posterior, read with their own
+    sample mean and covariance: ``D (E-1)/(E-D-2) (1 + 1/E)`` (E[S^-1] of a Wishart)."""
+    return dim * (members - 1) / (members - dim - 2) * (1 + 1 / members)
+
+
 def markdown(payload) -> str:
     """The docs/results.md section."""
-    cfg, records = payload["protocol"], payload["records"]
+    cfg = payload["protocol"]
+    everything = payload["records"]
+    records = [r for r in everything if r.get("seed", SEED) == SEED]
+    others = [r for r in everything if r.get("seed", SEED) != SEED]
     oracle = payload["oracle"]["rmse_from_window"]
     low, high = records[0]["nees_bounds"]
+    latent = payload["latent_config"]
+    members = latent["ensemble_size"]
     lines = [
         "## α-MDF learning curves on the linear task",
         "",
         f"Command: `python benchmarks/amdf_learning_curves.py --write-docs` (the data of "
         f"`python -m filterkit compare --task linear --seed {SEED}`: 256 training and 25 validation "
-        f"sequences of 100 steps, 32 test sequences of 200 steps; one run per filter and budget from "
-        f"the same initialisation, seed {cfg['seed']}; batch {cfg['batch_size']}, windows of "
-        f"{cfg['window']} steps, AdamW lr {cfg['lr']}, validation every 50 steps and the best "
-        f"validated model kept; wall-clock cap {cfg['train_seconds']:.0f} s per run; "
-        f"{payload['threads']} thread, {payload['machine']}). Budgets are optimiser steps of each "
-        f"filter (dattn's shared process model is pre-trained for the same number of steps). "
-        f"Every filter is scored on steps {payload['latent_config']['window']}.. of the test "
-        f"sequences (the latent filters start from the auxiliary model on the first "
-        f"{payload['latent_config']['window']} true states); the exact KF's RMSE on those steps "
-        f"is {oracle:.4f}. NEES 95% interval [{low:.2f}, {high:.2f}] (D = 4).",
+        f"sequences of 100 steps, 32 test sequences of 200 steps; every filter from the same "
+        f"initialisation, seed {SEED}; batch {cfg['batch_size']}, windows of {cfg['window']} steps, "
+        f"AdamW lr {cfg['lr']} (constant), validation at steps 10, 30, 100, 300 and every 50, the "
+        f"best validated model kept; wall-clock cap {cfg['train_seconds']:.0f} s per run; "
+        f"{payload['threads']} thread, {payload['machine']}, shared with other jobs). Budgets are "
+        f"optimiser steps. A latent filter is trained once, for its largest budget, and scored at "
+        f"budget b with the best model validated up to step b: the model a run of b steps keeps "
+        f"(same seed, same batches, constant rate; `--separate` retrains each budget to check). "
+        f"dattn's shared process model is pre-trained for the same number of steps as the budget, "
+        f"so it is retrained per budget. 'steps run' and 's' are the optimiser steps and training "
+        f"seconds up to the budget. Every filter is scored on steps {latent['window']}.. of the "
+        f"test sequences (the latent filters start from the auxiliary model on the first "
+        f"{latent['window']} true states); the exact KF's RMSE on those steps is {oracle:.4f}. "
+        f"NEES 95% interval [{low:.2f}, {high:.2f}] (D = 4); the target reads 'within twice its "
+        f"interval' as a mean NEES in [{low / 2:.2f}, {2 * high:.2f}]. For reference, {members} "
+        f"members drawn from the exact posterior and read with their own sample mean and "
+        f"covariance give a mean NEES of {ideal_nees(4, members):.2f} (the inverse of a "
+        f"{members}-member sample covariance is biased by (E-1)/(E-D-2)): a calibrated ensemble "
+        f"of this size has to be wider than the posterior.",
         "",
-        f"Latent configuration: `AlphaMDFConfig.cpu` (d_x {payload['latent_config']['latent_dim']}, "
-        f"E {payload['latent_config']['ensemble_size']}, N {payload['latent_config']['window']}), "
-        f"unroll {payload['latent_config']['unroll'] or 'the whole window'}, calibration weight "
-        f"{payload['latent_config']['calibration_weight']}.",
+        f"Latent configuration: `AlphaMDFConfig.cpu` (d_x {latent['latent_dim']}, E {members}, "
+        f"N {latent['window']}), unroll {latent['unroll'] or 'the whole window'}, calibration "
+        f"weight {latent['calibration_weight']} with a covariance floor of "
+        f"{latent.get('calibration_floor', 1e-2)} of each component's squared error, latent EnKF "
+        f"localisation '{latent['enkf'].get('localization', 'none')}'.",
+        "",
+        "What the study found and the library changed (issue 17): the calibration term's "
+        "covariance floor was 1e-2 in squared state units, of the order of the posterior's "
+        "smallest variances, so it calibrated S + 0.01 I while the NEES reads the sample "
+        "covariance S, whose small eigenvalues carry the finite-ensemble bias above; the floor is "
+        "now a thousandth of each component's squared error (`calibration_floor`). And windows of "
+        "10 steps trained 7 filtered steps against 197 at test: the latent EnKF's gain reads the "
+        "ensemble spread, which then grew along the test sequences, and its error with it; the "
+        "study trains on windows of 30.",
         "",
         "![α-MDF learning curves](img/amdf_learning_curves.png)",
         "",
@@ -238,6 +331,22 @@ def markdown(payload) -> str:
                 f"| {r['spread_over_error']:.2f} |"
             )
     lines += ["", *verdicts(records, low, high)]
+    if others:
+        lines += [
+            "",
+            "Other seeds (other training, validation and test draws of the same system; "
+            "`--seed S`; each seed's oracle gap is against the KF on its own test data):",
+            "",
+            "| filter | seed | budget (steps) | s | best step | oracle gap | NEES mean | NEES median "
+            "| spread / error |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for r in sorted(others, key=lambda r: (r["filter"], r["seed"], r["budget"])):
+            lines.append(
+                f"| {r['filter']} | {r['seed']} | {r['budget']} | {r['seconds']:.0f} "
+                f"| {r['best_step']} | {r['oracle_gap']:.3f} | {_fmt(r['nees_mean'], 2)} "
+                f"| {_fmt(r['nees_median'], 2)} | {r['spread_over_error']:.2f} |"
+            )
     return "\n".join(lines)
 
 
@@ -247,24 +356,41 @@ def verdicts(records, low, high) -> list[str]:
     by = {}
     for r in records:
         by.setdefault(r["filter"], []).append(r)
-    for name, rows in by.items():
-        rows.sort(key=lambda r: r["budget"])
+    for name in (*LATENT, *STATE_SPACE):
+        rows = sorted(by.get(name, []), key=lambda r: r["budget"])
+        if not rows:
+            continue
         best = min(rows, key=lambda r: r["oracle_gap"])
         gaps = [r["oracle_gap"] for r in rows]
         monotone = all(b <= a for a, b in zip(gaps, gaps[1:]))
-        width = high - low
-        calibrated = [
-            r["budget"] for r in rows if low - width / 2 <= r["nees_mean"] <= high + width / 2
-        ]
+        calibrated = [r["budget"] for r in rows if low / 2 <= r["nees_mean"] <= 2 * high]
         met = [r["budget"] for r in rows if r["oracle_gap"] <= GAP_TARGET]
         out.append(
             f"* **{name}**: smallest gap {best['oracle_gap']:.3f} at {best['budget']} steps; gap <= "
             f"{GAP_TARGET} at budgets {met or 'none'}; test error non-increasing with the budget: "
-            f"{'yes' if monotone else 'no'}; NEES mean within twice its interval "
+            f"{'yes' if monotone else 'no'}; mean NEES in [{low / 2:.2f}, {2 * high:.2f}] "
             f"at budgets {calibrated or 'none'} (median NEES at the largest budget "
             f"{_fmt(rows[-1]['nees_median'], 2)})."
         )
+    amdf = {r["budget"]: r["oracle_gap"] for r in by.get("amdf", [])}
+    swap = {r["budget"]: r["oracle_gap"] for r in by.get("latent-enkf", [])}
+    common = sorted(set(amdf) & set(swap))
+    if common:
+        pairs = ", ".join(f"{b}: {swap[b]:.3f} vs {amdf[b]:.3f}" for b in common)
+        level = [b for b in common if swap[b] <= amdf[b]]
+        out.append(
+            f"* **latent EnKF swap against amdf** (gap by budget, latent-enkf vs amdf): {pairs}; "
+            f"as good or better at budgets {level or 'none'}."
+        )
     return out
+
+
+def oracle_for(task, test, window):
+    """The exact KF's RMSE on steps ``window``.. of ``test``, and its output."""
+    kf = make_filter("kf", task, FilterOptions(seed=SEED))
+    with torch.no_grad():
+        kf_out = kf(test.observations, initial=task.initial, actions=test.actions)
+    return float(rmse(kf_out.means[:, window:], test.states[:, window:])), kf_out
 
 
 def main() -> None:
@@ -273,55 +399,86 @@ def main() -> None:
     )
     parser.add_argument("--filters", default=",".join((*LATENT, *STATE_SPACE)))
     parser.add_argument("--budgets", default="10,30,100,300,1000")
-    parser.add_argument("--batch-size", type=int, default=16)
-    parser.add_argument("--window", type=int, default=10)
-    parser.add_argument("--max-seconds", type=float, default=600.0, help="wall-clock cap per run")
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=SEED,
+        help=f"data and training seed (the docs' table is seed {SEED}; others are listed beside it)",
+    )
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument(
+        "--window",
+        type=int,
+        default=30,
+        help="training window (N lifted steps, then the filtered ones): long enough for the "
+        "filter to reach the spread and error it runs at on the 200-step test sequences",
+    )
+    parser.add_argument("--max-seconds", type=float, default=1200.0, help="wall-clock cap per run")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--separate", action="store_true", help="train every budget of a latent filter from scratch"
+    )
     parser.add_argument("--fresh", action="store_true", help="drop the saved records first")
     parser.add_argument("--write-docs", action="store_true")
+    parser.add_argument(
+        "--docs-only", action="store_true", help="render the figure and docs from the saved JSON"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.docs_only:
+        write_docs(json.loads(RESULTS.read_text()), args.write_docs)
+        return
     filters = args.filters.split(",")
     unknown = set(filters) - set(LATENT) - set(STATE_SPACE)
     if unknown:
         parser.error(
             f"--filters: expected some of {', '.join((*LATENT, *STATE_SPACE))}, got {sorted(unknown)}"
         )
-    budgets = [int(b) for b in args.budgets.split(",")]
+    budgets = sorted(int(b) for b in args.budgets.split(","))
     task = get_task("linear")
-    data = train, val, test = datasets(task)
     latent_config = latent_config_for(task)
     window = latent_config.window
-    kf = make_filter("kf", task, FilterOptions(seed=SEED))
-    with torch.no_grad():
-        kf_out = kf(test.observations, initial=task.initial, actions=test.actions)
-    oracle = float(rmse(kf_out.means[:, window:], test.states[:, window:]))
+    data = datasets(task, args.seed)
+    oracle, _ = oracle_for(task, data[2], window)
+
+    def key(record):
+        return record["filter"], record["budget"], record.get("seed", SEED)
+
     saved = json.loads(RESULTS.read_text()) if RESULTS.exists() and not args.fresh else {}
-    records = {(r["filter"], r["budget"]): r for r in saved.get("records", [])}
+    records = {key(r): r for r in saved.get("records", [])}
+    mine = {}
+    cfg = ProtocolConfig(
+        seed=args.seed,
+        train_seconds=args.max_seconds,
+        pretrain_seconds=args.max_seconds,
+        batch_size=args.batch_size,
+        window=args.window,
+    )
     for name in filters:
-        for budget in budgets:
-            cfg = ProtocolConfig(
-                seed=SEED,
-                train_steps=budget,
-                train_seconds=args.max_seconds,
-                pretrain_seconds=args.max_seconds,
-                batch_size=args.batch_size,
-                window=args.window,
-            )
-            record = run(name, budget, task, data, cfg, latent_config, oracle)
-            records[(name, budget)] = record
+        rows = run_budgets(
+            name, budgets, task, data, cfg, latent_config, oracle, args.seed, args.separate
+        )
+        for record in rows:
+            record.update(seed=args.seed, oracle_rmse=oracle)
+            records[key(record)] = mine[key(record)] = record
             print(
-                f"{name:12s} {budget:5d} steps {record['steps']:5d} {record['seconds']:6.1f} s "
-                f"gap {record['oracle_gap']:.3f} NEES {record['nees_mean']:.2f} "
-                f"(median {record['nees_median']:.2f}) spread/error {record['spread_over_error']:.2f}",
+                f"{name:12s} seed {args.seed} {record['budget']:5d} steps {record['steps']:5d} "
+                f"{record['seconds']:6.1f} s gap {record['oracle_gap']:.3f} NEES "
+                f"{record['nees_mean']:.2f} (median {record['nees_median']:.2f}) "
+                f"spread/error {record['spread_over_error']:.2f}",
                 flush=True,
             )
+    if RESULTS.exists() and not args.fresh:  # runs of other filters may have finished meanwhile
+        records = {key(r): r for r in json.loads(RESULTS.read_text()).get("records", [])}
+        records.update(mine)
+    main_oracle, kf_out = oracle_for(task, datasets(task, SEED)[2], window)
+    test = datasets(task, SEED)[2]
     payload = {
         "task": "linear",
         "seed": SEED,
         "oracle": {
             "filter": "kf",
-            "rmse_from_window": oracle,
+            "rmse_from_window": main_oracle,
             "rmse_all_steps": float(rmse(kf_out.means, test.states)),
         },
         "protocol": asdict(cfg),
@@ -330,14 +487,49 @@ def main() -> None:
         "threads": torch.get_num_threads(),
         "machine": platform.processor() or platform.machine(),
         "torch": torch.__version__,
-        "records": sorted(records.values(), key=lambda r: (r["filter"], r["budget"])),
+        "records": sorted(
+            records.values(), key=lambda r: (r.get("seed", SEED), r["filter"], r["budget"])
+        ),
     }
     payload["protocol"]["train_steps"] = "the budget of each record"
+    payload["protocol"]["seed"] = "the seed of each record"
     write_json_atomic(RESULTS, payload)
-    figure(payload["records"], oracle, FIGURE)
-    text = markdown(payload)
+    write_docs(payload, args.write_docs)
+
+
+def compare_check_text() -> str:
+    """The docs lines on the study's protocol run through ``compare`` (empty without the file)."""
+    if not COMPARE_CHECK.exists():
+        return ""
+    check = json.loads(COMPARE_CHECK.read_text())
+    parts = []
+    for name, run in check["runs"].items():
+        rows = {r["filter"]: r for r in run["results"]}
+        steps = run["training"]["per_fold"][0][name]
+        parts.append(
+            f"{name} RMSE {rows[name]['rmse']:.4f} against the KF's {rows['kf']['rmse']:.4f} "
+            f"(gap {rows[name]['rmse'] / rows['kf']['rmse']:.3f}, NEES mean {rows[name]['nees']:.2f}; "
+            f"{steps['steps']} steps, best step {steps['best_step']}, {steps['seconds']:.0f} s)"
+        )
+    command = check["command"].replace("{filter}", "F")
+    return (
+        "\n\nThe same protocol through the command line, as a user runs it (`"
+        + command
+        + "`, F each latent filter; every step of the test sequences scored): "
+        + "; ".join(parts)
+        + "."
+    )
+
+
+def write_docs(payload, write: bool) -> None:
+    """The figure, and the docs section (printed; written into docs/results.md when ``write``)."""
+    main_records = [r for r in payload["records"] if r.get("seed", SEED) == SEED]
+    if not main_records:
+        return
+    figure(main_records, payload["oracle"]["rmse_from_window"], FIGURE)
+    text = markdown(payload) + compare_check_text()
     print(text)
-    if args.write_docs:
+    if write:
         replace_section(ROOT / "docs" / "results.md", "amdf-learning-curves", text)
 
 

@@ -134,9 +134,7 @@ def check_indices(name: str, values: Sequence[int], size: int) -> tuple[int, ...
     """``values`` as a tuple of distinct ints in ``[0, size)``, else ValueError naming ``name``."""
     indices = tuple(int(i) for i in values)
     if len(set(indices)) != len(indices) or any(not 0 <= i < size for i in indices):
-        raise ValueError(
-            f"{name}: expected distinct state indices in [0, {size}), got {list(indices)}"
-        )
+        raise ValueError(f"{name}: expected distinct indices in [0, {size}), got {list(indices)}")
     return indices
 
 

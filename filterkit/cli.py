@@ -117,6 +117,13 @@ def _add_training_options(parser: argparse.ArgumentParser) -> None:
         help="training windows per optimiser step (default %(default)s)",
     )
     parser.add_argument(
+        "--window",
+        type=_positive,
+        default=ProtocolConfig.window,
+        help="steps per training window (default %(default)s; the latent filters filter all but "
+        "their first N, so longer windows train them on the spread they reach on long sequences)",
+    )
+    parser.add_argument(
         "--train-sequences", type=_positive, default=256, help="simulated training sequences"
     )
     parser.add_argument(
@@ -157,6 +164,7 @@ def _protocol(args: argparse.Namespace) -> ProtocolConfig:
         pretrain_seconds=pretrain,
         pretrain_steps=args.pretrain_steps,
         batch_size=args.batch_size,
+        window=args.window,
         seed=args.seed,
         progress=args.progress,
     )

@@ -342,10 +342,11 @@ def learned_setup_for(task: Task, **overrides) -> LearnedSetup:
 
 
 def latent_config_for(task: Task) -> AlphaMDFConfig:
-    """α-MDF's CPU preset for a built-in task: its state, its (vector) sensors and actions."""
+    """α-MDF's CPU preset for a built-in task: its state, its (vector) sensors and actions, and
+    which state and observation columns are angles (read as (sin, cos) pairs)."""
     return AlphaMDFConfig.cpu(
         task.state_dim, {name: s.obs_dim for name, s in task.sensors.items()}, task.action_dim
-    )
+    ).with_options(state_angles=task.angles, observation_angles=task.observation_angles)
 
 
 def compare(

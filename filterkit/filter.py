@@ -96,7 +96,11 @@ class Filter(nn.Module):
         self.update = update
         dtype, device = floating_dtype_device(process_model)
         update.prepare(
-            process_model.state_dim, sensors=dict(self.sensors), dtype=dtype, device=device
+            process_model.state_dim,
+            sensors=dict(self.sensors),
+            dtype=dtype,
+            device=device,
+            process_model=process_model,
         )
         if prediction is None:
             prediction = update.default_prediction()

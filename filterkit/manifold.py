@@ -43,6 +43,7 @@ e.g. gyroscope noise entering the rotation rate). Sensors may provide ``error_li
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
@@ -362,6 +363,41 @@ class ErrorStateSensor(MeasurementModel):
         return self._sensor.noise_covariance(per_row(self.nominal, delta.shape[0]))
 
 
+class ErrorStateRule(UpdateRule):
+    """Base of the error-state wrappers: an ``inner`` rule run on the error state δ, sized as
+    the filter it runs in would size it if that filter's state were the error."""
+
+    inner: UpdateRule
+
+    def prepare(
+        self,
+        state_dim: int,
+        *,
+        sensors: Mapping[str, MeasurementModel] | None = None,
+        dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
+        process_model: ProcessModel | None = None,
+    ) -> None:
+        """Size the inner rule for d = the manifold's ``error_dim`` and every sensor as its
+        function of δ (:class:`ErrorStateSensor`, whose nominal is given per step), so that
+        rules built from the filter's sizes (the attention update) run on the manifold."""
+        if process_model is None or not hasattr(process_model, "error_dim"):
+            self.inner.prepare(state_dim, sensors=sensors, dtype=dtype, device=device)
+            return
+        error_sensors = (
+            None
+            if sensors is None
+            else {m: ErrorStateSensor(s, process_model, None) for m, s in sensors.items()}
+        )
+        self.inner.prepare(
+            process_model.error_dim,
+            sensors=error_sensors,
+            dtype=dtype,
+            device=device,
+            process_model=ErrorStateProcess(process_model, None, None),
+        )
+
+
 class ErrorStatePrediction(PredictionRule):
     """A Gaussian prediction rule (linearised or unscented) applied to the error state.
 
@@ -404,7 +440,7 @@ class ErrorStatePrediction(PredictionRule):
         return ManifoldGaussian(nominal, prior.covariance, belief.manifold)
 
 
-class ErrorStateUpdate(UpdateRule):
+class ErrorStateUpdate(ErrorStateRule):
     """A Gaussian update rule (Kalman, unscented, learned) applied to the error state.
 
     Args:
@@ -526,7 +562,7 @@ class ErrorStateSamplePrediction(PredictionRule):
         ).centred()
 
 
-class ErrorStateEnsembleUpdate(UpdateRule):
+class ErrorStateEnsembleUpdate(ErrorStateRule):
     """An ensemble update rule (the ensemble Kalman update) applied to the members' errors.
 
     Args:
@@ -567,6 +603,56 @@ class ErrorStateEnsembleUpdate(UpdateRule):
         raise TypeError(
             "initial: an error-state ensemble filter starts from a ManifoldEnsemble (e.g. "
             f"ManifoldGaussian.to_ensemble), got {type(initial).__name__}"
+        )
+
+    def forward(
+        self,
+        prior: ManifoldEnsemble,
+        observations: Mapping[str, Tensor],
+        masks: Mapping[str, Tensor],
+        sensors: Mapping[str, MeasurementModel],
+        *,
+        generator: torch.Generator | None = None,
+        noises: Mapping[str, Tensor] | None = None,
+    ) -> UpdateOutput:
+        """Fuse this step's observations: modality by modality (:meth:`update_one`), or, for an
+        inner rule that fuses jointly (the attention update), in one call of that rule on the
+        error ensemble with every sensor as its function of δ around the nominal."""
+        if not self.inner.fuses_jointly:
+            return super().forward(
+                prior, observations, masks, sensors, generator=generator, noises=noises
+            )
+        manifold, nominal = prior.manifold, prior.nominal
+        present = [name for name in sensors if name in observations]
+        # Masked observations may hold NaN: keep them out of R's observation dependence.
+        clean = {
+            name: torch.where(
+                masks[name].unsqueeze(-1), observations[name], torch.zeros_like(observations[name])
+            )
+            for name in present
+        }
+        error_noises = {}
+        for name in present:
+            noise = error_state_noise(
+                sensors[name],
+                nominal,
+                clean[name],
+                (noises or {}).get(name),
+                adaptive=self.adaptive,
+            )
+            if noise is not None:
+                error_noises[name] = noise
+        out = self.inner(
+            prior.error_ensemble(),
+            clean,
+            masks,
+            {name: ErrorStateSensor(sensors[name], manifold, nominal) for name in present},
+            generator=generator,
+            noises=error_noises,
+        )
+        posterior = ManifoldEnsemble(nominal, out.belief.members, manifold).centred()
+        return UpdateOutput(
+            posterior, out.log_likelihood, out.diagnostics if self.diagnostics else {}
         )
 
     def update_one(

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 
 import pytest
 import torch
@@ -410,6 +411,26 @@ def test_woodbury_enkf_update_matches_the_direct_formula():
     )
 
 
+def test_diagonally_localised_enkf_update_is_one_enkf_per_latent_index():
+    # Localisation with the identity: every index is updated by the one-dimensional EnKF of its
+    # own members and observations, whatever the other indices hold.
+    g = torch.Generator().manual_seed(1)
+    members = torch.randn(2, 5, 7, generator=g, dtype=torch.float64)
+    observed = torch.randn(2, 5, 7, generator=g, dtype=torch.float64)
+    variances = torch.rand(2, 7, generator=g, dtype=torch.float64) + 0.1
+    updated, gain_diagonal = enkf_update(members, observed, variances, localization="diagonal")
+    for i in range(7):
+        alone, gain = enkf_update(
+            members[..., i : i + 1], observed[..., i : i + 1], variances[..., i : i + 1]
+        )
+        torch.testing.assert_close(updated[..., i : i + 1], alone, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(gain_diagonal[..., i : i + 1], gain, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="localization"):
+        enkf_update(members, observed, variances, localization="banded")
+    gain = LatentEnKFGain(7, ("a",), localization="diagonal")
+    assert "localization='diagonal'" in gain.describe()["options"]
+
+
 def test_latent_enkf_swap_shares_the_process_model_and_runs():
     config = tiny_config()
     amdf = AlphaMDF(config)
@@ -621,6 +642,116 @@ def test_configs_presets_round_trip_and_rebuild():
         rebuilt.load_state_dict(model.state_dict())
     with pytest.raises(ValueError, match="unknown options"):
         tiny_config(attention={"head": 2})
+
+
+def test_identity_sensors_keep_no_tensors_and_old_checkpoints_still_load():
+    # The latent filters' sensors are the identity on the latent space: they must not put d x d
+    # identities into the state_dict, and checkpoints written when they did must still load.
+    config = tiny_config()
+    for name in LATENT_FILTERS:
+        model = make_latent_filter(name, config).double()
+        keys = list(model.state_dict())
+        assert not [k for k in keys if k.startswith("filter.sensors.")], name
+        eye = torch.eye(config.latent_dim, dtype=torch.float64)
+        legacy = dict(model.state_dict())
+        for key in model.filter.sensors:
+            legacy[f"filter.sensors.{key}.H"] = eye
+            legacy[f"filter.sensors.{key}.R"] = eye
+        rebuilt = make_latent_filter(name, config).double()
+        rebuilt.load_state_dict(legacy)  # strict
+        for key, value in model.state_dict().items():
+            assert torch.equal(rebuilt.state_dict()[key], value), key
+        with pytest.raises(RuntimeError, match="Unexpected"):
+            rebuilt.load_state_dict({**legacy, "filter.sensors.unknown": eye})
+        sensor = next(iter(model.filter.sensors.values()))
+        x = torch.randn(3, config.latent_dim, dtype=torch.float64)
+        value, jacobian = sensor.linearize(x)
+        assert torch.equal(value, x) and torch.equal(jacobian, eye.expand(3, -1, -1))
+        assert torch.equal(sensor.noise_covariance(x), eye)
+
+
+def test_angle_helpers_embed_restore_and_unwrap():
+    from filterkit.circular import (
+        align_angles,
+        embed_angles,
+        members_about_circular_mean,
+        unwrap_over_time,
+        wrap_angle,
+    )
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(4, 6, 3, generator=g, dtype=torch.float64) * 5
+    embedded = embed_angles(x, (0, 2))
+    torch.testing.assert_close(embedded[..., [0, 2]], torch.sin(x[..., [0, 2]]))
+    torch.testing.assert_close(embedded[..., 3:], torch.cos(x[..., [0, 2]]))
+    torch.testing.assert_close(embedded[..., 1], x[..., 1])
+    assert embed_angles(x, ()) is x
+    # Members straddling the branch cut at pi come back on one branch, near their circular mean.
+    angles = torch.tensor([3.1, -3.1, 3.0, -3.05], dtype=torch.float64)
+    members = torch.stack([angles, torch.zeros(4, dtype=torch.float64)], -1)  # [E, 2]
+    restored, mean = members_about_circular_mean(embed_angles(members, (0,)), (0,), 2)
+    assert float((restored[:, 0] - mean).abs().max()) < 0.2 and float(mean.abs()) > 3.0
+    torch.testing.assert_close(
+        wrap_angle(restored[:, 0] - angles), torch.zeros(4, dtype=torch.float64)
+    )
+    moved = align_angles(torch.tensor([-3.0 + 8 * math.pi, 1.0], dtype=torch.float64), mean, (0,))
+    torch.testing.assert_close(moved, torch.tensor([-3.0 + 2 * math.pi, 1.0], dtype=torch.float64))
+    # A trajectory over several turns, seen only through wrapped circular means, unwrapped from
+    # the winding of the true angle before the first step.
+    theta = torch.linspace(0.0, 25.0, 200, dtype=torch.float64).reshape(1, -1, 1) - 9.0
+    shift = unwrap_over_time(wrap_angle(theta), theta[:, 0, :] - 0.1)
+    torch.testing.assert_close(wrap_angle(theta) + shift, theta)
+    torch.testing.assert_close(
+        unwrap_over_time(wrap_angle(theta), None)[:, 0], torch.zeros(1, 1, dtype=torch.float64)
+    )
+
+
+def test_declared_angles_make_the_filter_periodic_in_them():
+    # The pendulum that swings over the top: with the angle declared (state column 0 and
+    # observation column 1 of 'a'), a whole turn added to every true and observed angle changes
+    # the estimates by that turn and nothing else, and the training loss not at all.
+    config = tiny_config(state_angles=(0,), observation_angles={"a": (1,)})
+    assert config.embedded_state_dim == 3 and config.encoder_input("a") == 4
+    states, obs, actions = tiny_data(batch=3, steps=6, dtype=torch.float64)
+    turned_states = states.clone()
+    turned_states[..., 0] += 2 * math.pi
+    turned_obs = {k: v.clone() for k, v in obs.items()}
+    turned_obs["a"][..., 1] -= 4 * math.pi  # the sensor's own winding does not matter either
+    for name in LATENT_FILTERS:
+        model = make_latent_filter(name, config).double()
+        assert model.decoder(torch.zeros(1, config.latent_dim, dtype=torch.float64)).shape[-1] == 3
+        runs = []
+        for x, y in ((states, obs), (turned_states, turned_obs)):
+            out = model(
+                {k: v[:, 2:] for k, v in y.items()},
+                actions=actions[:, 2:],
+                initial_states=x[:, :2],
+                generator=torch.Generator().manual_seed(0),
+            )
+            loss = model.training_loss(
+                Sequences(x, y, actions), generator=torch.Generator().manual_seed(1)
+            )
+            runs.append((out, loss))
+        (a, loss_a), (b, loss_b) = runs
+        torch.testing.assert_close(b.means[..., 0], a.means[..., 0] + 2 * math.pi)
+        torch.testing.assert_close(b.means[..., 1], a.means[..., 1])
+        torch.testing.assert_close(b.covariances, a.covariances)
+        torch.testing.assert_close(loss_b, loss_a)
+        assert torch.isfinite(loss_a)
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        ({"state_angles": (2,)}, "state_angles"),
+        ({"state_angles": (0, 0)}, "state_angles"),
+        ({"observation_angles": {"a": (3,)}}, "observation_angles"),
+        ({"observation_angles": {"z": (0,)}}, "observation_angles"),
+    ],
+)
+def test_bad_angle_declarations_are_rejected(changes, match):
+    with pytest.raises(ValueError, match=match):
+        tiny_config(**changes)
 
 
 def test_image_modality_through_the_small_cnn():

@@ -56,7 +56,7 @@ def by_hand(model, batch: Sequences, start: int, unroll: int, seed: int = 0):
     encoded = model.encode(rest.observations, rest.masks)
     encoder = model.encoder_loss(encoded, truth)
     belief = model.lift_states(batch.states[:, start - WINDOW : start], generator=generator)
-    terms, nll = [], []
+    terms, posteriors = [], []
     for s in range(unroll):
         prior, belief, _ = model.step(belief, rest.actions[:, s], encoded.at(s), generator=None)
         for latent in (prior, belief.members):
@@ -65,7 +65,11 @@ def by_hand(model, batch: Sequences, start: int, unroll: int, seed: int = 0):
         # ensemble_nll is checked against torch's MultivariateNormal below; an untrained
         # filter's ensemble is too narrow for a second, independent factorisation to agree
         # to 1e-10.
-        nll.append(ensemble_nll(model.decoder(belief.members), truth[:, s]))
+        posteriors.append(model.decoder(belief.members))
+    decoded = torch.stack(posteriors, dim=1)  # [B, U, E, D]
+    # The floor: a thousandth of each component's mean squared error of the posterior mean.
+    floor = 1e-3 * (decoded.mean(2) - truth).square().mean(dim=(0, 1))
+    nll = [ensemble_nll(decoded[:, s], truth[:, s], jitter=floor) for s in range(unroll)]
     return encoder, torch.stack(terms).sum(), torch.stack(nll).mean()
 
 
@@ -148,12 +152,58 @@ def test_ensemble_nll_matches_the_multivariate_normal():
         mean, cov + 1e-2 * torch.eye(4, dtype=torch.float64)
     )
     torch.testing.assert_close(
-        ensemble_nll(members, truth), -dist.log_prob(truth).mean(), rtol=1e-12, atol=1e-12
+        ensemble_nll(members, truth, jitter=1e-2),
+        -dist.log_prob(truth).mean(),
+        rtol=1e-12,
+        atol=1e-12,
     )
     # The term trains the spread: for a fixed error it is smallest at the matching spread.
     centred = members - mean.unsqueeze(-2)
-    scaled = [ensemble_nll(mean.unsqueeze(-2) + c * centred, mean + 1.0) for c in (0.3, 3.0)]
+    scaled = [
+        ensemble_nll(mean.unsqueeze(-2) + c * centred, mean + 1.0, jitter=1e-2) for c in (0.3, 3.0)
+    ]
     assert math.isfinite(float(scaled[0])) and float(scaled[0]) > float(scaled[1])
+
+
+def test_the_calibration_term_at_its_optimum_gives_a_consistent_nees():
+    # 16 Gaussian members in 4-d: the sample covariance's inverse is biased (E[S^-1] = 1.5
+    # Sigma^-1), so members drawn from the true posterior give a mean NEES of about 6.4, not 4.
+    # Minimised over the members' spread about their mean, the NLL of the sample covariance
+    # widens them until the mean NEES is 4 (d/dc of 2 D log c + NEES_1 / c^2 vanishes there); a
+    # floor of the order of the posterior's variances hides the small eigenvalues that cause
+    # the bias, and the optimum stays overconfident.
+    g = torch.Generator().manual_seed(5)
+    batch, members, dim = 2000, 16, 4
+    scales = torch.tensor([0.05, 0.1, 0.2, 0.4], dtype=torch.float64).sqrt()
+    truth = torch.randn(batch, dim, generator=g, dtype=torch.float64) * scales
+    draws = torch.randn(batch, members, dim, generator=g, dtype=torch.float64) * scales
+    mean = draws.mean(1, keepdim=True)
+
+    def widened(c):
+        return mean + c * (draws - mean)
+
+    def nees(c):
+        centred = widened(c) - mean
+        cov = centred.mT @ centred / (members - 1)
+        error = (truth - mean[:, 0]).unsqueeze(-1)
+        return float((error.mT @ torch.linalg.solve(cov, error)).mean())
+
+    assert 5.9 < nees(1.0) < 7.0  # members drawn from the posterior itself
+
+    def optimum(jitter, low=0.5, high=2.5):  # golden-section search: the NLL is unimodal in c
+        ratio = (math.sqrt(5) - 1) / 2
+        for _ in range(40):
+            a, b = high - ratio * (high - low), low + ratio * (high - low)
+            nll_a = float(ensemble_nll(widened(a), truth, jitter=jitter))
+            nll_b = float(ensemble_nll(widened(b), truth, jitter=jitter))
+            low, high = (low, b) if nll_a < nll_b else (a, high)
+        return (low + high) / 2
+
+    model = make_latent_filter("amdf", config())
+    floor = model.calibration_jitter(widened(1.0), truth)  # [D]: 1e-3 of each squared error
+    torch.testing.assert_close(floor, 1e-3 * (truth - mean[:, 0]).square().mean(0))
+    assert nees(optimum(floor)) == pytest.approx(dim, rel=0.03)
+    assert nees(optimum(0.05)) > 5.0  # a floor as large as the smallest posterior variance
 
 
 @pytest.mark.parametrize(
@@ -164,6 +214,8 @@ def test_ensemble_nll_matches_the_multivariate_normal():
         ({"unroll": 2.5}, "unroll"),
         ({"calibration_weight": -0.1}, "calibration_weight"),
         ({"calibration_weight": float("nan")}, "calibration_weight"),
+        ({"calibration_floor": 0.0}, "calibration_floor"),
+        ({"calibration_floor": float("nan")}, "calibration_floor"),
     ],
 )
 def test_bad_training_options_are_rejected(changes, match):
@@ -181,6 +233,7 @@ def test_windows_too_short_for_the_unroll_are_rejected():
 
 
 def test_the_options_survive_a_round_trip():
-    cfg = config(unroll=5, calibration_weight=0.25)
+    cfg = config(unroll=5, calibration_weight=0.25, calibration_floor=0.01)
     again = AlphaMDFConfig.from_dict(cfg.to_dict())
     assert again == cfg and again.unroll == 5 and again.calibration_weight == 0.25
+    assert again.calibration_floor == 0.01

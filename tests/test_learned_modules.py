@@ -681,9 +681,7 @@ def test_angle_features_replace_angles_by_sine_and_cosine():
     plain = AngleFeatures(3)
     assert plain(state) is state and plain.out_dim == 3
     for bad in ((3,), (0, 0), (-1,)):
-        with pytest.raises(
-            ValueError, match="angles: expected distinct state indices in \\[0, 3\\)"
-        ):
+        with pytest.raises(ValueError, match="angles: expected distinct indices in \\[0, 3\\)"):
             AngleFeatures(3, angles=bad)
 
 

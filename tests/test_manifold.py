@@ -144,3 +144,70 @@ def test_manifold_ensemble_is_centred_and_checks_its_inputs():
     data = task.sample(1, 3, seed=0)
     with pytest.raises(TypeError, match="ManifoldEnsemble"):
         flt(data.observations, initial=task.initial, actions=data.actions)
+
+
+def test_error_state_attention_is_the_attention_update_on_the_member_errors():
+    """Wrapped for the error state, the attention update is sized for the manifold's error
+    dimension and fuses the members' errors, with each sensor read as ``δ -> h(x + δ)`` around
+    the nominal x (built here independently, where ⊞ adds): the same weights and posterior."""
+    task = fk.get_task("pendulum")
+    manifold = Euclidean(task.process_model)
+    inner = fk.AttentionUpdate(ensemble_size=8, lift="pinv", perturb=False)
+    flt = fk.Filter(manifold, task.sensors, update=ErrorStateEnsembleUpdate(inner))
+    assert inner.is_prepared and inner.attention.dim == manifold.error_dim
+    assert flt.update.inner is inner
+    g = torch.Generator().manual_seed(4)
+    nominal = torch.randn(3, 2, generator=g, dtype=torch.float64)
+    errors = 0.3 * torch.randn(3, 8, 2, generator=g, dtype=torch.float64)
+    prior = ManifoldEnsemble.create(nominal, errors, manifold)
+    z = {"angle": torch.randn(3, 1, generator=g, dtype=torch.float64)}
+    masks = {"angle": torch.tensor([True, False, True])}
+    got = flt.update(prior, z, masks, dict(flt.sensors))
+    nominal = prior.nominal  # the members' mean: create() re-centres the errors
+    sensor = task.sensors["angle"]
+    shifted = {
+        "angle": fk.FunctionMeasurementModel(
+            lambda d: sensor(d + nominal.repeat_interleave(d.shape[0] // 3, dim=0)),
+            state_dim=2,
+            obs_dim=1,
+            noise_covariance=sensor.noise_covariance(nominal[:1]).reshape(1, 1),
+        )
+    }
+    expected = inner(prior.error_ensemble(), z, masks, shifted)
+    members = nominal.unsqueeze(1) + expected.belief.members
+    torch.testing.assert_close(got.belief.members, members, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(
+        got.diagnostics["attention"], expected.diagnostics["attention"], rtol=1e-12, atol=1e-12
+    )
+    torch.testing.assert_close(got.belief.members[1], prior.members[1])  # masked: the prior
+
+
+def test_attention_update_runs_on_the_rotation_manifold():
+    """On unit quaternions (D = 4, error dimension 3) the attention update is sized for the
+    3-d error state, and the filter keeps unit quaternions and trains by gradient."""
+    from filterkit.apps.broad.imu_models import GravityModel, QuaternionProcessModel
+
+    process = QuaternionProcessModel(0.01, with_bias=False).double()
+    sensors = {"acc": GravityModel(4).double()}
+    rule = ErrorStateEnsembleUpdate(fk.AttentionUpdate(ensemble_size=6, lift="learned"))
+    flt = fk.Filter(process, sensors, update=rule)
+    assert rule.inner.attention.dim == 3 and rule.inner.observation_dims == {"acc": 3}
+    g = torch.Generator().manual_seed(0)
+    steps = 20
+    rates = 0.5 * torch.randn(2, steps, 3, generator=g, dtype=torch.float64)
+    acc = torch.tensor([0.0, 0.0, 9.81], dtype=torch.float64).expand(2, steps, 3)
+    acc = acc + 0.05 * torch.randn(2, steps, 3, generator=g, dtype=torch.float64)
+    identity = torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64).expand(2, 4)
+    start = ManifoldGaussian(
+        identity, 0.01 * torch.eye(3, dtype=torch.float64).expand(2, 3, 3), process
+    ).to_ensemble(6, generator=torch.Generator().manual_seed(1))
+    out = flt(
+        {"acc": acc}, initial=start, actions=rates, generator=torch.Generator().manual_seed(2)
+    )
+    assert out.means.shape == (2, steps, 4)
+    torch.testing.assert_close(
+        out.means.norm(dim=-1), torch.ones(2, steps, dtype=torch.float64), rtol=1e-9, atol=1e-9
+    )
+    out.means[..., 1:].square().mean().backward()
+    grads = [p.grad for p in rule.inner.parameters() if p.grad is not None]
+    assert grads and any(bool(g.abs().sum() > 0) for g in grads)

@@ -374,6 +374,11 @@ def test_inconsistent_task_is_rejected():
         Task(**{**base, "initial": task.initial_belief(2)}, sensors=task.sensors)
     with pytest.raises(ValueError, match="actions"):
         Task(sensors=task.sensors, **base).sample(2, 3)  # needs actions but has no sampler
+    with pytest.raises(ValueError, match="observation_angles"):
+        Task(sensors=task.sensors, observation_angles={"gyro": (0,)}, **base)
+    with pytest.raises(ValueError, match=r"observation_angles\['angle'\]"):
+        Task(sensors=task.sensors, observation_angles={"angle": (1,)}, **base)
+    assert task.observation_angles == {"angle": (0,)} and task.angles == (0,)
 
 
 def test_pendulum_closed_form_jacobians_match_finite_differences():

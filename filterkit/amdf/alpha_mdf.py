@@ -29,8 +29,9 @@ from .transformer import TransformerProcessModel
 
 
 def make_latent_encoders(config: AlphaMDFConfig) -> dict[str, LatentEnsembleEncoder]:
-    """One latent ensemble encoder per modality: vectors through ``encoder_hidden``, images through
-    the ``image_encoder`` trunk and ``image_head_hidden``."""
+    """One latent ensemble encoder per modality: vectors (with a cosine per declared angle
+    column, ``config.encoder_input``) through ``encoder_hidden``, images through the
+    ``image_encoder`` trunk and ``image_head_hidden``."""
     encoders = {}
     for name, spec in config.modalities.items():
         if isinstance(spec, tuple):
@@ -44,7 +45,10 @@ def make_latent_encoders(config: AlphaMDFConfig) -> dict[str, LatentEnsembleEnco
             )
         else:
             encoders[name] = LatentEnsembleEncoder.for_vectors(
-                spec, config.latent_dim, hidden=config.encoder_hidden, stochastic=config.stochastic
+                config.encoder_input(name),
+                config.latent_dim,
+                hidden=config.encoder_hidden,
+                stochastic=config.stochastic,
             )
     return encoders
 

@@ -10,7 +10,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
-from .._checks import check_choice, check_positive_int
+from .._checks import check_choice, check_indices, check_positive_int
 from ..updates.attention import KEY_MODES, POSITIONAL, SCALES
 
 GAINS = ("attention", "enkf")
@@ -63,7 +63,15 @@ _PROCESS_DEFAULTS = {
     "head_hidden": (32,),
     "residual": True,
 }
-_ENKF_DEFAULTS = {"noise_hidden": 64, "min_std": 1e-3, "init_std": 0.1}
+_ENKF_DEFAULTS = {
+    "noise_hidden": 64,
+    "min_std": 1e-3,
+    "init_std": 0.1,
+    # Covariance localisation with the identity: with fewer members than latent dimensions the
+    # sample cross-covariances are mostly sampling noise, and the unlocalised gain moves every
+    # index by every other index's innovation (docs/results.md, α-MDF learning curves).
+    "localization": "diagonal",
+}
 
 
 def _tuples(value: Any) -> Any:
@@ -90,7 +98,10 @@ class AlphaMDFConfig:
 
     Data
         ``state_dim`` (the real state), ``modalities`` {name: Dz for a vector, or [C, H, W] for an
-        image}, ``action_dim`` (0: none).
+        image}, ``action_dim`` (0: none); ``state_angles`` (state columns that are angles in
+        radians, wrapped or not) and ``observation_angles`` ({vector modality: its angle
+        columns}): the filter reads each as its (sin, cos) pair and returns unwrapped angles
+        (:mod:`filterkit.circular`).
     Latent filter
         ``latent_dim`` d_x, ``ensemble_size`` E, ``window`` N (latent states the process model
         sees), ``stochastic`` ('flipout', 'dropout' or None) for every stochastic layer.
@@ -102,7 +113,9 @@ class AlphaMDFConfig:
         ``decoder_hidden`` (D: plain stem, stochastic layers); ``auxiliary_hidden`` (A).
     Gain
         ``gain`` 'attention' (options ``attention``, see
-        :class:`~filterkit.AttentionGain`) or 'enkf' (``enkf``: the R models).
+        :class:`~filterkit.AttentionGain`) or 'enkf' (``enkf``: the R models and the
+        covariance ``localization``, 'diagonal' by default; 'none' is the authors' dEnKF, see
+        :class:`~filterkit.amdf.LatentEnKFGain`).
     Training and start
         ``modality_dropout``: per-sample probability of hiding each modality in training (one
         modality is always kept); ``init_noise_std``: standard deviation of the noise added to
@@ -111,7 +124,11 @@ class AlphaMDFConfig:
         window; 2: the paper's two-step curriculum, see
         :meth:`~filterkit.amdf.latent.LatentEnsembleFilter.training_loss`);
         ``calibration_weight``: weight of the ensemble NLL term that trains the spread (0: the
-        paper's loss, on the ensemble mean only).
+        paper's loss, on the ensemble mean only); ``calibration_floor``: the covariance floor of
+        that term, relative to each state component's mean squared error in the batch (it
+        bounds the term for the collapsed ensembles of an untrained filter; it must stay well
+        below the posterior's variances, or the term calibrates ``S + floor`` rather than the
+        reported sample covariance ``S``).
     """
 
     state_dim: int
@@ -136,6 +153,9 @@ class AlphaMDFConfig:
     init_noise_std: float = 0.0
     unroll: int | None = None
     calibration_weight: float = 1.0
+    calibration_floor: float = 1e-3
+    state_angles: tuple[int, ...] = ()
+    observation_angles: dict[str, tuple[int, ...]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         check_positive_int("state_dim", self.state_dim)
@@ -166,6 +186,22 @@ class AlphaMDFConfig:
                     f"modalities[{name!r}]: expected a vector size or [C, H, W], got {spec!r}"
                 )
         object.__setattr__(self, "modalities", modalities)
+        object.__setattr__(
+            self, "state_angles", check_indices("state_angles", self.state_angles, self.state_dim)
+        )
+        if not isinstance(self.observation_angles, Mapping):
+            raise ValueError(
+                f"observation_angles: expected {{vector modality: column indices}}, got {self.observation_angles!r}"
+            )
+        observation_angles = {}
+        for name, columns in self.observation_angles.items():
+            spec = modalities.get(name)
+            if not isinstance(spec, int):
+                raise ValueError(
+                    f"observation_angles: expected vector modalities among {list(modalities)}, got {name!r}"
+                )
+            observation_angles[name] = check_indices(f"observation_angles[{name!r}]", columns, spec)
+        object.__setattr__(self, "observation_angles", observation_angles)
         for name in ("latent_dim", "window", "image_features"):
             check_positive_int(name, getattr(self, name))
         check_positive_int("ensemble_size", self.ensemble_size)
@@ -211,6 +247,24 @@ class AlphaMDFConfig:
             raise ValueError(
                 f"calibration_weight: expected a number >= 0, got {self.calibration_weight!r}"
             )
+        if not self.calibration_floor > 0.0:
+            raise ValueError(
+                f"calibration_floor: expected a number > 0, got {self.calibration_floor!r}"
+            )
+
+    @property
+    def embedded_state_dim(self) -> int:
+        """What the auxiliary model reads and the decoder predicts: D_s plus one cosine per
+        state angle."""
+        return self.state_dim + len(self.state_angles)
+
+    def encoder_input(self, name: str) -> Any:
+        """What modality ``name``'s encoder reads: its image shape, or its size plus one cosine
+        per declared angle column."""
+        spec = self.modalities[name]
+        return (
+            spec if isinstance(spec, tuple) else spec + len(self.observation_angles.get(name, ()))
+        )
 
     @property
     def image_modalities(self) -> tuple[str, ...]:

@@ -13,6 +13,13 @@ other; a masked modality leaves the ensemble untouched for that sample.
 With E < d the d x d solve is replaced by the Woodbury identity: with ``C = A / sqrt(E - 1)``
 [E, d], ``K = C^T G^-1 C R^-1`` and ``G = I_E + C R^-1 C^T``, an E x E positive-definite matrix
 (eigenvalues >= 1), so a step costs O(E^2 d) and a Cholesky factorisation that cannot fail.
+
+Localisation (``localization='diagonal'``, the latent filters' default through
+``AlphaMDFConfig.enkf``) replaces P by ``P ∘ I``: with fewer members than latent dimensions the
+sample cross-covariances between latent indices are mostly sampling noise (of order
+1/sqrt(E - 1) in correlation), and the gain above uses them to move every index by every other
+index's innovation. Localised, ``K = diag(P_ii / (P_ii + r_i))``: one Kalman weight per latent
+index, shared by the members, the EnKF counterpart of α-MDF's diagonally masked attention.
 """
 
 from __future__ import annotations
@@ -22,22 +29,34 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor, nn
 
-from .._checks import check_positive_int
+from .._checks import check_choice, check_positive_int
 from ..beliefs import Ensemble, Gaussian
 from ..learned.noise import NoiseModel
 from ..prediction import SamplePrediction
 from ..updates.base import UpdateOutput, UpdateRule
 from ..updates.ensemble import ensemble_kalman_correction
 
+LOCALIZATIONS = ("none", "diagonal")
 
-def enkf_update(members: Tensor, observed: Tensor, variances: Tensor) -> tuple[Tensor, Tensor]:
+
+def enkf_update(
+    members: Tensor, observed: Tensor, variances: Tensor, *, localization: str = "none"
+) -> tuple[Tensor, Tensor]:
     """One EnKF step with h = identity and diagonal R: the library's
     :func:`~filterkit.updates.ensemble.ensemble_kalman_correction` on latent ensembles.
 
     ``members`` [B, E, d], ``observed`` [B, E, d] (perturbed observations, or [B, 1, d]),
-    ``variances`` [B, d] (diag R). Returns the updated members [B, E, d] and diag(K) [B, d].
+    ``variances`` [B, d] (diag R). ``localization='diagonal'`` replaces the sample covariance P
+    by its Schur product with the identity (covariance localisation with no correlation
+    between latent indices): ``K = diag(P_ii / (P_ii + r_i))``, each index corrected by its own
+    observation only. Returns the updated members [B, E, d] and diag(K) [B, d].
     """
+    check_choice("localization", localization, LOCALIZATIONS)
     anomalies = members - members.mean(dim=1, keepdim=True)
+    if localization == "diagonal":
+        spread = anomalies.square().sum(dim=1) / (members.shape[1] - 1)  # diag P [B, d]
+        gain_diagonal = spread / (spread + variances)
+        return members + gain_diagonal.unsqueeze(1) * (observed - members), gain_diagonal
     corrections, gain_diagonal, _ = ensemble_kalman_correction(
         anomalies, anomalies, observed - members, variances, gain="diagonal"
     )
@@ -54,6 +73,8 @@ class LatentEnKFGain(UpdateRule):
         noise_hidden: hidden width(s) of each R model (a heteroscedastic :class:`NoiseModel`).
         min_std: lower bound of R's standard deviations (latent units).
         init_std: starting value of R's standard deviations (latent units).
+        localization: 'none' (the sample covariance as it is, the authors' dEnKF) or
+            'diagonal' (its Schur product with the identity, see :func:`enkf_update`).
 
     Call: as :class:`~filterkit.amdf.attention.AttentionGain`; ``noises`` {m: [B, d] variances
     or [B, d, d] (diagonal used)} replace the learned R. Diagnostics: ``gain_diagonal/<m>`` [B, d].
@@ -70,9 +91,11 @@ class LatentEnKFGain(UpdateRule):
         noise_hidden: int | Sequence[int] = 64,
         min_std: float = 1e-3,
         init_std: float = 0.1,
+        localization: str = "none",
     ) -> None:
         super().__init__()
         self.dim = check_positive_int("dim", dim)
+        self.localization = check_choice("localization", localization, LOCALIZATIONS)
         self.modalities = tuple(modalities)
         if not self.modalities or len(set(self.modalities)) != len(self.modalities):
             raise ValueError(f"modalities: expected distinct names, got {list(self.modalities)}")
@@ -154,11 +177,20 @@ class LatentEnKFGain(UpdateRule):
             obs = torch.where(keep, obs, torch.zeros((), dtype=obs.dtype, device=obs.device))
             variances = self.variances(name, obs, noises.get(name))
             variances = torch.where(mask.unsqueeze(-1), variances, torch.ones_like(variances))
-            updated, gain_diagonal = enkf_update(members, obs, variances)
+            updated, gain_diagonal = enkf_update(
+                members, obs, variances, localization=self.localization
+            )
             members = torch.where(keep, updated, members)
             shown = torch.where(mask.unsqueeze(-1), gain_diagonal, torch.zeros_like(gain_diagonal))
             diagnostics[f"gain_diagonal/{name}"] = shown
         return UpdateOutput(Ensemble(members), None, diagnostics)
+
+    def extra_repr(self) -> str:
+        """The sizes and options shown by ``repr`` (and recorded by ``describe``)."""
+        return (
+            f"dim={self.dim}, modalities={list(self.modalities)}, "
+            f"learned_noise={bool(len(self.noise))}, localization={self.localization!r}"
+        )
 
     def update_one(
         self, *args, **kwargs

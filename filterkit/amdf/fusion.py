@@ -72,9 +72,9 @@ class FusionEnKF(LatentEnsembleFilter):
         bounds = {"min_std": config.enkf["min_std"], "init_std": config.enkf["init_std"]}
         self.features = nn.ModuleDict()
         widths = {}
-        for name, spec in config.modalities.items():
+        for name in config.modalities:
             module, width = feature_extractor(
-                spec,
+                config.encoder_input(name),
                 hidden=config.encoder_hidden,
                 kind=config.image_encoder,
                 image_features=config.image_features,
@@ -134,7 +134,7 @@ class FusionEnKF(LatentEnsembleFilter):
         return mean, var, {m: stats[m][0] for m in names}
 
     def _zeros(self, name: str, rows: int, like: Tensor) -> Tensor:
-        spec = self.cfg.modalities[name]
+        spec = self.cfg.encoder_input(name)
         if isinstance(spec, tuple):
             width = self.cfg.image_features
         else:

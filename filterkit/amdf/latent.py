@@ -14,6 +14,16 @@ produce (:meth:`LatentEnsembleFilter.encode`); the decoding, the start and the t
 paper's loss with modality dropout, unrolled over the whole window or, as in the paper, over two
 steps) live here, so every variant is trained and
 evaluated the same way.
+
+Declared angles (``AlphaMDFConfig.state_angles`` and ``observation_angles``) are read as their
+(sin, cos) pairs (:mod:`filterkit.circular`): read raw, a network sees every turn of a pendulum
+that swings over the top as new ground, and latent dynamics learned on one turn do not carry to
+the next. The auxiliary model lifts the embedded true state, the encoders read embedded
+observations and the decoder predicts the embedded state, so the mean-square loss on a pair is
+the chordal distance ``4 sin^2(d / 2)`` of the wrapped difference d. Out, each member's angle is
+``atan2(s, c)`` on the branch nearest the members' circular mean, and the mean is unwrapped
+along the sequence from the winding of the last true initial state (or the principal branch),
+so that estimates are unwrapped angles like the truth.
 """
 
 from __future__ import annotations
@@ -27,11 +37,17 @@ from torch import Tensor, nn
 
 from .._checks import check_choice, check_finite
 from ..beliefs import WindowedEnsemble
+from ..circular import (
+    align_angles,
+    embed_angles,
+    members_about_circular_mean,
+    unwrap_over_time,
+)
 from ..draws import draw
 from ..filter import Filter
 from ..learned.decoder import AuxiliaryEncoder, Decoder
 from ..learned.layers import sampling_generator
-from ..models.linear import LinearMeasurementModel
+from ..models.base import MeasurementModel
 from ..prediction import WindowedPrediction
 from ..result import FilterResult
 from ..sequences import Sequences
@@ -70,6 +86,40 @@ def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:
     """Mean of ``values`` [B, T] over the entries where ``mask`` [B, T] is true (0 if none)."""
     weights = mask.to(values.dtype)
     return (values * weights).sum() / weights.sum().clamp_min(1.0)
+
+
+class LatentIdentitySensor(MeasurementModel):
+    """``h(x) = x`` on the latent space, with ``R = I``: the sensors of a latent filter, whose
+    observations are already latent ensembles (its update rules bring their own R).
+
+    It holds no tensors, so a latent filter's ``state_dict`` carries no d x d identities;
+    :meth:`_load_from_state_dict` drops the ``H`` and ``R`` entries that checkpoints written
+    before this class (when the sensors were :class:`~filterkit.LinearMeasurementModel`) hold.
+    """
+
+    is_linear = True
+    legacy_keys = ("H", "R")
+
+    def __init__(self, dim: int) -> None:
+        super().__init__(dim, dim)
+
+    def forward(self, state: Tensor) -> Tensor:
+        """``state`` [N, d] unchanged."""
+        return state
+
+    def noise_covariance(self, state: Tensor) -> Tensor:
+        """``I`` [d, d] in ``state``'s dtype and device."""
+        return torch.eye(self.obs_dim, dtype=state.dtype, device=state.device)
+
+    def linearize(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        """``(state, I expanded to [N, d, d])``."""
+        eye = torch.eye(self.obs_dim, dtype=state.dtype, device=state.device)
+        return state, eye.expand(state.shape[0], -1, -1)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        for key in self.legacy_keys:
+            state_dict.pop(prefix + key, None)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
 
 class LatentEnsembleFilter(nn.Module):
@@ -121,20 +171,17 @@ class LatentEnsembleFilter(nn.Module):
             )
         # Observations are latent ensembles: the sensors are the identity on the latent space
         # (the update rules that run here use their own R, so the identity's R is never read).
-        eye = torch.eye(d)
-        sensors = {
-            key: LinearMeasurementModel(eye, noise_covariance=eye) for key in observation_keys
-        }
+        sensors = {key: LatentIdentitySensor(d) for key in observation_keys}
         self.filter = Filter(process_model, sensors, update=update, prediction=WindowedPrediction())
         self.decoder = decoder or Decoder(
             d,
-            config.state_dim,
+            config.embedded_state_dim,
             hidden=config.decoder_hidden,
             stem=config.decoder_stem,
             stochastic=stochastic,
         )
         self.auxiliary = auxiliary or AuxiliaryEncoder(
-            config.state_dim, d, hidden=config.auxiliary_hidden, stochastic=stochastic
+            config.embedded_state_dim, d, hidden=config.auxiliary_hidden, stochastic=stochastic
         )
 
     @property
@@ -180,7 +227,8 @@ class LatentEnsembleFilter(nn.Module):
         masks: Mapping[str, Tensor] | None,
         actions: Tensor | None,
     ) -> tuple[dict[str, Tensor], dict[str, Tensor], int, int]:
-        """Check the inputs once; zero masked steps. Returns (observations, full masks, B, T)."""
+        """Check the inputs once; zero masked steps; declared observation angles become their
+        (sin, cos) pairs (what the encoders read). Returns (observations, full masks, B, T)."""
         if not isinstance(observations, Mapping) or not observations:
             raise ValueError("observations: expected a non-empty {modality: [B, T, ...]} mapping")
         masks = dict(masks or {})
@@ -217,8 +265,9 @@ class LatentEnsembleFilter(nn.Module):
                 )
             check_finite(f"observations[{name!r}]", raw, mask)
             keep = mask.reshape(shape + (1,) * (raw.dim() - 2))
-            clean[name] = torch.where(
-                keep, raw, torch.zeros((), dtype=raw.dtype, device=raw.device)
+            clean[name] = embed_angles(
+                torch.where(keep, raw, torch.zeros((), dtype=raw.dtype, device=raw.device)),
+                self.cfg.observation_angles.get(name, ()),
             )
             full[name] = mask
         for name in masks:
@@ -239,14 +288,28 @@ class LatentEnsembleFilter(nn.Module):
         return clean, full, shape[0], shape[1]
 
     def lift_states(self, states: Tensor, *, generator: torch.Generator | None) -> WindowedEnsemble:
-        """The auxiliary model on true states [B, n, D_s] (plus ``init_noise_std`` noise): a window [B, n, E, d]."""
+        """The auxiliary model on true states [B, n, D_s] (plus ``init_noise_std`` noise; angles
+        as their (sin, cos)): a window [B, n, E, d]."""
         batch, length, dim = states.shape
         states = states.unsqueeze(2).expand(batch, length, self.ensemble_size, dim)
         if self.cfg.init_noise_std > 0:
             states = states + self.cfg.init_noise_std * draw(
                 "normal", tuple(states.shape), states, generator
             )
-        return WindowedEnsemble.from_window(self.auxiliary(states))
+        return WindowedEnsemble.from_window(
+            self.auxiliary(embed_angles(states, self.cfg.state_angles))
+        )
+
+    def embedded_states(self, states: Tensor) -> Tensor:
+        """True states [..., D_s] as the decoder predicts them (angles as (sin, cos))."""
+        return embed_angles(states, self.cfg.state_angles)
+
+    def decoded_members(self, latent: Tensor) -> tuple[Tensor, Tensor]:
+        """Latent members [..., E, d] -> decoded members [..., E, D_s] (each angle within pi
+        of its circular mean) and those circular means [..., k] (k = 0 without angles)."""
+        return members_about_circular_mean(
+            self.decoder(latent), self.cfg.state_angles, self.cfg.state_dim
+        )
 
     def encoder_window(self, encoded: Encoded) -> WindowedEnsemble:
         """A window of N copies of the average of the gain's available inputs at step 0."""
@@ -306,8 +369,9 @@ class LatentEnsembleFilter(nn.Module):
             keep_latent: also return the posterior latent members as ``diagnostics['latent']``.
 
         The result: ``means`` [B, T, D_s] (mean of the decoded members), ``covariances`` (their
-        sample covariance), ``members`` [B, T, E, D_s] (decoded members), ``diagnostics`` (the
-        gain's, stacked over time: ``attention`` [B, T, d, M+1] and ``attention_accumulated``
+        sample covariance), ``members`` [B, T, E, D_s] (decoded members; declared state angles
+        unwrapped along the sequence from the last initial state's winding, see
+        :mod:`filterkit.circular`), ``diagnostics`` (the gain's, stacked over time: ``attention`` [B, T, d, M+1] and ``attention_accumulated``
         [B, T, M+1] for the attention gain), ``step_time_s`` (encoding, filtering and decoding,
         per step), ``masks``.
         """
@@ -348,7 +412,14 @@ class LatentEnsembleFilter(nn.Module):
                 covariances=False,
             )
             latent = filtered.members  # [B, T, E, d]
-            members = self.decoder(latent)
+            members, circular = self.decoded_members(latent)
+            angles = list(self.cfg.state_angles)
+            if angles:
+                start_angles = (
+                    initial_states[:, -1, angles].to(members.dtype) if init == "auxiliary" else None
+                )
+                members = members.clone()
+                members[..., angles] += unwrap_over_time(circular, start_angles).unsqueeze(2)
             elapsed = time.perf_counter() - start
             means = members.mean(dim=2)
             centred = members - means.unsqueeze(2)
@@ -391,8 +462,10 @@ class LatentEnsembleFilter(nn.Module):
         return {m: keep[..., i] for i, m in enumerate(names)}
 
     def decoded_error(self, latent: Tensor, truth: Tensor) -> Tensor:
-        """Squared error [B, T] of the decoded ensemble mean: ``latent`` [B, T, E, d], ``truth`` [B, T, D_s]."""
-        return (self.decoder(latent).mean(dim=2) - truth).square().mean(dim=-1)
+        """Squared error [B, T] of the decoded ensemble mean: ``latent`` [B, T, E, d], ``truth``
+        [B, T, D_s] (angles compared as (sin, cos) pairs: the chordal distance)."""
+        decoded = self.decoder(latent).mean(dim=2)
+        return (decoded - self.embedded_states(truth)).square().mean(dim=-1)
 
     def encoder_loss(self, encoded: Encoded, truth: Tensor) -> Tensor:
         """``sum_m ||D(s^m(y^m)) - x||^2`` over the available steps."""
@@ -441,7 +514,10 @@ class LatentEnsembleFilter(nn.Module):
         default loss is the filtering error of the whole sequence, so keeping the best validated
         model keeps the best filter. With ``config.calibration_weight`` > 0 the loss adds that
         weight times the Gaussian NLL of x_s under the decoded posterior members' sample mean
-        and covariance (:func:`ensemble_nll`), which trains the ensemble's spread.
+        and covariance plus a small floor (:func:`ensemble_nll`, :meth:`calibration_jitter`),
+        which trains the ensemble's spread. Declared state angles enter the error terms as
+        their (sin, cos) pairs (the chordal distance) and the NLL as angles, each member on the
+        branch nearest the circular mean (:mod:`filterkit.circular`).
         ``modality_dropout`` (default: the config's) hides
         modalities per window. ``encoders_only`` returns the encoder term alone (for
         pre-training the encoders). Windows must hold at least N + max(U, 2) steps.
@@ -497,24 +573,49 @@ class LatentEnsembleFilter(nn.Module):
                 action = None if actions is None else actions[:, s]
                 prior, belief, _ = self.step(belief, action, encoded.at(s), generator=generator)
                 filtered.append(torch.stack([prior, belief.members], dim=1))  # [B, 2, E, d]
-            members = self.decoder(torch.stack(filtered, dim=1))  # [B, U, 2, E, D_s]
-            errors = (members.mean(dim=3) - truth.unsqueeze(2)).square().mean(dim=-1)  # [B, U, 2]
+            decoded = self.decoder(torch.stack(filtered, dim=1))  # [B, U, 2, E, D_s + k]
+            target = self.embedded_states(truth).unsqueeze(2)
+            errors = (decoded.mean(dim=3) - target).square().mean(dim=-1)  # [B, U, 2]
             if posterior_error_only:
                 return errors[:, :, 1].mean()
             loss = loss + errors.mean(0).sum() * (2.0 / unroll)
             if self.cfg.calibration_weight > 0:
-                loss = loss + self.cfg.calibration_weight * ensemble_nll(members[:, :, 1], truth)
+                posterior, circular = members_about_circular_mean(
+                    decoded[:, :, 1], self.cfg.state_angles, self.cfg.state_dim
+                )  # [B, U, E, D_s]
+                reference = align_angles(truth, circular, self.cfg.state_angles)
+                loss = loss + self.cfg.calibration_weight * ensemble_nll(
+                    posterior, reference, jitter=self.calibration_jitter(posterior, reference)
+                )
             return loss
 
+    def calibration_jitter(self, members: Tensor, truth: Tensor) -> Tensor:
+        """The NLL term's covariance floor [D_s] (no gradient): ``config.calibration_floor``
+        times each state component's mean squared error of the members' [..., E, D_s] mean
+        against ``truth`` [..., D_s]. It bounds the term of a collapsed ensemble (about
+        ``1 / (2 floor)`` per component) at any scale of the state, and it stays a thousandth
+        of the error variance it is added to, however informative the sensors."""
+        error = (members.detach().mean(dim=-2) - truth.detach()).square()
+        scale = error.reshape(-1, error.shape[-1]).mean(dim=0)
+        return self.cfg.calibration_floor * scale.clamp_min(torch.finfo(scale.dtype).tiny)
 
-def ensemble_nll(members: Tensor, truth: Tensor, *, jitter: float = 1e-2) -> Tensor:
+
+def ensemble_nll(members: Tensor, truth: Tensor, *, jitter: float | Tensor) -> Tensor:
     """Mean Gaussian NLL of ``truth`` [..., D] under the members' [..., E, D] sample mean and
-    covariance (plus ``jitter`` I): the term that trains the ensemble's spread, which a loss on
-    the ensemble mean alone leaves free (and which then collapses, an overconfident filter).
+    covariance plus ``diag(jitter)`` (a number or [D]): the term that trains the ensemble's
+    spread, which a loss on the ensemble mean alone leaves free (and which then collapses, an
+    overconfident filter).
+
     The jitter (in squared state units) bounds the term for the collapsed ensembles of an
-    untrained filter, whose NLL would otherwise swamp the error terms."""
+    untrained filter, whose NLL would otherwise swamp the error terms. It must stay far below
+    the posterior's variances: the term calibrates ``S + diag(jitter)``, while the filter
+    reports (and NEES reads) ``S`` alone. With few members the sample covariance's smallest
+    eigenvalues are too small (E[S^-1] = Sigma^-1 (E-1)/(E-D-2) for Gaussian members), and only
+    an NLL that sees them makes the ensemble widen enough for the NEES to come out right
+    (:meth:`LatentEnsembleFilter.calibration_jitter`, docs/results.md)."""
     mean = members.mean(dim=-2)
     centred = members - mean.unsqueeze(-2)
     covariance = centred.mT @ centred / (members.shape[-2] - 1)
-    eye = torch.eye(members.shape[-1], dtype=members.dtype, device=members.device)
-    return gaussian_nll_loss(mean, covariance + jitter * eye, truth)
+    floor = torch.as_tensor(jitter, dtype=members.dtype, device=members.device)
+    floor = floor.expand(members.shape[-1])
+    return gaussian_nll_loss(mean, covariance + torch.diag_embed(floor), truth)

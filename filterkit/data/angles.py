@@ -7,7 +7,7 @@ units and its jumps would stay for the networks to learn. So the filters that le
 (``compare --data``, ``train --data``, the soft-robot experiments on a file) filter a state in
 which every column declared in ``state_angles`` is replaced by its sine, in place, and its
 cosine is appended after the last column. The pair is continuous whatever the wrapping, and the
-same for theta and theta + 2 pi.
+same for theta and theta + 2 pi (the layout of :func:`filterkit.circular.embed_angles`).
 
 The pair keeps mean 0 and standard deviation 1 in the normalisation (:meth:`AngleEmbedding.
 fix_stats`): scaled by the data's own spread, sine and cosine would weigh the directions of an
@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from .._checks import check_indices, check_positive_int
+from ..circular import angles_from_pairs, embed_angles
 from .dataset import Dataset
 from .format import SequenceRecord
 from .normalization import FeatureStats, NormalizationStats
@@ -70,21 +71,14 @@ class AngleEmbedding:
         if not self.angles:
             return states
         self._check_last("states", states.shape, self.state_dim)
-        angle = states[..., list(self.angles)]
-        out = np.concatenate([states, np.cos(angle)], axis=-1)
-        out[..., list(self.angles)] = np.sin(angle)
-        return out
+        return embed_angles(torch.from_numpy(np.asarray(states)), self.angles).numpy()
 
     def restore(self, embedded: Tensor) -> Tensor:
         """``embedded`` [..., D + k] -> states [..., D], each angle ``atan2(sin, cos)`` in [-pi, pi]."""
         if not self.angles:
             return embedded
         self._check_last("embedded", embedded.shape, self.embedded_dim)
-        sines = embedded[..., list(self.angles)]
-        cosines = embedded[..., list(self.cosine_columns)]
-        out = embedded[..., : self.state_dim].clone()
-        out[..., list(self.angles)] = torch.atan2(sines, cosines)
-        return out
+        return angles_from_pairs(embedded, self.angles, self.state_dim)
 
     def jacobian(self, embedded: Tensor) -> Tensor:
         """``d restore / d embedded`` [..., D, D + k] at ``embedded`` [..., D + k].

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ..circular import wrap_angle
 from ..quaternion import angle_between
 from .format import DatasetMetadata
 
@@ -83,7 +84,7 @@ def state_error(estimate: Tensor, truth: Tensor, layout: StateLayout) -> Tensor:
     if layout.angles:
         index = list(layout.angles)
         error = error.clone()
-        error[..., index] = torch.remainder(error[..., index] + math.pi, 2 * math.pi) - math.pi
+        error[..., index] = wrap_angle(error[..., index])
     return error
 
 

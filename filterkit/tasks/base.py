@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -55,7 +55,8 @@ class Task:
     ``initial`` has batch 1 (mean [1, D], covariance [1, D, D]). ``action_sampler`` draws random
     actions when :meth:`sample` is not given any; a task whose process takes an action but has no
     sampler must be given actions explicitly. ``angles`` lists the state indices that are angles
-    in radians (unwrapped: they may run over several turns), for learners that want to know.
+    in radians (unwrapped: they may run over several turns), for learners that want to know;
+    ``observation_angles`` {sensor: its observation columns that are angles} likewise.
     """
 
     name: str
@@ -67,12 +68,24 @@ class Task:
     description: str = ""
     action_sampler: ActionSampler | None = None
     angles: tuple[int, ...] = ()
+    observation_angles: dict[str, tuple[int, ...]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         dim = self.process_model.state_dim
         self.angles = check_indices("angles", self.angles, dim)
         if not self.sensors:
             raise ValueError("sensors: expected at least one measurement model, got none")
+        unknown = sorted(set(self.observation_angles) - set(self.sensors))
+        if unknown:
+            raise ValueError(
+                f"observation_angles: expected sensors among {list(self.sensors)}, got {unknown}"
+            )
+        self.observation_angles = {
+            name: check_indices(
+                f"observation_angles[{name!r}]", columns, self.sensors[name].obs_dim
+            )
+            for name, columns in self.observation_angles.items()
+        }
         for modality, sensor in self.sensors.items():
             if sensor.state_dim != dim:
                 raise ValueError(

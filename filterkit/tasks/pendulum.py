@@ -207,4 +207,5 @@ def pendulum(
         ),
         action_sampler=sampler,
         angles=(0,),
+        observation_angles={"angle": (0,)},
     )

@@ -167,6 +167,7 @@ class AttentionGain(UpdateRule):
         sensors: Mapping[str, object] | None = None,
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
+        process_model: object = None,
     ) -> None:
         """Check, when given to a :class:`~filterkit.Filter`, that its state and every sensor's
         observations live in this gain's d-dimensional space (the latent filters' case); other

@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 from ..beliefs import Belief, Gaussian
 from ..linalg import spd_inverse_logdet
-from ..models.base import MeasurementModel
+from ..models.base import MeasurementModel, ProcessModel
 from ..prediction import PredictionRule
 from ..rowwise import batched_noise
 
@@ -46,6 +46,9 @@ class UpdateRule(nn.Module):
     """Base class of the gains. Subclasses set ``belief_type`` and implement :meth:`update_one`."""
 
     belief_type: type = Gaussian
+    fuses_jointly: bool = False
+    """True for a rule that fuses all modalities at once in :meth:`forward` (the attention
+    update) rather than one :meth:`update_one` per modality; wrappers call it whole."""
 
     def prepare(
         self,
@@ -54,11 +57,14 @@ class UpdateRule(nn.Module):
         sensors: Mapping[str, MeasurementModel] | None = None,
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
+        process_model: ProcessModel | None = None,
     ) -> None:
         """Called by the :class:`~filterkit.Filter` it is given to, before
-        :meth:`default_prediction`, with the state dimension, the sensors {m: h} and the process
-        model's dtype and device, so that a rule can build what depends on them (the unscented
-        rule's sigma points; the attention rule's learned parameters)."""
+        :meth:`default_prediction`, with the state dimension, the sensors {m: h}, the process
+        model's dtype and device and the process model itself, so that a rule can build what
+        depends on them (the unscented rule's sigma points; the attention rule's learned
+        parameters; an error-state wrapper's inner rule, sized for the manifold's error
+        dimension)."""
 
     def default_prediction(self) -> PredictionRule:  # pragma: no cover - abstract
         """The prediction rule that matches this update's belief."""

@@ -69,6 +69,7 @@ class AttentionUpdate(UpdateRule):
     """
 
     belief_type = Ensemble
+    fuses_jointly = True
 
     def __init__(
         self,
@@ -109,6 +110,7 @@ class AttentionUpdate(UpdateRule):
         sensors: Mapping[str, MeasurementModel] | None = None,
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
+        process_model: object = None,
     ) -> None:
         """Build the attention and the lifts for ``state_dim`` (D) and ``sensors`` {m: h}.
 

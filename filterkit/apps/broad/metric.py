@@ -38,7 +38,6 @@ mean) is this module's choice.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +45,7 @@ import torch
 from torch import Tensor
 
 from ... import quaternion as quat
+from ...circular import wrap_angle
 
 __all__ = [
     "BroadErrors",
@@ -89,11 +89,6 @@ def _as_tensor(x, dtype=torch.float64) -> Tensor:
     return torch.as_tensor(np.asarray(x), dtype=dtype)
 
 
-def _wrap(angle: Tensor) -> Tensor:
-    """Angle wrapped to (-pi, pi]."""
-    return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
-
-
 def earth_frame_error(estimate: Tensor, reference: Tensor) -> Tensor:
     """``q_ref * conj(q_est)`` [..., 4] (step 1); NaN propagates from either input."""
     return quat.multiply(quat.normalize(reference), quat.conjugate(quat.normalize(estimate)))
@@ -101,7 +96,7 @@ def earth_frame_error(estimate: Tensor, reference: Tensor) -> Tensor:
 
 def heading_angle(q_err: Tensor) -> Tensor:
     """Heading part of an earth-frame rotation, ``2 atan2(z, w)`` wrapped to (-pi, pi] (rad)."""
-    return _wrap(2.0 * torch.atan2(q_err[..., 3], q_err[..., 0]))
+    return wrap_angle(2.0 * torch.atan2(q_err[..., 3], q_err[..., 0]))
 
 
 def inclination_angle(q_err: Tensor) -> Tensor:
