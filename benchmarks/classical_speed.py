@@ -52,6 +52,12 @@ import tempfile
 import time
 from pathlib import Path
 
+# The looped peers (filterpy, pykalman) call numpy on 2x2 to 4x4 matrices, where a multithreaded
+# BLAS only adds synchronisation (measured: filterpy's KF 2-3x slower on two BLAS threads): they
+# run on one BLAS thread, as a user's loop would. torch's threads are set by --threads.
+for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_variable, "1")
+
 # A fresh inductor cache, so the reported compile time is a cold compile (set before torch loads).
 if "TORCHINDUCTOR_CACHE_DIR" not in os.environ:
     _INDUCTOR_CACHE = tempfile.mkdtemp(prefix="filterkit-bench-inductor-")
