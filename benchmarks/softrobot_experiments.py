@@ -59,6 +59,8 @@ OPTIONS = {  # flag -> (ExperimentConfig field, type)
     "--size": ("size", int),
     "--steps": ("steps_per_trial", int),
     "--data": ("data", str),
+    "--trial-window": ("trial_window", int),
+    "--trial-stride": ("trial_stride", int),
     "--pretrain-steps": ("pretrain_steps", int),
     "--learned-steps": ("learned_steps", int),
     "--latent-imu-steps": ("latent_imu_steps", int),

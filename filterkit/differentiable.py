@@ -352,6 +352,25 @@ LEARNED_PRESETS: dict[str, LearnedPreset] = {
 """The presets of :data:`LEARNED_FILTERS`, by name."""
 
 
+def check_ensemble_loss(name: str, loss: str, members: int | None, state_dim: int) -> None:
+    """Raise ValueError (naming ``ensemble_size``) when a Gaussian-NLL ``loss`` would read the
+    sample covariance of too few ensemble ``members`` (None: not an ensemble) for a
+    ``state_dim``-d state: its rank is at most E - 1, so with E <= D + 1 it is singular (or, on
+    a constrained state such as a unit quaternion, nearly so)."""
+    if loss in ("nll", "mse+nll") and members is not None and members <= state_dim + 1:
+        raise ValueError(
+            f"ensemble_size: the {loss!r} loss of {name} reads the ensemble's sample covariance, "
+            f"expected more than {state_dim + 1} members for its {state_dim}-d state, got "
+            f"{members} (or use loss='mse')"
+        )
+
+
+def preset_ensemble_size(name: str, setup: LearnedSetup) -> int | None:
+    """The ensemble size the preset ``name`` runs with (None for a non-ensemble rule)."""
+    kind = LEARNED_PRESETS[name].update
+    return setup.ensemble_size if kind in ("ensemble", "attention") else None
+
+
 def preset_update(kind: str, setup: LearnedSetup) -> UpdateRule:
     """A fresh update rule of ``kind`` ('kalman', 'ensemble', 'particle' with learned likelihoods
     and soft resampling, 'attention') sized by ``setup``."""
@@ -406,6 +425,7 @@ def build_learned_filter(
             f"loss: 'mixture_nll' scores a particle set, expected a ParticleUpdate, got "
             f"{type(update).__name__}"
         )
+    check_ensemble_loss(name, loss, getattr(update, "ensemble_size", None), setup.state_dim)
     process = process_model if process_model is not None else fresh_process
     encoders = {k: copy.deepcopy(v) for k, v in (sensors or fresh_sensors).items()}
     measurement = {k: enc.measurement for k, enc in encoders.items()}

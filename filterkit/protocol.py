@@ -24,11 +24,14 @@ from .data.fingerprint import sequences_fingerprint
 from .data.normalization import NormalizationStats
 from .differentiable import (
     LEARNED_FILTERS,
+    LEARNED_PRESETS,
     LOSSES,
     DifferentiableFilter,
     LearnedSetup,
     build_learned_filter,
+    check_ensemble_loss,
     make_shared_parts,
+    preset_ensemble_size,
 )
 from .models.base import ProcessModel
 from .sequences import Sequences
@@ -176,6 +179,13 @@ def train_learned_filters(
     """
     for name in names:
         check_choice("filters", name, LEARNED_FILTERS)
+        # Before the pre-training: a filter that cannot be built should not cost its minutes.
+        check_ensemble_loss(
+            name,
+            cfg.loss or LEARNED_PRESETS[name].loss,
+            preset_ensemble_size(name, setup),
+            setup.state_dim,
+        )
     dtype = dtype or train.states.dtype
     torch.manual_seed(cfg.seed)
     process, sensors = make_shared_parts(setup)

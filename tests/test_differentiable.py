@@ -207,3 +207,26 @@ def test_mixture_filter_noise_reads_the_angle_features():
         data.observations, initial=flt.initial_from_state(data.states[:, 0]), actions=data.actions
     )
     assert torch.isfinite(out.means).all()
+
+
+def test_an_nll_loss_on_too_few_ensemble_members_is_refused_before_training(
+    linear_data, monkeypatch
+):
+    # The sample covariance of E members has rank at most E - 1: for a 2-d state the dEnKF's
+    # 'mse+nll' needs more than 3 members, and the refusal comes before any pre-training step.
+    task, train, val = linear_data
+    setup = learned_setup_for(task, hidden=(4,), ensemble_size=3)
+    with pytest.raises(
+        ValueError, match=r"ensemble_size: .* expected more than 3 members .* got 3"
+    ):
+        build_learned_filter("denkf", setup)
+    build_learned_filter("denkf", setup, loss="mse")  # the mean alone needs no covariance
+    build_learned_filter("dattn", setup)  # its preset loss is 'mse'
+    cfg = ProtocolConfig(train_steps=1, pretrain_steps=1, batch_size=2, window=4)
+
+    def no_pretraining(*args, **kwargs):
+        raise AssertionError("pre-training started before the filters were checked")
+
+    monkeypatch.setattr("filterkit.protocol.pretrain_process_model", no_pretraining)
+    with pytest.raises(ValueError, match="ensemble_size"):
+        train_learned_filters(["dekf", "denkf"], setup, train, val, cfg)

@@ -510,6 +510,19 @@ def test_an_angle_stored_wrapped_or_unwrapped_gives_the_same_training_and_scores
     assert min(jumps) > np.pi  # every sequence of the file crosses +-pi
 
 
+def test_too_few_ensemble_members_for_the_nll_are_refused_with_the_option_named(
+    recording: Path, tmp_path: Path, capsys
+) -> None:
+    # 7 state columns (position and quaternion): the dEnKF's NLL needs more than 8 members.
+    out = tmp_path / "few.json"
+    args = ["compare", "--data", str(recording), "--filters", "dekf,denkf", "--trial-window", "30"]
+    args += ["--train-steps", "2", "--ensemble-size", "8", "--json", str(out)]
+    assert main(args) == 2
+    message = capsys.readouterr().err
+    assert "ensemble_size" in message and "more than 8 members" in message and "got 8" in message
+    assert not out.exists()
+
+
 def test_pretraining_steps_and_batch_size_are_honoured(recording: Path, tmp_path: Path) -> None:
     out = tmp_path / "budget.json"
     args = ["compare", "--data", str(recording), "--filters", "dekf", "--trial-window", "30"]
@@ -531,11 +544,12 @@ def test_every_learned_filter_beats_holding_the_start_on_a_generated_soft_robot_
 ) -> None:
     """The user's path on the simulated arm: an IMU-only file from the simulator (no rendering
     needed), ``compare --data`` through the CLI with every learned and latent filter; each must
-    track the tip better than holding its start pose (about 12 min on a loaded 2-core machine).
+    track the tip better than holding its start pose (about 15 min on a loaded 2-core machine).
 
-    Not α-MDF without its attention mask (``amdf-nomask``), an ablation: on this file its
-    validation loss stops improving at step 30 and it stays at 9.32 cm against the hold-start's
-    8.80 cm with 120 and with 300 steps (α-MDF with the mask: 8.08 and 4.06 cm).
+    Training windows of 30 steps (``--window 30``): the latent filters filter all but their
+    first N steps of a window, and on 20-step windows α-MDF without its attention mask
+    (``amdf-nomask``) stayed at the hold-start's error (8.81 against 8.80 cm at 200 steps; 6.40 cm
+    on 30-step windows), the effect the linear task's learning curves show (docs/results.md).
     """
     pytest.importorskip(
         "mujoco", reason="the soft-robot simulator needs mujoco (pip install mujoco)"
@@ -546,9 +560,10 @@ def test_every_learned_filter_beats_holding_the_start_on_a_generated_soft_robot_
         40, 16, 1, tmp_path / "arm.h5", steps_per_trial=90, images=False, progress=False
     )
     out = tmp_path / "arm.json"
-    filters = [*LEARNED_FILTERS, *(f for f in LATENT_FILTERS if f != "amdf-nomask")]
+    filters = [*LEARNED_FILTERS, *LATENT_FILTERS]
     args = ["compare", "--data", str(path), "--filters", ",".join(filters), "--modalities", "imu"]
     args += ["--folds", "1", "--seed", "0", "--train-steps", "200", "--pretrain-steps", "200"]
+    args += ["--window", "30"]
     args += ["--batch-size", "16", "--ensemble-size", "16", "--particles", "100"]
     assert main([*args, "--json", str(out)]) == 0
     rows = {row["filter"]: row["scores"] for row in _payload(out)["results"]}

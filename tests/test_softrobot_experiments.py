@@ -518,3 +518,55 @@ def test_a_file_the_harness_cannot_use_is_refused_by_name(tmp_path, lengths, mes
     path = save_dataset(tmp_path / "bad.h5", records, rate_hz=10.0, state_names=["a", "b"])
     with pytest.raises(ValueError, match=message):
         ExperimentSession(ExperimentConfig(data=str(path), **STEPS_ONLY), progress=False)
+
+
+def test_a_long_recording_of_any_length_is_cut_into_trials_for_the_harness(imu_file, tmp_path):
+    """Two recordings of 50 and 37 steps (unequal, too long for one trial each) cut into trials
+    of 12 steps, stride 10: the full-length trials are kept, every left-out step is counted in
+    the report, and the harness trains and scores on them."""
+    generated = load_dataset(imu_file)
+    long = [
+        SequenceRecord(
+            state=np.concatenate([r.state for r in generated.records[i : i + 4]])[:n],
+            action=np.concatenate([r.action for r in generated.records[i : i + 4]])[:n],
+            obs={"imu": np.concatenate([r.obs["imu"] for r in generated.records[i : i + 4]])[:n]},
+        )
+        for i, n in ((0, 48), (4, 37))
+    ]
+    meta = generated.metadata
+    path = save_dataset(
+        tmp_path / "long.h5",
+        long,
+        rate_hz=meta.rate_hz,
+        state_names=list(meta.state_names),
+        state_units=list(meta.state_units),
+        state_position=list(meta.state_position),
+        state_quaternion=list(meta.state_quaternion),
+        state_quaternion_order=meta.state_quaternion_order,
+    )
+    with pytest.raises(ValueError, match="equal length .*trial_window"):
+        ExperimentSession(ExperimentConfig(data=str(path), **STEPS_ONLY), progress=False)
+    config = ExperimentConfig(data=str(path), trial_window=12, trial_stride=10, **STEPS_ONLY)
+    session = ExperimentSession(config, progress=False)
+    # 48 steps: trials at 0, 10, 20, 30 (the one at 40 would be 8 steps); 37: at 0, 10, 20.
+    assert len(session.dataset) == 7 and session.raw.steps == 12
+    assert session.left_out_steps == (48 - 42) + (37 - 32)
+    torch.testing.assert_close(
+        session.raw.states[5, :, :3], torch.as_tensor(long[1].state[10:22, :3], dtype=torch.float32)
+    )
+    table = run_experiment("table1-imu", session)
+    _finite_rows(table["rows"])
+    text = script.markdown("table1-imu", table, command="cmd")
+    assert (
+        "cut into trials of 12 steps, stride 10; 11 recorded steps in shorter tails left out"
+        in text
+    )
+    for bad, match in (
+        (dict(trial_window=5), "trial_window: expected at least 8"),
+        (dict(trial_stride=3), "trial_stride: expected it with a trial_window"),
+        (dict(trial_window=0), "trial_window"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            ExperimentConfig(data=str(path), **bad, **STEPS_ONLY)
+    with pytest.raises(ValueError, match="trial_window: expected it with a data file"):
+        ExperimentConfig(trial_window=12, **STEPS_ONLY)

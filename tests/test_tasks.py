@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 
@@ -374,11 +375,16 @@ def test_inconsistent_task_is_rejected():
         Task(**{**base, "initial": task.initial_belief(2)}, sensors=task.sensors)
     with pytest.raises(ValueError, match="actions"):
         Task(sensors=task.sensors, **base).sample(2, 3)  # needs actions but has no sampler
-    with pytest.raises(ValueError, match="observation_angles"):
-        Task(sensors=task.sensors, observation_angles={"gyro": (0,)}, **base)
-    with pytest.raises(ValueError, match=r"observation_angles\['angle'\]"):
-        Task(sensors=task.sensors, observation_angles={"angle": (1,)}, **base)
     assert task.observation_angles == {"angle": (0,)} and task.angles == (0,)
+    wrong_angles = copy.deepcopy(task.sensors["angle"])
+    wrong_angles.observation_angles = (1,)  # a 1-d observation has no column 1
+    with pytest.raises(ValueError, match=r"sensors\['angle'\].observation_angles"):
+        Task(sensors={"angle": wrong_angles}, **base)
+    # Replacing the sensors replaces their declarations with them.
+    plain = LinearMeasurementModel(
+        torch.eye(2, dtype=torch.float64)[:1], noise_covariance=torch.eye(1, dtype=torch.float64)
+    )
+    assert dataclasses.replace(task, sensors={"x": plain}).observation_angles == {}
 
 
 def test_pendulum_closed_form_jacobians_match_finite_differences():

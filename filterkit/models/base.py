@@ -125,9 +125,14 @@ class ProcessModel(nn.Module):
 
 
 class MeasurementModel(nn.Module):
-    """Observation ``y_t = h(x_t) + v``, ``v ~ N(0, R)``."""
+    """Observation ``y_t = h(x_t) + v``, ``v ~ N(0, R)``.
+
+    ``observation_angles``: the observation columns that are angles in radians (a sensor that
+    measures an angle sets it), for learners that read them as (sin, cos) pairs.
+    """
 
     is_linear: bool = False
+    observation_angles: tuple[int, ...] = ()
 
     def __init__(self, state_dim: int, obs_dim: int) -> None:
         super().__init__()

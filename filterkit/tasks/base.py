@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -56,7 +56,8 @@ class Task:
     actions when :meth:`sample` is not given any; a task whose process takes an action but has no
     sampler must be given actions explicitly. ``angles`` lists the state indices that are angles
     in radians (unwrapped: they may run over several turns), for learners that want to know;
-    ``observation_angles`` {sensor: its observation columns that are angles} likewise.
+    each sensor's ``observation_angles`` likewise for its observations
+    (:attr:`observation_angles` collects them).
     """
 
     name: str
@@ -68,24 +69,16 @@ class Task:
     description: str = ""
     action_sampler: ActionSampler | None = None
     angles: tuple[int, ...] = ()
-    observation_angles: dict[str, tuple[int, ...]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         dim = self.process_model.state_dim
         self.angles = check_indices("angles", self.angles, dim)
         if not self.sensors:
             raise ValueError("sensors: expected at least one measurement model, got none")
-        unknown = sorted(set(self.observation_angles) - set(self.sensors))
-        if unknown:
-            raise ValueError(
-                f"observation_angles: expected sensors among {list(self.sensors)}, got {unknown}"
+        for name, sensor in self.sensors.items():
+            check_indices(
+                f"sensors[{name!r}].observation_angles", sensor.observation_angles, sensor.obs_dim
             )
-        self.observation_angles = {
-            name: check_indices(
-                f"observation_angles[{name!r}]", columns, self.sensors[name].obs_dim
-            )
-            for name, columns in self.observation_angles.items()
-        }
         for modality, sensor in self.sensors.items():
             if sensor.state_dim != dim:
                 raise ValueError(
@@ -111,6 +104,15 @@ class Task:
     def action_dim(self) -> int:
         """Da, the process model's action dimension (0: no actions)."""
         return self.process_model.action_dim
+
+    @property
+    def observation_angles(self) -> dict[str, tuple[int, ...]]:
+        """{sensor: its observation columns that are angles}, for the sensors that have any."""
+        return {
+            name: tuple(sensor.observation_angles)
+            for name, sensor in self.sensors.items()
+            if sensor.observation_angles
+        }
 
     @property
     def is_linear(self) -> bool:

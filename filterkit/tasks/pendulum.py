@@ -187,6 +187,7 @@ def pendulum(
         numpy_fn=_angle_numpy,
         linearize_fn=_angle_linearized,
     )
+    sensor.observation_angles = (0,)  # it measures the (unwrapped) angle itself
     initial = Gaussian.create(
         torch.zeros(2, dtype=dtype),
         torch.diag(torch.tensor([_INITIAL_ANGLE_STD**2, _INITIAL_VELOCITY_STD**2], dtype=dtype)),
@@ -207,5 +208,4 @@ def pendulum(
         ),
         action_sampler=sampler,
         angles=(0,),
-        observation_angles={"angle": (0,)},
     )

@@ -44,8 +44,11 @@ class ExperimentConfig:
         pixels, simulated with ``seed`` (:func:`~filterkit.apps.softrobot.default_dataset`,
         cached). ``data`` a path: that file in filterkit's format (``docs/data-format.md``),
         equal-length sequences, scored by the state layout it declares (``trials``, ``size`` and
-        ``steps_per_trial`` are then unused). ``modalities``: the ones to use (None: all in the
-        data). ``image_encoder`` 'small_cnn' or 'resnet18' for α-MDF and the fusion baselines.
+        ``steps_per_trial`` are then unused); ``trial_window`` (and ``trial_stride``, default the
+        window) first cut its recordings, of any lengths, into trials of that many steps
+        (:func:`~filterkit.data.cut_trials`), keeping the full-length ones (the report counts
+        the steps of the shorter tails left out). ``modalities``: the ones to use (None: all in
+        the data). ``image_encoder`` 'small_cnn' or 'resnet18' for α-MDF and the fusion baselines.
     Folds
         ``folds`` (k) splits by whole trial (:func:`~filterkit.data.kfold_splits` with ``seed``);
         each fold trains on the other folds, a tenth of them held out for validation.
@@ -76,6 +79,8 @@ class ExperimentConfig:
     size: int = 64
     steps_per_trial: int = 90
     data: str | os.PathLike[str] | None = None
+    trial_window: int | None = None
+    trial_stride: int | None = None
     modalities: tuple[str, ...] | None = None
     image_encoder: str = "small_cnn"
     pretrain_steps: int = 500
@@ -143,6 +148,21 @@ class ExperimentConfig:
         if not isinstance(self.paper_latent_loss, bool):
             raise ValueError(
                 f"paper_latent_loss: expected True or False, got {self.paper_latent_loss!r}"
+            )
+        for name in ("trial_window", "trial_stride"):
+            if getattr(self, name) is not None:
+                check_positive_int(name, getattr(self, name))
+        if self.trial_window is not None and self.trial_window < MIN_TRIAL_STEPS:
+            raise ValueError(
+                f"trial_window: expected at least {MIN_TRIAL_STEPS} steps (window N + 5), got "
+                f"{self.trial_window}"
+            )
+        if self.trial_stride is not None and self.trial_window is None:
+            raise ValueError("trial_stride: expected it with a trial_window, got no trial_window")
+        if self.trial_window is not None and self.data is None:
+            raise ValueError(
+                "trial_window: expected it with a data file (the simulated arm's trials are "
+                "already of equal length), got data=None"
             )
         if self.data is not None:
             if not isinstance(self.data, (str, os.PathLike)):

@@ -101,8 +101,15 @@ def _source_text(payload: dict) -> str:
         f"angles {', '.join(layout['angles'])} (filtered as sin, cos)" if layout["angles"] else "",
     ]
     declared = "; ".join(r for r in roles if r) or "no roles: RMSE per column"
+    cut = ""
+    if source.get("trial_window"):
+        stride = source.get("trial_stride") or source["trial_window"]
+        cut = (
+            f" (its recordings cut into trials of {source['trial_window']} steps, stride "
+            f"{stride}; {source['left_out_steps']} recorded steps in shorter tails left out)"
+        )
     return (
-        f"Dataset file `{source['path']}`: {source['sequences']} trials x {source['steps']} steps at "
+        f"Dataset file `{source['path']}`{cut}: {source['sequences']} trials x {source['steps']} steps at "
         f"{source['rate_hz']:g} Hz, modalities {modalities}; state {columns}; declared layout: "
         f"{declared}; seed {payload['seed']}"
     )

@@ -26,6 +26,7 @@ from ....data import (
     Dataset,
     NormalizationStats,
     StateLayout,
+    cut_trials,
     kfold_splits,
     load_dataset,
     train_val_split,
@@ -79,6 +80,25 @@ def only_modalities(data: Sequences, modalities: Sequence[str]) -> Sequences:
     )
 
 
+def full_length_trials(dataset: Dataset, window: int, stride: int | None) -> tuple[Dataset, int]:
+    """``dataset``'s recordings cut into trials of ``window`` steps ``stride`` apart
+    (:func:`~filterkit.data.cut_trials`), the full-length ones only (the harness stacks trials
+    of one length), and the number of recorded steps that no kept trial holds."""
+    trials = cut_trials(dataset, window, stride=stride)
+    kept = [record for record in trials.records if record.steps == window]
+    if not kept:
+        raise ValueError(
+            f"trial_window: no recording holds {window} steps, got lengths {dataset.lengths}"
+        )
+    stride = window if stride is None else stride
+    covered = 0
+    for record in dataset.records:
+        starts = range(0, record.steps - window + 1, stride)
+        covered += (len(starts) - 1) * min(stride, window) + window if starts else 0
+    left_out = sum(dataset.lengths) - covered
+    return Dataset(trials.metadata, kept), left_out
+
+
 class ExperimentSession:
     """Dataset, folds and lazily trained models of one experiment run.
 
@@ -107,6 +127,11 @@ class ExperimentSession:
         self.log = log or (lambda message: None)
         self.path = self.dataset_path(0.0) if config.data is None else Path(config.data)
         recorded = load_dataset(self.path)
+        self.left_out_steps = 0
+        if config.trial_window is not None:
+            recorded, self.left_out_steps = full_length_trials(
+                recorded, config.trial_window, config.trial_stride
+            )
         # How the state columns are scored: as the file declares them; the simulated arm's
         # state is its tip pose even in a cached file written before generated files declared it.
         declared = StateLayout.from_metadata(recorded.metadata)
@@ -119,8 +144,8 @@ class ExperimentSession:
         if len(lengths) > 1:
             raise ValueError(
                 f"data: expected trials of equal length in {self.path}, got lengths {lengths}; "
-                "cut recordings into trials first (filterkit.data.cut_trials, or compare --data "
-                "with --trial-window, which also takes unequal lengths)"
+                "cut the recordings into trials (trial_window, --trial-window; "
+                "filterkit.data.cut_trials)"
             )
         if lengths[0] < MIN_TRIAL_STEPS:
             raise ValueError(
@@ -332,6 +357,9 @@ class ExperimentSession:
             "state_units": None if self.layout.units is None else list(self.layout.units),
             "layout": self.layout.to_dict(),
             "filtered_state": list(meta.state_names),
+            "trial_window": self.config.trial_window,
+            "trial_stride": self.config.trial_stride,
+            "left_out_steps": self.left_out_steps,
         }
 
     def describe(self) -> dict:
