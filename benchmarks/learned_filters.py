@@ -1,12 +1,14 @@
 """Learned filters against oracles and wrong models; writes its section of docs/results.md.
 
 1. Linear-Gaussian task, model unknown to the learner: every learned filter's RMSE against the
-   exact Kalman filter's (the oracle gap), after at most ``--pretrain-seconds + --train-seconds``
-   of training each on this machine.
+   exact Kalman filter's (the oracle gap), after ``--pretrain-steps`` optimiser steps of the
+   shared process model and ``--train-steps`` of each filter (wall clock only a cap), so that a
+   seeded run repeats on a CPU.
 2. Pendulum: the learned filters against a classical EKF/UKF whose model has a 20% wrong length.
 
     python benchmarks/learned_filters.py --write-docs
     python benchmarks/learned_filters.py --write-docs --tasks pendulum   # rerun one task, keep the other's saved rows
+    python benchmarks/learned_filters.py --write-docs --previous old.json  # and compare with an earlier run
 
 Seeds, budgets and the protocol are saved with the results (benchmarks/results/learned_filters.json).
 """
@@ -84,11 +86,22 @@ def run_task(
         row = _evaluate(make_filter(name.removesuffix("-wrong"), model_task), task, test, cfg.seed)
         rows.append({"filter": name, "kind": "classical", "train_s": 0.0, **_fields(*row)})
     start = time.perf_counter()
-    trained = train_learned_filters(filters, setup, train, val, cfg)
+    records = {}
+    trained = train_learned_filters(filters, setup, train, val, cfg, records=records)
     total = time.perf_counter() - start
     for name, model in trained.items():
         row = _evaluate(evaluation_view(model, cfg), task, test, cfg.seed)
-        rows.append({"filter": name, "kind": "learned", **_fields(*row)})
+        run = records[name]
+        rows.append(
+            {
+                "filter": name,
+                "kind": "learned",
+                "train_steps": run["steps"],
+                "train_s": run["seconds"],
+                "best_step": run["best_step"],
+                **_fields(*row),
+            }
+        )
     return {
         "task": task_name,
         "train_sequences": train_sequences,
@@ -96,13 +109,19 @@ def run_task(
         "steps": steps,
         "training_seconds_all_filters": total,
         "training": protocol_summary(cfg, setup),
+        "training_runs": records,
         "rows": rows,
     }
 
 
 def _fields(row, per_sequence, per_component):
+    # The RMSE's standard error over the independent test sequences: that of the mean of their
+    # mean squared errors, through d sqrt(m) = dm / (2 sqrt(m)).
+    squared = per_sequence.square()
+    mse_se = float(squared.std() / squared.numel() ** 0.5)
     return {
         "rmse": row.rmse,
+        "rmse_se": mse_se / (2.0 * row.rmse),
         "mae": row.mae,
         "nees": row.nees,
         "step_ms": row.step_ms,
@@ -112,23 +131,44 @@ def _fields(row, per_sequence, per_component):
     }
 
 
-def markdown(linear, pendulum, cfg, pendulum_cfg) -> str:
+def _budget(task: dict) -> str:
+    """The saved protocol's budgets: optimiser steps, with the wall-clock caps beside them."""
+    protocol = task["training"]["protocol"]
+    pretrain = protocol.get("pretrain_steps") or protocol["train_steps"]
+    return (
+        f"process model pre-trained for {pretrain} optimiser steps, then each filter's sensor side "
+        f"for {protocol['train_steps']} (caps {protocol['pretrain_seconds']:g} s and "
+        f"{protocol['train_seconds']:g} s, not reached unless a row's steps say so)"
+    )
+
+
+def _rmse(row: dict) -> str:
+    return f"{row['rmse']:.4f} ± {row['rmse_se']:.4f}" if "rmse_se" in row else f"{row['rmse']:.4f}"
+
+
+def _steps(row: dict) -> str:
+    return "-" if row["kind"] != "learned" else f"{row['train_steps']} (best {row['best_step']})"
+
+
+def markdown(linear, pendulum, threads, previous=None) -> str:
+    cfg = linear["training"]["protocol"]
     oracle = next(r["rmse"] for r in linear["rows"] if r["filter"] == "kf")
     lines = [
         "## Learned filters (differentiable filters over one shared process model)",
         "",
-        f"Command: `python benchmarks/learned_filters.py --write-docs` (seed {cfg.seed}, protocol "
-        f"`{cfg.protocol}`: process model pre-trained for at most {cfg.pretrain_seconds:.0f} s, then each filter's "
-        f"sensor side for at most {cfg.train_seconds:.0f} s; batch {cfg.batch_size}, windows of {cfg.window} steps, "
-        f"AdamW lr {cfg.lr}; particle filters evaluated with {cfg.eval_particles} particles; "
-        f"{torch.get_num_threads()} threads, {platform.processor() or platform.machine()}).",
+        f"Command: `python benchmarks/learned_filters.py --write-docs` (seed {cfg['seed']}, protocol "
+        f"`{cfg['protocol']}`; linear task: {_budget(linear)}; pendulum: {_budget(pendulum)}; batch "
+        f"{cfg['batch_size']}, windows of {cfg['window']} steps, AdamW lr {cfg['lr']}; particle "
+        f"filters evaluated with {cfg['eval_particles']} particles; {threads} threads, "
+        f"{platform.processor() or platform.machine()}). RMSE ± its standard error over the test "
+        "sequences; 'steps' are the optimiser steps trained and the step of the kept model.",
         "",
         f"### Linear-Gaussian task, model unknown to the learner ({linear['test_sequences']} test sequences x {linear['steps']} steps)",
         "",
         "The learner knows the model class (affine dynamics, affine sensor encoder and h), not its parameters.",
         "",
-        "| filter | RMSE | oracle gap (RMSE / KF RMSE) | bar | NEES | ms / step |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| filter | steps | RMSE | oracle gap (RMSE / KF RMSE) | bar | NEES | ms / step |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in linear["rows"]:
         gap = r["rmse"] / oracle
@@ -137,7 +177,8 @@ def markdown(linear, pendulum, cfg, pendulum_cfg) -> str:
             "-" if bar is None else (f"<= {bar:.2f} met" if gap <= bar else f"<= {bar:.2f} MISSED")
         )
         lines.append(
-            f"| {r['filter']} | {r['rmse']:.4f} | {gap:.3f} | {verdict} | {r['nees']:.2f} | {r['step_ms']:.2f} |"
+            f"| {r['filter']} | {_steps(r)} | {_rmse(r)} | {gap:.3f} | {verdict} | {r['nees']:.2f} "
+            f"| {r['step_ms']:.2f} |"
         )
     lines += [
         "",
@@ -146,21 +187,20 @@ def markdown(linear, pendulum, cfg, pendulum_cfg) -> str:
         "`ekf-wrong` / `ukf-wrong` use the pendulum model with length 1.2 m against data from 1.0 m; "
         "`ekf` uses the true model (reference). The learned filters use a residual MLP process model that reads "
         "the angle as (sin, cos) (the task declares it an angle; some test pendulums swing over the top, to "
-        f"angles no training window reached), pre-trained for at most {pendulum_cfg.pretrain_seconds:.0f} s, then "
-        f"{pendulum_cfg.train_seconds:.0f} s per filter, on windows whose initial belief starts "
+        "angles no training window reached), trained on windows whose initial belief starts "
         f"{pendulum['training']['setup']['initial_error_std']} off the truth per component (so the sensor side "
         "learns to correct a wrong start, as it must from the prior at test time). Sequence RMSE: the RMSE of "
         "each test sequence; its median and worst show whether a few sequences dominate.",
         "",
-        "| filter | RMSE | angle RMSE | velocity RMSE | MAE | sequence RMSE median | worst sequence RMSE | NEES | ms / step |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| filter | steps | RMSE | angle RMSE | velocity RMSE | MAE | sequence RMSE median | worst sequence RMSE | NEES | ms / step |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     wrong = min(r["rmse"] for r in pendulum["rows"] if r["filter"].endswith("-wrong"))
     learned = [r for r in pendulum["rows"] if r["filter"] in CLAIM_FILTERS]
     for r in pendulum["rows"]:
         mark = " (beats the wrong model)" if r["kind"] == "learned" and r["rmse"] < wrong else ""
         lines.append(
-            f"| {r['filter']}{mark} | {r['rmse']:.4f} | {r['component_rmse'][0]:.4f} | {r['component_rmse'][1]:.4f} | "
+            f"| {r['filter']}{mark} | {_steps(r)} | {_rmse(r)} | {r['component_rmse'][0]:.4f} | {r['component_rmse'][1]:.4f} | "
             f"{r['mae']:.4f} | {r['sequence_rmse_median']:.4f} | "
             f"{r['sequence_rmse_max']:.4f} | {r['nees']:.2f} | {r['step_ms']:.2f} |"
         )
@@ -181,7 +221,37 @@ def markdown(linear, pendulum, cfg, pendulum_cfg) -> str:
             f"{attention['component_rmse'][1]:.3f} against the dEKF's "
             f"{next(r['component_rmse'][1] for r in pendulum['rows'] if r['filter'] == 'dekf'):.3f}).",
         ]
+    if previous is not None:
+        lines += ["", *comparison(previous, {"linear": linear, "pendulum": pendulum})]
     return "\n".join(lines)
+
+
+def comparison(previous: dict, current: dict) -> list[str]:
+    """Lines comparing every learned filter's RMSE with an earlier run's (``--previous``): the
+    difference against the two runs' standard errors combined (this run's for both when the
+    earlier one has none)."""
+    lines = [
+        f"Against the earlier run `{previous['source']}` ({previous.get('note', '')}): RMSE "
+        "difference (now - then) and whether it lies within the standard errors of the two "
+        "(sqrt(se_now^2 + se_then^2); an earlier run without them takes this run's).",
+        "",
+        "| task | filter | RMSE then | RMSE now | difference | within |",
+        "|---|---|---:|---:|---:|---|",
+    ]
+    for task in ("linear", "pendulum"):
+        then = {r["filter"]: r for r in previous["payload"][task]["rows"]}
+        for row in current[task]["rows"]:
+            old = then.get(row["filter"])
+            if row["kind"] != "learned" or old is None:
+                continue
+            se_now = row["rmse_se"]
+            se = (se_now**2 + old.get("rmse_se", se_now) ** 2) ** 0.5
+            diff = row["rmse"] - old["rmse"]
+            lines.append(
+                f"| {task} | {row['filter']} | {old['rmse']:.4f} | {row['rmse']:.4f} | "
+                f"{diff:+.4f} | {'yes' if abs(diff) <= se else 'no'} ({se:.4f}) |"
+            )
+    return lines
 
 
 def main() -> None:
@@ -189,17 +259,27 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--filters", default=",".join(LEARNED_FILTERS))
+    parser.add_argument("--train-steps", type=int, default=2000, help="linear task, per filter")
+    parser.add_argument("--pretrain-steps", type=int, default=1000, help="linear task")
+    parser.add_argument("--pendulum-train-steps", type=int, default=1500)
+    parser.add_argument("--pendulum-pretrain-steps", type=int, default=2000)
     parser.add_argument(
-        "--train-seconds", type=float, default=120.0, help="linear task, per filter"
+        "--max-seconds", type=float, default=1800.0, help="wall-clock cap of every training run"
     )
-    parser.add_argument("--pretrain-seconds", type=float, default=30.0, help="linear task")
-    parser.add_argument("--pendulum-train-seconds", type=float, default=100.0)
-    parser.add_argument("--pendulum-pretrain-seconds", type=float, default=90.0)
     parser.add_argument(
         "--threads", type=int, default=1, help="torch threads (tiny kernels: one is fastest)"
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--write-docs", action="store_true")
+    parser.add_argument(
+        "--docs-only", action="store_true", help="render the docs from the saved JSON"
+    )
+    parser.add_argument(
+        "--previous",
+        type=Path,
+        help="an earlier run's JSON (or a git blob: REV:benchmarks/results/learned_filters.json "
+        "saved to a file) to compare the RMSEs with",
+    )
     parser.add_argument(
         "--tasks",
         default="linear,pendulum",
@@ -207,24 +287,51 @@ def main() -> None:
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.previous is not None and not args.previous.exists():
+        parser.error(f"--previous: no such file {args.previous}")
+    saved = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    previous = None
+    if args.previous is not None:
+        previous = json.loads(args.previous.read_text())
+        if "payload" not in previous:  # a bare results JSON
+            previous = {"source": str(args.previous), "payload": previous}
+        previous = {  # what the comparison reads, saved with the results
+            **{k: v for k, v in previous.items() if k != "payload"},
+            "payload": {
+                task: {
+                    "rows": [
+                        {k: r[k] for k in ("filter", "kind", "rmse", "rmse_se") if k in r}
+                        for r in previous["payload"][task]["rows"]
+                    ]
+                }
+                for task in ("linear", "pendulum")
+            },
+        }
+    else:
+        previous = saved.get("previous")
+    if args.docs_only:
+        text = markdown(saved["linear"], saved["pendulum"], saved["threads"], previous)
+        print(text)
+        if args.write_docs:
+            replace_section(ROOT / "docs" / "results.md", "learned-filters", text)
+        return
     cfg = ProtocolConfig(
-        train_seconds=args.train_seconds,
-        pretrain_seconds=args.pretrain_seconds,
+        train_steps=args.train_steps,
+        pretrain_steps=args.pretrain_steps,
+        train_seconds=args.max_seconds,
+        pretrain_seconds=args.max_seconds,
         seed=args.seed,
         batch_size=16,
         window=10,
     )
     pendulum_cfg = replace(
-        cfg,
-        train_seconds=args.pendulum_train_seconds,
-        pretrain_seconds=args.pendulum_pretrain_seconds,
+        cfg, train_steps=args.pendulum_train_steps, pretrain_steps=args.pendulum_pretrain_steps
     )
     filters = args.filters.split(",")
     tasks = args.tasks.split(",")
     unknown = set(tasks) - {"linear", "pendulum"}
     if unknown:
         parser.error(f"--tasks: expected some of linear,pendulum, got {sorted(unknown)}")
-    saved = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     missing = [t for t in ("linear", "pendulum") if t not in tasks and t not in saved]
     if missing:
         parser.error(f"--tasks: {missing} not run and not in {RESULTS}; run them too")
@@ -248,8 +355,10 @@ def main() -> None:
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
     }
+    if previous is not None:
+        payload["previous"] = previous
     write_json_atomic(RESULTS, payload)
-    text = markdown(linear, pendulum, cfg, pendulum_cfg)
+    text = markdown(linear, pendulum, payload["threads"], previous)
     print(text)
     if args.write_docs:
         replace_section(ROOT / "docs" / "results.md", "learned-filters", text)

@@ -44,3 +44,31 @@ def test_woodbury_and_dense_paths_agree_with_the_textbook_gain():
     assert ensemble_kalman_correction(a, s, targets - projected, variances, gain="none")[1] is None
     with pytest.raises(ValueError, match="gain"):
         ensemble_kalman_correction(a, s, targets - projected, variances, gain="diag")
+
+
+def test_diagonal_localization_is_the_schur_product_with_the_identity():
+    # K = (P_xz ∘ I) (P_zz ∘ I + R)^-1, formed densely, with fewer members than dimensions.
+    g = torch.Generator().manual_seed(2)
+    members = torch.randn(3, 4, 6, generator=g, dtype=torch.float64)  # E = 4, D = Dz = 6
+    projected = members + 0.3 * torch.randn(3, 4, 6, generator=g, dtype=torch.float64)
+    targets = torch.randn(3, 4, 6, generator=g, dtype=torch.float64)
+    variances = 0.1 + torch.rand(3, 6, generator=g, dtype=torch.float64)
+    a = members - members.mean(1, keepdim=True)
+    s = projected - projected.mean(1, keepdim=True)
+    eye = torch.eye(6, dtype=torch.float64)
+    p_xz = (a.mT @ s / 3) * eye
+    p_zz = (s.mT @ s / 3) * eye
+    innovation_cov = p_zz + torch.diag_embed(variances)
+    gain = p_xz @ torch.linalg.inv(innovation_cov)
+    corrections, k, cov = ensemble_kalman_correction(
+        a, s, targets - projected, variances, gain="full", localization="diagonal"
+    )
+    torch.testing.assert_close(corrections, (targets - projected) @ gain.mT, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(k, gain, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(cov, innovation_cov, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="localization: 'diagonal' pairs"):
+        ensemble_kalman_correction(
+            a, s[..., :5], targets[..., :5], variances[:, :5], localization="diagonal"
+        )
+    with pytest.raises(ValueError, match="localization"):
+        ensemble_kalman_correction(a, s, targets, variances, localization="banded")

@@ -34,9 +34,7 @@ from ..beliefs import Ensemble, Gaussian
 from ..learned.noise import NoiseModel
 from ..prediction import SamplePrediction
 from ..updates.base import UpdateOutput, UpdateRule
-from ..updates.ensemble import ensemble_kalman_correction
-
-LOCALIZATIONS = ("none", "diagonal")
+from ..updates.ensemble import LOCALIZATIONS, ensemble_kalman_correction
 
 
 def enkf_update(
@@ -51,14 +49,14 @@ def enkf_update(
     between latent indices): ``K = diag(P_ii / (P_ii + r_i))``, each index corrected by its own
     observation only. Returns the updated members [B, E, d] and diag(K) [B, d].
     """
-    check_choice("localization", localization, LOCALIZATIONS)
     anomalies = members - members.mean(dim=1, keepdim=True)
-    if localization == "diagonal":
-        spread = anomalies.square().sum(dim=1) / (members.shape[1] - 1)  # diag P [B, d]
-        gain_diagonal = spread / (spread + variances)
-        return members + gain_diagonal.unsqueeze(1) * (observed - members), gain_diagonal
     corrections, gain_diagonal, _ = ensemble_kalman_correction(
-        anomalies, anomalies, observed - members, variances, gain="diagonal"
+        anomalies,
+        anomalies,
+        observed - members,
+        variances,
+        gain="diagonal",
+        localization=localization,
     )
     return members + corrections, gain_diagonal
 

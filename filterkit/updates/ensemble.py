@@ -14,6 +14,9 @@ from ..prediction import SamplePrediction
 from ..rowwise import apply_rowwise
 from .base import UpdateOutput, UpdateRule, gaussian_log_density, measurement_noise
 
+LOCALIZATIONS = ("none", "diagonal")
+"""Covariance localisations of :func:`ensemble_kalman_correction`."""
+
 
 def ensemble_kalman_correction(
     anomalies: Tensor,
@@ -22,6 +25,7 @@ def ensemble_kalman_correction(
     noise: Tensor,
     *,
     gain: str = "full",
+    localization: str = "none",
 ) -> tuple[Tensor, Tensor | None, Tensor | None]:
     """The ensemble Kalman correction of every member.
 
@@ -32,6 +36,12 @@ def ensemble_kalman_correction(
             [B, 1, Dz] when every member sees the same).
         noise: R as [B, Dz, Dz], or its diagonal [B, Dz].
         gain: return the gain 'full' [B, D, Dz], its 'diagonal' [B, D] (D = Dz) or 'none'.
+        localization: 'none', or 'diagonal' (D = Dz, R diagonal): covariance localisation by
+            the Schur product of ``P_xz`` and ``P_zz`` with the identity, so that component i is
+            corrected by observation component i alone, ``K = diag(P_xz,ii / (P_zz,ii + r_i))``.
+            With fewer members than dimensions the sample cross-covariances between components
+            are mostly sampling noise (of order 1 / sqrt(E - 1) in correlation); localised, they
+            are not used.
 
     ``K = P_xz (P_zz + R)^-1`` with ``P_xz = A^T HA / (E-1)``, ``P_zz = HA^T HA / (E-1)``; the
     corrections are ``innovations K^T`` [B, E, D]. With a diagonal R and no more members than
@@ -42,7 +52,27 @@ def ensemble_kalman_correction(
     Woodbury path, which never forms it).
     """
     check_choice("gain", gain, ("full", "diagonal", "none"))
+    check_choice("localization", localization, LOCALIZATIONS)
     count = anomalies.shape[1]
+    if localization == "diagonal":
+        if anomalies.shape[-1] != spread.shape[-1] or noise.dim() != 2:
+            raise ValueError(
+                "localization: 'diagonal' pairs state and observation components, expected "
+                f"D = Dz and a diagonal R [B, Dz], got D {anomalies.shape[-1]}, Dz "
+                f"{spread.shape[-1]} and R {list(noise.shape)}"
+            )
+        cross = (anomalies * spread).sum(dim=1) / (count - 1)  # diag P_xz [B, D]
+        variances = spread.square().sum(dim=1) / (count - 1) + noise  # diag (P_zz + R)
+        diagonal = cross / variances
+        corrections = innovations * diagonal.unsqueeze(1)
+        kept = (
+            None
+            if gain == "none"
+            else diagonal
+            if gain == "diagonal"
+            else torch.diag_embed(diagonal)
+        )
+        return corrections, kept, torch.diag_embed(variances)
     c_x = anomalies / (count - 1) ** 0.5
     c_z = spread / (count - 1) ** 0.5
     if noise.dim() == 2 and count <= spread.shape[-1]:
