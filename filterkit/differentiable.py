@@ -283,6 +283,16 @@ class DifferentiableFilter(nn.Module):
         )
         return result, rest.states
 
+    def validation_loss(
+        self, batch: Sequences, *, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """The mean squared error of the filtered means on the windows (normalised units): what
+        model selection compares (the trainer validates with it), whatever the training loss. A
+        likelihood term can be lowest early in training, while the spread is still being fitted,
+        at a model whose estimates are worse."""
+        result, truth = self._run_window_normalized(batch, generator=generator)
+        return mse_loss(result.means, truth)
+
     def training_loss(
         self, batch: Sequences, *, generator: torch.Generator | None = None
     ) -> Tensor:

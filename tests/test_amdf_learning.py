@@ -119,6 +119,20 @@ def test_the_unrolled_posterior_error_is_the_filtering_error_of_a_run():
     torch.testing.assert_close(torch.stack(by_step), posterior, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("unroll", [None, 2])
+def test_validation_is_the_filtering_error_of_the_whole_window_whatever_the_unroll(unroll):
+    # Model selection compares the long-horizon filtering error the filter is used for, also
+    # when it trains with the paper's two-step loss.
+    torch.manual_seed(2)
+    model = make_latent_filter("amdf", config(calibration_weight=0.0, unroll=unroll)).double()
+    batch = data(WINDOW + 6)
+    rest = batch.window(WINDOW, batch.steps)
+    result = model(rest.observations, actions=rest.actions, initial_states=batch.states[:, :WINDOW])
+    expected = (result.means - rest.states).square().mean()
+    got = model.validation_loss(batch, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
+
+
 def test_a_random_start_keeps_the_unroll_inside_the_window():
     torch.manual_seed(3)
     model = make_latent_filter("amdf", config(unroll=3, calibration_weight=0.0)).double()

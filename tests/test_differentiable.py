@@ -230,3 +230,19 @@ def test_an_nll_loss_on_too_few_ensemble_members_is_refused_before_training(
     monkeypatch.setattr("filterkit.protocol.pretrain_process_model", no_pretraining)
     with pytest.raises(ValueError, match="ensemble_size"):
         train_learned_filters(["dekf", "denkf"], setup, train, val, cfg)
+
+
+@pytest.mark.parametrize("name", ["dekf", "dpf-m-lrn"])
+def test_validation_compares_the_filtered_means_whatever_the_training_loss(name, linear_data):
+    # The trainer keeps the model with the best validation: the error of the estimates, not a
+    # likelihood that can be lowest early, while the spread is still being fitted.
+    task, train, _ = linear_data
+    setup = learned_setup_for(task, hidden=(4,), num_particles=8)
+    torch.manual_seed(0)
+    model = build_learned_filter(name, setup).double()
+    batch = train.select(slice(0, 3)).window(0, 6)
+    got = model.validation_loss(batch, generator=torch.Generator().manual_seed(4))
+    result, truth = model._run_window_normalized(batch, generator=torch.Generator().manual_seed(4))
+    torch.testing.assert_close(got, (result.means - truth).square().mean(), rtol=1e-12, atol=0)
+    loss = model.training_loss(batch, generator=torch.Generator().manual_seed(4))
+    assert not torch.isclose(got, loss)

@@ -479,9 +479,11 @@ class LatentEnsembleFilter(nn.Module):
     def validation_loss(
         self, batch: Sequences, *, generator: torch.Generator | None = None
     ) -> Tensor:
-        """The decoded posterior's mean squared error over the unrolled windows, without modality
+        """The decoded posterior's mean squared error over every step of the windows after the
+        first N (the whole window unrolled, whatever the training ``unroll``), without modality
         dropout, encoder or spread terms: the filtering error model selection should compare
-        (the trainer validates with it)."""
+        (the trainer validates with it). Trained with the paper's two-step loss, the two-step
+        error keeps falling while the long-horizon error the filter is used for can rise."""
         return self.training_loss(
             batch, generator=generator, modality_dropout=0.0, posterior_error_only=True
         )
@@ -497,8 +499,8 @@ class LatentEnsembleFilter(nn.Module):
     ) -> Tensor:
         """The paper's loss on an unroll of U filtered steps of each window.
 
-        ``posterior_error_only`` returns the mean squared error of the decoded posterior alone
-        (:meth:`validation_loss`: what model selection compares).
+        ``posterior_error_only`` returns the mean squared error of the decoded posterior alone,
+        over the whole window (:meth:`validation_loss`: what model selection compares).
 
         The N true states before the first filtered step t are lifted by the auxiliary model into
         the latent window, and the filter runs steps t .. t + U - 1 on its own posteriors.
@@ -524,7 +526,7 @@ class LatentEnsembleFilter(nn.Module):
         """
         with sampling_generator(self, generator):
             window, length = self.cfg.window, batch.steps
-            unroll = self.cfg.unroll
+            unroll = None if posterior_error_only else self.cfg.unroll
             needed = window + (2 if unroll is None else unroll)
             if length < needed:
                 raise ValueError(
