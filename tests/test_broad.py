@@ -28,10 +28,10 @@ from filterkit.apps.broad.imu_models import (
     initial_orientation,
     integrate_gyroscope,
 )
-from filterkit.apps.broad.loader import ATTRIBUTION, load_broad, to_sequences
 from filterkit.apps.broad.location import broad_data_dir, has_broad_data, missing_broad
 from filterkit.apps.broad.metric import broad_errors, error_angles
 from filterkit.apps.broad.orientation_filters import QuaternionEKF, QuaternionUKF
+from filterkit.apps.broad.reader import ATTRIBUTION, load_broad, to_sequences
 from filterkit.beliefs import Gaussian
 from filterkit.manifold import ErrorStateProcess, ErrorStateSensor
 

@@ -25,13 +25,17 @@ from filterkit.apps.broad import (
     load_broad,
     to_sequences,
 )
-from filterkit.apps.broad.ensemble import AxisWeightingFilter, LearnedNoiseEnKF, tilt_heading_basis
-from filterkit.apps.broad.features import FEATURE_NAMES, disturbance_features, running_mean
+from filterkit.apps.broad.imu_disturbances import FEATURE_NAMES, disturbance_features, running_mean
 from filterkit.apps.broad.learned import (
     LearnedNoiseEKF,
     NoiseScaleNet,
     orientation_loss,
     training_view,
+)
+from filterkit.apps.broad.orientation_ensembles import (
+    AxisWeightingFilter,
+    LearnedNoiseEnKF,
+    tilt_heading_basis,
 )
 from filterkit.apps.broad.training import build_learned, train_learned_filter
 from filterkit.training import TrainConfig

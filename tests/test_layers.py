@@ -22,3 +22,13 @@ def test_import_contracts_are_kept() -> None:
     )
     assert result.returncode == 0, result.stdout + result.stderr
     assert "0 broken" in result.stdout
+
+
+def test_no_module_name_is_repeated_across_packages() -> None:
+    # A name says what a module holds; the one shared name is base.py, each package's base classes.
+    names: dict[str, list[str]] = {}
+    for path in sorted((ROOT / "filterkit").rglob("*.py")):
+        if path.name != "__init__.py":
+            names.setdefault(path.name, []).append(str(path.relative_to(ROOT)))
+    repeated = {name: paths for name, paths in names.items() if len(paths) > 1}
+    assert set(repeated) <= {"base.py"}, repeated

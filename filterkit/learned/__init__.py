@@ -6,8 +6,8 @@ interfaces: :class:`LearnedProcessModel` is a :class:`~filterkit.models.base.Pro
 :class:`LearnedSensor` itself an encoder for :class:`filterkit.Filter`.
 """
 
+from .angle_features import AngleFeatures
 from .decoder import AuxiliaryEncoder, Decoder
-from .features import AngleFeatures
 from .layers import (
     ACTIVATIONS,
     LAYER_KINDS,

@@ -9,7 +9,7 @@ from torch import Tensor
 
 from .._checks import check_choice, check_tensor
 from ..models.base import ProcessModel, autodiff_linearize
-from .features import AngleFeatures
+from .angle_features import AngleFeatures
 from .layers import StochasticLinear, deterministic, mlp
 from .noise import NoiseModel
 

@@ -25,8 +25,7 @@ not part of filterkit; every function takes the path of a local copy.
 * :mod:`.benchmark` -- :func:`run_broad_benchmark` and the command line.
 """
 
-from .ensemble import AxisWeightingFilter, AxisWeightingUpdate, LearnedNoiseEnKF
-from .features import disturbance_features
+from .imu_disturbances import disturbance_features
 from .imu_models import (
     TUNED_50HZ,
     GravityModel,
@@ -43,15 +42,16 @@ from .learned import (
     orientation_loss,
     training_view,
 )
-from .loader import ATTRIBUTION, BroadSequences, BroadTrial, list_trials, load_broad, to_sequences
 from .location import BROAD_ENV, broad_data_dir, has_broad_data, missing_broad
 from .metric import BroadErrors, broad_errors
+from .orientation_ensembles import AxisWeightingFilter, AxisWeightingUpdate, LearnedNoiseEnKF
 from .orientation_filters import (
     ErrorStateFilter,
     QuaternionEKF,
     QuaternionUKF,
     make_quaternion_filter,
 )
+from .reader import ATTRIBUTION, BroadSequences, BroadTrial, list_trials, load_broad, to_sequences
 from .training import LEARNED, build_learned, train_learned_filter
 from .tuning import tune_noise
 

@@ -6,7 +6,7 @@ Protocol: all trials are resampled to ``rate_hz``. The noise parameters of the E
 tuned by :func:`filterkit.apps.broad.tuning.tune_noise` on the training trials only (mean total RMSE
 as objective; the UKF search starts from the EKF's optimum with smaller steps); VQF runs with its
 default parameters. The learned filters (``dekf``, ``denkf``, ``weighting``, see
-:mod:`filterkit.apps.broad.learned` and :mod:`filterkit.apps.broad.ensemble`) start from the EKF's tuned
+:mod:`filterkit.apps.broad.learned` and :mod:`filterkit.apps.broad.orientation_ensembles`) start from the EKF's tuned
 parameters and are trained by :func:`filterkit.apps.broad.training.train_learned_filter` on windows of
 the same training trials, each for its budget of optimiser steps
 (:data:`~filterkit.apps.broad.training.TRAIN_STEPS`; ``train_seconds`` of wall clock is a cap). Every filter is then run on every trial and scored with
@@ -34,9 +34,9 @@ import torch
 from torch import Tensor
 
 from .imu_models import NoiseParameters, initial_orientation, integrate_gyroscope
-from .loader import ATTRIBUTION, BroadTrial, load_broad, to_sequences
 from .metric import broad_errors
 from .orientation_filters import make_quaternion_filter
+from .reader import ATTRIBUTION, BroadTrial, load_broad, to_sequences
 from .training import (
     DEFAULT_TRAINING,
     ENSEMBLE_TRAINING,

@@ -2,7 +2,7 @@
 
 The process model stays the known gyroscope integration; what is learned is how much to trust
 each modality at each step. :class:`NoiseScaleNet` maps the causal disturbance features of
-:mod:`filterkit.apps.broad.features` to one positive factor per modality and step,
+:mod:`filterkit.apps.broad.imu_disturbances` to one positive factor per modality and step,
 
     R_m(t) = R_m^classical(t) * exp(s_m(t)),   s_m(t) = S tanh(MLP(features_t)_m / S),
 
@@ -13,7 +13,7 @@ an untrained model *is* the tuned EKF, and training can only start from the clas
 :class:`LearnedOrientationFilter` holds what every learned BROAD filter shares (the base EKF whose
 process and sensor models and noise parameters it uses, the noise network, the loss and the
 Trainer contract); :class:`LearnedNoiseEKF` is the dEKF. The ensemble filters live in
-:mod:`filterkit.apps.broad.ensemble`.
+:mod:`filterkit.apps.broad.orientation_ensembles`.
 
 Training (:class:`~filterkit.training.Trainer`): windows of :func:`training_view` sequences,
 whose ``states`` carry the ground truth and what a window needs to start a filter (see there).
@@ -37,10 +37,10 @@ from ...draws import draw
 from ...learned.layers import mlp
 from ...result import FilterResult
 from ...sequences import Sequences
-from .features import FEATURE_COUNT, disturbance_features
+from .imu_disturbances import FEATURE_COUNT, disturbance_features
 from .imu_models import NoiseParameters
-from .loader import BroadSequences
 from .orientation_filters import QuaternionEKF
+from .reader import BroadSequences
 
 MODALITIES = ("acc", "mag")
 VIEW_COLUMNS = {"quat": slice(0, 4), "bias": slice(4, 7), "reference": slice(7, 10)}
@@ -208,7 +208,7 @@ class LearnedOrientationFilter(nn.Module):
     def features(
         self, observations: Mapping[str, Tensor], actions: Tensor, reference: Tensor
     ) -> Tensor:
-        """The disturbance features [B, T, F] of the sequences (:func:`~filterkit.apps.broad.features.disturbance_features`)."""
+        """The disturbance features [B, T, F] of the sequences (:func:`~filterkit.apps.broad.imu_disturbances.disturbance_features`)."""
         features = disturbance_features(
             observations, actions, reference, rate_hz=self.rate_hz, window_s=self.window_s
         )

@@ -17,7 +17,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .loader import DOWNLOAD_HINT
+from .reader import DOWNLOAD_HINT
 
 __all__ = ["BROAD_ENV", "DEFAULT_BROAD_DIR", "broad_data_dir", "has_broad_data", "missing_broad"]
 

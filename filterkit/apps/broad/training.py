@@ -16,7 +16,7 @@ import torch
 from ...training import TrainConfig, Trainer
 from .imu_models import NoiseParameters
 from .learned import LearnedNoiseEKF, LearnedOrientationFilter, training_view
-from .loader import BroadSequences
+from .reader import BroadSequences
 
 __all__ = [
     "LEARNED",
@@ -30,7 +30,7 @@ __all__ = [
 
 def _registry() -> dict[str, type[LearnedOrientationFilter]]:
     # Imported here: the ensemble module imports learned, which must not import it back.
-    from .ensemble import AxisWeightingFilter, LearnedNoiseEnKF
+    from .orientation_ensembles import AxisWeightingFilter, LearnedNoiseEnKF
 
     return {"dekf": LearnedNoiseEKF, "denkf": LearnedNoiseEnKF, "weighting": AxisWeightingFilter}
 

@@ -15,8 +15,8 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from ..._optional import require
-from .loader import BroadTrial
 from .metric import BroadErrors, broad_errors
+from .reader import BroadTrial
 
 __all__ = ["vqf_available", "vqf_version", "run_vqf", "vqf_errors"]
 

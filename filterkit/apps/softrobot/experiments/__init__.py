@@ -12,14 +12,14 @@
 
 from .evaluate import over_folds, run_filter, score_on_fold
 from .experiment_config import MODALITIES, ExperimentConfig
-from .metrics import (
+from .report import SECTIONS, markdown, plot_concept_drift
+from .runs import EXPERIMENTS, SUBSETS, run_experiment
+from .scores import (
     end_effector_error_cm,
     layout_scores,
     orientation_error_deg,
     pose_scores,
 )
-from .report import SECTIONS, markdown, plot_concept_drift
-from .runs import EXPERIMENTS, SUBSETS, run_experiment
 from .session import GROUPS, ExperimentSession
 
 __all__ = [

@@ -41,7 +41,7 @@ from ....protocol import (
 from ....sequences import Sequences
 from ..generate import default_dataset
 from .experiment_config import MIN_TRIAL_STEPS, MODALITIES, ExperimentConfig
-from .metrics import POSE_LAYOUT, layout_scores
+from .scores import POSE_LAYOUT, layout_scores
 
 GROUPS: dict[str, tuple[str, ...]] = {
     "imu-learned": ("dekf", "dpf", "dpf-m-lrn", "denkf"),

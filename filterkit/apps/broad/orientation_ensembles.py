@@ -52,7 +52,7 @@ from ...result import FilterResult
 from ...rowwise import apply_rowwise
 from ...updates.base import UpdateOutput, UpdateRule
 from ...updates.ensemble import EnsembleKalmanUpdate
-from .features import FEATURE_COUNT
+from .imu_disturbances import FEATURE_COUNT
 from .learned import MODALITIES, LearnedOrientationFilter
 
 __all__ = [
