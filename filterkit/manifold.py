@@ -55,7 +55,7 @@ from .draws import draw
 from .models.base import MeasurementModel, ProcessModel, autodiff_linearize
 from .prediction import LinearizedPrediction, PredictionRule
 from .rowwise import flatten_rows, per_row
-from .updates.base import UpdateOutput, UpdateRule
+from .updates.base import UpdateOutput, UpdateRule, masked_observation
 
 __all__ = [
     "ManifoldGaussian",
@@ -624,13 +624,7 @@ class ErrorStateEnsembleUpdate(ErrorStateRule):
             )
         manifold, nominal = prior.manifold, prior.nominal
         present = [name for name in sensors if name in observations]
-        # Masked observations may hold NaN: keep them out of R's observation dependence.
-        clean = {
-            name: torch.where(
-                masks[name].unsqueeze(-1), observations[name], torch.zeros_like(observations[name])
-            )
-            for name in present
-        }
+        clean = {name: masked_observation(observations[name], masks[name]) for name in present}
         error_noises = {}
         for name in present:
             noise = error_state_noise(

@@ -34,6 +34,7 @@ from .beliefs import Gaussian
 from .linalg import covariance_work_dtype, spd_inverse_logdet
 from .prediction import LinearizedPrediction, UnscentedPrediction
 from .result import FilterResult
+from .updates.base import masked_observation
 from .updates.kalman import KalmanUpdate
 from .updates.unscented import UnscentedUpdate
 
@@ -386,11 +387,10 @@ def shared_covariance_filter(
     names = [name for name in filt.sensors if name in observations]
     steps = observations[names[0]].shape[1]
     pattern = [tuple(p) for p in zip(*(masks[name][0].tolist() for name in names))]  # one host read
-    # Masked observations may hold NaN: zero them so no NaN reaches values or gradients.
     obs = {
         name: observations[name]
         if all(p[i] for p in pattern)
-        else torch.where(masks[name].unsqueeze(-1), observations[name], 0.0)
+        else masked_observation(observations[name], masks[name])
         for i, name in enumerate(names)
     }
     start = time.perf_counter()

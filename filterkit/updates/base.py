@@ -42,6 +42,13 @@ class UpdateOutput:
     diagnostics: dict[str, Tensor] = field(default_factory=dict)
 
 
+def masked_observation(observation: Tensor, mask: Tensor) -> Tensor:
+    """``observation`` [B, ..., Dz] with zeros where ``mask`` [B, ...] is false. A masked
+    observation may hold NaN; kept out of the arithmetic, neither the values nor the gradients of
+    the discarded branch can turn into NaN."""
+    return torch.where(mask.unsqueeze(-1), observation, torch.zeros_like(observation))
+
+
 class UpdateRule(nn.Module):
     """Base class of the gains. Subclasses set ``belief_type`` and implement :meth:`update_one`."""
 
@@ -145,11 +152,7 @@ class UpdateRule(nn.Module):
             if name not in observations:
                 continue
             mask = masks[name]
-            # A masked observation may hold NaN; keep it out of the arithmetic so that neither the
-            # values nor the gradients of the discarded branch can turn into NaN.
-            observation = torch.where(
-                mask.unsqueeze(-1), observations[name], torch.zeros_like(observations[name])
-            )
+            observation = masked_observation(observations[name], mask)
             out = self.update_one(
                 belief,
                 observation,

@@ -50,7 +50,7 @@ from ...manifold import (
 from ...models.base import MeasurementModel
 from ...result import FilterResult
 from ...rowwise import apply_rowwise
-from ...updates.base import UpdateOutput, UpdateRule
+from ...updates.base import UpdateOutput, UpdateRule, masked_observation
 from ...updates.ensemble import EnsembleKalmanUpdate
 from .imu_disturbances import FEATURE_COUNT
 from .learned import MODALITIES, LearnedOrientationFilter
@@ -296,9 +296,7 @@ class AxisWeightingUpdate(UpdateRule):
         features = noises["acc"][:, 1:]
         variances, lifts = {}, {}
         for name in MODALITIES:  # R at the prior for both: they are fused at once
-            z = torch.where(
-                masks[name].unsqueeze(-1), observations[name], torch.zeros_like(observations[name])
-            )
+            z = masked_observation(observations[name], masks[name])
             sensor = sensors[name]
             noise = error_state_noise(
                 sensor, nominal, z, noises[name][:, 0], adaptive=self.adaptive
