@@ -68,11 +68,27 @@ def check_floating(name: str, value: Tensor) -> None:
         )
 
 
+def all_finite(value: Tensor) -> bool:
+    """Whether every entry of ``value`` is finite, in one reduction.
+
+    A NaN or inf makes the sum non-finite, so a finite sum proves them absent; the sum of finite
+    values can overflow, so a non-finite sum is confirmed entry by entry. The sum reads the
+    tensor once, where ``isfinite(...).all()`` first writes a boolean tensor (about 18x slower
+    on [1024, 200, 4] float64).
+    """
+    # Summing the leading axis first keeps the reduction fast on strided views (a strided
+    # innermost axis makes a plain sum 20x slower).
+    total = value.sum(dim=0).sum() if value.dim() > 1 else value.sum()
+    if bool(torch.isfinite(total)):
+        return True
+    return bool(torch.isfinite(value).all())
+
+
 def check_finite(name: str, value: Tensor, mask: Tensor | None = None) -> None:
     """Raise if ``value`` holds NaN or inf where ``mask`` (broadcast over trailing axes) is true."""
-    finite = torch.isfinite(value)
-    if bool(finite.all()):  # the common case, one pass: no mask arithmetic needed
+    if all_finite(value):  # the common case, one pass: no mask arithmetic needed
         return
+    finite = torch.isfinite(value)
     bad = ~finite
     if mask is not None:
         bad = bad & mask.reshape(mask.shape + (1,) * (value.dim() - mask.dim()))
@@ -213,7 +229,10 @@ def check_run_finite(
     tensors = [*moments, *(v for v in diagnostics.values() if v.is_floating_point())]
     if log_likelihood is not None:
         tensors.append(log_likelihood)
-    if bool(torch.stack([torch.isfinite(_unbroadcast(t)).all() for t in tensors]).all()):
+    sums = torch.stack(  # one host read for the run; the leading axis first, as in all_finite
+        [t.sum(dim=0).sum() if t.dim() > 1 else t.sum() for t in map(_unbroadcast, tensors)]
+    )
+    if bool(torch.isfinite(sums).all()) or all(all_finite(_unbroadcast(t)) for t in tensors):
         return
     found: list[tuple[int, int, int, str, str | None, Tensor]] = []
     for key, value in diagnostics.items():

@@ -351,6 +351,7 @@ class Filter(nn.Module):
                 and at d = 256 they would be the largest tensor of the run).
         """
         from .shared_kalman import can_share_covariance, shared_covariance_filter
+        from .symbolic_filter import can_run_symbolic, symbolic_filter
 
         first_name, first = first_observation(observations)
         batch = first.shape[0]
@@ -371,6 +372,10 @@ class Filter(nn.Module):
         self._check_model_tensors(reference)
         if not noises and can_share_covariance(self, belief, full_masks):
             result = shared_covariance_filter(self, belief, observations, actions, full_masks)
+            self._check_finite(result)
+            return result
+        if can_run_symbolic(self, belief, observations, actions, noises):
+            result = symbolic_filter(self, belief, observations, actions, full_masks)
             self._check_finite(result)
             return result
         return self._run_sequence(

@@ -53,19 +53,14 @@ class LinearGaussianMatrices:
 class CovarianceRecursion:
     """Per step t of the run (all [T, ...], float64): what the shared path's mean recursion needs.
 
-    ``covariances`` P_t, ``mean_maps`` T_t (m_t = T_t m_{t-1} + ...), ``control_maps`` C_t (the
-    action enters as C_t B a_t), and per sensor ``gains`` K_t, ``innovation_covs`` S_t and
-    ``obs_maps`` G_t (y_t enters as G_t y_t); gains and obs maps are zero and innovation
-    covariances NaN at steps where the sensor is absent. ``constant_from`` is the first step from
+    ``covariances`` P_t and per sensor ``gains`` K_t and ``innovation_covs`` S_t; gains are zero
+    and innovation covariances NaN at steps where the sensor is absent. ``constant_from`` is the first step from
     which every record is the same (the converged one), ``T`` if the last steps differ.
     """
 
     covariances: np.ndarray
-    mean_maps: np.ndarray
-    control_maps: np.ndarray
     gains: tuple[np.ndarray, ...]
     innovation_covs: tuple[np.ndarray, ...]
-    obs_maps: tuple[np.ndarray, ...]
     constant_from: int
 
 
@@ -185,26 +180,6 @@ def _unpack(records: np.ndarray, dim: int, obs_dims: tuple[int, ...]) -> list[np
     return out
 
 
-def _mean_maps(
-    matrices: LinearGaussianMatrices, gains: tuple[np.ndarray, ...]
-) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
-    """Per step [T, ...]: the mean map, the control map and each sensor's observation map.
-
-    After the prediction, each update multiplies what came before by its contraction I - K H
-    (the identity where the sensor was absent, whose gain is zero) and adds K y.
-    """
-    steps, dim = gains[0].shape[0], matrices.dim
-    eye = np.broadcast_to(np.eye(dim), (steps, dim, dim))
-    mean_map = np.broadcast_to(matrices.transition, (steps, dim, dim))
-    control_map = eye
-    obs_maps: list[np.ndarray] = []
-    for gain, H in zip(gains, matrices.observation):
-        contraction = eye - gain @ H
-        mean_map, control_map = contraction @ mean_map, contraction @ control_map
-        obs_maps = [contraction @ m for m in obs_maps] + [gain]
-    return mean_map, control_map, tuple(obs_maps)
-
-
 def _run_chunks(
     evaluators: _ChunkEvaluators,
     initial_covariance: np.ndarray,
@@ -272,19 +247,4 @@ def kalman_covariance_recursion(
     innovation_covs = tuple(
         np.where(flags.T[:, i, None, None] > 0, s, np.nan) for i, s in enumerate(parts[2::2])
     )
-    # The maps are constant from constant_from on: compute them up to there and repeat.
-    head = min(constant_from + 1, steps)
-    maps = _mean_maps(matrices, tuple(g[:head] for g in gains))
-    mean_maps, control_maps, *obs_maps = (
-        np.concatenate([m, np.broadcast_to(m[-1], (steps - head, *m.shape[1:]))])
-        for m in (maps[0], maps[1], *maps[2])
-    )
-    return CovarianceRecursion(
-        covariances,
-        mean_maps,
-        control_maps,
-        gains,
-        innovation_covs,
-        tuple(obs_maps),
-        constant_from,
-    )
+    return CovarianceRecursion(covariances, gains, innovation_covs, constant_from)

@@ -29,9 +29,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import riccati
+from . import lifted, riccati
 from .beliefs import Gaussian
-from .linalg import covariance_work_dtype, spd_inverse_logdet
+from .linalg import covariance_work_dtype
 from .prediction import LinearizedPrediction, UnscentedPrediction
 from .result import FilterResult
 from .updates.base import masked_observation
@@ -43,10 +43,6 @@ from .updates.unscented import UnscentedUpdate
 _STEADY_RTOL = 16.0
 # Convergence is tested every few steps only: each test reads a value back to the host.
 _STEADY_CHECK_EVERY = 8
-# Batch x state size up to which the mean recursion runs as a prefix scan rather than a loop.
-_SCAN_MAX_WIDTH = 256
-# Steps per closed-form chunk of a constant mean map (a [K D, K D] Toeplitz product each).
-_CHUNK_STEPS = 16
 
 
 SHARED_RULES = ((KalmanUpdate, LinearizedPrediction), (UnscentedUpdate, UnscentedPrediction))
@@ -95,32 +91,17 @@ class _SharedRecursion:
         """One step from the posterior covariance [1, D, D]; ``present`` says which sensors update."""
         filt = self.filt
         cov = filt.prediction(Gaussian(self.zero, cov), filt.process_model, self.action).covariance
-        A = self.transition
-        mean_map, control_map = A, self.eye
-        obs_maps: dict[str, Tensor] = {}
         gains: dict[str, Tensor] = {}
         innovation_covs: dict[str, Tensor] = {}
-        for (name, H), here in zip(self.obs_matrix.items(), present):
+        for name, here in zip(self.sensors, present):
             if not here:
                 continue
             posterior, gain, innovation_cov = filt.update.covariance_update(
                 Gaussian(self.zero, cov), self.sensors[name], modality=name
             )
             cov = posterior.covariance
-            gain = gain[0]
-            contraction = self.eye - gain @ H
-            mean_map, control_map = contraction @ mean_map, contraction @ control_map
-            obs_maps = {k: contraction @ v for k, v in obs_maps.items()}
-            obs_maps[name] = gain
-            gains[name], innovation_covs[name] = gain, innovation_cov[0]
-        return {
-            "cov": cov,
-            "mean_map": mean_map,
-            "control_map": control_map,
-            "obs_maps": obs_maps,
-            "gains": gains,
-            "innovation_covs": innovation_covs,
-        }
+            gains[name], innovation_covs[name] = gain[0], innovation_cov[0]
+        return {"cov": cov, "gains": gains, "innovation_covs": innovation_covs}
 
 
 def _stack_per_sensor(
@@ -140,9 +121,9 @@ def _torch_recursion(
 ) -> dict:
     """The recursion as the rules' own torch operators on a batch of one (differentiable).
 
-    Returns {"covariances", "mean_maps", "control_maps": [T, D, D]; "gains", "innovation_covs",
-    "obs_maps": {sensor: [T, ...]}}, in the rules' covariance precision, and "constant_from", the
-    first step from which every record is the same (T if none).
+    Returns {"covariances": [T, D, D]; "gains", "innovation_covs": {sensor: [T, ...]}}, in the
+    rules' covariance precision, and "constant_from", the first step from which every record is
+    the same (T if none).
     """
     records: list[dict] = []
     cov = initial_covariance
@@ -166,11 +147,8 @@ def _torch_recursion(
         records.append(record)
     out = {
         "covariances": torch.stack([r["cov"][0] for r in records]),
-        "mean_maps": torch.stack([r["mean_map"] for r in records]),
-        "control_maps": torch.stack([r["control_map"] for r in records]),
         "gains": {},
         "innovation_covs": {},
-        "obs_maps": {},
         "constant_from": constant_from,
     }
     dim = recursion.dim
@@ -180,7 +158,6 @@ def _torch_recursion(
         out["innovation_covs"][name] = _stack_per_sensor(
             records, "innovation_covs", name, (z, z), float("nan")
         )
-        out["obs_maps"][name] = _stack_per_sensor(records, "obs_maps", name, (dim, z), 0.0)
     return out
 
 
@@ -242,138 +219,61 @@ def _host_recursion(
     names = list(recursion.sensors)
     return {
         "covariances": tensor(result.covariances),
-        "mean_maps": tensor(result.mean_maps),
-        "control_maps": tensor(result.control_maps),
         "gains": {n: tensor(a) for n, a in zip(names, result.gains)},
         "innovation_covs": {n: tensor(a) for n, a in zip(names, result.innovation_covs)},
-        "obs_maps": {n: tensor(a) for n, a in zip(names, result.obs_maps)},
         "constant_from": result.constant_from,
     }
 
 
-def _tracked(*tensors: Tensor) -> bool:
-    """Whether autograd records operations on any of ``tensors``."""
-    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+def _step_maps(
+    recursion: _SharedRecursion, rec: dict, names: list[str], dtype: torch.dtype
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Every step's affine maps for :mod:`filterkit.lifted`, with input u_t = [y_t^1; ...; a_t].
 
+    Returns the mean map [T, D, D] and input map [T, D, W] of m_t = A_t m_{t-1} + G_t u_t, the
+    readout maps [T, R, D] and [T, R, W] of r_t = [e_t^1; ...; w_t^1; ...] (each sensor's
+    innovation, then its whitened innovation w = L^-1 e with S = L L^T, zero where the sensor is
+    absent), and the log-determinants [T, k] of the innovation covariances (zero where absent).
 
-def per_step_product(maps: Tensor, values: Tensor, constant_from: int) -> Tensor:
-    """``maps[t] @ values[t, b]`` for every step and sequence: [T, D, K] x [T, B, K] -> [T, B, D].
-
-    From ``constant_from`` on all maps are the same, so those steps are one matrix product; the
-    steps before are one batched product over time. Time leads, so both write whole blocks.
+    The state after the prediction is A m_{t-1} + B a_t; each sensor's innovation is its
+    observation minus H times the state so far, and its update adds K times that innovation, so
+    every quantity is a matrix on [m_{t-1}; u_t] (the gain is zero where a sensor is absent).
     """
-    steps, batch, _ = values.shape
-    head = constant_from
-    if _tracked(values, maps):  # out= has no autograd: the same products, concatenated
-        parts = [torch.bmm(values[:head], maps[:head].mT)] if head > 0 else []
-        if head < steps:
-            parts.append(values[head:] @ maps[head].mT)
-        return torch.cat(parts)
-    out = values.new_empty(steps, batch, maps.shape[1])
-    if head > 0:
-        torch.bmm(values[:head], maps[:head].mT, out=out[:head])
-    if head < steps:
-        torch.matmul(values[head:], maps[head].mT, out=out[head:])
-    return out
-
-
-def affine_recursion(initial: Tensor, maps: Tensor, offsets: Tensor, constant_from: int) -> Tensor:
-    """All of ``m_t = maps[t] m_{t-1} + offsets[t]`` from ``initial`` [B, D]: [T, B, D].
-
-    ``maps`` [T, D, D] are shared by the batch, and all equal from step ``constant_from`` on;
-    ``offsets`` [T, B, D] (time leads, so every step reads and writes one contiguous block).
-    A small batch runs the whole recursion as a prefix scan over the affine maps (log2 T rounds
-    of batched products over all steps), where a step-by-step loop would spend its time
-    dispatching T tiny products. A large batch loops over the steps before ``constant_from``
-    (the fewest flops) and evaluates the constant stretch in closed form, a chunk of steps per
-    matrix product (:func:`_constant_map_chunks`).
-    """
-    steps, batch, dim = offsets.shape
-    if batch * dim <= _SCAN_MAX_WIDTH:
-        return _prefix_scan(initial, maps, offsets)
-    if _tracked(initial, maps, offsets):  # out= has no autograd: stack the steps instead
-        mean, steps_out = initial, []
-        for t in range(constant_from):
-            mean = torch.addmm(offsets[t], mean, maps[t].mT)
-            steps_out.append(mean.unsqueeze(0))
-        if constant_from < steps:
-            steps_out.append(
-                _constant_map_chunks(mean, maps[constant_from], offsets[constant_from:], out=None)
-            )
-        return torch.cat(steps_out)
-    means = torch.empty_like(offsets)
-    mean = initial
-    for t in range(constant_from):
-        mean = torch.addmm(offsets[t], mean, maps[t].mT, out=means[t])
-    if constant_from < steps:
-        _constant_map_chunks(
-            mean, maps[constant_from], offsets[constant_from:], out=means[constant_from:]
-        )
-    return means
-
-
-def _prefix_scan(initial: Tensor, maps: Tensor, offsets: Tensor) -> Tensor:
-    """Hillis-Steele scan: after round r every step holds the composition of the 2^r maps
-    ending there, applied to the offsets they act on; the start folds into the first offset.
-    Each round is two batched products over the steps."""
-    steps = offsets.shape[0]
-    first = offsets[:1] + (initial @ maps[0].mT).unsqueeze(0)
-    values = torch.cat([first, offsets[1:]])
-    spans, shift = maps, 1
-    while shift < steps:
-        reached = torch.bmm(values[:-shift], spans[shift:].mT)
-        values = torch.cat([values[:shift], values[shift:] + reached])
-        spans = torch.cat([spans[:shift], torch.bmm(spans[shift:], spans[:-shift])])
-        shift *= 2
-    return values
-
-
-def _constant_map_chunks(
-    start: Tensor, transition: Tensor, offsets: Tensor, *, out: Tensor
-) -> None:
-    """``m_t = M m_{t-1} + o_t`` for a constant M [D, D] from ``start`` [B, D] into ``out``
-    [T, B, D], with ``offsets`` [T, B, D].
-
-    Within a chunk of K steps ``m_{s+k} = M^(k+1) m_{s-1} + sum_{j<=k} M^(k-j) o_{s+j}``: one
-    product with the block lower-triangular Toeplitz matrix of the powers of M, one with the
-    stacked powers, per chunk instead of K.
-    """
-    steps, batch, dim = offsets.shape
-    chunk = min(_CHUNK_STEPS, steps)
-    # Powers M^0 .. M^chunk by doubling.
-    powers = torch.eye(dim, dtype=transition.dtype, device=transition.device).unsqueeze(0)
-    while powers.shape[0] <= chunk:
-        powers = torch.cat(
-            [powers, powers @ torch.linalg.matrix_power(transition, powers.shape[0])]
-        )
-    index = torch.arange(chunk, device=transition.device)
-    lag = index.unsqueeze(1) - index.unsqueeze(0)  # [K, K], i - j
-    blocks = powers[lag.clamp(min=0)] * (lag >= 0).to(transition.dtype)[..., None, None]
-    toeplitz = blocks.permute(0, 2, 1, 3).reshape(chunk * dim, chunk * dim)
-    carry = powers[1 : chunk + 1].reshape(chunk * dim, dim)  # [M; M^2; ...; M^K]
-    mean, blocks_out = start, []
-    for begin in range(0, steps, chunk):
-        k = min(chunk, steps - begin)
-        flat = offsets[begin : begin + k].transpose(0, 1).reshape(batch, k * dim)
-        block = torch.addmm(mean @ carry[: k * dim].T, flat, toeplitz[: k * dim, : k * dim].T)
-        block = block.reshape(batch, k, dim).transpose(0, 1)
-        if out is None:
-            blocks_out.append(block)
-        else:
-            out[begin : begin + k] = block
-        mean = block[-1]
-    return torch.cat(blocks_out) if out is None else out
-
-
-def _prior_prediction(initial: Tensor, means: Tensor, matrix: Tensor) -> Tensor:
-    """``matrix @ m_{t-1}`` for every step [T, B, Z], from ``initial`` [B, D] and the posterior
-    means [T, B, D] (written block by block, no shifted copy of the means)."""
-    if _tracked(initial, means, matrix):
-        return torch.cat([(initial @ matrix.mT).unsqueeze(0), means[:-1] @ matrix.mT])
-    out = means.new_empty(means.shape[0], means.shape[1], matrix.shape[0])
-    torch.matmul(initial, matrix.mT, out=out[0])
-    torch.matmul(means[:-1], matrix.mT, out=out[1:])
-    return out
+    dim, steps = recursion.dim, rec["covariances"].shape[0]
+    obs_dims = [recursion.sensors[name].obs_dim for name in names]
+    control = recursion.control
+    width = sum(obs_dims) + (0 if control is None else control.shape[1])
+    like = rec["covariances"]
+    coefficients = like.new_zeros(dim, dim + width)
+    coefficients[:, :dim] = recursion.transition
+    if control is not None:
+        coefficients[:, dim + sum(obs_dims) :] = control
+    state = coefficients.expand(steps, dim, dim + width)
+    innovations, whitened, log_dets = [], [], []
+    column = dim
+    for name, z in zip(names, obs_dims):
+        select = like.new_zeros(z, dim + width)
+        select[:, column : column + z] = torch.eye(z, dtype=like.dtype, device=like.device)
+        innovation = select - recursion.obs_matrix[name].to(like.dtype) @ state  # [T, Z, D + W]
+        s = rec["innovation_covs"][name]
+        here = ~s.isnan().any(dim=(-1, -2))  # absent steps hold NaN innovation covariances
+        eye = torch.eye(z, dtype=like.dtype, device=like.device)
+        factor = torch.linalg.cholesky(torch.where(here[:, None, None], s, eye))
+        inverse_factor = torch.linalg.solve_triangular(factor, eye.expand_as(factor), upper=False)
+        whitened.append(inverse_factor * here[:, None, None] @ innovation)
+        log_dets.append(2.0 * factor.diagonal(dim1=-2, dim2=-1).log().sum(-1) * here)
+        innovations.append(innovation)
+        state = state + rec["gains"][name] @ innovation
+        column += z
+    readout = torch.cat(innovations + whitened, dim=1).to(dtype)
+    state = state.to(dtype)
+    return (
+        state[..., :dim],
+        state[..., dim:],
+        readout[..., :dim],
+        readout[..., dim:],
+        torch.stack(log_dets, dim=1).to(dtype),
+    )
 
 
 def shared_covariance_filter(
@@ -408,57 +308,55 @@ def shared_covariance_filter(
     else:
         rec = _torch_recursion(recursion, initial_cov, pattern, steady_tolerance)
 
-    # The data terms of every step's affine mean map, in one batched product each. Time leads
-    # ([T, B, ...]) from here on: every step is then one contiguous block.
+    # The means, innovations and whitened innovations of every step are the states and readouts
+    # of one linear system driven by u_t = [y_t^1; ...; a_t], evaluated a chunk of steps per
+    # matrix product (filterkit.lifted).
     batch = belief.mean.shape[0]
-    constant_from = rec["constant_from"]
-    obs_t = {name: value.transpose(0, 1) for name, value in obs.items()}
-    offsets = None
-    for name in names:
-        term = per_step_product(rec["obs_maps"][name].to(dtype), obs_t[name], constant_from)
-        offsets = term if offsets is None else offsets.add_(term)
+    mean_maps, input_maps, readout_state, readout_input, log_dets = _step_maps(
+        recursion, rec, names, dtype
+    )
+    parts = [obs[name] for name in names]
     if actions is not None and recursion.control is not None:
-        control = rec["control_maps"].to(dtype) @ recursion.control  # [T, D, Da]
-        offsets.add_(per_step_product(control, actions.transpose(0, 1), constant_from))
-    means = affine_recursion(belief.mean, rec["mean_maps"].to(dtype), offsets, constant_from)
+        parts.append(actions)
+    inputs = parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
+    chunk = lifted.CHUNK_STEPS
+    varying = -(-rec["constant_from"] // chunk)
+    count = varying + int(varying * chunk < steps)
+    chunks = lifted.lift_chunks(
+        *(
+            lifted.chunked_maps(m, chunk, count)
+            for m in (mean_maps, input_maps, readout_state, readout_input)
+        )
+    )
+    means, readouts = lifted.run_lifted(belief.mean, inputs, chunks, varying_chunks=varying)
 
-    # Innovations of every sensor at every step, from the priors (vectorised over time): with
-    # p_t = A m_{t-1} + B a_t, sensor i predicts H_i p_t plus the earlier sensors' corrections
-    # H_i K_j e_j, so each prediction is one product with H_i A, never a pass over [T, B, D].
-    transition = recursion.transition.to(dtype)
+    obs_dims = [recursion.sensors[name].obs_dim for name in names]
+    half = sum(obs_dims)
+    # -1/2 (|w|^2 + log det S + Z log 2 pi) summed over the steps where each sensor updated; the
+    # whitened innovations are zero where it did not.
+    present = torch.tensor(pattern, dtype=dtype, device=device)  # [T, k]
+    constant = (
+        log_dets
+        + present * torch.tensor(obs_dims, dtype=dtype, device=device) * math.log(2.0 * math.pi)
+    ).sum()
+    log_lik = -0.5 * (readouts[..., half:].square().sum(dim=(1, 2)) + constant)
     diagnostics: dict[str, Tensor] = {}
-    log_lik = torch.zeros(batch, dtype=dtype, device=device)
-    innovations: dict[str, Tensor] = {}
-    for i, name in enumerate(names):
-        sensor = recursion.sensors[name]
-        H = recursion.obs_matrix[name].to(dtype)
-        predicted = _prior_prediction(belief.mean, means, H @ transition)
-        if actions is not None and recursion.control is not None:
-            predicted.add_(actions.transpose(0, 1) @ (H @ recursion.control).mT)
-        for earlier, innovation in innovations.items():
-            coupling = H @ rec["gains"][earlier].to(dtype)  # [T, Z_i, Z_j]
-            predicted.add_(per_step_product(coupling, innovation, constant_from))
-        innovation = obs_t[name] - predicted
-        innovations[name] = innovation
-        gains = rec["gains"][name].to(dtype)
-        s = rec["innovation_covs"][name].to(dtype)
-        # Masked steps hold NaN innovation covariances; give the density a harmless identity there.
-        here = torch.tensor([p[i] for p in pattern], device=device)
-        eye = torch.eye(sensor.obs_dim, dtype=dtype, device=device)
-        inverse, log_det = spd_inverse_logdet(torch.where(here.reshape(-1, 1, 1), s, eye))
-        whitened = per_step_product(inverse, innovation, constant_from)
-        maha = (whitened * innovation).sum(-1)  # [T, B]
-        step_ll = -0.5 * (maha + log_det.unsqueeze(1) + sensor.obs_dim * math.log(2.0 * math.pi))
-        log_lik = log_lik + torch.where(here.unsqueeze(1), step_ll, 0.0).sum(dim=0)
-        diagnostics[f"innovation/{name}"] = innovation.transpose(0, 1)
-        diagnostics[f"innovation_covariance/{name}"] = s.unsqueeze(0).expand(batch, -1, -1, -1)
-        diagnostics[f"gain/{name}"] = gains.unsqueeze(0).expand(batch, -1, -1, -1)
+    column = 0
+    for name, z in zip(names, obs_dims):
+        diagnostics[f"innovation/{name}"] = readouts[..., column : column + z]
+        diagnostics[f"innovation_covariance/{name}"] = (
+            rec["innovation_covs"][name].to(dtype).unsqueeze(0).expand(batch, -1, -1, -1)
+        )
+        diagnostics[f"gain/{name}"] = (
+            rec["gains"][name].to(dtype).unsqueeze(0).expand(batch, -1, -1, -1)
+        )
+        column += z
     # The recursion may run in more precision than the data (the rules' covariance_dtype): the
     # results come back in the data's dtype, as on the general path.
     covariances = rec["covariances"].to(dtype)
     elapsed = time.perf_counter() - start
     return FilterResult(
-        means=means.transpose(0, 1),  # [B, T, D], a view of the time-major recursion
+        means=means,
         covariances=covariances.unsqueeze(0).expand(batch, -1, -1, -1),
         step_time_s=elapsed / max(steps, 1),
         log_likelihood=log_lik,

@@ -57,6 +57,13 @@ def bob_numpy(x: np.ndarray) -> np.ndarray:
     return np.array([LENGTH * math.sin(x[0]), -LENGTH * math.cos(x[0])])
 
 
+def bob_symbolic(x):
+    """The bob position on casadi symbols, so that the pendulum problem runs compiled on the host."""
+    import casadi as ca
+
+    return ca.vertcat(LENGTH * ca.sin(x[0]), -LENGTH * ca.cos(x[0]))
+
+
 def pendulum_task() -> Task:
     base = get_task("pendulum", dt=DT, length=LENGTH, gravity=GRAVITY, damping=DAMPING)
     bob = FunctionMeasurementModel(
@@ -65,6 +72,7 @@ def pendulum_task() -> Task:
         obs_dim=2,
         noise_covariance=0.15**2 * torch.eye(2, dtype=torch.float64),
         numpy_fn=bob_numpy,
+        symbolic_fn=bob_symbolic,
     )
     return _with_sensors(base, {"bob": bob})
 

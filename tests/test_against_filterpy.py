@@ -74,12 +74,17 @@ def general_path_calls(monkeypatch):
 @pytest.mark.parametrize(
     "shared_masks", [True, False], ids=["batch-wide-masks", "per-sequence-masks"]
 )
-def test_kf_matches_filterpy_adapter(problem, shared_masks, general_path_calls):
+def test_kf_matches_filterpy_adapter(
+    problem, shared_masks, filter_path, general_path_calls, host_path_calls
+):
     task, seq, masks, initial = data(problem, shared_masks=shared_masks)
     kf = Filter(task.process_model, task.sensors, update=KalmanUpdate())
     ours = kf(seq.observations, initial=initial, actions=seq.actions, masks=masks)
-    # Identical masks over the batch take the shared recursion; per-sequence masks the general one.
-    assert len(general_path_calls) == (0 if shared_masks else 1)
+    # Identical masks over the batch take the shared recursion; per-sequence masks the compiled
+    # host path, or the torch rules without it.
+    host = not shared_masks and filter_path == "host"
+    assert len(host_path_calls) == int(host)
+    assert len(general_path_calls) == int(not shared_masks and not host)
     reference = FilterpyKalmanFilter(task.process_model, task.sensors)(
         seq.observations, initial=initial, actions=seq.actions, masks=masks
     )
@@ -112,7 +117,7 @@ def test_kf_general_path_equals_shared_path(problem, general_path_calls):
             )
 
 
-def test_kf_matches_raw_filterpy_driven_by_hand():
+def test_kf_matches_raw_filterpy_driven_by_hand(filter_path):
     """filterpy's KalmanFilter with the system matrices, one predict and one update per present sensor."""
     task, seq, masks, initial = data("linear", batch=3, steps=30, shared_masks=False, seed=3)
     A, Q, B = (
@@ -151,12 +156,15 @@ def test_kf_matches_raw_filterpy_driven_by_hand():
 
 
 @pytest.mark.parametrize("problem", ["linear", "cv", "pendulum"])
-def test_ekf_matches_filterpy_adapter(problem, general_path_calls):
+def test_ekf_matches_filterpy_adapter(problem, filter_path, general_path_calls, host_path_calls):
     task, seq, masks, initial = data(problem, shared_masks=False)
     sensors = {k: as_nonlinear(s) for k, s in task.sensors.items()}
     ekf = Filter(as_nonlinear(task.process_model), sensors, update=KalmanUpdate())
     ours = ekf(seq.observations, initial=initial, actions=seq.actions, masks=masks)
-    assert len(general_path_calls) == 1
+    # as_nonlinear hides the linear models behind torch functions (no symbolic form); the
+    # pendulum's models have one, so it runs compiled on the host unless that is switched off.
+    host = problem == "pendulum" and filter_path == "host"
+    assert (len(host_path_calls), len(general_path_calls)) == (int(host), int(not host))
     reference = FilterpyExtendedKalmanFilter(task.process_model, task.sensors)(
         seq.observations, initial=initial, actions=seq.actions, masks=masks
     )
@@ -181,7 +189,7 @@ def bob_jacobian(x):
     return np.array([[LENGTH * math.cos(x[0]), 0.0], [LENGTH * math.sin(x[0]), 0.0]])
 
 
-def test_ekf_matches_raw_filterpy_driven_by_hand():
+def test_ekf_matches_raw_filterpy_driven_by_hand(filter_path):
     """Pendulum with angle and bob-position sensors; filterpy's EKF with analytic Jacobians."""
     task, seq, masks, initial = data("pendulum", batch=3, steps=40, shared_masks=False, seed=4)
     Q = to_numpy(task.process_model.Q)
@@ -220,7 +228,7 @@ SIGMA_PARAMS = [(1.0, 2.0, 0.0), (0.3, 1.5, 0.5), (0.8, 0.0, -1.0)]
 
 @pytest.mark.parametrize("problem", ["linear", "cv", "pendulum"])
 @pytest.mark.parametrize("alpha,beta,kappa", SIGMA_PARAMS)
-def test_ukf_matches_filterpy_adapter(problem, alpha, beta, kappa):
+def test_ukf_matches_filterpy_adapter(problem, alpha, beta, kappa, filter_path):
     task, seq, masks, initial = data(problem, shared_masks=False)
     points = MerweScaledSigmaPoints(task.state_dim, alpha=alpha, beta=beta, kappa=kappa)
     ours = Filter(task.process_model, task.sensors, update=UnscentedUpdate(points))(
@@ -233,7 +241,7 @@ def test_ukf_matches_filterpy_adapter(problem, alpha, beta, kappa):
 
 
 @pytest.mark.parametrize("alpha,beta,kappa", SIGMA_PARAMS[1:])
-def test_ukf_matches_raw_filterpy_driven_by_hand(alpha, beta, kappa):
+def test_ukf_matches_raw_filterpy_driven_by_hand(alpha, beta, kappa, filter_path):
     """filterpy's UKF with the hand-written pendulum; sigma points redrawn before every update."""
     task, seq, masks, initial = data("pendulum", batch=3, steps=40, shared_masks=False, seed=5)
     Q = to_numpy(task.process_model.Q)

@@ -333,7 +333,7 @@ def _masked_problem(batch_wide: bool):
 
 
 @pytest.mark.parametrize("batch_wide", [True, False], ids=["shared-path", "general-path"])
-def test_masked_updates_are_skipped_exactly(batch_wide, monkeypatch):
+def test_masked_updates_are_skipped_exactly(batch_wide, filter_path, monkeypatch):
     system, obs, actions, masks = _masked_problem(batch_wide)
     calls = []
     original = Filter._run_sequence
@@ -347,8 +347,9 @@ def test_masked_updates_are_skipped_exactly(batch_wide, monkeypatch):
         actions=t64(actions),
         masks={k: torch.as_tensor(v) for k, v in masks.items()},
     )
-    assert len(calls) == (0 if batch_wide else 1), (
-        "expected the shared path for batch-wide masks only"
+    torch_rules = not batch_wide and filter_path == "torch"
+    assert len(calls) == int(torch_rules), (
+        "expected the shared path for batch-wide masks, else the host path or the torch rules"
     )
     means, covs, _, lls = reference_kf(system, obs, masks, actions)
     assert_matches_reference(result, means, covs, lls, 1e-10, "vs hand loop")

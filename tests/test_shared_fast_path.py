@@ -5,7 +5,8 @@
   python-control's discrete Riccati solution (``dlqe``).
 * The shared path with the casadi recursion against the same path with the rules' own torch
   recursion (taken when a model matrix needs a gradient), and its gradients.
-* ``affine_recursion``'s prefix scan and closed-form chunks against a plain loop.
+* ``filterkit.lifted``'s chunked evaluation of a linear time-varying system against a plain
+  loop, and its gradients (``gradcheck``).
 """
 
 from __future__ import annotations
@@ -17,8 +18,8 @@ from _kalman_reference import assert_rel_close
 from _problems import data
 
 from filterkit import Filter, Gaussian, KalmanUpdate, UnscentedUpdate, riccati
+from filterkit.lifted import CHUNK_STEPS, chunked_maps, lift_chunks, run_lifted
 from filterkit.models import LinearMeasurementModel, LinearProcessModel
-from filterkit.shared_kalman import affine_recursion
 
 EPS = np.finfo(np.float64).eps
 
@@ -92,9 +93,9 @@ def test_recursion_reaches_the_riccati_steady_state():
     # From constant_from on, every record is the converged one.
     tail = result.covariances[result.constant_from :]
     assert (tail == tail[0]).all()
-    # The mean map is (I - K H) A there.
-    K = result.gains[0][-1]
-    np.testing.assert_allclose(result.mean_maps[-1], (np.eye(3) - K @ H) @ A, rtol=1e-12)
+    # python-control's gain is the predictor form A K of the update gain K.
+    L, _, _ = control.dlqe(A, np.eye(3), H, Q, R)
+    np.testing.assert_allclose(A @ result.gains[0][-1], L, rtol=1e-9)
 
 
 def _linear_filter(matrices, update, dtype=torch.float64):
@@ -158,18 +159,62 @@ def test_gradients_through_the_host_recursion():
         assert_rel_close(got, want, 1e-11, "gradient")
 
 
+def _lifted_system(steps, constant_from, dim=3, width=2, readout=2, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+
+    def maps(rows, cols, scale):
+        m = scale * torch.randn(steps, rows, cols, generator=gen, dtype=torch.float64)
+        m[constant_from:] = m[min(constant_from, steps - 1)]
+        return m
+
+    return (
+        maps(dim, dim, 0.4),
+        maps(dim, width, 1.0),
+        maps(readout, dim, 1.0),
+        maps(readout, width, 1.0),
+    )
+
+
+def _run(initial, inputs, A, G, F, E, constant_from):
+    steps = inputs.shape[1]
+    varying = -(-constant_from // CHUNK_STEPS)
+    count = varying + int(varying * CHUNK_STEPS < steps)
+    chunks = lift_chunks(*(chunked_maps(m, CHUNK_STEPS, count) for m in (A, G, F, E)))
+    return run_lifted(initial, inputs, chunks, varying_chunks=varying)
+
+
 @pytest.mark.parametrize("batch", [1, 3, 200])
-@pytest.mark.parametrize("constant_from", [0, 37, 100])
-def test_affine_recursion_matches_a_loop(batch, constant_from):
-    gen = torch.Generator().manual_seed(batch + constant_from)
-    steps, dim = 100, 4
-    maps = 0.3 * torch.randn(steps, dim, dim, generator=gen, dtype=torch.float64)
-    maps[constant_from:] = maps[min(constant_from, steps - 1)]
-    offsets = torch.randn(batch, steps, dim, generator=gen, dtype=torch.float64)
-    start = torch.randn(batch, dim, generator=gen, dtype=torch.float64)
-    mean, want = start, []
+@pytest.mark.parametrize(
+    ("steps", "constant_from"), [(100, 0), (100, 37), (100, 100), (101, 40), (5, 5), (21, 16)]
+)
+def test_lifted_system_matches_a_loop(batch, steps, constant_from):
+    A, G, F, E = _lifted_system(steps, constant_from, seed=batch + constant_from)
+    gen = torch.Generator().manual_seed(1)
+    inputs = torch.randn(batch, steps, G.shape[2], generator=gen, dtype=torch.float64)
+    start = torch.randn(batch, A.shape[1], generator=gen, dtype=torch.float64)
+    state, want_states, want_readouts = start, [], []
     for t in range(steps):
-        mean = mean @ maps[t].T + offsets[:, t]
-        want.append(mean)
-    got = affine_recursion(start, maps, offsets.transpose(0, 1), min(constant_from, steps))
-    assert_rel_close(got, torch.stack(want), 1e-12, "means")
+        want_readouts.append(state @ F[t].T + inputs[:, t] @ E[t].T)
+        state = state @ A[t].T + inputs[:, t] @ G[t].T
+        want_states.append(state)
+    states, readouts = _run(start, inputs, A, G, F, E, constant_from)
+    assert_rel_close(states, torch.stack(want_states, dim=1), 1e-12, "states")
+    assert_rel_close(readouts, torch.stack(want_readouts, dim=1), 1e-12, "readouts")
+
+
+def test_lifted_system_gradients():
+    steps, constant_from = 19, 9  # a varying chunk, a constant one and a partial one
+    A, G, F, E = _lifted_system(steps, constant_from, dim=2, width=1, readout=1)
+    gen = torch.Generator().manual_seed(2)
+    inputs = torch.randn(2, steps, 1, generator=gen, dtype=torch.float64, requires_grad=True)
+    start = torch.randn(2, 2, generator=gen, dtype=torch.float64, requires_grad=True)
+    A.requires_grad_(True)
+
+    def outputs(start, inputs, A):
+        # The constant tail must stay constant under the perturbation: take its map from one row.
+        A = torch.cat(
+            [A[:constant_from], A[constant_from:].mean(0).expand(steps - constant_from, -1, -1)]
+        )
+        return _run(start, inputs, A, G, F, E, constant_from)
+
+    assert torch.autograd.gradcheck(outputs, (start, inputs, A))

@@ -224,24 +224,30 @@ def render_docs(results: dict) -> str:
         value = ops.get(name)
         return f"{value:.0f}" if value else "n/a"
 
-    per_operator = ". "
+    per_operator = ""
     if ukf_lin and ops.get(sigma_name):
         per_op = f"{ukf_lin['per_step_us'] / ops[sigma_name]:.0f}"
         per_step = fmt_us(ukf_lin["per_step_us"])
         per_operator = text(
-            PAGE, "per_operator", batch=cfg["batch"], per_step=per_step, per_op=per_op, space=" "
+            PAGE, "per_operator", batch=cfg["batch"], per_step=per_step, per_op=per_op
         )
-    pendulum = ""
-    if find(nonlin, "filterkit ekf") and find(nonlin, "filterkit ukf"):
-        pendulum = text(
+
+    def pendulum_text(block, suffix, **extra):
+        ekf, ukf = f"filterkit ekf{suffix}", f"filterkit ukf{suffix}"
+        if not (find(nonlin, ekf) and find(nonlin, ukf)):
+            return "" if block == "pendulum" else "."
+        return text(
             PAGE,
-            "pendulum",
-            ekf_per_system=per_sys(nonlin, "filterkit ekf"),
-            ukf_per_system=per_sys(nonlin, "filterkit ukf"),
-            ekf_speedup=speed(nonlin, "filterkit ekf"),
-            ukf_speedup=speed(nonlin, "filterkit ukf"),
-            space=" ",
+            block,
+            ekf_per_system=per_sys(nonlin, ekf),
+            ukf_per_system=per_sys(nonlin, ukf),
+            ekf_speedup=speed(nonlin, ekf),
+            ukf_speedup=speed(nonlin, ukf),
+            **extra,
         )
+
+    pendulum = pendulum_text("pendulum", "")
+    torch_rules = pendulum_text("torch_rules", " (torch rules)", space=" ")
     ekf_compiled = any(r["name"] == "filterkit ekf (compile=True)" for r in nonlin["rows"])
     has_dynamax_nonlinear = bool(_dynamax_rows(results, "extended_kalman_filter"))
     if steady is not None:
@@ -278,6 +284,7 @@ def render_docs(results: dict) -> str:
         ops_kf=ops_text("kf"),
         per_operator=per_operator,
         pendulum=pendulum,
+        torch_rules=torch_rules,
         compiled=_compiled_text(nonlin),
         single_where=text(
             PAGE, "single_where_two" if "single_pendulum" in results else "single_where_one"

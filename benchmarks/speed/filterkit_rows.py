@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable
 
@@ -11,10 +12,19 @@ from _timing import count_ops_per_step, synchronized, time_best
 from filterkit.beliefs import Gaussian
 from filterkit.filter import Filter
 from filterkit.registry import as_nonlinear, make_filter
+from filterkit.symbolic_filter import can_run_symbolic
 from filterkit.updates import KalmanUpdate
 
 from .rows import BAR_VARIANTS, agreement, error_row, make_row, result_arrays
 from .systems import OPTIONS
+
+
+def without_symbolic(model):
+    """The same model without its symbolic form (a shallow copy: the same tensors), so that a
+    filter over it runs the torch rules instead of the step compiled on the host."""
+    clone = copy.copy(model)
+    clone.symbolic_fn = None
+    return clone
 
 
 def filterkit_variants(
@@ -24,7 +34,8 @@ def filterkit_variants(
 
     Linear task: ``make_filter('kf' | 'ekf' | 'ukf')``, the EKF over ``as_nonlinear`` models
     (autodiff Jacobians, one covariance per sequence), the UKF's sigma-point path over them, and
-    that with ``compile=True``. Pendulum: the EKF and UKF, and each with ``compile=True``.
+    that with ``compile=True``. Pendulum: the EKF and UKF (compiled on the host, the pendulum's
+    models having a symbolic form), the same on the torch rules, and those with ``compile=True``.
     """
     variants: dict[str, tuple[Filter, str]] = {}
     if linear:
@@ -51,6 +62,14 @@ def filterkit_variants(
             Filter(process, sensors, update=ukf.update, prediction=ukf.prediction),
             "ukf",
         )
+    if not linear:
+        process = without_symbolic(task.process_model)
+        plain = {name: without_symbolic(sensor) for name, sensor in task.sensors.items()}
+        variants["ekf (torch rules)"] = (Filter(process, plain, update=KalmanUpdate()), "ekf")
+        variants["ukf (torch rules)"] = (
+            Filter(process, plain, update=ukf.update, prediction=ukf.prediction),
+            "ukf",
+        )
     if compile_ekf and not linear:
         variants["ekf (compile=True)"] = (
             Filter(
@@ -70,6 +89,13 @@ def filterkit_variants(
     return variants
 
 
+def runs_on_host(filt: Filter, observations, initial, actions) -> bool:
+    """Whether ``filt`` takes the compiled host path on these inputs (its first call compiles)."""
+    belief = filt.initial_belief(initial, batch_size=next(iter(observations.values())).shape[0])
+    with torch.no_grad():
+        return can_run_symbolic(filt, belief, observations, actions, None)
+
+
 def run_filterkit(filt: Filter, observations, initial, actions=None):
     with torch.no_grad():
         return filt(observations, initial=initial, actions=actions)
@@ -87,7 +113,8 @@ def time_filterkit(
     """Timings of one filterkit variant over the whole batch (compile time apart when compiled)."""
     call = synchronized(lambda: run_filterkit(filt, observations, initial, actions), device)
     record: dict = {}
-    if filt.compile:
+    compiled = filt.compile or runs_on_host(filt, observations, initial, actions)
+    if compiled:
         start = time.perf_counter()
         call()  # compiles (and possibly recompiles for the first steps' input layouts)
         record["first_call_s"] = time.perf_counter() - start
@@ -96,7 +123,7 @@ def time_filterkit(
         call, repeats, warmup=1, budget_s=budget_s, min_total_s=1.0, max_repeats=4 * repeats
     )
     record.update(timing)
-    if filt.compile:
+    if compiled:
         record["compile_s"] = max(record["first_call_s"] - record["best_s"], 0.0)
     return record, result
 

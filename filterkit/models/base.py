@@ -8,6 +8,7 @@ ensembles and particles into rows, so a model never sees the difference.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -16,6 +17,7 @@ from torch import Tensor, nn
 from .._checks import check_covariance, check_positive_int, check_tensor
 
 Array = np.ndarray
+Symbolic = Any  # a casadi SX expression (casadi is imported only where symbols are built)
 
 
 def autodiff_linearize(
@@ -123,6 +125,13 @@ class ProcessModel(nn.Module):
         """``f(x [D], a [Da] | None) -> [D]`` on numpy arrays, for the filterpy adapters."""
         return _torch_to_numpy_function(self, takes_action=True)
 
+    def symbolic(self, state: Symbolic, action: Symbolic | None = None) -> Symbolic | None:
+        """``f(x, a)`` as a casadi expression of the symbols ``state`` [D] and ``action`` [Da],
+        or None (the default) for a model that cannot write itself symbolically. A model with
+        one, and a constant Q, lets the EKF and UKF run compiled on the host
+        (:mod:`filterkit.symbolic_filter`)."""
+        return None
+
 
 class MeasurementModel(nn.Module):
     """Observation ``y_t = h(x_t) + v``, ``v ~ N(0, R)``.
@@ -159,6 +168,11 @@ class MeasurementModel(nn.Module):
         """``h(x [D]) -> [Dz]`` on numpy arrays, for the filterpy adapters."""
         return _torch_to_numpy_function(self, takes_action=False)
 
+    def symbolic(self, state: Symbolic) -> Symbolic | None:
+        """``h(x)`` as a casadi expression [Dz] of the symbol ``state`` [D], or None (the
+        default); see :meth:`ProcessModel.symbolic`."""
+        return None
+
 
 def _constant_covariance(name: str, value: Tensor, dim: int) -> Tensor:
     check_tensor(name, value, (dim, dim))
@@ -173,6 +187,8 @@ class FunctionProcessModel(ProcessModel):
     numpy arrays ``(x [D], a [Da] | None) -> [D]`` so the filterpy adapters run at numpy speed.
     ``linearize_fn`` optionally gives ``(f(x, a) [N, D], d f / d x [N, D, D])`` in closed form, in
     place of autodiff (a few elementwise kernels instead of a backward pass per step).
+    ``symbolic_fn`` optionally gives ``f`` on casadi symbols ``(x [D], a [Da] | None) -> [D]``
+    (see :meth:`ProcessModel.symbolic`).
     """
 
     def __init__(
@@ -184,11 +200,13 @@ class FunctionProcessModel(ProcessModel):
         action_dim: int = 0,
         numpy_fn: Callable[[Array, Array | None], Array] | None = None,
         linearize_fn: Callable[[Tensor, Tensor | None], tuple[Tensor, Tensor]] | None = None,
+        symbolic_fn: Callable[[Symbolic, Symbolic | None], Symbolic] | None = None,
     ) -> None:
         super().__init__(state_dim, action_dim)
         self.fn = fn
         self.numpy_fn = numpy_fn
         self.linearize_fn = linearize_fn
+        self.symbolic_fn = symbolic_fn
         self.register_buffer(
             "Q", _constant_covariance("noise_covariance", noise_covariance, state_dim)
         )
@@ -211,12 +229,16 @@ class FunctionProcessModel(ProcessModel):
         """``numpy_fn`` if given, else ``fn`` wrapped for numpy arrays ``(x [D], a [Da] | None) -> [D]``."""
         return self.numpy_fn if self.numpy_fn is not None else super().numpy_function()
 
+    def symbolic(self, state: Symbolic, action: Symbolic | None = None) -> Symbolic | None:
+        """``symbolic_fn(state, action)`` if given, else None."""
+        return None if self.symbolic_fn is None else self.symbolic_fn(state, action)
+
 
 class FunctionMeasurementModel(MeasurementModel):
     """A measurement model from a torch function ``fn(state [N, D]) -> [N, Dz]`` and constant R.
 
-    ``numpy_fn`` and ``linearize_fn`` (``(h(x) [N, Dz], d h / d x [N, Dz, D])`` in closed form)
-    are optional, as for :class:`FunctionProcessModel`.
+    ``numpy_fn``, ``linearize_fn`` (``(h(x) [N, Dz], d h / d x [N, Dz, D])`` in closed form) and
+    ``symbolic_fn`` are optional, as for :class:`FunctionProcessModel`.
     """
 
     def __init__(
@@ -228,11 +250,13 @@ class FunctionMeasurementModel(MeasurementModel):
         noise_covariance: Tensor,
         numpy_fn: Callable[[Array], Array] | None = None,
         linearize_fn: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None,
+        symbolic_fn: Callable[[Symbolic], Symbolic] | None = None,
     ) -> None:
         super().__init__(state_dim, obs_dim)
         self.fn = fn
         self.numpy_fn = numpy_fn
         self.linearize_fn = linearize_fn
+        self.symbolic_fn = symbolic_fn
         self.register_buffer(
             "R", _constant_covariance("noise_covariance", noise_covariance, obs_dim)
         )
@@ -254,3 +278,7 @@ class FunctionMeasurementModel(MeasurementModel):
     def numpy_function(self) -> Callable[[Array], Array]:
         """``numpy_fn`` if given, else ``fn`` wrapped for numpy arrays ``x [D] -> [Dz]``."""
         return self.numpy_fn if self.numpy_fn is not None else super().numpy_function()
+
+    def symbolic(self, state: Symbolic) -> Symbolic | None:
+        """``symbolic_fn(state)`` if given, else None."""
+        return None if self.symbolic_fn is None else self.symbolic_fn(state)

@@ -157,6 +157,17 @@ class _Evaluator:
             result.append(torch.from_numpy(jac.copy()).to(dtype=x.dtype, device=x.device))
         return result
 
+    def symbolic(self, *inputs: Symbolic) -> Symbolic | None:
+        """The expression on other SX symbols (an MX function expanded first), or None where
+        it cannot be expanded."""
+        fn = self.value_fn
+        if not fn.is_a("SXFunction"):
+            try:
+                fn = fn.expand()
+            except RuntimeError:
+                return None
+        return fn.call(list(inputs))[0]
+
     def numpy_function(self) -> Callable[..., Array]:
         fn = self.value_fn
         return lambda *args: (
@@ -252,6 +263,14 @@ class CasadiProcessModel(ProcessModel):
         # torch.func cannot trace through casadi, so the EKF takes casadi's own Jacobian.
         return self(state, action), self.jacobian(state, action)
 
+    def symbolic(self, state: Symbolic, action: Symbolic | None = None) -> Symbolic | None:
+        """The model's own expression on the symbols ``state`` (and ``action``)."""
+        return (
+            self._casadi.symbolic(state)
+            if self.action_dim == 0
+            else self._casadi.symbolic(state, action)
+        )
+
     def numpy_function(self) -> Callable[[Array, Array | None], Array]:
         """The casadi function on numpy arrays: ``(x [D], a [Da] | None) -> [D]``."""
         call = self._casadi.numpy_function()
@@ -315,6 +334,10 @@ class CasadiMeasurementModel(MeasurementModel):
         """``(h [N, Dz], d h / d x [N, Dz, D])`` with casadi's exact Jacobian (torch cannot trace casadi)."""
         # torch.func cannot trace through casadi, so the EKF takes casadi's own Jacobian.
         return self(state), self.jacobian(state)
+
+    def symbolic(self, state: Symbolic) -> Symbolic | None:
+        """The sensor's own expression on the symbol ``state``."""
+        return self._casadi.symbolic(state)
 
     def numpy_function(self) -> Callable[[Array], Array]:
         """The casadi function on numpy arrays: ``x [D] -> [Dz]``."""

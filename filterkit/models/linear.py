@@ -106,6 +106,15 @@ class LinearProcessModel(ProcessModel):
         """``(A x + B a [N, D], A expanded to [N, D, D])``."""
         return self(state, action), self.A.expand(state.shape[0], -1, -1)
 
+    def symbolic(self, state, action=None):
+        """``A x + B a`` on casadi symbols."""
+        import casadi as ca
+
+        value = ca.DM(self.A.detach().double().numpy()) @ state
+        if self.B is not None:
+            value = value + ca.DM(self.B.detach().double().numpy()) @ action
+        return value
+
     def numpy_function(self) -> Callable[[Array, Array | None], Array]:
         """``(x [D], a [Da] | None) -> A x + B a [D]`` on numpy arrays (float64)."""
         A = self.A.double().numpy()
@@ -166,6 +175,12 @@ class LinearMeasurementModel(MeasurementModel):
     def linearize(self, state: Tensor) -> tuple[Tensor, Tensor]:
         """``(H x [N, Dz], H expanded to [N, Dz, D])``."""
         return self(state), self.H.expand(state.shape[0], -1, -1)
+
+    def symbolic(self, state):
+        """``H x`` on casadi symbols."""
+        import casadi as ca
+
+        return ca.DM(self.H.detach().double().numpy()) @ state
 
     def numpy_function(self) -> Callable[[Array], Array]:
         """``x [D] -> H x [Dz]`` on numpy arrays (float64)."""

@@ -101,6 +101,22 @@ def _step_numpy(
     return np.array([x[0] + dt * velocity, velocity])
 
 
+def _step_symbolic(x, a=None, *, dt: float, length: float, gravity: float, damping: float):
+    """:func:`_step` on casadi symbols ``x`` [2] and ``a`` [1] or None (the same physics)."""
+    import casadi as ca
+
+    torque = 0.0 if a is None else a[0]
+    accel = _acceleration(
+        x[0], x[1], torque, length=length, gravity=gravity, damping=damping, sin=ca.sin
+    )
+    velocity = x[1] + dt * accel
+    return ca.vertcat(x[0] + dt * velocity, velocity)
+
+
+def _angle_symbolic(x):
+    return x[:1]
+
+
 def _angle(state: Tensor) -> Tensor:
     return state[:, :1]
 
@@ -178,6 +194,7 @@ def pendulum(
         noise_covariance=Q,
         numpy_fn=partial(_step_numpy, dt=dt, **physics),
         linearize_fn=partial(_step_linearized, dt=dt, **physics),
+        symbolic_fn=partial(_step_symbolic, dt=dt, **physics),
     )
     sensor = FunctionMeasurementModel(
         _angle,
@@ -186,6 +203,7 @@ def pendulum(
         noise_covariance=torch.tensor([[angle_std**2]], dtype=dtype),
         numpy_fn=_angle_numpy,
         linearize_fn=_angle_linearized,
+        symbolic_fn=_angle_symbolic,
     )
     sensor.observation_angles = (0,)  # it measures the (unwrapped) angle itself
     initial = Gaussian.create(

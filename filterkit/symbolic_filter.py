@@ -1,0 +1,408 @@
+"""The EKF and UKF compiled on the host, for models that can write themselves symbolically.
+
+When the process model and the sensors give casadi expressions of themselves
+(:meth:`~filterkit.models.base.ProcessModel.symbolic`) with constant noise, the data are float64
+on the CPU and nothing needs a gradient, a whole filter step is one casadi expression per
+system: the prediction and the Joseph-form (EKF) or sigma-point (UKF) update of each sensor, with
+the same arithmetic as the torch rules, a 0/1 flag per sensor for the masks. A chunk of steps is
+folded into one function (``mapaccum``), mapped over the batch and compiled to C by casadi's JIT
+with the system's C compiler (once per model configuration, a fraction of a second), or run by
+casadi's virtual machine where there is no compiler. A step then costs about a microsecond per
+system, where the torch rules dispatch about a hundred small operators per step.
+
+The :class:`~filterkit.Filter` takes this path at its boundary (:func:`can_run_symbolic`), as it
+takes :mod:`filterkit.shared_kalman` for shared linear models; the torch rules remain the
+reference and what runs whenever a gradient, another device or another dtype is involved.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import threading
+import time
+import weakref
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .beliefs import Gaussian
+from .prediction import LinearizedPrediction, UnscentedPrediction
+from .result import FilterResult
+from .sigma_points import MerweScaledSigmaPoints
+from .updates.base import masked_observation
+from .updates.kalman import KalmanUpdate
+from .updates.unscented import UnscentedUpdate
+
+if TYPE_CHECKING:
+    import casadi as ca
+
+# Steps folded into one compiled call; the batch is mapped inside it.
+CHUNK_STEPS = 32
+_RULES = {
+    (KalmanUpdate, LinearizedPrediction): "ekf",
+    (UnscentedUpdate, UnscentedPrediction): "ukf",
+}
+# serialized chunk function -> its compiled form and that mapped over each batch size seen
+_compiled: dict[str, tuple[ca.Function, dict[int, ca.Function]]] = {}
+_lock = threading.Lock()
+
+
+def _tracked(tensors) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def _constant_noise(model, probe: Tensor, *args) -> Tensor | None:
+    """The model's noise covariance if it is one constant [n, n] matrix, else None."""
+    noise = model.noise_covariance(probe, *args)
+    return noise if noise.dim() == 2 else None
+
+
+def can_run_symbolic(
+    filt, belief, observations: Mapping[str, Tensor], actions: Tensor | None, noises
+) -> bool:
+    """Whether this run can take the compiled host path and give the torch rules' numbers."""
+    kind = _RULES.get((type(filt.update), type(filt.prediction)))
+    if kind is None or filt.compile or noises or not isinstance(belief, Gaussian):
+        return False
+    mean = belief.mean
+    if mean.dtype != torch.float64 or mean.device.type != "cpu":
+        return False
+    tensors = [mean, belief.covariance, *observations.values()]
+    if actions is not None:
+        tensors.append(actions)
+    for module in (filt.process_model, *filt.sensors.values(), filt.update, filt.prediction):
+        tensors.extend(module.parameters())
+        tensors.extend(module.buffers())
+    if _tracked(tensors):
+        return False
+    import casadi as ca
+
+    state = ca.SX.sym("x", filt.state_dim)
+    action = (
+        ca.SX.sym("a", filt.process_model.action_dim) if filt.process_model.action_dim else None
+    )
+    probe = mean[:1]
+    if filt.process_model.symbolic(state, action) is None:
+        return False
+    if (
+        _constant_noise(filt.process_model, probe, None if actions is None else actions[:1, 0])
+        is None
+    ):
+        return False
+    for name in observations:
+        sensor = filt.sensors[name]
+        if sensor.symbolic(state) is None or _constant_noise(sensor, probe) is None:
+            return False
+    return True
+
+
+def _symmetrize(m):
+    return 0.5 * (m + m.T)
+
+
+def _cholesky(m):
+    """Lower Cholesky factor of a symbolic SPD matrix (the textbook column order, as LAPACK's)."""
+    import casadi as ca
+
+    n = m.shape[0]
+    factor = ca.SX.zeros(n, n)
+    for j in range(n):
+        diagonal = m[j, j] - sum(factor[j, k] ** 2 for k in range(j))
+        factor[j, j] = ca.sqrt(diagonal)
+        for i in range(j + 1, n):
+            factor[i, j] = (m[i, j] - sum(factor[i, k] * factor[j, k] for k in range(j))) / factor[
+                j, j
+            ]
+    return factor
+
+
+def _spd_inverse_logdet(s):
+    """Inverse and log-determinant of a symbolic SPD matrix, as :func:`filterkit.linalg.spd_inverse_logdet`."""
+    import casadi as ca
+
+    n = s.shape[0]
+    if n <= 3:  # the adjugate over the determinant, as the torch closed forms
+        det = ca.det(s)
+        inverse = ca.adj(s) / det
+        log_det = ca.log(det)
+    else:
+        factor = _cholesky(s)
+        factor_inverse = ca.solve(factor, ca.SX.eye(n))
+        inverse = factor_inverse.T @ factor_inverse
+        log_det = 2.0 * ca.sum1(ca.log(ca.diag(factor)))
+    return _symmetrize(inverse), log_det
+
+
+class _SigmaPoints:
+    """Merwe's points and weights of a :class:`~filterkit.sigma_points.MerweScaledSigmaPoints`."""
+
+    def __init__(self, points: MerweScaledSigmaPoints) -> None:
+        self.scale = points.dim + points.lambda_
+        wm, wc = points.weights(torch.zeros((), dtype=torch.float64))
+        self.wm, self.wc = wm.tolist(), wc.tolist()
+
+    def points(self, mean, cov) -> list:
+        offsets = _cholesky(self.scale * cov)  # columns of L, in the torch rule's order
+        columns = [offsets[:, k] for k in range(offsets.shape[1])]
+        return [mean, *(mean + c for c in columns), *(mean - c for c in columns)]
+
+    def transform(self, propagated: list, noise):
+        mean = sum(w * p for w, p in zip(self.wm, propagated))
+        deviations = [p - mean for p in propagated]
+        cov = sum(w * (d @ d.T) for w, d in zip(self.wc, deviations)) + noise
+        return mean, cov, deviations
+
+
+def _linearize(fn, point):
+    """``fn(point)`` and its Jacobian at ``point``, an expression (casadi differentiates with
+    respect to symbols only: a fresh one, substituted afterwards)."""
+    import casadi as ca
+
+    symbol = ca.SX.sym("at", point.shape[0])
+    value = fn(symbol)
+    value, jac = ca.substitute([value, ca.jacobian(value, symbol)], [symbol], [point])
+    return value, jac
+
+
+def _predict(kind, process, prediction, mean, cov, action, noise):
+    if kind == "ekf":
+        value, jac = _linearize(lambda x: process.symbolic(x, action), mean)
+        return value, _symmetrize(jac @ cov @ jac.T + noise)
+    points = _SigmaPoints(prediction.sigma_points)
+    propagated = [process.symbolic(p, action) for p in points.points(mean, cov)]
+    value, predicted_cov, _ = points.transform(propagated, noise)
+    return value, _symmetrize(predicted_cov)
+
+
+def _update(kind, update, sensor, mean, cov, observation, noise):
+    """Posterior mean and covariance, log-density, innovation, S and K of one sensor's update."""
+    import casadi as ca
+
+    dim, obs_dim = mean.shape[0], observation.shape[0]
+    if kind == "ekf":
+        predicted, jac = _linearize(sensor.symbolic, mean)
+        residual = observation - predicted
+        p_ht = cov @ jac.T
+        innovation_cov = _symmetrize(jac @ p_ht + noise)
+        inverse, log_det = _spd_inverse_logdet(innovation_cov)
+        gain = p_ht @ inverse
+        i_kh = ca.SX.eye(dim) - gain @ jac
+        posterior_cov = _symmetrize(i_kh @ cov @ i_kh.T + gain @ noise @ gain.T)
+    else:
+        points = _SigmaPoints(update.sigma_points)
+        sigmas = points.points(mean, cov)
+        projected = [sensor.symbolic(p) for p in sigmas]
+        predicted, innovation_cov, dz = points.transform(projected, noise)
+        innovation_cov = _symmetrize(innovation_cov)
+        cross = sum(w * ((s - mean) @ d.T) for w, s, d in zip(points.wc, sigmas, dz))
+        residual = observation - predicted
+        inverse, log_det = _spd_inverse_logdet(innovation_cov)
+        gain = cross @ inverse
+        posterior_cov = _symmetrize(cov - gain @ innovation_cov @ gain.T)
+    maha = residual.T @ inverse @ residual
+    log_density = -0.5 * (maha + log_det + obs_dim * math.log(2.0 * math.pi))
+    return mean + gain @ residual, posterior_cov, log_density, residual, innovation_cov, gain
+
+
+def _step_function(filt, kind: str, names: list[str], probe: Tensor, action_probe):
+    """The casadi step ``(state [D + D^2], inputs [n]) -> (state', extras)``.
+
+    ``inputs`` = [y^1; ...; y^k; flag^1; ...; flag^k; a]; ``extras`` = [log-likelihood; then per
+    sensor its innovation, vec(S) and vec(K)] (column-major vec, as casadi's).
+    """
+    import casadi as ca
+
+    process, dim = filt.process_model, filt.state_dim
+    sensors = [filt.sensors[name] for name in names]
+    obs_dims = [s.obs_dim for s in sensors]
+    state = ca.SX.sym("state", dim + dim * dim)
+    inputs = ca.SX.sym("inputs", sum(obs_dims) + len(names) + process.action_dim)
+    mean, cov = state[:dim], ca.reshape(state[dim:], dim, dim)
+    action = inputs[sum(obs_dims) + len(names) :] if process.action_dim else None
+    q = _constant_noise(process, probe, action_probe).detach().numpy()
+    mean, cov = _predict(kind, process, filt.prediction, mean, cov, action, ca.DM(q))
+    log_lik, extras, column = 0.0, [], 0
+    for i, (sensor, z) in enumerate(zip(sensors, obs_dims)):
+        r = ca.DM(_constant_noise(sensor, probe).detach().numpy())
+        observation = inputs[column : column + z]
+        flag = inputs[sum(obs_dims) + i]
+        new_mean, new_cov, log_density, residual, s, gain = _update(
+            kind, filt.update, sensor, mean, cov, observation, r
+        )
+        # A masked sensor leaves the belief as it was (its diagnostics are discarded).
+        mean = ca.if_else(flag, new_mean, mean)
+        cov = ca.if_else(flag, new_cov, cov)
+        log_lik = log_lik + ca.if_else(flag, log_density, 0.0)
+        extras += [residual, ca.vec(s), ca.vec(gain)]
+        column += z
+    out_state = ca.vertcat(mean, ca.vec(cov))
+    return ca.Function("step", [state, inputs], [out_state, ca.vertcat(log_lik, *extras)])
+
+
+class _ChunkRunner:
+    """A chunk function mapped over a batch, bound to numpy arrays through casadi's buffers
+    (casadi then reads and writes through pointers: no conversion to and from DM)."""
+
+    def __init__(self, function: ca.Function) -> None:
+        self.buffer, self.evaluate = function.buffer()
+        self.lock = threading.Lock()
+
+    def __call__(self, state: np.ndarray, inputs: np.ndarray, out_state, out_extra) -> None:
+        """One chunk: ``state`` [B, n_x], ``inputs`` [B, K, n_u] -> ``out_state`` [B, K, n_x]
+        and ``out_extra`` [B, K, n_e], all C-contiguous (casadi's column-major [n, B K])."""
+        with self.lock:
+            for i, array in enumerate((state, inputs)):
+                self.buffer.set_arg(i, memoryview(array))
+            for i, array in enumerate((out_state, out_extra)):
+                self.buffer.set_res(i, memoryview(array))
+            self.evaluate()
+
+
+def _compile(step: ca.Function) -> ca.Function:
+    """``CHUNK_STEPS`` steps folded into one function, compiled to C where a compiler exists
+    (cached by the function's serialization: the same models compile once per process)."""
+    import casadi as ca
+
+    chunk = step.mapaccum("chunk", CHUNK_STEPS)
+    key = chunk.serialize()
+    with _lock:
+        if key not in _compiled:
+            compiled = chunk.expand()  # casadi's virtual machine, without a compiler
+            compiler = shutil.which("gcc") or shutil.which("cc")
+            if compiler is not None:
+                state = ca.MX.sym("state", step.size1_in(0))
+                inputs = ca.MX.sym("inputs", step.size1_in(1), CHUNK_STEPS)
+                options = {
+                    "jit": True,
+                    "compiler": "shell",
+                    "jit_options": {"compiler": compiler, "flags": ["-O2"], "verbose": False},
+                }
+                try:
+                    compiled = ca.Function("chunk", [state, inputs], chunk(state, inputs), options)
+                except RuntimeError:
+                    pass  # the compiler failed: the virtual machine runs it
+            _compiled[key] = compiled
+        return _compiled[key]
+
+
+class _FilterKernels:
+    """The compiled chunk of one filter configuration and its runners per batch size."""
+
+    def __init__(self, function: ca.Function) -> None:
+        self.function = function
+        self.runners: dict[int, _ChunkRunner] = {}
+
+    def runner(self, batch: int) -> _ChunkRunner:
+        if batch not in self.runners:
+            self.runners[batch] = _ChunkRunner(self.function.map(batch))
+        return self.runners[batch]
+
+
+# Per filter: {configuration fingerprint: kernels}; rebuilt when a model's tensors change.
+_kernels: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _fingerprint(filt, kind: str, names: list[str]) -> tuple:
+    """What the compiled step depends on: the rules, the sensors used and every model tensor
+    (by identity and in-place version: an optimiser step or an edit changes it)."""
+    modules = (filt.process_model, *(filt.sensors[n] for n in names), filt.update, filt.prediction)
+    tensors = tuple((id(t), t._version) for m in modules for t in (*m.parameters(), *m.buffers()))
+    points = tuple(
+        (p.alpha, p.beta, p.kappa)
+        for p in (
+            getattr(filt.update, "sigma_points", None),
+            getattr(filt.prediction, "sigma_points", None),
+        )
+        if p is not None
+    )
+    return (kind, tuple(names), tuple(id(m) for m in modules), tensors, points)
+
+
+def _kernels_for(filt, kind, names, probe, action_probe) -> _FilterKernels:
+    per_filter = _kernels.setdefault(filt, {})
+    key = _fingerprint(filt, kind, names)
+    if key not in per_filter:
+        per_filter.clear()  # an earlier configuration of this filter is stale
+        step = _step_function(filt, kind, names, probe, action_probe)
+        per_filter[key] = _FilterKernels(_compile(step))
+    return per_filter[key]
+
+
+def symbolic_filter(
+    filt,
+    belief: Gaussian,
+    observations: Mapping[str, Tensor],
+    actions: Tensor | None,
+    masks: Mapping[str, Tensor],
+) -> FilterResult:
+    """Run the EKF or UKF compiled on the host (see the module docs); the torch path's result."""
+    kind = _RULES[(type(filt.update), type(filt.prediction))]
+    names = [name for name in filt.sensors if name in observations]
+    first = observations[names[0]]
+    batch, steps = first.shape[:2]
+    dim = filt.state_dim
+    start = time.perf_counter()
+    action_probe = None if actions is None else actions[:1, 0]
+    run = _kernels_for(filt, kind, names, belief.mean[:1], action_probe).runner(batch)
+
+    # Per system and step one input column [y^1..y^k, flags, a], zero where a sensor is masked
+    # (a masked observation may hold NaN); padded with unflagged steps to whole chunks, and
+    # chunk-major [chunks, B, K, n] so that each call reads and writes contiguous blocks.
+    parts = [masked_observation(observations[n], masks[n]) for n in names]
+    parts += [masks[n].to(torch.float64).unsqueeze(-1) for n in names]
+    if filt.process_model.action_dim:
+        parts.append(actions)
+    inputs = torch.cat(parts, dim=-1).numpy()
+    chunk = CHUNK_STEPS
+    chunks = -(-steps // chunk)
+    padded = np.zeros((chunks, batch, chunk, inputs.shape[-1]))
+    for c in range(chunks):
+        window = inputs[:, c * chunk : (c + 1) * chunk]
+        padded[c, :, : window.shape[1]] = window
+    state = np.concatenate(
+        [
+            belief.mean.numpy(),
+            belief.covariance.expand(batch, dim, dim).mT.reshape(batch, -1).numpy(),
+        ],
+        axis=1,
+    )  # [B, D + D^2], the covariance column-major
+    out_state = np.empty((chunks, batch, chunk, state.shape[1]))
+    obs_dims = [filt.sensors[n].obs_dim for n in names]
+    extra_size = 1 + sum(z + z * z + dim * z for z in obs_dims)  # see _step_function
+    out_extra = np.empty((chunks, batch, chunk, extra_size))
+    for c in range(chunks):
+        run(state, padded[c], out_state[c], out_extra[c])
+        state = np.ascontiguousarray(out_state[c, :, -1])
+    states = out_state.transpose(1, 0, 2, 3).reshape(batch, chunks * chunk, -1)[:, :steps]
+    extras = out_extra.transpose(1, 0, 2, 3).reshape(batch, chunks * chunk, -1)[:, :steps]
+
+    def tensor(array) -> Tensor:
+        return torch.from_numpy(np.ascontiguousarray(array))
+
+    means = tensor(states[..., :dim])
+    # Column-major vec: reshape to [..., column, row] and swap.
+    covariances = tensor(states[..., dim:].reshape(batch, steps, dim, dim).swapaxes(-1, -2))
+    log_lik = tensor(extras[..., 0].sum(axis=1))
+    diagnostics: dict[str, Tensor] = {}
+    column = 1
+    for name in names:
+        z = filt.sensors[name].obs_dim
+        residual = extras[..., column : column + z]
+        s = extras[..., column + z : column + z + z * z].reshape(batch, steps, z, z)
+        gain = extras[..., column + z + z * z : column + z + z * z + dim * z]
+        diagnostics[f"innovation/{name}"] = tensor(residual)
+        diagnostics[f"innovation_covariance/{name}"] = tensor(s.swapaxes(-1, -2))
+        diagnostics[f"gain/{name}"] = tensor(gain.reshape(batch, steps, z, dim).swapaxes(-1, -2))
+        column += z + z * z + dim * z
+    return FilterResult(
+        means=means,
+        covariances=covariances,
+        step_time_s=(time.perf_counter() - start) / max(steps, 1),
+        log_likelihood=log_lik,
+        diagnostics=diagnostics,
+        masks=dict(masks),
+    )

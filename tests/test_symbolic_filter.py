@@ -1,0 +1,153 @@
+"""The compiled host path (filterkit.symbolic_filter) against the torch rules it stands in for.
+
+The torch rules are checked against filterpy elsewhere (test_against_filterpy runs both paths);
+here the host path must give the torch rules' numbers (means, covariances, log-likelihoods and
+diagnostics) for the EKF and the UKF, with two sensors, actions, per-sequence masks with NaN
+under them and casadi models, and must step aside where it cannot give them.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import pytest
+import torch
+from _kalman_reference import assert_rel_close
+from _problems import data
+
+from filterkit import Filter, Gaussian, KalmanUpdate, UnscentedUpdate, symbolic_filter
+from filterkit.models import LinearMeasurementModel, LinearProcessModel
+from filterkit.models.casadi import CasadiMeasurementModel, CasadiProcessModel
+from filterkit.sigma_points import MerweScaledSigmaPoints
+
+RULES = {
+    "ekf": lambda dim: KalmanUpdate(),
+    "ukf": lambda dim: UnscentedUpdate(MerweScaledSigmaPoints(dim, alpha=0.5, beta=2.0, kappa=1.0)),
+}
+
+
+def _torch_rules(filt, observations, **kwargs):
+    """The same run on the torch rules: a gradient asked for takes the general path."""
+    asking = {k: v.clone().requires_grad_(True) for k, v in observations.items()}
+    return filt(asking, **kwargs)
+
+
+def _assert_same(fast, slow, masks, rtol=1e-12):
+    for what in ("means", "covariances", "log_likelihood"):
+        assert_rel_close(getattr(fast, what), getattr(slow, what).detach(), rtol, what)
+    assert fast.diagnostics.keys() == slow.diagnostics.keys()
+    for key, want in slow.diagnostics.items():
+        present = masks[key.partition("/")[2]]
+        assert_rel_close(fast.diagnostics[key][present], want.detach()[present], rtol, key)
+
+
+@pytest.mark.parametrize("rule", ["ekf", "ukf"])
+def test_pendulum_with_two_sensors_and_masks_equals_the_torch_rules(rule, host_path_calls):
+    task, seq, masks, initial = data("pendulum", batch=4, steps=45, seed=11)
+    observations = dict(seq.observations)
+    # Masked observations may hold NaN: they must reach neither path's arithmetic.
+    observations["bob"] = torch.where(masks["bob"].unsqueeze(-1), observations["bob"], torch.nan)
+    filt = Filter(task.process_model, task.sensors, update=RULES[rule](task.state_dim))
+    kwargs = dict(initial=initial, actions=seq.actions, masks=masks)
+    with torch.no_grad():
+        fast = filt(observations, **kwargs)
+    assert len(host_path_calls) == 1
+    slow = _torch_rules(filt, observations, **kwargs)
+    assert len(host_path_calls) == 1
+    _assert_same(fast, slow, masks)
+
+
+def _casadi_models(kind):
+    x, u = kind.sym("x", 2), kind.sym("u", 1)
+    step = ca.vertcat(x[0] + 0.05 * x[1], x[1] + 0.05 * (-9.81 * ca.sin(x[0]) - 0.2 * x[1] + u[0]))
+    process = CasadiProcessModel(
+        x, step, action=u, noise_covariance=torch.diag(torch.tensor([1e-4, 4e-4]).double())
+    )
+    y = kind.sym("y", 2)
+    sensor = CasadiMeasurementModel(
+        y,
+        ca.vertcat(ca.sin(y[0]), y[0] * y[1]),
+        noise_covariance=torch.diag(torch.tensor([1e-2, 2e-2]).double()),
+    )
+    return process, {"s": sensor}
+
+
+@pytest.mark.parametrize("kind", [ca.SX, ca.MX], ids=["SX", "MX"])
+@pytest.mark.parametrize("rule", ["ekf", "ukf"])
+def test_casadi_models_run_on_the_host(kind, rule, host_path_calls):
+    process, sensors = _casadi_models(kind)
+    gen = torch.Generator().manual_seed(3)
+    batch, steps = 3, 40
+    observations = {"s": 0.3 * torch.randn(batch, steps, 2, generator=gen, dtype=torch.float64)}
+    actions = torch.randn(batch, steps, 1, generator=gen, dtype=torch.float64)
+    masks = {"s": torch.rand(batch, steps, generator=gen) < 0.7}
+    initial = Gaussian(
+        0.2 * torch.randn(batch, 2, generator=gen, dtype=torch.float64),
+        0.1 * torch.eye(2, dtype=torch.float64).expand(batch, 2, 2),
+    )
+    filt = Filter(process, sensors, update=RULES[rule](2))
+    kwargs = dict(initial=initial, actions=actions, masks=masks)
+    with torch.no_grad():
+        fast = filt(observations, **kwargs)
+    assert len(host_path_calls) == 1
+    _assert_same(fast, _torch_rules(filt, observations, **kwargs), masks)
+
+
+def test_without_a_compiler_the_virtual_machine_gives_the_same_numbers(monkeypatch):
+    task, seq, masks, initial = data("pendulum", batch=2, steps=40, seed=2)
+    filt = Filter(task.process_model, task.sensors, update=KalmanUpdate())
+    kwargs = dict(initial=initial, actions=seq.actions, masks=masks)
+    with torch.no_grad():
+        compiled = filt(seq.observations, **kwargs)
+        if symbolic_filter.shutil.which("gcc") or symbolic_filter.shutil.which("cc"):
+            assert not all(f.is_a("SXFunction") for f in symbolic_filter._compiled.values())
+        monkeypatch.setattr(symbolic_filter.shutil, "which", lambda name: None)
+        monkeypatch.setattr(symbolic_filter, "_compiled", {})
+        fresh = Filter(task.process_model, task.sensors, update=KalmanUpdate())
+        interpreted = fresh(seq.observations, **kwargs)
+    # Without a compiler the chunk is casadi's expanded SX function, run by its virtual machine.
+    assert [f.is_a("SXFunction") for f in symbolic_filter._compiled.values()] == [True]
+    _assert_same(interpreted, compiled, masks, rtol=1e-14)
+
+
+def test_an_edited_model_is_compiled_again():
+    gen = torch.Generator().manual_seed(0)
+    process = LinearProcessModel(
+        torch.tensor([[1.0, 0.1], [0.0, 0.95]], dtype=torch.float64),
+        noise_covariance=1e-2 * torch.eye(2, dtype=torch.float64),
+    )
+    sensors = {
+        "p": LinearMeasurementModel(
+            torch.tensor([[1.0, 0.0]], dtype=torch.float64), noise_covariance=torch.eye(1).double()
+        )
+    }
+    filt = Filter(process, sensors, update=KalmanUpdate())
+    observations = {"p": torch.randn(2, 30, 1, generator=gen, dtype=torch.float64)}
+    masks = {"p": torch.rand(2, 30, generator=gen) < 0.6}  # per sequence: not the shared path
+    initial = Gaussian(torch.zeros(2, 2).double(), torch.eye(2).double().expand(2, 2, 2))
+    with torch.no_grad():
+        before = filt(observations, initial=initial, masks=masks)
+        process.A.mul_(0.5)  # an in-place edit, as an optimiser step makes
+        after = filt(observations, initial=initial, masks=masks)
+    assert not torch.allclose(before.means, after.means)
+    _assert_same(after, _torch_rules(filt, observations, initial=initial, masks=masks), masks)
+
+
+def test_the_torch_rules_run_where_the_host_path_cannot_give_their_numbers(host_path_calls):
+    task, seq, masks, initial = data("pendulum", batch=2, steps=10, seed=1)
+    filt = Filter(task.process_model, task.sensors, update=KalmanUpdate())
+    kwargs = dict(initial=initial, actions=seq.actions, masks=masks)
+    _torch_rules(filt, seq.observations, **kwargs)  # a gradient is asked for
+    as_float32 = {k: v.float() for k, v in seq.observations.items()}
+    other, *_ = data("pendulum", batch=2, steps=10, seed=1)  # its own models to convert
+    float_filter = Filter(other.process_model, other.sensors, update=KalmanUpdate()).float()
+    with torch.no_grad():
+        float_filter(
+            as_float32,
+            initial=Gaussian(initial.mean.float(), initial.covariance.float()),
+            actions=seq.actions.float(),
+            masks=masks,
+        )
+        # A learned encoder's noise per step replaces R: not a constant the step can hold.
+        noises = {"angle": 0.01 * torch.eye(1).double().expand(2, 10, 1, 1)}
+        filt(seq.observations, noises=noises, **kwargs)
+    assert len(host_path_calls) == 0
