@@ -106,6 +106,7 @@ def check_covariance(name: str, value: Tensor, *, atol_scale: float = 1e3) -> No
         raise ValueError(
             f"{name}: expected square matrices [..., D, D], got shape {list(value.shape)}"
         )
+    value = _unbroadcast(value)  # one matrix expanded over the batch is checked once
     check_finite(name, value)
     eps = torch.finfo(value.dtype).eps
     scale = value.abs().amax(dim=(-1, -2), keepdim=True).clamp_min(eps)

@@ -350,32 +350,16 @@ class Filter(nn.Module):
                 ``result.covariances`` None: a latent filter that decodes its members needs none,
                 and at d = 256 they would be the largest tensor of the run).
         """
-        from .shared_kalman import can_share_covariance, shared_covariance_filter
-        from .symbolic_filter import can_run_symbolic, symbolic_filter
+        from .shared_kalman import shared_covariance_filter
+        from .symbolic_filter import symbolic_filter
 
-        first_name, first = first_observation(observations)
-        batch = first.shape[0]
-        if isinstance(initial, Gaussian):
-            # Before the covariance check, which cannot look at values on another device (e.g. 'meta').
-            for part in ("mean", "covariance"):
-                value = getattr(initial, part)
-                if isinstance(value, Tensor) and value.device != first.device:
-                    raise ValueError(
-                        f"initial.{part}: expected device {first.device} (that of observations[{first_name!r}]), "
-                        f"got {value.device}"
-                    )
-        belief = self.initial_belief(initial, batch_size=batch, generator=generator)
-        reference = _reference(belief)
-        observations, encoded_noises = self.encode(observations, masks)
-        noises = {**(noises or {}), **encoded_noises}
-        full_masks = self.validate_inputs(observations, actions, masks, reference)
-        self._check_model_tensors(reference)
-        if not noises and can_share_covariance(self, belief, full_masks):
-            result = shared_covariance_filter(self, belief, observations, actions, full_masks)
-            self._check_finite(result)
-            return result
-        if can_run_symbolic(self, belief, observations, actions, noises):
-            result = symbolic_filter(self, belief, observations, actions, full_masks)
+        belief, observations, full_masks, noises = self._prepare_run(
+            observations, initial, actions, masks, generator, noises
+        )
+        path = self._path(belief, observations, actions, full_masks, noises)
+        if path != "torch":
+            run = shared_covariance_filter if path == "shared" else symbolic_filter
+            result = run(self, belief, observations, actions, full_masks)
             self._check_finite(result)
             return result
         return self._run_sequence(
@@ -389,6 +373,74 @@ class Filter(nn.Module):
             keep_priors=keep_priors,
             keep_covariances=covariances,
         )
+
+    def path(
+        self,
+        observations: Mapping[str, Tensor],
+        *,
+        initial: Belief,
+        actions: Tensor | None = None,
+        masks: Mapping[str, Tensor] | None = None,
+        noises: Mapping[str, Tensor] | None = None,
+    ) -> str:
+        """Which implementation a call with these arguments runs (the numbers are the same to
+        round-off): ``'shared'``, one covariance recursion for the whole batch
+        (:mod:`filterkit.shared_kalman`); ``'host'``, the step compiled on the host
+        (:mod:`filterkit.symbolic_filter`); or ``'torch'``, the rules' per-step loop."""
+        belief, observations, full_masks, noises = self._prepare_run(
+            observations, initial, actions, masks, None, noises
+        )
+        return self._path(belief, observations, actions, full_masks, noises)
+
+    def _prepare_run(self, observations, initial, actions, masks, generator, noises):
+        """The validated belief, encoded observations, full masks and noises of a call."""
+        first_name, first = first_observation(observations)
+        if isinstance(initial, Gaussian):
+            # Before the covariance check, which cannot look at values on another device (e.g. 'meta').
+            for part in ("mean", "covariance"):
+                value = getattr(initial, part)
+                if isinstance(value, Tensor) and value.device != first.device:
+                    raise ValueError(
+                        f"initial.{part}: expected device {first.device} (that of observations[{first_name!r}]), "
+                        f"got {value.device}"
+                    )
+        belief = self.initial_belief(initial, batch_size=first.shape[0], generator=generator)
+        reference = _reference(belief)
+        observations, encoded_noises = self.encode(observations, masks)
+        noises = {**(noises or {}), **encoded_noises}
+        full_masks = self.validate_inputs(observations, actions, masks, reference)
+        self._check_model_tensors(reference)
+        return belief, observations, full_masks, noises
+
+    def _path(self, belief, observations, actions, masks, noises) -> str:
+        from .shared_kalman import can_share_covariance
+        from .symbolic_filter import can_run_symbolic, host_beats_shared
+
+        batch, steps = next(iter(observations.values())).shape[:2]
+        if not noises and can_share_covariance(self, belief, masks):
+            # The shared path has fixed costs the compiled host step undercuts for a few sequences.
+            if not host_beats_shared(batch, steps, self.state_dim):
+                return "shared"
+            host = can_run_symbolic(self, belief, observations, actions, noises)
+            return "host" if host else "shared"
+        return "host" if can_run_symbolic(self, belief, observations, actions, noises) else "torch"
+
+    def _parts(self, names: list[str]) -> tuple[nn.Module, ...]:
+        """The process model, the sensors ``names``, the update and the prediction rule."""
+        return (self.process_model, *(self.sensors[n] for n in names), self.update, self.prediction)
+
+    def _parts_fingerprint(self, names: list[str]) -> tuple:
+        """What a fast path's cached, data-independent work depends on: the parts of
+        :meth:`_parts` and every tensor of theirs, by identity and in-place version (an
+        optimiser step or an edit changes it), and the rules' sigma-point parameters."""
+        parts = self._parts(names)
+        tensors = tuple((id(t), t._version) for m in parts for t in (*m.parameters(), *m.buffers()))
+        points = tuple(
+            (p.alpha, p.beta, p.kappa)
+            for p in (getattr(m, "sigma_points", None) for m in (self.update, self.prediction))
+            if p is not None
+        )
+        return (tuple(names), tuple(id(m) for m in parts), tensors, points)
 
     def _run_sequence(
         self,

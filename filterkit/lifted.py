@@ -26,8 +26,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-# Steps per chunk: the input products grow with K (K W x K D blocks, half of them zero) and the
-# sequential boundary products shrink with 1 / K; 8 is the faster of 8 and 16 at B = 1024, D = 4.
+# Steps per chunk: the products grow with K (K W x K D blocks, half of them zero) and their
+# number shrinks with 1 / K; 8 and 16 measured the same at B = 1024, D = 4, and 16 halves the
+# calls for small batches.
 CHUNK_STEPS = 16
 
 
@@ -42,6 +43,13 @@ class LiftedChunks:
 
     states: Tensor
     readouts: Tensor
+
+    def readout_groups(self, sizes: list[int]) -> list[Tensor]:
+        """The readout rows split into groups of ``sizes`` readouts per step ([C, K R_g, n]
+        each), so that each group fills its own contiguous result."""
+        count, rows, columns = self.readouts.shape
+        per_step = self.readouts.reshape(count, -1, sum(sizes), columns)
+        return [part.reshape(count, -1, columns) for part in per_step.split(sizes, dim=2)]
 
 
 def lift_chunks(
@@ -95,58 +103,63 @@ def _join_halves(states: Tensor, readouts: Tensor, inputs: int) -> tuple[Tensor,
 def run_lifted(
     initial: Tensor,
     inputs: Tensor,
-    lifted: LiftedChunks,
+    maps: list[Tensor],
     *,
     varying_chunks: int,
-) -> tuple[Tensor, Tensor]:
-    """States [B, T, D] and readouts [B, T, R] from ``initial`` x_{-1} [B, D] and ``inputs``
-    u [B, T, W].
+    squares: Tensor | None = None,
+    squares_chunks: int | None = None,
+) -> list[Tensor]:
+    """States [B, T, D] and readouts [B, T, R_g] from ``initial`` x_{-1} [B, D] and ``inputs``
+    u [B, T, W]; ``maps`` are the lifted state matrices [C, K D, K W + D] (first) and those of
+    each readout group [C, K R_g, K W + D] (:meth:`LiftedChunks.readout_groups`). With
+    ``squares`` [C, K R_s, K W + D], also the sum over steps of the squares of that readout
+    group, [B], without keeping it (a chunk's worth at a time: the whitened innovations of the
+    log-likelihood), over the first ``squares_chunks`` chunks (default: all).
 
-    ``lifted`` holds the matrices of the first ``varying_chunks`` chunks and, if there are more
-    chunks, after them those shared by every later chunk. Each chunk is two products per output,
-    read from and written to the batch-major tensors in place (strided 2-d views, no copies):
-    fresh memory is what a run of large batches pays for most, so nothing is allocated beyond
-    the results. Under autograd the chunks are concatenated instead (``out=`` has no gradient).
+    The maps hold the matrices of the first ``varying_chunks`` chunks and, if there are more
+    chunks, after them those shared by every later chunk. Each chunk is one product per output,
+    written to the batch-major results in place (strided 2-d views): fresh memory is what a run
+    of large batches pays for most, so little is allocated beyond the results. Under autograd
+    the chunks are concatenated instead (``out=`` has no gradient).
     """
     batch, steps, width = inputs.shape
     dim = initial.shape[-1]
-    chunk = lifted.states.shape[1] // dim
-    rdim = lifted.readouts.shape[1] // chunk
+    chunk = maps[0].shape[1] // dim
+    sizes = [m.shape[1] // chunk for m in maps]
+    squared = [] if squares is None else [squares]
     tracked = torch.is_grad_enabled() and any(
-        t.requires_grad for t in (initial, inputs, lifted.states, lifted.readouts)
+        t.requires_grad for t in (initial, inputs, *maps, *squared)
     )
+    total = initial.new_zeros(batch) if squares is not None else None
     flat_inputs = inputs.reshape(batch, steps * width)
-    states = None if tracked else inputs.new_empty(batch, steps * dim)
-    readouts = None if tracked else inputs.new_empty(batch, steps * rdim)
-    state_parts, readout_parts = [], []
-    # Each lifted matrix transposed and split into its input and carry columns, once.
+    results = [None if tracked else inputs.new_empty(batch, steps * n) for n in sizes]
+    parts: list[list[Tensor]] = [[] for _ in maps]
     columns = chunk * width
-    split = [
-        (s[:, :columns].mT, s[:, columns:].mT, r[:, :columns].mT, r[:, columns:].mT)
-        for s, r in zip(lifted.states, lifted.readouts)
-    ]
     before = initial
     for c, begin in enumerate(range(0, steps, chunk)):
         k = min(chunk, steps - begin)
-        u = flat_inputs[:, begin * width : (begin + k) * width]
-        state_in, state_carry, readout_in, readout_carry = split[min(c, varying_chunks)]
+        chunk_maps = [m[min(c, varying_chunks)] for m in (*maps, *squared)]
         if k < chunk:  # the top-left blocks (the matrices are block lower-triangular)
-            state_in, state_carry = state_in[: k * width, : k * dim], state_carry[:, : k * dim]
-            readout_in = readout_in[: k * width, : k * rdim]
-            readout_carry = readout_carry[:, : k * rdim]
-        if tracked:
-            state = torch.addmm(before @ state_carry, u, state_in)
-            state_parts.append(state)
-            readout_parts.append(torch.addmm(before @ readout_carry, u, readout_in))
-        else:
-            state = states[:, begin * dim : (begin + k) * dim]
-            torch.mm(before, state_carry, out=state).addmm_(u, state_in)
-            readout = readouts[:, begin * rdim : (begin + k) * rdim]
-            torch.mm(before, readout_carry, out=readout).addmm_(u, readout_in)
+            keep = torch.cat([torch.arange(k * width), torch.arange(columns, columns + dim)])
+            keep = keep.to(inputs.device)
+            rows = [*sizes, *(m.shape[1] // chunk for m in squared)]
+            chunk_maps = [m[: k * n, keep] for m, n in zip(chunk_maps, rows)]
+        # One operand [u_s..u_{s+k-1}, x_{s-1}] per chunk: a single product per output, with
+        # an inner size BLAS handles well (an extra [B, D] x [D, k D] product is slow).
+        operand = torch.cat([flat_inputs[:, begin * width : (begin + k) * width], before], dim=1)
+        if squared and (squares_chunks is None or c < squares_chunks):
+            total = total + (operand @ chunk_maps[-1].mT).square().sum(dim=1)
+        for i, (m, n) in enumerate(zip(chunk_maps, sizes)):
+            if tracked:
+                parts[i].append(operand @ m.mT)
+            else:
+                torch.mm(operand, m.mT, out=results[i][:, begin * n : (begin + k) * n])
+        state = parts[0][-1] if tracked else results[0][:, begin * dim : (begin + k) * dim]
         before = state[:, -dim:]
     if tracked:
-        states, readouts = torch.cat(state_parts, dim=1), torch.cat(readout_parts, dim=1)
-    return states.view(batch, steps, dim), readouts.view(batch, steps, rdim)
+        results = [torch.cat(p, dim=1) for p in parts]
+    outputs = [r.view(batch, steps, n) for r, n in zip(results, sizes)]
+    return outputs if squares is None else [*outputs, total]
 
 
 def chunked_maps(maps: Tensor, chunk: int, count: int) -> Tensor:

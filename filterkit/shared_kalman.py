@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -31,7 +33,7 @@ from torch import Tensor
 
 from . import lifted, riccati
 from .beliefs import Gaussian
-from .linalg import covariance_work_dtype
+from .linalg import covariance_work_dtype, spd_inverse_logdet
 from .prediction import LinearizedPrediction, UnscentedPrediction
 from .result import FilterResult
 from .updates.base import masked_observation
@@ -276,6 +278,120 @@ def _step_maps(
     )
 
 
+@dataclass
+class _Plan:
+    """The data-independent half of a run, in the data's dtype: every step's covariance [T, D, D],
+    gain and innovation covariance per sensor [T, ...], the lifted chunk matrices of the mean
+    recursion, the log-likelihood's data-independent term and the converged S^-1 per sensor
+    (None where absent) for the steps from ``tail_start`` on."""
+
+    covariances: Tensor
+    gains: dict[str, Tensor]
+    innovation_covs: dict[str, Tensor]
+    chunks: lifted.LiftedChunks
+    varying: int
+    constant: Tensor
+    tail_start: int
+    tail_inverses: list[Tensor | None]
+
+
+# Per filter: (key, plan) of its last run; a run with the same models (tensors by identity and
+# in-place version), sensors, mask pattern, length and initial covariance reuses the plan.
+_plans: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _make_plan(filt, belief, names, pattern, actions, steps) -> _Plan:
+    dtype, device = belief.mean.dtype, belief.mean.device
+    recursion = _SharedRecursion(
+        filt, belief.mean, names, None if actions is None else actions[:1, 0]
+    )
+    # Converged at the data's precision: results and gains come back in its dtype.
+    steady_tolerance = _STEADY_RTOL * torch.finfo(dtype).eps
+    initial_cov = belief.covariance[:1]
+    matrices = _host_matrices(recursion)
+    if _host_recursion_possible(filt, recursion, matrices, initial_cov):
+        rec = _host_recursion(recursion, matrices, initial_cov, pattern, steady_tolerance)
+    else:
+        rec = _torch_recursion(recursion, initial_cov, pattern, steady_tolerance)
+    mean_maps, input_maps, readout_state, readout_input, log_dets = _step_maps(
+        recursion, rec, names, dtype
+    )
+    chunk = lifted.CHUNK_STEPS
+    varying = -(-rec["constant_from"] // chunk)
+    count = varying + int(varying * chunk < steps)
+    chunks = lifted.lift_chunks(
+        *(
+            lifted.chunked_maps(m, chunk, count)
+            for m in (mean_maps, input_maps, readout_state, readout_input)
+        )
+    )
+    obs_dims = [filt.sensors[name].obs_dim for name in names]
+    # log det S + Z log 2 pi summed over the steps where each sensor updated.
+    present = torch.tensor(pattern, dtype=dtype, device=device)  # [T, k]
+    dims = torch.tensor(obs_dims, dtype=dtype, device=device)
+    constant = (log_dets + present * dims * math.log(2.0 * math.pi)).sum()
+    tail_start = varying * chunk
+    tail_inverses: list[Tensor | None] = [None] * len(names)
+    if tail_start < steps:
+        for i, name in enumerate(names):
+            if pattern[tail_start][i]:
+                s = rec["innovation_covs"][name][tail_start].to(dtype)
+                tail_inverses[i] = spd_inverse_logdet(s)[0]
+    # The recursion may run in more precision than the data (the rules' covariance_dtype): the
+    # results come back in the data's dtype, as on the general path.
+    return _Plan(
+        covariances=rec["covariances"].to(dtype),
+        gains={n: rec["gains"][n].to(dtype) for n in names},
+        innovation_covs={n: rec["innovation_covs"][n].to(dtype) for n in names},
+        chunks=chunks,
+        varying=varying,
+        constant=constant,
+        tail_start=tail_start,
+        tail_inverses=tail_inverses,
+    )
+
+
+def _plan(filt, belief, names, pattern, actions, steps) -> _Plan:
+    """The cached plan of this run's configuration, or a new one (never cached under autograd)."""
+    tensors = [t for m in filt._parts(names) for t in (*m.parameters(), *m.buffers())]
+    initial_cov = belief.covariance[0]
+    if _tracked(initial_cov, *tensors):
+        return _make_plan(filt, belief, names, pattern, actions, steps)
+    key = (
+        filt._parts_fingerprint(names),
+        tuple(pattern),
+        steps,
+        belief.mean.dtype,
+        belief.mean.device,
+        actions is None,
+        initial_cov.detach().to("cpu", torch.float64).numpy().tobytes(),
+    )
+    cached = _plans.get(filt)
+    if cached is None or cached[0] != key:
+        cached = (key, _make_plan(filt, belief, names, pattern, actions, steps))
+        _plans[filt] = cached
+    return cached[1]
+
+
+def _tracked(*tensors: Tensor) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def _constant_tail_mahalanobis(plan: _Plan, obs_dims: list[int], innovations: Tensor) -> Tensor:
+    """sum_t e_t^T S^-1 e_t [B] over the steps where every S is the converged one: the trace of
+    S^-1 with each sequence's Gram matrix of its innovations, one pass over them (cheaper than
+    whitening every step)."""
+    total = innovations.new_zeros(innovations.shape[0])
+    column = 0
+    for inverse, z in zip(plan.tail_inverses, obs_dims):
+        if inverse is not None:
+            tail = innovations[:, plan.tail_start :, column : column + z]
+            gram = torch.einsum("btz,btw->bzw", tail, tail)
+            total = total + (gram * inverse).sum(dim=(1, 2))
+        column += z
+    return total
+
+
 def shared_covariance_filter(
     filt,
     belief: Gaussian,
@@ -294,70 +410,47 @@ def shared_covariance_filter(
         for i, name in enumerate(names)
     }
     start = time.perf_counter()
-    dtype = belief.mean.dtype
-    device = belief.mean.device
-    recursion = _SharedRecursion(
-        filt, belief.mean, names, None if actions is None else actions[:1, 0]
-    )
-    # Converged at the data's precision: results and gains come back in its dtype.
-    steady_tolerance = _STEADY_RTOL * torch.finfo(dtype).eps
-    initial_cov = belief.covariance[:1]
-    matrices = _host_matrices(recursion)
-    if _host_recursion_possible(filt, recursion, matrices, initial_cov):
-        rec = _host_recursion(recursion, matrices, initial_cov, pattern, steady_tolerance)
-    else:
-        rec = _torch_recursion(recursion, initial_cov, pattern, steady_tolerance)
+    plan = _plan(filt, belief, names, pattern, actions, steps)
 
     # The means, innovations and whitened innovations of every step are the states and readouts
     # of one linear system driven by u_t = [y_t^1; ...; a_t], evaluated a chunk of steps per
     # matrix product (filterkit.lifted).
     batch = belief.mean.shape[0]
-    mean_maps, input_maps, readout_state, readout_input, log_dets = _step_maps(
-        recursion, rec, names, dtype
-    )
     parts = [obs[name] for name in names]
-    if actions is not None and recursion.control is not None:
+    if actions is not None and getattr(filt.process_model, "B", None) is not None:
         parts.append(actions)
     inputs = parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
-    chunk = lifted.CHUNK_STEPS
-    varying = -(-rec["constant_from"] // chunk)
-    count = varying + int(varying * chunk < steps)
-    chunks = lifted.lift_chunks(
-        *(
-            lifted.chunked_maps(m, chunk, count)
-            for m in (mean_maps, input_maps, readout_state, readout_input)
-        )
-    )
-    means, readouts = lifted.run_lifted(belief.mean, inputs, chunks, varying_chunks=varying)
-
-    obs_dims = [recursion.sensors[name].obs_dim for name in names]
+    obs_dims = [filt.sensors[name].obs_dim for name in names]
     half = sum(obs_dims)
-    # -1/2 (|w|^2 + log det S + Z log 2 pi) summed over the steps where each sensor updated; the
-    # whitened innovations are zero where it did not.
-    present = torch.tensor(pattern, dtype=dtype, device=device)  # [T, k]
-    constant = (
-        log_dets
-        + present * torch.tensor(obs_dims, dtype=dtype, device=device) * math.log(2.0 * math.pi)
-    ).sum()
-    log_lik = -0.5 * (readouts[..., half:].square().sum(dim=(1, 2)) + constant)
+    # The innovations fill their own contiguous result; of the whitened innovations only the sum
+    # of their squares is kept (the Mahalanobis terms), and only up to the converged steps.
+    innovation_maps, whitened_maps = plan.chunks.readout_groups([half, half])
+    means, innovations, squares = lifted.run_lifted(
+        belief.mean,
+        inputs,
+        [plan.chunks.states, innovation_maps],
+        varying_chunks=plan.varying,
+        squares=whitened_maps,
+        squares_chunks=plan.varying,
+    )
+    squares = squares + _constant_tail_mahalanobis(plan, obs_dims, innovations)
+    log_lik = -0.5 * (squares + plan.constant)
     diagnostics: dict[str, Tensor] = {}
     column = 0
     for name, z in zip(names, obs_dims):
-        diagnostics[f"innovation/{name}"] = readouts[..., column : column + z]
+        diagnostics[f"innovation/{name}"] = (
+            innovations if len(names) == 1 else innovations[..., column : column + z]
+        )
+        # Copies (small, [T, ...]): a caller's in-place edit must not reach the cached plan.
         diagnostics[f"innovation_covariance/{name}"] = (
-            rec["innovation_covs"][name].to(dtype).unsqueeze(0).expand(batch, -1, -1, -1)
+            plan.innovation_covs[name].clone().expand(batch, -1, -1, -1)
         )
-        diagnostics[f"gain/{name}"] = (
-            rec["gains"][name].to(dtype).unsqueeze(0).expand(batch, -1, -1, -1)
-        )
+        diagnostics[f"gain/{name}"] = plan.gains[name].clone().expand(batch, -1, -1, -1)
         column += z
-    # The recursion may run in more precision than the data (the rules' covariance_dtype): the
-    # results come back in the data's dtype, as on the general path.
-    covariances = rec["covariances"].to(dtype)
     elapsed = time.perf_counter() - start
     return FilterResult(
         means=means,
-        covariances=covariances.unsqueeze(0).expand(batch, -1, -1, -1),
+        covariances=plan.covariances.clone().expand(batch, -1, -1, -1),
         step_time_s=elapsed / max(steps, 1),
         log_likelihood=log_lik,
         diagnostics=diagnostics,

@@ -74,7 +74,7 @@ def can_run_symbolic(
     tensors = [mean, belief.covariance, *observations.values()]
     if actions is not None:
         tensors.append(actions)
-    for module in (filt.process_model, *filt.sensors.values(), filt.update, filt.prediction):
+    for module in filt._parts(list(observations)):
         tensors.extend(module.parameters())
         tensors.extend(module.buffers())
     if _tracked(tensors):
@@ -98,6 +98,17 @@ def can_run_symbolic(
         if sensor.symbolic(state) is None or _constant_noise(sensor, probe) is None:
             return False
     return True
+
+
+# Batch x steps x D^2 up to which the host step is faster than the shared-covariance path, whose
+# recursion, lifting and checks cost about 3 ms whatever the batch (about 0.3 µs per system and
+# step at D = 4 on the host: constant velocity, T = 200, measured faster up to B = 16).
+_HOST_OVER_SHARED = 50_000
+
+
+def host_beats_shared(batch: int, steps: int, dim: int) -> bool:
+    """Whether the compiled host step is expected to beat the shared-covariance path."""
+    return batch * steps * dim * dim <= _HOST_OVER_SHARED
 
 
 def _symmetrize(m):
@@ -306,25 +317,9 @@ class _FilterKernels:
 _kernels: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _fingerprint(filt, kind: str, names: list[str]) -> tuple:
-    """What the compiled step depends on: the rules, the sensors used and every model tensor
-    (by identity and in-place version: an optimiser step or an edit changes it)."""
-    modules = (filt.process_model, *(filt.sensors[n] for n in names), filt.update, filt.prediction)
-    tensors = tuple((id(t), t._version) for m in modules for t in (*m.parameters(), *m.buffers()))
-    points = tuple(
-        (p.alpha, p.beta, p.kappa)
-        for p in (
-            getattr(filt.update, "sigma_points", None),
-            getattr(filt.prediction, "sigma_points", None),
-        )
-        if p is not None
-    )
-    return (kind, tuple(names), tuple(id(m) for m in modules), tensors, points)
-
-
 def _kernels_for(filt, kind, names, probe, action_probe) -> _FilterKernels:
     per_filter = _kernels.setdefault(filt, {})
-    key = _fingerprint(filt, kind, names)
+    key = (kind, filt._parts_fingerprint(names))
     if key not in per_filter:
         per_filter.clear()  # an earlier configuration of this filter is stale
         step = _step_function(filt, kind, names, probe, action_probe)

@@ -12,13 +12,24 @@ from filterkit import symbolic_filter
 torch.set_num_threads(1)
 
 
+def _switch_off_host_path(monkeypatch) -> None:
+    monkeypatch.setattr(symbolic_filter, "can_run_symbolic", lambda *args, **kwargs: False)
+
+
 @pytest.fixture(params=["host", "torch"])
 def filter_path(request, monkeypatch):
     """Run a test twice: as the Filter chooses (the compiled host path where the models allow
-    it, see filterkit.symbolic_filter) and on the torch rules alone."""
+    it, see filterkit.symbolic_filter; for a few sequences it is taken even where the shared
+    covariance path could be) and without the host path (the shared path or the torch rules)."""
     if request.param == "torch":
-        monkeypatch.setattr(symbolic_filter, "can_run_symbolic", lambda *args, **kwargs: False)
+        _switch_off_host_path(monkeypatch)
     return request.param
+
+
+@pytest.fixture
+def no_host_path(monkeypatch):
+    """Switch the compiled host path off: tests of the shared-covariance path at small batches."""
+    _switch_off_host_path(monkeypatch)
 
 
 @pytest.fixture

@@ -112,9 +112,9 @@ def _linear_filter(matrices, update, dtype=torch.float64):
     return Filter(process, sensors, update=update)
 
 
-@pytest.mark.parametrize("batch", [2, 300], ids=["scan", "loop-and-chunks"])
+@pytest.mark.parametrize("batch", [2, 300], ids=["small", "large"])
 @pytest.mark.parametrize("rule", ["kalman", "unscented"])
-def test_host_recursion_equals_torch_recursion(batch, rule):
+def test_host_recursion_equals_torch_recursion(batch, rule, no_host_path):
     matrices, initial = _random_system(4)
     update = KalmanUpdate() if rule == "kalman" else UnscentedUpdate()
     filt = _linear_filter(matrices, update)
@@ -180,7 +180,15 @@ def _run(initial, inputs, A, G, F, E, constant_from):
     varying = -(-constant_from // CHUNK_STEPS)
     count = varying + int(varying * CHUNK_STEPS < steps)
     chunks = lift_chunks(*(chunked_maps(m, CHUNK_STEPS, count) for m in (A, G, F, E)))
-    return run_lifted(initial, inputs, chunks, varying_chunks=varying)
+    # The readouts in two groups (of one and the rest per step), as the Kalman path splits them,
+    # the second also as the sum of its squares over the steps.
+    rows = F.shape[1]
+    first, rest = chunks.readout_groups([1, rows - 1])
+    states, first, rest, squares = run_lifted(
+        initial, inputs, [chunks.states, first, rest], varying_chunks=varying, squares=rest
+    )
+    assert_rel_close(squares, rest.square().sum(dim=(1, 2)), 1e-12, "sum of squares")
+    return states, torch.cat([first, rest], dim=-1)
 
 
 @pytest.mark.parametrize("batch", [1, 3, 200])
@@ -218,3 +226,27 @@ def test_lifted_system_gradients():
         return _run(start, inputs, A, G, F, E, constant_from)
 
     assert torch.autograd.gradcheck(outputs, (start, inputs, A))
+
+
+def test_the_cached_plan_follows_the_models_and_the_initial_covariance(no_host_path):
+    """A filter keeps the data-independent half of its last run; an in-place edit of a model, or
+    another initial covariance, must give what a filter without that cache gives."""
+    task, seq, masks, initial = data("cv", batch=3, steps=40, shared_masks=True)
+
+    def run(start):
+        cached = filt(seq.observations, initial=start, masks=masks)
+        fresh = Filter(task.process_model, task.sensors, update=KalmanUpdate())
+        want = fresh(seq.observations, initial=start, masks=masks)
+        for what in ("means", "covariances", "log_likelihood"):
+            assert_rel_close(getattr(cached, what), getattr(want, what), 1e-13, what)
+        return cached
+
+    filt = Filter(task.process_model, task.sensors, update=KalmanUpdate())
+    with torch.no_grad():
+        first = run(initial)
+        assert_rel_close(run(initial).means, first.means, 0.0, "a repeated run")
+        task.process_model.A.mul_(0.9)
+        edited = run(initial)
+        wider = run(Gaussian(initial.mean, 2.0 * initial.covariance))
+    assert not torch.allclose(edited.means, first.means)
+    assert not torch.allclose(wider.covariances, edited.covariances)

@@ -97,7 +97,7 @@ def _rts_reference(
 @pytest.mark.parametrize(
     "shared_masks", [True, False], ids=["batch-wide-masks", "per-sequence-masks"]
 )
-def test_kalman_rts_matches_filterpy(shared_masks, shared_calls):
+def test_kalman_rts_matches_filterpy(shared_masks, shared_calls, no_host_path):
     task, seq, masks, initial = data("cv", batch=3, steps=30, shared_masks=shared_masks, seed=4)
     kf = Filter(task.process_model, task.sensors, update=KalmanUpdate())
     result = kf(seq.observations, initial=initial, masks=masks)
@@ -135,7 +135,7 @@ def test_smoothing_a_filterpy_adapter_result_with_the_process_model():
     assert_rel_close(ours.covariances, reference.covariances, RTOL, "covariances")
 
 
-def test_shared_branch_equals_general_branch(shared_calls):
+def test_shared_branch_equals_general_branch(shared_calls, no_host_path):
     """The batch-of-one covariance recursion gives the per-element one's numbers."""
     task, seq, masks, initial = data("linear", batch=3, steps=25, shared_masks=True, seed=2)
     kf = Filter(task.process_model, task.sensors, update=KalmanUpdate())

@@ -151,3 +151,19 @@ def test_the_torch_rules_run_where_the_host_path_cannot_give_their_numbers(host_
         noises = {"angle": 0.01 * torch.eye(1).double().expand(2, 10, 1, 1)}
         filt(seq.observations, noises=noises, **kwargs)
     assert len(host_path_calls) == 0
+
+
+@pytest.mark.parametrize(("batch", "host"), [(2, True), (64, False)])
+def test_a_few_sequences_take_the_host_path_where_the_shared_one_could(
+    batch, host, host_path_calls, monkeypatch
+):
+    task, seq, masks, initial = data("cv", batch=batch, steps=200, shared_masks=True, seed=4)
+    filt = Filter(task.process_model, task.sensors, update=KalmanUpdate())
+    kwargs = dict(initial=initial, actions=seq.actions, masks=masks)
+    with torch.no_grad():
+        chosen = filt(seq.observations, **kwargs)
+        assert len(host_path_calls) == int(host)
+        monkeypatch.setattr(symbolic_filter, "can_run_symbolic", lambda *a, **k: False)
+        shared = filt(seq.observations, **kwargs)
+    assert shared.covariances.stride(0) == 0  # the shared path's broadcast view
+    _assert_same(chosen, shared, masks, rtol=1e-11)

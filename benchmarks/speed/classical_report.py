@@ -250,8 +250,16 @@ def render_docs(results: dict) -> str:
     torch_rules = pendulum_text("torch_rules", " (torch rules)", space=" ")
     ekf_compiled = any(r["name"] == "filterkit ekf (compile=True)" for r in nonlin["rows"])
     has_dynamax_nonlinear = bool(_dynamax_rows(results, "extended_kalman_filter"))
-    if steady is not None:
-        steady_text = text(PAGE, "steady", step=steady, steps=cfg["steps"])
+    kf_row = find(lin, "filterkit kf")
+    if steady is not None and kf_row and "first_call_s" in kf_row:
+        steady_text = text(
+            PAGE,
+            "steady",
+            step=steady,
+            steps=cfg["steps"],
+            first_call=f"{fmt_ms(1e3 * kf_row['first_call_s'])} ms",
+            best_call=f"{fmt_ms(kf_row['total_ms'])} ms",
+        )
     else:
         steady_text = text(PAGE, "steady_none")
     page = text(

@@ -8,7 +8,7 @@ from .rows import SPEEDUP_BAR, find
 
 def _name(row: dict) -> str:
     """The row's name, with its compile time when it has one."""
-    if "compile_s" in row:
+    if row.get("compile_s", 0.0) >= 0.05:  # a configuration compiled earlier in the run: none
         return row["name"] + f" (+{row['compile_s']:.1f} s compile)"
     return row["name"]
 

@@ -136,7 +136,8 @@ def _time(entry: dict, key: str) -> str:
         shown = f"{fmt_us(row['per_step_us'])} µs per step"
     else:
         shown = f"{fmt_ms(row['total_ms'])} ms"
-    if key == "filterkit" and "compile_s" in row:  # compile=True, or the host path's JIT
+    # compile=True, or the host path's JIT (a configuration compiled earlier in the run: none)
+    if key == "filterkit" and row.get("compile_s", 0.0) >= 0.05:
         shown += f" (+{row['compile_s']:.1f} s compile)"
     return shown
 

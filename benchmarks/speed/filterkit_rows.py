@@ -12,7 +12,6 @@ from _timing import count_ops_per_step, synchronized, time_best
 from filterkit.beliefs import Gaussian
 from filterkit.filter import Filter
 from filterkit.registry import as_nonlinear, make_filter
-from filterkit.symbolic_filter import can_run_symbolic
 from filterkit.updates import KalmanUpdate
 
 from .rows import BAR_VARIANTS, agreement, error_row, make_row, result_arrays
@@ -91,9 +90,8 @@ def filterkit_variants(
 
 def runs_on_host(filt: Filter, observations, initial, actions) -> bool:
     """Whether ``filt`` takes the compiled host path on these inputs (its first call compiles)."""
-    belief = filt.initial_belief(initial, batch_size=next(iter(observations.values())).shape[0])
     with torch.no_grad():
-        return can_run_symbolic(filt, belief, observations, actions, None)
+        return filt.path(observations, initial=initial, actions=actions) == "host"
 
 
 def run_filterkit(filt: Filter, observations, initial, actions=None):
@@ -114,10 +112,11 @@ def time_filterkit(
     call = synchronized(lambda: run_filterkit(filt, observations, initial, actions), device)
     record: dict = {}
     compiled = filt.compile or runs_on_host(filt, observations, initial, actions)
-    if compiled:
-        start = time.perf_counter()
-        call()  # compiles (and possibly recompiles for the first steps' input layouts)
-        record["first_call_s"] = time.perf_counter() - start
+    # The first call compiles (torch.compile, the host path's JIT) or makes what a filter keeps
+    # for later calls of the same configuration (the shared path's plan): timed apart.
+    start = time.perf_counter()
+    call()
+    record["first_call_s"] = time.perf_counter() - start
     # One warm-up call (for the compiled filter: a second call, in case of late recompiles).
     timing, result = time_best(
         call, repeats, warmup=1, budget_s=budget_s, min_total_s=1.0, max_repeats=4 * repeats
@@ -179,8 +178,9 @@ def filterkit_rows(
         extra["agreement"] = agreement(means, covs, reference[kind])
         if label == "linear":
             extra["bar_required"] = name in BAR_VARIANTS
+        extra["first_call_s"] = timing["first_call_s"]
         if "compile_s" in timing:
-            extra["compile_s"], extra["first_call_s"] = timing["compile_s"], timing["first_call_s"]
+            extra["compile_s"] = timing["compile_s"]
         if count_ops and not filt.compile:
             extra["aten_ops_per_step"] = count_ops_per_step(
                 lambda: run_filterkit(filt, observations, initial, actions), steps
