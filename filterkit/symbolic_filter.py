@@ -5,10 +5,12 @@ When the process model and the sensors give casadi expressions of themselves
 on the CPU and nothing needs a gradient, a whole filter step is one casadi expression per
 system: the prediction and the Joseph-form (EKF) or sigma-point (UKF) update of each sensor, with
 the same arithmetic as the torch rules, a 0/1 flag per sensor for the masks. A chunk of steps is
-folded into one function (``mapaccum``), mapped over the batch and compiled to C by casadi's JIT
-with the system's C compiler (once per model configuration, a fraction of a second), or run by
-casadi's virtual machine where there is no compiler. A step then costs about a microsecond per
-system, where the torch rules dispatch about a hundred small operators per step.
+folded into one function (``mapaccum``) and mapped over the batch. casadi's virtual machine runs
+it until compiling it pays: a configuration's second run, or a first run of many systems and
+steps, compiles it to C with casadi's JIT and the system's C compiler (a few tenths of a second,
+once per configuration and process). A step then costs a fraction of a microsecond per system
+compiled, about a microsecond interpreted, where the torch rules dispatch about a hundred small
+operators per step.
 
 The :class:`~filterkit.Filter` takes this path at its boundary (:func:`can_run_symbolic`), as it
 takes :mod:`filterkit.shared_kalman` for shared linear models; the torch rules remain the
@@ -17,8 +19,12 @@ reference and what runs whenever a gradient, another device or another dtype is 
 
 from __future__ import annotations
 
+import functools
+import getpass
 import math
+import os
 import shutil
+import tempfile
 import threading
 import time
 import weakref
@@ -42,12 +48,15 @@ if TYPE_CHECKING:
 
 # Steps folded into one compiled call; the batch is mapped inside it.
 CHUNK_STEPS = 32
+# Systems x steps from which a first run is compiled at once: there the virtual machine would
+# take about as long as the compile (some 100 ms).
+_COMPILE_FROM = 200_000
 _RULES = {
     (KalmanUpdate, LinearizedPrediction): "ekf",
     (UnscentedUpdate, UnscentedPrediction): "ukf",
 }
-# serialized chunk function -> its compiled form and that mapped over each batch size seen
-_compiled: dict[str, tuple[ca.Function, dict[int, ca.Function]]] = {}
+# serialized chunk function -> its compiled form (None: no working compiler)
+_compiled: dict[str, ca.Function | None] = {}
 _lock = threading.Lock()
 
 
@@ -273,24 +282,45 @@ class _ChunkRunner:
             self.evaluate()
 
 
-def _compile(step: ca.Function) -> ca.Function:
-    """``CHUNK_STEPS`` steps folded into one function, compiled to C where a compiler exists
-    (cached by the function's serialization: the same models compile once per process)."""
+@functools.cache
+def _jit_directory() -> str:
+    """The directory for casadi's generated sources and libraries: one per user in the system's
+    temporary directory. casadi names each file uniquely and removes it with its function."""
+    try:
+        user = getpass.getuser()
+    except (KeyError, OSError):  # no user name (some containers): the numeric id
+        user = str(os.getuid()) if hasattr(os, "getuid") else "user"
+    path = os.path.join(tempfile.gettempdir(), f"filterkit-jit-{user}")
+    os.makedirs(path, mode=0o700, exist_ok=True)
+    return path
+
+
+def _compile(chunk: ca.Function) -> ca.Function | None:
+    """``chunk`` compiled to C by casadi's JIT, None without a working C compiler (cached by
+    the function's serialization: the same models compile once per process)."""
     import casadi as ca
 
-    chunk = step.mapaccum("chunk", CHUNK_STEPS)
     key = chunk.serialize()
     with _lock:
         if key not in _compiled:
-            compiled = chunk.expand()  # casadi's virtual machine, without a compiler
             compiler = shutil.which("gcc") or shutil.which("cc")
+            compiled = None
             if compiler is not None:
-                state = ca.MX.sym("state", step.size1_in(0))
-                inputs = ca.MX.sym("inputs", step.size1_in(1), CHUNK_STEPS)
+                state = ca.MX.sym("state", chunk.size1_in(0))
+                inputs = ca.MX.sym("inputs", chunk.size1_in(1), CHUNK_STEPS)
                 options = {
                     "jit": True,
                     "compiler": "shell",
-                    "jit_options": {"compiler": compiler, "flags": ["-O2"], "verbose": False},
+                    "jit_name": "filterkit_chunk",
+                    "jit_temp_suffix": True,
+                    "jit_options": {
+                        "compiler": compiler,
+                        "flags": ["-O2"],
+                        "verbose": False,
+                        # casadi writes the C source and the library into the working
+                        # directory otherwise.
+                        "directory": _jit_directory() + os.sep,
+                    },
                 }
                 try:
                     compiled = ca.Function("chunk", [state, inputs], chunk(state, inputs), options)
@@ -301,16 +331,30 @@ def _compile(step: ca.Function) -> ca.Function:
 
 
 class _FilterKernels:
-    """The compiled chunk of one filter configuration and its runners per batch size."""
+    """The chunk of one filter configuration, run by casadi's virtual machine until compiling
+    it pays (a large run, or the configuration's second run), and its runners per batch size.
 
-    def __init__(self, function: ca.Function) -> None:
-        self.function = function
-        self.runners: dict[int, _ChunkRunner] = {}
+    A compile costs a few tenths of a second, the virtual machine about half a microsecond per
+    system and step more than the compiled code: a model fitted or searched over (a new
+    configuration every call) stays on the virtual machine, a filter run again is compiled.
+    """
 
-    def runner(self, batch: int) -> _ChunkRunner:
-        if batch not in self.runners:
-            self.runners[batch] = _ChunkRunner(self.function.map(batch))
-        return self.runners[batch]
+    def __init__(self, step: ca.Function) -> None:
+        self.chunk = step.mapaccum("chunk", CHUNK_STEPS)
+        self.interpreted = self.chunk.expand()
+        self.compiled: ca.Function | None = None
+        self.runs = 0
+        self.runners: dict[tuple[int, bool], _ChunkRunner] = {}
+
+    def runner(self, batch: int, steps: int) -> _ChunkRunner:
+        self.runs += 1
+        if self.compiled is None and (self.runs > 1 or batch * steps >= _COMPILE_FROM):
+            self.compiled = _compile(self.chunk) or self.interpreted
+        function = self.interpreted if self.compiled is None else self.compiled
+        key = (batch, function is self.interpreted)
+        if key not in self.runners:
+            self.runners[key] = _ChunkRunner(function.map(batch))
+        return self.runners[key]
 
 
 # Per filter: {configuration fingerprint: kernels}; rebuilt when a model's tensors change.
@@ -323,7 +367,7 @@ def _kernels_for(filt, kind, names, probe, action_probe) -> _FilterKernels:
     if key not in per_filter:
         per_filter.clear()  # an earlier configuration of this filter is stale
         step = _step_function(filt, kind, names, probe, action_probe)
-        per_filter[key] = _FilterKernels(_compile(step))
+        per_filter[key] = _FilterKernels(step)
     return per_filter[key]
 
 
@@ -342,7 +386,7 @@ def symbolic_filter(
     dim = filt.state_dim
     start = time.perf_counter()
     action_probe = None if actions is None else actions[:1, 0]
-    run = _kernels_for(filt, kind, names, belief.mean[:1], action_probe).runner(batch)
+    run = _kernels_for(filt, kind, names, belief.mean[:1], action_probe).runner(batch, steps)
 
     # Per system and step one input column [y^1..y^k, flags, a], zero where a sensor is masked
     # (a masked observation may hold NaN); padded with unflagged steps to whole chunks, and

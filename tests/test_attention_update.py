@@ -106,3 +106,20 @@ def test_gradients_reach_the_attention_and_the_lifts():
     (out.means - data.states).square().mean().backward()
     for name, parameter in flt.update.named_parameters():
         assert parameter.grad is not None and bool(torch.isfinite(parameter.grad).all()), name
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_sorted_keys_are_torch_sort_with_and_without_a_gradient(dtype):
+    from filterkit.updates.attention import sorted_last_axis
+
+    gen = torch.Generator().manual_seed(0)
+    values = torch.randn(3, 2, 16, 5, generator=gen, dtype=dtype).transpose(-1, -2)  # strided
+    values[0, 0, 0, 3] = values[0, 0, 0, 7]  # a tie
+    with torch.no_grad():
+        assert torch.equal(sorted_last_axis(values), values.sort(dim=-1).values)
+    asking = values.clone().requires_grad_(True)
+    weights = torch.randn(values.shape, generator=gen, dtype=dtype)
+    (sorted_last_axis(asking) * weights).sum().backward()
+    reference = values.clone().requires_grad_(True)
+    (reference.sort(dim=-1).values * weights).sum().backward()
+    assert torch.equal(asking.grad, reference.grad)

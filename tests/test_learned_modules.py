@@ -719,3 +719,15 @@ def test_process_model_with_angles_is_periodic_in_them():
         )
     with pytest.raises(ValueError, match="angles: the 'linear' architecture is affine"):
         LearnedProcessModel(2, 1, architecture="linear", angles=(0,))
+
+
+def test_rademacher_sign_k_is_bit_k_of_the_drawn_words():
+    from filterkit.draws import draw
+    from filterkit.learned.layers import _rademacher
+
+    like = torch.zeros((), dtype=torch.float32)
+    signs = _rademacher(torch.Size((7, 3, 70)), like, torch.Generator().manual_seed(5))
+    words = draw("bits", (7, 3, 3), like, torch.Generator().manual_seed(5))  # the same draws
+    bits = (words.unsqueeze(-1) >> torch.arange(32, dtype=torch.int32)) & 1
+    expected = (1.0 - 2.0 * bits.float()).flatten(-2)[..., :70]
+    assert torch.equal(signs, expected)

@@ -92,21 +92,30 @@ def test_casadi_models_run_on_the_host(kind, rule, host_path_calls):
     _assert_same(fast, _torch_rules(filt, observations, **kwargs), masks)
 
 
-def test_without_a_compiler_the_virtual_machine_gives_the_same_numbers(monkeypatch):
+def _kernels(filt):
+    (kernels,) = symbolic_filter._kernels[filt].values()
+    return kernels
+
+
+def test_the_virtual_machine_and_the_compiled_code_give_the_same_numbers(monkeypatch):
     task, seq, masks, initial = data("pendulum", batch=2, steps=40, seed=2)
     filt = Filter(task.process_model, task.sensors, update=KalmanUpdate())
     kwargs = dict(initial=initial, actions=seq.actions, masks=masks)
+    has_compiler = bool(symbolic_filter.shutil.which("gcc") or symbolic_filter.shutil.which("cc"))
     with torch.no_grad():
-        compiled = filt(seq.observations, **kwargs)
-        if symbolic_filter.shutil.which("gcc") or symbolic_filter.shutil.which("cc"):
-            assert not all(f.is_a("SXFunction") for f in symbolic_filter._compiled.values())
+        interpreted = filt(seq.observations, **kwargs)  # a small first run: no compile
+        assert _kernels(filt).compiled is None
+        compiled = filt(seq.observations, **kwargs)  # the second run compiles
+        assert (_kernels(filt).compiled is not _kernels(filt).interpreted) == has_compiler
+        _assert_same(compiled, interpreted, masks, rtol=1e-14)
+        # Without a compiler the virtual machine keeps running it.
         monkeypatch.setattr(symbolic_filter.shutil, "which", lambda name: None)
         monkeypatch.setattr(symbolic_filter, "_compiled", {})
         fresh = Filter(task.process_model, task.sensors, update=KalmanUpdate())
-        interpreted = fresh(seq.observations, **kwargs)
-    # Without a compiler the chunk is casadi's expanded SX function, run by its virtual machine.
-    assert [f.is_a("SXFunction") for f in symbolic_filter._compiled.values()] == [True]
-    _assert_same(interpreted, compiled, masks, rtol=1e-14)
+        for _ in range(2):
+            again = fresh(seq.observations, **kwargs)
+        assert _kernels(fresh).compiled is _kernels(fresh).interpreted
+    _assert_same(again, interpreted, masks, rtol=0.0)
 
 
 def test_an_edited_model_is_compiled_again():
@@ -167,3 +176,26 @@ def test_a_few_sequences_take_the_host_path_where_the_shared_one_could(
         shared = filt(seq.observations, **kwargs)
     assert shared.covariances.stride(0) == 0  # the shared path's broadcast view
     _assert_same(chosen, shared, masks, rtol=1e-11)
+
+
+def test_compiling_leaves_nothing_in_the_working_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    gen = torch.Generator().manual_seed(99)
+    # A model of its own, so that this process has not compiled its step before.
+    transition = torch.eye(2, dtype=torch.float64) + 0.01 * torch.randn(
+        2, 2, generator=gen, dtype=torch.float64
+    )
+    process = LinearProcessModel(transition, noise_covariance=1e-2 * torch.eye(2).double())
+    sensors = {
+        "p": LinearMeasurementModel(
+            torch.tensor([[1.0, 0.0]], dtype=torch.float64), noise_covariance=torch.eye(1).double()
+        )
+    }
+    filt = Filter(process, sensors, update=UnscentedUpdate())
+    observations = {"p": torch.randn(2, 30, 1, generator=gen, dtype=torch.float64)}
+    masks = {"p": torch.rand(2, 30, generator=gen) < 0.6}
+    initial = Gaussian(torch.zeros(2, 2).double(), torch.eye(2).double().expand(2, 2, 2))
+    with torch.no_grad():
+        for _ in range(2):  # the second run compiles
+            filt(observations, initial=initial, masks=masks)
+    assert list(tmp_path.iterdir()) == []

@@ -112,11 +112,15 @@ def time_filterkit(
     call = synchronized(lambda: run_filterkit(filt, observations, initial, actions), device)
     record: dict = {}
     compiled = filt.compile or runs_on_host(filt, observations, initial, actions)
-    # The first call compiles (torch.compile, the host path's JIT) or makes what a filter keeps
-    # for later calls of the same configuration (the shared path's plan): timed apart.
-    start = time.perf_counter()
-    call()
-    record["first_call_s"] = time.perf_counter() - start
+    # The first calls compile (torch.compile; the host path's JIT, at the first call of a large
+    # run or else the second) or make what a filter keeps for later calls of the same
+    # configuration (the shared path's plan): the first two are timed apart.
+    firsts = []
+    for _ in range(2):
+        start = time.perf_counter()
+        call()
+        firsts.append(time.perf_counter() - start)
+    record["first_call_s"] = max(firsts)
     # One warm-up call (for the compiled filter: a second call, in case of late recompiles).
     timing, result = time_best(
         call, repeats, warmup=1, budget_s=budget_s, min_total_s=1.0, max_repeats=4 * repeats

@@ -47,6 +47,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -57,6 +58,21 @@ from ..prediction import SamplePrediction
 from .base import UpdateOutput, UpdateRule
 
 KEY_MODES = ("sorted", "members")
+
+
+def sorted_last_axis(values: Tensor) -> Tensor:
+    """``values`` sorted along the last axis, as ``values.sort(dim=-1).values``.
+
+    Without a gradient to carry, on the CPU, numpy's vectorised sort does it: for the keys'
+    short rows (E = 16 members, B d (M+1) rows) about 5x faster than ``torch.sort``, which was
+    the largest single operator of an α-MDF step at batch 32. The sorted values are the same.
+    """
+    tracked = torch.is_grad_enabled() and values.requires_grad
+    if tracked or values.device.type != "cpu" or values.dtype not in (torch.float32, torch.float64):
+        return values.sort(dim=-1).values
+    return torch.from_numpy(np.sort(values.detach().numpy(), axis=-1))
+
+
 POSITIONAL = ("sinusoidal", "concatenated", "learned", "none")
 SCALES = ("paper", "per_head")
 STATE_BLOCK = "state"
@@ -267,7 +283,7 @@ class AttentionGain(UpdateRule):
         )  # [B, K, d, E]: one token per index, a vector over members
         keys = tokens - tokens.mean(dim=-1, keepdim=True)
         if self.keys == "sorted":
-            keys = keys.sort(dim=-1).values
+            keys = sorted_last_axis(keys)
         if self.norm is not None:
             keys = self.norm(keys)
         query = self.query
@@ -303,7 +319,9 @@ class AttentionGain(UpdateRule):
         else:
             allowed = allowed.expand(batch, blocks, dim)
         if self.diagonal_mask:
-            scores = torch.einsum("ihw,bkihw->bhik", q, k) * self.scale  # [B, H, d, K]
+            # A product and a sum over the width: einsum would batch a matrix product over the
+            # d query indices (a copy and a small product each), several times slower here.
+            scores = (k * q).sum(dim=-1).permute(0, 3, 2, 1) * self.scale  # [B, H, d, K]
             scores = scores.masked_fill(~allowed.transpose(1, 2).unsqueeze(1), float("-inf"))
             return torch.softmax(scores, dim=-1).mean(dim=1), None
         scores = torch.einsum("ihw,bkjhw->bhikj", q, k) * self.scale  # [B, H, d, K, d]
@@ -314,8 +332,8 @@ class AttentionGain(UpdateRule):
 
     def combine(self, weights: Tensor, values: Tensor) -> Tensor:
         """The weighted values [B, E, d]: ``sum_k w[b, i, k] v[b, k, e, i]`` (or over every key index)."""
-        if weights.dim() == 3:
-            return torch.einsum("bik,bkei->bei", weights, values)
+        if weights.dim() == 3:  # elementwise, as in attention_weights (no batched products)
+            return (weights.transpose(1, 2).unsqueeze(2) * values).sum(dim=1)
         return torch.einsum("bikj,bkej->bei", weights, values)
 
     @staticmethod
