@@ -414,16 +414,21 @@ class Filter(nn.Module):
 
     def _path(self, belief, observations, actions, masks, noises) -> str:
         from .shared_kalman import can_share_covariance
-        from .symbolic_filter import can_run_symbolic, host_beats_shared
+        from .symbolic_filter import can_run_symbolic, host_beats_shared, host_is_faster
 
         batch, steps = next(iter(observations.values())).shape[:2]
+
+        def host() -> bool:
+            return can_run_symbolic(self, belief, observations, actions, noises) and host_is_faster(
+                self, belief, observations, actions
+            )
+
         if not noises and can_share_covariance(self, belief, masks):
             # The shared path has fixed costs the compiled host step undercuts for a few sequences.
             if not host_beats_shared(batch, steps, self.state_dim):
                 return "shared"
-            host = can_run_symbolic(self, belief, observations, actions, noises)
-            return "host" if host else "shared"
-        return "host" if can_run_symbolic(self, belief, observations, actions, noises) else "torch"
+            return "host" if host() else "shared"
+        return "host" if host() else "torch"
 
     def _parts(self, names: list[str]) -> tuple[nn.Module, ...]:
         """The process model, the sensors ``names``, the update and the prediction rule."""

@@ -48,9 +48,17 @@ if TYPE_CHECKING:
 
 # Steps folded into one compiled call; the batch is mapped inside it.
 CHUNK_STEPS = 32
-# Systems x steps from which a first run is compiled at once: there the virtual machine would
-# take about as long as the compile (some 100 ms).
-_COMPILE_FROM = 200_000
+# Systems x steps from which a first run is compiled at once: the virtual machine takes some
+# 6 ns per instruction, a compile some 5 µs per instruction of the 32-step chunk, so from about
+# 25,000 systems x steps the compile pays within the run.
+_COMPILE_FROM = 25_000
+# The largest state or observation dimension on the host: the step's instructions grow as D^3
+# (about 1,200 per step at D = 4, 6,000 at D = 8) and a compile with them (1 s at D = 8, 13 s
+# at D = 16).
+MAX_DIM = 8
+# Batch x instructions per step beyond which the compiled step is expected to be slower than
+# the torch rules' ~1 ms per step (some 2 ms per step compiled).
+_HOST_INSTRUCTIONS_PER_STEP = 2_000_000
 _RULES = {
     (KalmanUpdate, LinearizedPrediction): "ekf",
     (UnscentedUpdate, UnscentedPrediction): "ukf",
@@ -80,6 +88,9 @@ def can_run_symbolic(
     mean = belief.mean
     if mean.dtype != torch.float64 or mean.device.type != "cpu":
         return False
+    names = [name for name in filt.sensors if name in observations]
+    if max(filt.state_dim, *(filt.sensors[n].obs_dim for n in names)) > MAX_DIM:
+        return False
     tensors = [mean, belief.covariance, *observations.values()]
     if actions is not None:
         tensors.append(actions)
@@ -107,6 +118,18 @@ def can_run_symbolic(
         if sensor.symbolic(state) is None or _constant_noise(sensor, probe) is None:
             return False
     return True
+
+
+def host_is_faster(filt, belief, observations: Mapping[str, Tensor], actions) -> bool:
+    """Whether the host step (compiled) should beat the torch rules on this batch: its cost grows
+    with the batch times the step's scalar instructions (about a nanosecond each), the torch
+    rules' stays near a millisecond per step until the batch is large. Builds the step (kept
+    for the run) to count them."""
+    kind = _RULES[(type(filt.update), type(filt.prediction))]
+    names = [name for name in filt.sensors if name in observations]
+    action_probe = None if actions is None else actions[:1, 0]
+    kernels = _kernels_for(filt, kind, names, belief.mean[:1], action_probe)
+    return belief.mean.shape[0] * kernels.step_instructions <= _HOST_INSTRUCTIONS_PER_STEP
 
 
 # Batch x steps x D^2 up to which the host step is faster than the shared-covariance path, whose
@@ -315,7 +338,7 @@ def _compile(chunk: ca.Function) -> ca.Function | None:
                     "jit_temp_suffix": True,
                     "jit_options": {
                         "compiler": compiler,
-                        "flags": ["-O2"],
+                        "flags": ["-O1"],  # -O2 compiles twice as long for little more
                         "verbose": False,
                         # casadi writes the C source and the library into the working
                         # directory otherwise.
@@ -342,6 +365,7 @@ class _FilterKernels:
     def __init__(self, step: ca.Function) -> None:
         self.chunk = step.mapaccum("chunk", CHUNK_STEPS)
         self.interpreted = self.chunk.expand()
+        self.step_instructions = self.interpreted.n_instructions() / CHUNK_STEPS
         self.compiled: ca.Function | None = None
         self.runs = 0
         self.runners: dict[tuple[int, bool], _ChunkRunner] = {}

@@ -199,3 +199,29 @@ def test_compiling_leaves_nothing_in_the_working_directory(tmp_path, monkeypatch
         for _ in range(2):  # the second run compiles
             filt(observations, initial=initial, masks=masks)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("dim", "batch", "path"), [(4, 3, "host"), (9, 3, "torch"), (8, 1024, "torch")]
+)
+def test_large_states_and_large_batches_of_them_take_the_torch_rules(dim, batch, path):
+    """Above MAX_DIM the step's instructions (about D^3) would make compiling slow; at D = 8 a
+    batch of 1024 is cheaper on the torch rules than on the host."""
+    gen = torch.Generator().manual_seed(dim)
+    transition = torch.eye(dim, dtype=torch.float64) + 0.01 * torch.randn(
+        dim, dim, generator=gen, dtype=torch.float64
+    )
+    process = LinearProcessModel(transition, noise_covariance=1e-2 * torch.eye(dim).double())
+    sensor = LinearMeasurementModel(
+        torch.randn(2, dim, generator=gen, dtype=torch.float64),
+        noise_covariance=torch.eye(2).double(),
+    )
+    filt = Filter(process, {"y": sensor}, update=KalmanUpdate())
+    observations = {"y": torch.randn(batch, 3, 2, generator=gen, dtype=torch.float64)}
+    masks = {"y": torch.rand(batch, 3, generator=gen) < 0.5}  # per sequence: not the shared path
+    initial = Gaussian(
+        torch.zeros(batch, dim, dtype=torch.float64),
+        torch.eye(dim, dtype=torch.float64).expand(batch, dim, dim),
+    )
+    with torch.no_grad():
+        assert filt.path(observations, initial=initial, masks=masks) == path
