@@ -68,6 +68,12 @@ def check_floating(name: str, value: Tensor) -> None:
         )
 
 
+def records_gradient(*tensors: Tensor) -> bool:
+    """Whether autograd records operations on any of ``tensors`` (the fast paths keep no state
+    and use no ``out=`` then)."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
 def all_finite(value: Tensor) -> bool:
     """Whether every entry of ``value`` is finite, in one reduction.
 

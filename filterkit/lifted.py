@@ -5,13 +5,13 @@ For matrices shared by the batch,
     x_t = A_t x_{t-1} + G_t u_t        (state, [B, D])
     r_t = F_t x_{t-1} + E_t u_t        (readout, [B, R])
 
-every state and readout of a chunk of K steps is linear in the state before the chunk and the
-chunk's inputs. Stacking them gives the chunk's *lifted* matrices: block lower-triangular
-[K D, K W] and [K R, K W] matrices on the inputs and [K D, D], [K R, D] "carries" on the state
-before. With them a run is one large matrix product per group of chunks that share their
-matrices, a [B, D] product per chunk for the states at the chunk boundaries (the only sequential
-part), and one product per group for the carries, instead of T small products. BLAS sees
-[B n, K W] x [K W, K D] products instead of [B, D] x [D, D] ones, which is what makes it fast.
+every state and readout of a chunk of K steps is linear in the chunk's inputs and the state
+before the chunk. Stacking them gives the chunk's *lifted* matrices, [K D, K W + D] and
+[K R, K W + D]: block lower-triangular on the inputs, then the "carry" columns on the state
+before. A run is then one product per chunk and output, of the operand [u_s .. u_{s+K-1},
+x_{s-1}] with the lifted matrix, chunk after chunk (the state before the next chunk is this
+chunk's last state), instead of T small products: BLAS sees [B, K W + D] x [K W + D, K D]
+products instead of [B, D] x [D, D] ones, which is what makes it fast.
 
 Once the system stops changing (``constant_from``), all later chunks share one set of lifted
 matrices. This is what the shared-covariance Kalman filter runs once its gains are known
@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
+
+from ._checks import records_gradient
 
 # Steps per chunk: the products grow with K (K W x K D blocks, half of them zero) and their
 # number shrinks with 1 / K; 8 and 16 measured the same at B = 1024, D = 4, and 16 halves the
@@ -127,9 +129,7 @@ def run_lifted(
     chunk = maps[0].shape[1] // dim
     sizes = [m.shape[1] // chunk for m in maps]
     squared = [] if squares is None else [squares]
-    tracked = torch.is_grad_enabled() and any(
-        t.requires_grad for t in (initial, inputs, *maps, *squared)
-    )
+    tracked = records_gradient(initial, inputs, *maps, *squared)
     total = initial.new_zeros(batch) if squares is not None else None
     flat_inputs = inputs.reshape(batch, steps * width)
     results = [None if tracked else inputs.new_empty(batch, steps * n) for n in sizes]

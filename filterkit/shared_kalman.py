@@ -32,6 +32,7 @@ import torch
 from torch import Tensor
 
 from . import lifted, riccati
+from ._checks import records_gradient
 from .beliefs import Gaussian
 from .linalg import covariance_work_dtype, spd_inverse_logdet
 from .prediction import LinearizedPrediction, UnscentedPrediction
@@ -281,14 +282,17 @@ def _step_maps(
 @dataclass
 class _Plan:
     """The data-independent half of a run, in the data's dtype: every step's covariance [T, D, D],
-    gain and innovation covariance per sensor [T, ...], the lifted chunk matrices of the mean
-    recursion, the log-likelihood's data-independent term and the converged S^-1 per sensor
-    (None where absent) for the steps from ``tail_start`` on."""
+    gain and innovation covariance per sensor [T, ...], the lifted chunk matrices of the means
+    and innovations (``maps``) and of the whitened innovations, whether the actions are an input
+    of the lifted system, the log-likelihood's data-independent term and the converged S^-1 per
+    sensor (None where absent) for the steps from ``tail_start`` on."""
 
     covariances: Tensor
     gains: dict[str, Tensor]
     innovation_covs: dict[str, Tensor]
-    chunks: lifted.LiftedChunks
+    maps: list[Tensor]
+    whitened_maps: Tensor
+    with_actions: bool
     varying: int
     constant: Tensor
     tail_start: int
@@ -326,6 +330,7 @@ def _make_plan(filt, belief, names, pattern, actions, steps) -> _Plan:
         )
     )
     obs_dims = [filt.sensors[name].obs_dim for name in names]
+    innovation_maps, whitened_maps = chunks.readout_groups([sum(obs_dims)] * 2)
     # log det S + Z log 2 pi summed over the steps where each sensor updated.
     present = torch.tensor(pattern, dtype=dtype, device=device)  # [T, k]
     dims = torch.tensor(obs_dims, dtype=dtype, device=device)
@@ -343,7 +348,9 @@ def _make_plan(filt, belief, names, pattern, actions, steps) -> _Plan:
         covariances=rec["covariances"].to(dtype),
         gains={n: rec["gains"][n].to(dtype) for n in names},
         innovation_covs={n: rec["innovation_covs"][n].to(dtype) for n in names},
-        chunks=chunks,
+        maps=[chunks.states, innovation_maps],
+        whitened_maps=whitened_maps,
+        with_actions=actions is not None and recursion.control is not None,
         varying=varying,
         constant=constant,
         tail_start=tail_start,
@@ -355,7 +362,7 @@ def _plan(filt, belief, names, pattern, actions, steps) -> _Plan:
     """The cached plan of this run's configuration, or a new one (never cached under autograd)."""
     tensors = [t for m in filt._parts(names) for t in (*m.parameters(), *m.buffers())]
     initial_cov = belief.covariance[0]
-    if _tracked(initial_cov, *tensors):
+    if records_gradient(initial_cov, *tensors):
         return _make_plan(filt, belief, names, pattern, actions, steps)
     key = (
         filt._parts_fingerprint(names),
@@ -371,10 +378,6 @@ def _plan(filt, belief, names, pattern, actions, steps) -> _Plan:
         cached = (key, _make_plan(filt, belief, names, pattern, actions, steps))
         _plans[filt] = cached
     return cached[1]
-
-
-def _tracked(*tensors: Tensor) -> bool:
-    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
 def _constant_tail_mahalanobis(plan: _Plan, obs_dims: list[int], innovations: Tensor) -> Tensor:
@@ -417,20 +420,18 @@ def shared_covariance_filter(
     # matrix product (filterkit.lifted).
     batch = belief.mean.shape[0]
     parts = [obs[name] for name in names]
-    if actions is not None and getattr(filt.process_model, "B", None) is not None:
+    if plan.with_actions:
         parts.append(actions)
     inputs = parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
     obs_dims = [filt.sensors[name].obs_dim for name in names]
-    half = sum(obs_dims)
     # The innovations fill their own contiguous result; of the whitened innovations only the sum
     # of their squares is kept (the Mahalanobis terms), and only up to the converged steps.
-    innovation_maps, whitened_maps = plan.chunks.readout_groups([half, half])
     means, innovations, squares = lifted.run_lifted(
         belief.mean,
         inputs,
-        [plan.chunks.states, innovation_maps],
+        plan.maps,
         varying_chunks=plan.varying,
-        squares=whitened_maps,
+        squares=plan.whitened_maps,
         squares_chunks=plan.varying,
     )
     squares = squares + _constant_tail_mahalanobis(plan, obs_dims, innovations)

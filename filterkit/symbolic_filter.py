@@ -35,6 +35,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ._checks import records_gradient
 from .beliefs import Gaussian
 from .prediction import LinearizedPrediction, UnscentedPrediction
 from .result import FilterResult
@@ -68,10 +69,6 @@ _compiled: dict[str, ca.Function | None] = {}
 _lock = threading.Lock()
 
 
-def _tracked(tensors) -> bool:
-    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
-
-
 def _constant_noise(model, probe: Tensor, *args) -> Tensor | None:
     """The model's noise covariance if it is one constant [n, n] matrix, else None."""
     noise = model.noise_covariance(probe, *args)
@@ -97,7 +94,7 @@ def can_run_symbolic(
     for module in filt._parts(list(observations)):
         tensors.extend(module.parameters())
         tensors.extend(module.buffers())
-    if _tracked(tensors):
+    if records_gradient(*tensors):
         return False
     import casadi as ca
 
