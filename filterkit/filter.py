@@ -20,6 +20,7 @@ from torch import Tensor, nn
 
 from ._checks import (
     FilterNumericalError,
+    check_choice,
     check_finite,
     check_run_finite,
     check_tensor,
@@ -32,6 +33,8 @@ from .result import FilterResult
 from .updates.base import UpdateOutput, UpdateRule
 
 DEFAULT_MODALITY = "y"
+PATHS = ("auto", "torch", "shared", "host")
+"""The values of ``Filter(path=...)``."""
 
 
 def as_sensor_dict(
@@ -66,6 +69,14 @@ class Filter(nn.Module):
         compile: run each step through ``torch.compile`` (the first call pays the compilation;
             it pays off for sigma-point filters over large batches, see docs/performance.md, and
             not for autodiff linearisation, whose backward pass breaks the compiled graph).
+        path: which implementation runs a sequence call. ``"auto"`` (the default) takes a fast
+            path where it gives the rules' numbers and is expected to be faster; ``"torch"``
+            always runs the rules' per-step loop (the reference); ``"shared"`` (one covariance
+            recursion for the batch: Kalman or unscented rule, linear models, one initial
+            covariance and mask pattern) and ``"host"`` (the EKF/UKF step compiled on the host:
+            models with a symbolic form and constant noise, float64 on the CPU, no gradient)
+            insist on that path and raise where a call cannot take it. :meth:`path` says which
+            one a call takes; every path returns the rules' numbers to round-off.
     """
 
     def __init__(
@@ -77,6 +88,7 @@ class Filter(nn.Module):
         prediction: PredictionRule | None = None,
         encoders: Mapping[str, nn.Module] | None = None,
         compile: bool = False,
+        path: str = "auto",
     ) -> None:
         super().__init__()
         if not isinstance(process_model, ProcessModel):
@@ -122,6 +134,7 @@ class Filter(nn.Module):
                     f"encoders: expected modalities among {list(self.sensors)}, got {name!r}"
                 )
         self.compile = bool(compile)
+        self.requested_path = check_choice("path", path, PATHS)
         self._compiled_step = None
 
     def _stepper(self):
@@ -356,10 +369,12 @@ class Filter(nn.Module):
         belief, observations, full_masks, noises = self._prepare_run(
             observations, initial, actions, masks, generator, noises
         )
-        path = self._path(belief, observations, actions, full_masks, noises)
+        path, kernels = self._path(belief, observations, actions, full_masks, noises)
         if path != "torch":
-            run = shared_covariance_filter if path == "shared" else symbolic_filter
-            result = run(self, belief, observations, actions, full_masks)
+            if path == "shared":
+                result = shared_covariance_filter(self, belief, observations, actions, full_masks)
+            else:
+                result = symbolic_filter(self, kernels, belief, observations, actions, full_masks)
             self._check_finite(result)
             return result
         return self._run_sequence(
@@ -390,7 +405,7 @@ class Filter(nn.Module):
         belief, observations, full_masks, noises = self._prepare_run(
             observations, initial, actions, masks, None, noises
         )
-        return self._path(belief, observations, actions, full_masks, noises)
+        return self._path(belief, observations, actions, full_masks, noises)[0]
 
     def _prepare_run(self, observations, initial, actions, masks, generator, noises):
         """The validated belief, encoded observations, full masks and noises of a call."""
@@ -412,40 +427,44 @@ class Filter(nn.Module):
         self._check_model_tensors(reference)
         return belief, observations, full_masks, noises
 
-    def _path(self, belief, observations, actions, masks, noises) -> str:
+    def _path(self, belief, observations, actions, masks, noises) -> tuple[str, object]:
+        """The path a run takes and, for the host path, its step (built once per call)."""
         from .shared_kalman import can_share_covariance
-        from .symbolic_filter import can_run_symbolic, host_beats_shared, host_is_faster
+        from .symbolic_filter import host_beats_shared, host_is_faster, host_kernels
 
+        requested = self.requested_path
+        if requested == "torch":
+            return "torch", None
+        shared = not noises and can_share_covariance(self, belief, masks)
+        if requested == "shared":
+            if not shared:
+                raise ValueError(
+                    "path: expected a run the shared path can take (the Kalman or unscented rule, "
+                    "linear models, one initial covariance and one mask pattern for the batch, no "
+                    "per-step noises), got one it cannot; use path='auto' or 'torch'"
+                )
+            return "shared", None
         batch, steps = next(iter(observations.values())).shape[:2]
-
-        def host() -> bool:
-            return can_run_symbolic(self, belief, observations, actions, noises) and host_is_faster(
-                self, belief, observations, actions
-            )
-
-        if not noises and can_share_covariance(self, belief, masks):
-            # The shared path has fixed costs the compiled host step undercuts for a few sequences.
-            if not host_beats_shared(batch, steps, self.state_dim):
-                return "shared"
-            return "host" if host() else "shared"
-        return "host" if host() else "torch"
+        # The shared path has fixed costs the compiled host step undercuts for a few sequences.
+        if requested == "auto" and shared and not host_beats_shared(batch, steps, self.state_dim):
+            return "shared", None
+        kernels = host_kernels(self, belief, observations, actions, noises)
+        if requested == "host":
+            if kernels is None:
+                raise ValueError(
+                    "path: expected a run the host path can take (the EKF or UKF rule over models "
+                    "with a symbolic form and constant noise, float64 data on the CPU, no "
+                    "gradient, no per-step noises, dimensions up to 8), got one it cannot; use "
+                    "path='auto' or 'torch'"
+                )
+            return "host", kernels
+        if kernels is not None and host_is_faster(kernels, batch):
+            return "host", kernels
+        return ("shared" if shared else "torch"), None
 
     def _parts(self, names: list[str]) -> tuple[nn.Module, ...]:
         """The process model, the sensors ``names``, the update and the prediction rule."""
         return (self.process_model, *(self.sensors[n] for n in names), self.update, self.prediction)
-
-    def _parts_fingerprint(self, names: list[str]) -> tuple:
-        """What a fast path's cached, data-independent work depends on: the parts of
-        :meth:`_parts` and every tensor of theirs, by identity and in-place version (an
-        optimiser step or an edit changes it), and the rules' sigma-point parameters."""
-        parts = self._parts(names)
-        tensors = tuple((id(t), t._version) for m in parts for t in (*m.parameters(), *m.buffers()))
-        points = tuple(
-            (p.alpha, p.beta, p.kappa)
-            for p in (getattr(m, "sigma_points", None) for m in (self.update, self.prediction))
-            if p is not None
-        )
-        return (tuple(names), tuple(id(m) for m in parts), tensors, points)
 
     def _run_sequence(
         self,

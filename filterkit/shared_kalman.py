@@ -299,20 +299,15 @@ class _Plan:
     tail_inverses: list[Tensor | None]
 
 
-# Per filter: (key, plan) of its last run; a run with the same models (tensors by identity and
-# in-place version), sensors, mask pattern, length and initial covariance reuses the plan.
+# Per filter: (content key, plan) of its last run; see _plan.
 _plans: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _make_plan(filt, belief, names, pattern, actions, steps) -> _Plan:
+def _make_plan(filt, belief, names, pattern, actions, steps, recursion, matrices) -> _Plan:
     dtype, device = belief.mean.dtype, belief.mean.device
-    recursion = _SharedRecursion(
-        filt, belief.mean, names, None if actions is None else actions[:1, 0]
-    )
     # Converged at the data's precision: results and gains come back in its dtype.
     steady_tolerance = _STEADY_RTOL * torch.finfo(dtype).eps
     initial_cov = belief.covariance[:1]
-    matrices = _host_matrices(recursion)
     if _host_recursion_possible(filt, recursion, matrices, initial_cov):
         rec = _host_recursion(recursion, matrices, initial_cov, pattern, steady_tolerance)
     else:
@@ -358,24 +353,55 @@ def _make_plan(filt, belief, names, pattern, actions, steps) -> _Plan:
     )
 
 
+def _content(tensor: Tensor | None) -> tuple | None:
+    """A tensor's value as a hashable key: dtype, shape and bytes."""
+    if tensor is None:
+        return None
+    value = tensor.detach()
+    return (value.dtype, tuple(value.shape), value.to("cpu").contiguous().numpy().tobytes())
+
+
+def _rules_key(filt) -> tuple:
+    """The prediction and update rules' options that the recursion reads."""
+    key = []
+    for rule in (filt.update, filt.prediction):
+        points = getattr(rule, "sigma_points", None)
+        params = None if points is None else (points.dim, points.alpha, points.beta, points.kappa)
+        key.append((type(rule), getattr(rule, "covariance_dtype", None), params))
+    return tuple(key)
+
+
 def _plan(filt, belief, names, pattern, actions, steps) -> _Plan:
-    """The cached plan of this run's configuration, or a new one (never cached under autograd)."""
-    tensors = [t for m in filt._parts(names) for t in (*m.parameters(), *m.buffers())]
-    initial_cov = belief.covariance[0]
-    if records_gradient(initial_cov, *tensors):
-        return _make_plan(filt, belief, names, pattern, actions, steps)
+    """The cached plan of this run's configuration, or a new one (never cached under autograd).
+
+    The key is the content of everything the plan is computed from: the matrices A, B, Q and
+    each sensor's H and R as the rules read them, the initial covariance, the rules' options,
+    the mask pattern, the length, dtype and device. Nothing about tensor identity, so no edit of
+    a model (``.data =``, ``copy_``, ``vector_to_parameters``, a changed attribute) can reuse a
+    plan built for other values.
+    """
+    recursion = _SharedRecursion(
+        filt, belief.mean, names, None if actions is None else actions[:1, 0]
+    )
+    matrices = _host_matrices(recursion)
+    initial_cov = belief.covariance[:1]
+    control = () if recursion.control is None else (recursion.control,)
+    if records_gradient(initial_cov, *matrices, *control):
+        return _make_plan(filt, belief, names, pattern, actions, steps, recursion, matrices)
     key = (
-        filt._parts_fingerprint(names),
+        tuple(names),
+        tuple(_content(m) for m in (*matrices, recursion.control, initial_cov[0])),
+        _rules_key(filt),
         tuple(pattern),
         steps,
         belief.mean.dtype,
         belief.mean.device,
         actions is None,
-        initial_cov.detach().to("cpu", torch.float64).numpy().tobytes(),
     )
     cached = _plans.get(filt)
     if cached is None or cached[0] != key:
-        cached = (key, _make_plan(filt, belief, names, pattern, actions, steps))
+        plan = _make_plan(filt, belief, names, pattern, actions, steps, recursion, matrices)
+        cached = (key, plan)
         _plans[filt] = cached
     return cached[1]
 

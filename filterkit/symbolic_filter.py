@@ -12,7 +12,7 @@ once per configuration and process). A step then costs a fraction of a microseco
 compiled, about a microsecond interpreted, where the torch rules dispatch about a hundred small
 operators per step.
 
-The :class:`~filterkit.Filter` takes this path at its boundary (:func:`can_run_symbolic`), as it
+The :class:`~filterkit.Filter` takes this path at its boundary (:func:`host_kernels`), as it
 takes :mod:`filterkit.shared_kalman` for shared linear models; the torch rules remain the
 reference and what runs whenever a gradient, another device or another dtype is involved.
 """
@@ -75,58 +75,100 @@ def _constant_noise(model, probe: Tensor, *args) -> Tensor | None:
     return noise if noise.dim() == 2 else None
 
 
-def can_run_symbolic(
+class SymbolicModels:
+    """The models of one run in casadi form: ``f(x, a)`` and each sensor's ``h(x)`` as
+    Functions, and their constant noises Q and R (numpy).
+
+    ``key`` is their content: the serialized expressions (which hold every number and Python
+    attribute the models read, such as a time step) and the bytes of Q and R. A compiled step is
+    built from exactly these, so a cache keyed by them cannot return a stale step after any edit
+    of a model (``.data =``, ``copy_``, ``load_state_dict``, a changed attribute).
+    """
+
+    def __init__(self, process, expressions: list, symbols: list, noises: list) -> None:
+        import casadi as ca
+
+        self.expressions, self.symbols = expressions, symbols
+        self.noises = [n.detach().to("cpu", torch.float64).numpy() for n in noises]
+        self.action_dim = process.action_dim
+        self.key = (
+            ca.Function("models", symbols, expressions).serialize(),
+            tuple((n.shape, n.tobytes()) for n in self.noises),
+        )
+
+    @functools.cached_property
+    def process(self) -> ca.Function:
+        """``f(x[, a])`` as a Function (built only when a step is)."""
+        import casadi as ca
+
+        return ca.Function("f", self.symbols, self.expressions[:1])
+
+    @functools.cached_property
+    def sensors(self) -> list[ca.Function]:
+        """Each sensor's ``h(x)`` as a Function."""
+        import casadi as ca
+
+        return [ca.Function("h", self.symbols[:1], [e]) for e in self.expressions[1:]]
+
+    def transition(self, state, action):
+        """``f(state, action)`` on casadi expressions."""
+        return self.process(state, action) if self.action_dim else self.process(state)
+
+
+def symbolic_models(filt, names: list[str], probe: Tensor, action_probe) -> SymbolicModels | None:
+    """The casadi form of the process model and the sensors ``names``, or None where one of them
+    has no symbolic form or a noise that is not one constant matrix."""
+    import casadi as ca
+
+    process = filt.process_model
+    state = ca.SX.sym("x", filt.state_dim)
+    action = ca.SX.sym("a", process.action_dim) if process.action_dim else None
+    expressions = [process.symbolic(state, action)]
+    noises = [_constant_noise(process, probe, action_probe)]
+    for name in names:
+        sensor = filt.sensors[name]
+        expressions.append(sensor.symbolic(state))
+        noises.append(_constant_noise(sensor, probe))
+    if any(e is None for e in expressions) or any(n is None for n in noises):
+        return None
+    symbols = [state] if action is None else [state, action]
+    return SymbolicModels(process, expressions, symbols, noises)
+
+
+def host_kernels(
     filt, belief, observations: Mapping[str, Tensor], actions: Tensor | None, noises
-) -> bool:
-    """Whether this run can take the compiled host path and give the torch rules' numbers."""
+) -> _FilterKernels | None:
+    """The host step of this run, built or cached by content, or None where the host path
+    cannot give the torch rules' numbers (another rule, device or dtype; a gradient; models
+    without a symbolic form or with varying noise; dimensions over :data:`MAX_DIM`)."""
     kind = _RULES.get((type(filt.update), type(filt.prediction)))
     if kind is None or filt.compile or noises or not isinstance(belief, Gaussian):
-        return False
+        return None
     mean = belief.mean
     if mean.dtype != torch.float64 or mean.device.type != "cpu":
-        return False
+        return None
     names = [name for name in filt.sensors if name in observations]
     if max(filt.state_dim, *(filt.sensors[n].obs_dim for n in names)) > MAX_DIM:
-        return False
+        return None
     tensors = [mean, belief.covariance, *observations.values()]
     if actions is not None:
         tensors.append(actions)
-    for module in filt._parts(list(observations)):
+    for module in filt._parts(names):
         tensors.extend(module.parameters())
         tensors.extend(module.buffers())
     if records_gradient(*tensors):
-        return False
-    import casadi as ca
-
-    state = ca.SX.sym("x", filt.state_dim)
-    action = (
-        ca.SX.sym("a", filt.process_model.action_dim) if filt.process_model.action_dim else None
-    )
-    probe = mean[:1]
-    if filt.process_model.symbolic(state, action) is None:
-        return False
-    if (
-        _constant_noise(filt.process_model, probe, None if actions is None else actions[:1, 0])
-        is None
-    ):
-        return False
-    for name in observations:
-        sensor = filt.sensors[name]
-        if sensor.symbolic(state) is None or _constant_noise(sensor, probe) is None:
-            return False
-    return True
+        return None
+    models = symbolic_models(filt, names, mean[:1], None if actions is None else actions[:1, 0])
+    if models is None:
+        return None
+    return _kernels_for(filt, kind, names, models)
 
 
-def host_is_faster(filt, belief, observations: Mapping[str, Tensor], actions) -> bool:
+def host_is_faster(kernels: _FilterKernels, batch: int) -> bool:
     """Whether the host step (compiled) should beat the torch rules on this batch: its cost grows
     with the batch times the step's scalar instructions (about a nanosecond each), the torch
-    rules' stays near a millisecond per step until the batch is large. Builds the step (kept
-    for the run) to count them."""
-    kind = _RULES[(type(filt.update), type(filt.prediction))]
-    names = [name for name in filt.sensors if name in observations]
-    action_probe = None if actions is None else actions[:1, 0]
-    kernels = _kernels_for(filt, kind, names, belief.mean[:1], action_probe)
-    return belief.mean.shape[0] * kernels.step_instructions <= _HOST_INSTRUCTIONS_PER_STEP
+    rules' stays near a millisecond per step until the batch is large."""
+    return batch * kernels.step_instructions <= _HOST_INSTRUCTIONS_PER_STEP
 
 
 # Batch x steps x D^2 up to which the host step is faster than the shared-covariance path, whose
@@ -208,23 +250,24 @@ def _linearize(fn, point):
     return value, jac
 
 
-def _predict(kind, process, prediction, mean, cov, action, noise):
+def _predict(kind, models: SymbolicModels, prediction, mean, cov, action, noise):
     if kind == "ekf":
-        value, jac = _linearize(lambda x: process.symbolic(x, action), mean)
+        value, jac = _linearize(lambda x: models.transition(x, action), mean)
         return value, _symmetrize(jac @ cov @ jac.T + noise)
     points = _SigmaPoints(prediction.sigma_points)
-    propagated = [process.symbolic(p, action) for p in points.points(mean, cov)]
+    propagated = [models.transition(p, action) for p in points.points(mean, cov)]
     value, predicted_cov, _ = points.transform(propagated, noise)
     return value, _symmetrize(predicted_cov)
 
 
 def _update(kind, update, sensor, mean, cov, observation, noise):
-    """Posterior mean and covariance, log-density, innovation, S and K of one sensor's update."""
+    """Posterior mean and covariance, log-density, innovation, S and K of one sensor's update
+    (``sensor``: its casadi Function h)."""
     import casadi as ca
 
     dim, obs_dim = mean.shape[0], observation.shape[0]
     if kind == "ekf":
-        predicted, jac = _linearize(sensor.symbolic, mean)
+        predicted, jac = _linearize(sensor, mean)
         residual = observation - predicted
         p_ht = cov @ jac.T
         innovation_cov = _symmetrize(jac @ p_ht + noise)
@@ -235,7 +278,7 @@ def _update(kind, update, sensor, mean, cov, observation, noise):
     else:
         points = _SigmaPoints(update.sigma_points)
         sigmas = points.points(mean, cov)
-        projected = [sensor.symbolic(p) for p in sigmas]
+        projected = [sensor(p) for p in sigmas]
         predicted, innovation_cov, dz = points.transform(projected, noise)
         innovation_cov = _symmetrize(innovation_cov)
         cross = sum(w * ((s - mean) @ d.T) for w, s, d in zip(points.wc, sigmas, dz))
@@ -248,7 +291,7 @@ def _update(kind, update, sensor, mean, cov, observation, noise):
     return mean + gain @ residual, posterior_cov, log_density, residual, innovation_cov, gain
 
 
-def _step_function(filt, kind: str, names: list[str], probe: Tensor, action_probe):
+def _step_function(filt, kind: str, models: SymbolicModels):
     """The casadi step ``(state [D + D^2], inputs [n]) -> (state', extras)``.
 
     ``inputs`` = [y^1; ...; y^k; flag^1; ...; flag^k; a]; ``extras`` = [log-likelihood; then per
@@ -256,22 +299,20 @@ def _step_function(filt, kind: str, names: list[str], probe: Tensor, action_prob
     """
     import casadi as ca
 
-    process, dim = filt.process_model, filt.state_dim
-    sensors = [filt.sensors[name] for name in names]
-    obs_dims = [s.obs_dim for s in sensors]
+    dim = filt.state_dim
+    obs_dims = [h.size1_out(0) for h in models.sensors]
     state = ca.SX.sym("state", dim + dim * dim)
-    inputs = ca.SX.sym("inputs", sum(obs_dims) + len(names) + process.action_dim)
+    inputs = ca.SX.sym("inputs", sum(obs_dims) + len(obs_dims) + models.action_dim)
     mean, cov = state[:dim], ca.reshape(state[dim:], dim, dim)
-    action = inputs[sum(obs_dims) + len(names) :] if process.action_dim else None
-    q = _constant_noise(process, probe, action_probe).detach().numpy()
-    mean, cov = _predict(kind, process, filt.prediction, mean, cov, action, ca.DM(q))
+    action = inputs[sum(obs_dims) + len(obs_dims) :] if models.action_dim else None
+    q, *rs = models.noises
+    mean, cov = _predict(kind, models, filt.prediction, mean, cov, action, ca.DM(q))
     log_lik, extras, column = 0.0, [], 0
-    for i, (sensor, z) in enumerate(zip(sensors, obs_dims)):
-        r = ca.DM(_constant_noise(sensor, probe).detach().numpy())
+    for i, (sensor, z, r) in enumerate(zip(models.sensors, obs_dims, rs)):
         observation = inputs[column : column + z]
         flag = inputs[sum(obs_dims) + i]
         new_mean, new_cov, log_density, residual, s, gain = _update(
-            kind, filt.update, sensor, mean, cov, observation, r
+            kind, filt.update, sensor, mean, cov, observation, ca.DM(r)
         )
         # A masked sensor leaves the belief as it was (its diagnostics are discarded).
         mean = ca.if_else(flag, new_mean, mean)
@@ -302,30 +343,46 @@ class _ChunkRunner:
             self.evaluate()
 
 
+COMPILE_VARIABLE = "FILTERKIT_HOST_COMPILE"
+"""Set to ``0`` to switch runtime compilation off: the host step then always runs on casadi's
+virtual machine (the same numbers, about a microsecond per system and step slower)."""
+
+
+def compilation_enabled() -> bool:
+    """Whether the host step may be compiled to C at run time (see :data:`COMPILE_VARIABLE`)."""
+    return os.environ.get(COMPILE_VARIABLE, "1").strip().lower() not in ("0", "false", "no", "off")
+
+
 @functools.cache
-def _jit_directory() -> str:
+def _jit_directory() -> str | None:
     """The directory for casadi's generated sources and libraries: one per user in the system's
-    temporary directory. casadi names each file uniquely and removes it with its function."""
+    temporary directory (casadi names each file uniquely and removes it with its function), or
+    None where it cannot be made or written (a read-only temporary directory: no compile)."""
     try:
         user = getpass.getuser()
     except (KeyError, OSError):  # no user name (some containers): the numeric id
         user = str(os.getuid()) if hasattr(os, "getuid") else "user"
     path = os.path.join(tempfile.gettempdir(), f"filterkit-jit-{user}")
-    os.makedirs(path, mode=0o700, exist_ok=True)
-    return path
+    try:
+        os.makedirs(path, mode=0o700, exist_ok=True)
+    except OSError:
+        return None
+    return path if os.access(path, os.W_OK | os.X_OK) else None
 
 
 def _compile(chunk: ca.Function) -> ca.Function | None:
-    """``chunk`` compiled to C by casadi's JIT, None without a working C compiler (cached by
-    the function's serialization: the same models compile once per process)."""
+    """``chunk`` compiled to C by casadi's JIT, None without a working C compiler or a writable
+    directory for its files (cached by the function's serialization: the same models compile
+    once per process)."""
     import casadi as ca
 
     key = chunk.serialize()
     with _lock:
         if key not in _compiled:
             compiler = shutil.which("gcc") or shutil.which("cc")
+            directory = _jit_directory()
             compiled = None
-            if compiler is not None:
+            if compiler is not None and directory is not None:
                 state = ca.MX.sym("state", chunk.size1_in(0))
                 inputs = ca.MX.sym("inputs", chunk.size1_in(1), CHUNK_STEPS)
                 options = {
@@ -339,12 +396,12 @@ def _compile(chunk: ca.Function) -> ca.Function | None:
                         "verbose": False,
                         # casadi writes the C source and the library into the working
                         # directory otherwise.
-                        "directory": _jit_directory() + os.sep,
+                        "directory": directory + os.sep,
                     },
                 }
                 try:
                     compiled = ca.Function("chunk", [state, inputs], chunk(state, inputs), options)
-                except RuntimeError:
+                except (RuntimeError, OSError):
                     pass  # the compiler failed: the virtual machine runs it
             _compiled[key] = compiled
         return _compiled[key]
@@ -369,7 +426,11 @@ class _FilterKernels:
 
     def runner(self, batch: int, steps: int) -> _ChunkRunner:
         self.runs += 1
-        if self.compiled is None and (self.runs > 1 or batch * steps >= _COMPILE_FROM):
+        if (
+            self.compiled is None
+            and compilation_enabled()
+            and (self.runs > 1 or batch * steps >= _COMPILE_FROM)
+        ):
             self.compiled = _compile(self.chunk) or self.interpreted
         function = self.interpreted if self.compiled is None else self.compiled
         key = (batch, function is self.interpreted)
@@ -378,36 +439,46 @@ class _FilterKernels:
         return self.runners[key]
 
 
-# Per filter: {configuration fingerprint: kernels}; rebuilt when a model's tensors change.
+def _rule_key(filt) -> tuple:
+    """The options of the prediction and update rules that the step's arithmetic reads."""
+    key = []
+    for rule in (filt.update, filt.prediction):
+        points = getattr(rule, "sigma_points", None)
+        params = None if points is None else (points.dim, points.alpha, points.beta, points.kappa)
+        key.append((type(rule), getattr(rule, "covariance_dtype", None), params))
+    return tuple(key)
+
+
+# Per filter: (content key, kernels) of its last configuration. The key is what the step is
+# built from (SymbolicModels.key, the rules' options), never the identity of tensors.
 _kernels: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _kernels_for(filt, kind, names, probe, action_probe) -> _FilterKernels:
-    per_filter = _kernels.setdefault(filt, {})
-    key = (kind, filt._parts_fingerprint(names))
-    if key not in per_filter:
-        per_filter.clear()  # an earlier configuration of this filter is stale
-        step = _step_function(filt, kind, names, probe, action_probe)
-        per_filter[key] = _FilterKernels(step)
-    return per_filter[key]
+def _kernels_for(filt, kind: str, names: list[str], models: SymbolicModels) -> _FilterKernels:
+    key = (kind, tuple(names), _rule_key(filt), models.key)
+    cached = _kernels.get(filt)
+    if cached is None or cached[0] != key:
+        cached = (key, _FilterKernels(_step_function(filt, kind, models)))
+        _kernels[filt] = cached
+    return cached[1]
 
 
 def symbolic_filter(
     filt,
+    kernels: _FilterKernels,
     belief: Gaussian,
     observations: Mapping[str, Tensor],
     actions: Tensor | None,
     masks: Mapping[str, Tensor],
 ) -> FilterResult:
-    """Run the EKF or UKF compiled on the host (see the module docs); the torch path's result."""
-    kind = _RULES[(type(filt.update), type(filt.prediction))]
+    """Run the EKF or UKF compiled on the host (see the module docs); the torch path's result.
+    ``kernels`` come from :func:`host_kernels` for the same arguments."""
     names = [name for name in filt.sensors if name in observations]
     first = observations[names[0]]
     batch, steps = first.shape[:2]
     dim = filt.state_dim
     start = time.perf_counter()
-    action_probe = None if actions is None else actions[:1, 0]
-    run = _kernels_for(filt, kind, names, belief.mean[:1], action_probe).runner(batch, steps)
+    run = kernels.runner(batch, steps)
 
     # Per system and step one input column [y^1..y^k, flags, a], zero where a sensor is masked
     # (a masked observation may hold NaN); padded with unflagged steps to whole chunks, and

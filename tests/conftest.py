@@ -13,7 +13,7 @@ torch.set_num_threads(1)
 
 
 def _switch_off_host_path(monkeypatch) -> None:
-    monkeypatch.setattr(symbolic_filter, "can_run_symbolic", lambda *args, **kwargs: False)
+    monkeypatch.setattr(symbolic_filter, "host_kernels", lambda *args, **kwargs: None)
 
 
 @pytest.fixture(params=["host", "torch"])

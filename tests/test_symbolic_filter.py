@@ -93,8 +93,7 @@ def test_casadi_models_run_on_the_host(kind, rule, host_path_calls):
 
 
 def _kernels(filt):
-    (kernels,) = symbolic_filter._kernels[filt].values()
-    return kernels
+    return symbolic_filter._kernels[filt][1]
 
 
 def test_the_virtual_machine_and_the_compiled_code_give_the_same_numbers(monkeypatch):
@@ -172,7 +171,7 @@ def test_a_few_sequences_take_the_host_path_where_the_shared_one_could(
     with torch.no_grad():
         chosen = filt(seq.observations, **kwargs)
         assert len(host_path_calls) == int(host)
-        monkeypatch.setattr(symbolic_filter, "can_run_symbolic", lambda *a, **k: False)
+        monkeypatch.setattr(symbolic_filter, "host_kernels", lambda *a, **k: None)
         shared = filt(seq.observations, **kwargs)
     assert shared.covariances.stride(0) == 0  # the shared path's broadcast view
     _assert_same(chosen, shared, masks, rtol=1e-11)
