@@ -18,6 +18,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
+from . import fastpaths
 from ._checks import (
     FilterNumericalError,
     check_choice,
@@ -33,8 +34,6 @@ from .result import FilterResult
 from .updates.base import UpdateOutput, UpdateRule
 
 DEFAULT_MODALITY = "y"
-PATHS = ("auto", "torch", "shared", "host")
-"""The values of ``Filter(path=...)``."""
 
 
 def as_sensor_dict(
@@ -134,7 +133,7 @@ class Filter(nn.Module):
                     f"encoders: expected modalities among {list(self.sensors)}, got {name!r}"
                 )
         self.compile = bool(compile)
-        self.requested_path = check_choice("path", path, PATHS)
+        self.requested_path = check_choice("path", path, fastpaths.PATHS)
         self._compiled_step = None
 
     def _stepper(self):
@@ -363,18 +362,12 @@ class Filter(nn.Module):
                 ``result.covariances`` None: a latent filter that decodes its members needs none,
                 and at d = 256 they would be the largest tensor of the run).
         """
-        from .shared_kalman import shared_covariance_filter
-        from .symbolic_filter import symbolic_filter
-
         belief, observations, full_masks, noises = self._prepare_run(
             observations, initial, actions, masks, generator, noises
         )
-        path, kernels = self._path(belief, observations, actions, full_masks, noises)
-        if path != "torch":
-            if path == "shared":
-                result = shared_covariance_filter(self, belief, observations, actions, full_masks)
-            else:
-                result = symbolic_filter(self, kernels, belief, observations, actions, full_masks)
+        fast = fastpaths.choose(self, belief, observations, actions, full_masks, noises)
+        if fast is not None:
+            result = fast(self, belief, observations, actions, full_masks)
             self._check_finite(result)
             return result
         return self._run_sequence(
@@ -400,12 +393,14 @@ class Filter(nn.Module):
     ) -> str:
         """Which implementation a call with these arguments runs (the numbers are the same to
         round-off): ``'shared'``, one covariance recursion for the whole batch
-        (:mod:`filterkit.shared_kalman`); ``'host'``, the step compiled on the host
-        (:mod:`filterkit.symbolic_filter`); or ``'torch'``, the rules' per-step loop."""
+        (:mod:`filterkit.fastpaths.shared_covariance`); ``'host'``, the step compiled on the
+        host (:mod:`filterkit.fastpaths.host_compiled`); or ``'torch'``, the rules' per-step
+        loop. ``Filter(path=...)`` chooses or insists on one."""
         belief, observations, full_masks, noises = self._prepare_run(
             observations, initial, actions, masks, None, noises
         )
-        return self._path(belief, observations, actions, full_masks, noises)[0]
+        fast = fastpaths.choose(self, belief, observations, actions, full_masks, noises)
+        return "torch" if fast is None else fast.path
 
     def _prepare_run(self, observations, initial, actions, masks, generator, noises):
         """The validated belief, encoded observations, full masks and noises of a call."""
@@ -426,41 +421,6 @@ class Filter(nn.Module):
         full_masks = self.validate_inputs(observations, actions, masks, reference)
         self._check_model_tensors(reference)
         return belief, observations, full_masks, noises
-
-    def _path(self, belief, observations, actions, masks, noises) -> tuple[str, object]:
-        """The path a run takes and, for the host path, its step (built once per call)."""
-        from .shared_kalman import can_share_covariance
-        from .symbolic_filter import host_beats_shared, host_is_faster, host_kernels
-
-        requested = self.requested_path
-        if requested == "torch":
-            return "torch", None
-        shared = not noises and can_share_covariance(self, belief, masks)
-        if requested == "shared":
-            if not shared:
-                raise ValueError(
-                    "path: expected a run the shared path can take (the Kalman or unscented rule, "
-                    "linear models, one initial covariance and one mask pattern for the batch, no "
-                    "per-step noises), got one it cannot; use path='auto' or 'torch'"
-                )
-            return "shared", None
-        batch, steps = next(iter(observations.values())).shape[:2]
-        # The shared path has fixed costs the compiled host step undercuts for a few sequences.
-        if requested == "auto" and shared and not host_beats_shared(batch, steps, self.state_dim):
-            return "shared", None
-        kernels = host_kernels(self, belief, observations, actions, noises)
-        if requested == "host":
-            if kernels is None:
-                raise ValueError(
-                    "path: expected a run the host path can take (the EKF or UKF rule over models "
-                    "with a symbolic form and constant noise, float64 data on the CPU, no "
-                    "gradient, no per-step noises, dimensions up to 8), got one it cannot; use "
-                    "path='auto' or 'torch'"
-                )
-            return "host", kernels
-        if kernels is not None and host_is_faster(kernels, batch):
-            return "host", kernels
-        return ("shared" if shared else "torch"), None
 
     def _parts(self, names: list[str]) -> tuple[nn.Module, ...]:
         """The process model, the sensors ``names``, the update and the prediction rule."""

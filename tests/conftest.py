@@ -7,19 +7,19 @@ times slower under load without changing any number, so tests use one thread.
 import pytest
 import torch
 
-from filterkit import symbolic_filter
+from filterkit.fastpaths import host_compiled
 
 torch.set_num_threads(1)
 
 
 def _switch_off_host_path(monkeypatch) -> None:
-    monkeypatch.setattr(symbolic_filter, "host_kernels", lambda *args, **kwargs: None)
+    monkeypatch.setattr(host_compiled, "host_kernels", lambda *args, **kwargs: None)
 
 
 @pytest.fixture(params=["host", "torch"])
 def filter_path(request, monkeypatch):
     """Run a test twice: as the Filter chooses (the compiled host path where the models allow
-    it, see filterkit.symbolic_filter; for a few sequences it is taken even where the shared
+    it, see filterkit.fastpaths.host_compiled; for a few sequences it is taken even where the shared
     covariance path could be) and without the host path (the shared path or the torch rules)."""
     if request.param == "torch":
         _switch_off_host_path(monkeypatch)
@@ -36,11 +36,11 @@ def no_host_path(monkeypatch):
 def host_path_calls(monkeypatch):
     """Counts runs of the compiled host path."""
     calls = []
-    original = symbolic_filter.symbolic_filter
+    original = host_compiled.run_host
 
     def spy(*args, **kwargs):
         calls.append(1)
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(symbolic_filter, "symbolic_filter", spy)
+    monkeypatch.setattr(host_compiled, "run_host", spy)
     return calls

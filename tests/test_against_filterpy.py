@@ -80,9 +80,9 @@ def test_kf_matches_filterpy_adapter(
     task, seq, masks, initial = data(problem, shared_masks=shared_masks)
     kf = Filter(task.process_model, task.sensors, update=KalmanUpdate())
     ours = kf(seq.observations, initial=initial, actions=seq.actions, masks=masks)
-    # A few sequences take the compiled host path; without it, identical masks over the batch
-    # take the shared recursion and per-sequence masks the torch rules.
-    host = filter_path == "host"
+    # Identical masks over the batch take the shared recursion; per-sequence masks the compiled
+    # host path, or without it the torch rules.
+    host = filter_path == "host" and not shared_masks
     assert len(host_path_calls) == int(host)
     assert len(general_path_calls) == int(not shared_masks and not host)
     reference = FilterpyKalmanFilter(task.process_model, task.sensors)(

@@ -5,7 +5,7 @@
   python-control's discrete Riccati solution (``dlqe``).
 * The shared path with the casadi recursion against the same path with the rules' own torch
   recursion (taken when a model matrix needs a gradient), and its gradients.
-* ``filterkit.lifted``'s chunked evaluation of a linear time-varying system against a plain
+* ``filterkit.fastpaths.lifted``'s chunked evaluation of a linear time-varying system against a plain
   loop, and its gradients (``gradcheck``).
 """
 
@@ -17,8 +17,9 @@ import torch
 from _kalman_reference import assert_rel_close
 from _problems import data
 
-from filterkit import Filter, Gaussian, KalmanUpdate, UnscentedUpdate, riccati
-from filterkit.lifted import CHUNK_STEPS, chunked_maps, lift_chunks, run_lifted
+from filterkit import Filter, Gaussian, KalmanUpdate, UnscentedUpdate
+from filterkit.fastpaths import riccati
+from filterkit.fastpaths.lifted import CHUNK_STEPS, chunked_maps, lift_chunks, run_lifted
 from filterkit.models import LinearMeasurementModel, LinearProcessModel
 
 EPS = np.finfo(np.float64).eps

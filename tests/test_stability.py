@@ -47,8 +47,8 @@ from filterkit import (
     MerweScaledSigmaPoints,
     UnscentedUpdate,
 )
+from filterkit.fastpaths.shared_covariance import can_share_covariance
 from filterkit.registry import as_nonlinear
-from filterkit.shared_kalman import can_share_covariance
 
 STEPS, CHUNK, BATCH = 10_000, 250, 2
 L_FACTOR = np.array([[1.0, 0.0], [0.375, 2.0**-13]])

@@ -1,4 +1,4 @@
-"""The compiled host path (filterkit.symbolic_filter) against the torch rules it stands in for.
+"""The compiled host path (filterkit.fastpaths.host_compiled) against the torch rules it stands in for.
 
 The torch rules are checked against filterpy elsewhere (test_against_filterpy runs both paths);
 here the host path must give the torch rules' numbers (means, covariances, log-likelihoods and
@@ -8,13 +8,16 @@ under them and casadi models, and must step aside where it cannot give them.
 
 from __future__ import annotations
 
+import os
+
 import casadi as ca
 import pytest
 import torch
 from _kalman_reference import assert_rel_close
 from _problems import data
 
-from filterkit import Filter, Gaussian, KalmanUpdate, UnscentedUpdate, symbolic_filter
+from filterkit import Filter, Gaussian, KalmanUpdate, UnscentedUpdate
+from filterkit.fastpaths import host_compiled
 from filterkit.models import LinearMeasurementModel, LinearProcessModel
 from filterkit.models.casadi import CasadiMeasurementModel, CasadiProcessModel
 from filterkit.sigma_points import MerweScaledSigmaPoints
@@ -93,14 +96,14 @@ def test_casadi_models_run_on_the_host(kind, rule, host_path_calls):
 
 
 def _kernels(filt):
-    return symbolic_filter._kernels[filt][1]
+    return host_compiled._kernels[filt][1]
 
 
 def test_the_virtual_machine_and_the_compiled_code_give_the_same_numbers(monkeypatch):
     task, seq, masks, initial = data("pendulum", batch=2, steps=40, seed=2)
     filt = Filter(task.process_model, task.sensors, update=KalmanUpdate())
     kwargs = dict(initial=initial, actions=seq.actions, masks=masks)
-    has_compiler = bool(symbolic_filter.shutil.which("gcc") or symbolic_filter.shutil.which("cc"))
+    has_compiler = bool(host_compiled.shutil.which("gcc") or host_compiled.shutil.which("cc"))
     with torch.no_grad():
         interpreted = filt(seq.observations, **kwargs)  # a small first run: no compile
         assert _kernels(filt).compiled is None
@@ -108,8 +111,8 @@ def test_the_virtual_machine_and_the_compiled_code_give_the_same_numbers(monkeyp
         assert (_kernels(filt).compiled is not _kernels(filt).interpreted) == has_compiler
         _assert_same(compiled, interpreted, masks, rtol=1e-14)
         # Without a compiler the virtual machine keeps running it.
-        monkeypatch.setattr(symbolic_filter.shutil, "which", lambda name: None)
-        monkeypatch.setattr(symbolic_filter, "_compiled", {})
+        monkeypatch.setattr(host_compiled.shutil, "which", lambda name: None)
+        monkeypatch.setattr(host_compiled, "_compiled", {})
         fresh = Filter(task.process_model, task.sensors, update=KalmanUpdate())
         for _ in range(2):
             again = fresh(seq.observations, **kwargs)
@@ -161,26 +164,23 @@ def test_the_torch_rules_run_where_the_host_path_cannot_give_their_numbers(host_
     assert len(host_path_calls) == 0
 
 
-@pytest.mark.parametrize(("batch", "host"), [(2, True), (64, False)])
-def test_a_few_sequences_take_the_host_path_where_the_shared_one_could(
-    batch, host, host_path_calls, monkeypatch
-):
+@pytest.mark.parametrize("batch", [1, 2, 64])
+def test_the_shared_path_is_taken_wherever_it_can_run_and_agrees_with_the_host_step(batch):
     task, seq, masks, initial = data("cv", batch=batch, steps=200, shared_masks=True, seed=4)
-    filt = Filter(task.process_model, task.sensors, update=KalmanUpdate())
     kwargs = dict(initial=initial, actions=seq.actions, masks=masks)
+    chosen = Filter(task.process_model, task.sensors, update=KalmanUpdate())
+    host = Filter(task.process_model, task.sensors, update=KalmanUpdate(), path="host")
     with torch.no_grad():
-        chosen = filt(seq.observations, **kwargs)
-        assert len(host_path_calls) == int(host)
-        monkeypatch.setattr(symbolic_filter, "host_kernels", lambda *a, **k: None)
-        shared = filt(seq.observations, **kwargs)
-    assert shared.covariances.stride(0) == 0  # the shared path's broadcast view
-    _assert_same(chosen, shared, masks, rtol=1e-11)
+        assert chosen.path(seq.observations, **kwargs) == "shared"
+        shared = chosen(seq.observations, **kwargs)
+        stepped = host(seq.observations, **kwargs)
+    assert batch == 1 or shared.covariances.stride(0) == 0  # the shared path's broadcast view
+    _assert_same(stepped, shared, masks, rtol=1e-11)
 
 
-def test_compiling_leaves_nothing_in_the_working_directory(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    gen = torch.Generator().manual_seed(99)
-    # A model of its own, so that this process has not compiled its step before.
+def _own_linear_filter(seed: int, update=None):
+    """A filter on a model of its own (this process has not compiled its step before)."""
+    gen = torch.Generator().manual_seed(seed)
     transition = torch.eye(2, dtype=torch.float64) + 0.01 * torch.randn(
         2, 2, generator=gen, dtype=torch.float64
     )
@@ -190,10 +190,16 @@ def test_compiling_leaves_nothing_in_the_working_directory(tmp_path, monkeypatch
             torch.tensor([[1.0, 0.0]], dtype=torch.float64), noise_covariance=torch.eye(1).double()
         )
     }
-    filt = Filter(process, sensors, update=UnscentedUpdate())
+    filt = Filter(process, sensors, update=update or KalmanUpdate(), path="host")
     observations = {"p": torch.randn(2, 30, 1, generator=gen, dtype=torch.float64)}
-    masks = {"p": torch.rand(2, 30, generator=gen) < 0.6}
     initial = Gaussian(torch.zeros(2, 2).double(), torch.eye(2).double().expand(2, 2, 2))
+    return filt, observations, initial
+
+
+def test_compiling_leaves_nothing_in_the_working_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    filt, observations, initial = _own_linear_filter(99, UnscentedUpdate())
+    masks = {"p": torch.rand(2, 30, generator=torch.Generator().manual_seed(1)) < 0.6}
     with torch.no_grad():
         for _ in range(2):  # the second run compiles
             filt(observations, initial=initial, masks=masks)
@@ -224,3 +230,44 @@ def test_large_states_and_large_batches_of_them_take_the_torch_rules(dim, batch,
     )
     with torch.no_grad():
         assert filt.path(observations, initial=initial, masks=masks) == path
+
+
+@pytest.mark.parametrize("value", ["0", "off"])
+def test_runtime_compilation_can_be_switched_off(value, monkeypatch):
+    filt, observations, initial = _own_linear_filter(7)
+    reference = Filter(filt.process_model, dict(filt.sensors), update=KalmanUpdate(), path="torch")
+    monkeypatch.setenv(host_compiled.COMPILE_VARIABLE, value)
+    with torch.no_grad():
+        for _ in range(3):  # a second run would compile
+            out = filt(observations, initial=initial)
+        assert _kernels(filt).compiled is None
+        expected = reference(observations, initial=initial)
+    assert (out.means - expected.means).abs().max() < 1e-12
+
+
+def test_an_unwritable_temporary_directory_runs_the_virtual_machine(tmp_path, monkeypatch):
+    locked = tmp_path / "tmp"
+    locked.mkdir(mode=0o500)  # read and enter only, as a read-only temp
+    monkeypatch.setattr(host_compiled.tempfile, "gettempdir", lambda: str(locked))
+    monkeypatch.setattr(host_compiled, "_compiled", {})
+    host_compiled._jit_directory.cache_clear()
+    try:
+        filt, observations, initial = _own_linear_filter(8)
+        reference = Filter(
+            filt.process_model, dict(filt.sensors), update=KalmanUpdate(), path="torch"
+        )
+        if os.access(locked, os.W_OK):  # root ignores permissions: make the directory fail
+            monkeypatch.setattr(host_compiled.os, "makedirs", _refuse)
+        with torch.no_grad():
+            for _ in range(3):
+                out = filt(observations, initial=initial)
+            kernels = _kernels(filt)
+            assert kernels.compiled is kernels.interpreted  # tried, and fell back
+            expected = reference(observations, initial=initial)
+    finally:
+        host_compiled._jit_directory.cache_clear()
+    assert (out.means - expected.means).abs().max() < 1e-12
+
+
+def _refuse(*args, **kwargs):
+    raise PermissionError("read-only file system")

@@ -129,7 +129,7 @@ class ProcessModel(nn.Module):
         """``f(x, a)`` as a casadi expression of the symbols ``state`` [D] and ``action`` [Da],
         or None (the default) for a model that cannot write itself symbolically. A model with
         one, and a constant Q, lets the EKF and UKF run compiled on the host
-        (:mod:`filterkit.symbolic_filter`)."""
+        (:mod:`filterkit.fastpaths.host_compiled`)."""
         return None
 
 

@@ -6,7 +6,7 @@ sequence, the covariances and gains do not depend on the data. So:
 1. the covariance recursion runs once for the batch and stops recomputing once it has reached
    its steady state (the posterior covariance no longer changes beyond round-off). Where nothing
    needs a gradient through it, it is the Kalman filter's arithmetic evaluated by casadi on the
-   host, a chunk of steps per call (:mod:`filterkit.riccati`); otherwise the filter's own
+   host, a chunk of steps per call (:mod:`filterkit.fastpaths.riccati`); otherwise the filter's own
    prediction and update rules run on a batch of one, differentiably;
 2. each step's posterior mean is an affine map of the previous one,
    ``m_t = T_t m_{t-1} + sum_m G_t^m y_t^m + L_t B a_t``, whose data terms are computed for all
@@ -31,15 +31,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .._checks import records_gradient
+from ..beliefs import Gaussian
+from ..linalg import covariance_work_dtype, spd_inverse_logdet
+from ..prediction import LinearizedPrediction, UnscentedPrediction
+from ..result import FilterResult
+from ..updates.base import masked_observation
+from ..updates.kalman import KalmanUpdate
+from ..updates.unscented import UnscentedUpdate
 from . import lifted, riccati
-from ._checks import records_gradient
-from .beliefs import Gaussian
-from .linalg import covariance_work_dtype, spd_inverse_logdet
-from .prediction import LinearizedPrediction, UnscentedPrediction
-from .result import FilterResult
-from .updates.base import masked_observation
-from .updates.kalman import KalmanUpdate
-from .updates.unscented import UnscentedUpdate
+from .keys import rules_key, tensor_content
 
 # Relative change of the posterior covariance below which the recursion counts as converged:
 # a few units in the last place, so reusing the steady-state gain changes nothing measurable.
@@ -203,7 +204,7 @@ def _host_recursion(
     pattern: list[tuple[bool, ...]],
     steady_tolerance: float,
 ) -> dict:
-    """The recursion evaluated by casadi on the host (see :mod:`filterkit.riccati`); same keys
+    """The recursion evaluated by casadi on the host (see :mod:`filterkit.fastpaths.riccati`); same keys
     as :func:`_torch_recursion`, float64 tensors on the data's device."""
     k = len(recursion.sensors)
     arrays = [m.detach().to("cpu", torch.float64).numpy() for m in matrices]
@@ -231,7 +232,7 @@ def _host_recursion(
 def _step_maps(
     recursion: _SharedRecursion, rec: dict, names: list[str], dtype: torch.dtype
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Every step's affine maps for :mod:`filterkit.lifted`, with input u_t = [y_t^1; ...; a_t].
+    """Every step's affine maps for :mod:`filterkit.fastpaths.lifted`, with input u_t = [y_t^1; ...; a_t].
 
     Returns the mean map [T, D, D] and input map [T, D, W] of m_t = A_t m_{t-1} + G_t u_t, the
     readout maps [T, R, D] and [T, R, W] of r_t = [e_t^1; ...; w_t^1; ...] (each sensor's
@@ -353,24 +354,6 @@ def _make_plan(filt, belief, names, pattern, actions, steps, recursion, matrices
     )
 
 
-def _content(tensor: Tensor | None) -> tuple | None:
-    """A tensor's value as a hashable key: dtype, shape and bytes."""
-    if tensor is None:
-        return None
-    value = tensor.detach()
-    return (value.dtype, tuple(value.shape), value.to("cpu").contiguous().numpy().tobytes())
-
-
-def _rules_key(filt) -> tuple:
-    """The prediction and update rules' options that the recursion reads."""
-    key = []
-    for rule in (filt.update, filt.prediction):
-        points = getattr(rule, "sigma_points", None)
-        params = None if points is None else (points.dim, points.alpha, points.beta, points.kappa)
-        key.append((type(rule), getattr(rule, "covariance_dtype", None), params))
-    return tuple(key)
-
-
 def _plan(filt, belief, names, pattern, actions, steps) -> _Plan:
     """The cached plan of this run's configuration, or a new one (never cached under autograd).
 
@@ -390,8 +373,8 @@ def _plan(filt, belief, names, pattern, actions, steps) -> _Plan:
         return _make_plan(filt, belief, names, pattern, actions, steps, recursion, matrices)
     key = (
         tuple(names),
-        tuple(_content(m) for m in (*matrices, recursion.control, initial_cov[0])),
-        _rules_key(filt),
+        tuple(tensor_content(m) for m in (*matrices, recursion.control, initial_cov[0])),
+        rules_key(filt),
         tuple(pattern),
         steps,
         belief.mean.dtype,
@@ -421,7 +404,7 @@ def _constant_tail_mahalanobis(plan: _Plan, obs_dims: list[int], innovations: Te
     return total
 
 
-def shared_covariance_filter(
+def run_shared(
     filt,
     belief: Gaussian,
     observations: Mapping[str, Tensor],
@@ -443,7 +426,7 @@ def shared_covariance_filter(
 
     # The means, innovations and whitened innovations of every step are the states and readouts
     # of one linear system driven by u_t = [y_t^1; ...; a_t], evaluated a chunk of steps per
-    # matrix product (filterkit.lifted).
+    # matrix product (filterkit.fastpaths.lifted).
     batch = belief.mean.shape[0]
     parts = [obs[name] for name in names]
     if plan.with_actions:

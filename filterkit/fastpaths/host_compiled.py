@@ -13,7 +13,7 @@ compiled, about a microsecond interpreted, where the torch rules dispatch about 
 operators per step.
 
 The :class:`~filterkit.Filter` takes this path at its boundary (:func:`host_kernels`), as it
-takes :mod:`filterkit.shared_kalman` for shared linear models; the torch rules remain the
+takes :mod:`filterkit.fastpaths.shared_covariance` for shared linear models; the torch rules remain the
 reference and what runs whenever a gradient, another device or another dtype is involved.
 """
 
@@ -35,14 +35,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._checks import records_gradient
-from .beliefs import Gaussian
-from .prediction import LinearizedPrediction, UnscentedPrediction
-from .result import FilterResult
-from .sigma_points import MerweScaledSigmaPoints
-from .updates.base import masked_observation
-from .updates.kalman import KalmanUpdate
-from .updates.unscented import UnscentedUpdate
+from .._checks import records_gradient
+from ..beliefs import Gaussian
+from ..prediction import LinearizedPrediction, UnscentedPrediction
+from ..result import FilterResult
+from ..sigma_points import MerweScaledSigmaPoints
+from ..updates.base import masked_observation
+from ..updates.kalman import KalmanUpdate
+from ..updates.unscented import UnscentedUpdate
+from .keys import rules_key
 
 if TYPE_CHECKING:
     import casadi as ca
@@ -169,17 +170,6 @@ def host_is_faster(kernels: _FilterKernels, batch: int) -> bool:
     with the batch times the step's scalar instructions (about a nanosecond each), the torch
     rules' stays near a millisecond per step until the batch is large."""
     return batch * kernels.step_instructions <= _HOST_INSTRUCTIONS_PER_STEP
-
-
-# Batch x steps x D^2 up to which the host step is faster than the shared-covariance path, whose
-# recursion, lifting and checks cost about 3 ms whatever the batch (about 0.3 µs per system and
-# step at D = 4 on the host: constant velocity, T = 200, measured faster up to B = 16).
-_HOST_OVER_SHARED = 50_000
-
-
-def host_beats_shared(batch: int, steps: int, dim: int) -> bool:
-    """Whether the compiled host step is expected to beat the shared-covariance path."""
-    return batch * steps * dim * dim <= _HOST_OVER_SHARED
 
 
 def _symmetrize(m):
@@ -439,23 +429,13 @@ class _FilterKernels:
         return self.runners[key]
 
 
-def _rule_key(filt) -> tuple:
-    """The options of the prediction and update rules that the step's arithmetic reads."""
-    key = []
-    for rule in (filt.update, filt.prediction):
-        points = getattr(rule, "sigma_points", None)
-        params = None if points is None else (points.dim, points.alpha, points.beta, points.kappa)
-        key.append((type(rule), getattr(rule, "covariance_dtype", None), params))
-    return tuple(key)
-
-
 # Per filter: (content key, kernels) of its last configuration. The key is what the step is
 # built from (SymbolicModels.key, the rules' options), never the identity of tensors.
 _kernels: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _kernels_for(filt, kind: str, names: list[str], models: SymbolicModels) -> _FilterKernels:
-    key = (kind, tuple(names), _rule_key(filt), models.key)
+    key = (kind, tuple(names), rules_key(filt), models.key)
     cached = _kernels.get(filt)
     if cached is None or cached[0] != key:
         cached = (key, _FilterKernels(_step_function(filt, kind, models)))
@@ -463,7 +443,7 @@ def _kernels_for(filt, kind: str, names: list[str], models: SymbolicModels) -> _
     return cached[1]
 
 
-def symbolic_filter(
+def run_host(
     filt,
     kernels: _FilterKernels,
     belief: Gaussian,

@@ -15,7 +15,7 @@ products instead of [B, D] x [D, D] ones, which is what makes it fast.
 
 Once the system stops changing (``constant_from``), all later chunks share one set of lifted
 matrices. This is what the shared-covariance Kalman filter runs once its gains are known
-(:mod:`filterkit.shared_kalman`); the state is the posterior mean and the readouts are the
+(:mod:`filterkit.fastpaths.shared_covariance`); the state is the posterior mean and the readouts are the
 innovations and their whitened values.
 """
 
@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ._checks import records_gradient
+from .._checks import records_gradient
 
 # Steps per chunk: the products grow with K (K W x K D blocks, half of them zero) and their
 # number shrinks with 1 / K; 8 and 16 measured the same at B = 1024, D = 4, and 16 halves the

@@ -1,11 +1,11 @@
 """The Kalman covariance recursion of a linear-Gaussian model, evaluated on the host by casadi.
 
-On the shared-covariance path (:mod:`filterkit.shared_kalman`) the covariances and gains do not
+On the shared-covariance path (:mod:`filterkit.fastpaths.shared_covariance`) the covariances and gains do not
 depend on the data, so they are computed once for the whole batch. Run as torch operators on a
 batch of one, each step costs a few dozen dispatches of microseconds each for a handful of flops:
 at small batches that recursion is most of the filter's time. Here one step (prediction, then a
-Joseph-form update per sensor, skipped where the sensor is absent) is a casadi expression over
-the model's matrices, built once per shape and evaluated for a chunk of steps in one call
+Kalman update per sensor, skipped where the sensor is absent) is a casadi expression of the
+model's matrices, built once per set of sizes (a new model builds nothing) and evaluated for a chunk of steps in one call
 (``Function.mapaccum``), in float64, in microseconds per step.
 
 It is the Kalman filter's own arithmetic, so it serves both rules that are exact on linear models:
@@ -77,37 +77,26 @@ def _record_sizes(dim: int, obs_dims: tuple[int, ...]) -> list[tuple[int, int]]:
     return sizes
 
 
-def _matrices_key(matrices: LinearGaussianMatrices) -> tuple:
-    arrays = (
-        matrices.transition,
-        matrices.process_noise,
-        *matrices.observation,
-        *matrices.measurement_noise,
-    )
-    return tuple((a.shape, a.tobytes()) for a in arrays)
-
-
 @functools.lru_cache(maxsize=32)
-def _chunk_function(key: tuple, with_absences: bool):
-    """casadi Function: (P0 [D, D], present [k, CHUNK]) -> records [L, CHUNK] of CHUNK steps.
+def _chunk_function(dim: int, obs_dims: tuple[int, ...], with_absences: bool):
+    """casadi Function: (P0 [D, D], present [k, CHUNK], A, Q, H_1, ..., H_k, R_1, ..., R_k)
+    -> records [L, CHUNK] of CHUNK steps.
 
-    The model's matrices are numeric constants of the expression (``key`` holds their bytes),
-    so casadi drops every product with a structural zero or one: the selection matrices and
-    sparse transitions of typical models cost a fraction of the dense arithmetic. Covariances
-    are formed from their upper triangle (symmetric by construction, half the products), and
-    the update is ``P - K (P H^T)^T``, exact for the optimal gain. Without ``with_absences``
-    every sensor updates at every step and the presence input is ignored.
+    The model's matrices are inputs, so one function serves every model of these sizes: a new
+    model (a grid search, a fitting loop) builds nothing. Covariances are formed from their upper
+    triangle (symmetric by construction, half the products), and the update is
+    ``P - K (P H^T)^T``, which equals the Joseph form ``(I - K H) P (I - K H)^T + K R K^T`` of
+    the torch rules for the optimal gain (the tests hold both to a textbook Joseph-form filter
+    at 1e-12). Without ``with_absences`` every sensor updates at every step and the presence
+    input is ignored.
     """
     import casadi as ca
 
-    arrays = [np.frombuffer(raw).reshape(shape) for shape, raw in key]
-    A, Q = (ca.DM(a) for a in arrays[:2])
-    k = (len(arrays) - 2) // 2
-    Hs = [ca.DM(a) for a in arrays[2 : 2 + k]]
-    Rs = [ca.DM(a) for a in arrays[2 + k :]]
-    dim = arrays[0].shape[0]
     P = ca.SX.sym("P", dim, dim)
-    present = ca.SX.sym("present", k, 1)
+    present = ca.SX.sym("present", len(obs_dims), 1)
+    A, Q = ca.SX.sym("A", dim, dim), ca.SX.sym("Q", dim, dim)
+    Hs = [ca.SX.sym(f"H{i}", z, dim) for i, z in enumerate(obs_dims)]
+    Rs = [ca.SX.sym(f"R{i}", z, z) for i, z in enumerate(obs_dims)]
 
     def symmetric(m):
         # Only the upper triangle is computed; the lower one mirrors it.
@@ -127,34 +116,57 @@ def _chunk_function(key: tuple, with_absences: bool):
         cov = updated
         packed += [gain, s]
     record = ca.vertcat(ca.vec(cov), *(ca.vec(m) for m in packed))
-    step = ca.Function("kalman_covariance_step", [P, present], [cov, record])
-    return step.mapaccum("kalman_covariance_chunk", CHUNK).expand()
+    matrices = [A, Q, *Hs, *Rs]
+    step = ca.Function("kalman_covariance_step", [P, present, *matrices], [cov, record])
+    folded = step.mapaccum("kalman_covariance_steps", CHUNK)
+    # The matrices are the same at every step of a chunk: one copy in, repeated inside.
+    P0 = ca.MX.sym("P", dim, dim)
+    flags = ca.MX.sym("present", len(obs_dims), CHUNK)
+    inputs = [ca.MX.sym(f"m{i}", *m.shape) for i, m in enumerate(matrices)]
+    outputs = folded(P0, flags, *(ca.repmat(m, 1, CHUNK) for m in inputs))
+    chunk = ca.Function("kalman_covariance_chunk", [P0, flags, *inputs], outputs)
+    return chunk.expand()
 
 
 class _ChunkEvaluators:
-    """The chunk functions of one model bound to arrays they read and write in place.
+    """The chunk functions of one set of sizes bound to arrays they read and write in place.
 
-    ``cov`` [D, D] and ``flags`` [k, CHUNK] are the inputs of both functions (every sensor
-    present, or some absent); ``run(with_absences)`` evaluates one chunk into an output
-    [L, CHUNK]. casadi then converts nothing: it reads and writes through pointers.
+    ``cov`` [D, D], ``flags`` [k, CHUNK] and the model's matrices are the inputs of both
+    functions (every sensor present, or some absent); ``run(with_absences)`` evaluates one
+    chunk into an output [L, CHUNK]. casadi then converts nothing: it reads and writes through
+    pointers.
     """
 
-    def __init__(self, key: tuple, dim: int, sensors: int) -> None:
-        self.key = key
+    def __init__(self, dim: int, obs_dims: tuple[int, ...]) -> None:
+        self.dim, self.obs_dims = dim, obs_dims
         self.cov = np.zeros((dim, dim), order="F")
-        self.flags = np.zeros((sensors, CHUNK), order="F")
+        self.flags = np.zeros((len(obs_dims), CHUNK), order="F")
+        shapes = [(dim, dim), (dim, dim), *((z, dim) for z in obs_dims)]
+        shapes += [(z, z) for z in obs_dims]
+        self.matrices = [np.zeros(shape, order="F") for shape in shapes]
         self.lock = threading.Lock()
         self._bound: dict[bool, tuple] = {}
 
+    def set_model(self, matrices: LinearGaussianMatrices) -> None:
+        """Copy the model's A, Q, H and R into the bound inputs."""
+        arrays = (
+            matrices.transition,
+            matrices.process_noise,
+            *matrices.observation,
+            *matrices.measurement_noise,
+        )
+        for bound, array in zip(self.matrices, arrays):
+            bound[:] = array
+
     def run(self, with_absences: bool) -> np.ndarray:
         if with_absences not in self._bound:
-            function = _chunk_function(self.key, with_absences)
+            function = _chunk_function(self.dim, self.obs_dims, with_absences)
             buffer, evaluate = function.buffer()
             accumulated = np.zeros(function.size_out(0), order="F")
             out = np.zeros(function.size_out(1), order="F")
             # Flat buffers: the transposes of Fortran-ordered arrays are C-contiguous.
-            buffer.set_arg(0, memoryview(self.cov.T))
-            buffer.set_arg(1, memoryview(self.flags.T))
+            for i, array in enumerate((self.cov, self.flags, *self.matrices)):
+                buffer.set_arg(i, memoryview(array.T))
             buffer.set_res(0, memoryview(accumulated.T))
             buffer.set_res(1, memoryview(out.T))
             # The buffer holds only pointers: keep the arrays alive beside it.
@@ -165,8 +177,8 @@ class _ChunkEvaluators:
 
 
 @functools.lru_cache(maxsize=32)
-def _evaluators(key: tuple, dim: int, sensors: int) -> _ChunkEvaluators:
-    return _ChunkEvaluators(key, dim, sensors)
+def _evaluators(dim: int, obs_dims: tuple[int, ...]) -> _ChunkEvaluators:
+    return _ChunkEvaluators(dim, obs_dims)
 
 
 def _unpack(records: np.ndarray, dim: int, obs_dims: tuple[int, ...]) -> list[np.ndarray]:
@@ -234,11 +246,11 @@ def kalman_covariance_recursion(
     there on, as long as the pattern stays the same, each step's record is the converged one.
     """
     dim, obs_dims = matrices.dim, matrices.obs_dims
-    key = _matrices_key(matrices)
     steps = len(pattern)
     flags = np.asarray(pattern, dtype=float).reshape(steps, len(obs_dims)).T  # [k, T]
-    evaluators = _evaluators(key, dim, len(obs_dims))
+    evaluators = _evaluators(dim, obs_dims)
     with evaluators.lock:  # the bound arrays serve one recursion at a time
+        evaluators.set_model(matrices)
         records, constant_from = _run_chunks(
             evaluators, initial_covariance, pattern, flags, steady_tolerance
         )
