@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -38,3 +39,46 @@ def write_json_atomic(path: str | os.PathLike[str], payload: object) -> None:
     """Write ``payload`` as indented JSON, atomically."""
     with atomic_path(path) as temporary:
         temporary.write_text(json.dumps(payload, indent=2))
+
+
+def check_writable(option: str, path: str | os.PathLike[str] | None) -> None:
+    """Raise ValueError unless the file ``path`` (given as the option ``option``) can be written.
+
+    Checked before long work starts: a run that ends at an unwritable output wastes it. The
+    missing folders above ``path`` are created and a probe file is written and removed in the
+    last one, then the folders made here are removed again: permission bits alone do not say
+    whether a folder can hold a file (root passes every access check, and ``/proc`` takes no new
+    folder), so the check does what the write will do and leaves nothing behind.
+    """
+    if path is None:
+        return
+    target = Path(path).expanduser()
+    if target.is_dir():
+        raise ValueError(f"{option}: cannot write {str(target)!r}: it is a directory")
+    folder = target.parent
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ValueError(
+            f"{option}: cannot write {str(target)!r}: {str(existing)!r} is not a directory"
+        )
+    created: list[Path] = []
+    try:
+        parts = folder.relative_to(existing).parts
+        for depth in range(len(parts)):
+            step = existing.joinpath(*parts[: depth + 1])
+            step.mkdir()
+            created.append(step)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".filterkit-write-check-"):
+            pass
+    except OSError as error:
+        reason = error.strerror or str(error)
+        raise ValueError(
+            f"{option}: cannot write {str(target)!r}: {reason} ({str(error.filename or folder)!r})"
+        ) from error
+    finally:
+        for made in reversed(created):
+            made.rmdir()
+    if target.exists() and not os.access(target, os.W_OK):
+        raise ValueError(f"{option}: cannot write {str(target)!r}: the file is not writable")

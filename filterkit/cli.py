@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import signal
 import sys
@@ -13,7 +12,7 @@ from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
-from .atomic import write_json_atomic
+from .atomic import check_writable, write_json_atomic
 from .compare import (
     ALL_FILTER_NAMES,
     DATASET_FILTERS,
@@ -281,8 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _run_compare(args: argparse.Namespace) -> int:
-    check_output_path("--json", args.json)
-    check_output_path("--plot", args.plot)
+    check_writable("--json", args.json)
+    check_writable("--plot", args.plot)
     if getattr(args, "data", None):
         if args.plot:
             raise ValueError("--plot: plots are for built-in tasks; with --data use --json")
@@ -435,19 +434,20 @@ def _raise_interrupted(signum: int, frame) -> None:
 
 
 def _run_train(args: argparse.Namespace) -> int:
+    source = Path(args.data).stem if args.data else args.task
+    out = Path(args.out or f"models/{args.filter}-{source}-seed{args.seed}")
+    check_writable("--out", out / "checkpoint.pt")  # before any data is read or step trained
     if args.data:
         train, val, setup, protocol = _dataset_training(args)
-        source = Path(args.data).stem
     else:
         if args.trial_window or args.trial_stride:
             raise ValueError("--trial-window/--trial-stride: expected them with --data, not --task")
         task = get_task(args.task)
         train = task.sample(args.train_sequences, args.steps, seed=10_000 + args.seed)
         val = task.sample(max(args.train_sequences // 10, 2), args.steps, seed=10_001 + args.seed)
-        setup, source = learned_setup_for(task), args.task
+        setup = learned_setup_for(task)
         protocol = _protocol(args)
     protocol = replace(protocol, checkpoint_every=args.checkpoint_every)
-    out = Path(args.out or f"models/{args.filter}-{source}-seed{args.seed}")
     has_checkpoint = (out / "checkpoint.pt").is_file()
     if args.resume and not has_checkpoint:
         raise ValueError(f"--resume: expected a checkpoint in {str(out)!r} to continue, found none")
@@ -566,7 +566,7 @@ def _run_broad(argv: Sequence[str]) -> int:
         "--json", metavar="PATH", help="also write the rows and group summaries as JSON"
     )
     args = parser.parse_args(argv[1:])
-    check_output_path("--json", args.json)
+    check_writable("--json", args.json)
     if not Path(args.data).expanduser().is_dir():
         raise ValueError(
             f"--data: expected the BROAD data folder, got {args.data!r}, which is not a directory"
@@ -631,28 +631,3 @@ def _missing_extra(error: ImportError) -> int:
 def _one_line(error: Exception) -> str:
     """The error's message on one line (an HDF5 or OS message may span several)."""
     return " ".join(str(error).split())
-
-
-def check_output_path(option: str, path: str | None) -> None:
-    """Raise ValueError unless the file ``path`` (given as ``option``) can be written.
-
-    Checked before the long work starts: a run that ends in an unwritable output wastes it. The
-    nearest existing folder above ``path`` must be a writable directory (missing folders below
-    it are created at write time), and ``path`` itself must not be a directory.
-    """
-    if path is None:
-        return
-    target = Path(path).expanduser()
-    if target.is_dir():
-        raise ValueError(f"{option}: cannot write {str(target)!r}: it is a directory")
-    folder = target.parent
-    while not folder.exists() and folder != folder.parent:
-        folder = folder.parent
-    if not folder.is_dir():
-        raise ValueError(
-            f"{option}: cannot write {str(target)!r}: {str(folder)!r} is not a directory"
-        )
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise ValueError(f"{option}: cannot write {str(target)!r}: {str(folder)!r} is not writable")
-    if target.exists() and not os.access(target, os.W_OK):
-        raise ValueError(f"{option}: cannot write {str(target)!r}: the file is not writable")

@@ -476,11 +476,19 @@ class Filter(nn.Module):
                 diagnostics.setdefault(key, []).append(value)
         elapsed = time.perf_counter() - start
         stacked = torch.stack(samples, dim=1) if samples else None
+        # Gaussian rules may carry the covariance more precisely than the data (float64 for
+        # float32 data, KalmanUpdate(covariance_dtype=...)); results are in the data's dtype,
+        # and the precise ones are kept beside them (FilterResult.scale_tril factors them).
+        carried = torch.stack(covs, dim=1) if covs else None
+        dtype = means[0].dtype
         result = FilterResult(
             means=torch.stack(means, dim=1),
-            # Gaussian rules may carry the covariance more precisely than the data (float64 for
-            # float32 data, KalmanUpdate(covariance_dtype=...)); results are in the data's dtype.
-            covariances=torch.stack(covs, dim=1).to(means[0].dtype) if covs else None,
+            covariances=None if carried is None else carried.to(dtype),
+            precise_covariances=(
+                carried
+                if carried is not None and torch.finfo(carried.dtype).eps < torch.finfo(dtype).eps
+                else None
+            ),
             step_time_s=elapsed / max(steps, 1),
             log_likelihood=log_lik,
             members=stacked if isinstance(belief, Ensemble) else None,

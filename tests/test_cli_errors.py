@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import importlib
 import os
 from pathlib import Path
 
@@ -65,10 +66,52 @@ def test_unwritable_output_is_refused_before_the_run(tmp_path: Path, capsys, mon
         folder.chmod(0o500)
         try:
             assert main([*args, "--json", str(folder / "r.json")]) == 2
-            assert "is not writable" in _error_line(capsys)
+            assert "Permission denied" in _error_line(capsys)
         finally:
             folder.chmod(0o700)
     assert calls == []  # refused before any filtering
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs a /proc file system")
+@pytest.mark.parametrize("command", ["compare-data", "train", "generate", "broad"])
+def test_an_output_folder_that_cannot_be_made_is_refused_before_any_work(
+    tmp_path: Path, capsys, monkeypatch, command: str
+) -> None:
+    """/proc takes no new folder, even for root (whom every permission check lets through)."""
+    calls = []
+
+    def no_work(*args, **kwargs):
+        calls.append(1)
+        raise AssertionError("the work started")
+
+    for module, name in (
+        ("filterkit.cli", "compare_dataset"),
+        ("filterkit.cli", "_dataset_training"),
+        ("filterkit.apps.softrobot.generate", "save_dataset"),
+        ("filterkit.apps.broad.benchmark", "run_broad_benchmark"),
+    ):
+        # import_module: the package's function of the same name shadows the module
+        monkeypatch.setattr(importlib.import_module(module), name, no_work)
+    out = "/proc/nope/x.json"
+    data = str(_dataset(tmp_path))
+    argv = {
+        "compare-data": ["compare", "--data", data, "--filters", "dekf", "--json", out],
+        "train": ["train", "--data", data, "--filter", "dekf", "--out", "/proc/nope/model"],
+        "generate": ["generate", "softrobot", "--trials", "1", "--no-images", "--out", out],
+        "broad": ["compare", "--task", "broad", "--data", str(tmp_path), "--json", out],
+    }[command]
+    assert main(argv) == 2
+    line = _error_line(capsys)
+    assert "cannot write" in line and "/proc/nope" in line
+    assert calls == []
+    assert not Path("/proc/nope").exists()
+
+
+def test_the_write_check_leaves_no_folder_or_file_behind(tmp_path: Path) -> None:
+    from filterkit.atomic import check_writable
+
+    check_writable("--json", tmp_path / "a" / "b" / "r.json")
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_full_disk_is_one_line_and_leaves_nothing_behind(

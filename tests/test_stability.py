@@ -49,6 +49,7 @@ from filterkit import (
 )
 from filterkit.fastpaths.shared_covariance import can_share_covariance
 from filterkit.registry import as_nonlinear
+from filterkit.result import FilterResult
 
 STEPS, CHUNK, BATCH = 10_000, 250, 2
 L_FACTOR = np.array([[1.0, 0.0], [0.375, 2.0**-13]])
@@ -265,3 +266,62 @@ def test_covariances_stay_symmetric_positive_definite(kind, dtype, covariance_dt
     final = torch.linalg.eigvalsh(belief.covariance.double())
     assert (final[:, 1] / final[:, 0]).min() > 1e7
     assert smallest > 0
+
+
+def _rotated_ill_conditioned(path: str) -> tuple[Filter, dict, Gaussian]:
+    """float32 data; Q = [[1, 1], [1, 1 + 2^-23]] (exact in float32, eigenvalues 2 and 6e-8 in a
+    basis at 45 degrees): the float64 posteriors (condition numbers up to 3.3e7) are positive
+    definite, but some round to indefinite float32 matrices."""
+    q = torch.tensor([[1.0, 1.0], [1.0, 1.0 + 2.0**-23]], dtype=torch.float32)
+    eye = torch.eye(2)
+    filt = Filter(
+        LinearProcessModel(0.5 * eye, noise_covariance=q),
+        {"y": LinearMeasurementModel(eye, noise_covariance=eye)},
+        update=KalmanUpdate(),
+        path=path,
+    )
+    gen = torch.Generator().manual_seed(0)
+    ys = {"y": torch.randn(BATCH, STEPS, 2, generator=gen)}
+    masks = {"y": torch.rand(1, STEPS, generator=gen).expand(BATCH, STEPS) < 0.9}
+    return filt, dict(observations=ys, masks=masks), Gaussian(torch.zeros(BATCH, 2), q)
+
+
+@pytest.mark.parametrize("path", ["shared", "torch"])
+def test_float32_results_come_with_a_factor_a_user_can_use(path):
+    """The returned float32 covariances of this run cannot all be factored; ``scale_tril`` (factored
+    in float64, then rounded) can, at every one of the 10^4 steps, and it is the float64
+    covariance's factor to float32 precision."""
+    filt, run, initial = _rotated_ill_conditioned(path)
+    with torch.no_grad():
+        result = filt(run["observations"], initial=initial, masks=run["masks"])
+    _, info = torch.linalg.cholesky_ex(result.covariances)
+    assert (info != 0).sum() > 50  # the problem this solves is real here (0.7% of the steps)
+    factor = result.scale_tril
+    assert factor.dtype == torch.float32 and factor.shape == result.covariances.shape
+    assert torch.equal(factor, factor.tril())
+    assert bool((factor.diagonal(dim1=-2, dim2=-1) > 0).all())
+    precise = result.precise_covariances
+    assert precise.dtype == torch.float64
+    rebuilt = factor.double() @ factor.double().mT
+    scale = precise.abs().amax(dim=(-1, -2), keepdim=True)
+    assert float(((rebuilt - precise).abs() / scale).max()) < 1e-6
+    # What a user does with it: a float32 distribution whose samples have the right spread.
+    torch.distributions.MultivariateNormal(result.means[:, -1], scale_tril=factor[:, -1])
+
+
+def test_scale_tril_factors_float64_results_exactly_and_names_a_singular_step():
+    filt = build("kf-general", torch.float64)
+    ys = torch.as_tensor(observations()[:, :30], dtype=torch.float64)
+    initial = Gaussian(torch.zeros(BATCH, 2, dtype=torch.float64), torch.as_tensor(Q_ILL))
+    with torch.no_grad():
+        result = filt({"y": ys}, initial=initial)
+    assert result.precise_covariances is None  # float64 data: nothing more precise was kept
+    assert torch.equal(result.scale_tril, torch.linalg.cholesky(result.covariances))
+    singular = FilterResult(
+        means=torch.zeros(1, 3, 2, dtype=torch.float64),
+        covariances=torch.zeros(1, 3, 2, 2, dtype=torch.float64)
+        + torch.eye(2) * torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64).reshape(1, 3, 1, 1),
+        step_time_s=0.0,
+    )
+    with pytest.raises(ValueError, match="not at sequence 0, step 2"):
+        singular.scale_tril

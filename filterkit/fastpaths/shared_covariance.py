@@ -282,13 +282,15 @@ def _step_maps(
 
 @dataclass
 class _Plan:
-    """The data-independent half of a run, in the data's dtype: every step's covariance [T, D, D],
+    """The data-independent half of a run, in the data's dtype: every step's covariance [T, D, D]
+    (and in the recursion's precision where that is higher),
     gain and innovation covariance per sensor [T, ...], the lifted chunk matrices of the means
     and innovations (``maps``) and of the whitened innovations, whether the actions are an input
     of the lifted system, the log-likelihood's data-independent term and the converged S^-1 per
     sensor (None where absent) for the steps from ``tail_start`` on."""
 
     covariances: Tensor
+    precise_covariances: Tensor | None
     gains: dict[str, Tensor]
     innovation_covs: dict[str, Tensor]
     maps: list[Tensor]
@@ -342,6 +344,11 @@ def _make_plan(filt, belief, names, pattern, actions, steps, recursion, matrices
     # results come back in the data's dtype, as on the general path.
     return _Plan(
         covariances=rec["covariances"].to(dtype),
+        precise_covariances=(
+            rec["covariances"]
+            if torch.finfo(rec["covariances"].dtype).eps < torch.finfo(dtype).eps
+            else None
+        ),
         gains={n: rec["gains"][n].to(dtype) for n in names},
         innovation_covs={n: rec["innovation_covs"][n].to(dtype) for n in names},
         maps=[chunks.states, innovation_maps],
@@ -461,6 +468,11 @@ def run_shared(
     return FilterResult(
         means=means,
         covariances=plan.covariances.clone().expand(batch, -1, -1, -1),
+        precise_covariances=(
+            None
+            if plan.precise_covariances is None
+            else plan.precise_covariances.clone().expand(batch, -1, -1, -1)
+        ),
         step_time_s=elapsed / max(steps, 1),
         log_likelihood=log_lik,
         diagnostics=diagnostics,

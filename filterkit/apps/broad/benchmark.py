@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ...atomic import atomic_path, check_writable
 from .imu_models import NoiseParameters, initial_orientation, integrate_gyroscope
 from .metric import broad_errors
 from .orientation_filters import make_quaternion_filter
@@ -505,6 +506,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             ]
         )
 
+    check_writable("--out", args.out)  # before the trials are read and filtered
     params = None
     if args.params:
         with open(args.params) as handle:
@@ -539,7 +541,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "summary_train": summarize(rows, split="train"),
         "rows": rows,
     }
-    with open(args.out, "w") as handle:
+    with atomic_path(args.out) as temporary, open(temporary, "w") as handle:
         json.dump(
             payload,
             handle,

@@ -24,6 +24,7 @@ import mujoco
 import numpy as np
 from tqdm.auto import tqdm
 
+from ...atomic import check_writable
 from ...data import ModalityInfo, SequenceRecord, save_dataset
 from .arm_model import (
     FRAME_RATE_HZ,
@@ -208,6 +209,7 @@ def generate(
     blend = check_blend(background_blend)
     noise = NoiseConfig() if noise is None else noise
     config = ArmConfig() if config is None else config
+    check_writable("out", out)  # before any trial is simulated
     if images and not gl_backend_info().available:
         from .rendering import RenderBackendError
 
