@@ -31,6 +31,18 @@ def symmetrize(matrix: Tensor) -> Tensor:
     return 0.5 * (matrix + matrix.mT)
 
 
+def sample_covariance(members: Tensor, other: Tensor | None = None) -> Tensor:
+    """Unbiased sample (cross-)covariance over the member axis (-2, divides by E - 1).
+
+    ``members`` [..., E, D] gives [..., D, D]; with ``other`` [..., E, D'] (the same members'
+    other quantity) the cross-covariance Cov(members, other) [..., D, D'].
+    """
+    count = members.shape[-2]
+    centred = members - members.mean(dim=-2, keepdim=True)
+    paired = centred if other is None else other - other.mean(dim=-2, keepdim=True)
+    return centred.mT @ paired / (count - 1)
+
+
 def _batched_where(mask: Tensor, new: Tensor, old: Tensor) -> Tensor:
     return torch.where(mask.reshape(mask.shape + (1,) * (new.dim() - 1)), new, old)
 
@@ -166,8 +178,7 @@ class Ensemble:
     @property
     def covariance(self) -> Tensor:
         """Unbiased sample covariance [B, D, D] (divides by E - 1)."""
-        centred = self.members - self.mean.unsqueeze(1)
-        return centred.mT @ centred / (self.size - 1)
+        return sample_covariance(self.members)
 
     def where(self, mask: Tensor, other: Ensemble) -> Ensemble:
         """Per batch element: this ensemble where ``mask`` [B] is true, ``other`` where false."""

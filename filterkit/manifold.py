@@ -50,7 +50,7 @@ import torch
 from torch import Tensor
 
 from ._checks import check_positive_int, check_tensor
-from .beliefs import Ensemble, Gaussian, _batched_where, symmetrize
+from .beliefs import Ensemble, Gaussian, _batched_where, sample_covariance, symmetrize
 from .draws import draw
 from .models.base import MeasurementModel, ProcessModel, autodiff_linearize
 from .prediction import LinearizedPrediction, PredictionRule
@@ -191,7 +191,7 @@ class ManifoldEnsemble:
     @property
     def covariance(self) -> Tensor:
         """Unbiased sample covariance of the errors [B, d, d] (divides by E - 1)."""
-        return Ensemble(self.errors).covariance
+        return sample_covariance(self.errors)
 
     @property
     def members(self) -> Tensor:

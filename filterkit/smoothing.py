@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from ._checks import check_tensor
-from .beliefs import Ensemble, Gaussian, symmetrize
+from .beliefs import Ensemble, Gaussian, sample_covariance, symmetrize
 from .filter import Filter
 from .models.base import ProcessModel
 from .prediction import (
@@ -378,10 +378,8 @@ def _ensemble_smooth(process: ProcessModel, result: FilterResult) -> SmootherRes
         raise ValueError(f"result.members: expected at least 2 members, got {count}")
     links = steps - 1
     analysed, forecast = members[:, :-1], forecast[:, 1:]  # X^a_t and its forecast X^f_{t+1}
-    a_anom = analysed - analysed.mean(dim=2, keepdim=True)
-    f_anom = forecast - forecast.mean(dim=2, keepdim=True)
-    cross = a_anom.mT @ f_anom / (count - 1)  # [B, L, D, D]
-    pred_cov = f_anom.mT @ f_anom / (count - 1)
+    cross = sample_covariance(analysed, forecast)  # [B, L, D, D]
+    pred_cov = sample_covariance(forecast)
     gains = cross @ torch.linalg.pinv(pred_cov, hermitian=True)
     smoothed = members[:, -1]
     out = [smoothed]
@@ -391,9 +389,9 @@ def _ensemble_smooth(process: ProcessModel, result: FilterResult) -> SmootherRes
     out.reverse()
     smoothed_members = torch.stack(out, dim=1)  # [B, T, E, D]
     means = smoothed_members.mean(dim=2)
-    centred = smoothed_members - means.unsqueeze(2)
-    covs = centred.mT @ centred / (count - 1)
-    lag_one = centred[:, 1:].mT @ centred[:, :-1] / (count - 1)  # Cov(x_{t+1}, x_t | all)
+    covs = sample_covariance(smoothed_members)
+    # Cov(x_{t+1}, x_t | all)
+    lag_one = sample_covariance(smoothed_members[:, 1:], smoothed_members[:, :-1])
     return SmootherResult(
         means=means,
         covariances=covs,

@@ -30,10 +30,9 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import check_choice, check_positive_int
-from ..beliefs import Ensemble, Gaussian
+from ..beliefs import Ensemble
 from ..learned.noise import NoiseModel
-from ..prediction import SamplePrediction
-from ..updates.base import UpdateOutput, UpdateRule
+from ..updates.base import EnsembleRule, UpdateOutput
 from ..updates.ensemble import LOCALIZATIONS, ensemble_kalman_correction
 
 
@@ -61,7 +60,7 @@ def enkf_update(
     return members + corrections, gain_diagonal
 
 
-class LatentEnKFGain(UpdateRule):
+class LatentEnKFGain(EnsembleRule):
     """Ensemble Kalman gain on latent ensembles [B, E, d] with a learned diagonal R per modality.
 
     Args:
@@ -78,8 +77,6 @@ class LatentEnKFGain(UpdateRule):
     or [B, d, d] (diagonal used)} replace the learned R. Diagnostics: ``gain_diagonal/<m>`` [B, d].
     """
 
-    belief_type = Ensemble
-
     def __init__(
         self,
         dim: int,
@@ -91,7 +88,7 @@ class LatentEnKFGain(UpdateRule):
         init_std: float = 0.1,
         localization: str = "none",
     ) -> None:
-        super().__init__()
+        super().__init__(None)  # the latent filter starts its own ensembles
         self.dim = check_positive_int("dim", dim)
         self.localization = check_choice("localization", localization, LOCALIZATIONS)
         self.modalities = tuple(modalities)
@@ -111,18 +108,6 @@ class LatentEnKFGain(UpdateRule):
             }
             if learned_noise
             else {}
-        )
-
-    def default_prediction(self) -> SamplePrediction:
-        """Ensembles are predicted member by member: :class:`~filterkit.SamplePrediction`."""
-        return SamplePrediction()
-
-    def initial_belief(
-        self, initial: Gaussian, *, generator: torch.Generator | None = None
-    ) -> Ensemble:
-        """Not available: the latent filter builds its own initial ensembles."""
-        raise NotImplementedError(
-            "LatentEnKFGain works inside a latent filter, which starts its own ensembles"
         )
 
     def variances(self, name: str, observed: Tensor, noise: Tensor | None) -> Tensor:

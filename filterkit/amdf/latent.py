@@ -36,7 +36,7 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import check_choice, check_finite
-from ..beliefs import WindowedEnsemble
+from ..beliefs import WindowedEnsemble, sample_covariance
 from ..circular import (
     align_angles,
     embed_angles,
@@ -422,8 +422,7 @@ class LatentEnsembleFilter(nn.Module):
                 members[..., angles] += unwrap_over_time(circular, start_angles).unsqueeze(2)
             elapsed = time.perf_counter() - start
             means = members.mean(dim=2)
-            centred = members - means.unsqueeze(2)
-            covariances = centred.mT @ centred / (self.ensemble_size - 1)
+            covariances = sample_covariance(members)
             diagnostics = dict(filtered.diagnostics)
             if keep_latent:
                 diagnostics["latent"] = latent
@@ -616,8 +615,7 @@ def ensemble_nll(members: Tensor, truth: Tensor, *, jitter: float | Tensor) -> T
     an NLL that sees them makes the ensemble widen enough for the NEES to come out right
     (:meth:`LatentEnsembleFilter.calibration_jitter`, docs/results.md)."""
     mean = members.mean(dim=-2)
-    centred = members - mean.unsqueeze(-2)
-    covariance = centred.mT @ centred / (members.shape[-2] - 1)
+    covariance = sample_covariance(members)
     floor = torch.as_tensor(jitter, dtype=members.dtype, device=members.device)
     floor = floor.expand(members.shape[-1])
     return gaussian_nll_loss(mean, covariance + torch.diag_embed(floor), truth)

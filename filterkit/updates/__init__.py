@@ -1,7 +1,7 @@
 """Update rules (gains): one call signature, ``rule(prior, observations, masks, sensors)``."""
 
 from .attention import AttentionGain
-from .base import UpdateOutput, UpdateRule
+from .base import EnsembleRule, UpdateOutput, UpdateRule
 from .ensemble import EnsembleKalmanUpdate
 from .kalman import KalmanUpdate
 from .particle import ParticleUpdate
@@ -11,6 +11,7 @@ from .unscented import UnscentedUpdate
 __all__ = [
     "UpdateOutput",
     "UpdateRule",
+    "EnsembleRule",
     "KalmanUpdate",
     "UnscentedUpdate",
     "EnsembleKalmanUpdate",

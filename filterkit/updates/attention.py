@@ -52,10 +52,9 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import check_choice, check_positive_int
-from ..beliefs import Ensemble, Gaussian
+from ..beliefs import Ensemble
 from ..positional import sinusoidal_table
-from ..prediction import SamplePrediction
-from .base import UpdateOutput, UpdateRule
+from .base import EnsembleRule, UpdateOutput
 
 KEY_MODES = ("sorted", "members")
 
@@ -78,7 +77,7 @@ SCALES = ("paper", "per_head")
 STATE_BLOCK = "state"
 
 
-class AttentionGain(UpdateRule):
+class AttentionGain(EnsembleRule):
     """Attention gain over ensembles [B, E, dim], fusing all modalities jointly in one attention.
 
     Args:
@@ -108,8 +107,6 @@ class AttentionGain(UpdateRule):
     [B, M+1] (block weights averaged over the indices; sums to 1).
     """
 
-    belief_type = Ensemble
-
     def __init__(
         self,
         dim: int,
@@ -126,9 +123,8 @@ class AttentionGain(UpdateRule):
         block_embedding: bool = True,
         return_map: bool = False,
     ) -> None:
-        super().__init__()
+        super().__init__(ensemble_size)
         self.dim = check_positive_int("dim", dim)
-        self.ensemble_size = check_positive_int("ensemble_size", ensemble_size)
         modalities = tuple(modalities)
         if not modalities or len(set(modalities)) != len(modalities) or STATE_BLOCK in modalities:
             raise ValueError(
@@ -200,16 +196,6 @@ class AttentionGain(UpdateRule):
             raise ValueError(
                 f"sensors: expected modalities among {list(self.modalities)}, got {unknown}"
             )
-
-    def default_prediction(self) -> SamplePrediction:
-        """Ensembles are predicted member by member: :class:`~filterkit.SamplePrediction`."""
-        return SamplePrediction()
-
-    def initial_belief(
-        self, initial: Gaussian, *, generator: torch.Generator | None = None
-    ) -> Ensemble:
-        """An ensemble of E draws [B, E, d] from the Gaussian ``initial``."""
-        return initial.to_ensemble(self.ensemble_size, generator=generator)
 
     # -- building blocks -------------------------------------------------------------------------
 

@@ -23,10 +23,11 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from ..beliefs import Belief, Gaussian
+from .._checks import check_positive_int
+from ..beliefs import Belief, Ensemble, Gaussian
 from ..linalg import spd_inverse_logdet
 from ..models.base import MeasurementModel, ProcessModel
-from ..prediction import PredictionRule
+from ..prediction import PredictionRule, SamplePrediction
 from ..rowwise import batched_noise
 
 
@@ -170,6 +171,40 @@ class UpdateRule(nn.Module):
         belief, extra = self.finish(belief, generator=generator)
         diagnostics.update(extra)
         return UpdateOutput(belief, log_lik, diagnostics)
+
+
+class EnsembleRule(UpdateRule):
+    """Base of the rules on ensembles [B, E, D]: predicted member by member
+    (:class:`~filterkit.SamplePrediction`) and started from ``ensemble_size`` draws of a
+    Gaussian initial belief.
+
+    ``ensemble_size`` None is for a rule that works inside a filter which starts its own
+    ensembles (the latent filters): it has no initial belief of its own.
+    """
+
+    belief_type = Ensemble
+
+    def __init__(self, ensemble_size: int | None) -> None:
+        super().__init__()
+        if ensemble_size is not None:
+            check_positive_int("ensemble_size", ensemble_size)
+            if ensemble_size < 2:
+                raise ValueError(f"ensemble_size: expected at least 2 members, got {ensemble_size}")
+        self.ensemble_size = ensemble_size
+
+    def default_prediction(self) -> SamplePrediction:
+        """Ensembles are predicted member by member: :class:`~filterkit.SamplePrediction`."""
+        return SamplePrediction()
+
+    def initial_belief(
+        self, initial: Gaussian, *, generator: torch.Generator | None = None
+    ) -> Ensemble:
+        """An ensemble of ``ensemble_size`` draws [B, E, D] from the Gaussian ``initial``."""
+        if self.ensemble_size is None:
+            raise NotImplementedError(
+                f"{type(self).__name__} works inside a latent filter, which starts its own ensembles"
+            )
+        return initial.to_ensemble(self.ensemble_size, generator=generator)
 
 
 def log_density_from_inverse(residual: Tensor, inverse: Tensor, log_det: Tensor) -> Tensor:

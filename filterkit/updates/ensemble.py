@@ -7,12 +7,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .._checks import check_choice, check_positive_int
-from ..beliefs import Ensemble, Gaussian, symmetrize
+from .._checks import check_choice
+from ..beliefs import Ensemble, symmetrize
 from ..models.base import MeasurementModel
-from ..prediction import SamplePrediction
 from ..rowwise import apply_rowwise
-from .base import UpdateOutput, UpdateRule, gaussian_log_density, measurement_noise
+from .base import EnsembleRule, UpdateOutput, gaussian_log_density, measurement_noise
 
 LOCALIZATIONS = ("none", "diagonal")
 """Covariance localisations of :func:`ensemble_kalman_correction`."""
@@ -96,28 +95,15 @@ def ensemble_kalman_correction(
     return innovations @ full.mT, kept, innovation_cov
 
 
-class EnsembleKalmanUpdate(UpdateRule):
+class EnsembleKalmanUpdate(EnsembleRule):
     """EnKF gain from sample covariances; each member is updated towards its own perturbed observation.
 
     ``K = P_xz (P_zz + R)^-1`` with ``P_xz = A (HA)^T / (E-1)``, ``P_zz = HA (HA)^T / (E-1)``, and
     member i moves by ``K (y + e_i - h(x_i))``, ``e_i ~ N(0, R)``.
     """
 
-    belief_type = Ensemble
-
     def __init__(self, *, ensemble_size: int = 100) -> None:
-        super().__init__()
-        self.ensemble_size = check_positive_int("ensemble_size", ensemble_size)
-        if ensemble_size < 2:
-            raise ValueError(f"ensemble_size: expected at least 2 members, got {ensemble_size}")
-
-    def default_prediction(self) -> SamplePrediction:
-        """Ensembles are predicted member by member: :class:`~filterkit.SamplePrediction`."""
-        return SamplePrediction()
-
-    def initial_belief(self, initial: Gaussian, *, generator=None) -> Ensemble:
-        """An ensemble of ``ensemble_size`` draws [B, E, D] from ``initial``."""
-        return initial.to_ensemble(self.ensemble_size, generator=generator)
+        super().__init__(ensemble_size)
 
     def update_one(
         self,

@@ -30,13 +30,12 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor, nn
 
-from .._checks import check_choice, check_positive_int, floating_dtype_device
-from ..beliefs import Ensemble, Gaussian
+from .._checks import check_choice, floating_dtype_device
+from ..beliefs import Ensemble
 from ..draws import draw
 from ..models.base import MeasurementModel
-from ..prediction import SamplePrediction
 from .attention import AttentionGain
-from .base import UpdateOutput, UpdateRule, measurement_noise
+from .base import EnsembleRule, UpdateOutput, measurement_noise
 
 LIFTS = ("learned", "pinv")
 _ATTENTION_OPTIONS = tuple(
@@ -52,7 +51,7 @@ def observed_indices(sensor: MeasurementModel | None) -> list[int] | None:
     return None if indices is None else [int(i) for i in indices]
 
 
-class AttentionUpdate(UpdateRule):
+class AttentionUpdate(EnsembleRule):
     """Attention gain on state ensembles [B, E, D], sized lazily by the :class:`Filter`.
 
     Args:
@@ -68,7 +67,6 @@ class AttentionUpdate(UpdateRule):
     modality) and ``attention_accumulated`` [B, M+1]. No log-likelihood.
     """
 
-    belief_type = Ensemble
     fuses_jointly = True
 
     def __init__(
@@ -80,10 +78,7 @@ class AttentionUpdate(UpdateRule):
         perturb: bool = True,
         **attention,
     ) -> None:
-        super().__init__()
-        self.ensemble_size = check_positive_int("ensemble_size", ensemble_size)
-        if ensemble_size < 2:
-            raise ValueError(f"ensemble_size: expected at least 2 members, got {ensemble_size}")
+        super().__init__(ensemble_size)
         self.lift = check_choice("lift", lift, LIFTS)
         self.perturb = bool(perturb)
         unknown = sorted(set(attention) - set(_ATTENTION_OPTIONS))
@@ -166,16 +161,6 @@ class AttentionUpdate(UpdateRule):
                 "update=AttentionUpdate())) or call prepare(state_dim, sensors=...)"
             )
         return self.attention
-
-    def default_prediction(self) -> SamplePrediction:
-        """Ensembles are predicted member by member: :class:`~filterkit.SamplePrediction`."""
-        return SamplePrediction()
-
-    def initial_belief(
-        self, initial: Gaussian, *, generator: torch.Generator | None = None
-    ) -> Ensemble:
-        """An ensemble of E draws [B, E, D] from the Gaussian ``initial``."""
-        return initial.to_ensemble(self.ensemble_size, generator=generator)
 
     def lifted_ensembles(
         self,

@@ -35,7 +35,7 @@ import torch
 from torch import Tensor, nn
 
 from ..._checks import check_positive_int
-from ...beliefs import Gaussian
+from ...beliefs import Gaussian, sample_covariance
 from ...draws import draw
 from ...filter import Filter
 from ...learned.layers import mlp
@@ -290,7 +290,6 @@ class AxisWeightingUpdate(UpdateRule):
                 f"missing {missing}"
             )
         manifold, nominal, errors = prior.manifold, prior.nominal, prior.errors
-        count = prior.size
         vertical = sensors["mag"].vertical(nominal)
         basis = tilt_heading_basis(vertical)  # [B, 3, 3], columns t1, t2, k
         features = noises["acc"][:, 1:]
@@ -328,12 +327,10 @@ class AxisWeightingUpdate(UpdateRule):
         alpha = alpha * present
         change = (alpha.unsqueeze(1) * lift) @ basis.mT  # back to the sensor frame, [B, E, 3]
         if prior.error_dim > 3:
-            centred = rotation - rotation.mean(1, keepdim=True)
-            bias_dev = errors[..., 3:] - errors[..., 3:].mean(1, keepdim=True)
-            c_dd = centred.mT @ centred / (count - 1) + 1e-12 * torch.eye(
+            c_dd = sample_covariance(rotation) + 1e-12 * torch.eye(
                 3, dtype=errors.dtype, device=errors.device
             )
-            c_bd = bias_dev.mT @ centred / (count - 1)
+            c_bd = sample_covariance(errors[..., 3:], rotation)
             regression = torch.linalg.solve(c_dd, c_bd.mT).mT  # C_bδ C_δδ^-1 (C_δδ symmetric)
             change = torch.cat([change, change @ regression.mT], -1)
         posterior = ManifoldEnsemble(nominal, errors + change, manifold).centred()
