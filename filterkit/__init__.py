@@ -5,6 +5,7 @@ argument of :class:`Filter`. See ``docs/concepts.md``.
 """
 
 from ._checks import FilterNumericalError
+from ._version import __version__ as __version__
 from .beliefs import Ensemble, Gaussian, Particles, WindowedEnsemble
 from .classical import (
     FilterpyEnsembleKalmanFilter,
@@ -56,8 +57,6 @@ from .updates import (
     UpdateOutput,
     UpdateRule,
 )
-
-__version__ = "0.1.0"
 
 # The order is the API reference's (docs/api/index.md): the filter first, then its parts.
 __all__ = [

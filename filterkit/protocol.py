@@ -20,7 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import check_choice, check_positive_int
-from .data.fingerprint import sequences_fingerprint
+from .data.fingerprints import sequences_fingerprint
 from .data.normalization import NormalizationStats
 from .differentiable import (
     LEARNED_FILTERS,

@@ -87,7 +87,7 @@ def test_an_output_folder_that_cannot_be_made_is_refused_before_any_work(
     for module, name in (
         ("filterkit.cli", "compare_dataset"),
         ("filterkit.cli", "_dataset_training"),
-        ("filterkit.apps.softrobot.generate", "save_dataset"),
+        ("filterkit.apps.softrobot.generation", "save_dataset"),
         ("filterkit.apps.broad.benchmark", "run_broad_benchmark"),
     ):
         # import_module: the package's function of the same name shadows the module

@@ -17,9 +17,7 @@ def test_import_contracts_are_kept() -> None:
     executable = shutil.which("lint-imports", path=str(Path(sys.executable).parent))
     if executable is None:
         pytest.fail("lint-imports is not installed: it is in the 'test' extra (import-linter)")
-    result = subprocess.run(
-        [executable, "--config", "setup.cfg"], cwd=ROOT, capture_output=True, text=True
-    )
+    result = subprocess.run([executable, "setup.cfg"], cwd=ROOT, capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "0 broken" in result.stdout
 

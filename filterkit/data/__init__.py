@@ -18,7 +18,7 @@
 
 from .angles import AngleEmbedding
 from .dataset import Dataset
-from .fingerprint import fingerprint, sequences_fingerprint
+from .fingerprints import fingerprint, sequences_fingerprint
 from .format import FORMAT_VERSION, DatasetMetadata, ModalityInfo, SequenceRecord
 from .loader import load_dataset
 from .normalization import FeatureStats, NormalizationStats

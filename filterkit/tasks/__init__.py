@@ -10,8 +10,8 @@ from collections.abc import Callable
 
 from .._checks import check_choice
 from .base import ActionSampler, Task
-from .linear_gaussian import constant_velocity, linear_gaussian, white_noise_acceleration_covariance
-from .pendulum import pendulum
+from .linear_tasks import constant_velocity, linear_gaussian, white_noise_acceleration_covariance
+from .pendulum_task import pendulum
 
 TASKS: dict[str, Callable[..., Task]] = {
     "linear": linear_gaussian,

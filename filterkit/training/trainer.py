@@ -18,6 +18,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from .._checks import check_positive_int
+from .._version import __version__
 from ..sequences import Sequences
 from . import distributed
 from .checkpoint import CHECKPOINT_FORMAT, has_checkpoint, read_checkpoint, write_checkpoint
@@ -459,8 +460,6 @@ class Trainer:
         )
 
     def _run_config(self) -> dict[str, Any]:
-        import filterkit  # at call time: the package may still be initialising when this module loads
-
         model_class = type(self.model)
         return {
             "model": self._model_config,
@@ -470,7 +469,7 @@ class Trainer:
             "data_fingerprint": self.data_fingerprint,
             "world_size": self.context.world_size,
             "torch_version": torch.__version__,
-            "filterkit_version": getattr(filterkit, "__version__", None),
+            "filterkit_version": __version__,
             "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         }
 

@@ -37,7 +37,7 @@ from .arm_model import (  # noqa: E402
     imu_names,
     imu_units,
 )
-from .generate import (  # noqa: E402
+from .generation import (  # noqa: E402
     PRESETS,
     dataset_metadata,
     default_cache_dir,
