@@ -227,3 +227,34 @@ def _float_filter(process, sensors):
         update=KalmanUpdate(),
         path="host",
     )
+
+
+@pytest.mark.parametrize("rule", ["ekf", "ukf"])
+def test_new_parameter_values_reuse_the_host_step_and_give_their_own_numbers(rule):
+    """A pendulum with another damping and noise level has the same step structure: the host
+    path builds no new step (the values are its inputs) and returns the new model's numbers."""
+    from filterkit.fastpaths import host_compiled
+    from filterkit.registry import make_filter
+    from filterkit.tasks import get_task
+
+    results, steps = [], []
+    for damping, std in ((0.1, 0.1), (0.37, 0.2)):
+        task = get_task("pendulum", dtype=DT, damping=damping, process_std=std, angle_std=std)
+        seq = task.sample(3, 40, seed=5)
+        kwargs = dict(initial=task.initial_belief(3), actions=seq.actions)
+        host = make_filter(rule, task)
+        torch_rules = Filter(
+            task.process_model,
+            dict(task.sensors),
+            update=host.update,
+            prediction=host.prediction,
+            path="torch",
+        )
+        with torch.no_grad():
+            assert host.path(seq.observations, **kwargs) == "host"
+            got = host(seq.observations, **kwargs)
+            _assert_same(got, torch_rules(seq.observations, **kwargs))
+        steps.append(host_compiled._kernels[host][1].step)
+        results.append(got)
+    assert steps[0] is steps[1]
+    assert (results[0].means - results[1].means).abs().max() > 1e-6

@@ -5,10 +5,13 @@ When the process model and the sensors give casadi expressions of themselves
 on the CPU and nothing needs a gradient, a whole filter step is one casadi expression per
 system: the prediction and the Joseph-form (EKF) or sigma-point (UKF) update of each sensor, with
 the same arithmetic as the torch rules, a 0/1 flag per sensor for the masks. A chunk of steps is
-folded into one function (``mapaccum``) and mapped over the batch. casadi's virtual machine runs
-it until compiling it pays: a configuration's second run, or a first run of many systems and
-steps, compiles it to C with casadi's JIT and the system's C compiler (a few tenths of a second,
-once per configuration and process). A step then costs a fraction of a microsecond per system
+folded into one function (``mapaccum``) and mapped over the batch. The models' numeric constants
+and Q and R are inputs of that function, not part of it: a model whose parameters change every
+call (a damping in a fit, a noise level in a grid search) reuses the step built for its
+structure, and the values are read from the models at every call. casadi's virtual machine runs
+it until compiling it pays: a filter's second run, or a first run of many systems and steps,
+compiles it to C with casadi's JIT and the system's C compiler (a few tenths of a second, once
+per structure and process). A step then costs a fraction of a microsecond per system
 compiled, about a microsecond interpreted, where the torch rules dispatch about a hundred small
 operators per step.
 
@@ -28,7 +31,9 @@ import tempfile
 import threading
 import time
 import weakref
+from collections import OrderedDict
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -65,8 +70,8 @@ _RULES = {
     (KalmanUpdate, LinearizedPrediction): "ekf",
     (UnscentedUpdate, UnscentedPrediction): "ukf",
 }
-# serialized chunk function -> its compiled form (None: no working compiler)
-_compiled: dict[str, ca.Function | None] = {}
+# step key (see _kernels_for) -> its compiled chunk (None: no working compiler)
+_compiled: dict[tuple, ca.Function | None] = {}
 _lock = threading.Lock()
 
 
@@ -76,44 +81,112 @@ def _constant_noise(model, probe: Tensor, *args) -> Tensor | None:
     return noise if noise.dim() == 2 else None
 
 
-class SymbolicModels:
-    """The models of one run in casadi form: ``f(x, a)`` and each sensor's ``h(x)`` as
-    Functions, and their constant noises Q and R (numpy).
+def _parametrize(symbols: list, expressions: list):
+    """The models' expressions with their numeric constants as one input: ``(expressions,
+    constants symbol, constant values)``, or None where an expression holds an operation that
+    cannot be rebuilt one instruction at a time (a call of another Function).
 
-    ``key`` is their content: the serialized expressions (which hold every number and Python
-    attribute the models read, such as a time step) and the bytes of Q and R. A compiled step is
-    built from exactly these, so a cache keyed by them cannot return a stale step after any edit
-    of a model (``.data =``, ``copy_``, ``load_state_dict``, a changed attribute).
+    Each instruction is replayed in order with the same operation, so the parametric expressions
+    evaluate, at the constants' values, the same arithmetic as the originals. The constants 0 and
+    +-1 (and non-finite ones) stay literal: they are structure (a dropped term, a selected
+    element), so a model in which one changes gets a step of its own.
+    """
+    import casadi as ca
+
+    function = ca.Function("models", symbols, expressions)
+    count = function.n_instructions()
+    ops = [function.instruction_id(k) for k in range(count)]
+    if ca.OP_CALL in ops:
+        return None
+    values: list[float] = []
+    literal: dict[int, float] = {}
+    for k, op in enumerate(ops):
+        if op == ca.OP_CONST:
+            value = function.instruction_constant(k)
+            if value in (0.0, 1.0, -1.0) or not math.isfinite(value):
+                literal[k] = value
+            else:
+                values.append(value)
+    constants = ca.SX.sym("c", len(values))
+    work: dict[int, ca.SX] = {}
+    outputs: list[list] = [[None] * function.nnz_out(i) for i in range(function.n_out())]
+    used = 0
+    for k, op in enumerate(ops):
+        out, args = function.instruction_output(k), function.instruction_input(k)
+        if op == ca.OP_INPUT:
+            work[out[0]] = symbols[args[0]][args[1]]
+        elif op == ca.OP_OUTPUT:
+            outputs[out[0]][out[1]] = work[args[0]]
+        elif op == ca.OP_CONST:
+            if k in literal:
+                work[out[0]] = ca.SX(literal[k])
+            else:
+                work[out[0]] = constants[used]
+                used += 1
+        elif len(args) == 1:
+            work[out[0]] = ca.SX.unary(op, work[args[0]])
+        elif len(args) == 2:
+            work[out[0]] = ca.SX.binary(op, work[args[0]], work[args[1]])
+        else:
+            return None
+    rebuilt = [
+        ca.SX(function.sparsity_out(i), ca.vertcat(*nonzeros))
+        if nonzeros
+        else ca.SX(function.sparsity_out(i))
+        for i, nonzeros in enumerate(outputs)
+    ]
+    return rebuilt, constants, np.array(values, dtype=np.float64)
+
+
+class SymbolicModels:
+    """The models of one run in casadi form: ``f(x, a, c)`` and each sensor's ``h(x, c)`` as
+    Functions of their numeric constants ``c``, and their constant noises Q and R (numpy).
+
+    ``structure`` is what the step is built from: the serialized parametric expressions (every
+    operation, every literal 0 and 1) and the sizes of Q and R. ``parameters`` are the values
+    the step reads at run time: the constants, then vec(Q) and each vec(R) (column-major). A
+    model whose parameters change (a new damping, a new noise level) therefore reuses the step
+    built for its structure, and no cache can return a stale number: the values are never part
+    of a cached step, they are read from the models at every call.
     """
 
     def __init__(self, process, expressions: list, symbols: list, noises: list) -> None:
         import casadi as ca
 
-        self.expressions, self.symbols = expressions, symbols
         self.noises = [n.detach().to("cpu", torch.float64).numpy() for n in noises]
         self.action_dim = process.action_dim
-        self.key = (
-            ca.Function("models", symbols, expressions).serialize(),
-            tuple((n.shape, n.tobytes()) for n in self.noises),
+        parametric = _parametrize(symbols, expressions)
+        if parametric is None:  # the constants stay in the expressions (and in the structure)
+            parametric = (expressions, ca.SX.sym("c", 0), np.zeros(0))
+        self.expressions, self.constants, values = parametric
+        self.symbols = symbols
+        inputs = [*symbols, self.constants]
+        self.structure = (
+            ca.Function("models", inputs, self.expressions).serialize(),
+            tuple(n.shape for n in self.noises),
         )
+        self.parameters = np.concatenate([values, *(n.ravel(order="F") for n in self.noises)])
 
     @functools.cached_property
     def process(self) -> ca.Function:
-        """``f(x[, a])`` as a Function (built only when a step is)."""
+        """``f(x[, a], c)`` as a Function (built only when a step is)."""
         import casadi as ca
 
-        return ca.Function("f", self.symbols, self.expressions[:1])
+        return ca.Function("f", [*self.symbols, self.constants], self.expressions[:1])
 
     @functools.cached_property
     def sensors(self) -> list[ca.Function]:
-        """Each sensor's ``h(x)`` as a Function."""
+        """Each sensor's ``h(x, c)`` as a Function."""
         import casadi as ca
 
-        return [ca.Function("h", self.symbols[:1], [e]) for e in self.expressions[1:]]
+        inputs = [self.symbols[0], self.constants]
+        return [ca.Function("h", inputs, [e]) for e in self.expressions[1:]]
 
-    def transition(self, state, action):
-        """``f(state, action)`` on casadi expressions."""
-        return self.process(state, action) if self.action_dim else self.process(state)
+    def transition(self, state, action, constants):
+        """``f(state, action)`` on casadi expressions, with the constants ``constants``."""
+        if self.action_dim:
+            return self.process(state, action, constants)
+        return self.process(state, constants)
 
 
 def symbolic_models(filt, names: list[str], probe: Tensor, action_probe) -> SymbolicModels | None:
@@ -138,7 +211,7 @@ def symbolic_models(filt, names: list[str], probe: Tensor, action_probe) -> Symb
 
 def host_kernels(
     filt, belief, observations: Mapping[str, Tensor], actions: Tensor | None, noises
-) -> _FilterKernels | None:
+) -> HostStep | None:
     """The host step of this run, built or cached by content, or None where the host path
     cannot give the torch rules' numbers (another rule, device or dtype; a gradient; models
     without a symbolic form or with varying noise; dimensions over :data:`MAX_DIM`)."""
@@ -165,7 +238,7 @@ def host_kernels(
     return _kernels_for(filt, kind, names, models)
 
 
-def host_is_faster(kernels: _FilterKernels, batch: int) -> bool:
+def host_is_faster(kernels: HostStep, batch: int) -> bool:
     """Whether the host step (compiled) should beat the torch rules on this batch: its cost grows
     with the batch times the step's scalar instructions (about a nanosecond each), the torch
     rules' stays near a millisecond per step until the batch is large."""
@@ -240,19 +313,20 @@ def _linearize(fn, point):
     return value, jac
 
 
-def _predict(kind, models: SymbolicModels, prediction, mean, cov, action, noise):
+def _predict(kind, transition, prediction, mean, cov, noise):
+    """Predicted mean and covariance (``transition``: x -> f(x, a) on casadi expressions)."""
     if kind == "ekf":
-        value, jac = _linearize(lambda x: models.transition(x, action), mean)
+        value, jac = _linearize(transition, mean)
         return value, _symmetrize(jac @ cov @ jac.T + noise)
     points = _SigmaPoints(prediction.sigma_points)
-    propagated = [models.transition(p, action) for p in points.points(mean, cov)]
+    propagated = [transition(p) for p in points.points(mean, cov)]
     value, predicted_cov, _ = points.transform(propagated, noise)
     return value, _symmetrize(predicted_cov)
 
 
 def _update(kind, update, sensor, mean, cov, observation, noise):
     """Posterior mean and covariance, log-density, innovation, S and K of one sensor's update
-    (``sensor``: its casadi Function h)."""
+    (``sensor``: x -> h(x) on casadi expressions)."""
     import casadi as ca
 
     dim, obs_dim = mean.shape[0], observation.shape[0]
@@ -282,10 +356,11 @@ def _update(kind, update, sensor, mean, cov, observation, noise):
 
 
 def _step_function(filt, kind: str, models: SymbolicModels):
-    """The casadi step ``(state [D + D^2], inputs [n]) -> (state', extras)``.
+    """The casadi step ``(state [D + D^2], inputs [n], parameters [p]) -> (state', extras)``.
 
-    ``inputs`` = [y^1; ...; y^k; flag^1; ...; flag^k; a]; ``extras`` = [log-likelihood; then per
-    sensor its innovation, vec(S) and vec(K)] (column-major vec, as casadi's).
+    ``inputs`` = [y^1; ...; y^k; flag^1; ...; flag^k; a]; ``parameters`` = the models' constants,
+    vec(Q), vec(R^1), ... (:attr:`SymbolicModels.parameters`); ``extras`` = [log-likelihood; then
+    per sensor its innovation, vec(S) and vec(K)] (column-major vec, as casadi's).
     """
     import casadi as ca
 
@@ -293,16 +368,29 @@ def _step_function(filt, kind: str, models: SymbolicModels):
     obs_dims = [h.size1_out(0) for h in models.sensors]
     state = ca.SX.sym("state", dim + dim * dim)
     inputs = ca.SX.sym("inputs", sum(obs_dims) + len(obs_dims) + models.action_dim)
+    parameters = ca.SX.sym("parameters", models.parameters.shape[0])
+    constants = parameters[: models.constants.numel()]
+    noises, offset = [], models.constants.numel()
+    for n in models.noises:
+        noises.append(ca.reshape(parameters[offset : offset + n.size], *n.shape))
+        offset += n.size
     mean, cov = state[:dim], ca.reshape(state[dim:], dim, dim)
     action = inputs[sum(obs_dims) + len(obs_dims) :] if models.action_dim else None
-    q, *rs = models.noises
-    mean, cov = _predict(kind, models, filt.prediction, mean, cov, action, ca.DM(q))
+    q, *rs = noises
+    mean, cov = _predict(
+        kind,
+        lambda x: models.transition(x, action, constants),
+        filt.prediction,
+        mean,
+        cov,
+        q,
+    )
     log_lik, extras, column = 0.0, [], 0
     for i, (sensor, z, r) in enumerate(zip(models.sensors, obs_dims, rs)):
         observation = inputs[column : column + z]
         flag = inputs[sum(obs_dims) + i]
         new_mean, new_cov, log_density, residual, s, gain = _update(
-            kind, filt.update, sensor, mean, cov, observation, ca.DM(r)
+            kind, filt.update, lambda x, h=sensor: h(x, constants), mean, cov, observation, r
         )
         # A masked sensor leaves the belief as it was (its diagnostics are discarded).
         mean = ca.if_else(flag, new_mean, mean)
@@ -311,7 +399,22 @@ def _step_function(filt, kind: str, models: SymbolicModels):
         extras += [residual, ca.vec(s), ca.vec(gain)]
         column += z
     out_state = ca.vertcat(mean, ca.vec(cov))
-    return ca.Function("step", [state, inputs], [out_state, ca.vertcat(log_lik, *extras)])
+    outputs = [out_state, ca.vertcat(log_lik, *extras)]
+    return ca.Function("step", [state, inputs, parameters], outputs)
+
+
+def _chunk_function(step: ca.Function) -> ca.Function:
+    """``step`` folded over :data:`CHUNK_STEPS` steps: ``(state [n_x], inputs [n_u, K],
+    parameters [p]) -> (states [n_x, K], extras [n_e, K])``, the parameters the same at every
+    step (one copy in, repeated inside)."""
+    import casadi as ca
+
+    folded = step.mapaccum("chunk_steps", CHUNK_STEPS)
+    state = ca.MX.sym("state", step.size1_in(0))
+    inputs = ca.MX.sym("inputs", step.size1_in(1), CHUNK_STEPS)
+    parameters = ca.MX.sym("parameters", step.size1_in(2))
+    outputs = folded(state, inputs, ca.repmat(parameters, 1, CHUNK_STEPS))
+    return ca.Function("chunk", [state, inputs, parameters], outputs)
 
 
 class _ChunkRunner:
@@ -322,11 +425,14 @@ class _ChunkRunner:
         self.buffer, self.evaluate = function.buffer()
         self.lock = threading.Lock()
 
-    def __call__(self, state: np.ndarray, inputs: np.ndarray, out_state, out_extra) -> None:
-        """One chunk: ``state`` [B, n_x], ``inputs`` [B, K, n_u] -> ``out_state`` [B, K, n_x]
-        and ``out_extra`` [B, K, n_e], all C-contiguous (casadi's column-major [n, B K])."""
+    def __call__(
+        self, state: np.ndarray, inputs: np.ndarray, parameters: np.ndarray, out_state, out_extra
+    ) -> None:
+        """One chunk: ``state`` [B, n_x], ``inputs`` [B, K, n_u] and ``parameters`` [p] (the
+        same for every system) -> ``out_state`` [B, K, n_x] and ``out_extra`` [B, K, n_e], all
+        C-contiguous (casadi's column-major [n, B K])."""
         with self.lock:
-            for i, array in enumerate((state, inputs)):
+            for i, array in enumerate((state, inputs, parameters)):
                 self.buffer.set_arg(i, memoryview(array))
             for i, array in enumerate((out_state, out_extra)):
                 self.buffer.set_res(i, memoryview(array))
@@ -360,21 +466,19 @@ def _jit_directory() -> str | None:
     return path if os.access(path, os.W_OK | os.X_OK) else None
 
 
-def _compile(chunk: ca.Function) -> ca.Function | None:
+def _compile(chunk: ca.Function, key: tuple) -> ca.Function | None:
     """``chunk`` compiled to C by casadi's JIT, None without a working C compiler or a writable
-    directory for its files (cached by the function's serialization: the same models compile
-    once per process)."""
+    directory for its files (cached by ``key``, the content the chunk is built from: the same
+    step compiles once per process)."""
     import casadi as ca
 
-    key = chunk.serialize()
     with _lock:
         if key not in _compiled:
             compiler = shutil.which("gcc") or shutil.which("cc")
             directory = _jit_directory()
             compiled = None
             if compiler is not None and directory is not None:
-                state = ca.MX.sym("state", chunk.size1_in(0))
-                inputs = ca.MX.sym("inputs", chunk.size1_in(1), CHUNK_STEPS)
+                inputs = [ca.MX.sym(f"in{i}", chunk.sparsity_in(i)) for i in range(chunk.n_in())]
                 options = {
                     "jit": True,
                     "compiler": "shell",
@@ -390,29 +494,81 @@ def _compile(chunk: ca.Function) -> ca.Function | None:
                     },
                 }
                 try:
-                    compiled = ca.Function("chunk", [state, inputs], chunk(state, inputs), options)
+                    compiled = ca.Function("chunk", inputs, chunk(*inputs), options)
                 except (RuntimeError, OSError):
                     pass  # the compiler failed: the virtual machine runs it
             _compiled[key] = compiled
         return _compiled[key]
 
 
-class _FilterKernels:
-    """The chunk of one filter configuration, run by casadi's virtual machine until compiling
-    it pays (a large run, or the configuration's second run), and its runners per batch size.
-
-    A compile costs a few tenths of a second, the virtual machine about half a microsecond per
-    system and step more than the compiled code: a model fitted or searched over (a new
-    configuration every call) stays on the virtual machine, a filter run again is compiled.
-    """
+class _Step:
+    """The chunk function of one step structure (kind, rules, sensors, the models' parametric
+    expressions), shared by every filter with that structure, and its runners per batch size
+    and function (map and buffers made once)."""
 
     def __init__(self, step: ca.Function) -> None:
-        self.chunk = step.mapaccum("chunk", CHUNK_STEPS)
+        self.chunk = _chunk_function(step)
         self.interpreted = self.chunk.expand()
         self.step_instructions = self.interpreted.n_instructions() / CHUNK_STEPS
+        self.lock = threading.Lock()
+        self._runners: dict[tuple[int, int], tuple[ca.Function, _ChunkRunner]] = {}
+
+    def runner(self, function: ca.Function, batch: int) -> _ChunkRunner:
+        """``function`` (this step's chunk, interpreted or compiled) mapped over ``batch``
+        systems, the parameters shared by all of them."""
+        with self.lock:
+            held = self._runners.get((batch, id(function)))
+            if held is None or held[0] is not function:
+                mapped = function.map("mapped", "serial", batch, [2], [])
+                held = (function, _ChunkRunner(mapped))  # holding the function keeps its id
+                self._runners[(batch, id(function))] = held
+            return held[1]
+
+
+# Step structure -> its _Step, the most recently used last: a model whose parameter values
+# change (a fit, a grid search) builds no step. Keyed by what the step is built from.
+_steps: OrderedDict = OrderedDict()
+_STEPS_KEPT = 64
+
+
+def _shared_step(key: tuple, build) -> _Step:
+    with _lock:
+        step = _steps.get(key)
+        if step is not None:
+            _steps.move_to_end(key)
+            return step
+    step = _Step(build())
+    with _lock:
+        step = _steps.setdefault(key, step)
+        while len(_steps) > _STEPS_KEPT:
+            _steps.popitem(last=False)
+    return step
+
+
+class _FilterKernels:
+    """One filter's use of a step: run by casadi's virtual machine until compiling it pays (a
+    large run, or the filter's second run with this structure).
+
+    A compile costs a few tenths of a second, once per structure and process; the virtual
+    machine about half a microsecond per system and step more than the compiled code: a filter
+    over a new structure every call stays on the virtual machine, a filter run again is
+    compiled, and one whose parameters change keeps its compiled step.
+    """
+
+    def __init__(self, step: _Step, key: tuple) -> None:
+        self.step, self.key = step, key
         self.compiled: ca.Function | None = None
         self.runs = 0
-        self.runners: dict[tuple[int, bool], _ChunkRunner] = {}
+
+    @property
+    def interpreted(self) -> ca.Function:
+        """The step's chunk on casadi's virtual machine."""
+        return self.step.interpreted
+
+    @property
+    def step_instructions(self) -> float:
+        """The step's scalar instructions."""
+        return self.step.step_instructions
 
     def runner(self, batch: int, steps: int) -> _ChunkRunner:
         self.runs += 1
@@ -421,44 +577,58 @@ class _FilterKernels:
             and compilation_enabled()
             and (self.runs > 1 or batch * steps >= _COMPILE_FROM)
         ):
-            self.compiled = _compile(self.chunk) or self.interpreted
+            self.compiled = _compile(self.step.chunk, self.key) or self.interpreted
         function = self.interpreted if self.compiled is None else self.compiled
-        key = (batch, function is self.interpreted)
-        if key not in self.runners:
-            self.runners[key] = _ChunkRunner(function.map(batch))
-        return self.runners[key]
+        return self.step.runner(function, batch)
 
 
-# Per filter: (content key, kernels) of its last configuration. The key is what the step is
-# built from (SymbolicModels.key, the rules' options), never the identity of tensors.
+@dataclass(frozen=True)
+class HostStep:
+    """The host path of one call: a filter's kernels and the parameter values of its models
+    at this call (:attr:`SymbolicModels.parameters`)."""
+
+    kernels: _FilterKernels
+    parameters: np.ndarray
+
+    @property
+    def step_instructions(self) -> float:
+        """The step's scalar instructions (see :func:`host_is_faster`)."""
+        return self.kernels.step_instructions
+
+
+# Per filter: (structure key, kernels) of its last configuration. The key is what the step is
+# built from (SymbolicModels.structure, the rules' options), never the identity of tensors;
+# the parameter values are read from the models at every call.
 _kernels: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _kernels_for(filt, kind: str, names: list[str], models: SymbolicModels) -> _FilterKernels:
-    key = (kind, tuple(names), rules_key(filt), models.key)
+def _kernels_for(filt, kind: str, names: list[str], models: SymbolicModels) -> HostStep:
+    key = (kind, tuple(names), rules_key(filt), models.structure)
     cached = _kernels.get(filt)
     if cached is None or cached[0] != key:
-        cached = (key, _FilterKernels(_step_function(filt, kind, models)))
+        step = _shared_step(key, lambda: _step_function(filt, kind, models))
+        cached = (key, _FilterKernels(step, key))
         _kernels[filt] = cached
-    return cached[1]
+    return HostStep(cached[1], models.parameters)
 
 
 def run_host(
     filt,
-    kernels: _FilterKernels,
+    host: HostStep,
     belief: Gaussian,
     observations: Mapping[str, Tensor],
     actions: Tensor | None,
     masks: Mapping[str, Tensor],
 ) -> FilterResult:
     """Run the EKF or UKF compiled on the host (see the module docs); the torch path's result.
-    ``kernels`` come from :func:`host_kernels` for the same arguments."""
+    ``host`` comes from :func:`host_kernels` for the same arguments."""
     names = [name for name in filt.sensors if name in observations]
     first = observations[names[0]]
     batch, steps = first.shape[:2]
     dim = filt.state_dim
     start = time.perf_counter()
-    run = kernels.runner(batch, steps)
+    run = host.kernels.runner(batch, steps)
+    parameters = np.ascontiguousarray(host.parameters)
 
     # Per system and step one input column [y^1..y^k, flags, a], zero where a sensor is masked
     # (a masked observation may hold NaN); padded with unflagged steps to whole chunks, and
@@ -486,7 +656,7 @@ def run_host(
     extra_size = 1 + sum(z + z * z + dim * z for z in obs_dims)  # see _step_function
     out_extra = np.empty((chunks, batch, chunk, extra_size))
     for c in range(chunks):
-        run(state, padded[c], out_state[c], out_extra[c])
+        run(state, padded[c], parameters, out_state[c], out_extra[c])
         state = np.ascontiguousarray(out_state[c, :, -1])
     states = out_state.transpose(1, 0, 2, 3).reshape(batch, chunks * chunk, -1)[:, :steps]
     extras = out_extra.transpose(1, 0, 2, 3).reshape(batch, chunks * chunk, -1)[:, :steps]
