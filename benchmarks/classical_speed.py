@@ -15,6 +15,9 @@ how does it compare with dynamax's compiled JAX filters?
 * Nonlinear case: B pendulums (2-d state, torque input, angle measured): EKF and UKF (default and
   ``compile=True``), where no covariance recursion can be shared, against filterpy and dynamax.
 * B = 1: microseconds per step of one system, constant velocity and pendulum (dynamax: jit).
+* Cold calls beside the warm ones: a new filter with new parameter values at every call (built
+  outside the timed call), against dynamax with the new parameters as jit arguments (B = 1024)
+  and filterpy (B = 1); rows and targets named '(cold)'.
 * CUDA: where torch sees a GPU, every filterkit row again on it (tables of their own).
 
 The peers are looped in Python, so they are timed on a subset of the batch and scaled linearly to
@@ -116,7 +119,7 @@ from speed.rows import (  # noqa: E402
 )
 from speed.slow_paths import profile_slow_paths  # noqa: E402
 
-SCHEMA = 2  # 2: dynamax EKF/UKF rows, single_pendulum, cuda, targets, dynamax_runs
+SCHEMA = 3  # 2: dynamax EKF/UKF rows, single_pendulum, cuda, targets; 3: cold rows and targets
 DEFAULT_JSON = ROOT / "benchmarks" / "results" / "classical_speed.json"
 DEFAULT_DOCS = ROOT / "docs" / "performance.md"
 FLOAT32_JSON = ROOT / "benchmarks" / "results" / "float32_covariance.json"
@@ -255,6 +258,7 @@ def run(args, argv) -> dict:
     results["targets"] = {
         "default": for_json(judge(results)),
         "compiled": for_json(judge(results, compiled=True)),
+        "cold": for_json(judge(results, cold=True)),
         "agreement": judge_agreement(results),
     }
     profile_slow_paths(sections[0].system, results, log)
@@ -278,7 +282,8 @@ def report(args, results: dict) -> None:
     for name, info in results["bars"].items():
         verdict = "met" if info["met"] else "NOT MET"
         print(f"{SPEEDUP_BAR:g}x bar, filterkit {name}: {fmt_ratio(info['speedup'])} -> {verdict}")
-    for entry in results["targets"]["default"] + results["targets"]["compiled"]:
+    targets = results["targets"]
+    for entry in targets["default"] + targets["compiled"] + targets.get("cold", []):
         ratio = f"{entry['ratio']:.2f}" if "ratio" in entry else "-"
         print(
             f"target ({entry['number']}) {entry['label']}: {entry['filterkit']} / {entry['peer']} = "

@@ -18,13 +18,14 @@ from dataclasses import dataclass
 import torch
 from _timing import cuda_device, time_best
 
+from filterkit.registry import make_filter
 from filterkit.tasks import get_task
 
 from . import dynamax_peer
 from .filterkit_rows import filterkit_rows, filterkit_variants
 from .filterpy_peers import LINEAR_PEERS, PENDULUM_PEERS, pykalman_kf
 from .rows import agreement, make_row, peer_row, steady_state_step
-from .systems import PENDULUM, LinearSystem, PendulumSystem
+from .systems import OPTIONS, PENDULUM, LinearSystem, PendulumSystem
 
 
 @dataclass
@@ -45,6 +46,27 @@ def _linear_task():
 
 def _pendulum_task():
     return get_task("pendulum", dtype=torch.float64, **PENDULUM)
+
+
+def _cold_linear(kind: str):
+    """i -> a new filter on the constant-velocity task with process noise std 1 + 0.01 i (i = 0:
+    the benchmark's own), as a noise sweep makes."""
+    return lambda i: make_filter(
+        kind, get_task("cv", dtype=torch.float64, process_std=1.0 + 0.01 * i), OPTIONS
+    )
+
+
+def _cold_pendulum(kind: str):
+    """i -> a new filter on the pendulum with damping 0.1 + 0.001 i (i = 0: the benchmark's own)."""
+    return lambda i: make_filter(
+        kind,
+        get_task(
+            "pendulum",
+            dtype=torch.float64,
+            **{**PENDULUM, "damping": PENDULUM["damping"] + 0.001 * i},
+        ),
+        OPTIONS,
+    )
 
 
 def _dynamax(args, results, key, spec_arrays, reference, *, batch, steps, log, note=None):
@@ -119,6 +141,7 @@ def bench_linear(args, results: dict, log: Callable[[str], None]) -> Section:
         log=log,
         label="linear",
         keep="kf",
+        cold={kind: _cold_linear(kind) for kind in ("kf", "ekf")},
     )
     results["linear"] = {
         "task": "cv",
@@ -175,7 +198,13 @@ def bench_nonlinear(args, results: dict, log: Callable[[str], None]) -> Section:
         system.task, linear=False, compile_ukf=compiled, compile_ekf=compiled
     )
     filterkit, _ = filterkit_rows(
-        variants, system, reference, **_sizes(args, batch, subset), log=log, label="pendulum"
+        variants,
+        system,
+        reference,
+        **_sizes(args, batch, subset),
+        log=log,
+        label="pendulum",
+        cold={kind: _cold_pendulum(kind) for kind in ("ekf", "ukf")},
     )
     results["nonlinear"] = {
         "task": "pendulum",
@@ -208,6 +237,7 @@ def bench_single(args, results: dict, log: Callable[[str], None]) -> Section:
         label="B=1",
         measured_on=None,
         count_ops=True,
+        cold={"kf": _cold_linear("kf")},
     )
     jobs = dynamax_peer.linear_jobs(system, batched=False, subset=1)
     dynamax = _dynamax(args, results, "single", jobs, reference, batch=1, steps=steps, log=log)
@@ -233,6 +263,7 @@ def bench_single_pendulum(args, results: dict, log: Callable[[str], None]) -> Se
         label="B=1 pendulum",
         measured_on=None,
         count_ops=True,
+        cold={kind: _cold_pendulum(kind) for kind in ("ekf", "ukf")},
     )
     jobs = dynamax_peer.pendulum_jobs(system, batched=False, subset=1)
     dynamax = _dynamax(

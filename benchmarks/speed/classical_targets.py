@@ -5,6 +5,11 @@
 (2) One system: the KF faster than filterpy per step (< 1) and within 2x of dynamax's ``jit``
     (<= 2); the pendulum EKF and UKF faster than filterpy's (< 1).
 (4) Every filterkit row agrees with filterpy to 1e-9 relative.
+Cold calls (a new filter with new parameter values at every call, built outside the timed call):
+(1) at B = 1024 the KF and EKF on the linear task and the EKF and UKF on the pendulum at least as
+    fast as dynamax's ``jit(vmap(...))`` with the new parameters passed as jit arguments;
+(2) one system: the KF and the pendulum EKF and UKF faster than filterpy (a new filterpy filter
+    per system is its textbook loop, so its warm row is its cold one).
 (Target 3, α-MDF against the dEKF, is amdf_speed.py's.)
 
 The verdict is taken from the default filters (``make_filter``); the compiled pendulum filters
@@ -13,6 +18,7 @@ The verdict is taken from the default filters (``make_filter``); the compiled pe
 
 from __future__ import annotations
 
+from .dynamax_peer import COLD
 from .report_format import fmt_fraction, fmt_ms, fmt_us, markdown_table, text
 from .rows import AGREEMENT_TOL, find, worst_agreement
 
@@ -84,17 +90,57 @@ def _specs(batch: int, *, compiled: bool) -> list[dict]:
     return [dict(zip(keys, spec)) for spec in specs]
 
 
-def judge(results: dict, *, compiled: bool = False) -> list[dict]:
-    """Every target with its measured times, ratio and verdict ('met', 'not met', 'not measured')."""
+def _cold_specs(batch: int) -> list[dict]:
+    """The cold targets: the rows' names with ' (cold)', against dynamax's cold rows (B = batch)
+    and filterpy's (one system: it makes a new filter per system already)."""
+    specs = [
+        (
+            "1",
+            f"{_LABEL[kind]}, {where}, B = {batch}",
+            section,
+            kind + COLD,
+            _DYNAMAX_BATCH[kind] + COLD,
+            1.0,
+            False,
+        )
+        for section, where, kinds in (
+            ("linear", "constant velocity", ("kf", "ekf")),
+            ("nonlinear", "pendulum", ("ekf", "ukf")),
+        )
+        for kind in kinds
+    ]
+    specs += [
+        (
+            "2",
+            f"{_LABEL[kind]}, {where}, one system",
+            section,
+            kind + COLD,
+            _FILTERPY[kind],
+            1.0,
+            True,
+        )
+        for section, where, kinds in (
+            ("single", "constant velocity", ("kf",)),
+            ("single_pendulum", "pendulum", ("ekf", "ukf")),
+        )
+        for kind in kinds
+    ]
+    keys = ("number", "label", "section", "variant", "peer", "bar", "strict")
+    return [dict(zip(keys, spec)) for spec in specs]
+
+
+def judge(results: dict, *, compiled: bool = False, cold: bool = False) -> list[dict]:
+    """Every target with its measured times, ratio and verdict ('met', 'not met', 'not measured');
+    ``cold``: the cold-call targets."""
     batch = results["config"]["batch"]
     out = []
-    for spec in _specs(batch, compiled=compiled):
+    for spec in _cold_specs(batch) if cold else _specs(batch, compiled=compiled):
         section = results.get(spec["section"])
         name = f"filterkit {spec['variant']}"
         mine, peer = find(section, name), find(section, spec["peer"])
         present = any(r["name"] == name for r in (section or {}).get("rows", []))
-        if compiled and not present:
-            continue  # a compiled row the run did not have (an older run, --skip-compile)
+        if (compiled or cold) and not present:
+            continue  # a row the run did not have (an older run, --skip-compile)
         entry = {**spec, "filterkit": name, "one_system": spec["section"].startswith("single")}
         entry["filterkit_row"], entry["peer_row"] = mine, peer
         if mine is None or peer is None:
@@ -163,6 +209,49 @@ def _table(entries: list[dict]) -> str:
     return markdown_table(head, rows, align="---|---:|---|---:|---|---|")
 
 
+def _warm_of(results: dict, entry: dict, key: str) -> dict | None:
+    """The warm row beside a cold target's row (the same name without ' (cold)')."""
+    name = entry["filterkit"] if key == "filterkit" else entry["peer"]
+    return find(results.get(entry["section"]), name.removesuffix(COLD))
+
+
+def _cold_table(results: dict, entries: list[dict]) -> str:
+    """Warm and cold side by side, each as filterkit's time over the peer's of the same run."""
+    rows = []
+    for e in entries:
+        cells = [f"({e['number']}) {e['label']}"]
+        ratios = []
+        for key in ("filterkit", "peer"):
+            warm, cold = _warm_of(results, e, key), e.get(f"{key}_row")
+            cells.append(" / ".join(_shown_time(r, e["one_system"]) for r in (warm, cold)))
+            ratios.append((warm, cold))
+        (mine_warm, mine_cold), (peer_warm, peer_cold) = ratios
+        for mine, peer in ((mine_warm, peer_warm), (mine_cold, peer_cold)):
+            ratio = mine["total_ms"] / peer["total_ms"] if mine and peer else None
+            cells.append("" if ratio is None else fmt_fraction(ratio))
+        verdict = {"met": "met", "not met": "**not met**"}.get(e["verdict"], e["verdict"])
+        cells += [f"{'<' if e['strict'] else '<='} {e['bar']:g}", verdict]
+        rows.append(cells)
+    head = [
+        "target (cold)",
+        "filterkit warm / cold",
+        "peer warm / cold",
+        "warm ratio",
+        "cold ratio",
+        "required (cold)",
+        "verdict",
+    ]
+    return markdown_table(head, rows, align="---|---:|---:|---:|---:|---|---|")
+
+
+def _shown_time(row: dict | None, one_system: bool) -> str:
+    if row is None:
+        return "n/a"
+    return (
+        f"{fmt_us(row['per_step_us'])} µs/step" if one_system else f"{fmt_ms(row['total_ms'])} ms"
+    )
+
+
 def render_targets(results: dict) -> str:
     """The targets section of docs/performance.md (ends with a blank line)."""
     cfg = results["config"]
@@ -179,6 +268,9 @@ def render_targets(results: dict) -> str:
     compiled = judge(results, compiled=True)
     if compiled:
         parts += [text("performance.md", "targets_compiled"), _table(compiled)]
+    cold = judge(results, cold=True)
+    if cold:
+        parts += [text("performance.md", "targets_cold"), _cold_table(results, cold)]
     agreement = judge_agreement(results)
     cuda = (results.get("cuda") or {}).get("status") == "ok"
     parts.append(

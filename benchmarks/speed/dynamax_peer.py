@@ -25,9 +25,14 @@ FUNCTIONS = {
 KINDS = {"lgssm": "kf", "ekf": "ekf", "ukf": "ukf"}  # the filterpy filter each is compared with
 
 
-def row_name(filter_name: str, *, batched: bool) -> str:
-    """'dynamax lgssm_filter (jit + vmap)', 'dynamax extended_kalman_filter (jit)', ..."""
-    return f"dynamax {FUNCTIONS[filter_name]} ({'jit + vmap' if batched else 'jit'})"
+COLD = " (cold)"  # the suffix of a cold row's name: new parameter values at every call
+
+
+def row_name(filter_name: str, *, batched: bool, cold: bool = False) -> str:
+    """'dynamax lgssm_filter (jit + vmap)', 'dynamax extended_kalman_filter (jit)', ..., with
+    ' (cold)' for new parameters at every call (passed as jit arguments)."""
+    name = f"dynamax {FUNCTIONS[filter_name]} ({'jit + vmap' if batched else 'jit'})"
+    return name + (COLD if cold else "")
 
 
 def linear_jobs(system: LinearSystem, *, batched: bool, subset: int) -> tuple[dict, dict]:
@@ -37,7 +42,8 @@ def linear_jobs(system: LinearSystem, *, batched: bool, subset: int) -> tuple[di
     for kind in FUNCTIONS:
         arrays[f"m1.{kind}"], arrays[f"P1.{kind}"] = m1, P1
     jobs = [
-        {"name": kind, "filter": kind, "batched": batched, "subset": subset} for kind in FUNCTIONS
+        {"name": kind, "filter": kind, "batched": batched, "subset": subset, "cold": batched}
+        for kind in FUNCTIONS
     ]
     return {"model": {"kind": "linear"}, "jobs": jobs}, arrays
 
@@ -48,7 +54,7 @@ def pendulum_jobs(system: PendulumSystem, *, batched: bool, subset: int) -> tupl
     arrays["m1.ekf"], arrays["P1.ekf"] = system.ekf_first_prediction()
     arrays["m1.ukf"], arrays["P1.ukf"] = system.ukf_first_prediction()
     jobs = [
-        {"name": kind, "filter": kind, "batched": batched, "subset": subset}
+        {"name": kind, "filter": kind, "batched": batched, "subset": subset, "cold": batched}
         for kind in ("ekf", "ukf")
     ]
     return {"model": {"kind": "pendulum", **PENDULUM}, "jobs": jobs}, arrays
@@ -87,24 +93,29 @@ def dynamax_rows(
         )
         job["agreement_without_boost"] = exact
         extra = {"note": note} if note else {}
-        rows.append(
-            make_row(
-                row_name(job["filter"], batched=job["batched"]),
+
+        def row(timing: dict, prefix: str, is_cold: bool, **more) -> dict:
+            """The row of the warm (prefix '') or cold (prefix 'cold_') timing of this job."""
+            return make_row(
+                row_name(job["filter"], batched=job["batched"], cold=is_cold),
                 "dynamax",
                 kind,
-                job,
+                timing,
                 batch if job["batched"] else 1,
                 steps,
                 measured_on="full batch" if job["batched"] else "one system",
-                compile_s=max(job["first_call_s"] - job["best_s"], 0.0),
+                compile_s=max(timing["first_call_s"] - timing["best_s"], 0.0),
                 agreement=agreement(
-                    arrays[f"{name}.means"], arrays[f"{name}.covs"], reference[kind]
+                    arrays[f"{name}.{prefix}means"], arrays[f"{name}.{prefix}covs"], reference[kind]
                 ),
-                agreement_without_boost=exact,
                 dynamax_function=FUNCTIONS[job["filter"]],
+                **more,
                 **extra,
             )
-        )
+
+        rows.append(row(job, "", False, agreement_without_boost=exact))
+        if job.get("cold"):
+            rows.append(row(job["cold"], "cold_", True, cold=True))
     return rows
 
 

@@ -49,33 +49,40 @@ def main(spec_path, data_path, out_json, out_npz):
     model = spec["model"]
     Q, R = jnp.asarray(d["Q"]), jnp.asarray(d["R"])
     with_inputs = model["kind"] == "pendulum"
+    base_damping = model.get("damping", 0.0)
     if with_inputs:
-        dt, length = model["dt"], model["length"]
-        gravity, damping = model["gravity"], model["damping"]
+        dt, length, gravity = model["dt"], model["length"], model["gravity"]
 
-        def f(x, u):  # semi-implicit Euler, as the numpy model
-            accel = -(gravity / length) * jnp.sin(x[0]) - damping * x[1] + u[0] / length**2
-            velocity = x[1] + dt * accel
-            return jnp.stack([x[0] + dt * velocity, velocity])
+        def model_functions(damping):
+            def f(x, u):  # semi-implicit Euler, as the numpy model
+                accel = -(gravity / length) * jnp.sin(x[0]) - damping * x[1] + u[0] / length**2
+                velocity = x[1] + dt * accel
+                return jnp.stack([x[0] + dt * velocity, velocity])
 
-        def h(x, u):
-            return x[:1]
+            def h(x, u):
+                return x[:1]
+
+            return f, h
     else:
         F, H = jnp.asarray(d["F"]), jnp.asarray(d["H"])
 
-        def f(x):
-            return F @ x
+        def model_functions(damping):
+            def f(x):
+                return F @ x
 
-        def h(x):
-            return H @ x
+            def h(x):
+                return H @ x
+
+            return f, h
 
     hyper = UKFHyperParams(**spec["ukf"])
     fields = ["filtered_means", "filtered_covariances"]
 
     def one_system(kind):
-        """filter(m1, P1, z, u) for one system: dynamax's own function, parameters built inside."""
+        """filter(m1, P1, z, u, Q, R, damping) for one system: dynamax's own function, its
+        parameters built inside (from arguments or, closed over, constants)."""
 
-        def run(m1, P1, z, u):
+        def run(m1, P1, z, u, Q, R, damping):
             if kind == "lgssm":
                 params = ParamsLGSSM(
                     initial=ParamsLGSSMInitial(mean=m1, cov=P1),
@@ -83,6 +90,7 @@ def main(spec_path, data_path, out_json, out_npz):
                     emissions=ParamsLGSSMEmissions(weights=H, bias=None, input_weights=None, cov=R),
                 )
                 return lgssm_filter(params, z)
+            f, h = model_functions(damping)
             params = ParamsNLGSSM(m1, P1, f, Q, h, R)
             inputs = u if with_inputs else None
             if kind == "ekf":
@@ -91,19 +99,58 @@ def main(spec_path, data_path, out_json, out_npz):
 
         return run
 
-    def compiled(kind, batched, shared_prior):
+    def compiled(kind, batched, shared_prior, *, parametric=False):
+        """jit(vmap(...)) or jit(...); ``parametric``: Q, R and the damping are jit arguments
+        (new values recompile nothing), else constants closed over."""
         run = one_system(kind)
+        if not parametric:
+            constant = run
+
+            def run(m1, P1, z, u):
+                return constant(m1, P1, z, u, Q, R, base_damping)
+
+        extra = (None, None, None) if parametric else ()
         if not batched:
             return jax.jit(run)
         prior_axis = None if shared_prior else 0
         return jax.jit(
-            jax.vmap(run, in_axes=(prior_axis, prior_axis, 0, 0 if with_inputs else None))
+            jax.vmap(run, in_axes=(prior_axis, prior_axis, 0, 0 if with_inputs else None, *extra))
+        )
+
+    def new_parameters(i):
+        """The i-th call's parameters (i = 0: the run's own): a new process noise level and,
+        on the pendulum, a new damping, as filterkit's cold rows."""
+        scale = (1.0 + 0.01 * i) ** 2 if not with_inputs else 1.0
+        return (
+            jax.device_put(Q * scale),
+            jax.device_put(R),
+            jnp.asarray(base_damping + (0.001 * i if with_inputs else 0.0)),
         )
 
     def timed(fn, args):
         start = time.perf_counter()
         post = jax.block_until_ready(fn(*args))
         return time.perf_counter() - start, post
+
+    def cold_job(kind, batched, shared_prior, data, subset):
+        """New parameter values at every call, passed as jit arguments (made before each timed
+        call); the last call, untimed, with the run's own parameters (for the agreement)."""
+        fn = compiled(kind, batched, shared_prior, parametric=True)
+        first_s, _ = timed(fn, (*data, *new_parameters(1)))
+        runs = []
+        while len(runs) < spec["max_repeats"]:
+            parameters = jax.block_until_ready(new_parameters(len(runs) + 2))
+            runs.append(timed(fn, (*data, *parameters))[0])
+            if len(runs) >= spec["repeats"] and sum(runs) >= spec["min_total_s"]:
+                break
+        post = fn(*data, *new_parameters(0))
+        return {
+            "first_call_s": first_s,
+            "runs_s": runs,
+            "best_s": min(runs),
+            "median_s": float(np.median(runs)),
+            "post": post,
+        }
 
     z = jnp.asarray(d["z"])
     u = jnp.asarray(d["u"]) if with_inputs else None
@@ -166,6 +213,14 @@ def main(spec_path, data_path, out_json, out_npz):
             "best_s": min(runs),
             "median_s": float(np.median(runs)),
         }
+        if job.get("cold"):
+            jobs[name]["cold"] = cold_job(kind, batched, shared_prior, args[:4], subset)
+            post = jobs[name]["cold"].pop("post")
+            means, covs = post.filtered_means, post.filtered_covariances
+            if not batched:
+                means, covs = means[None], covs[None]
+            out_arrays[f"{name}.cold_means"] = np.asarray(means[:subset])
+            out_arrays[f"{name}.cold_covs"] = np.asarray(covs[:subset])
     np.savez(out_npz, **out_arrays)
     versions = {
         "jax": jax.__version__,

@@ -14,6 +14,7 @@ from filterkit.filter import Filter
 from filterkit.registry import as_nonlinear, make_filter
 from filterkit.updates import KalmanUpdate
 
+from .dynamax_peer import COLD
 from .rows import BAR_VARIANTS, agreement, error_row, make_row, result_arrays
 from .systems import OPTIONS
 
@@ -99,6 +100,16 @@ def run_filterkit(filt: Filter, observations, initial, actions=None):
         return filt(observations, initial=initial, actions=actions)
 
 
+def first_calls_s(call: Callable[[], object]) -> float:
+    """The slower of two first calls of ``call`` (s): what they compile or build, timed apart."""
+    firsts = []
+    for _ in range(2):
+        start = time.perf_counter()
+        call()
+        firsts.append(time.perf_counter() - start)
+    return max(firsts)
+
+
 def time_filterkit(
     filt: Filter,
     observations,
@@ -115,12 +126,7 @@ def time_filterkit(
     # The first calls compile (torch.compile; the host path's JIT, at the first call of a large
     # run or else the second) or make what a filter keeps for later calls of the same
     # configuration (the shared path's plan): the first two are timed apart.
-    firsts = []
-    for _ in range(2):
-        start = time.perf_counter()
-        call()
-        firsts.append(time.perf_counter() - start)
-    record["first_call_s"] = max(firsts)
+    record["first_call_s"] = first_calls_s(call)
     # One warm-up call (for the compiled filter: a second call, in case of late recompiles).
     timing, result = time_best(
         call, repeats, warmup=1, budget_s=budget_s, min_total_s=1.0, max_repeats=4 * repeats
@@ -129,6 +135,36 @@ def time_filterkit(
     if compiled:
         record["compile_s"] = max(record["first_call_s"] - record["best_s"], 0.0)
     return record, result
+
+
+def time_cold(
+    factory: Callable[[int], Filter],
+    observations,
+    initial,
+    actions,
+    repeats: int,
+    budget_s: float,
+    device: torch.device | None = None,
+) -> tuple[dict, object]:
+    """Timings of cold calls: each on a new filter, ``factory(i)`` with i = 1, 2, ... (new
+    parameter values), built before the timed call. The first two calls (what a new structure
+    builds once per process) are timed apart; the result is that of an untimed last call on a new
+    filter with the run's own parameters (``factory(0)``), for the agreement."""
+    # As many calls as a warm variant may get (time_filterkit), so best-of-N is the same N.
+    count = 4 * repeats
+    filters = iter([factory(i + 1).to(device or "cpu") for i in range(count + 2)])
+
+    def call():
+        filt = next(filters)  # built already: only the call is timed
+        return synchronized(lambda: run_filterkit(filt, observations, initial, actions), device)()
+
+    first_s = first_calls_s(call)
+    timing, _ = time_best(
+        call, repeats, warmup=0, budget_s=budget_s, min_total_s=1.0, max_repeats=count
+    )
+    timing["first_call_s"] = first_s
+    last = factory(0).to(device or "cpu")
+    return timing, run_filterkit(last, observations, initial, actions)
 
 
 def on_device(system, batch: int, device: torch.device):
@@ -156,10 +192,13 @@ def filterkit_rows(
     count_ops: bool = False,
     device: torch.device | None = None,
     keep: str | None = None,
+    cold: dict[str, Callable[[int], Filter]] | None = None,
 ) -> tuple[list[dict], object]:
     """Time every variant on ``system``'s data (on ``device``, default CPU) and make its rows.
 
-    Returns the rows and the result of the variant named ``keep`` (None if not run).
+    ``cold`` maps a variant to a factory of new filters (new parameter values each): that variant
+    also gets a row of cold calls, named with ' (cold)'. Returns the rows and the result of the
+    variant named ``keep`` (None if not run).
     """
     device = torch.device("cpu") if device is None else device
     observations, initial, actions = on_device(system, batch, device)
@@ -197,4 +236,26 @@ def filterkit_rows(
         rows.append(row)
         if name == keep:
             kept = result
+        if name in (cold or {}):
+            log(f"{label}: filterkit {name}, cold (a new filter each call)")
+            timing, result = time_cold(
+                cold[name], observations, initial, actions, repeats, budget_s, device
+            )
+            means, covs = result_arrays(result, subset)
+            cold_extra = {} if measured_on is None else {"measured_on": measured_on}
+            rows.append(
+                make_row(
+                    f"filterkit {name}{COLD}",
+                    "filterkit",
+                    kind,
+                    timing,
+                    batch,
+                    steps,
+                    variant=name,
+                    cold=True,
+                    agreement=agreement(means, covs, reference[kind]),
+                    first_call_s=timing["first_call_s"],
+                    **cold_extra,
+                )
+            )
     return rows, kept
