@@ -138,6 +138,37 @@ def _parametrize(symbols: list, expressions: list):
     return rebuilt, constants, np.array(values, dtype=np.float64)
 
 
+# The models' exact expressions (serialized) -> their parametric form, the most recently used
+# last: a filter called again with the same models skips the replay of _parametrize.
+_parametric: OrderedDict = OrderedDict()
+_PARAMETRIC_KEPT = 64
+
+
+def _parametric_models(symbols: list, expressions: list) -> tuple:
+    """``(symbols, parametric expressions, constants symbol, constant values, serialized
+    structure)`` of the models' ``expressions`` in ``symbols``, cached by the exact content of
+    the expressions (every constant included), so equal keys mean equal values."""
+    import casadi as ca
+
+    key = ca.Function("models", symbols, expressions).serialize()
+    with _lock:
+        entry = _parametric.get(key)
+        if entry is not None:
+            _parametric.move_to_end(key)
+            return entry
+    parametric = _parametrize(symbols, expressions)
+    if parametric is None:  # the constants stay in the expressions (and in the structure)
+        parametric = (expressions, ca.SX.sym("c", 0), np.zeros(0))
+    rebuilt, constants, values = parametric
+    structure = ca.Function("models", [*symbols, constants], rebuilt).serialize()
+    entry = (symbols, rebuilt, constants, values, structure)
+    with _lock:
+        _parametric[key] = entry
+        while len(_parametric) > _PARAMETRIC_KEPT:
+            _parametric.popitem(last=False)
+    return entry
+
+
 class SymbolicModels:
     """The models of one run in casadi form: ``f(x, a, c)`` and each sensor's ``h(x, c)`` as
     Functions of their numeric constants ``c``, and their constant noises Q and R (numpy).
@@ -151,20 +182,13 @@ class SymbolicModels:
     """
 
     def __init__(self, process, expressions: list, symbols: list, noises: list) -> None:
-        import casadi as ca
 
         self.noises = [n.detach().to("cpu", torch.float64).numpy() for n in noises]
         self.action_dim = process.action_dim
-        parametric = _parametrize(symbols, expressions)
-        if parametric is None:  # the constants stay in the expressions (and in the structure)
-            parametric = (expressions, ca.SX.sym("c", 0), np.zeros(0))
-        self.expressions, self.constants, values = parametric
-        self.symbols = symbols
-        inputs = [*symbols, self.constants]
-        self.structure = (
-            ca.Function("models", inputs, self.expressions).serialize(),
-            tuple(n.shape for n in self.noises),
+        self.symbols, self.expressions, self.constants, values, structure = _parametric_models(
+            symbols, expressions
         )
+        self.structure = (structure, tuple(n.shape for n in self.noises))
         self.parameters = np.concatenate([values, *(n.ravel(order="F") for n in self.noises)])
 
     @functools.cached_property
