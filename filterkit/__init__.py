@@ -5,7 +5,7 @@ argument of :class:`Filter`. See ``docs/concepts.md``.
 """
 
 from ._checks import FilterNumericalError
-from .beliefs import Ensemble, Gaussian, Particles, WindowedEnsemble
+from .beliefs import Ensemble, Gaussian, Particles, RecurrentGaussian, WindowedEnsemble
 from .classical import (
     FilterpyEnsembleKalmanFilter,
     FilterpyExtendedKalmanFilter,
@@ -35,6 +35,7 @@ from .models.casadi import CasadiMeasurementModel, CasadiProcessModel
 from .prediction import (
     LinearizedPrediction,
     PredictionRule,
+    RecurrentPrediction,
     SamplePrediction,
     UnscentedPrediction,
     WindowedPrediction,
@@ -49,6 +50,7 @@ from .updates import (
     AttentionGain,
     AttentionUpdate,
     EnsembleKalmanUpdate,
+    KalmanNetUpdate,
     KalmanUpdate,
     ParticleUpdate,
     UnscentedUpdate,
@@ -72,6 +74,7 @@ __all__ = [
     "Ensemble",
     "Particles",
     "WindowedEnsemble",
+    "RecurrentGaussian",
     "ManifoldGaussian",
     "ManifoldEnsemble",
     "ProcessModel",
@@ -87,6 +90,7 @@ __all__ = [
     "UnscentedPrediction",
     "SamplePrediction",
     "WindowedPrediction",
+    "RecurrentPrediction",
     "ErrorStatePrediction",
     "ErrorStateSamplePrediction",
     "MerweScaledSigmaPoints",
@@ -98,6 +102,7 @@ __all__ = [
     "ParticleUpdate",
     "AttentionUpdate",
     "AttentionGain",
+    "KalmanNetUpdate",
     "ErrorStateUpdate",
     "ErrorStateEnsembleUpdate",
     "Sequences",

@@ -5,6 +5,8 @@
 * :class:`Particles` -- states ``[B, P, D]`` and normalised log-weights ``[B, P]`` (particle filters).
 * :class:`WindowedEnsemble` -- an ensemble with the N - 1 ensembles before it, ``[B, N, E, D]``
   (windowed process models such as alpha-MDF's transformer predict from the whole window).
+* :class:`RecurrentGaussian` -- a Gaussian carrying a recurrent gain's state ``{name: [B, ...]}``
+  (KalmanNet's GRU hidden states and the previous estimates its features read).
 
 Moments and conversions live here so that every update rule can start from any belief.
 """
@@ -12,7 +14,7 @@ Moments and conversions live here so that every update rule can start from any b
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -304,6 +306,39 @@ class WindowedEnsemble(Ensemble):
         return WindowedEnsemble(
             _batched_where(mask, self.members, other.members),
             _batched_where(mask, self.history, history),
+        )
+
+
+@dataclass(frozen=True)
+class RecurrentGaussian(Gaussian):
+    """A Gaussian belief (``mean`` [B, D], ``covariance`` [B, D, D]) that carries the recurrent
+    state of a learned gain: ``recurrent`` {name: [B, ...]} (hidden states, previous estimates,
+    previous observations; any dtype, batch first).
+
+    The prediction carries ``recurrent`` through unchanged
+    (:class:`~filterkit.prediction.RecurrentPrediction`); the update rule that owns it replaces
+    it. :meth:`where` selects every entry per batch element, so a masked modality keeps its
+    belief *and* its recurrent state.
+    """
+
+    recurrent: dict[str, Tensor] = field(default_factory=dict)
+
+    def with_moments(self, mean: Tensor, covariance: Tensor) -> RecurrentGaussian:
+        """The same recurrent state with a new ``mean`` [B, D] and ``covariance`` [B, D, D]."""
+        return RecurrentGaussian(mean, covariance, self.recurrent)
+
+    def where(self, mask: Tensor, other: Gaussian) -> RecurrentGaussian:
+        """Per batch element: ``self`` (moments and recurrent state) where ``mask`` [B] is true,
+        else ``other``'s (a plain Gaussian ``other`` gives its moments and this recurrent state)."""
+        theirs = other.recurrent if isinstance(other, RecurrentGaussian) else self.recurrent
+        if set(theirs) != set(self.recurrent):
+            raise ValueError(
+                f"other: expected recurrent entries {sorted(self.recurrent)}, got {sorted(theirs)}"
+            )
+        return RecurrentGaussian(
+            _batched_where(mask, self.mean, other.mean),
+            _batched_where(mask, self.covariance, other.covariance),
+            {k: _batched_where(mask, v, theirs[k]) for k, v in self.recurrent.items()},
         )
 
 

@@ -11,6 +11,9 @@ one update rule that differs:
   mixture NLL of the true state under the particle set (Kloss et al.'s "M-lrn").
 * ``dattn`` -- α-MDF's attention gain in the real state space (d_x = state dimension), over an
   ensemble: a learned, per-dimension, context-dependent gain in place of the Kalman gain.
+* ``kalmannet`` -- KalmanNet's recurrent learned gain (architecture #2,
+  :class:`~filterkit.updates.KalmanNetUpdate`) over the same model, trained with the MSE as in
+  its paper; its covariance is the Joseph-form propagation with the learned gain (NEES checks it).
 
 :class:`DifferentiableFilter` adds what training needs (the initial belief from the first true
 state of a window, the loss) and implements the trainer's ``Trainable`` contract.
@@ -46,13 +49,14 @@ from .training.losses import gaussian_nll_loss, mse_loss
 from .updates import (
     AttentionUpdate,
     EnsembleKalmanUpdate,
+    KalmanNetUpdate,
     KalmanUpdate,
     ParticleUpdate,
     UpdateRule,
 )
 
 LOSSES = ("mse", "nll", "mse+nll", "mixture_nll")
-LEARNED_FILTERS = ("dekf", "denkf", "dpf", "dpf-m-lrn", "dattn")
+LEARNED_FILTERS = ("dekf", "denkf", "dpf", "dpf-m-lrn", "dattn", "kalmannet")
 
 
 @dataclass
@@ -358,6 +362,7 @@ LEARNED_PRESETS: dict[str, LearnedPreset] = {
     "dpf": LearnedPreset("particle", "mse"),
     "dpf-m-lrn": LearnedPreset("particle", "mixture_nll", learned_process_noise=True),
     "dattn": LearnedPreset("attention", "mse"),
+    "kalmannet": LearnedPreset("kalmannet", "mse"),
 }
 """The presets of :data:`LEARNED_FILTERS`, by name."""
 
@@ -383,9 +388,11 @@ def preset_ensemble_size(name: str, setup: LearnedSetup) -> int | None:
 
 def preset_update(kind: str, setup: LearnedSetup) -> UpdateRule:
     """A fresh update rule of ``kind`` ('kalman', 'ensemble', 'particle' with learned likelihoods
-    and soft resampling, 'attention') sized by ``setup``."""
+    and soft resampling, 'attention', 'kalmannet') sized by ``setup``."""
     if kind == "kalman":
         return KalmanUpdate()
+    if kind == "kalmannet":
+        return KalmanNetUpdate()
     if kind == "ensemble":
         return EnsembleKalmanUpdate(ensemble_size=setup.ensemble_size)
     if kind == "attention":

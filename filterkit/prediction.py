@@ -9,7 +9,15 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from .beliefs import Belief, Ensemble, Gaussian, Particles, WindowedEnsemble, symmetrize
+from .beliefs import (
+    Belief,
+    Ensemble,
+    Gaussian,
+    Particles,
+    RecurrentGaussian,
+    WindowedEnsemble,
+    symmetrize,
+)
 from .linalg import covariance_work_dtype
 from .models.base import ProcessModel
 from .rowwise import apply_rowwise, batched_noise, flatten_rows
@@ -156,3 +164,24 @@ class WindowedPrediction(PredictionRule):
                 f"got {type(belief).__name__}"
             )
         return belief.push(model.predict(belief.window, action))
+
+
+class RecurrentPrediction(PredictionRule):
+    """A Gaussian prediction (``inner``, default :class:`LinearizedPrediction`) that carries a
+    :class:`~filterkit.beliefs.RecurrentGaussian`'s recurrent state through unchanged: the
+    prediction of recurrent learned gains (KalmanNet), whose state only their update changes."""
+
+    def __init__(self, inner: PredictionRule | None = None) -> None:
+        super().__init__()
+        if inner is not None and not isinstance(inner, PredictionRule):
+            raise TypeError(f"inner: expected a PredictionRule, got {type(inner).__name__}")
+        self.inner = inner if inner is not None else LinearizedPrediction()
+
+    def forward(
+        self, belief: Gaussian, model: ProcessModel, action: Tensor | None, *, generator=None
+    ) -> Gaussian:
+        """``inner``'s predicted moments [B, D], [B, D, D], with ``belief``'s recurrent state."""
+        predicted = self.inner(belief, model, action, generator=generator)
+        if isinstance(belief, RecurrentGaussian):
+            return belief.with_moments(predicted.mean, predicted.covariance)
+        return predicted

@@ -4,6 +4,7 @@ from .attention import AttentionGain
 from .base import UpdateOutput, UpdateRule
 from .ensemble import EnsembleKalmanUpdate
 from .kalman import KalmanUpdate
+from .kalmannet import KalmanNetCell, KalmanNetUpdate
 from .particle import ParticleUpdate
 from .state_attention import AttentionUpdate
 from .unscented import UnscentedUpdate
@@ -17,4 +18,6 @@ __all__ = [
     "ParticleUpdate",
     "AttentionUpdate",
     "AttentionGain",
+    "KalmanNetUpdate",
+    "KalmanNetCell",
 ]

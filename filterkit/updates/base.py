@@ -172,6 +172,31 @@ class UpdateRule(nn.Module):
         return UpdateOutput(belief, log_lik, diagnostics)
 
 
+def lazy_sizes(
+    rule: str,
+    state_dim: int,
+    sensors: Mapping[str, MeasurementModel] | None,
+    *,
+    sized_for: tuple[int, dict[str, int]] | None,
+) -> dict[str, int] | None:
+    """The sensors' observation sizes {m: Dz} for a rule that a :class:`~filterkit.Filter`
+    sizes in ``prepare``; None when it is already sized for exactly ``state_dim`` and these
+    (``sized_for``: its (D, {m: Dz}), None while unsized). Raises ValueError when no sensors
+    are given or the rule was sized for others (one rule per filter: its parameters must not
+    change silently)."""
+    if not sensors:
+        raise ValueError(f"sensors: {rule} is sized from the filter's sensors, got none")
+    dims = {name: int(sensor.obs_dim) for name, sensor in sensors.items()}
+    if sized_for is None:
+        return dims
+    if sized_for != (state_dim, dims):
+        raise ValueError(
+            f"update: this {rule} is sized for state_dim {sized_for[0]} and observations "
+            f"{sized_for[1]}, got state_dim {state_dim} and {dims} (use one rule per filter)"
+        )
+    return None
+
+
 def log_density_from_inverse(residual: Tensor, inverse: Tensor, log_det: Tensor) -> Tensor:
     """log N(residual; 0, S) given ``S^-1`` [..., Dz, Dz] and ``log det S`` [...]; batch axes broadcast."""
     # einsum contracts without materialising the broadcast (many residuals per inverse: particles,

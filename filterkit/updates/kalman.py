@@ -39,14 +39,24 @@ def joseph_update(
         gain, log_density = p_ht @ spd_inverse_logdet(innovation_cov)[0], None
     else:
         gain, log_density = gain_and_log_density(p_ht, innovation_cov, residual.to(work))
-    eye = torch.eye(prior.dim, dtype=work, device=jac.device)
-    i_kh = eye - gain @ jac
-    cov = symmetrize(i_kh @ cov @ i_kh.mT + gain @ noise @ gain.mT)
+    cov = joseph_covariance(cov, gain, jac, noise)
     gain, innovation_cov = gain.to(dtype), innovation_cov.to(dtype)
     if residual is None:
         return Gaussian(prior.mean, cov), gain, innovation_cov, None
     mean = prior.mean + (gain @ residual.unsqueeze(-1)).squeeze(-1)
     return Gaussian(mean, cov), gain, innovation_cov, log_density.to(dtype)
+
+
+def joseph_covariance(covariance: Tensor, gain: Tensor, jac: Tensor, noise: Tensor) -> Tensor:
+    """``(I - K H) P (I - K H)^T + K R K^T`` [B, D, D] for a gain ``K`` [B, D, Dz], ``P``
+    [B, D, D], ``H`` [B, Dz, D] and ``R`` [B, Dz, Dz], computed in ``P``'s dtype (the
+    covariance may be kept more precise than the mean). The error covariance after an update with
+    any gain K, not only the optimal one (a learned gain's, too)."""
+    work = covariance.dtype
+    gain, jac, noise = gain.to(work), jac.to(work), noise.to(work)
+    eye = torch.eye(covariance.shape[-1], dtype=work, device=covariance.device)
+    i_kh = eye - gain @ jac
+    return symmetrize(i_kh @ covariance @ i_kh.mT + gain @ noise @ gain.mT)
 
 
 class KalmanUpdate(UpdateRule):

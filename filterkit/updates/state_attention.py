@@ -36,7 +36,7 @@ from ..draws import draw
 from ..models.base import MeasurementModel
 from ..prediction import SamplePrediction
 from .attention import AttentionGain
-from .base import UpdateOutput, UpdateRule, measurement_noise
+from .base import UpdateOutput, UpdateRule, lazy_sizes, measurement_noise
 
 LIFTS = ("learned", "pinv")
 _ATTENTION_OPTIONS = tuple(
@@ -117,19 +117,11 @@ class AttentionUpdate(UpdateRule):
         Called by :class:`~filterkit.Filter`; a rule already sized for other sizes (given to
         another filter) raises instead of silently changing its parameters.
         """
-        if not sensors:
-            raise ValueError(
-                "sensors: AttentionUpdate is sized from the filter's sensors, got none"
-            )
-        dims = {name: int(sensor.obs_dim) for name, sensor in sensors.items()}
-        if self.attention is not None:
-            if self.attention.dim != state_dim or self.observation_dims != dims:
-                raise ValueError(
-                    f"update: this AttentionUpdate is sized for state_dim {self.attention.dim} and "
-                    f"observations {self.observation_dims}, got state_dim {state_dim} and {dims} "
-                    "(use one rule per filter)"
-                )
+        sized_for = None if self.attention is None else (self.attention.dim, self.observation_dims)
+        dims = lazy_sizes("AttentionUpdate", state_dim, sensors, sized_for=sized_for)
+        if dims is None:
             return
+        assert sensors is not None
         for name in self.observed:
             if name not in dims:
                 raise ValueError(f"observed: expected modalities among {list(dims)}, got {name!r}")
