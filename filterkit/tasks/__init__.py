@@ -11,12 +11,14 @@ from collections.abc import Callable
 from .._checks import check_choice
 from .base import ActionSampler, Task
 from .linear_gaussian import constant_velocity, linear_gaussian, white_noise_acceleration_covariance
+from .lorenz import lorenz
 from .pendulum import pendulum
 
 TASKS: dict[str, Callable[..., Task]] = {
     "linear": linear_gaussian,
     "cv": constant_velocity,
     "pendulum": pendulum,
+    "lorenz": lorenz,
 }
 """Registry: task name -> factory taking keyword-only options."""
 
@@ -41,6 +43,7 @@ __all__ = [
     "constant_velocity",
     "get_task",
     "linear_gaussian",
+    "lorenz",
     "pendulum",
     "white_noise_acceleration_covariance",
 ]

@@ -1,0 +1,147 @@
+"""The Lorenz task of KalmanNet's benchmark: transition, Jacobians, rotation, data and score."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+from scipy.integrate import solve_ivp
+from scipy.spatial.transform import Rotation
+
+from filterkit.tasks import TASKS, get_task
+from filterkit.tasks.lorenz import (
+    BETA,
+    RHO,
+    SIGMA,
+    lorenz,
+    lorenz_matrix,
+    lorenz_splits,
+    mse_db,
+    noise_variances,
+    rotation_matrix,
+    taylor_transition,
+)
+
+DT = 0.02
+STATES = torch.tensor(
+    [[1.0, 1.0, 1.0], [-8.0, 7.5, 27.0], [15.0, -3.0, 40.0], [0.3, -12.0, 5.0]],
+    dtype=torch.float64,
+)
+
+
+def _lorenz_rhs(_t, x):
+    return [SIGMA * (x[1] - x[0]), x[0] * (RHO - x[2]) - x[1], x[0] * x[1] - BETA * x[2]]
+
+
+def test_matrix_form_is_the_lorenz_system() -> None:
+    derivative = (lorenz_matrix(STATES) @ STATES.unsqueeze(-1)).squeeze(-1)
+    expected = torch.tensor([_lorenz_rhs(0.0, x.tolist()) for x in STATES], dtype=torch.float64)
+    assert torch.allclose(derivative, expected, rtol=0, atol=1e-12)
+
+
+def test_taylor_transition_against_the_frozen_exponential_and_the_flow() -> None:
+    step = get_task("lorenz").process_model(STATES)
+    for x, moved in zip(STATES, step):
+        a = lorenz_matrix(x[None])[0].numpy() * DT
+        # The frozen-A system x' = A(x0) x over dt, integrated by scipy: F(x) is its 5th-order
+        # Taylor polynomial, so they differ by at most the series' remainder.
+        frozen = solve_ivp(
+            lambda _t, y: (a / DT) @ y, (0.0, DT), x.numpy(), rtol=1e-13, atol=1e-13
+        ).y[:, -1]
+        norm = np.linalg.norm(a, 2)
+        remainder = math.exp(norm) - sum(norm**j / math.factorial(j) for j in range(6))
+        error = np.linalg.norm(moved.numpy() - frozen)
+        assert error <= remainder * np.linalg.norm(x.numpy()) + 1e-10
+        assert np.allclose(scipy.linalg.expm(a) @ x.numpy(), frozen, rtol=1e-10, atol=1e-10)
+        # With many terms the series is the exponential itself.
+        long = taylor_transition(x[None], dt=DT, order=20)[0].numpy()
+        assert np.abs(long - scipy.linalg.expm(a)).max() < 1e-13
+        # The true nonlinear flow: freezing A(x) over the step errs at second order,
+        # dt^2 / 2 |dA/dt x| to leading order.
+        flow = solve_ivp(_lorenz_rhs, (0.0, DT), x.numpy(), rtol=1e-13, atol=1e-13).y[:, -1]
+        rate = np.array(_lorenz_rhs(0.0, x.numpy()))
+        a_dot_x = np.array([0.0, -rate[0] * x[2], rate[0] * x[1]])  # dA/dt x: A depends on x1 only
+        leading = 0.5 * DT**2 * np.linalg.norm(a_dot_x)
+        gap = np.linalg.norm(moved.numpy() - flow)
+        if leading > 1e-3:  # at (1, 1, 1) dx1/dt = 0: the leading term vanishes
+            assert 0.5 * leading <= gap <= 1.5 * leading
+
+
+def test_jacobians() -> None:
+    exact = lorenz().process_model
+    value, jac = exact.linearize(STATES.clone())
+    assert torch.allclose(value, exact(STATES), rtol=0, atol=1e-13)
+    eps = 1e-6
+    for i in range(3):
+        shift = torch.zeros(3, dtype=torch.float64)
+        shift[i] = eps
+        column = (exact(STATES + shift) - exact(STATES - shift)) / (2 * eps)
+        assert torch.allclose(jac[:, :, i], column, rtol=0, atol=1e-8)
+    transition = lorenz(linearization="transition").process_model
+    value_t, jac_t = transition.linearize(STATES)
+    assert torch.equal(value_t, value)
+    assert torch.allclose(jac_t, taylor_transition(STATES, dt=DT, order=5), rtol=0, atol=0)
+    assert (jac_t - jac).abs().max() > 1e-3  # F(x) is not the Jacobian of F(x) x
+
+
+def test_rotation_matrix() -> None:
+    rotation = rotation_matrix(1.0)
+    expected = Rotation.from_euler("xyz", [1.0, 1.0, 1.0], degrees=True).as_matrix()
+    assert np.abs(rotation.numpy() - expected).max() < 1e-15
+    assert torch.allclose(rotation @ rotation.T, torch.eye(3, dtype=torch.float64), atol=1e-15)
+    assert abs(float(torch.linalg.det(rotation)) - 1.0) < 1e-15
+    assert torch.equal(rotation_matrix(0.0), torch.eye(3, dtype=torch.float64))
+    assert torch.equal(lorenz().sensors["y"].H, rotation)
+    assert torch.equal(lorenz(rotation_deg=0.0).sensors["y"].H, torch.eye(3, dtype=torch.float64))
+
+
+def test_noise_levels_and_seeded_data() -> None:
+    q2, r2 = noise_variances(10.0)
+    assert math.isclose(r2, 0.1) and math.isclose(q2, 0.001)
+    assert "lorenz" in TASKS
+    task = get_task("lorenz", inverse_r2_db=0.0)
+    sizes = {"train": 20, "validation": 5, "test": 200}
+    first = lorenz_splits(task, sizes=sizes, seed=3)
+    second = lorenz_splits(task, sizes=sizes, seed=3)
+    assert first.seeds == {"train": 3, "validation": 4, "test": 5}
+    for name in ("train", "validation", "test"):
+        a, b = getattr(first, name), getattr(second, name)
+        assert torch.equal(a.states, b.states)
+        assert torch.equal(a.observations["y"], b.observations["y"])
+    assert first.test.states.shape == (200, 100, 3)
+    assert not torch.equal(first.train.states[:5], first.validation.states)
+    residual = first.test.observations["y"] - first.test.states @ rotation_matrix(1.0).T
+    assert abs(float(residual.var()) - 1.0) < 0.03  # r^2 = 1 at 0 dB
+    # Every sequence starts at the known x_{-1} = (1, 1, 1).
+    start = task.process_model(torch.ones(1, 3, dtype=torch.float64))
+    q = math.sqrt(noise_variances(0.0)[0])
+    deviation = (first.test.states[:, 0] - start) / q  # one step of process noise, std q
+    assert abs(float(deviation.std()) - 1.0) < 0.1 and abs(float(deviation.mean())) < 0.15
+
+
+def test_mse_db() -> None:
+    states = torch.zeros(4, 10, 3, dtype=torch.float64)
+    estimates = torch.ones(4, 10, 3, dtype=torch.float64) * torch.tensor(
+        [1.0, 2.0, 3.0, 4.0]
+    ).reshape(4, 1, 1)
+    mean, spread, per_sequence = mse_db(estimates, states)
+    assert torch.allclose(per_sequence, torch.tensor([1.0, 4.0, 9.0, 16.0], dtype=torch.float64))
+    assert math.isclose(mean, 10 * math.log10(7.5))
+    std = float(torch.tensor([1.0, 4.0, 9.0, 16.0]).std())
+    assert math.isclose(spread, 10 * math.log10(7.5 + std) - 10 * math.log10(7.5), rel_tol=1e-6)
+    with pytest.raises(ValueError, match="estimates"):
+        mse_db(estimates[:, :5], states)
+
+
+def test_bad_options() -> None:
+    with pytest.raises(ValueError, match="linearization"):
+        lorenz(linearization="jacobian")
+    with pytest.raises(ValueError, match="taylor_order"):
+        lorenz(taylor_order=0)
+    with pytest.raises(ValueError, match="inverse_r2_db"):
+        lorenz(inverse_r2_db=float("nan"))
+    with pytest.raises(ValueError, match="sizes"):
+        lorenz_splits(lorenz(), sizes={"testing": 3})
