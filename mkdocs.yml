@@ -25,6 +25,7 @@ nav:
   - Getting started: getting-started.md
   - Concepts: concepts.md
   - Swapping gains: swapping-gains.md
+  - Learned gains side by side: learned-gains.md
   - Bring your own data: data-format.md
   - Training: training.md
   - Smoothing and fitting: smoothing.md
