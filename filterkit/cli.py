@@ -13,22 +13,30 @@ from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
+from .amdf import LATENT_FILTERS, AlphaMDFConfig
 from .atomic import write_json_atomic
 from .compare import (
     ALL_FILTER_NAMES,
     DATASET_FILTERS,
     compare,
     compare_dataset,
+    compare_over_wrong_model,
     learned_setup_for,
 )
 from .data import load_dataset
 from .differentiable import LEARNED_FILTERS, LearnedSetup
 from .plotting import plot_trajectories
-from .protocol import PROTOCOLS, ProtocolConfig, train_learned_filters
+from .protocol import PROTOCOLS, ProtocolConfig, train_latent_filters, train_learned_filters
 from .registry import FilterOptions
 from .tasks import TASKS, get_task
 
 DEMO_FILTERS = ("ekf", "ukf", "enkf", "pf", "filterpy-ekf", "filterpy-ukf")
+TRAINABLE_FILTERS = (*LEARNED_FILTERS, *LATENT_FILTERS)
+"""Every filter ``train --filter`` trains: those ``compare`` trains (learned and latent)."""
+DEMO_GAINS = ("dekf", "denkf", "dattn", "kalmannet")
+"""The learned gains of the demo's second table, over one shared 20%-wrong pendulum model."""
+DEMO_WRONG_LENGTH = 1.2
+"""The pendulum length (m) of the demo's wrong model; the data's is 1.0."""
 ALL_FILTERS = ALL_FILTER_NAMES
 
 # The help text is plain text (argparse prints it as written): no reStructuredText markup.
@@ -193,6 +201,23 @@ def build_parser() -> argparse.ArgumentParser:
         "demo", help="compare filters on the nonlinear pendulum; print a table, write a plot"
     )
     _add_run_options(demo, batch=32, steps=200)
+    demo.add_argument(
+        "--classical",
+        action="store_true",
+        help="only the classical filters (the short version: no training)",
+    )
+    demo.add_argument(
+        "--train-steps",
+        type=_positive,
+        default=200,
+        help="optimiser steps per learned gain of the swap table (default %(default)s)",
+    )
+    demo.add_argument(
+        "--train-sequences",
+        type=_positive,
+        default=128,
+        help="simulated training sequences of the swap table (default %(default)s)",
+    )
     demo.set_defaults(plot="results/demo.png", json="results/demo.json")
 
     cmp = sub.add_parser(
@@ -240,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     source = train.add_mutually_exclusive_group(required=True)
     source.add_argument("--task", choices=sorted(TASKS))
     source.add_argument("--data", metavar="PATH")
-    train.add_argument("--filter", required=True, choices=LEARNED_FILTERS)
+    train.add_argument("--filter", required=True, choices=TRAINABLE_FILTERS)
     train.add_argument("--modalities", type=lambda t: [m for m in t.split(",") if m])
     train.add_argument("--seed", type=int, default=0)
     train.add_argument(
@@ -340,13 +365,54 @@ def _run_compare(args: argparse.Namespace) -> int:
         **extra,
     )
     print(table.to_markdown())
+    payload = table.to_dict()
+    if args.command == "demo" and not args.classical:
+        swap, _, swapped = _demo_swap(args, task)
+        payload["swap"] = swap.to_dict()
+        # The true-model EKF is already a row of the first table.
+        extra = {f"{k} ({swap.process_models[k]})": v for k, v in swapped.items() if k != "ekf"}
+        outputs = {**outputs, **extra}
     if args.json:
-        write_json_atomic(args.json, table.to_dict())
+        write_json_atomic(args.json, payload)
         print(f"\nwrote {args.json}")
     if args.plot:
         path = plot_trajectories(data, outputs, args.plot, state_names=task.state_names, dt=task.dt)
         print(f"wrote {path}")
     return 0
+
+
+def _demo_swap(args: argparse.Namespace, task):
+    """The demo's second table: the same test data seen through a 20%-wrong pendulum; the
+    learned gains over that one shared model against the EKF with the true and the wrong model."""
+    wrong = get_task("pendulum", length=DEMO_WRONG_LENGTH)
+    protocol = ProtocolConfig(
+        train_steps=args.train_steps,
+        train_seconds=None,
+        pretrain_seconds=None,
+        batch_size=16,
+        window=20,
+        seed=args.seed,
+    )
+    table, data, outputs = compare_over_wrong_model(
+        task,
+        wrong,
+        list(DEMO_GAINS),
+        protocol=protocol,
+        batch_size=args.batch,
+        steps=args.steps,
+        seed=args.seed,
+        train_sequences=args.train_sequences,
+        true_label="true (l = 1.0 m)",
+        wrong_label=f"wrong (l = {DEMO_WRONG_LENGTH} m)",
+    )
+    print(
+        f"\nThe gain swap: the same pendulum through a model with a "
+        f"{DEMO_WRONG_LENGTH - 1:.0%} wrong length; every learned gain runs over that one shared "
+        f"model (frozen) with a learned sensor side, {args.train_steps} optimiser steps each on "
+        f"{args.train_sequences} simulated sequences.\n"
+    )
+    print(table.to_markdown())
+    return table, data, outputs
 
 
 VALIDATION_FRACTION = 0.1
@@ -469,15 +535,7 @@ def _run_train(args: argparse.Namespace) -> int:
         if args.resume:
             shutil.copytree(out, staging / args.filter)
         try:
-            model = train_learned_filters(
-                [args.filter],
-                setup,
-                train,
-                val,
-                protocol,
-                checkpoint_root=staging,
-                resume=args.resume,
-            )[args.filter]
+            model, val = _train_one(args, setup, train, val, protocol, staging, task_name=source)
         except _Interrupted as error:
             interrupted = error
         # No second signal may cut the move short.
@@ -520,6 +578,48 @@ def _run_train(args: argparse.Namespace) -> int:
         f"checkpoint in {out}"
     )
     return 0
+
+
+NORMALIZATION_FILE = "normalization.json"
+"""Beside a latent filter's checkpoint trained on a dataset: the statistics its data was
+normalised with (the model's config holds none), to normalise inputs and denormalise results."""
+
+
+def _train_one(args, setup: LearnedSetup, train, val, protocol, staging: Path, *, task_name: str):
+    """Train ``args.filter`` into ``staging/<filter>``: a learned filter with its preset, or a
+    latent one (α-MDF, its ablations, the fusion baselines) with the task's or the data's
+    α-MDF CPU preset, on normalised data when the setup has statistics (saved beside it).
+    Returns the model and the validation windows as it sees them."""
+    if args.filter not in LATENT_FILTERS:
+        model = train_learned_filters(
+            [args.filter],
+            setup,
+            train,
+            val,
+            protocol,
+            checkpoint_root=staging,
+            resume=args.resume,
+        )[args.filter]
+        return model, val
+    from .compare import latent_config_for
+    from .data import NormalizationStats
+
+    if args.data:
+        ensemble = {} if args.ensemble_size is None else {"ensemble_size": args.ensemble_size}
+        config = AlphaMDFConfig.cpu(setup.state_dim, setup.modalities, setup.action_dim, **ensemble)
+    else:
+        config = latent_config_for(get_task(task_name))
+        if args.ensemble_size is not None:
+            config = config.with_options(ensemble_size=args.ensemble_size)
+    if setup.normalization:
+        stats = NormalizationStats.from_dict(setup.normalization)
+        train, val = stats.normalize_sequences(train), stats.normalize_sequences(val)
+        (staging / args.filter).mkdir(parents=True, exist_ok=True)
+        write_json_atomic(staging / args.filter / NORMALIZATION_FILE, setup.normalization)
+    model = train_latent_filters(
+        [args.filter], config, train, val, protocol, checkpoint_root=staging, resume=args.resume
+    )[args.filter]
+    return model, val
 
 
 def _is_broad(argv: Sequence[str]) -> bool:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import asdict, dataclass, replace
@@ -84,6 +85,8 @@ class Comparison:
     folds: int = 1
     training: dict | None = None
     details: dict | None = None
+    process_models: dict[str, str] | None = None
+    """{filter: the process model it runs over}, shown as a column when given."""
 
     def to_dict(self) -> dict:
         """A JSON-serialisable dict of every field, the rows as dicts (NaN becomes None)."""
@@ -98,6 +101,8 @@ class Comparison:
         }
         if self.details is not None:
             out["details"] = self.details
+        if self.process_models is not None:
+            out["process_models"] = self.process_models
         return out
 
     def to_markdown(self) -> str:
@@ -109,19 +114,22 @@ class Comparison:
         if self.details is not None:
             return self._dataset_markdown()
         folds = f", mean ± s.e. over {self.folds} folds" if self.folds > 1 else ""
+        models = self.process_models or {}
+        column = ("| process model " if models else "", "|---" if models else "")
         lines = [
             f"Task `{self.task}`: {self.batch_size} test sequences x {self.steps} steps, seed {self.seed}{folds}",
             "",
-            "| filter | RMSE | MAE | NEES mean (95% bounds) | NEES median | collapsed "
+            f"| filter {column[0]}| RMSE | MAE | NEES mean (95% bounds) | NEES median | collapsed "
             "| log-lik / step | ms / step |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|",
+            f"|---{column[1]}|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for r in self.results:
             flag = "" if r.nees_low <= r.nees <= r.nees_high else " (!)"
             ll = "-" if r.log_likelihood is None else f"{r.log_likelihood:.3f}"
             median = "-" if r.nees_median is None else _pm(r.nees_median, r.nees_median_se, 2)
+            model = f" | {models.get(r.filter, '-')}" if models else ""
             lines.append(
-                f"| {r.filter} | {_pm(r.rmse, r.rmse_se, 4)} | {_pm(r.mae, r.mae_se, 4)} "
+                f"| {r.filter}{model} | {_pm(r.rmse, r.rmse_se, 4)} | {_pm(r.mae, r.mae_se, 4)} "
                 f"| {_pm(r.nees, r.nees_se, 2)} [{r.nees_low:.2f}, {r.nees_high:.2f}]{flag} "
                 f"| {median} | {r.nees_collapsed} | {ll} | {_pm(r.step_ms, r.step_ms_se, 3)} |"
             )
@@ -455,6 +463,80 @@ def compare(
         data,
         outputs,
     )
+
+
+def compare_over_wrong_model(
+    task: Task,
+    wrong: Task,
+    learned: list[str],
+    *,
+    protocol: ProtocolConfig,
+    batch_size: int = 32,
+    steps: int = 200,
+    seed: int = 0,
+    train_sequences: int = 256,
+    train_steps: int = 100,
+    true_label: str = "true",
+    wrong_label: str = "wrong",
+) -> tuple[Comparison, Sequences, dict[str, FilterResult]]:
+    """The gain swap over one wrong model: data from ``task``; rows ``ekf`` (``task``'s own
+    models: the reference), ``ekf-wrong`` (the EKF over ``wrong``'s process model and
+    ``task``'s sensors) and every learned filter of ``learned``, trained under ``protocol``
+    (:func:`~filterkit.protocol.train_learned_filters`) over ``wrong``'s process model, one
+    object shared by all of them, so that only the gain and the learned sensor side differ.
+
+    The table's process-model column says which model each row runs over (``true_label`` or
+    ``wrong_label``). Returns the table, the test data and every row's output (for plots).
+    """
+    for name in learned:
+        if name not in LEARNED_FILTERS:
+            raise ValueError(
+                f"learned: expected names among {', '.join(LEARNED_FILTERS)}, got {name!r}"
+            )
+    if wrong.state_dim != task.state_dim or wrong.action_dim != task.action_dim:
+        raise ValueError(
+            f"wrong: expected the state and action dimensions of task {task.name!r} "
+            f"({task.state_dim}, {task.action_dim}), got ({wrong.state_dim}, {wrong.action_dim})"
+        )
+    data = task.sample(batch_size, steps, seed=seed)
+    train = task.sample(train_sequences, train_steps, seed=10_000 + 2 * seed)
+    val = task.sample(max(train_sequences // 10, 2), train_steps, seed=10_001 + 2 * seed)
+    mixed = Task(
+        name=task.name,
+        process_model=wrong.process_model,
+        sensors=task.sensors,
+        initial=task.initial,
+        dt=task.dt,
+        state_names=task.state_names,
+        angles=task.angles,
+    )
+    filters = {"ekf": make_filter("ekf", task), "ekf-wrong": make_filter("ekf", mixed)}
+    models = {"ekf": true_label, "ekf-wrong": wrong_label}
+    records: dict[str, dict] = {}
+    if learned:
+        trained = train_learned_filters(
+            learned,
+            learned_setup_for(task),
+            train,
+            val,
+            protocol,
+            records=records,
+            process_model=copy.deepcopy(wrong.process_model),
+        )
+        for name, model in trained.items():
+            filters[name] = evaluation_view(model, protocol)
+            models[name] = wrong_label
+    outputs = {name: _run(flt, name, task.initial, data, seed) for name, flt in filters.items()}
+    rows = [score(name, out, data) for name, out in outputs.items()]
+    training = (
+        {**protocol_summary(protocol, learned_setup_for(task)), "per_fold": [records]}
+        if learned
+        else None
+    )
+    table = Comparison(
+        task.name, batch_size, steps, seed, rows, training=training, process_models=models
+    )
+    return table, data, outputs
 
 
 def dataset_sequences(

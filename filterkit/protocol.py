@@ -167,8 +167,14 @@ def train_learned_filters(
     dtype: torch.dtype | None = None,
     records: dict | None = None,
     resume: bool = False,
+    process_model: ProcessModel | None = None,
 ) -> dict[str, DifferentiableFilter]:
     """Train every learned filter in ``names`` under the protocol; returns them by name.
+
+    ``process_model``, when given, is the shared model instead of the learned one: a known or
+    deliberately wrong analytic model, used as is (not pre-trained; frozen under
+    'frozen-process', copied per filter under 'end-to-end'), so that the filters differ only in
+    their gain and sensor side.
 
     Under 'frozen-process' all filters hold the same process-model object (frozen); under
     'end-to-end' each holds an exact copy of one initialisation. Checkpoints go to
@@ -189,10 +195,18 @@ def train_learned_filters(
     dtype = dtype or train.states.dtype
     torch.manual_seed(cfg.seed)
     process, sensors = make_shared_parts(setup)
+    if process_model is not None:
+        if not isinstance(process_model, ProcessModel):
+            raise TypeError(
+                f"process_model: expected a ProcessModel, got {type(process_model).__name__}"
+            )
+        process = process_model
     process.to(dtype)
     for sensor in sensors.values():
         sensor.to(dtype)
-    if cfg.protocol == "frozen-process":
+    if cfg.protocol == "frozen-process" and process_model is not None:
+        process.requires_grad_(False)
+    elif cfg.protocol == "frozen-process":
         # The filters run their process model on normalised states when the setup has state
         # statistics (DifferentiableFilter), so it is fitted on the same normalised data.
         stats = NormalizationStats.from_dict(setup.normalization) if setup.normalization else None
@@ -261,8 +275,11 @@ def train_latent_filters(
     *,
     checkpoint_root: str | Path | None = None,
     records: dict | None = None,
+    resume: bool = False,
 ) -> dict[str, nn.Module]:
     """Train latent filters (α-MDF, its ablations and the fusion baselines) from one initialisation.
+
+    ``resume`` continues each from its checkpoint in ``checkpoint_root/<name>``.
 
     ``config`` is an :class:`~filterkit.amdf.AlphaMDFConfig`. Every filter starts from exact
     copies of the same transformer process model, decoder, auxiliary model and (except the
@@ -297,7 +314,7 @@ def train_latent_filters(
             checkpoint_dir=directory,
             data_fingerprint=sequences_fingerprint(train),
         )
-        trainer.fit(train, val)
+        trainer.fit(train, val, resume=resume and directory is not None)
         if records is not None:
             records[name] = training_record(trainer)
         trained[name] = model

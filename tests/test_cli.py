@@ -18,6 +18,7 @@ def test_demo_prints_a_table_and_writes_plot_and_json(tmp_path: Path, capsys) ->
         main(
             [
                 "demo",
+                "--classical",
                 "--batch",
                 "2",
                 "--steps",
@@ -41,6 +42,33 @@ def test_demo_prints_a_table_and_writes_plot_and_json(tmp_path: Path, capsys) ->
         "ukf",
         "pf",
     }
+
+
+def test_demo_shows_the_gain_swap_over_one_wrong_model(tmp_path: Path, capsys) -> None:
+    plot, table = tmp_path / "demo.png", tmp_path / "demo.json"
+    args = ["demo", "--batch", "2", "--steps", "12", "--particles", "100", "--train-steps", "2"]
+    args += ["--train-sequences", "8", "--plot", str(plot), "--json", str(table)]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "| filterpy-ukf |" in out  # the classical table first
+    assert "| ekf | true (l = 1.0 m) |" in out and "| ekf-wrong | wrong (l = 1.2 m) |" in out
+    for name in ("dekf", "denkf", "dattn", "kalmannet"):
+        assert f"| {name} | wrong (l = 1.2 m) |" in out
+    payload = json.loads(table.read_text())
+    swap = payload["swap"]
+    assert [r["filter"] for r in swap["results"]] == [
+        "ekf",
+        "ekf-wrong",
+        "dekf",
+        "denkf",
+        "dattn",
+        "kalmannet",
+    ]
+    assert swap["process_models"]["kalmannet"] == "wrong (l = 1.2 m)"
+    runs = swap["training"]["per_fold"][0]
+    assert all(runs[name]["steps"] == 2 for name in ("dekf", "denkf", "dattn", "kalmannet"))
+    assert "process_model" not in runs  # the shared wrong model is not pre-trained
+    assert payload["results"][0]["filter"] == "ekf" and plot.stat().st_size > 1000
 
 
 def test_compare_json_has_the_documented_fields(tmp_path: Path) -> None:
@@ -154,6 +182,41 @@ def test_train_writes_a_checkpoint_and_leaves_no_staging(tmp_path: Path) -> None
     assert config["model"]["name"] == "dekf"
     assert len(config["data_fingerprint"]) == 64 and config["seed"] == 0
     assert sorted(p.name for p in target.parent.iterdir()) == ["dekf"]
+
+
+def test_train_accepts_every_filter_compare_trains(tmp_path: Path) -> None:
+    from filterkit.amdf import LATENT_FILTERS
+    from filterkit.cli import TRAINABLE_FILTERS, build_parser
+    from filterkit.compare import DATASET_FILTERS
+
+    assert set(TRAINABLE_FILTERS) == set(DATASET_FILTERS) >= set(LATENT_FILTERS) | {"kalmannet"}
+    choices = next(
+        a.choices
+        for a in build_parser()._subparsers._group_actions[0].choices["train"]._actions
+        if a.dest == "filter"
+    )
+    assert tuple(choices) == TRAINABLE_FILTERS
+    task = get_task("linear", state_dim=2, obs_dim=1)
+    data = tmp_path / "data.h5"
+    save_dataset(data, task.sample(6, 12, seed=0), rate_hz=10.0, state_names=["a", "b"])
+    for name, source in (
+        ("amdf", ["--task", "linear"]),
+        ("crossmodal-fusion", ["--data", str(data)]),
+    ):
+        target = tmp_path / name
+        args = ["train", *source, "--filter", name, "--train-steps", "2", "--train-sequences", "4"]
+        args += ["--steps", "12", "--window", "8", "--out", str(target)]
+        assert main(args) == 0
+        files = sorted(p.name for p in target.iterdir())
+        expected = ["checkpoint.pt", "config.json", "history.json"]
+        if source[0] == "--data":  # trained on normalised data: its statistics beside it
+            expected = sorted([*expected, "normalization.json"])
+        assert files == expected
+        config = json.loads((target / "config.json").read_text())
+        assert (
+            config["model"]["name"] == name
+            and json.loads((target / "history.json").read_text())["step"][-1] == 2
+        )
 
 
 def test_compare_on_a_dataset_file_with_folds(tmp_path: Path) -> None:

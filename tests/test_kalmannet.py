@@ -270,3 +270,29 @@ def test_bad_input() -> None:
     task = get_task("linear")
     with pytest.raises(ValueError, match="sized for state_dim 2"):
         Filter(task.process_model, task.sensors, update=flt.update)
+
+
+def test_trains_over_a_given_wrong_process_model_shared_and_frozen() -> None:
+    task, wrong = get_task("pendulum"), get_task("pendulum", length=1.2)
+    train, val = task.sample(8, 15, seed=1), task.sample(2, 15, seed=2)
+    setup = LearnedSetup(state_dim=2, modalities={"angle": 1}, action_dim=1, hidden=(8,))
+    cfg = ProtocolConfig(
+        train_steps=3, train_seconds=None, pretrain_seconds=None, batch_size=4, window=6
+    )
+    before = {k: v.clone() for k, v in wrong.process_model.state_dict().items()}
+    records: dict = {}
+    trained = train_learned_filters(
+        ["dekf", "kalmannet"],
+        setup,
+        train,
+        val,
+        cfg,
+        records=records,
+        process_model=wrong.process_model,
+    )
+    assert all(m.process_model is wrong.process_model for m in trained.values())
+    assert "process_model" not in records and records["kalmannet"]["steps"] == 3
+    after = wrong.process_model.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    with pytest.raises(TypeError, match="process_model"):
+        train_learned_filters(["kalmannet"], setup, train, val, cfg, process_model=object())
