@@ -203,7 +203,16 @@ def _targets(result: dict) -> tuple[str, str]:
     oracle, wrong = rows["oracle-ekf"]["mse_db"], rows["ekf"]["mse_db"]
     net = rows["kalmannet"]["mse_db"]
     closed = (wrong - net) / (wrong - oracle) if wrong != oracle else float("nan")
-    half = f"{closed:.0%} of the gap closed ({'met' if closed >= 0.5 else 'MISSED'})"
+    half = (
+        f"the gap is {wrong - oracle:.2f} dB, KalmanNet closes {closed:.0%} of it "
+        f"({'met' if closed >= 0.5 else 'MISSED'})"
+    )
+    noise = 2.0 * math.hypot(rows["oracle-ekf"]["se_db"], rows["ekf"]["se_db"])
+    if wrong - oracle < noise:
+        half += (
+            f"; the gap is within two standard errors of the difference ({noise:.2f} dB): at "
+            "this noise level the rotation is lost in the observation noise"
+        )
     within = net - oracle
     one = (
         f"{within:+.2f} dB from the oracle ({'met' if within <= 1.0 else 'MISSED'})"

@@ -14,7 +14,8 @@ L2-normalised per batch element (``F / ||F||``; a zero F stays zero), feed three
 * F4, forward-update difference ``x_{t-1|t-1} - x_{t-2|t-2}``.
 
 The cell (one per modality, ``m = D``, ``n = Dz``, ``c_in`` = ``input_multiplier``,
-``c_out`` = ``output_multiplier``; every fully connected layer is followed by a ReLU)::
+``c_out`` = ``output_multiplier``; every fully connected layer is followed by a ReLU but FC2's
+output layer, which is linear)::
 
     h_Q      = GRU_Q(FC5(F4), h_Q)                              FC5: m -> c_in m,  hidden m^2
     Sigma    = GRU_Sigma([h_Q, FC6(F3)], h_Sigma)              FC6: m -> c_in m,  hidden m^2
@@ -40,9 +41,11 @@ Covariance (stated, and checkable by NEES): the network outputs no covariance. T
 covariance is propagated with the learned gain as in a Kalman filter with a given gain,
 ``P- = F P F^T + Q`` (the process model's Jacobian and Q, :class:`LinearizedPrediction`) and the
 Joseph form ``P+ = (I - K H) P- (I - K H)^T + K R K^T`` (H the sensor's Jacobian at ``x-``, R the
-step's or the sensor's). It is the error covariance of ``x+`` when the assumed Q, R, F and H are
-right and K does not depend on the current noise; under model mismatch it is only the assumed
-model's estimate, which is what NEES then checks. It never enters the gain.
+step's or the sensor's). It would be the error covariance of ``x+`` if the assumed Q, R, F and H
+were right and K did not depend on the current noise; KalmanNet's K reads the current innovation
+(F2), so it is an approximation even then, and under model mismatch only the assumed model's
+estimate: NEES checks it (on the Lorenz benchmark, docs/learned-gains.md). It never enters the
+gain.
 
 No log-likelihood. Diagnostics per modality: ``gain`` [B, D, Dz] and ``innovation`` [B, Dz].
 """
