@@ -730,7 +730,9 @@ def test_make_filter_unknown_names(task):
         ValueError, match=exact("filter 'kf': needs a linear task, got 'pendulum' (use ekf or ukf)")
     ):
         make_filter("kf", get_task("pendulum"))
-    with pytest.raises(ValueError, match=exact("name: expected one of 'cv', 'linear', 'pendulum'")):
+    with pytest.raises(
+        ValueError, match=exact("name: expected one of 'cv', 'linear', 'lorenz', 'pendulum'")
+    ):
         get_task("lineer")
     # The known names all build (and a bad option value reaches its own check).
     with pytest.raises(
