@@ -229,8 +229,9 @@ def markdown(saved: dict) -> str:
     lines = [
         "## Lorenz attractor, rotated observations (KalmanNet's benchmark)",
         "",
-        f"Command: `python benchmarks/lorenz_kalmannet.py --write-docs` (levels "
-        f"{names} dB; seed {first['seed']}; "
+        "Command: `python benchmarks/lorenz_kalmannet.py --levels=LEVELS --write-docs` (each "
+        "level is saved when it finishes; the speed runs are made where `--no-timing` is not "
+        f"given; levels {names} dB; seed {first['seed']}; "
         f"{saved['threads']} thread(s), {saved['machine']}, torch {saved['torch']}). Data: "
         "1000 training, 100 validation and 200 test sequences of 100 steps from x = (1, 1, 1), "
         "observed through a rotation by 1 degree about each axis; q^2 = r^2 / 100. Every row but "
@@ -260,10 +261,11 @@ def markdown(saved: dict) -> str:
                 f"| {r['filter']} | {model} | {steps} | {r['mse_db']:.2f} ± {r['se_db']:.2f} "
                 f"| {r['spread_db']:.2f} | {nees_cell} | {r['step_ms']:.2f} |"
             )
+        at_ten = "" if one == "-" else f"; within 1 dB of the oracle at 10 dB: {one}"
         lines += [
             "",
             f"Targets: KalmanNet closes at least half of the gap between the mismatched EKF and "
-            f"the oracle EKF: {half}; within 1 dB of the oracle at 10 dB: {one}.",
+            f"the oracle EKF: {half}{at_ten}.",
         ]
         if result["speed"]:
             lines += [
