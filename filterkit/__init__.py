@@ -6,7 +6,7 @@ argument of :class:`Filter`. See ``docs/concepts.md``.
 
 from ._checks import FilterNumericalError
 from ._version import __version__ as __version__
-from .beliefs import Ensemble, Gaussian, Particles, WindowedEnsemble
+from .beliefs import Ensemble, Gaussian, Particles, RecurrentGaussian, WindowedEnsemble
 from .classical import (
     FilterpyEnsembleKalmanFilter,
     FilterpyExtendedKalmanFilter,
@@ -36,6 +36,7 @@ from .models.casadi import CasadiMeasurementModel, CasadiProcessModel
 from .prediction import (
     LinearizedPrediction,
     PredictionRule,
+    RecurrentPrediction,
     SamplePrediction,
     UnscentedPrediction,
     WindowedPrediction,
@@ -51,6 +52,7 @@ from .updates import (
     AttentionUpdate,
     EnsembleKalmanUpdate,
     EnsembleRule,
+    KalmanNetUpdate,
     KalmanUpdate,
     ParticleUpdate,
     UnscentedUpdate,
@@ -72,6 +74,7 @@ __all__ = [
     "Ensemble",
     "Particles",
     "WindowedEnsemble",
+    "RecurrentGaussian",
     "ManifoldGaussian",
     "ManifoldEnsemble",
     "ProcessModel",
@@ -87,6 +90,7 @@ __all__ = [
     "UnscentedPrediction",
     "SamplePrediction",
     "WindowedPrediction",
+    "RecurrentPrediction",
     "ErrorStatePrediction",
     "ErrorStateSamplePrediction",
     "MerweScaledSigmaPoints",
@@ -99,6 +103,7 @@ __all__ = [
     "ParticleUpdate",
     "AttentionUpdate",
     "AttentionGain",
+    "KalmanNetUpdate",
     "ErrorStateUpdate",
     "ErrorStateEnsembleUpdate",
     "Sequences",

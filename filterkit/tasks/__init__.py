@@ -11,12 +11,14 @@ from collections.abc import Callable
 from .._checks import check_choice
 from .base import ActionSampler, Task
 from .linear_tasks import constant_velocity, linear_gaussian, white_noise_acceleration_covariance
+from .lorenz_task import LorenzSplits, lorenz, lorenz_splits, mse_db, noise_variances
 from .pendulum_task import pendulum
 
 TASKS: dict[str, Callable[..., Task]] = {
     "linear": linear_gaussian,
     "cv": constant_velocity,
     "pendulum": pendulum,
+    "lorenz": lorenz,
 }
 """Registry: task name -> factory taking keyword-only options."""
 
@@ -41,6 +43,11 @@ __all__ = [
     "constant_velocity",
     "get_task",
     "linear_gaussian",
+    "lorenz",
+    "lorenz_splits",
+    "LorenzSplits",
+    "mse_db",
+    "noise_variances",
     "pendulum",
     "white_noise_acceleration_covariance",
 ]
