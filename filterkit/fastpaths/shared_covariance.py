@@ -100,11 +100,14 @@ class _SharedRecursion:
         for name, here in zip(self.sensors, present):
             if not here:
                 continue
-            posterior, gain, innovation_cov = filt.update.covariance_update(
-                Gaussian(self.zero, cov), self.sensors[name], modality=name
-            )
+            # The measurement prediction and the correction without an observation: the
+            # covariance, gain and S of a linear model do not depend on it.
+            prior = Gaussian(self.zero, cov)
+            prediction = filt.update.predict_measurement(prior, self.sensors[name])
+            posterior, gain, _ = filt.update.correct(prior, prediction, None)
             cov = posterior.covariance
-            gains[name], innovation_covs[name] = gain[0], innovation_cov[0]
+            gains[name] = gain[0]
+            innovation_covs[name] = prediction.covariance[0].to(self.zero.dtype)
         return {"cov": cov, "gains": gains, "innovation_covs": innovation_covs}
 
 

@@ -1,7 +1,13 @@
 """Update rules (gains): one call signature, ``rule(prior, observations, masks, sensors)``."""
 
 from .attention import AttentionGain
-from .base import EnsembleRule, UpdateOutput, UpdateRule
+from .base import (
+    EnsembleRule,
+    GaussianRule,
+    MeasurementPrediction,
+    UpdateOutput,
+    UpdateRule,
+)
 from .ensemble import EnsembleKalmanUpdate
 from .kalman import KalmanUpdate
 from .kalmannet import KalmanNetCell, KalmanNetUpdate
@@ -13,6 +19,8 @@ __all__ = [
     "UpdateOutput",
     "UpdateRule",
     "EnsembleRule",
+    "GaussianRule",
+    "MeasurementPrediction",
     "KalmanUpdate",
     "UnscentedUpdate",
     "EnsembleKalmanUpdate",

@@ -43,6 +43,25 @@ class UpdateOutput:
     diagnostics: dict[str, Tensor] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class MeasurementPrediction:
+    """A Gaussian rule's prediction of one sensor's observation before it is seen.
+
+    ``mean`` z_hat [B, Dz] (the data's dtype); ``covariance`` S [B, Dz, Dz], the innovation
+    covariance (R included); ``cross_covariance`` P_xz [B, D, Dz] between state and observation;
+    ``noise`` R [B, Dz, Dz]; ``jacobian`` H [B, Dz, D] where the rule linearises (the Kalman
+    rule's Joseph form reads it), else None. S, P_xz, R and H are in the rule's covariance
+    precision. Nothing here depends on the observation: the shared-covariance path runs the
+    prediction and the correction without one.
+    """
+
+    mean: Tensor
+    covariance: Tensor
+    cross_covariance: Tensor
+    noise: Tensor
+    jacobian: Tensor | None = None
+
+
 def masked_observation(observation: Tensor, mask: Tensor) -> Tensor:
     """``observation`` [B, ..., Dz] with zeros where ``mask`` [B, ...] is false. A masked
     observation may hold NaN; kept out of the arithmetic, neither the values nor the gradients of
@@ -102,21 +121,6 @@ class UpdateRule(nn.Module):
         """
         raise NotImplementedError
 
-    def covariance_update(
-        self, prior: Gaussian, sensor: MeasurementModel, *, modality: str = ""
-    ) -> tuple[Gaussian, Tensor, Tensor]:
-        """The data-independent part of a Gaussian update with a linear sensor.
-
-        Returns the posterior (its covariance; the mean is not meaningful), the gain K [B, D, Dz]
-        and the innovation covariance S [B, Dz, Dz]. Used by the shared-covariance path; the
-        default runs :meth:`update_one` with a zero observation, rules may do less work.
-        """
-        zero = torch.zeros(
-            prior.batch_size, sensor.obs_dim, dtype=prior.mean.dtype, device=prior.mean.device
-        )
-        out = self.update_one(prior, zero, sensor, generator=None, modality=modality)
-        return out.belief, out.diagnostics["gain"], out.diagnostics["innovation_covariance"]
-
     def describe(self) -> dict:
         """A JSON record of this rule for results and checkpoints: its class and the options
         ``repr`` shows."""
@@ -171,6 +175,55 @@ class UpdateRule(nn.Module):
         belief, extra = self.finish(belief, generator=generator)
         diagnostics.update(extra)
         return UpdateOutput(belief, log_lik, diagnostics)
+
+
+class GaussianRule(UpdateRule):
+    """Base of the rules on Gaussian beliefs that update in two parts: a measurement prediction
+    (:meth:`predict_measurement`: z_hat, S and P_xz of a sensor) and a correction with it
+    (:meth:`correct`: the gain K = P_xz S^-1 and the posterior)."""
+
+    def predict_measurement(
+        self, prior: Gaussian, sensor: MeasurementModel, *, noise: Tensor | None = None
+    ) -> MeasurementPrediction:  # pragma: no cover - abstract
+        """What ``sensor`` is expected to observe from ``prior`` (``noise`` [B, Dz, Dz], when
+        given, replaces the sensor's R)."""
+        raise NotImplementedError
+
+    def correct(
+        self, prior: Gaussian, prediction: MeasurementPrediction, residual: Tensor | None
+    ) -> tuple[Gaussian, Tensor, Tensor | None]:  # pragma: no cover - abstract
+        """The posterior, the gain K [B, D, Dz] and log N(residual; 0, S) [B] for the
+        innovation ``residual`` [B, Dz] = y - z_hat. With ``residual=None`` only the covariance
+        and the gain are formed (the mean stays the prior's, no log-density)."""
+        raise NotImplementedError
+
+    def update_one(
+        self,
+        prior: Gaussian,
+        observation: Tensor,
+        sensor: MeasurementModel,
+        *,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+        modality: str = "",
+    ) -> UpdateOutput:
+        """The measurement prediction, then the correction with ``observation`` [B, Dz].
+
+        Returns the posterior Gaussian, log N(innovation; 0, S) [B] and the diagnostics
+        ``innovation`` [B, Dz], ``innovation_covariance`` [B, Dz, Dz] and ``gain`` [B, D, Dz].
+        """
+        prediction = self.predict_measurement(prior, sensor, noise=noise)
+        residual = observation - prediction.mean
+        posterior, gain, log_density = self.correct(prior, prediction, residual)
+        return UpdateOutput(
+            posterior,
+            log_density,
+            {
+                "innovation": residual,
+                "innovation_covariance": prediction.covariance.to(prior.mean.dtype),
+                "gain": gain,
+            },
+        )
 
 
 class EnsembleRule(UpdateRule):

@@ -6,15 +6,15 @@ import torch
 from torch import Tensor
 
 from ..beliefs import Gaussian, symmetrize
-from ..linalg import covariance_work_dtype
+from ..linalg import covariance_work_dtype, spd_inverse_logdet
 from ..models.base import MeasurementModel
 from ..prediction import UnscentedPrediction
 from ..rowwise import apply_rowwise
 from ..sigma_points import MerweScaledSigmaPoints
-from .base import UpdateOutput, UpdateRule, gain_and_log_density, measurement_noise
+from .base import GaussianRule, MeasurementPrediction, gain_and_log_density, measurement_noise
 
 
-class UnscentedUpdate(UpdateRule):
+class UnscentedUpdate(GaussianRule):
     """UKF gain ``K = P_xz S^-1`` from sigma points redrawn from the current belief.
 
     ``sigma_points`` defaults to Merwe's scaled points (alpha=1, beta=2, kappa=0) on the state dimension
@@ -56,20 +56,11 @@ class UnscentedUpdate(UpdateRule):
             )
         return UnscentedPrediction(self.sigma_points, covariance_dtype=self.covariance_dtype)
 
-    def update_one(
-        self,
-        prior: Gaussian,
-        observation: Tensor,
-        sensor: MeasurementModel,
-        *,
-        generator=None,
-        noise: Tensor | None = None,
-        modality: str = "",
-    ) -> UpdateOutput:
-        """Unscented update with ``observation`` [B, Dz]: sigma points through the sensor, then the gain
-        from their cross-covariance. Returns the posterior Gaussian, log N(innovation; 0, S) [B] and
-        the diagnostics ``innovation`` [B, Dz], ``innovation_covariance`` [B, Dz, Dz], ``gain`` [B, D, Dz].
-        """
+    def predict_measurement(
+        self, prior: Gaussian, sensor: MeasurementModel, *, noise: Tensor | None = None
+    ) -> MeasurementPrediction:
+        """Sigma points of the prior through the sensor: z_hat, S and P_xz from their weighted
+        moments (the sensor runs in the data's dtype, the moments in the covariance precision)."""
         dtype = prior.mean.dtype
         work = covariance_work_dtype(self.covariance_dtype, prior.mean)
         points = self._points(prior.dim)
@@ -78,23 +69,27 @@ class UnscentedUpdate(UpdateRule):
         projected = apply_rowwise(sensor, sigmas.to(dtype), with_action=False).to(work)
         noise = measurement_noise(sensor, prior.mean, noise).to(work)
         predicted, innovation_cov, dz = points.transform(projected, noise=noise)
-        innovation_cov = symmetrize(innovation_cov)
         _, wc = points.weights(projected)
         # Deviations of the unrounded points: their weighted outer products are exactly P, so
         # P - K S K^T is the Schur complement of a positive semi-definite joint covariance.
         dx = sigmas - mean_work.unsqueeze(1)
         cross = (dx * wc[:, None]).mT @ dz
-        residual = observation - predicted.to(dtype)
-        gain, log_density = gain_and_log_density(cross, innovation_cov, residual.to(work))
-        cov = symmetrize(prior.covariance.to(work) - gain @ innovation_cov @ gain.mT)
+        return MeasurementPrediction(predicted.to(dtype), symmetrize(innovation_cov), cross, noise)
+
+    def correct(
+        self, prior: Gaussian, prediction: MeasurementPrediction, residual: Tensor | None
+    ) -> tuple[Gaussian, Tensor, Tensor | None]:
+        """``K = P_xz S^-1`` and ``P - K S K^T``; the mean, gain and log-density come back in
+        the mean's dtype, the covariance in the work precision."""
+        dtype = prior.mean.dtype
+        s, cross = prediction.covariance, prediction.cross_covariance
+        if residual is None:
+            gain, log_density = cross @ spd_inverse_logdet(s)[0], None
+        else:
+            gain, log_density = gain_and_log_density(cross, s, residual.to(s.dtype))
+        cov = symmetrize(prior.covariance.to(s.dtype) - gain @ s @ gain.mT)
         gain = gain.to(dtype)
+        if residual is None:
+            return Gaussian(prior.mean, cov), gain, None
         mean = prior.mean + (gain @ residual.unsqueeze(-1)).squeeze(-1)
-        return UpdateOutput(
-            Gaussian(mean, cov),
-            log_density.to(dtype),
-            {
-                "innovation": residual,
-                "innovation_covariance": innovation_cov.to(dtype),
-                "gain": gain,
-            },
-        )
+        return Gaussian(mean, cov), gain, log_density.to(dtype)
