@@ -180,7 +180,7 @@ class UpdateRule(nn.Module):
 class GaussianRule(UpdateRule):
     """Base of the rules on Gaussian beliefs that update in two parts: a measurement prediction
     (:meth:`predict_measurement`: z_hat, S and P_xz of a sensor) and a correction with it
-    (:meth:`correct`: the gain K = P_xz S^-1 and the posterior)."""
+    (:meth:`correct`: the gain K = P_xz S^-1, the mean and :meth:`posterior_covariance`)."""
 
     def predict_measurement(
         self, prior: Gaussian, sensor: MeasurementModel, *, noise: Tensor | None = None
@@ -189,13 +189,33 @@ class GaussianRule(UpdateRule):
         given, replaces the sensor's R)."""
         raise NotImplementedError
 
+    def posterior_covariance(
+        self, covariance: Tensor, gain: Tensor, prediction: MeasurementPrediction
+    ) -> Tensor:  # pragma: no cover - abstract
+        """The posterior covariance [B, D, D] after the gain ``K`` [B, D, Dz], from the prior
+        ``covariance`` in the work precision (the rule's form: Joseph, or ``P - K S K^T``)."""
+        raise NotImplementedError
+
     def correct(
         self, prior: Gaussian, prediction: MeasurementPrediction, residual: Tensor | None
-    ) -> tuple[Gaussian, Tensor, Tensor | None]:  # pragma: no cover - abstract
-        """The posterior, the gain K [B, D, Dz] and log N(residual; 0, S) [B] for the
-        innovation ``residual`` [B, Dz] = y - z_hat. With ``residual=None`` only the covariance
-        and the gain are formed (the mean stays the prior's, no log-density)."""
-        raise NotImplementedError
+    ) -> tuple[Gaussian, Tensor, Tensor | None]:
+        """The posterior, the gain ``K = P_xz S^-1`` [B, D, Dz] and log N(residual; 0, S) [B]
+        for the innovation ``residual`` [B, Dz] = y - z_hat. With ``residual=None`` only the
+        covariance and the gain are formed (the mean stays the prior's, no log-density). The
+        mean, gain and log-density come back in the mean's dtype, the covariance in the work
+        precision."""
+        dtype = prior.mean.dtype
+        s, cross = prediction.covariance, prediction.cross_covariance
+        if residual is None:
+            gain, log_density = cross @ spd_inverse_logdet(s)[0], None
+        else:
+            gain, log_density = gain_and_log_density(cross, s, residual.to(s.dtype))
+        cov = self.posterior_covariance(prior.covariance.to(s.dtype), gain, prediction)
+        gain = gain.to(dtype)
+        if residual is None:
+            return Gaussian(prior.mean, cov), gain, None
+        mean = prior.mean + (gain @ residual.unsqueeze(-1)).squeeze(-1)
+        return Gaussian(mean, cov), gain, log_density.to(dtype)
 
     def update_one(
         self,

@@ -6,10 +6,10 @@ import torch
 from torch import Tensor
 
 from ..beliefs import Gaussian, symmetrize
-from ..linalg import covariance_work_dtype, spd_inverse_logdet
+from ..linalg import covariance_work_dtype
 from ..models.base import MeasurementModel
 from ..prediction import LinearizedPrediction
-from .base import GaussianRule, MeasurementPrediction, gain_and_log_density, measurement_noise
+from .base import GaussianRule, MeasurementPrediction, measurement_noise
 
 
 def joseph_covariance(covariance: Tensor, gain: Tensor, jac: Tensor, noise: Tensor) -> Tensor:
@@ -56,23 +56,9 @@ class KalmanUpdate(GaussianRule):
         p_ht = cov @ jac.mT
         return MeasurementPrediction(predicted, symmetrize(jac @ p_ht + noise), p_ht, noise, jac)
 
-    def correct(
-        self, prior: Gaussian, prediction: MeasurementPrediction, residual: Tensor | None
-    ) -> tuple[Gaussian, Tensor, Tensor | None]:
-        """``K = P_xz S^-1`` and the Joseph form ``(I - K H) P (I - K H)^T + K R K^T``, which
-        stays positive definite under round-off, unlike ``P - K S K^T``; the mean, gain and
-        log-density come back in the mean's dtype, the covariance in the work precision."""
-        dtype = prior.mean.dtype
-        s, p_ht = prediction.covariance, prediction.cross_covariance
-        if residual is None:
-            gain, log_density = p_ht @ spd_inverse_logdet(s)[0], None
-        else:
-            gain, log_density = gain_and_log_density(p_ht, s, residual.to(s.dtype))
-        cov = joseph_covariance(
-            prior.covariance.to(s.dtype), gain, prediction.jacobian, prediction.noise
-        )
-        gain = gain.to(dtype)
-        if residual is None:
-            return Gaussian(prior.mean, cov), gain, None
-        mean = prior.mean + (gain @ residual.unsqueeze(-1)).squeeze(-1)
-        return Gaussian(mean, cov), gain, log_density.to(dtype)
+    def posterior_covariance(
+        self, covariance: Tensor, gain: Tensor, prediction: MeasurementPrediction
+    ) -> Tensor:
+        """The Joseph form ``(I - K H) P (I - K H)^T + K R K^T``, which stays positive definite
+        under round-off, unlike ``P - K S K^T``."""
+        return joseph_covariance(covariance, gain, prediction.jacobian, prediction.noise)

@@ -6,12 +6,12 @@ import torch
 from torch import Tensor
 
 from ..beliefs import Gaussian, symmetrize
-from ..linalg import covariance_work_dtype, spd_inverse_logdet
+from ..linalg import covariance_work_dtype
 from ..models.base import MeasurementModel
 from ..prediction import UnscentedPrediction
 from ..rowwise import apply_rowwise
 from ..sigma_points import MerweScaledSigmaPoints
-from .base import GaussianRule, MeasurementPrediction, gain_and_log_density, measurement_noise
+from .base import GaussianRule, MeasurementPrediction, measurement_noise
 
 
 class UnscentedUpdate(GaussianRule):
@@ -76,20 +76,8 @@ class UnscentedUpdate(GaussianRule):
         cross = (dx * wc[:, None]).mT @ dz
         return MeasurementPrediction(predicted.to(dtype), symmetrize(innovation_cov), cross, noise)
 
-    def correct(
-        self, prior: Gaussian, prediction: MeasurementPrediction, residual: Tensor | None
-    ) -> tuple[Gaussian, Tensor, Tensor | None]:
-        """``K = P_xz S^-1`` and ``P - K S K^T``; the mean, gain and log-density come back in
-        the mean's dtype, the covariance in the work precision."""
-        dtype = prior.mean.dtype
-        s, cross = prediction.covariance, prediction.cross_covariance
-        if residual is None:
-            gain, log_density = cross @ spd_inverse_logdet(s)[0], None
-        else:
-            gain, log_density = gain_and_log_density(cross, s, residual.to(s.dtype))
-        cov = symmetrize(prior.covariance.to(s.dtype) - gain @ s @ gain.mT)
-        gain = gain.to(dtype)
-        if residual is None:
-            return Gaussian(prior.mean, cov), gain, None
-        mean = prior.mean + (gain @ residual.unsqueeze(-1)).squeeze(-1)
-        return Gaussian(mean, cov), gain, log_density.to(dtype)
+    def posterior_covariance(
+        self, covariance: Tensor, gain: Tensor, prediction: MeasurementPrediction
+    ) -> Tensor:
+        """``P - K S K^T`` (the Schur complement of the sigma points' joint covariance)."""
+        return symmetrize(covariance - gain @ prediction.covariance @ gain.mT)
