@@ -125,13 +125,18 @@ class Comparison:
         ]
         for r in self.results:
             flag = "" if r.nees_low <= r.nees <= r.nees_high else " (!)"
+            nees = (
+                "no covariance"
+                if math.isnan(r.nees)
+                else f"{_pm(r.nees, r.nees_se, 2)} [{r.nees_low:.2f}, {r.nees_high:.2f}]{flag}"
+            )
             ll = "-" if r.log_likelihood is None else f"{r.log_likelihood:.3f}"
             median = "-" if r.nees_median is None else _pm(r.nees_median, r.nees_median_se, 2)
             model = f" | {models.get(r.filter, '-')}" if models else ""
             lines.append(
                 f"| {r.filter}{model} | {_pm(r.rmse, r.rmse_se, 4)} | {_pm(r.mae, r.mae_se, 4)} "
-                f"| {_pm(r.nees, r.nees_se, 2)} [{r.nees_low:.2f}, {r.nees_high:.2f}]{flag} "
-                f"| {median} | {r.nees_collapsed} | {ll} | {_pm(r.step_ms, r.step_ms_se, 3)} |"
+                f"| {nees} | {median} | {r.nees_collapsed} | {ll} "
+                f"| {_pm(r.step_ms, r.step_ms_se, 3)} |"
             )
         return "\n".join(lines)
 
@@ -270,7 +275,11 @@ def score(name: str, result: FilterResult, data: Sequences) -> ComparisonRow:
     the log-likelihood is per step (None if not finite); ``step_ms`` is the result's time per step.
     """
     low, high = chi2_bounds(data.states.shape[-1], data.batch_size * data.steps)
-    consistency = nees_summary(data.states, result.means, result.covariances)
+    consistency = (
+        {"mean": math.nan, "median": None, "collapsed": 0}
+        if result.covariances is None  # a rule that reports no covariance: no NEES
+        else nees_summary(data.states, result.means, result.covariances)
+    )
     ll = None
     if result.log_likelihood is not None:
         ll = float(result.log_likelihood.mean()) / data.steps

@@ -392,7 +392,9 @@ def preset_update(kind: str, setup: LearnedSetup) -> UpdateRule:
     if kind == "kalman":
         return KalmanUpdate()
     if kind == "kalmannet":
-        return KalmanNetUpdate()
+        # The estimate would be the learned model's, which the learned gain need not keep
+        # bounded (KalmanNetUpdate's docstring): the preset reports no covariance.
+        return KalmanNetUpdate(covariance="none")
     if kind == "ensemble":
         return EnsembleKalmanUpdate(ensemble_size=setup.ensemble_size)
     if kind == "attention":

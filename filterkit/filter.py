@@ -360,7 +360,8 @@ class Filter(nn.Module):
                 sensors' R (what learned encoders predict; their own outputs take precedence).
             covariances: stack the posterior covariance of every step (False leaves
                 ``result.covariances`` None: a latent filter that decodes its members needs none,
-                and at d = 256 they would be the largest tensor of the run).
+                and at d = 256 they would be the largest tensor of the run). A rule that
+                reports no covariance (``update.reports_covariance`` False) returns none.
         """
         belief, observations, full_masks, noises = self._prepare_run(
             observations, initial, actions, masks, generator, noises
@@ -379,7 +380,7 @@ class Filter(nn.Module):
             generator=generator,
             keep_samples=keep_samples,
             keep_priors=keep_priors,
-            keep_covariances=covariances,
+            keep_covariances=covariances and self.update.reports_covariance,
         )
 
     def path(

@@ -49,8 +49,10 @@ def plot_trajectories(
         ax.plot(time, data.states[sequence, :, d].cpu(), color="black", lw=1.5, label="truth")
         for name, res in results.items():
             mean = res.means[sequence, :, d].detach().cpu()
-            std = res.covariances[sequence, :, d, d].detach().clamp_min(0).sqrt().cpu()
             (line,) = ax.plot(time, mean, lw=1, label=name)
+            if res.covariances is None:  # a filter that reports no covariance: no band
+                continue
+            std = res.covariances[sequence, :, d, d].detach().clamp_min(0).sqrt().cpu()
             ax.fill_between(
                 time, mean - 2 * std, mean + 2 * std, color=line.get_color(), alpha=0.12
             )

@@ -169,19 +169,30 @@ class WindowedPrediction(PredictionRule):
 class RecurrentPrediction(PredictionRule):
     """A Gaussian prediction (``inner``, default :class:`LinearizedPrediction`) that carries a
     :class:`~filterkit.beliefs.RecurrentGaussian`'s recurrent state through unchanged: the
-    prediction of recurrent learned gains (KalmanNet), whose state only their update changes."""
+    prediction of recurrent learned gains (KalmanNet), whose state only their update changes.
 
-    def __init__(self, inner: PredictionRule | None = None) -> None:
+    ``covariance=False`` predicts the mean alone (``f(x, a)``, no Jacobian) and carries the
+    covariance unchanged: for a rule that reports no covariance.
+    """
+
+    def __init__(self, inner: PredictionRule | None = None, *, covariance: bool = True) -> None:
         super().__init__()
         if inner is not None and not isinstance(inner, PredictionRule):
             raise TypeError(f"inner: expected a PredictionRule, got {type(inner).__name__}")
+        if inner is not None and not covariance:
+            raise ValueError("inner: a mean-only prediction (covariance=False) takes no inner rule")
         self.inner = inner if inner is not None else LinearizedPrediction()
+        self.covariance = bool(covariance)
 
     def forward(
         self, belief: Gaussian, model: ProcessModel, action: Tensor | None, *, generator=None
     ) -> Gaussian:
-        """``inner``'s predicted moments [B, D], [B, D, D], with ``belief``'s recurrent state."""
-        predicted = self.inner(belief, model, action, generator=generator)
+        """``inner``'s predicted moments [B, D], [B, D, D] (or the mean alone), with ``belief``'s
+        recurrent state."""
+        if self.covariance:
+            predicted = self.inner(belief, model, action, generator=generator)
+        else:
+            predicted = Gaussian(model(belief.mean, action), belief.covariance)
         if isinstance(belief, RecurrentGaussian):
             return belief.with_moments(predicted.mean, predicted.covariance)
         return predicted

@@ -248,7 +248,8 @@ def test_preset_trains_over_the_shared_learned_model_and_reloads(tmp_path) -> No
         first = model(test.observations, initial=task.initial)
         second = loaded(test.observations, initial=task.initial)
     assert torch.equal(first.means, second.means)
-    assert torch.equal(first.covariances, second.covariances)
+    # The preset reports no covariance (KalmanNetUpdate(covariance='none')).
+    assert first.covariances is None and second.covariances is None
 
 
 def test_bad_input() -> None:
@@ -296,3 +297,33 @@ def test_trains_over_a_given_wrong_process_model_shared_and_frozen() -> None:
     assert all(torch.equal(before[k], after[k]) for k in before)
     with pytest.raises(TypeError, match="process_model"):
         train_learned_filters(["kalmannet"], setup, train, val, cfg, process_model=object())
+
+
+def test_without_a_covariance_the_means_are_the_same_and_nothing_claims_one() -> None:
+    """``covariance='none'``: the gain never reads the covariance, so the means equal those of the
+    estimating rule with the same weights; the result holds no covariances and scores no NEES."""
+    from filterkit.compare import Comparison, score
+
+    task = get_task("linear")
+    data = task.sample(4, 30, seed=3)
+    torch.manual_seed(0)
+    estimating = _small()
+    with_estimate = Filter(task.process_model, task.sensors, update=estimating)
+    silent = _small(covariance="none")
+    without = Filter(task.process_model, task.sensors, update=silent)
+    silent.load_state_dict(estimating.state_dict())
+    with torch.no_grad():
+        a = with_estimate(data.observations, initial=task.initial)
+        b = without(data.observations, initial=task.initial)
+    assert torch.equal(a.means, b.means)
+    assert a.covariances is not None and b.covariances is None
+    row = score("kalmannet", b, data)
+    assert np.isnan(row.nees) and row.nees_median is None
+    table = Comparison(task="linear", batch_size=4, steps=30, seed=3, results=[row])
+    assert "no covariance" in table.to_markdown()
+    assert (
+        build_learned_filter("kalmannet", LearnedSetup(2, {"y": 2})).filter.update.covariance
+        == "none"
+    )
+    with pytest.raises(ValueError, match="covariance: expected one of 'estimate', 'none'"):
+        KalmanNetUpdate(covariance="joseph")

@@ -77,6 +77,13 @@ class UpdateRule(nn.Module):
     """True for a rule that fuses all modalities at once in :meth:`forward` (the attention
     update) rather than one :meth:`update_one` per modality; wrappers call it whole."""
 
+    @property
+    def reports_covariance(self) -> bool:
+        """Whether the belief's covariance is this rule's estimate of its error covariance (False:
+        a placeholder the rule carries but does not claim; a run's result then holds no
+        covariances, and NEES is not reported)."""
+        return True
+
     def prepare(
         self,
         state_dim: int,

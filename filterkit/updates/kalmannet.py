@@ -57,12 +57,15 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
-from .._checks import check_positive_int
+from .._checks import check_choice, check_positive_int
 from ..beliefs import Gaussian, RecurrentGaussian
 from ..models.base import MeasurementModel
 from ..prediction import RecurrentPrediction
 from .base import UpdateOutput, UpdateRule, lazy_sizes, measurement_noise
 from .kalman import joseph_covariance
+
+COVARIANCES = ("estimate", "none")
+"""The values of ``KalmanNetUpdate(covariance=...)``."""
 
 HISTORY = ("posterior", "prior", "posterior_before")
 """The step history a :class:`KalmanNetUpdate` belief carries (F3 and F4 read it)."""
@@ -151,16 +154,35 @@ class KalmanNetUpdate(UpdateRule):
     Args:
         input_multiplier: widths of the input layers FC5, FC6, FC7 per feature component.
         output_multiplier: width of FC2's hidden layer per input component.
+        covariance: ``'estimate'`` propagates the assumed model's error covariance under the
+            learned gain (Joseph form, see the module docstring; NEES checks it); ``'none'``
+            reports no covariance (the paper's KalmanNet gives none): the prediction is the mean
+            alone and results hold no covariances. The estimate is only as good as the assumed
+            model: over a learned model whose Jacobians expand in directions the learned gain
+            does not correct, it grows without bound (on a learned soft-arm model it overflowed
+            float32 within 22 steps), so the learned presets use ``'none'``.
     """
 
     belief_type = RecurrentGaussian
 
-    def __init__(self, *, input_multiplier: int = 5, output_multiplier: int = 40) -> None:
+    def __init__(
+        self,
+        *,
+        input_multiplier: int = 5,
+        output_multiplier: int = 40,
+        covariance: str = "estimate",
+    ) -> None:
         super().__init__()
         self.input_multiplier = check_positive_int("input_multiplier", input_multiplier)
         self.output_multiplier = check_positive_int("output_multiplier", output_multiplier)
+        self.covariance = check_choice("covariance", covariance, COVARIANCES)
         self.cells = nn.ModuleDict()
         self.state_dim: int | None = None
+
+    @property
+    def reports_covariance(self) -> bool:
+        """True for ``covariance='estimate'``."""
+        return self.covariance == "estimate"
 
     @property
     def is_prepared(self) -> bool:
@@ -206,8 +228,9 @@ class KalmanNetUpdate(UpdateRule):
         return self.cells
 
     def default_prediction(self) -> RecurrentPrediction:
-        """EKF moments (:class:`~filterkit.LinearizedPrediction`), the recurrent state carried."""
-        return RecurrentPrediction()
+        """EKF moments (:class:`~filterkit.LinearizedPrediction`; the mean alone for
+        ``covariance='none'``), the recurrent state carried."""
+        return RecurrentPrediction(covariance=self.reports_covariance)
 
     def initial_belief(
         self, initial: Gaussian, *, generator: torch.Generator | None = None
@@ -265,8 +288,12 @@ class KalmanNetUpdate(UpdateRule):
             state[f"hidden_s/{modality}"],
         )
         mean = prior.mean + (gain @ innovation.unsqueeze(-1)).squeeze(-1)
-        covariance = joseph_covariance(
-            prior.covariance, gain, jac, measurement_noise(sensor, prior.mean, noise)
+        covariance = (
+            joseph_covariance(
+                prior.covariance, gain, jac, measurement_noise(sensor, prior.mean, noise)
+            )
+            if self.reports_covariance
+            else prior.covariance
         )
         recurrent = {
             **state,
@@ -316,5 +343,6 @@ class KalmanNetUpdate(UpdateRule):
     def extra_repr(self) -> str:
         """The options shown by ``repr``."""
         return (
-            f"input_multiplier={self.input_multiplier}, output_multiplier={self.output_multiplier}"
+            f"input_multiplier={self.input_multiplier}, output_multiplier={self.output_multiplier}, "
+            f"covariance={self.covariance!r}"
         )
