@@ -142,7 +142,7 @@ class FilterpyFilter:
         """
         _, first = first_observation(observations)
         batch = first.shape[0]
-        init = self._checker.initial_belief(initial, batch_size=batch)
+        init = self._checker.start_belief(initial, batch_size=batch)
         full_masks = self._checker.validate_inputs(observations, actions, masks, init.mean)
         steps = first.shape[1]
         obs = {k: v.detach().double().cpu().numpy() for k, v in observations.items()}

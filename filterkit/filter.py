@@ -149,7 +149,7 @@ class Filter(nn.Module):
         """D, the process model's state dimension."""
         return self.process_model.state_dim
 
-    def initial_belief(
+    def start_belief(
         self,
         initial: Belief,
         *,
@@ -165,7 +165,7 @@ class Filter(nn.Module):
                 raise ValueError(
                     f"initial: expected state dimension {self.state_dim}, got {gaussian.dim}"
                 )
-            return self.update.initial_belief(gaussian, generator=generator)
+            return self.update.start_belief(gaussian, generator=generator)
         if not isinstance(initial, self.update.belief_type):
             kinds = (
                 "a Gaussian"
@@ -415,7 +415,7 @@ class Filter(nn.Module):
                         f"initial.{part}: expected device {first.device} (that of observations[{first_name!r}]), "
                         f"got {value.device}"
                     )
-        belief = self.initial_belief(initial, batch_size=first.shape[0], generator=generator)
+        belief = self.start_belief(initial, batch_size=first.shape[0], generator=generator)
         reference = _reference(belief)
         observations, encoded_noises = self.encode(observations, masks)
         noises = {**(noises or {}), **encoded_noises}

@@ -481,7 +481,7 @@ class ErrorStateUpdate(ErrorStateRule):
         """The inner rule's prediction on the error state."""
         return ErrorStatePrediction(self.inner.default_prediction())
 
-    def initial_belief(self, initial, *, generator: torch.Generator | None = None):
+    def start_belief(self, initial, *, generator: torch.Generator | None = None):
         """Not available from a plain Gaussian: give a :class:`ManifoldGaussian`."""
         raise TypeError(
             "initial: an error-state filter starts from a ManifoldGaussian (nominal state and "
@@ -597,7 +597,7 @@ class ErrorStateEnsembleUpdate(ErrorStateRule):
         """Members propagated on the manifold: :class:`ErrorStateSamplePrediction`."""
         return ErrorStateSamplePrediction()
 
-    def initial_belief(self, initial, *, generator: torch.Generator | None = None):
+    def start_belief(self, initial, *, generator: torch.Generator | None = None):
         """Not available from a plain Gaussian: give a :class:`ManifoldEnsemble`
         (e.g. :meth:`ManifoldGaussian.to_ensemble`)."""
         raise TypeError(

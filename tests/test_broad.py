@@ -469,7 +469,7 @@ def test_error_state_ekf_equals_an_independent_mekf(excerpt) -> None:
     ekf = QuaternionEKF(50, params=TUNED_50HZ)
     with torch.no_grad():
         got = ekf(seqs.observations, actions=seqs.actions, masks=masks)
-    initial, reference = ekf.initial_belief(seqs.observations, masks)
+    initial, reference = ekf.estimate_initial_orientation(seqs.observations, masks)
     ones = {k: np.ones(seqs.steps) for k in masks}
     for i in range(2):
         means, covs, log_lik = reference_mekf(

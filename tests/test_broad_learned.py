@@ -144,7 +144,7 @@ def test_noise_scales_multiply_the_adaptive_r_as_in_an_independent_mekf() -> Non
     ekf = QuaternionEKF(50, params=TUNED_50HZ)
     with torch.no_grad():
         got = ekf(obs, actions=gyr, masks=masks, noise_scales=scales)
-    initial, reference = ekf.initial_belief(obs, masks)
+    initial, reference = ekf.estimate_initial_orientation(obs, masks)
     for i in range(2):
         means, covs, log_lik = reference_mekf(
             obs["acc"][i].numpy(),
@@ -342,7 +342,7 @@ def test_ensemble_filters_equal_an_independent_recursion(kind) -> None:
     model = _randomized(cls(50, params=TUNED_50HZ, ensemble_size=8), seed=2)
     with torch.no_grad():
         got = model(obs, actions=gyr, masks=masks, generator=torch.Generator().manual_seed(9))
-        initial, reference = model.base.initial_belief(obs, masks)
+        initial, reference = model.base.estimate_initial_orientation(obs, masks)
         features = model.features(obs, gyr, reference)
         scales = model.noise_net(features)
 

@@ -91,7 +91,7 @@ def _two_sensor_filter(dtype=torch.float64):
 
 def test_masked_modality_keeps_its_correction_and_hidden_state() -> None:
     flt = _two_sensor_filter()
-    initial = flt.update.initial_belief(
+    initial = flt.update.start_belief(
         Gaussian(
             torch.zeros(3, 2, dtype=torch.float64),
             torch.eye(2, dtype=torch.float64).expand(3, 2, 2),
@@ -256,7 +256,7 @@ def test_bad_input() -> None:
     with pytest.raises(ValueError, match="input_multiplier"):
         KalmanNetUpdate(input_multiplier=0)
     with pytest.raises(RuntimeError, match="not sized yet"):
-        KalmanNetUpdate().initial_belief(Gaussian(torch.zeros(1, 2), torch.eye(2).expand(1, 2, 2)))
+        KalmanNetUpdate().start_belief(Gaussian(torch.zeros(1, 2), torch.eye(2).expand(1, 2, 2)))
     flt = _two_sensor_filter()
     plain = Gaussian(
         torch.zeros(1, 2, dtype=torch.float64), torch.eye(2, dtype=torch.float64)[None]

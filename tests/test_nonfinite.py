@@ -95,7 +95,7 @@ def test_a_finite_run_is_unchanged_by_the_check() -> None:
     observations["angle"][BAD_SEQUENCE, BAD_STEP] = observations["angle"][0, 0]
     flt = Filter(process, {"angle": _log_sensor()}, update=KalmanUpdate())
     result = flt(observations, initial=initial, actions=actions)
-    belief = flt.initial_belief(initial, batch_size=BATCH)
+    belief = flt.start_belief(initial, batch_size=BATCH)
     for t in range(STEPS):
         _, out = flt.step(
             belief, observations={"angle": observations["angle"][:, t]}, action=actions[:, t]

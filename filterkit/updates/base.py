@@ -104,7 +104,7 @@ class UpdateRule(nn.Module):
         """The prediction rule that matches this update's belief."""
         raise NotImplementedError
 
-    def initial_belief(
+    def start_belief(
         self, initial: Gaussian, *, generator: torch.Generator | None = None
     ) -> Belief:
         """Turn a Gaussian initial belief into this rule's belief type."""
@@ -276,7 +276,7 @@ class EnsembleRule(UpdateRule):
         """Ensembles are predicted member by member: :class:`~filterkit.SamplePrediction`."""
         return SamplePrediction()
 
-    def initial_belief(
+    def start_belief(
         self, initial: Gaussian, *, generator: torch.Generator | None = None
     ) -> Ensemble:
         """An ensemble of ``ensemble_size`` draws [B, E, D] from the Gaussian ``initial``."""

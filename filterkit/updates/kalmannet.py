@@ -232,7 +232,7 @@ class KalmanNetUpdate(UpdateRule):
         ``covariance='none'``), the recurrent state carried."""
         return RecurrentPrediction(covariance=self.reports_covariance)
 
-    def initial_belief(
+    def start_belief(
         self, initial: Gaussian, *, generator: torch.Generator | None = None
     ) -> RecurrentGaussian:
         """``initial`` with the starting recurrent state: the learned initial hidden states, no
@@ -325,7 +325,7 @@ class KalmanNetUpdate(UpdateRule):
         if not isinstance(prior, RecurrentGaussian):
             raise TypeError(
                 "prior: KalmanNetUpdate needs its recurrent state, expected a RecurrentGaussian "
-                f"(start from KalmanNetUpdate.initial_belief or a Filter), got {type(prior).__name__}"
+                f"(start from KalmanNetUpdate.start_belief or a Filter), got {type(prior).__name__}"
             )
         out = super().forward(
             prior, observations, masks, sensors, generator=generator, noises=noises

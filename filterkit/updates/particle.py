@@ -81,7 +81,7 @@ class ParticleUpdate(UpdateRule):
         """Particles are propagated one by one: :class:`~filterkit.SamplePrediction`."""
         return SamplePrediction()
 
-    def initial_belief(self, initial: Gaussian, *, generator=None) -> Particles:
+    def start_belief(self, initial: Gaussian, *, generator=None) -> Particles:
         """``num_particles`` uniformly weighted draws [B, P, D] from ``initial``."""
         return initial.to_particles(self.num_particles, generator=generator)
 

@@ -255,7 +255,7 @@ class LearnedOrientationFilter(nn.Module):
             for name in MODALITIES
         }
         if initial is None or mag_reference is None:
-            estimated, reference = self.base.initial_belief(observations, masks)
+            estimated, reference = self.base.estimate_initial_orientation(observations, masks)
             initial = estimated if initial is None else initial
             mag_reference = reference if mag_reference is None else mag_reference
         check_tensor("mag_reference", mag_reference, (batch, 3))

@@ -222,7 +222,7 @@ class AxisWeightingUpdate(UpdateRule):
         """Members propagated on the manifold: :class:`~filterkit.manifold.ErrorStateSamplePrediction`."""
         return ErrorStateSamplePrediction()
 
-    def initial_belief(self, initial, *, generator: torch.Generator | None = None):
+    def start_belief(self, initial, *, generator: torch.Generator | None = None):
         """Not available from a plain Gaussian: give a :class:`~filterkit.manifold.ManifoldEnsemble`."""
         raise TypeError(
             f"initial: AxisWeightingUpdate starts from a ManifoldEnsemble, got {type(initial).__name__}"

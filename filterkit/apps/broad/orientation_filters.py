@@ -116,7 +116,7 @@ class ErrorStateFilter(nn.Module):
         """Dimension d of the error state: 6 (rotation error + bias error) or 3."""
         return self.process.error_dim
 
-    def initial_belief(
+    def estimate_initial_orientation(
         self, observations: Mapping[str, Tensor], masks: Mapping[str, Tensor] | None = None
     ) -> tuple[Gaussian, Tensor | None]:
         """Nominal state [B, D] with error covariance [B, d, d] from the first seconds of data,
@@ -227,7 +227,7 @@ class ErrorStateFilter(nn.Module):
             uses_mag and mag_reference is None and getattr(sensors["mag"], "reference", 0) is None
         )
         if initial is None or needs_reference:
-            estimated, reference = self.initial_belief(observations, masks)
+            estimated, reference = self.estimate_initial_orientation(observations, masks)
             initial = estimated if initial is None else initial
             if needs_reference:
                 mag_reference = reference
