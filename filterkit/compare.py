@@ -171,6 +171,18 @@ class Comparison:
                 "",
                 f"(!) does not beat both references on {_score_header(d['primary_score'], unit)}.",
             ]
+        kept = d.get("kept_step_per_fold") or []
+        names = [n for n in (kept[0] if kept else {}) if n != "process_model"]
+        if names:
+            how = d["validation_per_fold"]
+            lines += [
+                "",
+                "Kept (best validated) optimiser step per fold: "
+                + "; ".join(f"{n} {'/'.join(str(k.get(n)) for k in kept)}" for n in names)
+                + f". Validation: {how[0]['kind']}, "
+                + "/".join(str(v["windows"]) for v in how)
+                + f" windows of {how[0]['val_window']} steps per fold.",
+            ]
         skipped = sorted({i for fold in d["skipped_short_sequences"] for i in fold})
         if skipped:
             lines += [
@@ -481,6 +493,24 @@ sequence, and the mean state of the training split."""
 TRAIN_WINDOW_STRIDE_DIVISOR = 4
 """Training windows start every ``window // 4`` steps (validation windows do not overlap)."""
 
+MIN_VALIDATION_WINDOWS = 16
+"""Model selection needs at least this many non-overlapping validation windows: with fewer held-out
+sequences (a 20-trial file leaves one or two), validation is an inner split by windows of the
+training sequences (:func:`~filterkit.data.window_split`) instead."""
+
+VALIDATION_WINDOW_FRACTION = 0.2
+"""The fraction of the training side's blocks held out by the inner split by windows."""
+
+VALIDATION_WINDOW_FACTOR = 2
+"""Validation windows are this many training windows long (at most the longest sequence): the
+test runs whole sequences, and a filter's error and spread settle only after its first steps from
+the true start, so the kept step and the covariance scale are chosen on the longer horizon."""
+
+DATASET_INITIAL_STD = 0.3
+"""Initial belief std on a dataset, in normalised state units (a third of each component's spread
+in the training data): a particle set started at 0.1 stayed too narrow to hold the truth along a
+90-step trial (dPF-M-lrn on a simulated-arm fold: 8.54 cm at 0.1, 5.92 cm at 0.3; docs/results.md)."""
+
 HOLDOUT_FOLDS = 5
 """``folds=1`` is a train/test split: the first fold of a 5-fold split (a fifth of the sequences
 for testing)."""
@@ -522,6 +552,70 @@ def dataset_splits(num_sequences: int, folds: int, *, seed: int) -> list[Dataset
         fit, val = train_val_split(train_idx, 0.1, seed=seed + fold)
         out.append(DatasetSplit(fit, val, test_idx))
     return out
+
+
+def validation_windows(
+    dataset,
+    split: DatasetSplit,
+    window: int,
+    *,
+    seed: int,
+    modalities: list[str],
+    dtype: torch.dtype,
+) -> tuple:
+    """Training and validation windows of one fold, and a record of how they were made.
+
+    Validation windows are ``val_window = min(VALIDATION_WINDOW_FACTOR * window, longest
+    sequence)`` steps long. With at least :data:`MIN_VALIDATION_WINDOWS` non-overlapping ones in
+    the held-out validation sequences (``split.val``), validation is every such window of those
+    sequences a quarter of it apart; with fewer, the fit and validation sequences together are
+    split by windows (:func:`~filterkit.data.window_split`, :data:`VALIDATION_WINDOW_FRACTION` of
+    the blocks), so that one or two held-out trials cannot decide which step is kept. Training
+    windows start every ``window // 4`` steps either way. Returns ``(fit, val, record)`` with
+    ``record`` = ``kind`` ('held-out sequences' or 'windows of the training sequences'),
+    ``windows`` (validation windows), ``val_window``, ``fit_windows`` and ``sequences`` (those
+    the validation windows come from).
+    """
+    from .data import window_batch, window_split
+
+    stride = max(1, window // TRAIN_WINDOW_STRIDE_DIVISOR)
+    val_window = max(window, min(VALIDATION_WINDOW_FACTOR * window, max(dataset.lengths)))
+    blocks = sum(dataset.records[i].steps // val_window for i in split.val)
+    if blocks >= MIN_VALIDATION_WINDOWS:
+        fit = window_batch(
+            dataset, split.fit, window, stride=stride, modalities=modalities, dtype=dtype
+        )
+        val = window_batch(
+            dataset,
+            split.val,
+            val_window,
+            stride=max(1, val_window // TRAIN_WINDOW_STRIDE_DIVISOR),
+            modalities=modalities,
+            dtype=dtype,
+        )
+        kind, sources = "held-out sequences", list(split.val)
+    else:
+        sources = sorted(split.fit + split.val)
+        fit, val = window_split(
+            dataset,
+            sources,
+            window,
+            stride=stride,
+            val_fraction=VALIDATION_WINDOW_FRACTION,
+            seed=seed,
+            val_window=val_window,
+            modalities=modalities,
+            dtype=dtype,
+        )
+        kind = "windows of the training sequences"
+    record = {
+        "kind": kind,
+        "windows": val.data.batch_size,
+        "val_window": val_window,
+        "fit_windows": fit.data.batch_size,
+        "sequences": sources,
+    }
+    return fit, val, record
 
 
 def _primary(scores: dict) -> str:
@@ -616,7 +710,11 @@ def compare_dataset(
     is trained under ``protocol`` on windows of the training sequences (a sequence shorter than
     the window trains nothing and is reported in ``details``) and run on the whole test
     sequences, padded to the longest and scored on their own steps only, from their first true
-    state. Scores are in the file's units, by the state layout the file declares
+    state. Model selection and the covariance scale of each learned filter use validation
+    windows two training windows long, from held-out sequences or, when those are too few, an
+    inner split by windows of the training sequences (:func:`validation_windows`;
+    ``details['validation_per_fold']`` says which, ``details['kept_step_per_fold']`` the step
+    each fold kept). Scores are in the file's units, by the state layout the file declares
     (:func:`~filterkit.data.layout_errors`), from step 1 (step N of the latent window when a
     latent filter takes part, for every row alike). Two reference rows (:data:`REFERENCES`) come
     first; a filter that does not beat both on the primary score (position error, else
@@ -632,7 +730,6 @@ def compare_dataset(
         cut_trials,
         load_dataset,
         padded_sequences,
-        window_batch,
     )
     from .data.layout import select_modalities
 
@@ -673,6 +770,7 @@ def compare_dataset(
         state_dim=first.state.shape[1],
         modalities={m: first.obs[m].shape[1] for m in names},
         action_dim=0 if first.action is None else first.action.shape[1],
+        initial_std=DATASET_INITIAL_STD,
         initial_error_std=0.0,
         **({} if ensemble_size is None else {"ensemble_size": ensemble_size}),
     )
@@ -707,19 +805,15 @@ def compare_dataset(
     per_row: dict[str, list[ComparisonRow]] = {name: [] for name in (*REFERENCES, *filters)}
     training: list[dict] = []
     skipped: list[list[int]] = []
+    validation: list[dict] = []
     for fold, split in enumerate(splits):
         computed = NormalizationStats.compute(dataset, split.fit).subset(keys)
         stats = embedding.fix_stats(computed)
-        fit = window_batch(
-            dataset,
-            split.fit,
-            window,
-            stride=max(1, window // TRAIN_WINDOW_STRIDE_DIVISOR),
-            modalities=names,
-            dtype=dtype,
+        fit, val, how = validation_windows(
+            dataset, split, window, seed=seed + fold, modalities=names, dtype=dtype
         )
-        val = window_batch(dataset, split.val, window, stride=window, modalities=names, dtype=dtype)
-        skipped.append(sorted(fit.skipped + val.skipped))
+        validation.append(how)
+        skipped.append(sorted(set(fit.skipped + val.skipped)))
         test = padded_sequences(dataset, split.test, modalities=names, dtype=dtype)
         truth = embedding.restore(test.data.states[:, scored_from:])
         valid = test.valid[:, scored_from:]
@@ -833,6 +927,10 @@ def compare_dataset(
         "state_names": list(layout.names),
         "primary_score": _primary(rows[0].scores or {}),
         "training_per_fold": training,
+        "validation_per_fold": validation,
+        "kept_step_per_fold": [
+            {name: record["best_step"] for name, record in records.items()} for records in training
+        ],
     }
     summary = protocol_summary(protocol, setup)
     if latent_config is not None:

@@ -6,9 +6,16 @@ one update rule that differs:
 
 * ``dekf``  -- Kalman gain, autodiff Jacobians of the learned model, learned Q and R, Joseph form.
 * ``denkf`` -- ensemble Kalman gain, learned R from the encoder, reparameterised perturbations.
-* ``dpf``   -- particle reweighting by a learned likelihood l(z, x), soft resampling (alpha 0.05).
-* ``dpf-m-lrn`` -- the DPF with its own learned heteroscedastic process noise, trained with the
-  mixture NLL of the true state under the particle set (Kloss et al.'s "M-lrn").
+* ``dpf``   -- particle reweighting by a learned likelihood l(z, x), soft resampling when the
+  effective sample size is low, its own learned constant process noise (Jonschkowski et al.).
+* ``dpf-m-lrn`` -- the DPF with the Gaussian likelihood ``N(z; h(x), R)`` of the shared virtual
+  sensor and its own learned heteroscedastic process noise, trained with the mixture NLL of the
+  true state under the particle set (Kloss et al. 2021's "M-lrn"); its covariance is the
+  mixture's (particle spread plus kernel).
+
+Every filter runs the shared mean dynamics; its process noise Q is the shared model's or, where
+the preset says so, its own, learned with the filter (the one-step Q of the pre-training is the
+noise of one step from the *true* state, which a filter that carries its own error needs more of).
 * ``dattn`` -- α-MDF's attention gain in the real state space (d_x = state dimension), over an
   ensemble: a learned, per-dimension, context-dependent gain in place of the Kalman gain.
 
@@ -19,13 +26,14 @@ state of a window, the loss) and implements the trainer's ``Trainable`` contract
 from __future__ import annotations
 
 import copy
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_choice
+from ._checks import check_choice, check_positive_int
 from .beliefs import Gaussian
 from .data.normalization import NormalizationStats
 from .filter import Filter
@@ -53,6 +61,8 @@ from .updates import (
 
 LOSSES = ("mse", "nll", "mse+nll", "mixture_nll")
 LEARNED_FILTERS = ("dekf", "denkf", "dpf", "dpf-m-lrn", "dattn")
+LIKELIHOODS = ("learned", "gaussian")
+PROCESS_NOISES = ("constant", "heteroscedastic")
 
 
 @dataclass
@@ -70,6 +80,8 @@ class LearnedSetup:
     ``angles`` are the state indices that are angles (radians): the process model's networks (f
     and a heteroscedastic Q) read their (sin, cos) (:class:`~filterkit.learned.AngleFeatures`);
     the sensor side reads the raw state, since a sensor may measure the unwrapped angle.
+    Particle filters resample (soft, ``soft_alpha``) where the effective sample size falls below
+    ``ess_threshold * num_particles``.
     ``normalization`` holds the training data's statistics
     (:meth:`filterkit.data.NormalizationStats.to_dict`, keys ``obs/<m>``, ``action``, ``state``),
     saved with every checkpoint as part of the setup: observations and actions with statistics
@@ -88,7 +100,8 @@ class LearnedSetup:
     latent_obs_dim: int | None = None
     ensemble_size: int = 32
     num_particles: int = 100
-    soft_alpha: float = 0.05
+    soft_alpha: float = 0.5
+    ess_threshold: float = 0.5
     initial_std: float = 0.1
     initial_error_std: float = 0.0
     normalization: dict | None = None
@@ -124,7 +137,7 @@ class WithProcessNoise(ProcessModel):
     def noise_covariance(self, state: Tensor, action: Tensor | None = None) -> Tensor:
         """This filter's own Q [N, D, D] (or broadcastable), from the base's network inputs."""
         if self.noise.kind != "heteroscedastic":
-            return self.noise(None)
+            return self.noise(None).expand(state.shape[0], -1, -1)
         if isinstance(self.base, LearnedProcessModel):
             return self.noise(self.base.network_inputs(state, action))
         return self.noise(state if action is None else torch.cat([state, action], dim=-1))
@@ -156,10 +169,19 @@ class DifferentiableFilter(nn.Module):
         self.loss = check_choice("loss", loss, LOSSES)
         if loss == "mixture_nll" and bandwidth is None:
             raise ValueError("bandwidth: the mixture NLL needs a MixtureBandwidth, got None")
+        if bandwidth is not None and not isinstance(filter.update, ParticleUpdate):
+            raise ValueError(
+                f"bandwidth: a kernel widens a particle set, expected a ParticleUpdate, got "
+                f"{type(filter.update).__name__}"
+            )
         self.bandwidth = bandwidth
         self._stats = (
             NormalizationStats.from_dict(setup.normalization) if setup.normalization else None
         )
+        # Multiplies every reported covariance; 1 until :meth:`calibrate` fits it on held-out
+        # windows. For the Kalman rules it is exactly Q, R and the initial covariance scaled
+        # together (the gains and the means do not change).
+        self.register_buffer("covariance_scale", torch.ones(()))
 
     @property
     def process_model(self) -> ProcessModel:
@@ -244,7 +266,7 @@ class DifferentiableFilter(nn.Module):
         keep_samples: bool,
     ) -> FilterResult:
         with sampling_generator(self, generator):
-            return self.filter(
+            result = self.filter(
                 observations,
                 initial=initial,
                 actions=actions,
@@ -252,6 +274,59 @@ class DifferentiableFilter(nn.Module):
                 generator=generator,
                 keep_samples=keep_samples,
             )
+        if result.covariances is None:
+            return result
+        covariances = result.covariances
+        if self.bandwidth is not None:
+            # The mixture NLL fits the density sum_i w_i N(x_i, S): its covariance is the
+            # particles' weighted covariance plus the kernel's S, the spread the loss calibrated.
+            covariances = covariances + torch.diag_embed(self.bandwidth().square()).to(
+                covariances.dtype
+            )
+        scale = self.covariance_scale.to(covariances.dtype)
+        return dataclasses.replace(result, covariances=covariances * scale)
+
+    def calibrate(
+        self,
+        windows: Sequences,
+        *,
+        batch_size: int = 32,
+        generator: torch.Generator | None = None,
+    ) -> float | None:
+        """Fit :attr:`covariance_scale` on held-out ``windows`` [N, W, ...] and return it.
+
+        The filter runs every window as in validation (from its first true state) with the scale
+        at 1; the scale is the mean NEES over all filtered steps divided by the state dimension,
+        the maximum-likelihood factor of ``N(truth; mean, s P)``: training data shrink a learned R
+        below the error the sensor makes on data it has not seen, held-out windows measure it.
+        Steps with a covariance that is not positive definite are left out (none: scale 1). The
+        estimates do not change. An update rule that reports no covariances has nothing to
+        calibrate: the scale stays 1 and None is returned. Raises ValueError for an empty
+        ``windows``.
+        """
+        from .metrics import nees_or_inf
+
+        if windows.batch_size == 0:
+            raise ValueError("windows: expected at least one held-out window, got none")
+        check_positive_int("batch_size", batch_size)
+        self.covariance_scale.fill_(1.0)
+        total, count = 0.0, 0
+        was_training = self.training
+        self.eval()
+        with torch.no_grad():
+            for start in range(0, windows.batch_size, batch_size):
+                chunk = windows.select(slice(start, start + batch_size))
+                result, truth = self._run_window_normalized(chunk, generator=generator)
+                if result.covariances is None:
+                    self.train(was_training)
+                    return None
+                values = nees_or_inf(truth, result.means, result.covariances).double()
+                finite = values[torch.isfinite(values)]
+                total, count = total + float(finite.sum()), count + finite.numel()
+        self.train(was_training)
+        scale = total / (count * truth.shape[-1]) if count else 1.0
+        self.covariance_scale.fill_(scale)
+        return scale
 
     def run_window(
         self, batch: Sequences, *, generator: torch.Generator | None = None
@@ -344,19 +419,30 @@ def make_shared_parts(setup: LearnedSetup) -> tuple[LearnedProcessModel, dict[st
 @dataclass(frozen=True)
 class LearnedPreset:
     """What a learned filter's name fills in: its update rule, its loss and whether it adds a
-    learned heteroscedastic process noise to the shared process model. Each part can be
-    overridden in :func:`build_learned_filter`, so a comparison can vary the update rule alone."""
+    learned process noise of its own to the shared process model's mean dynamics
+    (``process_noise``: 'constant' or 'heteroscedastic' diagonal Q, None for the shared model's
+    Q), and, for particle filters, the reweighting ``likelihood`` ('learned' l(z, x) or
+    'gaussian', the sensor's ``N(z; h(x), R)``). Each part can be overridden in
+    :func:`build_learned_filter`, so a comparison can vary the update rule alone."""
 
     update: str
     loss: str
-    learned_process_noise: bool = False
+    process_noise: str | None = None
+    likelihood: str = "learned"
+
+    @property
+    def learned_process_noise(self) -> bool:
+        """Whether the preset adds a process noise of its own."""
+        return self.process_noise is not None
 
 
 LEARNED_PRESETS: dict[str, LearnedPreset] = {
-    "dekf": LearnedPreset("kalman", "mse+nll"),
-    "denkf": LearnedPreset("ensemble", "mse+nll"),
-    "dpf": LearnedPreset("particle", "mse"),
-    "dpf-m-lrn": LearnedPreset("particle", "mixture_nll", learned_process_noise=True),
+    "dekf": LearnedPreset("kalman", "mse+nll", process_noise="constant"),
+    "denkf": LearnedPreset("ensemble", "mse+nll", process_noise="constant"),
+    "dpf": LearnedPreset("particle", "mse+nll", process_noise="constant"),
+    "dpf-m-lrn": LearnedPreset(
+        "particle", "mixture_nll", process_noise="heteroscedastic", likelihood="gaussian"
+    ),
     "dattn": LearnedPreset("attention", "mse"),
 }
 """The presets of :data:`LEARNED_FILTERS`, by name."""
@@ -381,26 +467,47 @@ def preset_ensemble_size(name: str, setup: LearnedSetup) -> int | None:
     return setup.ensemble_size if kind in ("ensemble", "attention") else None
 
 
-def preset_update(kind: str, setup: LearnedSetup) -> UpdateRule:
-    """A fresh update rule of ``kind`` ('kalman', 'ensemble', 'particle' with learned likelihoods
-    and soft resampling, 'attention') sized by ``setup``."""
+def preset_update(kind: str, setup: LearnedSetup, *, likelihood: str = "learned") -> UpdateRule:
+    """A fresh update rule of ``kind`` ('kalman', 'ensemble', 'particle' with soft resampling on
+    low effective sample size, 'attention') sized by ``setup``; a particle rule reweights by
+    learned likelihoods l(z, x) (``likelihood='learned'``) or by the sensors' own
+    ``N(z; h(x), R)`` ('gaussian')."""
     if kind == "kalman":
         return KalmanUpdate()
     if kind == "ensemble":
         return EnsembleKalmanUpdate(ensemble_size=setup.ensemble_size)
     if kind == "attention":
         return AttentionUpdate(ensemble_size=setup.ensemble_size)
+    check_choice("likelihood", likelihood, LIKELIHOODS)
     likelihoods = {
         k: LearnedLikelihood(setup.obs_dim(k), setup.state_dim, hidden=setup.hidden)
         for k in setup.modalities
+        if likelihood == "learned"
     }
     return ParticleUpdate(
         num_particles=setup.num_particles,
         resampling="soft",
         soft_alpha=setup.soft_alpha,
-        ess_threshold=1.0,
+        ess_threshold=setup.ess_threshold,
         likelihoods=likelihoods,
     )
+
+
+OWN_NOISE_MIN_STD = 1e-2
+"""Floor of a filter's own process-noise standard deviations (normalised units when the setup
+normalises states): no step may claim the next state to better than 1% of its spread in the data."""
+
+
+def _own_noise_kind(preset: LearnedPreset, override: bool | str | None) -> str | None:
+    """The filter's own process-noise kind: the preset's; ``override`` False for none (the shared
+    model's Q), True for the preset's (heteroscedastic if it has none), or a kind by name."""
+    if override is None:
+        return preset.process_noise
+    if override is True:
+        return preset.process_noise or "heteroscedastic"
+    if override is False:
+        return None
+    return check_choice("learned_process_noise", override, PROCESS_NOISES)
 
 
 def build_learned_filter(
@@ -411,13 +518,14 @@ def build_learned_filter(
     sensors: Mapping[str, LearnedSensor] | None = None,
     update: UpdateRule | None = None,
     loss: str | None = None,
-    learned_process_noise: bool | None = None,
+    learned_process_noise: bool | str | None = None,
 ) -> DifferentiableFilter:
     """Build the learned filter ``name`` (one of :data:`LEARNED_FILTERS`) from its parts.
 
     The name is a preset (:data:`LEARNED_PRESETS`) that fills in the parts not given: the update
-    rule, the loss and, for dpf-m-lrn, a learned heteroscedastic process noise on top of the
-    process model. ``process_model`` is used as is (shared, not copied); missing parts are made
+    rule, the loss, the particle likelihood and a learned process noise of the filter's own on
+    top of the shared mean dynamics (``learned_process_noise``: False for the shared model's Q,
+    True for the preset's kind, or 'constant' / 'heteroscedastic'). ``process_model`` is used as is (shared, not copied); missing parts are made
     fresh by :func:`make_shared_parts`. Sensor encoders are copied per filter, since each filter
     trains its own sensor side. Passing ``update``, ``loss`` and ``learned_process_noise=False``
     holds everything but the update rule fixed across a comparison.
@@ -429,7 +537,11 @@ def build_learned_filter(
         raise TypeError(f"update: expected an UpdateRule, got {type(update).__name__}")
     # The fresh parts draw their initial weights before the update rule's (a fixed order).
     fresh_process, fresh_sensors = make_shared_parts(setup)
-    update = update if update is not None else preset_update(preset.update, setup)
+    update = (
+        update
+        if update is not None
+        else preset_update(preset.update, setup, likelihood=preset.likelihood)
+    )
     if loss == "mixture_nll" and not isinstance(update, ParticleUpdate):
         raise ValueError(
             f"loss: 'mixture_nll' scores a particle set, expected a ParticleUpdate, got "
@@ -439,14 +551,21 @@ def build_learned_filter(
     process = process_model if process_model is not None else fresh_process
     encoders = {k: copy.deepcopy(v) for k, v in (sensors or fresh_sensors).items()}
     measurement = {k: enc.measurement for k, enc in encoders.items()}
-    if preset.learned_process_noise if learned_process_noise is None else learned_process_noise:
+    own_noise = _own_noise_kind(preset, learned_process_noise)
+    if own_noise is not None:
+        inputs = setup.state_dim + len(setup.angles) + setup.action_dim
         noise = NoiseModel(
             setup.state_dim,
-            kind="heteroscedastic",
+            kind=own_noise,
             structure="diagonal",
-            input_dim=setup.state_dim + len(setup.angles) + setup.action_dim,
+            input_dim=inputs if own_noise == "heteroscedastic" else None,
+            min_std=OWN_NOISE_MIN_STD,
         )
         process = WithProcessNoise(process, noise)
-    bandwidth = MixtureBandwidth(setup.state_dim) if loss == "mixture_nll" else None
+    # A particle set's belief is the kernel mixture over its particles: its covariance (which a
+    # Gaussian NLL reads and the NEES scores) adds the kernel's, so it stays positive definite
+    # when the weights degenerate onto fewer particles than state dimensions.
+    kernel = isinstance(update, ParticleUpdate) and loss in ("mixture_nll", "nll", "mse+nll")
+    bandwidth = MixtureBandwidth(setup.state_dim) if kernel else None
     flt = Filter(process, measurement, update=update, encoders=encoders)
     return DifferentiableFilter(flt, name=name, setup=setup, loss=loss, bandwidth=bandwidth)

@@ -222,10 +222,27 @@ def train_learned_filters(
             data_fingerprint=sequences_fingerprint(train),
         )
         trainer.fit(train, val, resume=resume and directory is not None)
+        scale = calibrate_on(model, val, cfg)
         if records is not None:
-            records[name] = training_record(trainer)
+            records[name] = {**training_record(trainer), "covariance_scale": scale}
         trained[name] = model
     return trained
+
+
+def calibrate_on(model: DifferentiableFilter, val: Sequences, cfg: ProtocolConfig) -> float | None:
+    """Fit the kept model's covariance scale on the validation windows (with the evaluation's
+    particle count; seeded by ``cfg.seed``) and return it (:meth:`DifferentiableFilter.calibrate`;
+    None for a rule without covariances)."""
+    update = model.filter.update
+    count = getattr(update, "num_particles", None)
+    if count is not None:
+        update.num_particles = cfg.eval_particles
+    try:
+        generator = torch.Generator().manual_seed(cfg.seed + 2000)
+        return model.calibrate(val, batch_size=cfg.batch_size, generator=generator)
+    finally:
+        if count is not None:
+            update.num_particles = count
 
 
 def evaluation_view(model: DifferentiableFilter, cfg: ProtocolConfig) -> DifferentiableFilter:

@@ -12,7 +12,7 @@
 * :class:`StateLayout`, :func:`layout_errors`, :func:`state_error` -- what the state columns are,
   and the scores by them.
 * :class:`AngleEmbedding` -- declared angles as (sin, cos) pairs for the filters that learn.
-* :func:`cut_trials`, :func:`padded_sequences`, :func:`window_batch`, :func:`valid_steps` --
+* :func:`cut_trials`, :func:`padded_sequences`, :func:`window_batch`, :func:`window_split`, :func:`valid_steps` --
   recordings of any length as trials, padded test batches and training windows.
 """
 
@@ -31,6 +31,7 @@ from .trials import (
     padded_sequences,
     valid_steps,
     window_batch,
+    window_split,
 )
 from .windows import WindowDataset, collate_windows, windows_to_sequences
 from .writer import save_dataset
@@ -51,6 +52,7 @@ __all__ = [
     "padded_sequences",
     "valid_steps",
     "window_batch",
+    "window_split",
     "ModalityInfo",
     "NormalizationStats",
     "SequenceRecord",

@@ -6,6 +6,8 @@
   only predicts there, and scores must use :func:`valid_steps`).
 * :func:`window_batch` -- every window of a fixed length (a stride apart) of the sequences long
   enough to hold one, as one batch of equal-length pieces for the trainer.
+* :func:`window_split` -- an inner training/validation split by windows of the same sequences
+  (for model selection when there are too few sequences to hold whole ones out).
 """
 
 from __future__ import annotations
@@ -164,6 +166,71 @@ def window_batch(
             f"window: expected sequences of at least {window} steps, got lengths {lengths}"
         )
     return WindowBatch(tensors_to_sequences(stack_tensors(parts)), skipped)
+
+
+def window_split(
+    dataset: Dataset,
+    indices: Sequence[int],
+    window: int,
+    *,
+    stride: int,
+    val_fraction: float,
+    seed: int,
+    val_window: int | None = None,
+    modalities: Sequence[str] | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> tuple[WindowBatch, WindowBatch]:
+    """Training and validation windows from the same sequences, disjoint in time.
+
+    Every sequence of ``indices`` is cut into non-overlapping blocks of ``val_window`` steps
+    (default ``window``; from step 0, a tail shorter than a block is none);
+    ``round(val_fraction * blocks)`` of all blocks (at least one, at most all but one), chosen
+    with ``seed``, are the validation windows. The training windows are the windows of
+    ``window`` steps ``stride`` apart (as :func:`window_batch`) that share no step with a
+    validation block of their sequence, so no validation step is ever trained on. Returns
+    ``(fit, val)``; a sequence shorter than ``window`` is in both ``skipped`` lists.
+    """
+    check_positive_int("window", window)
+    check_positive_int("stride", stride)
+    block = window if val_window is None else check_positive_int("val_window", val_window)
+    if not 0.0 < val_fraction < 1.0:
+        raise ValueError(f"val_fraction: expected a float in (0, 1), got {val_fraction!r}")
+    names = select_modalities(dataset.modalities, modalities)
+    skipped = [int(i) for i in indices if dataset.records[i].steps < window]
+    blocks = [
+        (int(i), start)
+        for i in indices
+        for start in range(0, dataset.records[i].steps - block + 1, block)
+    ]
+    if len(blocks) < 2:
+        raise ValueError(
+            f"window: expected at least 2 blocks of {block} steps to split, got {len(blocks)} "
+            f"(lengths {sorted({dataset.records[i].steps for i in indices})})"
+        )
+    count = min(max(1, round(val_fraction * len(blocks))), len(blocks) - 1)
+    chosen = np.random.default_rng(seed).choice(len(blocks), size=count, replace=False)
+    held = sorted(blocks[k] for k in chosen.tolist())
+    fit_parts, val_parts = [], []
+    for i in dict.fromkeys(int(i) for i in indices):
+        record = dataset.records[i]
+        if record.steps < window:
+            continue
+        tensors = record_tensors(record, modalities=names, dtype=dtype)
+        own = [start for j, start in held if j == i]
+        val_parts += [_window(tensors, start, block) for start in own]
+        for start in range(0, record.steps - window + 1, stride):
+            # [start, start + window) and [b, b + block) overlap iff both start before the other ends.
+            if all(start >= b + block or b >= start + window for b in own):
+                fit_parts.append(_window(tensors, start, window))
+    if not fit_parts:
+        raise ValueError(
+            f"val_fraction: {val_fraction} leaves no training window of {window} steps clear of "
+            "the validation blocks"
+        )
+    return (
+        WindowBatch(tensors_to_sequences(stack_tensors(fit_parts)), skipped),
+        WindowBatch(tensors_to_sequences(stack_tensors(val_parts)), skipped),
+    )
 
 
 def _window(tensors: dict, start: int, length: int) -> dict:

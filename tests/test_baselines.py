@@ -1,0 +1,214 @@
+"""What makes the differentiable baselines strong and calibrated (issue 23), checked by value.
+
+The particle rules' Gaussian likelihood from the shared virtual sensor against its closed form,
+resampling only where the effective sample size is low, the mixture filter's covariance, the
+held-out covariance scale, each preset's own process noise, and the inner validation split by
+windows that model selection uses when there are few sequences.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from filterkit.beliefs import Particles
+from filterkit.compare import MIN_VALIDATION_WINDOWS, DatasetSplit, validation_windows
+from filterkit.data import Dataset, DatasetMetadata, ModalityInfo, SequenceRecord, window_split
+from filterkit.differentiable import (
+    LEARNED_PRESETS,
+    LearnedSetup,
+    WithProcessNoise,
+    build_learned_filter,
+)
+from filterkit.metrics import nees_or_inf
+from filterkit.sequences import Sequences
+from filterkit.updates import ParticleUpdate
+
+
+def _setup(**overrides) -> LearnedSetup:
+    options = dict(state_dim=2, modalities={"y": 3}, hidden=(8,), encoder_hidden=(8,))
+    options.update(overrides)
+    return LearnedSetup(**options)
+
+
+def _windows(batch: int = 5, steps: int = 6, seed: int = 0) -> Sequences:
+    gen = torch.Generator().manual_seed(seed)
+    states = torch.randn(batch, steps, 2, generator=gen, dtype=torch.float64).cumsum(1)
+    obs = states @ torch.tensor([[1.0, 0.5, 0.0], [0.0, 1.0, -1.0]], dtype=torch.float64)
+    obs = obs + 0.1 * torch.randn(obs.shape, generator=gen, dtype=torch.float64)
+    return Sequences(states=states, observations={"y": obs})
+
+
+def test_dpf_m_lrn_reweights_by_the_virtual_sensors_gaussian_in_closed_form():
+    torch.manual_seed(0)
+    model = build_learned_filter("dpf-m-lrn", _setup()).double()
+    update = model.filter.update
+    assert isinstance(update, ParticleUpdate) and len(update.likelihoods) == 0
+    sensor = model.filter.sensors["y"]
+    states = torch.randn(2, 7, 2, dtype=torch.float64)
+    prior = Particles(states, torch.full((2, 7), -math.log(7.0), dtype=torch.float64))
+    z = torch.randn(2, 3, dtype=torch.float64)
+    factor = torch.randn(2, 3, 3, dtype=torch.float64)
+    noise = factor @ factor.mT + 0.5 * torch.eye(3, dtype=torch.float64)
+    out = update.update_one(prior, z, sensor, noise=noise, modality="y")
+    predicted = sensor(states.reshape(14, 2)).reshape(2, 7, 3)
+    density = torch.distributions.MultivariateNormal(predicted, noise.unsqueeze(1))
+    log_lik = density.log_prob(z.unsqueeze(1))  # [2, 7]
+    expected = torch.log_softmax(log_lik, dim=1)
+    torch.testing.assert_close(out.belief.log_weights, expected, rtol=1e-10, atol=1e-10)
+    evidence = torch.logsumexp(log_lik - math.log(7.0), dim=1)
+    torch.testing.assert_close(out.log_likelihood, evidence, rtol=1e-10, atol=1e-10)
+    # The DPF keeps its learned likelihood l(z, x).
+    assert set(build_learned_filter("dpf", _setup()).filter.update.likelihoods) == {"y"}
+
+
+def test_soft_resampling_fires_only_where_the_effective_sample_size_is_low():
+    update = ParticleUpdate(num_particles=4, resampling="soft", soft_alpha=0.5, ess_threshold=0.5)
+    even = torch.zeros(4, dtype=torch.float64)  # ESS 4
+    peaked = torch.tensor([0.0, -8.0, -8.0, -8.0], dtype=torch.float64)  # ESS ~1.001
+    log_w = torch.stack([even, peaked]).log_softmax(dim=1)
+    states = torch.arange(8, dtype=torch.float64).reshape(2, 4, 1)
+    posterior = Particles(states, log_w)
+    out, info = update.finish(posterior, generator=torch.Generator().manual_seed(0))
+    assert info["resampled"].tolist() == [False, True]
+    expected_ess = 1.0 / log_w.exp().square().sum(dim=1)
+    torch.testing.assert_close(info["ess"], expected_ess)
+    torch.testing.assert_close(out.states[0], states[0])  # untouched: ESS 4 >= 0.5 * 4
+    torch.testing.assert_close(out.log_weights[0], log_w[0])
+    # The resampled row keeps w / q of its ancestors, q = 0.5 w + 0.5 / 4 (soft resampling).
+    ancestors = out.states[1, :, 0].long() - 4
+    q = 0.5 * log_w[1].exp() + 0.125
+    ratio = (log_w[1].exp() / q)[ancestors]
+    torch.testing.assert_close(out.log_weights[1], (ratio / ratio.sum()).log())
+
+
+def test_presets_run_the_shared_mean_dynamics_with_a_process_noise_of_their_own():
+    setup = _setup()
+    for name in ("dekf", "denkf", "dpf", "dpf-m-lrn"):
+        process = build_learned_filter(name, setup).filter.process_model
+        expected = LEARNED_PRESETS[name].process_noise
+        assert isinstance(process, WithProcessNoise) and process.noise.kind == expected
+        # Its floor: no step claims the next state to better than 1% of the data's spread.
+        assert process.noise.min_std == pytest.approx(1e-2)
+    shared = build_learned_filter("dekf", setup, learned_process_noise=False)
+    assert type(shared.filter.process_model).__name__ == "LearnedProcessModel"
+    constant = build_learned_filter("dekf", setup).filter.process_model
+    q = constant.noise_covariance(torch.zeros(5, 2))
+    assert q.shape == (5, 2, 2)
+    with pytest.raises(ValueError, match="learned_process_noise"):
+        build_learned_filter("dekf", setup, learned_process_noise="full")
+
+
+def test_the_mixture_filters_covariance_is_the_particles_plus_the_kernel():
+    torch.manual_seed(1)
+    model = build_learned_filter("dpf-m-lrn", _setup(num_particles=16)).double()
+    with torch.no_grad():
+        model.bandwidth.log_std.copy_(torch.tensor([0.3, -0.7], dtype=torch.float64))
+    data = _windows(3, 5)
+    initial = model.initial_from_state(data.states[:, 0])
+    generator = torch.Generator().manual_seed(2)
+    got = model(data.observations, initial=initial, generator=generator, keep_samples=True)
+    weights = got.log_weights.exp()
+    centred = got.particles - got.means.unsqueeze(-2)
+    spread = torch.einsum("btp,btpi,btpj->btij", weights, centred, centred)
+    kernel = torch.diag(model.bandwidth().square())
+    torch.testing.assert_close(got.covariances, spread + kernel, rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("name", ["dekf", "dpf"])
+def test_calibration_makes_the_held_out_mean_nees_the_state_dimension(name):
+    torch.manual_seed(3)
+    model = build_learned_filter(name, _setup(num_particles=32)).double()
+    windows = _windows(6, 7, seed=4)
+    generator = lambda: torch.Generator().manual_seed(5)  # noqa: E731
+    with torch.no_grad():
+        before, truth = model._run_window_normalized(windows, generator=generator())
+    # One chunk, so that a particle filter draws what the run above drew.
+    scale = model.calibrate(windows, batch_size=8, generator=generator())
+    values = nees_or_inf(truth, before.means, before.covariances)
+    assert scale == pytest.approx(float(values.mean()) / 2, rel=1e-10)
+    with torch.no_grad():
+        after, _ = model._run_window_normalized(windows, generator=generator())
+    torch.testing.assert_close(after.means, before.means, rtol=0, atol=0)
+    torch.testing.assert_close(after.covariances, scale * before.covariances)
+    calibrated = nees_or_inf(truth, after.means, after.covariances).mean()
+    assert float(calibrated) == pytest.approx(2.0, rel=1e-8)
+    assert float(model.state_dict()["covariance_scale"]) == pytest.approx(scale)
+    # Recalibrating starts from scale 1, in chunks too.
+    assert math.isfinite(model.calibrate(windows, batch_size=4, generator=generator()))
+    with pytest.raises(ValueError, match="windows: expected at least one"):
+        model.calibrate(windows.select(slice(0, 0)))
+
+
+def _dataset(lengths: list[int]) -> Dataset:
+    records = [
+        SequenceRecord(
+            state=np.stack([np.arange(n, dtype=float) + 1000 * i] * 2, axis=1),
+            obs={"y": np.full((n, 1), float(i))},
+        )
+        for i, n in enumerate(lengths)
+    ]
+    metadata = DatasetMetadata(
+        rate_hz=10.0, state_names=("a", "b"), modalities={"y": ModalityInfo(kind="vector")}
+    )
+    return Dataset(metadata, records)
+
+
+def test_the_inner_split_by_windows_never_trains_on_a_validation_step():
+    dataset = _dataset([90, 90, 90, 15])
+    fit, val = window_split(dataset, [0, 1, 2, 3], 20, stride=5, val_fraction=0.25, seed=0)
+    assert fit.skipped == val.skipped == [3]
+    assert val.data.batch_size == 3  # a quarter of 3 x 4 blocks
+    # States encode (sequence, step) as 1000 * sequence + step.
+    held = {(int(s) // 1000, int(s) % 1000) for s in val.data.states[:, :, 0].flatten()}
+    trained = {(int(s) // 1000, int(s) % 1000) for s in fit.data.states[:, :, 0].flatten()}
+    assert not held & trained
+    starts = val.data.states[:, 0, 0].long() % 1000
+    assert all(int(s) % 20 == 0 for s in starts)  # blocks from step 0, a window apart
+    # Every stride-5 window clear of the held-out blocks is kept for training.
+    clear = sum(
+        all(abs(start - (int(s) % 1000)) >= 20 for s in val.data.states[:, 0, 0] if s // 1000 == i)
+        for i in range(3)
+        for start in range(0, 71, 5)
+    )
+    assert fit.data.batch_size == clear
+
+
+def test_validation_holds_out_sequences_only_when_they_give_enough_windows():
+    # Validation windows are two training windows long (40 steps of 90-step sequences).
+    few = _dataset([90] * 8)
+    split = DatasetSplit(fit=[0, 1, 2, 3, 4, 5], val=[6], test=[7])
+    fit, val, how = validation_windows(
+        few, split, 20, seed=0, modalities=["y"], dtype=torch.float32
+    )
+    assert how["kind"] == "windows of the training sequences" and how["sequences"] == list(range(7))
+    assert how["val_window"] == val.data.steps == 40
+    assert how["windows"] == val.data.batch_size == round(0.2 * 7 * 2)
+    assert fit.data.steps == 20
+    sequences = MIN_VALIDATION_WINDOWS // 2
+    many = _dataset([90] * (sequences + 8))
+    split = DatasetSplit(
+        fit=list(range(7)), val=list(range(7, 7 + sequences)), test=[7 + sequences]
+    )
+    fit, val, how = validation_windows(
+        many, split, 20, seed=0, modalities=["y"], dtype=torch.float32
+    )
+    assert how["kind"] == "held-out sequences" and how["sequences"] == split.val
+    assert how["windows"] == val.data.batch_size == sequences * 6  # 40 steps, 10 apart
+    assert how["fit_windows"] == fit.data.batch_size == 7 * 15
+
+
+def test_validation_blocks_may_be_longer_than_the_training_windows():
+    dataset = _dataset([90, 90, 90])
+    fit, val = window_split(
+        dataset, [0, 1, 2], 20, stride=5, val_fraction=0.34, seed=1, val_window=40
+    )
+    assert val.data.steps == 40 and val.data.batch_size == 2  # a third of 3 x 2 blocks
+    held = {(int(s) // 1000, int(s) % 1000) for s in val.data.states[:, :, 0].flatten()}
+    trained = {(int(s) // 1000, int(s) % 1000) for s in fit.data.states[:, :, 0].flatten()}
+    assert not held & trained
+    with pytest.raises(ValueError, match="val_fraction"):
+        window_split(dataset, [0], 20, stride=5, val_fraction=1.5, seed=0)
