@@ -291,7 +291,11 @@ def test_trains_over_a_given_wrong_process_model_shared_and_frozen() -> None:
         records=records,
         process_model=wrong.process_model,
     )
-    assert all(m.process_model is wrong.process_model for m in trained.values())
+    # The mean dynamics are the given object for every filter (dekf adds a Q of its own around it).
+    assert all(
+        getattr(m.process_model, "base", m.process_model) is wrong.process_model
+        for m in trained.values()
+    )
     assert "process_model" not in records and records["kalmannet"]["steps"] == 3
     after = wrong.process_model.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
