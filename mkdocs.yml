@@ -56,7 +56,7 @@ nav:
           - filterkit.training: api/training.md
           - filterkit.differentiable: api/differentiable.md
           - filterkit.protocol: api/protocol.md
-          - filterkit.compare: api/compare.md
+          - filterkit.comparison: api/comparison.md
       - α-MDF:
           - filterkit.amdf: api/amdf.md
       - Applications:

@@ -45,7 +45,7 @@ from amdf_learning_report import LATENT, ROOT, SEED, STATE_SPACE, write_docs
 
 import filterkit.protocol as protocol_module
 from filterkit.atomic import write_json_atomic
-from filterkit.compare import latent_config_for, learned_setup_for
+from filterkit.comparison import latent_config_for, learned_setup_for
 from filterkit.metrics import chi2_bounds, nees_summary, rmse
 from filterkit.protocol import (
     ProtocolConfig,

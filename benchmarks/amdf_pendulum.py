@@ -26,7 +26,7 @@ from amdf_learning_curves import recorded_histories, scores
 from results_page import replace_section
 
 from filterkit.atomic import write_json_atomic
-from filterkit.compare import latent_config_for
+from filterkit.comparison import latent_config_for
 from filterkit.protocol import ProtocolConfig, run_latent_filter, train_latent_filters
 from filterkit.registry import make_filter
 from filterkit.tasks import get_task

@@ -26,7 +26,7 @@ import torch
 from results_page import replace_section
 
 from filterkit.atomic import write_json_atomic
-from filterkit.compare import learned_setup_for, score
+from filterkit.comparison import learned_setup_for, score
 from filterkit.differentiable import LEARNED_FILTERS
 from filterkit.protocol import (
     ProtocolConfig,

@@ -13,7 +13,7 @@ from .classical import (
     FilterpyKalmanFilter,
     FilterpyUnscentedKalmanFilter,
 )
-from .compare import compare, compare_dataset
+from .comparison import compare, compare_dataset
 from .filter import Filter
 from .fitting import EMResult, LogLikelihoodObjective, fit_linear_gaussian_em
 from .manifold import (

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from .amdf import LATENT_FILTERS, AlphaMDFConfig
 from .atomic import check_writable, write_json_atomic
-from .compare import (
+from .comparison import (
     ALL_FILTER_NAMES,
     DATASET_FILTERS,
     compare,
@@ -601,7 +601,7 @@ def _train_one(args, setup: LearnedSetup, train, val, protocol, staging: Path, *
             resume=args.resume,
         )[args.filter]
         return model, val
-    from .compare import latent_config_for
+    from .comparison import latent_config_for
     from .data import NormalizationStats
 
     if args.data:

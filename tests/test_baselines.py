@@ -15,7 +15,11 @@ import pytest
 import torch
 
 from filterkit.beliefs import Particles
-from filterkit.compare import MIN_VALIDATION_WINDOWS, DatasetSplit, validation_windows
+from filterkit.comparison.cross_validation import (
+    MIN_VALIDATION_WINDOWS,
+    DatasetSplit,
+    validation_windows,
+)
 from filterkit.data import Dataset, DatasetMetadata, ModalityInfo, SequenceRecord, window_split
 from filterkit.differentiable import (
     LEARNED_PRESETS,

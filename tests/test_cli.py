@@ -187,7 +187,7 @@ def test_train_writes_a_checkpoint_and_leaves_no_staging(tmp_path: Path) -> None
 def test_train_accepts_every_filter_compare_trains(tmp_path: Path) -> None:
     from filterkit.amdf import LATENT_FILTERS
     from filterkit.cli import TRAINABLE_FILTERS, build_parser
-    from filterkit.compare import DATASET_FILTERS
+    from filterkit.comparison import DATASET_FILTERS
 
     assert set(TRAINABLE_FILTERS) == set(DATASET_FILTERS) >= set(LATENT_FILTERS) | {"kalmannet"}
     choices = next(

@@ -7,7 +7,7 @@ import copy
 import pytest
 import torch
 
-from filterkit.compare import learned_setup_for
+from filterkit.comparison import learned_setup_for
 from filterkit.differentiable import (
     LEARNED_FILTERS,
     WithProcessNoise,

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import filterkit as fk
-from filterkit.compare import dataset_sequences
+from filterkit.comparison import dataset_sequences
 from filterkit.data import save_dataset
 from filterkit.differentiable import LearnedSetup, build_learned_filter, make_shared_parts
 from filterkit.training import TrainConfig, Trainer

@@ -306,7 +306,7 @@ def test_trains_over_a_given_wrong_process_model_shared_and_frozen() -> None:
 def test_without_a_covariance_the_means_are_the_same_and_nothing_claims_one() -> None:
     """``covariance='none'``: the gain never reads the covariance, so the means equal those of the
     estimating rule with the same weights; the result holds no covariances and scores no NEES."""
-    from filterkit.compare import Comparison, score
+    from filterkit.comparison import Comparison, score
 
     task = get_task("linear")
     data = task.sample(4, 30, seed=3)

@@ -30,3 +30,28 @@ def test_no_module_name_is_repeated_across_packages() -> None:
             names.setdefault(path.name, []).append(str(path.relative_to(ROOT)))
     repeated = {name: paths for name, paths in names.items() if len(paths) > 1}
     assert set(repeated) <= {"base.py"}, repeated
+
+
+def test_no_module_is_shadowed_by_a_name_of_its_package() -> None:
+    """``import filterkit.x.y as m`` must give the module: a package that re-exports a function
+    under its module's name (``from .y import y``) hands out the function instead."""
+    import importlib
+    import pkgutil
+    import types
+
+    import filterkit
+
+    shadowed = []
+
+    def walk(package: types.ModuleType) -> None:
+        for info in pkgutil.iter_modules(package.__path__):
+            if info.name == "__main__":
+                continue
+            module = importlib.import_module(f"{package.__name__}.{info.name}")
+            if not isinstance(getattr(package, info.name), types.ModuleType):
+                shadowed.append(module.__name__)
+            if info.ispkg:
+                walk(module)
+
+    walk(filterkit)
+    assert shadowed == [], shadowed

@@ -18,7 +18,7 @@ import torch
 
 from filterkit.amdf import LATENT_FILTERS
 from filterkit.cli import main
-from filterkit.compare import compare_dataset, dataset_sequences
+from filterkit.comparison import compare_dataset, dataset_sequences
 from filterkit.data import (
     AngleEmbedding,
     Dataset,

@@ -448,7 +448,7 @@ def test_compare_adds_smoothed_rows_on_request(capsys):
     )
     table = capsys.readouterr().out
     assert "| ekf-rts |" in table and "| ukf-rts |" in table and "enkf-rts" not in table
-    from filterkit.compare import compare
+    from filterkit.comparison import compare
 
     result, _, outputs = compare("pendulum", ["ekf"], batch_size=4, steps=40, smooth=True)
     rows = {r.filter: r for r in result.results}

@@ -1,0 +1,559 @@
+"""Cross-validated comparisons of learned and latent filters on a dataset file, by sequence."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+
+import torch
+from torch import Tensor
+
+from ..amdf import LATENT_FILTERS, AlphaMDFConfig
+from ..differentiable import LEARNED_FILTERS, LearnedSetup
+from ..protocol import (
+    ProtocolConfig,
+    evaluation_view,
+    protocol_summary,
+    run_latent_filter,
+    train_latent_filters,
+    train_learned_filters,
+)
+from ..registry import FILTERS
+from ..sequences import Sequences
+from .scoring import _flag_references, _primary, _score_dataset_row, _summary, aggregate_dataset
+from .table import Comparison, ComparisonRow
+
+
+def dataset_sequences(
+    path: str, *, modalities: list[str] | None = None, dtype: torch.dtype = torch.float32
+) -> Sequences:
+    """A dataset file (docs/data-format.md) of equal-length sequences as one batch.
+
+    Sequences of unequal length are refused (nothing is cropped): use
+    :func:`~filterkit.data.padded_sequences` or :func:`~filterkit.data.window_batch`, or
+    :func:`compare_dataset`, which handles them.
+    """
+    from ..data import load_dataset
+
+    return load_dataset(path).to_sequences(modalities=modalities, dtype=dtype)
+
+
+DATASET_FILTERS = (*LEARNED_FILTERS, *LATENT_FILTERS)
+"""The filters that run on a dataset file: their models are learned from it."""
+
+REFERENCES = ("hold-start", "mean-train-state")
+"""The reference rows of every dataset comparison: the first true state held for the whole
+sequence, and the mean state of the training split."""
+
+TRAIN_WINDOW_STRIDE_DIVISOR = 4
+"""Training windows start every ``window // 4`` steps (validation windows do not overlap)."""
+
+MIN_VALIDATION_WINDOWS = 16
+"""Model selection needs at least this many non-overlapping validation windows: with fewer held-out
+sequences (a 20-trial file leaves one or two), validation is an inner split by windows of the
+training sequences (:func:`~filterkit.data.window_split`) instead."""
+
+VALIDATION_WINDOW_FRACTION = 0.2
+"""The fraction of the training side's blocks held out by the inner split by windows."""
+
+VALIDATION_WINDOW_FACTOR = 2
+"""Validation windows are this many training windows long (at most the longest sequence): the
+test runs whole sequences, and a filter's error and spread settle only after its first steps from
+the true start, so the kept step and the covariance scale are chosen on the longer horizon."""
+
+DATASET_INITIAL_STD = 0.3
+"""Initial belief std on a dataset, in normalised state units (a third of each component's spread
+in the training data): a particle set started at 0.1 stayed too narrow to hold the truth along a
+90-step trial (dPF-M-lrn on a simulated-arm fold: 8.54 cm at 0.1, 5.92 cm at 0.3; docs/results.md)."""
+
+HOLDOUT_FOLDS = 5
+"""``folds=1`` is a train/test split: the first fold of a 5-fold split (a fifth of the sequences
+for testing)."""
+
+
+@dataclass
+class DatasetSplit:
+    """The sequences of one fold: training (fit), validation and test indices into the dataset."""
+
+    fit: list[int]
+    val: list[int]
+    test: list[int]
+
+
+def dataset_splits(num_sequences: int, folds: int, *, seed: int) -> list[DatasetSplit]:
+    """Folds by whole sequence: ``folds`` >= 2 gives k-fold cross-validation (every sequence is
+    tested once), ``folds=1`` one train/test split (:data:`HOLDOUT_FOLDS`); a tenth of each
+    training side (at least one sequence) is held out for validation."""
+    from ..data import kfold_splits, train_val_split
+
+    if isinstance(folds, bool) or not isinstance(folds, int) or folds < 1:
+        raise ValueError(f"folds: expected a positive integer, got {folds!r}")
+    if folds > num_sequences:
+        raise ValueError(
+            f"folds: expected at most the number of sequences ({num_sequences}), got {folds}"
+        )
+    if num_sequences < 3:
+        raise ValueError(
+            f"dataset: expected at least 3 sequences (training, validation and test), got "
+            f"{num_sequences}; cut a long recording into trials (trial_window, --trial-window)"
+        )
+    pairs = (
+        kfold_splits(num_sequences, min(HOLDOUT_FOLDS, num_sequences), seed=seed)[:1]
+        if folds == 1
+        else kfold_splits(num_sequences, folds, seed=seed)
+    )
+    out = []
+    for fold, (train_idx, test_idx) in enumerate(pairs):
+        fit, val = train_val_split(train_idx, 0.1, seed=seed + fold)
+        out.append(DatasetSplit(fit, val, test_idx))
+    return out
+
+
+def validation_windows(
+    dataset,
+    split: DatasetSplit,
+    window: int,
+    *,
+    seed: int,
+    modalities: list[str],
+    dtype: torch.dtype,
+) -> tuple:
+    """Training and validation windows of one fold, and a record of how they were made.
+
+    Validation windows are ``val_window = min(VALIDATION_WINDOW_FACTOR * window, longest
+    sequence)`` steps long. With at least :data:`MIN_VALIDATION_WINDOWS` non-overlapping ones in
+    the held-out validation sequences (``split.val``), validation is every such window of those
+    sequences a quarter of it apart; with fewer, the fit and validation sequences together are
+    split by windows (:func:`~filterkit.data.window_split`, :data:`VALIDATION_WINDOW_FRACTION` of
+    the blocks), so that one or two held-out trials cannot decide which step is kept. Training
+    windows start every ``window // 4`` steps either way. Returns ``(fit, val, record)`` with
+    ``record`` = ``kind`` ('held-out sequences' or 'windows of the training sequences'),
+    ``windows`` (validation windows), ``val_window``, ``fit_windows`` and ``sequences`` (those
+    the validation windows come from).
+    """
+    from ..data import window_batch, window_split
+
+    stride = max(1, window // TRAIN_WINDOW_STRIDE_DIVISOR)
+    val_window = max(window, min(VALIDATION_WINDOW_FACTOR * window, max(dataset.lengths)))
+    blocks = sum(dataset.records[i].steps // val_window for i in split.val)
+    if blocks >= MIN_VALIDATION_WINDOWS:
+        fit = window_batch(
+            dataset, split.fit, window, stride=stride, modalities=modalities, dtype=dtype
+        )
+        val = window_batch(
+            dataset,
+            split.val,
+            val_window,
+            stride=max(1, val_window // TRAIN_WINDOW_STRIDE_DIVISOR),
+            modalities=modalities,
+            dtype=dtype,
+        )
+        kind, sources = "held-out sequences", list(split.val)
+    else:
+        sources = sorted(split.fit + split.val)
+        fit, val = window_split(
+            dataset,
+            sources,
+            window,
+            stride=stride,
+            val_fraction=VALIDATION_WINDOW_FRACTION,
+            seed=seed,
+            val_window=val_window,
+            modalities=modalities,
+            dtype=dtype,
+        )
+        kind = "windows of the training sequences"
+    record = {
+        "kind": kind,
+        "windows": val.data.batch_size,
+        "val_window": val_window,
+        "fit_windows": fit.data.batch_size,
+        "sequences": sources,
+    }
+    return fit, val, record
+
+
+@dataclass
+class _DatasetRun:
+    """What every fold of one :func:`compare_dataset` call shares: the embedded dataset, its
+    layout and angle embedding, the modalities, the learned setup and latent configuration, the
+    protocol with its training window, the first scored step and the filters by kind."""
+
+    dataset: object
+    layout: object
+    embedding: object
+    modalities: list[str]
+    setup: LearnedSetup
+    latent_config: AlphaMDFConfig | None
+    protocol: ProtocolConfig
+    window: int
+    scored_from: int
+    learned: list[str]
+    latent: list[str]
+    seed: int
+    dtype: torch.dtype
+    say: Callable[[str], None]
+
+
+def _check_dataset_filters(filters: list[str]) -> None:
+    unknown = [f for f in filters if f not in DATASET_FILTERS]
+    if unknown:
+        classical = [f for f in unknown if f in FILTERS]
+        why = (
+            f"{classical} need the analytic model of a built-in task (use --task); "
+            if classical
+            else ""
+        )
+        raise ValueError(
+            f"filters: on a dataset the filters' models are learned from it; {why}expected "
+            f"names among {', '.join(DATASET_FILTERS)}, got {unknown}"
+        )
+    if not filters:
+        raise ValueError("filters: expected at least one filter name, got none")
+
+
+def _load_for_comparison(path, modalities, trial_window, trial_stride) -> tuple:
+    """``(dataset with its angles embedded, recording lengths, layout, embedding, modalities)``."""
+    from ..data import AngleEmbedding, Dataset, StateLayout, cut_trials, load_dataset
+    from ..data.layout import select_modalities
+
+    dataset = path if isinstance(path, Dataset) else load_dataset(path)
+    recordings = dataset.lengths
+    if trial_window is not None:
+        dataset = cut_trials(dataset, trial_window, stride=trial_stride)
+    elif trial_stride is not None:
+        raise ValueError("trial_stride: expected it together with trial_window, got no window")
+    layout = StateLayout.from_metadata(dataset.metadata)
+    # The filters see every declared angle as (sin, cos); estimates come back as angles.
+    embedding = AngleEmbedding.from_layout(layout)
+    dataset = embedding.embed_dataset(dataset)
+    names = select_modalities(dataset.modalities, modalities)
+    images = [m for m in names if dataset.metadata.modalities[m].kind != "vector"]
+    if images:
+        raise ValueError(
+            f"modalities: the filters that learn from a dataset take vector modalities, got "
+            f"images {images}; select others with --modalities"
+        )
+    return dataset, recordings, layout, embedding, names
+
+
+def _dataset_run(dataset, layout, embedding, names, filters, *, options: dict) -> _DatasetRun:
+    """The learned setup, the latent configuration and the protocol of one comparison."""
+    ensemble_size, particles = options["ensemble_size"], options["particles"]
+    first = dataset.records[0]
+    setup = LearnedSetup(
+        state_dim=first.state.shape[1],
+        modalities={m: first.obs[m].shape[1] for m in names},
+        action_dim=0 if first.action is None else first.action.shape[1],
+        initial_std=DATASET_INITIAL_STD,
+        initial_error_std=0.0,
+        **({} if ensemble_size is None else {"ensemble_size": ensemble_size}),
+    )
+    learned = [f for f in filters if f in LEARNED_FILTERS]
+    latent = [f for f in filters if f in LATENT_FILTERS]
+    if "denkf" in learned and setup.ensemble_size <= setup.state_dim:
+        raise ValueError(
+            f"ensemble_size: dEnKF's Gaussian NLL needs a non-singular sample covariance, so more "
+            f"members than state columns ({setup.state_dim}), got {setup.ensemble_size}"
+        )
+    latent_config = None
+    if latent:
+        latent_config = AlphaMDFConfig.cpu(
+            setup.state_dim,
+            setup.modalities,
+            setup.action_dim,
+            **({} if ensemble_size is None else {"ensemble_size": ensemble_size}),
+        )
+    protocol = options["protocol"] or ProtocolConfig(seed=options["seed"])
+    if particles is not None:
+        protocol = replace(protocol, eval_particles=particles)
+    # Short recordings train on whole sequences; the latent unroll needs N + 2 steps.
+    window = min(protocol.window, max(dataset.lengths))
+    if latent_config is not None:
+        window = max(window, latent_config.window + 2)
+    return _DatasetRun(
+        dataset=dataset,
+        layout=layout,
+        embedding=embedding,
+        modalities=names,
+        setup=setup,
+        latent_config=latent_config,
+        protocol=replace(protocol, window=window),
+        window=window,
+        scored_from=latent_config.window if latent_config is not None else 1,
+        learned=learned,
+        latent=latent,
+        seed=options["seed"],
+        dtype=options["dtype"],
+        say=options["progress"] or (lambda line: None),
+    )
+
+
+@dataclass
+class _Fold:
+    """One fold's data: its training statistics (raw and with the angle fix), training and
+    validation windows, the padded test sequences, their true states and valid steps from the
+    first scored step, and its protocol and label."""
+
+    computed: object
+    stats: object
+    fit: object
+    val: object
+    test: object
+    truth: Tensor
+    valid: Tensor
+    protocol: ProtocolConfig
+    label: str
+    index: int
+    fit_sequences: int
+
+
+def _make_fold(run: _DatasetRun, fold: int, split: DatasetSplit, count: int) -> tuple[_Fold, dict]:
+    """A fold's data and the record of how its validation windows were made."""
+    from ..data import NormalizationStats, padded_sequences
+
+    keys = ["state", "action", *(f"obs/{m}" for m in run.modalities)]
+    computed = NormalizationStats.compute(run.dataset, split.fit).subset(keys)
+    fit, val, how = validation_windows(
+        run.dataset,
+        split,
+        run.window,
+        seed=run.seed + fold,
+        modalities=run.modalities,
+        dtype=run.dtype,
+    )
+    test = padded_sequences(run.dataset, split.test, modalities=run.modalities, dtype=run.dtype)
+    truth = run.embedding.restore(test.data.states[:, run.scored_from :])
+    valid = test.valid[:, run.scored_from :]
+    if not valid.any():
+        raise ValueError(
+            f"fold {fold}: its test sequences (lengths {test.lengths}) have no step after "
+            f"step {run.scored_from - 1} to score"
+        )
+    data = _Fold(
+        computed=computed,
+        stats=run.embedding.fix_stats(computed),
+        fit=fit,
+        val=val,
+        test=test,
+        truth=truth,
+        valid=valid,
+        protocol=replace(run.protocol, seed=run.protocol.seed + fold),
+        label=f"fold {fold + 1}/{count}",
+        index=fold,
+        fit_sequences=len(split.fit),
+    )
+    return data, how
+
+
+def _reference_rows(run: _DatasetRun, fold: _Fold) -> list[ComparisonRow]:
+    """Holding each test sequence's first true state, and the training split's mean state."""
+    start = run.embedding.restore(fold.test.data.states[:, :1]).expand_as(fold.truth)
+    # The mean of the (sin, cos) columns restores to the circular mean of an angle.
+    mean_state = run.embedding.restore(
+        torch.as_tensor(fold.computed.stats["state"].mean, dtype=fold.truth.dtype)
+    )
+    rows = []
+    for name, estimate in (
+        ("hold-start", start),
+        ("mean-train-state", mean_state.expand_as(fold.truth)),
+    ):
+        row = _score_dataset_row(name, estimate, None, fold.truth, fold.valid, run.layout, 0.0)
+        row.reference = True
+        rows.append(row)
+    return rows
+
+
+def _scored(run: _DatasetRun, fold: _Fold, name: str, means, covariances, step_s: float):
+    """A filter's row from its means (and covariances) on the scored steps, in filtered units."""
+    restored = None if covariances is None else run.embedding.restore_covariance(means, covariances)
+    return _score_dataset_row(
+        name,
+        run.embedding.restore(means),
+        restored,
+        fold.truth,
+        fold.valid,
+        run.layout,
+        1e3 * step_s,
+    )
+
+
+def _learned_rows(run: _DatasetRun, fold: _Fold, records: dict) -> dict[str, ComparisonRow]:
+    """Train the learned filters on the fold's windows and score them on its test sequences."""
+    run.say(
+        f"{fold.label}: training {', '.join(run.learned)} on {fold.fit.data.batch_size} "
+        f"windows of {run.window} steps ({fold.fit_sequences} sequences)"
+    )
+    fold_setup = replace(run.setup, normalization=fold.stats.to_dict())
+    trained = train_learned_filters(
+        run.learned, fold_setup, fold.fit.data, fold.val.data, fold.protocol, records=records
+    )
+    rows = {}
+    offset = run.scored_from - 1
+    for name, model in trained.items():
+        with torch.no_grad():
+            result, _ = evaluation_view(model, fold.protocol).run_window(
+                fold.test.data, generator=torch.Generator().manual_seed(run.seed + fold.index)
+            )
+        covariances = None if result.covariances is None else result.covariances[:, offset:]
+        rows[name] = _scored(
+            run, fold, name, result.means[:, offset:], covariances, result.step_time_s
+        )
+        run.say(f"{fold.label}: {name} {_summary(rows[name], records.get(name))}")
+    return rows
+
+
+def _latent_rows(run: _DatasetRun, fold: _Fold, records: dict) -> dict[str, ComparisonRow]:
+    """Train the latent filters on the fold's normalised windows and score them."""
+    run.say(f"{fold.label}: training {', '.join(run.latent)} on {fold.fit.data.batch_size} windows")
+    normalized = fold.stats.normalize_sequences
+    models = train_latent_filters(
+        run.latent,
+        run.latent_config,
+        normalized(fold.fit.data),
+        normalized(fold.val.data),
+        fold.protocol,
+        records=records,
+    )
+    rows = {}
+    for name, model in models.items():
+        model.eval()
+        with torch.no_grad():
+            result, _ = run_latent_filter(
+                model,
+                normalized(fold.test.data),
+                generator=torch.Generator().manual_seed(run.seed + fold.index),
+            )
+        result = fold.stats.denormalize_result(result)
+        rows[name] = _scored(run, fold, name, result.means, result.covariances, result.step_time_s)
+        run.say(f"{fold.label}: {name} {_summary(rows[name], records.get(name))}")
+    return rows
+
+
+def _run_folds(run: _DatasetRun, splits: list[DatasetSplit], filters: list[str]) -> tuple:
+    """Every fold's rows by filter (references first), and per fold its training records, the
+    sequences too short to train on and how its validation windows were made."""
+    per_row: dict[str, list[ComparisonRow]] = {name: [] for name in (*REFERENCES, *filters)}
+    training: list[dict] = []
+    skipped: list[list[int]] = []
+    validation: list[dict] = []
+    for index, split in enumerate(splits):
+        fold, how = _make_fold(run, index, split, len(splits))
+        validation.append(how)
+        skipped.append(sorted(set(fold.fit.skipped + fold.val.skipped)))
+        for row in _reference_rows(run, fold):
+            per_row[row.filter].append(row)
+        records: dict[str, dict] = {}
+        scored = {
+            **(_learned_rows(run, fold, records) if run.learned else {}),
+            **(_latent_rows(run, fold, records) if run.latent else {}),
+        }
+        for name, row in scored.items():
+            per_row[name].append(row)
+        training.append(records)
+    return per_row, training, skipped, validation
+
+
+def compare_dataset(
+    path,
+    filters: list[str],
+    *,
+    modalities: list[str] | None = None,
+    folds: int = 5,
+    seed: int = 0,
+    protocol: ProtocolConfig | None = None,
+    ensemble_size: int | None = None,
+    particles: int | None = None,
+    trial_window: int | None = None,
+    trial_stride: int | None = None,
+    progress=None,
+    dtype: torch.dtype = torch.float32,
+) -> Comparison:
+    """Cross-validated comparison of learned and latent filters on a dataset file, by sequence.
+
+    ``path`` is a file in filterkit's format (or a loaded :class:`~filterkit.data.Dataset`);
+    ``trial_window`` / ``trial_stride`` first cut every recording into trials
+    (:func:`~filterkit.data.cut_trials`). Folds: see :func:`dataset_splits`. In each fold,
+    states, actions and observations are normalised with the training split's statistics (saved
+    in each learned filter's setup; the latent filters see normalised data too), every declared
+    angle is filtered as its (sin, cos) pair (:class:`~filterkit.data.AngleEmbedding`: the loss
+    and the scores wrap it; ``details['filtered_state']`` names the columns), every filter
+    is trained under ``protocol`` on windows of the training sequences (a sequence shorter than
+    the window trains nothing and is reported in ``details``) and run on the whole test
+    sequences, padded to the longest and scored on their own steps only, from their first true
+    state. Model selection and the covariance scale of each learned filter use validation
+    windows two training windows long, from held-out sequences or, when those are too few, an
+    inner split by windows of the training sequences (:func:`validation_windows`;
+    ``details['validation_per_fold']`` says which, ``details['kept_step_per_fold']`` the step
+    each fold kept). Scores are in the file's units, by the state layout the file declares
+    (:func:`~filterkit.data.layout_errors`), from step 1 (step N of the latent window when a
+    latent filter takes part, for every row alike). Two reference rows (:data:`REFERENCES`) come
+    first; a filter that does not beat both on the primary score (position error, else
+    orientation error, else RMSE) is flagged. ``ensemble_size`` sets the ensemble of dEnKF,
+    dattn and the latent filters, ``particles`` the particle filters' count at evaluation.
+    ``progress`` is called with one line per filter and fold (e.g. ``print``).
+    """
+    from ..data import Dataset
+
+    _check_dataset_filters(filters)
+    dataset, recordings, layout, embedding, names = _load_for_comparison(
+        path, modalities, trial_window, trial_stride
+    )
+    options = dict(
+        ensemble_size=ensemble_size,
+        particles=particles,
+        protocol=protocol,
+        seed=seed,
+        dtype=dtype,
+        progress=progress,
+    )
+    run = _dataset_run(dataset, layout, embedding, names, filters, options=options)
+    splits = dataset_splits(len(run.dataset), folds, seed=seed)
+    per_row, training, skipped, validation = _run_folds(run, splits, filters)
+    rows = [aggregate_dataset(per_row[name]) for name in (*REFERENCES, *filters)]
+    _flag_references(rows)
+    details = _dataset_details(run, splits, rows, training, skipped, validation)
+    details.update(
+        recordings=recordings,
+        trial_window=trial_window,
+        trial_stride=trial_stride if trial_window is None else (trial_stride or trial_window),
+    )
+    summary = protocol_summary(run.protocol, run.setup)
+    if run.latent_config is not None:
+        summary["latent_config"] = run.latent_config.to_dict()
+    return Comparison(
+        str(path) if not isinstance(path, Dataset) else "dataset",
+        sum(len(split.test) for split in splits),
+        max(run.dataset.lengths) - run.scored_from,
+        seed,
+        rows,
+        folds=folds,
+        training=summary,
+        details=details,
+    )
+
+
+def _dataset_details(run: _DatasetRun, splits, rows, training, skipped, validation) -> dict:
+    """The JSON details of a dataset comparison: the data, its splits and layout, the training
+    and validation of every fold, and the step each fold kept."""
+    dataset, layout = run.dataset, run.layout
+    return {
+        "sequences": len(dataset),
+        "lengths": dataset.lengths,
+        "modalities": list(run.modalities),
+        "test_sequences": [len(split.test) for split in splits],
+        "splits": [asdict(split) for split in splits],
+        "train_window": run.window,
+        "skipped_short_sequences": skipped,
+        "scored_from_step": run.scored_from,
+        "layout": layout.to_dict(),
+        "filtered_state": list(dataset.metadata.state_names),
+        "units": None if layout.units is None else list(layout.units),
+        "state_names": list(layout.names),
+        "primary_score": _primary(rows[0].scores or {}),
+        "training_per_fold": training,
+        "validation_per_fold": validation,
+        "kept_step_per_fold": [
+            {name: record["best_step"] for name, record in records.items()} for records in training
+        ],
+    }
