@@ -1,0 +1,135 @@
+"""Folds of a dataset comparison: the test split by sequence and the training and validation
+windows of each fold (held-out sequences, or an inner split by windows when they are too few)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+TRAIN_WINDOW_STRIDE_DIVISOR = 4
+"""Training windows start every ``window // 4`` steps (validation windows do not overlap)."""
+
+MIN_VALIDATION_WINDOWS = 16
+"""Model selection needs at least this many non-overlapping validation windows: with fewer held-out
+sequences (a 20-trial file leaves one or two), validation is an inner split by windows of the
+training sequences (:func:`~filterkit.data.window_split`) instead."""
+
+VALIDATION_WINDOW_FRACTION = 0.2
+"""The fraction of the training side's blocks held out by the inner split by windows."""
+
+VALIDATION_WINDOW_FACTOR = 2
+"""Validation windows are this many training windows long (at most the longest sequence): the
+test runs whole sequences, and a filter's error and spread settle only after its first steps from
+the true start, so the kept step and the covariance scale are chosen on the longer horizon."""
+
+DATASET_INITIAL_STD = 0.3
+"""Initial belief std on a dataset, in normalised state units (a third of each component's spread
+in the training data): a particle set started at 0.1 stayed too narrow to hold the truth along a
+90-step trial (dPF-M-lrn on a simulated-arm fold: 8.54 cm at 0.1, 5.92 cm at 0.3; docs/results.md)."""
+
+HOLDOUT_FOLDS = 5
+"""``folds=1`` is a train/test split: the first fold of a 5-fold split (a fifth of the sequences
+for testing)."""
+
+
+@dataclass
+class DatasetSplit:
+    """The sequences of one fold: training (fit), validation and test indices into the dataset."""
+
+    fit: list[int]
+    val: list[int]
+    test: list[int]
+
+
+def dataset_splits(num_sequences: int, folds: int, *, seed: int) -> list[DatasetSplit]:
+    """Folds by whole sequence: ``folds`` >= 2 gives k-fold cross-validation (every sequence is
+    tested once), ``folds=1`` one train/test split (:data:`HOLDOUT_FOLDS`); a tenth of each
+    training side (at least one sequence) is held out for validation."""
+    from ..data import kfold_splits, train_val_split
+
+    if isinstance(folds, bool) or not isinstance(folds, int) or folds < 1:
+        raise ValueError(f"folds: expected a positive integer, got {folds!r}")
+    if folds > num_sequences:
+        raise ValueError(
+            f"folds: expected at most the number of sequences ({num_sequences}), got {folds}"
+        )
+    if num_sequences < 3:
+        raise ValueError(
+            f"dataset: expected at least 3 sequences (training, validation and test), got "
+            f"{num_sequences}; cut a long recording into trials (trial_window, --trial-window)"
+        )
+    pairs = (
+        kfold_splits(num_sequences, min(HOLDOUT_FOLDS, num_sequences), seed=seed)[:1]
+        if folds == 1
+        else kfold_splits(num_sequences, folds, seed=seed)
+    )
+    out = []
+    for fold, (train_idx, test_idx) in enumerate(pairs):
+        fit, val = train_val_split(train_idx, 0.1, seed=seed + fold)
+        out.append(DatasetSplit(fit, val, test_idx))
+    return out
+
+
+def validation_windows(
+    dataset,
+    split: DatasetSplit,
+    window: int,
+    *,
+    seed: int,
+    modalities: list[str],
+    dtype: torch.dtype,
+) -> tuple:
+    """Training and validation windows of one fold, and a record of how they were made.
+
+    Validation windows are ``val_window = min(VALIDATION_WINDOW_FACTOR * window, longest
+    sequence)`` steps long. With at least :data:`MIN_VALIDATION_WINDOWS` non-overlapping ones in
+    the held-out validation sequences (``split.val``), validation is every such window of those
+    sequences a quarter of it apart; with fewer, the fit and validation sequences together are
+    split by windows (:func:`~filterkit.data.window_split`, :data:`VALIDATION_WINDOW_FRACTION` of
+    the blocks), so that one or two held-out trials cannot decide which step is kept. Training
+    windows start every ``window // 4`` steps either way. Returns ``(fit, val, record)`` with
+    ``record`` = ``kind`` ('held-out sequences' or 'windows of the training sequences'),
+    ``windows`` (validation windows), ``val_window``, ``fit_windows`` and ``sequences`` (those
+    the validation windows come from).
+    """
+    from ..data import window_batch, window_split
+
+    stride = max(1, window // TRAIN_WINDOW_STRIDE_DIVISOR)
+    val_window = max(window, min(VALIDATION_WINDOW_FACTOR * window, max(dataset.lengths)))
+    blocks = sum(dataset.records[i].steps // val_window for i in split.val)
+    if blocks >= MIN_VALIDATION_WINDOWS:
+        fit = window_batch(
+            dataset, split.fit, window, stride=stride, modalities=modalities, dtype=dtype
+        )
+        val = window_batch(
+            dataset,
+            split.val,
+            val_window,
+            stride=max(1, val_window // TRAIN_WINDOW_STRIDE_DIVISOR),
+            modalities=modalities,
+            dtype=dtype,
+        )
+        kind, sources = "held-out sequences", list(split.val)
+    else:
+        sources = sorted(split.fit + split.val)
+        fit, val = window_split(
+            dataset,
+            sources,
+            window,
+            stride=stride,
+            val_fraction=VALIDATION_WINDOW_FRACTION,
+            seed=seed,
+            val_window=val_window,
+            modalities=modalities,
+            dtype=dtype,
+        )
+        kind = "windows of the training sequences"
+    record = {
+        "kind": kind,
+        "windows": val.data.batch_size,
+        "val_window": val_window,
+        "fit_windows": fit.data.batch_size,
+        "sequences": sources,
+    }
+    return fit, val, record
