@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from filterkit.beliefs import Particles
-from filterkit.comparison.cross_validation import (
+from filterkit.comparison.folds import (
     MIN_VALIDATION_WINDOWS,
     DatasetSplit,
     validation_windows,
