@@ -472,6 +472,22 @@ def preset_ensemble_size(name: str, setup: LearnedSetup) -> int | None:
     return setup.ensemble_size if kind in ("ensemble", "attention") else None
 
 
+KALMANNET_GAIN_WIDTH = 720
+"""The widest hidden layer before KalmanNet's gain output in its paper: c_out (m^2 + n^2) with
+c_out = 40 at m = n = 3."""
+
+
+def kalmannet_multiplier(setup: LearnedSetup) -> int:
+    """KalmanNet's ``output_multiplier`` for ``setup``: the paper's 40 unless that makes the
+    layer before the gain output wider than :data:`KALMANNET_GAIN_WIDTH` for the widest
+    modality. AdamW's first step moves every weight by about the learning rate, so the gain's
+    change grows with that width: at the IMU's n = 30 (37,960 units at 40) one step took the
+    gain from 0.06 to 6.6 on a generated soft-arm file and training diverged; at width 949
+    (multiplier 1) it trained, to 4.31 cm against the hold-start's 8.61."""
+    widest = max(setup.state_dim**2 + setup.obs_dim(m) ** 2 for m in setup.modalities)
+    return max(1, min(40, KALMANNET_GAIN_WIDTH // widest))
+
+
 def preset_update(kind: str, setup: LearnedSetup, *, likelihood: str = "learned") -> UpdateRule:
     """A fresh update rule of ``kind`` ('kalman', 'ensemble', 'particle' with soft resampling on
     low effective sample size, 'attention', 'kalmannet') sized by ``setup``; a particle rule
@@ -482,7 +498,7 @@ def preset_update(kind: str, setup: LearnedSetup, *, likelihood: str = "learned"
     if kind == "kalmannet":
         # The estimate would be the learned model's, which the learned gain need not keep
         # bounded (KalmanNetUpdate's docstring): the preset reports no covariance.
-        return KalmanNetUpdate(covariance="none")
+        return KalmanNetUpdate(covariance="none", output_multiplier=kalmannet_multiplier(setup))
     if kind == "ensemble":
         return EnsembleKalmanUpdate(ensemble_size=setup.ensemble_size)
     if kind == "attention":

@@ -331,3 +331,16 @@ def test_without_a_covariance_the_means_are_the_same_and_nothing_claims_one() ->
     )
     with pytest.raises(ValueError, match="covariance: expected one of 'estimate', 'none'"):
         KalmanNetUpdate(covariance="joseph")
+
+
+def test_the_preset_keeps_the_gain_layer_at_most_the_papers_width() -> None:
+    from filterkit.differentiable import KALMANNET_GAIN_WIDTH, kalmannet_multiplier
+
+    small = LearnedSetup(state_dim=3, modalities={"y": 3})
+    assert kalmannet_multiplier(small) == 40  # the paper's setting: 40 x 18 = 720
+    imu = LearnedSetup(state_dim=7, modalities={"imu": 30, "y": 2})
+    assert kalmannet_multiplier(imu) == 1  # 49 + 900 units already exceed 720
+    mid = LearnedSetup(state_dim=4, modalities={"y": 4})
+    assert kalmannet_multiplier(mid) == KALMANNET_GAIN_WIDTH // 32
+    rule = build_learned_filter("kalmannet", imu).filter.update
+    assert rule.output_multiplier == 1
