@@ -17,7 +17,7 @@ from _kalman_reference import assert_rel_close
 from _problems import data
 
 from filterkit import Filter, Gaussian, KalmanUpdate, UnscentedUpdate
-from filterkit.fastpaths import host_compiled
+from filterkit.fastpaths import host_compiled, jit
 from filterkit.models import LinearMeasurementModel, LinearProcessModel
 from filterkit.models.casadi import CasadiMeasurementModel, CasadiProcessModel
 from filterkit.sigma_points import MerweScaledSigmaPoints
@@ -103,7 +103,7 @@ def test_the_virtual_machine_and_the_compiled_code_give_the_same_numbers(monkeyp
     task, seq, masks, initial = data("pendulum", batch=2, steps=40, seed=2)
     filt = Filter(task.process_model, task.sensors, update=KalmanUpdate())
     kwargs = dict(initial=initial, actions=seq.actions, masks=masks)
-    has_compiler = bool(host_compiled.shutil.which("gcc") or host_compiled.shutil.which("cc"))
+    has_compiler = bool(jit.shutil.which("gcc") or jit.shutil.which("cc"))
     with torch.no_grad():
         interpreted = filt(seq.observations, **kwargs)  # a small first run: no compile
         assert _kernels(filt).compiled is None
@@ -111,8 +111,8 @@ def test_the_virtual_machine_and_the_compiled_code_give_the_same_numbers(monkeyp
         assert (_kernels(filt).compiled is not _kernels(filt).interpreted) == has_compiler
         _assert_same(compiled, interpreted, masks, rtol=1e-14)
         # Without a compiler the virtual machine keeps running it.
-        monkeypatch.setattr(host_compiled.shutil, "which", lambda name: None)
-        monkeypatch.setattr(host_compiled, "_compiled", {})
+        monkeypatch.setattr(jit.shutil, "which", lambda name: None)
+        monkeypatch.setattr(jit, "_compiled", {})
         fresh = Filter(task.process_model, task.sensors, update=KalmanUpdate())
         for _ in range(2):
             again = fresh(seq.observations, **kwargs)
@@ -236,7 +236,7 @@ def test_large_states_and_large_batches_of_them_take_the_torch_rules(dim, batch,
 def test_runtime_compilation_can_be_switched_off(value, monkeypatch):
     filt, observations, initial = _own_linear_filter(7)
     reference = Filter(filt.process_model, dict(filt.sensors), update=KalmanUpdate(), path="torch")
-    monkeypatch.setenv(host_compiled.COMPILE_VARIABLE, value)
+    monkeypatch.setenv(jit.COMPILE_VARIABLE, value)
     with torch.no_grad():
         for _ in range(3):  # a second run would compile
             out = filt(observations, initial=initial)
@@ -248,16 +248,16 @@ def test_runtime_compilation_can_be_switched_off(value, monkeypatch):
 def test_an_unwritable_temporary_directory_runs_the_virtual_machine(tmp_path, monkeypatch):
     locked = tmp_path / "tmp"
     locked.mkdir(mode=0o500)  # read and enter only, as a read-only temp
-    monkeypatch.setattr(host_compiled.tempfile, "gettempdir", lambda: str(locked))
-    monkeypatch.setattr(host_compiled, "_compiled", {})
-    host_compiled._jit_directory.cache_clear()
+    monkeypatch.setattr(jit.tempfile, "gettempdir", lambda: str(locked))
+    monkeypatch.setattr(jit, "_compiled", {})
+    jit._jit_directory.cache_clear()
     try:
         filt, observations, initial = _own_linear_filter(8)
         reference = Filter(
             filt.process_model, dict(filt.sensors), update=KalmanUpdate(), path="torch"
         )
         if os.access(locked, os.W_OK):  # root ignores permissions: make the directory fail
-            monkeypatch.setattr(host_compiled.os, "makedirs", _refuse)
+            monkeypatch.setattr(jit.os, "makedirs", _refuse)
         with torch.no_grad():
             for _ in range(3):
                 out = filt(observations, initial=initial)
@@ -265,7 +265,7 @@ def test_an_unwritable_temporary_directory_runs_the_virtual_machine(tmp_path, mo
             assert kernels.compiled is kernels.interpreted  # tried, and fell back
             expected = reference(observations, initial=initial)
     finally:
-        host_compiled._jit_directory.cache_clear()
+        jit._jit_directory.cache_clear()
     assert (out.means - expected.means).abs().max() < 1e-12
 
 

@@ -6,6 +6,8 @@ numbers (to round-off) faster, for the runs where that can be guaranteed.
   (:mod:`.riccati` runs the recursion on the host, :mod:`.lifted` evaluates the means).
 * :mod:`.host_compiled` -- the EKF/UKF step written once as a casadi expression of models that
   have a symbolic form, run on the host (compiled to C where that pays).
+  :mod:`.symbolic_models` gives the models' expressions with their constants as inputs, and
+  :mod:`.jit` compiles the step at run time where that pays.
 * :mod:`.keys` -- the content keys of their caches.
 
 The :class:`~filterkit.Filter` asks one function, :func:`choose`, which path a call takes; the

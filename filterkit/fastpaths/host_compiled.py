@@ -22,12 +22,7 @@ reference and what runs whenever a gradient, another device or another dtype is 
 
 from __future__ import annotations
 
-import functools
-import getpass
 import math
-import os
-import shutil
-import tempfile
 import threading
 import time
 import weakref
@@ -48,7 +43,9 @@ from ..sigma_points import MerweScaledSigmaPoints
 from ..updates.base import masked_observation
 from ..updates.kalman import KalmanUpdate
 from ..updates.unscented import UnscentedUpdate
+from .jit import compilation_enabled, compile_chunk
 from .keys import rules_key
+from .symbolic_models import SymbolicModels, symbolic_models
 
 if TYPE_CHECKING:
     import casadi as ca
@@ -71,166 +68,7 @@ _RULES = {
     (UnscentedUpdate, UnscentedPrediction): "ukf",
 }
 # step key (see _kernels_for) -> its compiled chunk (None: no working compiler)
-_compiled: dict[tuple, ca.Function | None] = {}
 _lock = threading.Lock()
-
-
-def _constant_noise(model, probe: Tensor, *args) -> Tensor | None:
-    """The model's noise covariance if it is one constant [n, n] matrix, else None."""
-    noise = model.noise_covariance(probe, *args)
-    return noise if noise.dim() == 2 else None
-
-
-def _parametrize(symbols: list, expressions: list):
-    """The models' expressions with their numeric constants as one input: ``(expressions,
-    constants symbol, constant values)``, or None where an expression holds an operation that
-    cannot be rebuilt one instruction at a time (a call of another Function).
-
-    Each instruction is replayed in order with the same operation, so the parametric expressions
-    evaluate, at the constants' values, the same arithmetic as the originals. The constants 0 and
-    +-1 (and non-finite ones) stay literal: they are structure (a dropped term, a selected
-    element), so a model in which one changes gets a step of its own.
-    """
-    import casadi as ca
-
-    function = ca.Function("models", symbols, expressions)
-    count = function.n_instructions()
-    ops = [function.instruction_id(k) for k in range(count)]
-    if ca.OP_CALL in ops:
-        return None
-    values: list[float] = []
-    literal: dict[int, float] = {}
-    for k, op in enumerate(ops):
-        if op == ca.OP_CONST:
-            value = function.instruction_constant(k)
-            if value in (0.0, 1.0, -1.0) or not math.isfinite(value):
-                literal[k] = value
-            else:
-                values.append(value)
-    constants = ca.SX.sym("c", len(values))
-    work: dict[int, ca.SX] = {}
-    outputs: list[list] = [[None] * function.nnz_out(i) for i in range(function.n_out())]
-    used = 0
-    for k, op in enumerate(ops):
-        out, args = function.instruction_output(k), function.instruction_input(k)
-        if op == ca.OP_INPUT:
-            work[out[0]] = symbols[args[0]][args[1]]
-        elif op == ca.OP_OUTPUT:
-            outputs[out[0]][out[1]] = work[args[0]]
-        elif op == ca.OP_CONST:
-            if k in literal:
-                work[out[0]] = ca.SX(literal[k])
-            else:
-                work[out[0]] = constants[used]
-                used += 1
-        elif len(args) == 1:
-            work[out[0]] = ca.SX.unary(op, work[args[0]])
-        elif len(args) == 2:
-            work[out[0]] = ca.SX.binary(op, work[args[0]], work[args[1]])
-        else:
-            return None
-    rebuilt = [
-        ca.SX(function.sparsity_out(i), ca.vertcat(*nonzeros))
-        if nonzeros
-        else ca.SX(function.sparsity_out(i))
-        for i, nonzeros in enumerate(outputs)
-    ]
-    return rebuilt, constants, np.array(values, dtype=np.float64)
-
-
-# The models' exact expressions (serialized) -> their parametric form, the most recently used
-# last: a filter called again with the same models skips the replay of _parametrize.
-_parametric: OrderedDict = OrderedDict()
-_PARAMETRIC_KEPT = 64
-
-
-def _parametric_models(symbols: list, expressions: list) -> tuple:
-    """``(symbols, parametric expressions, constants symbol, constant values, serialized
-    structure)`` of the models' ``expressions`` in ``symbols``, cached by the exact content of
-    the expressions (every constant included), so equal keys mean equal values."""
-    import casadi as ca
-
-    key = ca.Function("models", symbols, expressions).serialize()
-    with _lock:
-        entry = _parametric.get(key)
-        if entry is not None:
-            _parametric.move_to_end(key)
-            return entry
-    parametric = _parametrize(symbols, expressions)
-    if parametric is None:  # the constants stay in the expressions (and in the structure)
-        parametric = (expressions, ca.SX.sym("c", 0), np.zeros(0))
-    rebuilt, constants, values = parametric
-    structure = ca.Function("models", [*symbols, constants], rebuilt).serialize()
-    entry = (symbols, rebuilt, constants, values, structure)
-    with _lock:
-        _parametric[key] = entry
-        while len(_parametric) > _PARAMETRIC_KEPT:
-            _parametric.popitem(last=False)
-    return entry
-
-
-class SymbolicModels:
-    """The models of one run in casadi form: ``f(x, a, c)`` and each sensor's ``h(x, c)`` as
-    Functions of their numeric constants ``c``, and their constant noises Q and R (numpy).
-
-    ``structure`` is what the step is built from: the serialized parametric expressions (every
-    operation, every literal 0 and 1) and the sizes of Q and R. ``parameters`` are the values
-    the step reads at run time: the constants, then vec(Q) and each vec(R) (column-major). A
-    model whose parameters change (a new damping, a new noise level) therefore reuses the step
-    built for its structure, and no cache can return a stale number: the values are never part
-    of a cached step, they are read from the models at every call.
-    """
-
-    def __init__(self, process, expressions: list, symbols: list, noises: list) -> None:
-
-        self.noises = [n.detach().to("cpu", torch.float64).numpy() for n in noises]
-        self.action_dim = process.action_dim
-        self.symbols, self.expressions, self.constants, values, structure = _parametric_models(
-            symbols, expressions
-        )
-        self.structure = (structure, tuple(n.shape for n in self.noises))
-        self.parameters = np.concatenate([values, *(n.ravel(order="F") for n in self.noises)])
-
-    @functools.cached_property
-    def process(self) -> ca.Function:
-        """``f(x[, a], c)`` as a Function (built only when a step is)."""
-        import casadi as ca
-
-        return ca.Function("f", [*self.symbols, self.constants], self.expressions[:1])
-
-    @functools.cached_property
-    def sensors(self) -> list[ca.Function]:
-        """Each sensor's ``h(x, c)`` as a Function."""
-        import casadi as ca
-
-        inputs = [self.symbols[0], self.constants]
-        return [ca.Function("h", inputs, [e]) for e in self.expressions[1:]]
-
-    def transition(self, state, action, constants):
-        """``f(state, action)`` on casadi expressions, with the constants ``constants``."""
-        if self.action_dim:
-            return self.process(state, action, constants)
-        return self.process(state, constants)
-
-
-def symbolic_models(filt, names: list[str], probe: Tensor, action_probe) -> SymbolicModels | None:
-    """The casadi form of the process model and the sensors ``names``, or None where one of them
-    has no symbolic form or a noise that is not one constant matrix."""
-    import casadi as ca
-
-    process = filt.process_model
-    state = ca.SX.sym("x", filt.state_dim)
-    action = ca.SX.sym("a", process.action_dim) if process.action_dim else None
-    expressions = [process.symbolic(state, action)]
-    noises = [_constant_noise(process, probe, action_probe)]
-    for name in names:
-        sensor = filt.sensors[name]
-        expressions.append(sensor.symbolic(state))
-        noises.append(_constant_noise(sensor, probe))
-    if any(e is None for e in expressions) or any(n is None for n in noises):
-        return None
-    symbols = [state] if action is None else [state, action]
-    return SymbolicModels(process, expressions, symbols, noises)
 
 
 def host_kernels(
@@ -463,68 +301,6 @@ class _ChunkRunner:
             self.evaluate()
 
 
-COMPILE_VARIABLE = "FILTERKIT_HOST_COMPILE"
-"""Set to ``0`` to switch runtime compilation off: the host step then always runs on casadi's
-virtual machine (the same numbers, about a microsecond per system and step slower)."""
-
-
-def compilation_enabled() -> bool:
-    """Whether the host step may be compiled to C at run time (see :data:`COMPILE_VARIABLE`)."""
-    return os.environ.get(COMPILE_VARIABLE, "1").strip().lower() not in ("0", "false", "no", "off")
-
-
-@functools.cache
-def _jit_directory() -> str | None:
-    """The directory for casadi's generated sources and libraries: one per user in the system's
-    temporary directory (casadi names each file uniquely and removes it with its function), or
-    None where it cannot be made or written (a read-only temporary directory: no compile)."""
-    try:
-        user = getpass.getuser()
-    except (KeyError, OSError):  # no user name (some containers): the numeric id
-        user = str(os.getuid()) if hasattr(os, "getuid") else "user"
-    path = os.path.join(tempfile.gettempdir(), f"filterkit-jit-{user}")
-    try:
-        os.makedirs(path, mode=0o700, exist_ok=True)
-    except OSError:
-        return None
-    return path if os.access(path, os.W_OK | os.X_OK) else None
-
-
-def _compile(chunk: ca.Function, key: tuple) -> ca.Function | None:
-    """``chunk`` compiled to C by casadi's JIT, None without a working C compiler or a writable
-    directory for its files (cached by ``key``, the content the chunk is built from: the same
-    step compiles once per process)."""
-    import casadi as ca
-
-    with _lock:
-        if key not in _compiled:
-            compiler = shutil.which("gcc") or shutil.which("cc")
-            directory = _jit_directory()
-            compiled = None
-            if compiler is not None and directory is not None:
-                inputs = [ca.MX.sym(f"in{i}", chunk.sparsity_in(i)) for i in range(chunk.n_in())]
-                options = {
-                    "jit": True,
-                    "compiler": "shell",
-                    "jit_name": "filterkit_chunk",
-                    "jit_temp_suffix": True,
-                    "jit_options": {
-                        "compiler": compiler,
-                        "flags": ["-O1"],  # -O2 compiles twice as long for little more
-                        "verbose": False,
-                        # casadi writes the C source and the library into the working
-                        # directory otherwise.
-                        "directory": directory + os.sep,
-                    },
-                }
-                try:
-                    compiled = ca.Function("chunk", inputs, chunk(*inputs), options)
-                except (RuntimeError, OSError):
-                    pass  # the compiler failed: the virtual machine runs it
-            _compiled[key] = compiled
-        return _compiled[key]
-
-
 class _Step:
     """The chunk function of one step structure (kind, rules, sensors, the models' parametric
     expressions), shared by every filter with that structure, and its runners per batch size
@@ -601,7 +377,7 @@ class _FilterKernels:
             and compilation_enabled()
             and (self.runs > 1 or batch * steps >= _COMPILE_FROM)
         ):
-            self.compiled = _compile(self.step.chunk, self.key) or self.interpreted
+            self.compiled = compile_chunk(self.step.chunk, self.key) or self.interpreted
         function = self.interpreted if self.compiled is None else self.compiled
         return self.step.runner(function, batch)
 
