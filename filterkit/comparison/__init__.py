@@ -3,20 +3,14 @@
 * :mod:`.simulated` -- :func:`compare` on a built-in task (classical filters with the task's
   models beside learned ones trained under one protocol) and :func:`compare_over_wrong_model`
   (the gain swap over one wrong model);
-* :mod:`.cross_validation` -- :func:`compare_dataset`, cross-validated by sequence on a dataset file;
+* :mod:`.cross_validation`, :mod:`.folds`, :mod:`.fold_runs` -- :func:`compare_dataset`, cross-validated by sequence on a dataset file;
 * :mod:`.scoring` -- the scores of one run and their aggregates over folds;
 * :mod:`.table` -- the resulting table (markdown and JSON).
 """
 
-from .cross_validation import (
-    DATASET_FILTERS,
-    REFERENCES,
-    DatasetSplit,
-    compare_dataset,
-    dataset_sequences,
-    dataset_splits,
-    validation_windows,
-)
+from .cross_validation import DATASET_FILTERS, compare_dataset, dataset_sequences
+from .fold_runs import REFERENCES
+from .folds import DatasetSplit, dataset_splits, validation_windows
 from .scoring import aggregate, aggregate_dataset, score
 from .simulated import (
     ALL_FILTER_NAMES,

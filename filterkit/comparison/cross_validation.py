@@ -2,32 +2,25 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 
 import torch
-from torch import Tensor
 
 from ..amdf import LATENT_FILTERS, AlphaMDFConfig
 from ..differentiable import LEARNED_FILTERS, LearnedSetup
 from ..protocol import (
     ProtocolConfig,
-    evaluation_view,
     protocol_summary,
-    run_latent_filter,
-    train_latent_filters,
-    train_learned_filters,
 )
 from ..registry import FILTERS
 from ..sequences import Sequences
+from .fold_runs import REFERENCES, _DatasetRun, _run_folds
 from .folds import (
     DATASET_INITIAL_STD,
-    DatasetSplit,
     dataset_splits,
-    validation_windows,
 )
-from .scoring import _flag_references, _primary, _score_dataset_row, _summary, aggregate_dataset
-from .table import Comparison, ComparisonRow
+from .scoring import _flag_references, _primary, aggregate_dataset
+from .table import Comparison
 
 
 def dataset_sequences(
@@ -46,32 +39,6 @@ def dataset_sequences(
 
 DATASET_FILTERS = (*LEARNED_FILTERS, *LATENT_FILTERS)
 """The filters that run on a dataset file: their models are learned from it."""
-
-REFERENCES = ("hold-start", "mean-train-state")
-"""The reference rows of every dataset comparison: the first true state held for the whole
-sequence, and the mean state of the training split."""
-
-
-@dataclass
-class _DatasetRun:
-    """What every fold of one :func:`compare_dataset` call shares: the embedded dataset, its
-    layout and angle embedding, the modalities, the learned setup and latent configuration, the
-    protocol with its training window, the first scored step and the filters by kind."""
-
-    dataset: object
-    layout: object
-    embedding: object
-    modalities: list[str]
-    setup: LearnedSetup
-    latent_config: AlphaMDFConfig | None
-    protocol: ProtocolConfig
-    window: int
-    scored_from: int
-    learned: list[str]
-    latent: list[str]
-    seed: int
-    dtype: torch.dtype
-    say: Callable[[str], None]
 
 
 def _check_dataset_filters(filters: list[str]) -> None:
@@ -166,171 +133,6 @@ def _dataset_run(dataset, layout, embedding, names, filters, *, options: dict) -
         dtype=options["dtype"],
         say=options["progress"] or (lambda line: None),
     )
-
-
-@dataclass
-class _Fold:
-    """One fold's data: its training statistics (raw and with the angle fix), training and
-    validation windows, the padded test sequences, their true states and valid steps from the
-    first scored step, and its protocol and label."""
-
-    computed: object
-    stats: object
-    fit: object
-    val: object
-    test: object
-    truth: Tensor
-    valid: Tensor
-    protocol: ProtocolConfig
-    label: str
-    index: int
-    fit_sequences: int
-
-
-def _make_fold(run: _DatasetRun, fold: int, split: DatasetSplit, count: int) -> tuple[_Fold, dict]:
-    """A fold's data and the record of how its validation windows were made."""
-    from ..data import NormalizationStats, padded_sequences
-
-    keys = ["state", "action", *(f"obs/{m}" for m in run.modalities)]
-    computed = NormalizationStats.compute(run.dataset, split.fit).subset(keys)
-    fit, val, how = validation_windows(
-        run.dataset,
-        split,
-        run.window,
-        seed=run.seed + fold,
-        modalities=run.modalities,
-        dtype=run.dtype,
-    )
-    test = padded_sequences(run.dataset, split.test, modalities=run.modalities, dtype=run.dtype)
-    truth = run.embedding.restore(test.data.states[:, run.scored_from :])
-    valid = test.valid[:, run.scored_from :]
-    if not valid.any():
-        raise ValueError(
-            f"fold {fold}: its test sequences (lengths {test.lengths}) have no step after "
-            f"step {run.scored_from - 1} to score"
-        )
-    data = _Fold(
-        computed=computed,
-        stats=run.embedding.fix_stats(computed),
-        fit=fit,
-        val=val,
-        test=test,
-        truth=truth,
-        valid=valid,
-        protocol=replace(run.protocol, seed=run.protocol.seed + fold),
-        label=f"fold {fold + 1}/{count}",
-        index=fold,
-        fit_sequences=len(split.fit),
-    )
-    return data, how
-
-
-def _reference_rows(run: _DatasetRun, fold: _Fold) -> list[ComparisonRow]:
-    """Holding each test sequence's first true state, and the training split's mean state."""
-    start = run.embedding.restore(fold.test.data.states[:, :1]).expand_as(fold.truth)
-    # The mean of the (sin, cos) columns restores to the circular mean of an angle.
-    mean_state = run.embedding.restore(
-        torch.as_tensor(fold.computed.stats["state"].mean, dtype=fold.truth.dtype)
-    )
-    rows = []
-    for name, estimate in (
-        ("hold-start", start),
-        ("mean-train-state", mean_state.expand_as(fold.truth)),
-    ):
-        row = _score_dataset_row(name, estimate, None, fold.truth, fold.valid, run.layout, 0.0)
-        row.reference = True
-        rows.append(row)
-    return rows
-
-
-def _scored(run: _DatasetRun, fold: _Fold, name: str, means, covariances, step_s: float):
-    """A filter's row from its means (and covariances) on the scored steps, in filtered units."""
-    restored = None if covariances is None else run.embedding.restore_covariance(means, covariances)
-    return _score_dataset_row(
-        name,
-        run.embedding.restore(means),
-        restored,
-        fold.truth,
-        fold.valid,
-        run.layout,
-        1e3 * step_s,
-    )
-
-
-def _learned_rows(run: _DatasetRun, fold: _Fold, records: dict) -> dict[str, ComparisonRow]:
-    """Train the learned filters on the fold's windows and score them on its test sequences."""
-    run.say(
-        f"{fold.label}: training {', '.join(run.learned)} on {fold.fit.data.batch_size} "
-        f"windows of {run.window} steps ({fold.fit_sequences} sequences)"
-    )
-    fold_setup = replace(run.setup, normalization=fold.stats.to_dict())
-    trained = train_learned_filters(
-        run.learned, fold_setup, fold.fit.data, fold.val.data, fold.protocol, records=records
-    )
-    rows = {}
-    offset = run.scored_from - 1
-    for name, model in trained.items():
-        with torch.no_grad():
-            result, _ = evaluation_view(model, fold.protocol).run_window(
-                fold.test.data, generator=torch.Generator().manual_seed(run.seed + fold.index)
-            )
-        covariances = None if result.covariances is None else result.covariances[:, offset:]
-        rows[name] = _scored(
-            run, fold, name, result.means[:, offset:], covariances, result.step_time_s
-        )
-        run.say(f"{fold.label}: {name} {_summary(rows[name], records.get(name))}")
-    return rows
-
-
-def _latent_rows(run: _DatasetRun, fold: _Fold, records: dict) -> dict[str, ComparisonRow]:
-    """Train the latent filters on the fold's normalised windows and score them."""
-    run.say(f"{fold.label}: training {', '.join(run.latent)} on {fold.fit.data.batch_size} windows")
-    normalized = fold.stats.normalize_sequences
-    models = train_latent_filters(
-        run.latent,
-        run.latent_config,
-        normalized(fold.fit.data),
-        normalized(fold.val.data),
-        fold.protocol,
-        records=records,
-    )
-    rows = {}
-    for name, model in models.items():
-        model.eval()
-        with torch.no_grad():
-            result, _ = run_latent_filter(
-                model,
-                normalized(fold.test.data),
-                generator=torch.Generator().manual_seed(run.seed + fold.index),
-            )
-        result = fold.stats.denormalize_result(result)
-        rows[name] = _scored(run, fold, name, result.means, result.covariances, result.step_time_s)
-        run.say(f"{fold.label}: {name} {_summary(rows[name], records.get(name))}")
-    return rows
-
-
-def _run_folds(run: _DatasetRun, splits: list[DatasetSplit], filters: list[str]) -> tuple:
-    """Every fold's rows by filter (references first), and per fold its training records, the
-    sequences too short to train on and how its validation windows were made."""
-    per_row: dict[str, list[ComparisonRow]] = {name: [] for name in (*REFERENCES, *filters)}
-    training: list[dict] = []
-    skipped: list[list[int]] = []
-    validation: list[dict] = []
-    for index, split in enumerate(splits):
-        fold, how = _make_fold(run, index, split, len(splits))
-        validation.append(how)
-        skipped.append(sorted(set(fold.fit.skipped + fold.val.skipped)))
-        for row in _reference_rows(run, fold):
-            per_row[row.filter].append(row)
-        records: dict[str, dict] = {}
-        scored = {
-            **(_learned_rows(run, fold, records) if run.learned else {}),
-            **(_latent_rows(run, fold, records) if run.latent else {}),
-        }
-        for name, row in scored.items():
-            per_row[name].append(row)
-        training.append(records)
-    return per_row, training, skipped, validation
 
 
 def compare_dataset(
