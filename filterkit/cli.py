@@ -111,12 +111,12 @@ def _add_training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--train-seconds",
         type=float,
-        help="wall-clock budget per learned filter (default 150 without --train-steps)",
+        help="wall-clock budget per learned filter (default 150 s where no step budget is given)",
     )
     parser.add_argument(
         "--pretrain-seconds",
         type=float,
-        help="process-model pre-training budget (default 30 without --train-steps)",
+        help="process-model pre-training budget (default 30 s where no step budget is given)",
     )
     parser.add_argument(
         "--batch-size",
@@ -158,18 +158,12 @@ def _add_trial_options(parser: argparse.ArgumentParser) -> None:
 
 def _protocol(args: argparse.Namespace) -> ProtocolConfig:
     """The training budget: step budgets alone when only --train-steps (and --pretrain-steps)
-    are given; a wall-clock default only where no step budget is."""
-    steps = args.train_steps
-    seconds = args.train_seconds if args.train_seconds is not None or steps else 150.0
-    pretrain_budget = steps or args.pretrain_steps
-    pretrain = (
-        args.pretrain_seconds if args.pretrain_seconds is not None or pretrain_budget else 30.0
-    )
+    are given; a wall-clock default only where no step budget is (:class:`ProtocolConfig`)."""
     return ProtocolConfig(
         protocol=args.protocol,
-        train_seconds=seconds,
-        train_steps=steps or ProtocolConfig.train_steps,
-        pretrain_seconds=pretrain,
+        train_seconds=args.train_seconds,
+        train_steps=args.train_steps,
+        pretrain_seconds=args.pretrain_seconds,
         pretrain_steps=args.pretrain_steps,
         batch_size=args.batch_size,
         window=args.window,
@@ -387,8 +381,6 @@ def _demo_swap(args: argparse.Namespace, task):
     wrong = get_task("pendulum", length=DEMO_WRONG_LENGTH)
     protocol = ProtocolConfig(
         train_steps=args.train_steps,
-        train_seconds=None,
-        pretrain_seconds=None,
         batch_size=16,
         window=20,
         seed=args.seed,

@@ -19,7 +19,12 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_choice, check_non_negative_int, check_positive_int
+from ._checks import (
+    check_choice,
+    check_non_negative_int,
+    check_positive_float,
+    check_positive_int,
+)
 from .data.fingerprints import sequences_fingerprint
 from .data.normalization import NormalizationStats
 from .differentiable import (
@@ -40,17 +45,24 @@ from .training.checkpoint import replace_best_model
 from .training.losses import gaussian_nll_loss
 
 PROTOCOLS = ("frozen-process", "end-to-end")
+DEFAULT_TRAIN_SECONDS = 150.0
+"""Each filter's wall-clock budget where :class:`ProtocolConfig` is given no step budget."""
+DEFAULT_PRETRAIN_SECONDS = 30.0
+"""The process-model pre-training's wall-clock budget where no step budget is given."""
+UNBOUNDED_STEPS = 100_000
+"""The optimiser-step bound of a wall-clock budget (no ``train_steps``)."""
 
 
 @dataclass(frozen=True)
 class ProtocolConfig:
     """Budget and options shared by every learned filter of one comparison.
 
-    ``train_seconds`` and ``train_steps`` bound each filter's training (whichever ends first;
-    ``train_seconds=None`` and ``pretrain_seconds=None`` leave the optimiser-step budget alone,
-    with which a seeded CPU run repeats bitwise: a wall-clock budget stops at a step that
-    depends on the machine's load); ``pretrain_steps`` bounds the process-model pre-training
-    (None: ``train_steps``, as for the filters);
+    ``train_steps`` and ``train_seconds`` bound each filter's training (whichever ends first).
+    A step budget alone (``train_steps=N``, ``train_seconds=None``) has no wall-clock cap, so a
+    seeded CPU run repeats bitwise on any machine load; with neither given, training stops after
+    :data:`DEFAULT_TRAIN_SECONDS`. ``pretrain_steps`` bounds the process-model pre-training (None:
+    ``train_steps``, as for the filters) and ``pretrain_seconds`` caps it, by default only where
+    neither step budget is given (then :data:`DEFAULT_PRETRAIN_SECONDS`);
     ``eval_particles`` is the particle count at evaluation (training uses the setup's, smaller).
     ``checkpoint_every`` writes a checkpoint every that many steps as well as at every
     validation (when a checkpoint folder is given), so an interrupted run loses little.
@@ -62,9 +74,9 @@ class ProtocolConfig:
     """
 
     protocol: str = "frozen-process"
-    train_seconds: float | None = 150.0
-    train_steps: int = 100_000
-    pretrain_seconds: float | None = 30.0
+    train_seconds: float | None = None
+    train_steps: int | None = None
+    pretrain_seconds: float | None = None
     batch_size: int = 32
     window: int = 20
     lr: float = 3e-3
@@ -77,10 +89,35 @@ class ProtocolConfig:
     pretrain_steps: int | None = None
     warmup_steps: int | None = None
 
+    @property
+    def step_budget(self) -> int:
+        """Each filter's optimiser-step bound: ``train_steps``, or :data:`UNBOUNDED_STEPS`."""
+        return UNBOUNDED_STEPS if self.train_steps is None else self.train_steps
+
+    @property
+    def seconds_cap(self) -> float | None:
+        """Each filter's wall-clock cap (None: none): ``train_seconds``, else
+        :data:`DEFAULT_TRAIN_SECONDS` where no step budget is given."""
+        if self.train_seconds is not None or self.train_steps is not None:
+            return self.train_seconds
+        return DEFAULT_TRAIN_SECONDS
+
+    @property
+    def pretrain_seconds_cap(self) -> float | None:
+        """The pre-training's wall-clock cap (None: none): ``pretrain_seconds``, else
+        :data:`DEFAULT_PRETRAIN_SECONDS` where neither step budget is given."""
+        if self.pretrain_seconds is not None or self.train_steps or self.pretrain_steps:
+            return self.pretrain_seconds
+        return DEFAULT_PRETRAIN_SECONDS
+
     def __post_init__(self) -> None:
         check_choice("protocol", self.protocol, PROTOCOLS)
-        if self.pretrain_steps is not None:
-            check_positive_int("pretrain_steps", self.pretrain_steps)
+        for name in ("train_steps", "pretrain_steps"):
+            if getattr(self, name) is not None:
+                check_positive_int(name, getattr(self, name))
+        for name in ("train_seconds", "pretrain_seconds"):
+            if getattr(self, name) is not None:
+                check_positive_float(name, getattr(self, name))
         if self.warmup_steps is not None:
             check_non_negative_int("warmup_steps", self.warmup_steps)
         if self.loss is not None:
@@ -124,7 +161,7 @@ def _train_config(
     return TrainConfig(
         lr=cfg.lr,
         warmup_steps=warmup_steps,
-        max_steps=cfg.train_steps if steps is None else steps,
+        max_steps=cfg.step_budget if steps is None else steps,
         max_seconds=seconds,
         batch_size=cfg.batch_size,
         window=cfg.window,
@@ -147,7 +184,7 @@ def learned_train_config(name: str, cfg: ProtocolConfig) -> TrainConfig:
     warmup = cfg.warmup_steps
     if warmup is None:
         warmup = LEARNED_PRESETS[check_choice("name", name, LEARNED_FILTERS)].warmup_steps
-    return _train_config(cfg, seconds=cfg.train_seconds, seed_offset=0, warmup_steps=warmup)
+    return _train_config(cfg, seconds=cfg.seconds_cap, seed_offset=0, warmup_steps=warmup)
 
 
 def training_record(trainer: Trainer) -> dict:
@@ -171,7 +208,7 @@ def pretrain_process_model(
     trainer = Trainer(
         OneStepObjective(process),
         _train_config(
-            cfg, seconds=cfg.pretrain_seconds, seed_offset=1000, steps=cfg.pretrain_steps
+            cfg, seconds=cfg.pretrain_seconds_cap, seed_offset=1000, steps=cfg.pretrain_steps
         ),
     )
     trainer.fit(train, val)
@@ -309,8 +346,14 @@ def evaluation_view(model: DifferentiableFilter, cfg: ProtocolConfig) -> Differe
 
 
 def protocol_summary(cfg: ProtocolConfig, setup: LearnedSetup) -> dict:
-    """What a results table must say about how the learned filters were trained."""
-    return {"protocol": asdict(cfg), "setup": asdict(setup)}
+    """What a results table must say about how the learned filters were trained: the options as
+    given and the budgets they resolve to (``budget``: steps and wall-clock caps, None for none)."""
+    budget = {
+        "steps": cfg.step_budget,
+        "seconds_cap": cfg.seconds_cap,
+        "pretrain_seconds_cap": cfg.pretrain_seconds_cap,
+    }
+    return {"protocol": asdict(cfg), "budget": budget, "setup": asdict(setup)}
 
 
 def mean_and_standard_error(values: list[float]) -> tuple[float, float]:
@@ -365,7 +408,7 @@ def train_latent_filters(
         model = make_latent_filter(name, config, **shared).to(train.states.dtype)
         directory = None if checkpoint_root is None else Path(checkpoint_root) / name
         train_cfg = _train_config(
-            cfg, seconds=cfg.train_seconds, seed_offset=0, warmup_steps=cfg.warmup_steps or 0
+            cfg, seconds=cfg.seconds_cap, seed_offset=0, warmup_steps=cfg.warmup_steps or 0
         )
         trainer = Trainer(
             model,

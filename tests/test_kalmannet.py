@@ -226,9 +226,7 @@ def _affine_setup() -> LearnedSetup:
 
 def _step_budget(**options) -> ProtocolConfig:
     """A protocol bounded by optimiser steps alone (repeatable), on windows of 8 steps."""
-    return ProtocolConfig(
-        train_seconds=None, pretrain_seconds=None, batch_size=4, window=8, **options
-    )
+    return ProtocolConfig(batch_size=4, window=8, **options)
 
 
 def test_preset_trains_over_the_shared_learned_model_and_reloads(tmp_path) -> None:
@@ -284,9 +282,7 @@ def test_trains_over_a_given_wrong_process_model_shared_and_frozen() -> None:
     task, wrong = get_task("pendulum"), get_task("pendulum", length=1.2)
     train, val = task.sample(8, 15, seed=1), task.sample(2, 15, seed=2)
     setup = LearnedSetup(state_dim=2, modalities={"angle": 1}, action_dim=1, hidden=(8,))
-    cfg = ProtocolConfig(
-        train_steps=3, train_seconds=None, pretrain_seconds=None, batch_size=4, window=6
-    )
+    cfg = ProtocolConfig(train_steps=3, batch_size=4, window=6)
     before = {k: v.clone() for k, v in wrong.process_model.state_dict().items()}
     records: dict = {}
     trained = train_learned_filters(

@@ -212,7 +212,7 @@ def test_compare_data_runs_every_learned_and_latent_filter_through_the_cli(
 
 
 def test_folds_are_by_sequence_and_say_their_true_sizes(recording: Path) -> None:
-    protocol = ProtocolConfig(train_steps=1, train_seconds=None, pretrain_seconds=None)
+    protocol = ProtocolConfig(train_steps=1)
     table = compare_dataset(recording, ["dekf"], folds=3, trial_window=15, protocol=protocol)
     details = table.details
     assert details["test_sequences"] == [7, 7, 6]
@@ -241,7 +241,7 @@ def test_classical_filters_are_refused_on_a_dataset_with_the_reason(
 def test_one_fold_is_a_train_test_split_and_short_trials_are_reported(tmp_path: Path) -> None:
     records = [_robot_log(40, seed=s) for s in range(9)] + [_robot_log(3, seed=9)]
     path = _save(tmp_path / "short.h5", records)
-    protocol = ProtocolConfig(train_steps=2, train_seconds=None, pretrain_seconds=None)
+    protocol = ProtocolConfig(train_steps=2)
     table = compare_dataset(path, ["dekf"], folds=1, protocol=protocol)
     details = table.details
     assert table.folds == 1 and details["test_sequences"] == [2]
@@ -259,7 +259,7 @@ def test_scores_are_in_the_files_units_whatever_they_are(tmp_path: Path) -> None
     trials = lambda scale: [_robot_log(60, scale=scale, seed=s) for s in range(6)]  # noqa: E731
     in_mm = _save(tmp_path / "mm.h5", trials(1.0))
     in_m = _save(tmp_path / "m.h5", trials(1e-3), unit="m")
-    protocol = ProtocolConfig(train_steps=3, train_seconds=None, pretrain_seconds=None, window=10)
+    protocol = ProtocolConfig(train_steps=3, window=10)
     runs = [
         compare_dataset(p, ["dekf"], folds=2, protocol=protocol, dtype=torch.float64)
         for p in (in_mm, in_m)
@@ -370,7 +370,7 @@ def test_every_learned_filter_beats_both_references_on_a_pendulum_saved_as_a_fil
         state_names=list(task.state_names),
         state_angles=[task.state_names[i] for i in task.angles],
     )
-    protocol = ProtocolConfig(train_steps=200, train_seconds=None, pretrain_seconds=None)
+    protocol = ProtocolConfig(train_steps=200)
     table = compare_dataset(path, list(LEARNED_FILTERS), folds=2, protocol=protocol, particles=200)
     assert table.details["primary_score"] == "rmse"
     assert all(row.beats_references for row in table.results if not row.reference)
@@ -488,7 +488,7 @@ def test_an_angle_stored_wrapped_or_unwrapped_gives_the_same_training_and_scores
     the hold-start reference's wrapped angle RMSE matches numpy on the raw file."""
     wrapped = _pendulum_file(tmp_path / "wrapped.h5", unwrap=False)
     unwrapped = _pendulum_file(tmp_path / "unwrapped.h5", unwrap=True)
-    protocol = ProtocolConfig(train_steps=3, train_seconds=None, pretrain_seconds=None)
+    protocol = ProtocolConfig(train_steps=3)
     tables = [
         compare_dataset(path, ["dekf"], folds=2, protocol=protocol, dtype=torch.float64)
         for path in (wrapped, unwrapped)

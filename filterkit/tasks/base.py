@@ -8,15 +8,13 @@ Time convention shared by every filter: ``initial`` describes ``x_{-1}``; for ``
 
 from __future__ import annotations
 
-import math
-import numbers
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from .._checks import check_indices, check_positive_int, check_tensor
+from .._checks import check_indices, check_positive_float, check_positive_int, check_tensor
 from ..beliefs import Gaussian
 from ..models.base import MeasurementModel, ProcessModel
 from ..sequences import Sequences
@@ -24,15 +22,6 @@ from ..sequences import Sequences
 ActionSampler = Callable[[int, int, torch.Generator | None], Tensor]
 """``sampler(batch_size, steps, generator) -> actions [B, T, Da]``, drawing only from ``generator``
 (torch's global generator when it is None), so that a seed fixes the actions too."""
-
-
-def check_positive_float(name: str, value: object, *, allow_zero: bool = False) -> float:
-    """Return ``value`` as a float, raising unless it is a finite positive (or zero) number."""
-    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or value < 0 or (value == 0 and not allow_zero):
-        bound = "non-negative" if allow_zero else "positive"
-        raise ValueError(f"{name}: expected a finite {bound} number, got {value!r}")
-    return float(value)
 
 
 def check_float_dtype(name: str, value: object) -> torch.dtype:
