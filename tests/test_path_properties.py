@@ -23,6 +23,7 @@ from filterkit import (
     MerweScaledSigmaPoints,
     UnscentedUpdate,
 )
+from filterkit.fastpaths.lifted import LARGE_BATCH, chunk_steps
 from filterkit.models import LinearMeasurementModel, LinearProcessModel
 
 DT = torch.float64
@@ -173,3 +174,28 @@ def test_host_and_shared_paths_agree_with_the_torch_rules(problem):
         if can_share:
             shared = _filter(process, sensors, rule, "shared")(observations, **kwargs)
             _assert_agree(shared, reference, kwargs["masks"], "shared")
+
+
+@st.composite
+def large_shared_problems(draw):
+    """Linear models with shared masks at batches that take the large-batch chunks."""
+    dim = draw(st.integers(1, 8))
+    obs_dims = draw(st.lists(st.integers(1, 8), min_size=1, max_size=3))
+    action_dim = draw(st.sampled_from([0, 1, 3]))
+    batch = draw(st.sampled_from([LARGE_BATCH, LARGE_BATCH + 37]))
+    steps = draw(st.integers(1, 45))
+    rule = draw(st.sampled_from(["ekf", "ukf"]))
+    seed = draw(st.integers(0, 2**31 - 1))
+    return dim, tuple(obs_dims), action_dim, True, True, batch, steps, rule, seed
+
+
+@settings(SETTINGS, max_examples=15)
+@given(large_shared_problems())
+def test_the_shared_path_agrees_with_the_torch_rules_at_large_batches(problem):
+    """Large batches run the lifted system in shorter chunks (lifted.chunk_steps)."""
+    process, sensors, rule, kwargs, observations = _build(problem)
+    assert chunk_steps(problem[5]) != chunk_steps(1)
+    with torch.no_grad():
+        reference = _filter(process, sensors, rule, "torch")(observations, **kwargs)
+        shared = _filter(process, sensors, rule, "shared")(observations, **kwargs)
+    _assert_agree(shared, reference, kwargs["masks"], "shared")

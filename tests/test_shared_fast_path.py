@@ -19,7 +19,13 @@ from _problems import data
 
 from filterkit import Filter, Gaussian, KalmanUpdate, UnscentedUpdate
 from filterkit.fastpaths import riccati
-from filterkit.fastpaths.lifted import CHUNK_STEPS, chunked_maps, lift_chunks, run_lifted
+from filterkit.fastpaths.lifted import (
+    LARGE_BATCH_CHUNK_STEPS,
+    SMALL_BATCH_CHUNK_STEPS,
+    chunked_maps,
+    lift_chunks,
+    run_lifted,
+)
 from filterkit.models import LinearMeasurementModel, LinearProcessModel
 
 EPS = np.finfo(np.float64).eps
@@ -176,11 +182,14 @@ def _lifted_system(steps, constant_from, dim=3, width=2, readout=2, seed=0):
     )
 
 
-def _run(initial, inputs, A, G, F, E, constant_from):
+CHUNKS = pytest.mark.parametrize("chunk", [SMALL_BATCH_CHUNK_STEPS, LARGE_BATCH_CHUNK_STEPS])
+
+
+def _run(initial, inputs, A, G, F, E, constant_from, chunk):
     steps = inputs.shape[1]
-    varying = -(-constant_from // CHUNK_STEPS)
-    count = varying + int(varying * CHUNK_STEPS < steps)
-    chunks = lift_chunks(*(chunked_maps(m, CHUNK_STEPS, count) for m in (A, G, F, E)))
+    varying = -(-constant_from // chunk)
+    count = varying + int(varying * chunk < steps)
+    chunks = lift_chunks(*(chunked_maps(m, chunk, count) for m in (A, G, F, E)))
     # The readouts in two groups (of one and the rest per step), as the Kalman path splits them,
     # the second also as the sum of its squares over the steps.
     rows = F.shape[1]
@@ -192,11 +201,12 @@ def _run(initial, inputs, A, G, F, E, constant_from):
     return states, torch.cat([first, rest], dim=-1)
 
 
+@CHUNKS
 @pytest.mark.parametrize("batch", [1, 3, 200])
 @pytest.mark.parametrize(
     ("steps", "constant_from"), [(100, 0), (100, 37), (100, 100), (101, 40), (5, 5), (21, 16)]
 )
-def test_lifted_system_matches_a_loop(batch, steps, constant_from):
+def test_lifted_system_matches_a_loop(batch, steps, constant_from, chunk):
     A, G, F, E = _lifted_system(steps, constant_from, seed=batch + constant_from)
     gen = torch.Generator().manual_seed(1)
     inputs = torch.randn(batch, steps, G.shape[2], generator=gen, dtype=torch.float64)
@@ -206,21 +216,22 @@ def test_lifted_system_matches_a_loop(batch, steps, constant_from):
         want_readouts.append(state @ F[t].T + inputs[:, t] @ E[t].T)
         state = state @ A[t].T + inputs[:, t] @ G[t].T
         want_states.append(state)
-    states, readouts = _run(start, inputs, A, G, F, E, constant_from)
+    states, readouts = _run(start, inputs, A, G, F, E, constant_from, chunk)
     assert_rel_close(states, torch.stack(want_states, dim=1), 1e-12, "states")
     assert_rel_close(readouts, torch.stack(want_readouts, dim=1), 1e-12, "readouts")
 
 
+@CHUNKS
 @pytest.mark.parametrize(("steps", "constant_from"), [(64, 20), (21, 16), (100, 100)])
-def test_the_lifted_chunks_are_the_same_in_numpy_and_torch(steps, constant_from):
+def test_the_lifted_chunks_are_the_same_in_numpy_and_torch(steps, constant_from, chunk):
     """Plans without gradients are built in numpy, with them in torch, by the same code
     (filterkit.fastpaths.arrays): both libraries must give the same lifted matrices."""
     maps = _lifted_system(steps, constant_from, seed=steps)
-    varying = -(-constant_from // CHUNK_STEPS)
-    count = varying + int(varying * CHUNK_STEPS < steps)
+    varying = -(-constant_from // chunk)
+    count = varying + int(varying * chunk < steps)
 
     def lifted(arrays):
-        chunks = lift_chunks(*(chunked_maps(m, CHUNK_STEPS, count) for m in arrays))
+        chunks = lift_chunks(*(chunked_maps(m, chunk, count) for m in arrays))
         return [chunks.states, *chunks.readout_groups([1, 1])]
 
     for got, want in zip(lifted([m.numpy() for m in maps]), lifted(maps)):
@@ -228,8 +239,9 @@ def test_the_lifted_chunks_are_the_same_in_numpy_and_torch(steps, constant_from)
         assert_rel_close(torch.from_numpy(got), want, 1e-14, "lifted chunks")
 
 
-def test_lifted_system_gradients():
-    steps, constant_from = 19, 9  # a varying chunk, a constant one and a partial one
+@CHUNKS
+def test_lifted_system_gradients(chunk):
+    steps, constant_from = 19, 9  # varying chunks, a constant one and a partial one
     A, G, F, E = _lifted_system(steps, constant_from, dim=2, width=1, readout=1)
     gen = torch.Generator().manual_seed(2)
     inputs = torch.randn(2, steps, 1, generator=gen, dtype=torch.float64, requires_grad=True)
@@ -241,7 +253,7 @@ def test_lifted_system_gradients():
         A = torch.cat(
             [A[:constant_from], A[constant_from:].mean(0).expand(steps - constant_from, -1, -1)]
         )
-        return _run(start, inputs, A, G, F, E, constant_from)
+        return _run(start, inputs, A, G, F, E, constant_from, chunk)
 
     assert torch.autograd.gradcheck(outputs, (start, inputs, A))
 

@@ -30,9 +30,18 @@ from .._checks import records_gradient
 from .arrays import Array, namespace, zeros
 
 # Steps per chunk: the products grow with K (K W x K D blocks, half of them zero) and their
-# number shrinks with 1 / K; 8 and 16 measured the same at B = 1024, D = 4, and 16 halves the
-# calls for small batches.
-CHUNK_STEPS = 16
+# number shrinks with 1 / K. Large batches pay for the products, small ones for the calls:
+# measured on the constant-velocity KF (D = 4, W = 2, T = 200, one thread, CPU time of a call),
+# K = 8 against 16 at B = 1024 3.5 against 3.9 ms warm and 4.0 against 4.5 cold; at B = 512
+# 1.97 against 2.10 warm; at B = 256 the same; at B = 32 0.65 against 0.58, at B = 1 the same.
+SMALL_BATCH_CHUNK_STEPS = 16
+LARGE_BATCH_CHUNK_STEPS = 8
+LARGE_BATCH = 256
+
+
+def chunk_steps(batch: int) -> int:
+    """Steps per lifted chunk for a batch of ``batch`` sequences (see the measurements above)."""
+    return LARGE_BATCH_CHUNK_STEPS if batch >= LARGE_BATCH else SMALL_BATCH_CHUNK_STEPS
 
 
 @dataclass

@@ -152,7 +152,7 @@ def _make_plan(filt, belief, names, pattern, actions, steps, recursion, matrices
     else:
         rec = torch_recursion(recursion, initial_cov, pattern, steady_tolerance)
     obs_dims = {name: filt.sensors[name].obs_dim for name in names}
-    chunk = lifted.CHUNK_STEPS
+    chunk = lifted.chunk_steps(belief.mean.shape[0])
     varying = -(-rec["constant_from"] // chunk)
     count = varying + int(varying * chunk < steps)
     # The maps of the steps the lifted chunks read; every later step's record is the last one's.
@@ -232,6 +232,7 @@ def get_plan(filt, belief, names, pattern, actions, steps) -> Plan:
         rules_key(filt),
         tuple(pattern),
         steps,
+        lifted.chunk_steps(belief.mean.shape[0]),
         belief.mean.dtype,
         belief.mean.device,
         actions is None,
