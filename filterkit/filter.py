@@ -410,14 +410,16 @@ class Filter(nn.Module):
         actions: Tensor | None = None,
         masks: Mapping[str, Tensor] | None = None,
         measurement_noise: Mapping[str, Tensor] | None = None,
+        rule_inputs: RuleInputs | None = None,
     ) -> str:
         """Which implementation a call with these arguments runs (the numbers are the same to
         round-off): ``'shared'``, one covariance recursion for the whole batch
         (:mod:`filterkit.fastpaths.shared_covariance`); ``'host'``, the step compiled on the
         host (:mod:`filterkit.fastpaths.host_compiled`); or ``'torch'``, the rules' per-step
-        loop. ``Filter(path=...)`` chooses or insists on one."""
+        loop. ``Filter(path=...)`` chooses or insists on one. The arguments are those of
+        :meth:`forward` (checked the same way)."""
         belief, observations, full_masks, measurement_noise, _ = self._prepare_run(
-            observations, initial, actions, masks, None, measurement_noise, None
+            observations, initial, actions, masks, None, measurement_noise, rule_inputs
         )
         fast = fastpaths.choose(self, belief, observations, actions, full_masks, measurement_noise)
         return "torch" if fast is None else fast.path

@@ -378,6 +378,32 @@ def test_axis_weights_are_convex_precision_weights_and_masks_zero_them() -> None
     assert float(weights[..., :2].min()) > 0.5
 
 
+@pytest.mark.parametrize(
+    ("drop", "missing"),
+    [
+        ("features", "rule_inputs['features']"),
+        ("mag", "rule_inputs['noise_scale']['mag']"),
+    ],
+)
+def test_axis_weighting_names_a_missing_rule_input(drop, missing) -> None:
+    obs, gyr, _ = synthetic(steps=5, batch=1)
+    model = AxisWeightingFilter(50, params=TUNED_50HZ, ensemble_size=4)
+    full = model.rule_inputs
+
+    def without(scales, features):
+        inputs = full(scales, features)
+        if drop == "features":
+            del inputs["features"]
+        else:
+            del inputs["noise_scale"][drop]
+        return inputs
+
+    model.rule_inputs = without
+    with pytest.raises(ValueError, match="AxisWeightingUpdate fuses") as error:
+        model(obs, actions=gyr, generator=torch.Generator().manual_seed(0))
+    assert str(error.value).endswith(f"missing [{missing!r}]")
+
+
 def _randomized(model: torch.nn.Module, seed: int) -> torch.nn.Module:
     """Every learned weight drawn at random (the built models start at the classical filter)."""
     gen = torch.Generator().manual_seed(seed)

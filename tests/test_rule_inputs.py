@@ -96,6 +96,15 @@ def test_rule_inputs_are_checked_against_the_rules_input_specs(pendulum):
     for inputs, error, message in cases:
         with pytest.raises(error, match=re.escape(message)):
             run(scaled, task, data, rule_inputs=inputs)
+        with pytest.raises(error, match=re.escape(message)):  # path() checks what forward does
+            scaled.path(
+                data.observations, initial=task.initial, actions=data.actions, rule_inputs=inputs
+            )
+    good = {"r_scale": {"angle": ones}}
+    path = scaled.path(
+        data.observations, initial=task.initial, actions=data.actions, rule_inputs=good
+    )
+    assert path == "torch"
 
 
 @pytest.mark.parametrize("kind", ["kalman", "ensemble", "particle", "error-state"])
