@@ -310,3 +310,44 @@ def floating_dtype_device(module: nn.Module) -> tuple[torch.dtype, torch.device]
         if tensor.is_floating_point():
             return tensor.dtype, tensor.device
     return torch.get_default_dtype(), torch.device("cpu")
+
+
+def raise_failed_step(
+    filter: str,
+    error: Exception,
+    step: int,
+    covariance: Tensor,
+    means: list[Tensor],
+    covariances: list[Tensor],
+    diagnostics: dict[str, list[Tensor]],
+    masks: dict[str, Tensor],
+) -> None:
+    """Turn a factorisation ``error`` at ``step`` into a :class:`FilterNumericalError`: at the
+    first non-finite value of the steps before (``means``, ``covariances`` (empty where the run
+    keeps none), ``diagnostics``: one [B, ...] per step), or else at the first sequence whose
+    ``covariance`` [B, D, D] entering the step is not positive definite."""
+    if means:
+        done = {k: v[:, :step] for k, v in masks.items()}
+        try:
+            check_run_finite(
+                filter,
+                means=torch.stack(means, dim=1),
+                covariances=torch.stack(covariances, dim=1) if covariances else None,
+                diagnostics={k: torch.stack(v, dim=1) for k, v in diagnostics.items()},
+                masks=done,
+            )
+        except FilterNumericalError as located:
+            raise located from error
+    _, info = torch.linalg.cholesky_ex(covariance)
+    failed = (info != 0).nonzero()
+    sequence = int(failed[0, 0]) if len(failed) else None
+    raise FilterNumericalError(
+        f"{filter}: a covariance lost positive definiteness at step {step}"
+        + ("" if sequence is None else f", sequence {sequence}")
+        + f" (the belief entering the step); {error}",
+        filter=filter,
+        step=step,
+        sequence=sequence,
+        modality=None,
+        quantity="covariance",
+    ) from error

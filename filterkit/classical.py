@@ -25,9 +25,10 @@ from torch import Tensor
 
 from ._checks import check_positive_int
 from .beliefs import Gaussian
-from .filter import Filter, as_sensor_dict, first_observation
+from .filter import Filter, as_sensor_dict
 from .models.base import MeasurementModel, ProcessModel
 from .result import FilterResult
+from .run_inputs import first_observation
 from .sigma_points import MerweScaledSigmaPoints as _CheckedSigmaPoints
 from .updates.kalman import KalmanUpdate
 

@@ -19,18 +19,18 @@ import torch
 from torch import Tensor, nn
 
 from . import fastpaths, step_inputs
-from ._checks import (
-    FilterNumericalError,
-    check_choice,
-    check_finite,
-    check_run_finite,
-    check_tensor,
-    floating_dtype_device,
-)
+from ._checks import check_choice, check_run_finite, floating_dtype_device, raise_failed_step
 from .beliefs import Belief, Ensemble, Gaussian, Particles
 from .models.base import MeasurementModel, ProcessModel
 from .prediction import PredictionRule
 from .result import FilterResult
+from .run_inputs import (
+    check_model_tensors,
+    check_sequence_inputs,
+    encode_sequences,
+    first_observation,
+    reference_tensor,
+)
 from .updates.base import RuleInputs, UpdateOutput, UpdateRule
 
 DEFAULT_MODALITY = "y"
@@ -218,31 +218,9 @@ class Filter(nn.Module):
     def encode(
         self, observations: Mapping[str, Tensor], masks: Mapping[str, Tensor] | None = None
     ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
-        """Run the learned encoders over whole sequences, all steps in one batched pass.
-
-        ``observations`` {m: [B, T, ...]} -> ``({m: [B, T, Dz]}, {m: [B, T, Dz, Dz]})``, the
-        encoded observations and their R (the run's ``measurement_noise``); modalities without an
-        encoder pass through and get no R. Masked steps are zeroed first so that NaN placeholders
-        reach neither the encoder's values nor its gradients.
-        """
-        encoded, covariances = dict(observations), {}
-        for name, encoder in self.encoders.items():
-            if name not in observations:
-                continue
-            raw = observations[name]
-            if not isinstance(raw, Tensor) or raw.dim() < 3:
-                got = list(raw.shape) if isinstance(raw, Tensor) else type(raw).__name__
-                raise ValueError(
-                    f"observations[{name!r}]: expected raw observations [B, T, ...], got {got}"
-                )
-            if masks is not None and name in masks:
-                keep = masks[name].reshape(masks[name].shape + (1,) * (raw.dim() - 2))
-                raw = torch.where(keep, raw, torch.zeros((), dtype=raw.dtype, device=raw.device))
-            batch, steps = raw.shape[:2]
-            z, noise = encoder.encode(raw.reshape(batch * steps, *raw.shape[2:]))
-            encoded[name] = z.reshape(batch, steps, z.shape[-1])
-            covariances[name] = noise.reshape(batch, steps, *noise.shape[-2:])
-        return encoded, covariances
+        """The learned encoders over whole sequences (:func:`~filterkit.run_inputs.encode_sequences`):
+        ``({m: [B, T, Dz]}, {m: [B, T, Dz, Dz]})`` from raw ``observations`` {m: [B, T, ...]}."""
+        return encode_sequences(self.encoders, observations, masks)
 
     def validate_inputs(
         self,
@@ -251,94 +229,17 @@ class Filter(nn.Module):
         masks: Mapping[str, Tensor] | None,
         reference: Tensor,
     ) -> dict[str, Tensor]:
-        """Check the sequence inputs once; return the masks {m: [B, T] bool}, defaults filled in."""
-        first_observation(observations)
-        sizes: dict[str, int] = {}
-        for name, obs in observations.items():
-            if name not in self.sensors:
-                raise ValueError(
-                    f"observations: expected modalities among {list(self.sensors)}, got {name!r}"
-                )
-            # An ensemble rule may take an observation ensemble per step [B, T, E, Dz].
-            ensemble = obs.dim() == 4 and issubclass(self.update.belief_type, Ensemble)
-            check_tensor(
-                f"observations[{name!r}]",
-                obs,
-                ("B", "T", *(("E",) if ensemble else ()), self.sensors[name].obs_dim),
-                dtype=reference.dtype,
-                device=reference.device,
-                sizes=sizes,
-            )
-        full_masks: dict[str, Tensor] = {}
-        masks = masks or {}
-        for name in masks:
-            if name not in observations:
-                raise ValueError(
-                    f"masks: expected modalities among {list(observations)}, got {name!r}"
-                )
-        for name, obs in observations.items():
-            if name in masks:
-                mask = check_tensor(
-                    f"masks[{name!r}]",
-                    masks[name],
-                    ("B", "T"),
-                    dtype=torch.bool,
-                    device=obs.device,
-                    sizes=sizes,
-                )
-            else:
-                mask = torch.ones(obs.shape[:2], dtype=torch.bool, device=obs.device)
-            check_finite(f"observations[{name!r}]", obs, mask)
-            full_masks[name] = mask
-        action_dim = self.process_model.action_dim
-        if action_dim > 0:
-            if actions is None:
-                raise ValueError(
-                    f"actions: the process model takes a {action_dim}-d action, expected [B, T, {action_dim}], got None"
-                )
-            check_tensor(
-                "actions",
-                actions,
-                ("B", "T", action_dim),
-                dtype=reference.dtype,
-                device=reference.device,
-                sizes=sizes,
-            )
-            check_finite("actions", actions)
-        elif actions is not None:
-            raise ValueError(
-                f"actions: the process model takes no action, expected None, got shape {list(actions.shape)}"
-            )
-        return full_masks
-
-    def _check_model_tensors(self, reference: Tensor) -> None:
-        """Raise unless the models' floating-point buffers and parameters share the data's dtype and device."""
-        # The update and prediction rules are parts like the models: a learned gain's parameters
-        # must follow the data's dtype and device too.
-        models = [
-            ("process_model", self.process_model),
-            *((f"sensors[{k!r}]", s) for k, s in self.sensors.items()),
-            ("update", self.update),
-            ("prediction", self.prediction),
-        ]
-        for owner, model in models:
-            for kind, named in (
-                ("buffer", model.named_buffers()),
-                ("parameter", model.named_parameters()),
-            ):
-                for name, value in named:
-                    if value is None or not value.is_floating_point():
-                        continue
-                    if value.dtype != reference.dtype:
-                        raise ValueError(
-                            f"{owner}: expected dtype {reference.dtype} (that of initial and observations), "
-                            f"got {kind} {name!r} of dtype {value.dtype}"
-                        )
-                    if value.device != reference.device:
-                        raise ValueError(
-                            f"{owner}: expected device {reference.device} (that of initial and observations), "
-                            f"got {kind} {name!r} on {value.device}"
-                        )
+        """Check the sequence inputs once; return the masks {m: [B, T] bool}, defaults filled in
+        (:func:`~filterkit.run_inputs.check_sequence_inputs`)."""
+        return check_sequence_inputs(
+            observations,
+            actions,
+            masks,
+            reference,
+            sensors=self.sensors,
+            action_dim=self.process_model.action_dim,
+            observation_ensembles=issubclass(self.update.belief_type, Ensemble),
+        )
 
     def forward(
         self,
@@ -440,7 +341,7 @@ class Filter(nn.Module):
                         f"got {value.device}"
                     )
         belief = self.start_belief(initial, batch_size=first.shape[0], generator=generator)
-        reference = _reference(belief)
+        reference = reference_tensor(belief)
         observations, encoded_noise = self.encode(observations, masks)
         full_masks = self.validate_inputs(observations, actions, masks, reference)
         measurement_noise = step_inputs.check_measurement_noise(
@@ -449,7 +350,17 @@ class Filter(nn.Module):
         rule_inputs = step_inputs.check_rule_inputs(
             self.update, rule_inputs, observations, device=reference.device
         )
-        self._check_model_tensors(reference)
+        # The update and prediction rules are parts like the models: a learned gain's parameters
+        # must follow the data's dtype and device too.
+        check_model_tensors(
+            [
+                ("process_model", self.process_model),
+                *((f"sensors[{k!r}]", s) for k, s in self.sensors.items()),
+                ("update", self.update),
+                ("prediction", self.prediction),
+            ],
+            reference,
+        )
         return belief, observations, full_masks, {**measurement_noise, **encoded_noise}, rule_inputs
 
     def _parts(self, names: list[str]) -> tuple[nn.Module, ...]:
@@ -496,7 +407,9 @@ class Filter(nn.Module):
             except torch.linalg.LinAlgError as error:
                 # A factorisation failed on a covariance that went NaN or indefinite earlier:
                 # name where it first went wrong instead of the bare LAPACK message.
-                self._raise_failed_step(error, t, belief, means, covs, diagnostics, masks)
+                raise_failed_step(
+                    self._name, error, t, belief.covariance, means, covs, diagnostics, masks
+                )
             belief = out.belief
             if keep_priors and isinstance(prior, Ensemble):
                 priors.append(prior.members)
@@ -554,84 +467,7 @@ class Filter(nn.Module):
             log_likelihood=result.log_likelihood,
         )
 
-    def _raise_failed_step(
-        self,
-        error: Exception,
-        t: int,
-        belief: Belief,
-        means: list[Tensor],
-        covs: list[Tensor],
-        diagnostics: dict[str, list[Tensor]],
-        masks: dict[str, Tensor],
-    ) -> None:
-        """Turn a factorisation error at step ``t`` into a :class:`FilterNumericalError`."""
-        if means:
-            done = {k: v[:, :t] for k, v in masks.items()}
-            stacked = {k: torch.stack(v, dim=1) for k, v in diagnostics.items()}
-            try:
-                check_run_finite(
-                    self._name,
-                    means=torch.stack(means, dim=1),
-                    covariances=torch.stack(covs, dim=1),
-                    diagnostics=stacked,
-                    masks=done,
-                )
-            except FilterNumericalError as located:
-                raise located from error
-        _, info = torch.linalg.cholesky_ex(belief.covariance)
-        failed = (info != 0).nonzero()
-        sequence = int(failed[0, 0]) if len(failed) else None
-        raise FilterNumericalError(
-            f"{self._name}: a covariance lost positive definiteness at step {t}"
-            + ("" if sequence is None else f", sequence {sequence}")
-            + f" (the belief entering the step); {error}",
-            filter=self._name,
-            step=t,
-            sequence=sequence,
-            modality=None,
-            quantity="covariance",
-        ) from error
-
 
 def _unbind_steps(sequences: Mapping[str, Tensor]) -> dict[str, tuple[Tensor, ...]]:
     """{name: [B, T, ...]} -> {name: T views [B, ...]}."""
     return {name: value.unbind(1) for name, value in sequences.items()}
-
-
-def first_observation(observations: object) -> tuple[str, Tensor]:
-    """The first modality's name and tensor; raise unless ``observations`` is a non-empty mapping of
-    tensors with at least one sequence and one time step."""
-    if not isinstance(observations, Mapping) or not observations:
-        got = (
-            type(observations).__name__
-            if not isinstance(observations, Mapping)
-            else "an empty mapping"
-        )
-        raise TypeError(
-            f"observations: expected a non-empty mapping {{modality: [B, T, Dz] tensor}}, got {got}"
-        )
-    name, first = next(iter(observations.items()))
-    if not isinstance(first, Tensor):
-        raise TypeError(
-            f"observations[{name!r}]: expected a torch.Tensor [B, T, Dz], got {type(first).__name__}"
-        )
-    if first.dim() >= 1 and first.shape[0] == 0:
-        raise ValueError(
-            f"observations[{name!r}]: expected at least one sequence (B >= 1), got shape {list(first.shape)}"
-        )
-    if first.dim() >= 2 and first.shape[1] == 0:
-        raise ValueError(
-            f"observations[{name!r}]: expected at least one time step (T >= 1), got shape {list(first.shape)}"
-        )
-    if first.dim() < 1:
-        raise ValueError(
-            f"observations[{name!r}]: expected 3 dimensions [B, T, Dz], got shape {list(first.shape)}"
-        )
-    return name, first
-
-
-def _reference(belief: Belief) -> Tensor:
-    if isinstance(belief, Ensemble):
-        return belief.members
-    # Particles have states; Gaussians and manifold Gaussians (error-state filters) a mean.
-    return belief.states if isinstance(belief, Particles) else belief.mean

@@ -128,3 +128,47 @@ def test_resampling_nan_weights_never_indexes_out_of_bounds() -> None:
     for method in ("systematic", "multinomial", "stratified", "residual"):
         out = resample(Particles(states, log_w), method, generator=torch.Generator().manual_seed(0))
         assert out.states.shape == states.shape
+
+
+def _indefinite_process():
+    """A random walk whose process noise turns indefinite when the state leaves [-5, 5]: the
+    UKF's next Cholesky of the prior fails (a LinAlgError inside the step)."""
+    from filterkit.models.base import ProcessModel
+
+    class Walk(ProcessModel):
+        def __init__(self) -> None:
+            super().__init__(state_dim=2)
+
+        def forward(self, state, action=None):
+            return state
+
+        def noise_covariance(self, state=None, action=None):
+            eye = 0.01 * torch.eye(2, dtype=torch.float64)
+            if state is None:
+                return eye
+            far = (state.abs().amax(dim=-1) > 5.0).to(state.dtype)[:, None, None]
+            return eye.expand(state.shape[0], 2, 2) - far * 100.0 * eye
+
+    return Walk()
+
+
+@pytest.mark.parametrize("covariances", [True, False])
+def test_a_failed_factorisation_names_the_step_whether_or_not_covariances_are_kept(covariances):
+    sensor = FunctionMeasurementModel(
+        lambda x: x,
+        state_dim=2,
+        obs_dim=2,
+        noise_covariance=0.01 * torch.eye(2, dtype=torch.float64),
+    )
+    flt = Filter(_indefinite_process(), {"y": sensor}, update=UnscentedUpdate())
+    observations = torch.zeros(BATCH, STEPS, 2, dtype=torch.float64)
+    observations[BAD_SEQUENCE, BAD_STEP:] = 50.0  # the estimate leaves [-5, 5] at BAD_STEP
+    initial = Gaussian(
+        torch.zeros(1, 2, dtype=torch.float64), torch.eye(2, dtype=torch.float64)[None]
+    )
+    with pytest.raises(
+        FilterNumericalError, match="a covariance lost positive definiteness"
+    ) as caught:
+        flt({"y": observations}, initial=initial, covariances=covariances)
+    assert caught.value.step == BAD_STEP + 1
+    assert caught.value.quantity == "covariance"
