@@ -468,6 +468,21 @@ def test_initial_covariance_not_positive_definite(kf, seq, task, scale):
         call(kf, seq, task, initial=Gaussian(init.mean, scale * init.covariance))
 
 
+def test_one_bad_covariance_among_equal_copies_is_found(kf, seq, task):
+    """Equal copies over the batch are checked once; one sequence's own matrix still is."""
+    init = initial_of(task)
+    cov = init.covariance.expand(seq.batch_size, -1, -1).clone()
+    call(kf, seq, task, initial=Gaussian(init.mean, cov))  # equal copies: accepted
+    cov[-1] = -cov[-1]
+    with pytest.raises(
+        ValueError,
+        match=exact(
+            "initial.covariance: expected a positive-definite matrix, got smallest eigenvalue"
+        ),
+    ):
+        call(kf, seq, task, initial=Gaussian(init.mean, cov))
+
+
 def test_initial_covariance_not_finite(kf, seq, task):
     init = initial_of(task)
     cov = init.covariance.clone()
