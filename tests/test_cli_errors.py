@@ -52,7 +52,7 @@ def test_unreadable_input_is_one_line_naming_the_path(tmp_path: Path, capsys, ki
 
 def test_unwritable_output_is_refused_before_the_run(tmp_path: Path, capsys, monkeypatch) -> None:
     calls = []
-    monkeypatch.setattr("filterkit.cli.compare", lambda *a, **k: calls.append(1))
+    monkeypatch.setattr("filterkit.cli.compare_command.compare", lambda *a, **k: calls.append(1))
     folder = tmp_path / "out"
     folder.mkdir()
     args = ["compare", "--task", "linear", "--filters", "kf", *QUICK]
@@ -85,8 +85,8 @@ def test_an_output_folder_that_cannot_be_made_is_refused_before_any_work(
         raise AssertionError("the work started")
 
     for module, name in (
-        ("filterkit.cli", "compare_dataset"),
-        ("filterkit.cli", "_dataset_training"),
+        ("filterkit.cli.compare_command", "compare_dataset"),
+        ("filterkit.cli.train_command", "_dataset_training"),
         ("filterkit.apps.softrobot.generation", "save_dataset"),
         ("filterkit.apps.broad.benchmark", "run_broad_benchmark"),
     ):

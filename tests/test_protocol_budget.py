@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from filterkit.cli import _protocol, build_parser
+from filterkit.cli import build_parser
+from filterkit.cli.options import protocol_config
 from filterkit.protocol import (
     DEFAULT_PRETRAIN_SECONDS,
     DEFAULT_TRAIN_SECONDS,
@@ -49,7 +50,7 @@ def test_the_command_line_and_the_library_resolve_the_same_budget():
             ProtocolConfig(train_seconds=9.0),
         ),
     ]:
-        cfg = _protocol(parser.parse_args(argv))
+        cfg = protocol_config(parser.parse_args(argv))
         assert (cfg.step_budget, cfg.seconds_cap, cfg.pretrain_seconds_cap) == (
             expected.step_budget,
             expected.seconds_cap,

@@ -50,10 +50,10 @@ correction that leaves the classical filter unchanged where it is 1::
 
 from __future__ import annotations
 
-from .beliefs import ManifoldEnsemble, ManifoldGaussian
-from .ensemble import ErrorStateEnsembleUpdate, ErrorStateSamplePrediction
-from .gaussian import ErrorStatePrediction, ErrorStateUpdate
-from .models import ErrorStateProcess, ErrorStateSensor, error_state_noise
+from .ensemble_rules import ErrorStateEnsembleUpdate, ErrorStateSamplePrediction
+from .error_beliefs import ManifoldEnsemble, ManifoldGaussian
+from .error_models import ErrorStateProcess, ErrorStateSensor, error_state_noise
+from .gaussian_rules import ErrorStatePrediction, ErrorStateUpdate
 
 __all__ = [
     "ManifoldGaussian",

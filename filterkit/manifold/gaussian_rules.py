@@ -12,8 +12,8 @@ from ..beliefs import Gaussian, symmetrize
 from ..models.base import MeasurementModel, ProcessModel
 from ..prediction import LinearizedPrediction, PredictionRule
 from ..updates.base import InputSpec, UpdateOutput, UpdateRule
-from .beliefs import ManifoldGaussian
-from .models import ErrorStateProcess, ErrorStateSensor, error_state_noise
+from .error_beliefs import ManifoldGaussian
+from .error_models import ErrorStateProcess, ErrorStateSensor, error_state_noise
 
 
 class ErrorStateRule(UpdateRule):

@@ -14,9 +14,9 @@ from ..models.base import MeasurementModel, ProcessModel
 from ..prediction import PredictionRule
 from ..rowwise import flatten_rows, per_row
 from ..updates.base import RuleInputs, UpdateOutput, UpdateRule, masked_observation
-from .beliefs import ManifoldEnsemble
-from .gaussian import ErrorStateRule
-from .models import ErrorStateSensor, error_state_noise
+from .error_beliefs import ManifoldEnsemble
+from .error_models import ErrorStateSensor, error_state_noise
+from .gaussian_rules import ErrorStateRule
 
 
 class ErrorStateSamplePrediction(PredictionRule):
