@@ -14,23 +14,8 @@ from .train_command import run_train
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit status (2 on bad input)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if is_broad(argv):
-        try:
-            return run_broad(argv)
-        except (ValueError, OSError) as error:
-            print(f"error: {_one_line(error)}", file=sys.stderr)
-            return 2
-        except ImportError as error:
-            return _missing_extra(error)
-    args = build_parser().parse_args(argv)
     try:
-        if args.command == "generate":
-            from ..apps.softrobot import main_generate  # lazy: mujoco only when asked for
-
-            return main_generate(args.rest)
-        if args.command == "train":
-            return run_train(args)
-        return run_compare(args)
+        return _dispatch(argv)
     except (ValueError, OSError) as error:
         # Expected failures (bad input, unreadable data, unwritable output, a full disk) end in
         # one line naming the path and the cause; an OSError's str() carries both.
@@ -38,6 +23,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except ImportError as error:
         return _missing_extra(error)
+
+
+def _dispatch(argv: list[str]) -> int:
+    """Run the command ``argv`` names (argparse exits on malformed arguments)."""
+    if is_broad(argv):  # its own parser: the BROAD options exist only with --task broad
+        return run_broad(argv)
+    args = build_parser().parse_args(argv)
+    if args.command == "generate":
+        from ..apps.softrobot import main_generate  # lazy: mujoco only when asked for
+
+        return main_generate(args.rest)
+    if args.command == "train":
+        return run_train(args)
+    return run_compare(args)
 
 
 def _missing_extra(error: ImportError) -> int:
