@@ -7,7 +7,7 @@ numbers (to round-off) faster, for the runs where that can be guaranteed.
   where no gradient is asked for; :mod:`.shared_plan` turns it into the cached plan, with
   :mod:`.arrays` serving numpy and torch; :mod:`.lifted` evaluates the means).
 * :mod:`.host_compiled` -- the EKF/UKF step written once as a casadi expression of models that
-  have a symbolic form, run on the host (compiled to C where that pays).
+  have a symbolic form (:mod:`.host_step`), run on the host (compiled to C where that pays).
   :mod:`.symbolic_models` gives the models' expressions with their constants as inputs, and
   :mod:`.jit` compiles the step at run time where that pays.
 * :mod:`.keys` -- the content keys of their caches.
