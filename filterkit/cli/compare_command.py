@@ -18,6 +18,8 @@ from .options import DEMO_FILTERS, DEMO_GAINS, DEMO_WRONG_LENGTH, progress_print
 
 
 def run_compare(args: argparse.Namespace) -> int:
+    """``filterkit demo`` or ``compare``: the table of a task (the demo adds the gain swap) or of
+    a dataset file's cross-validation, printed and optionally saved as JSON and a plot."""
     check_writable("--json", args.json)
     check_writable("--plot", args.plot)
     if getattr(args, "data", None):

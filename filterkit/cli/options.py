@@ -36,6 +36,7 @@ Run 'filterkit COMMAND --help' for the options of a command."""
 
 
 def parse_names(text: str, valid: Sequence[str]) -> list[str]:
+    """The comma-separated names of ``text``, each among ``valid`` (argparse's error otherwise)."""
     names = [n.strip() for n in text.split(",") if n.strip()]
     unknown = [n for n in names if n not in valid]
     if not names or unknown:
@@ -44,6 +45,7 @@ def parse_names(text: str, valid: Sequence[str]) -> list[str]:
 
 
 def parse_positive(text: str) -> int:
+    """``text`` as an integer > 0 (argparse's error otherwise)."""
     value = int(text)
     if value <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")

@@ -114,6 +114,9 @@ def _raise_interrupted(signum: int, frame) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
+    """``filterkit train``: train ``--filter`` on a task or a ``--data`` file into ``--out``
+    (config, checkpoint, history), staged and moved into place complete, so that ``--out``
+    holds a complete checkpoint or nothing, also after SIGINT or SIGTERM."""
     source = Path(args.data).stem if args.data else args.task
     out = Path(args.out or f"models/{args.filter}-{source}-seed{args.seed}")
     check_writable("--out", out / "checkpoint.pt")  # before any data is read or step trained
