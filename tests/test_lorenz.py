@@ -16,12 +16,14 @@ from filterkit.tasks.lorenz_task import (
     BETA,
     RHO,
     SIGMA,
+    cartesian_to_spherical,
     lorenz,
     lorenz_matrix,
     lorenz_splits,
     mse_db,
     noise_variances,
     rotation_matrix,
+    spherical_jacobian,
     taylor_transition,
 )
 
@@ -145,3 +147,102 @@ def test_bad_options() -> None:
         lorenz(inverse_r2_db=float("nan"))
     with pytest.raises(ValueError, match="sizes"):
         lorenz_splits(lorenz(), sizes={"testing": 3})
+
+
+def test_spherical_values_by_hand() -> None:
+    points = torch.tensor(
+        [
+            [0.0, 0.0, 2.0],
+            [3.0, 0.0, 0.0],
+            [0.0, -4.0, 0.0],
+            [1.0, 1.0, math.sqrt(2.0)],
+            [-1.0, 0.0, -1.0],
+        ],
+        dtype=torch.float64,
+    )
+    expected = torch.tensor(
+        [
+            [2.0, 0.0, 0.0],  # on the +x3 axis: polar angle 0 (atan2(0, 0) = 0 for the azimuth)
+            [3.0, math.pi / 2, 0.0],
+            [4.0, math.pi / 2, -math.pi / 2],
+            [2.0, math.pi / 4, math.pi / 4],
+            [math.sqrt(2.0), 3 * math.pi / 4, math.pi],  # atan2(+0, -1) = pi: the cut
+        ],
+        dtype=torch.float64,
+    )
+    assert torch.allclose(cartesian_to_spherical(points), expected, atol=1e-15, rtol=0)
+    # Back to Cartesian: the transform is the usual (r, polar, azimuth) one.
+    r, polar, azimuth = cartesian_to_spherical(STATES).unbind(-1)
+    back = torch.stack(
+        [
+            r * torch.sin(polar) * torch.cos(azimuth),
+            r * torch.sin(polar) * torch.sin(azimuth),
+            r * torch.cos(polar),
+        ],
+        dim=-1,
+    )
+    assert torch.allclose(back, STATES, atol=1e-13, rtol=0)
+
+
+def test_spherical_jacobian_against_autograd_and_differences() -> None:
+    autograd = torch.stack(
+        [
+            torch.autograd.functional.jacobian(lambda p: cartesian_to_spherical(p[None])[0], x)
+            for x in STATES
+        ]
+    )
+    closed = spherical_jacobian(STATES)
+    assert torch.allclose(closed, autograd, atol=1e-14, rtol=1e-12)
+    step = 1e-6
+    for j in range(3):
+        shift = torch.zeros(3, dtype=torch.float64)
+        shift[j] = step
+        central = cartesian_to_spherical(STATES + shift) - cartesian_to_spherical(STATES - shift)
+        assert torch.allclose(closed[:, :, j], central / (2 * step), atol=1e-8, rtol=0)
+
+
+def test_spherical_sensor_rotates_and_linearizes() -> None:
+    sensor = lorenz(observation="spherical").sensors["y"]
+    rotation = rotation_matrix(1.0)
+    predicted, jacobian = sensor.linearize(STATES)
+    assert torch.allclose(predicted, cartesian_to_spherical(STATES @ rotation.T), atol=1e-15)
+    assert torch.allclose(sensor(STATES), predicted, atol=0, rtol=0)
+    autograd = torch.stack(
+        [torch.autograd.functional.jacobian(lambda x: sensor(x[None])[0], x) for x in STATES]
+    )
+    assert torch.allclose(jacobian, autograd, atol=1e-14, rtol=1e-12)
+    assert sensor.wrapped_observations == (2,) and sensor.observation_angles == (2,)
+    assert lorenz(observation="spherical").observation_angles == {"y": (2,)}
+    # The linear default is untouched: no wrapped columns, H the rotation.
+    assert lorenz().sensors["y"].wrapped_observations == ()
+
+
+def test_spherical_innovation_wraps_the_azimuth() -> None:
+    sensor = lorenz(observation="spherical", rotation_deg=0.0).sensors["y"]
+    observed = torch.tensor([[10.0, 1.0, -math.pi + 0.01]], dtype=torch.float64)
+    predicted = torch.tensor([[9.5, 1.2, math.pi - 0.01]], dtype=torch.float64)
+    innovation = sensor.innovation(observed, predicted)
+    assert torch.allclose(
+        innovation, torch.tensor([[0.5, -0.2, 0.02]], dtype=torch.float64), atol=1e-12, rtol=0
+    )
+    # An EKF step across the cut moves the estimate by the 0.02, not by 2 pi - 0.02.
+    from filterkit import Gaussian, KalmanUpdate
+
+    state = torch.tensor([[-5.0, -1e-3, 20.0]], dtype=torch.float64)  # azimuth just below -pi..pi
+    prior = Gaussian(state, 0.01 * torch.eye(3, dtype=torch.float64).expand(1, 3, 3))
+    z = cartesian_to_spherical(torch.tensor([[-5.0, 1e-3, 20.0]], dtype=torch.float64))
+    assert float(z[0, 2] - sensor(state)[0, 2]) > 6.0  # the raw difference is nearly 2 pi
+    out = KalmanUpdate().update_one(prior, z, sensor)
+    assert float((out.belief.mean - state).abs().max()) < 0.01
+    assert abs(float(out.diagnostics["innovation"][0, 2]) + 4e-4) < 1e-6
+
+
+def test_spherical_bad_inputs() -> None:
+    with pytest.raises(ValueError, match="points"):
+        cartesian_to_spherical(torch.zeros(4, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="points"):
+        spherical_jacobian(torch.zeros(3, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"points: expected points off the p3 axis .* rows \[1\]"):
+        spherical_jacobian(torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 3.0]], dtype=torch.float64))
+    with pytest.raises(ValueError, match="observation: expected one of linear, spherical"):
+        lorenz(observation="polar")

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import check_covariance, check_positive_int, check_tensor
+from ..circular import wrap_angle
 
 Array = np.ndarray
 Symbolic = Any  # a casadi SX expression (casadi is imported only where symbols are built)
@@ -147,10 +148,14 @@ class MeasurementModel(nn.Module):
 
     ``observation_angles``: the observation columns that are angles in radians (a sensor that
     measures an angle sets it), for learners that read them as (sin, cos) pairs.
+    ``wrapped_observations``: the observation columns that are angles known only modulo 2 pi
+    (an azimuth from ``atan2``, which jumps from pi to -pi): :meth:`innovation` wraps their
+    residuals to [-pi, pi). A sensor of an unwrapped angle (the pendulum's) leaves it empty.
     """
 
     is_linear: bool = False
     observation_angles: tuple[int, ...] = ()
+    wrapped_observations: tuple[int, ...] = ()
 
     def __init__(self, state_dim: int, obs_dim: int) -> None:
         super().__init__()
@@ -168,6 +173,19 @@ class MeasurementModel(nn.Module):
     def jacobian(self, state: Tensor) -> Tensor:
         """d h / d x at ``state`` [N, D]: [N, Dz, D]."""
         return self.linearize(state)[1]
+
+    def innovation(self, observation: Tensor, predicted: Tensor) -> Tensor:
+        """``observation - predicted`` [N, Dz], the columns of :attr:`wrapped_observations`
+        wrapped to [-pi, pi): an observed azimuth of -pi + 0.01 and a predicted one of
+        pi - 0.01 are 0.02 apart, not 2 pi - 0.02. The Kalman, unscented and KalmanNet rules
+        form their innovations here (the unscented rule's predicted mean is still the weighted
+        mean of its sigma points' values, which is wrong where they straddle the cut)."""
+        residual = observation - predicted
+        if not self.wrapped_observations:
+            return residual
+        wrapped = torch.zeros(residual.shape[-1], dtype=torch.bool, device=residual.device)
+        wrapped[list(self.wrapped_observations)] = True
+        return torch.where(wrapped, wrap_angle(residual), residual)
 
     def linearize(self, state: Tensor) -> tuple[Tensor, Tensor]:
         """``(h(state) [N, Dz], d h / d x [N, Dz, D])`` in one pass (autodiff by default)."""

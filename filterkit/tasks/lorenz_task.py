@@ -20,6 +20,14 @@ Noise: ``R = r^2 I``, ``Q = q^2 I`` with ``q^2 = r^2 10^(nu / 10)`` (nu = -20 dB
 Linearisation (``linearization``): ``'exact'`` is the Jacobian of ``F(x) x`` (autodiff), what an
 EKF should use; ``'transition'`` takes ``F(x)`` itself as the Jacobian, as KalmanNet's released
 scripts do (about 0.6 dB worse for the EKF).
+
+Observations (``observation``): ``'linear'`` is the ``y = H x + v`` above; ``'spherical'`` is the
+paper's nonlinear-observation variant, ``y = h(R x) + v`` with ``h`` the Cartesian-to-spherical
+transform (:func:`cartesian_to_spherical`: radius, polar angle from the x3 axis, azimuth in the
+x1-x2 plane) and ``R`` the same rotation by ``rotation_deg`` (0 gives the mismatched model, as for
+the linear case); ``v ~ N(0, r^2 I)`` on all three components. The azimuth is known modulo
+2 pi: the sensor declares it in ``wrapped_observations`` (the Kalman, unscented and KalmanNet
+rules wrap its innovation) and in ``observation_angles`` (learners read it as (sin, cos)).
 """
 
 from __future__ import annotations
@@ -31,14 +39,16 @@ from functools import partial
 import torch
 from torch import Tensor
 
+from .._checks import check_tensor
 from ..beliefs import Gaussian
-from ..models.base import FunctionProcessModel
+from ..models.base import FunctionMeasurementModel, FunctionProcessModel
 from ..models.linear import LinearMeasurementModel
 from ..sequences import Sequences
 from .base import Task, check_float_dtype, check_positive_float
 
 SIGMA, RHO, BETA = 10.0, 28.0, 8.0 / 3.0
 LINEARIZATIONS = ("exact", "transition")
+OBSERVATIONS = ("linear", "spherical")
 PROCESS_TO_OBSERVATION_DB = -20.0
 """nu = q^2 / r^2 in dB, the benchmark's ratio of process to observation noise."""
 SPLITS = {"train": 1000, "validation": 100, "test": 200}
@@ -91,6 +101,63 @@ def rotation_matrix(degrees: float, *, dtype: torch.dtype = torch.float64) -> Te
     return rz @ ry @ rx
 
 
+def cartesian_to_spherical(points: Tensor) -> Tensor:
+    """``points`` [N, 3] -> [N, 3]: radius ``|p|``, polar angle ``atan2(sqrt(p1^2 + p2^2), p3)``
+    in [0, pi] (from the p3 axis) and azimuth ``atan2(p2, p1)`` in (-pi, pi]. ``atan2`` rather
+    than ``arccos(p3 / |p|)`` keeps the polar angle accurate near the poles."""
+    check_tensor("points", points, (None, 3))
+    planar = torch.hypot(points[:, 0], points[:, 1])
+    return torch.stack(
+        [
+            torch.linalg.vector_norm(points, dim=-1),
+            torch.atan2(planar, points[:, 2]),
+            torch.atan2(points[:, 1], points[:, 0]),
+        ],
+        dim=-1,
+    )
+
+
+def spherical_jacobian(points: Tensor) -> Tensor:
+    """d :func:`cartesian_to_spherical` / d p [N, 3, 3] at ``points`` [N, 3] (rows: radius, polar
+    angle, azimuth). Both angles' derivatives divide by the distance from the p3 axis, so points
+    on it (p1 = p2 = 0, where the azimuth is undefined) raise ValueError."""
+    check_tensor("points", points, (None, 3))
+    p1, p2, p3 = points.unbind(-1)
+    planar2 = p1.square() + p2.square()
+    if bool((planar2 == 0).any()):
+        rows = torch.nonzero(planar2 == 0).flatten().tolist()
+        raise ValueError(
+            f"points: expected points off the p3 axis (the azimuth is undefined on it), got "
+            f"p1 = p2 = 0 in rows {rows}"
+        )
+    planar = planar2.sqrt()
+    radius2 = planar2 + p3.square()
+    radius = radius2.sqrt()
+    zero = torch.zeros_like(p1)
+    return torch.stack(
+        [
+            torch.stack([p1 / radius, p2 / radius, p3 / radius], dim=-1),
+            torch.stack(
+                [p1 * p3 / (planar * radius2), p2 * p3 / (planar * radius2), -planar / radius2],
+                dim=-1,
+            ),
+            torch.stack([-p2 / planar2, p1 / planar2, zero], dim=-1),
+        ],
+        dim=-2,
+    )
+
+
+def _spherical_of_rotated(state: Tensor, *, rotation: Tensor) -> Tensor:
+    """``h(R x)``: ``state`` [N, 3] -> [N, 3]."""
+    return cartesian_to_spherical(state @ rotation.T)
+
+
+def _spherical_of_rotated_linearized(state: Tensor, *, rotation: Tensor) -> tuple[Tensor, Tensor]:
+    """``(h(R x) [N, 3], d h(R x) / d x = J_h(R x) R [N, 3, 3])`` in closed form."""
+    points = state @ rotation.T
+    return cartesian_to_spherical(points), spherical_jacobian(points) @ rotation
+
+
 def noise_variances(inverse_r2_db: float) -> tuple[float, float]:
     """``(q^2, r^2)`` for ``1 / r^2 = inverse_r2_db`` dB and ``q^2 / r^2`` = -20 dB."""
     r2 = 10.0 ** (-inverse_r2_db / 10.0)
@@ -104,12 +171,15 @@ def lorenz(
     dt: float = 0.02,
     taylor_order: int = 5,
     linearization: str = "exact",
+    observation: str = "linear",
     dtype: torch.dtype = torch.float64,
 ) -> Task:
     """The discrete-time Lorenz task of KalmanNet's benchmark (see the module docstring).
 
     State [x1, x2, x3], no actions, one modality ``'y'`` (3-d) observed through the rotation by
-    ``rotation_deg`` about each axis (0 gives H = I, the filters' mismatched model).
+    ``rotation_deg`` about each axis (0 gives H = I, the filters' mismatched model), linearly
+    (``observation='linear'``) or as spherical coordinates (``'spherical'``: radius, polar
+    angle, azimuth of the rotated state).
     """
     if isinstance(inverse_r2_db, bool) or not isinstance(inverse_r2_db, (int, float)):
         raise ValueError(f"inverse_r2_db: expected a number (dB), got {inverse_r2_db!r}")
@@ -124,6 +194,10 @@ def lorenz(
         raise ValueError(
             f"linearization: expected one of {', '.join(LINEARIZATIONS)}, got {linearization!r}"
         )
+    if observation not in OBSERVATIONS:
+        raise ValueError(
+            f"observation: expected one of {', '.join(OBSERVATIONS)}, got {observation!r}"
+        )
     check_float_dtype("dtype", dtype)
     q2, r2 = noise_variances(float(inverse_r2_db))
     eye = torch.eye(3, dtype=dtype)
@@ -137,9 +211,24 @@ def lorenz(
             else None
         ),
     )
-    sensor = LinearMeasurementModel(
-        rotation_matrix(float(rotation_deg), dtype=dtype), noise_covariance=r2 * eye
-    )
+    rotation = rotation_matrix(float(rotation_deg), dtype=dtype)
+    if observation == "linear":
+        sensor = LinearMeasurementModel(rotation, noise_covariance=r2 * eye)
+        seen = f"observed through a rotation by {rotation_deg:g} deg about each axis"
+    else:
+        sensor = FunctionMeasurementModel(
+            partial(_spherical_of_rotated, rotation=rotation),
+            state_dim=3,
+            obs_dim=3,
+            noise_covariance=r2 * eye,
+            linearize_fn=partial(_spherical_of_rotated_linearized, rotation=rotation),
+        )
+        sensor.wrapped_observations = (2,)  # the azimuth jumps from pi to -pi
+        sensor.observation_angles = (2,)
+        seen = (
+            f"observed as spherical coordinates (radius, polar angle, azimuth) of the state "
+            f"rotated by {rotation_deg:g} deg about each axis"
+        )
     initial = Gaussian.create(torch.ones(3, dtype=dtype), 1e-10 * eye)
     return Task(
         name="lorenz",
@@ -150,8 +239,8 @@ def lorenz(
         state_names=("x1", "x2", "x3"),
         description=(
             f"Lorenz attractor (sigma {SIGMA:g}, rho {RHO:g}, beta {BETA:.4g}), Taylor order "
-            f"{taylor_order}, dt={dt}, observed through a rotation by {rotation_deg:g} deg about "
-            f"each axis; 1/r^2 = {inverse_r2_db:g} dB, q^2/r^2 = {PROCESS_TO_OBSERVATION_DB:g} "
+            f"{taylor_order}, dt={dt}, {seen}; 1/r^2 = {inverse_r2_db:g} dB, q^2/r^2 = "
+            f"{PROCESS_TO_OBSERVATION_DB:g} "
             f"dB; linearisation {linearization!r}"
         ),
     )

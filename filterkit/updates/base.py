@@ -294,7 +294,7 @@ class GaussianRule(UpdateRule):
         ``innovation`` [B, Dz], ``innovation_covariance`` [B, Dz, Dz] and ``gain`` [B, D, Dz].
         """
         prediction = self.predict_measurement(prior, sensor, noise=noise)
-        residual = observation - prediction.mean
+        residual = sensor.innovation(observation, prediction.mean)
         posterior, gain, log_density = self.correct(prior, prediction, residual)
         return UpdateOutput(
             posterior,

@@ -272,9 +272,10 @@ class KalmanNetUpdate(UpdateRule):
             )
         state = prior.recurrent
         predicted, jac = sensor.linearize(prior.mean)
-        innovation = observation - predicted
+        innovation = sensor.innovation(observation, predicted)
         seen = state[f"seen/{modality}"].unsqueeze(-1)
-        change = observation - state[f"observation/{modality}"]
+        # The change between observations wraps like the innovation (an azimuth crossing pi).
+        change = sensor.innovation(observation, state[f"observation/{modality}"])
         f1 = torch.where(seen, change, torch.zeros_like(change))
         f3 = state["posterior"] - state["prior"]
         f4 = state["posterior"] - state["posterior_before"]
