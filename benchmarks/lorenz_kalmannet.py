@@ -475,6 +475,8 @@ def _seed_summary(level: dict) -> list[str]:
         return []
     fractions = [gap_closed(r) for r in runs]
     mean, se = mean_and_standard_error(fractions)
+    # A mean this near the threshold is a verdict the seeds cannot settle: say so.
+    close = ", within two standard errors of 50%" if abs(mean - 0.5) < 2 * se else ""
     per_seed = ", ".join(f"seed {r['seed']}: {f:.0%}" for r, f in zip(runs, fractions))
     rows = {
         name: [next(x for x in r["rows"] if x["filter"] == name)["mse_db"] for r in runs]
@@ -484,12 +486,16 @@ def _seed_summary(level: dict) -> list[str]:
         f"{name} {mean_and_standard_error(v)[0]:.2f} ± {mean_and_standard_error(v)[1]:.2f} dB"
         for name, v in rows.items()
     )
+    shown = [r["filter"] for r in runs[0]["rows"]]
+    ran = {x["filter"] for r in runs[1:] for x in r["rows"]}
+    others = [name for name in shown if name in ran]
+    rerun = "" if others == shown else f"; the other seeds ran {', '.join(others)} only"
     return [
         "",
         f"Over seeds {', '.join(str(r['seed']) for r in runs)} (each its own data splits and "
-        f"initialisation): KalmanNet closes {mean:.0%} ± {se:.0%} of the gap (mean of the "
+        f"initialisation{rerun}): KalmanNet closes {mean:.0%} ± {se:.0%} of the gap (mean of the "
         f"per-seed fractions ± its standard error; {per_seed}; "
-        f"{'met' if mean >= 0.5 else 'MISSED'} on the mean). Mean MSE over the seeds ± its "
+        f"{'met' if mean >= 0.5 else 'MISSED'} on the mean{close}). Mean MSE over the seeds ± its "
         f"standard error: {dbs}.",
     ]
 
@@ -519,12 +525,16 @@ def markdown(saved: dict, variant: Variant = LINEAR) -> str:
         "covariance is the Joseph-form propagation with its learned gain.",
     ]
     if latent:
-        n = next(_primary(lv)["scored_from"] for lv in levels if "scored_from" in _primary(lv))
+        config = next(
+            r["config"] for lv in levels for r in _primary(lv)["rows"] if r["filter"] == "amdf"
+        )
+        n = config["window"]
         lines += [
             "",
             f"α-MDF (`amdf`) is given neither F nor h: it learns a latent process model, encoder "
             f"and decoder from the same training sequences (states and observations), "
-            f"`AlphaMDFConfig.cpu` defaults (d_x 32, E 16, window N = {n}), for the same "
+            f"`AlphaMDFConfig.cpu` defaults (d_x {config['latent_dim']}, E "
+            f"{config['ensemble_size']}, window N = {n}), for the same "
             f"{first['train_steps']} optimiser steps under the library's latent protocol "
             f"(`train_latent_filters`: AdamW lr 1e-3, batch {AMDF_BATCH} of full sequences, the "
             "best validation MSE kept; states and observations standardised by the training "
@@ -533,8 +543,25 @@ def markdown(saved: dict, variant: Variant = LINEAR) -> str:
             f"authors' code starts it) and filters from step {n}: it is scored on steps {n}..99 "
             f'only, and so is every row in the column "MSE steps {n}.." (the same steps for '
             "all rows: compare α-MDF with that column). Its NEES (steps "
-            f"{n}..) uses the sample covariance of its {16} decoded members.",
+            f"{n}..) uses the sample covariance of its {config['ensemble_size']} decoded members.",
         ]
+        best = {
+            f"{_primary(lv)['inverse_r2_db']:g} dB": r["training"]["best_step"]
+            for lv in levels
+            for r in _primary(lv)["rows"]
+            if r["filter"] == "amdf"
+        }
+        if set(best.values()) == {first["train_steps"]}:
+            lines[-1] += (
+                f" Its best validation MSE came at its last step ({first['train_steps']}) at "
+                "every level: it was still improving when the budget ended."
+            )
+        else:
+            lines[-1] += (
+                " Its best validation step: "
+                + ", ".join(f"{k}: {v}" for k, v in best.items())
+                + "."
+            )
     for level in levels:
         result = _primary(level)
         half, one = _targets(result)
@@ -558,9 +585,11 @@ def markdown(saved: dict, variant: Variant = LINEAR) -> str:
                 f"| {nees_cell} | {_cell(r, '_from')} | {nees_from} | {r['step_ms']:.2f} |"
             )
         at_ten = "" if one == "-" else f"; within 1 dB of the oracle at 10 dB: {one}"
+        # The issue set its targets on the rotated case; elsewhere they are a yardstick only.
+        title = "Targets" if variant is LINEAR else "The rotated case's targets, applied here"
         lines += [
             "",
-            f"Targets: KalmanNet closes at least half of the gap between the mismatched EKF and "
+            f"{title}: KalmanNet closes at least half of the gap between the mismatched EKF and "
             f"the oracle EKF: {half}{at_ten}.",
         ]
         lines += _seed_summary(level)

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import importlib
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -246,3 +249,41 @@ def test_spherical_bad_inputs() -> None:
         spherical_jacobian(torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 3.0]], dtype=torch.float64))
     with pytest.raises(ValueError, match="observation: expected one of linear, spherical"):
         lorenz(observation="polar")
+
+
+@pytest.mark.parametrize("observation", ["linear", "spherical"])
+def test_benchmark_docs_render_from_the_saved_json(
+    observation: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.syspath_prepend(str(root / "benchmarks"))
+    script = importlib.import_module("lorenz_kalmannet")
+    variant = script.VARIANTS[observation]
+    saved = script.load(variant.results)
+    page = (root / "docs" / "learned-gains.md").read_text()
+    begin, end = f"<!-- BEGIN {variant.section} -->\n", f"\n<!-- END {variant.section} -->"
+    assert page.split(begin, 1)[1].split(end, 1)[0] == script.markdown(saved, variant).strip()
+    for level in saved["levels"].values():
+        for seed, run in level["seeds"].items():
+            assert run["seed"] == int(seed) and run["train_steps"] == 300
+            assert {"oracle-ekf", "ekf", "kalmannet"} <= {r["filter"] for r in run["rows"]}
+
+
+def test_benchmark_reads_results_saved_before_the_seeds_option(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    script = importlib.import_module("lorenz_kalmannet")
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps({"levels": {"10": {"seed": 2, "rows": []}}, "torch": "x"}))
+    assert script.load(path) == {
+        "levels": {"10": {"seeds": {"2": {"seed": 2, "rows": []}}}},
+        "torch": "x",
+    }
+    assert script.load(tmp_path / "absent.json") == {"levels": {}}
+    rows = [
+        {"filter": "oracle-ekf", "mse_db": -20.0},
+        {"filter": "ekf", "mse_db": -16.0},
+        {"filter": "kalmannet", "mse_db": -19.0},
+    ]
+    assert script.gap_closed({"rows": rows}) == 0.75
