@@ -103,6 +103,14 @@ class FilterpyFilter:
     ) -> None:
         # Reuse the torch filter's argument checks, so both backends reject the same inputs.
         self._checker = Filter(process_model, sensors, update=KalmanUpdate())
+        for name, sensor in self._checker.sensors.items():
+            if sensor.wrapped_observations:  # filterpy's residual is a plain difference
+                raise ValueError(
+                    f"sensors[{name!r}]: declares observation columns "
+                    f"{tuple(sensor.wrapped_observations)} known modulo 2 pi, which the filterpy "
+                    "adapters do not wrap; expected sensors without wrapped_observations (use "
+                    "the torch Filter's Kalman, unscented or particle rules)"
+                )
         # filterpy computes in float64: work on float64 copies, never on the caller's modules.
         self.process_model = copy.deepcopy(process_model).double()
         self.sensors = {

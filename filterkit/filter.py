@@ -104,6 +104,15 @@ class Filter(nn.Module):
                     f"sensors[{name!r}]: expected state_dim {process_model.state_dim} (the process model's), "
                     f"got {sensor.state_dim}"
                 )
+        for name, sensor in self.sensors.items():
+            if sensor.wrapped_observations and not update.wraps_innovations:
+                raise ValueError(
+                    f"sensors[{name!r}]: declares observation columns "
+                    f"{tuple(sensor.wrapped_observations)} known modulo 2 pi "
+                    f"(wrapped_observations), which {type(update).__name__} does not wrap; "
+                    "expected a rule that does (KalmanUpdate, UnscentedUpdate, ParticleUpdate, "
+                    "KalmanNetUpdate)"
+                )
         self.update = update
         dtype, device = floating_dtype_device(process_model)
         update.prepare(

@@ -87,6 +87,8 @@ def host_kernels(
     if mean.dtype != torch.float64 or mean.device.type != "cpu":
         return None
     names = [name for name in filt.sensors if name in observations]
+    if any(filt.sensors[n].wrapped_observations for n in names):
+        return None  # the casadi step's innovations are plain differences
     if max(filt.state_dim, *(filt.sensors[n].obs_dim for n in names)) > MAX_DIM:
         return None
     tensors = [mean, belief.covariance, *observations.values()]

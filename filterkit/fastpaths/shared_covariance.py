@@ -52,6 +52,8 @@ def can_share_covariance(filt, belief, masks: Mapping[str, Tensor]) -> bool:
         return False
     if not all(sensor.is_linear for sensor in filt.sensors.values()):
         return False
+    if any(sensor.wrapped_observations for sensor in filt.sensors.values()):
+        return False  # its lifted innovations are plain differences
     cov = belief.covariance
     if not (cov.stride(0) == 0 or bool((cov == cov[:1]).all())):
         return False

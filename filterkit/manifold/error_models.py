@@ -96,6 +96,7 @@ class ErrorStateSensor(MeasurementModel):
 
     def __init__(self, sensor: MeasurementModel, manifold: ProcessModel, nominal: Tensor) -> None:
         super().__init__(manifold.error_dim, sensor.obs_dim)
+        self.wrapped_observations = sensor.wrapped_observations  # it observes what sensor does
         object.__setattr__(self, "_sensor", sensor)
         object.__setattr__(self, "_manifold", manifold)
         self.nominal = nominal

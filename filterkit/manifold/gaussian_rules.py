@@ -24,6 +24,11 @@ class ErrorStateRule(UpdateRule):
     inner: UpdateRule
     input_specs = {"noise_scale": InputSpec(("B",), per_modality=True)}
 
+    @property
+    def wraps_innovations(self) -> bool:
+        """The inner rule's (it forms the residuals, on :class:`ErrorStateSensor`)."""
+        return self.inner.wraps_innovations
+
     def prepare(
         self,
         state_dim: int,

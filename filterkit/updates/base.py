@@ -109,6 +109,10 @@ class UpdateRule(nn.Module):
     """True for a rule that fuses all modalities at once in :meth:`forward` (the attention
     update) rather than one :meth:`update_one` per modality; wrappers call it whole."""
     input_specs: Mapping[str, InputSpec] = MappingProxyType({})
+    wraps_innovations: bool = False
+    """Whether the rule forms every residual with ``sensor.innovation``, so that a sensor's
+    ``wrapped_observations`` (angles known modulo 2 pi) are honoured; a Filter refuses a sensor
+    that declares them with a rule that does not."""
     """The rule inputs this rule reads, by name (none for the classical gains). A rule that fuses
     modality by modality gets them in :meth:`update_one` as keyword arguments of the same name."""
 
@@ -242,6 +246,8 @@ class GaussianRule(UpdateRule):
     """Base of the rules on Gaussian beliefs that update in two parts: a measurement prediction
     (:meth:`predict_measurement`: z_hat, S and P_xz of a sensor) and a correction with it
     (:meth:`correct`: the gain K = P_xz S^-1, the mean and :meth:`posterior_covariance`)."""
+
+    wraps_innovations = True
 
     def predict_measurement(
         self, prior: Gaussian, sensor: MeasurementModel, *, noise: Tensor | None = None

@@ -164,6 +164,7 @@ class KalmanNetUpdate(UpdateRule):
     """
 
     belief_type = RecurrentGaussian
+    wraps_innovations = True
 
     def __init__(
         self,

@@ -43,6 +43,10 @@ class ParticleUpdate(UpdateRule):
     ``(4 / (D + 2))^(1 / (D + 4)) * P^(-1 / (D + 4))``.
     """
 
+    # The sensor's Gaussian likelihood wraps each residual; a learned likelihood reads the raw
+    # observation and learns what an angle means.
+    wraps_innovations = True
+
     belief_type = Particles
 
     def __init__(
@@ -107,7 +111,8 @@ class ParticleUpdate(UpdateRule):
             projected = apply_rowwise(sensor, prior.states, with_action=False)  # [B, P, Dz]
             noise = step_noise(sensor, prior.mean, noise)
             # One factorisation per batch element, shared by its particles.
-            log_lik = shared_log_density(observation.unsqueeze(1) - projected, noise)  # [B, P]
+            residual = sensor.innovation(observation.unsqueeze(1).expand_as(projected), projected)
+            log_lik = shared_log_density(residual, noise)  # [B, P]
         joint = prior.log_weights + log_lik
         evidence = torch.logsumexp(joint, dim=1)
         # Per modality, so that a non-finite likelihood can be traced to its sensor after the run.

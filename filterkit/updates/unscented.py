@@ -67,6 +67,11 @@ class UnscentedUpdate(GaussianRule):
         mean_work = prior.mean.to(work)
         sigmas = points.points(mean_work, prior.covariance.to(work))
         projected = apply_rowwise(sensor, sigmas.to(dtype), with_action=False).to(work)
+        if sensor.wrapped_observations:
+            # Angles known modulo 2 pi: every point's value within pi of the central point's
+            # (points straddling the cut at pi would otherwise average to the far side).
+            centre = projected[:, :1]
+            projected = centre + sensor.innovation(projected, centre.expand_as(projected))
         noise = step_noise(sensor, prior.mean, noise).to(work)
         predicted, innovation_cov, dz = points.transform(projected, noise=noise)
         _, wc = points.weights(projected)
