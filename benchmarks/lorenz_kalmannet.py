@@ -147,7 +147,12 @@ SPHERICAL = Variant(
         "ukf": (
             "ukf",
             {"observation": "spherical", "rotation_deg": 0.0, "taylor_order": 2},
-            "F with J = 2 (z_hat: the sigma points' plain mean)",
+            "F with J = 2 (sigma-point azimuths taken within pi of the centre's)",
+        ),
+        "pf": (
+            "pf",
+            {"observation": "spherical", "rotation_deg": 0.0, "taylor_order": 2},
+            "F with J = 2 (wrapped azimuth residuals)",
         ),
     },
     learned={
