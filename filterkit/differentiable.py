@@ -304,6 +304,7 @@ class DifferentiableFilter(nn.Module):
         self,
         windows: Sequences,
         *,
+        valid: Tensor | None = None,
         batch_size: int = 32,
         generator: torch.Generator | None = None,
     ) -> float | None:
@@ -313,15 +314,24 @@ class DifferentiableFilter(nn.Module):
         at 1; the scale is the mean NEES over all filtered steps divided by the state dimension,
         the maximum-likelihood factor of ``N(truth; mean, s P)``: training data shrink a learned R
         below the error the sensor makes on data it has not seen, held-out windows measure it.
-        Steps with a covariance that is not positive definite are left out (none: scale 1). The
-        estimates do not change. An update rule that reports no covariances has nothing to
-        calibrate: the scale stays 1 and None is returned. Raises ValueError for an empty
-        ``windows``.
+        ``valid`` [N, W] (bool) marks the steps that count, for whole sequences padded to the
+        longest (:func:`~filterkit.data.padded_sequences`); None counts every step. Steps with a
+        covariance that is not positive definite are left out (none: scale 1). The estimates do
+        not change. An update rule that reports no covariances has nothing to calibrate: the
+        scale stays 1 and None is returned. Raises ValueError for an empty ``windows`` or a
+        ``valid`` of another shape.
         """
         from .metrics import nees_or_inf
 
         if windows.batch_size == 0:
             raise ValueError("windows: expected at least one held-out window, got none")
+        if valid is not None and (
+            valid.dtype != torch.bool or tuple(valid.shape) != (windows.batch_size, windows.steps)
+        ):
+            raise ValueError(
+                f"valid: expected a bool [N, W] = {[windows.batch_size, windows.steps]} mask of "
+                f"the windows' steps, got {valid.dtype} of shape {list(valid.shape)}"
+            )
         check_positive_int("batch_size", batch_size)
         self.covariance_scale.fill_(1.0)
         total, count = 0.0, 0
@@ -335,6 +345,9 @@ class DifferentiableFilter(nn.Module):
                     self.train(was_training)
                     return None
                 values = nees_or_inf(truth, result.means, result.covariances).double()
+                if valid is not None:
+                    # Step 0 is the start the filter is given; padding is not data.
+                    values = values[valid[start : start + batch_size, 1:].to(values.device)]
                 finite = values[torch.isfinite(values)]
                 total, count = total + float(finite.sum()), count + finite.numel()
         self.train(was_training)

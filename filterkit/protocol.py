@@ -190,8 +190,18 @@ def train_learned_filters(
     records: dict | None = None,
     resume: bool = False,
     process_model: ProcessModel | None = None,
+    calibration: Sequences | None = None,
+    calibration_valid: Tensor | None = None,
 ) -> dict[str, DifferentiableFilter]:
     """Train every learned filter in ``names`` under the protocol; returns them by name.
+
+    After training, each filter's covariance scale is fitted (:func:`calibrate_on`) on
+    ``calibration`` [N, T, ...] when given, sequences no filter was trained or validated on, run
+    whole from their first true state as a test runs them (``calibration_valid`` [N, T] marks
+    their steps when they are padded to the longest); else on the validation windows ``val``.
+    Windows of the training sequences measure a smaller error than new sequences show (a
+    learned sensor fits its own trials): on a simulated-arm file, 0.53 against 1.1 normalised
+    units, a scale four times too small (docs/results.md, issue 23).
 
     ``process_model``, when given, is the shared model instead of the learned one: a known or
     deliberately wrong analytic model, used as is (not pre-trained; frozen under
@@ -258,43 +268,58 @@ def train_learned_filters(
             data_fingerprint=sequences_fingerprint(train),
         )
         trainer.fit(train, val, resume=resume and directory is not None)
-        scale = calibrate_on(model, val, cfg)
+        held_out = val if calibration is None else calibration
+        valid = None if calibration is None else calibration_valid
+        scale = calibrate_on(model, held_out, cfg, valid=valid)
         if directory is not None and scale is not None and trainer.context.is_main:
             # The trainer's last checkpoint predates the fit: without this, a loaded filter
             # would report its covariances unscaled.
             replace_best_model(
                 directory,
                 model.state_dict(),
-                record={"covariance_scale": scale, **calibration_record(val, cfg)},
+                record={"covariance_scale": scale, **calibration_record(held_out, cfg)},
             )
         if records is not None:
-            records[name] = {**training_record(trainer), "covariance_scale": scale}
+            records[name] = {
+                **training_record(trainer),
+                "covariance_scale": scale,
+                "calibrated_on": calibration_record(held_out, cfg),
+            }
         trained[name] = model
     return trained
 
 
-def calibrate_on(model: DifferentiableFilter, val: Sequences, cfg: ProtocolConfig) -> float | None:
-    """Fit the kept model's covariance scale on the validation windows (with the evaluation's
-    particle count; seeded by ``cfg.seed``) and return it (:meth:`DifferentiableFilter.calibrate`;
-    None for a rule without covariances)."""
+def calibrate_on(
+    model: DifferentiableFilter,
+    held_out: Sequences,
+    cfg: ProtocolConfig,
+    *,
+    valid: Tensor | None = None,
+) -> float | None:
+    """Fit the kept model's covariance scale on ``held_out`` windows or sequences [N, T, ...]
+    (their ``valid`` [N, T] steps; with the evaluation's particle count; seeded by ``cfg.seed``)
+    and return it (:meth:`DifferentiableFilter.calibrate`; None for a rule without
+    covariances)."""
     update = model.filter.update
     count = getattr(update, "num_particles", None)
     if count is not None:
         update.num_particles = cfg.eval_particles
     try:
         generator = torch.Generator().manual_seed(cfg.seed + 2000)
-        return model.calibrate(val, batch_size=cfg.batch_size, generator=generator)
+        return model.calibrate(
+            held_out, valid=valid, batch_size=cfg.batch_size, generator=generator
+        )
     finally:
         if count is not None:
             update.num_particles = count
 
 
-def calibration_record(val: Sequences, cfg: ProtocolConfig) -> dict:
-    """What :func:`calibrate_on` fitted the scale on: the validation windows, their length and
-    the particle count (the evaluation's; it applies to particle filters only)."""
+def calibration_record(held_out: Sequences, cfg: ProtocolConfig) -> dict:
+    """What :func:`calibrate_on` fitted the scale on: the held-out windows (or sequences), their
+    length and the particle count (the evaluation's; it applies to particle filters only)."""
     return {
-        "windows": val.batch_size,
-        "window_steps": val.steps,
+        "windows": held_out.batch_size,
+        "window_steps": held_out.steps,
         "eval_particles": cfg.eval_particles,
     }
 

@@ -195,6 +195,71 @@ def test_calibration_makes_the_held_out_mean_nees_the_state_dimension(name):
         model.calibrate(windows.select(slice(0, 0)))
 
 
+@pytest.mark.parametrize("name", ["dekf", "dpf"])
+def test_calibration_on_padded_sequences_counts_their_own_steps_only(name):
+    """Whole held-out sequences padded to the longest: the scale is the mean NEES / D over the
+    valid steps after the start, whatever the filter reports on the padding."""
+    torch.manual_seed(3)
+    model = build_learned_filter(name, _setup(num_particles=32)).double()
+    windows = _windows(6, 7, seed=4)
+    valid = torch.ones(6, 7, dtype=torch.bool)
+    valid[1, 4:] = valid[3, 2:] = False  # two sequences of 4 and 2 steps
+    generator = lambda: torch.Generator().manual_seed(5)  # noqa: E731
+    with torch.no_grad():
+        before, truth = model._run_window_normalized(windows, generator=generator())
+    values = nees_or_inf(truth, before.means, before.covariances)
+    scale = model.calibrate(windows, valid=valid, batch_size=8, generator=generator())
+    assert scale == pytest.approx(float(values[valid[:, 1:]].mean()) / 2, rel=1e-10)
+    assert valid[:, 1:].sum() == 6 * 6 - 3 - 5 and scale != pytest.approx(float(values.mean()) / 2)
+    with torch.no_grad():
+        after, _ = model._run_window_normalized(windows, generator=generator())
+    torch.testing.assert_close(after.means, before.means, rtol=0, atol=0)
+    torch.testing.assert_close(after.covariances, scale * before.covariances)
+    # In chunks, the mask follows its rows (the Kalman rule draws nothing: the same scale).
+    if name == "dekf":
+        chunked = model.calibrate(windows, valid=valid, batch_size=4, generator=generator())
+        assert chunked == pytest.approx(scale, rel=1e-12)
+    everything = model.calibrate(
+        windows, valid=torch.ones(6, 7, dtype=torch.bool), batch_size=8, generator=generator()
+    )
+    assert everything == pytest.approx(float(values.mean()) / 2, rel=1e-10)
+    for bad in (valid[:, 1:], valid.float()):
+        with pytest.raises(ValueError, match="valid: expected a bool"):
+            model.calibrate(windows, valid=bad)
+
+
+def test_the_protocol_calibrates_on_the_held_out_sequences_when_given(tmp_path):
+    """train_learned_filters fits the scale on ``calibration`` (whole sequences, their valid
+    steps), not on the validation windows, and says so in the record and the checkpoint."""
+    setup = _setup(num_particles=16)
+    budget = dict(train_steps=2, pretrain_steps=2, train_seconds=None, pretrain_seconds=None)
+    cfg = ProtocolConfig(**budget, batch_size=4, window=5, eval_particles=16)
+    train, val = _windows(8, 12, seed=1), _windows(3, 10, seed=2)
+    held_out = _windows(2, 14, seed=6)
+    valid = torch.ones(2, 14, dtype=torch.bool)
+    valid[0, 9:] = False
+    records: dict = {}
+    model = train_learned_filters(
+        ["dekf"],
+        setup,
+        train,
+        val,
+        cfg,
+        records=records,
+        checkpoint_root=tmp_path,
+        calibration=held_out,
+        calibration_valid=valid,
+    )["dekf"]
+    scale = records["dekf"]["covariance_scale"]
+    on = {"windows": 2, "window_steps": 14, "eval_particles": 16}
+    assert records["dekf"]["calibrated_on"] == on
+    saved = json.loads((tmp_path / "dekf" / "config.json").read_text())["after_training"]
+    assert saved == {"covariance_scale": scale, **on}
+    # The same fit again, from scale 1: the held-out sequences' masked steps gave it.
+    assert model.calibrate(held_out, valid=valid) == pytest.approx(scale, rel=1e-12)
+    assert model.calibrate(val) != pytest.approx(scale, rel=1e-3)
+
+
 def _rebuild(options: dict) -> DifferentiableFilter:
     """An untrained filter of a checkpoint's kind, from config.json's "model" entry."""
     saved = {k: tuple(v) if isinstance(v, list) else v for k, v in options["setup"].items()}
@@ -276,9 +341,12 @@ def test_validation_holds_out_sequences_only_when_they_give_enough_windows():
     fit, val, how = validation_windows(
         few, split, 20, seed=0, modalities=["y"], dtype=torch.float32
     )
-    assert how["kind"] == "windows of the training sequences" and how["sequences"] == list(range(7))
+    # The held-out sequence is kept whole for the calibration: no window of it is trained on.
+    assert how["kind"] == "windows of the training sequences" and how["sequences"] == list(range(6))
+    assert how["calibration"] == [6]
+    assert 6 not in {int(s) // 1000 for s in fit.data.states[:, :, 0].flatten()}
     assert how["val_window"] == val.data.steps == 40
-    assert how["windows"] == val.data.batch_size == round(0.2 * 7 * 2)
+    assert how["windows"] == val.data.batch_size == round(0.2 * 6 * 2)
     assert fit.data.steps == 20
     sequences = MIN_VALIDATION_WINDOWS // 2
     many = _dataset([90] * (sequences + 8))
@@ -289,8 +357,18 @@ def test_validation_holds_out_sequences_only_when_they_give_enough_windows():
         many, split, 20, seed=0, modalities=["y"], dtype=torch.float32
     )
     assert how["kind"] == "held-out sequences" and how["sequences"] == split.val
+    assert how["calibration"] == split.val
     assert how["windows"] == val.data.batch_size == sequences * 6  # 40 steps, 10 apart
     assert how["fit_windows"] == fit.data.batch_size == 7 * 15
+    # One fit sequence of one 40-step block cannot be split: the held-out windows validate.
+    short = _dataset([60, 60, 60])
+    split = DatasetSplit(fit=[0], val=[1], test=[2])
+    fit, val, how = validation_windows(
+        short, split, 20, seed=0, modalities=["y"], dtype=torch.float32
+    )
+    assert how["kind"] == "held-out sequences" and how["calibration"] == [1]
+    assert how["windows"] == val.data.batch_size == 3  # 40 steps, 10 apart, in 60
+    assert how["fit_windows"] == fit.data.batch_size == 9
 
 
 def test_validation_blocks_may_be_longer_than_the_training_windows():

@@ -248,8 +248,8 @@ def test_one_fold_is_a_train_test_split_and_short_trials_are_reported(tmp_path: 
     split = details["splits"][0]
     assert sorted(split["fit"] + split["val"] + split["test"]) == list(range(10))
     assert details["lengths"] == [40] * 9 + [3]
-    if 9 in split["fit"] + split["val"]:
-        assert details["skipped_short_sequences"] == [[9]]
+    # Only training sequences are cut into windows; a held-out one is calibrated on whole.
+    assert details["skipped_short_sequences"] == [[9] if 9 in split["fit"] else []]
     assert "one train/test split, 2 test sequences" in table.to_markdown()
 
 

@@ -162,11 +162,13 @@ def compare_dataset(
     is trained under ``protocol`` on windows of the training sequences (a sequence shorter than
     the window trains nothing and is reported in ``details``) and run on the whole test
     sequences, padded to the longest and scored on their own steps only, from their first true
-    state. Model selection and the covariance scale of each learned filter use validation
-    windows two training windows long, from held-out sequences or, when those are too few, an
-    inner split by windows of the training sequences (:func:`validation_windows`;
-    ``details['validation_per_fold']`` says which, ``details['kept_step_per_fold']`` the step
-    each fold kept). Scores are in the file's units, by the state layout the file declares
+    state. A fifth of each fold's training sequences is held out whole and never trained on
+    (:data:`~filterkit.comparison.folds.HELD_OUT_FRACTION`): each learned filter's covariance
+    scale is fitted on them, run as the test runs (whole, from the first true state). Model
+    selection uses validation windows two training windows long, from those held-out sequences
+    or, when they are too few, an inner split by windows of the training sequences
+    (:func:`validation_windows`; ``details['validation_per_fold']`` says which and lists the
+    calibration sequences, ``details['kept_step_per_fold']`` the step each fold kept). Scores are in the file's units, by the state layout the file declares
     (:func:`~filterkit.data.layout_errors`), from step 1 (step N of the latent window when a
     latent filter takes part, for every row alike). Two reference rows (:data:`REFERENCES`) come
     first; a filter that does not beat both on the primary score (position error, else

@@ -52,13 +52,15 @@ class _DatasetRun:
 @dataclass
 class _Fold:
     """One fold's data: its training statistics (raw and with the angle fix), training and
-    validation windows, the padded test sequences, their true states and valid steps from the
-    first scored step, and its protocol and label."""
+    validation windows, the held-out sequences the covariance scale is fitted on (padded, whole),
+    the padded test sequences, their true states and valid steps from the first scored step, and
+    its protocol and label."""
 
     computed: object
     stats: object
     fit: object
     val: object
+    calibration: object
     test: object
     truth: Tensor
     valid: Tensor
@@ -83,6 +85,9 @@ def _make_fold(run: _DatasetRun, fold: int, split: DatasetSplit, count: int) -> 
         dtype=run.dtype,
     )
     test = padded_sequences(run.dataset, split.test, modalities=run.modalities, dtype=run.dtype)
+    calibration = padded_sequences(
+        run.dataset, split.val, modalities=run.modalities, dtype=run.dtype
+    )
     truth = run.embedding.restore(test.data.states[:, run.scored_from :])
     valid = test.valid[:, run.scored_from :]
     if not valid.any():
@@ -95,6 +100,7 @@ def _make_fold(run: _DatasetRun, fold: int, split: DatasetSplit, count: int) -> 
         stats=run.embedding.fix_stats(computed),
         fit=fit,
         val=val,
+        calibration=calibration,
         test=test,
         truth=truth,
         valid=valid,
@@ -146,7 +152,14 @@ def _learned_rows(run: _DatasetRun, fold: _Fold, records: dict) -> dict[str, Com
     )
     fold_setup = replace(run.setup, normalization=fold.stats.to_dict())
     trained = train_learned_filters(
-        run.learned, fold_setup, fold.fit.data, fold.val.data, fold.protocol, records=records
+        run.learned,
+        fold_setup,
+        fold.fit.data,
+        fold.val.data,
+        fold.protocol,
+        records=records,
+        calibration=fold.calibration.data,
+        calibration_valid=fold.calibration.valid,
     )
     rows = {}
     offset = run.scored_from - 1
