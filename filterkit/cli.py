@@ -22,7 +22,7 @@ from .comparison import (
     compare_over_wrong_model,
     learned_setup_for,
 )
-from .comparison.folds import VALIDATION_WINDOW_FACTOR
+from .comparison.folds import CALIBRATIONS, VALIDATION_WINDOW_FACTOR
 from .data import load_dataset
 from .differentiable import LEARNED_FILTERS, LearnedSetup
 from .plotting import plot_trajectories
@@ -260,6 +260,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(cmp, batch=32, steps=200)
     _add_training_options(cmp)
     _add_trial_options(cmp)
+    cmp.add_argument(
+        "--calibration",
+        choices=CALIBRATIONS,
+        default="windows",
+        help="with --data: fit each learned filter's covariance scale on the validation windows "
+        "(default) or on a fifth of each fold's training sequences held out whole (held-out: "
+        "closer to the test's error, fewer sequences to train on)",
+    )
 
     train = sub.add_parser("train", help="train one learned filter and save its checkpoint")
     source = train.add_mutually_exclusive_group(required=True)
@@ -326,6 +334,7 @@ def _run_compare(args: argparse.Namespace) -> int:
             particles=args.particles,
             trial_window=args.trial_window,
             trial_stride=args.trial_stride,
+            calibration=args.calibration,
             progress=_progress_printer(args),
         )
         print(table.to_markdown())

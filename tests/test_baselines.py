@@ -341,11 +341,16 @@ def test_validation_holds_out_sequences_only_when_they_give_enough_windows():
     fit, val, how = validation_windows(
         few, split, 20, seed=0, modalities=["y"], dtype=torch.float32
     )
-    # The held-out sequence is kept whole for the calibration: no window of it is trained on.
-    assert how["kind"] == "windows of the training sequences" and how["sequences"] == list(range(6))
-    assert how["calibration"] == [6]
-    assert 6 not in {int(s) // 1000 for s in fit.data.states[:, :, 0].flatten()}
+    assert how["kind"] == "windows of the training sequences" and how["sequences"] == list(range(7))
+    assert how["calibration"] is None
     assert how["val_window"] == val.data.steps == 40
+    assert how["windows"] == val.data.batch_size == round(0.2 * 7 * 2)
+    # Kept for a held-out calibration: the sequence stays whole, no window of it is trained on.
+    fit, val, how = validation_windows(
+        few, split, 20, seed=0, modalities=["y"], dtype=torch.float32, keep_held_out=True
+    )
+    assert how["sequences"] == list(range(6)) and how["calibration"] == [6]
+    assert 6 not in {int(s) // 1000 for s in fit.data.states[:, :, 0].flatten()}
     assert how["windows"] == val.data.batch_size == round(0.2 * 6 * 2)
     assert fit.data.steps == 20
     sequences = MIN_VALIDATION_WINDOWS // 2
@@ -357,14 +362,13 @@ def test_validation_holds_out_sequences_only_when_they_give_enough_windows():
         many, split, 20, seed=0, modalities=["y"], dtype=torch.float32
     )
     assert how["kind"] == "held-out sequences" and how["sequences"] == split.val
-    assert how["calibration"] == split.val
     assert how["windows"] == val.data.batch_size == sequences * 6  # 40 steps, 10 apart
     assert how["fit_windows"] == fit.data.batch_size == 7 * 15
     # One fit sequence of one 40-step block cannot be split: the held-out windows validate.
     short = _dataset([60, 60, 60])
     split = DatasetSplit(fit=[0], val=[1], test=[2])
     fit, val, how = validation_windows(
-        short, split, 20, seed=0, modalities=["y"], dtype=torch.float32
+        short, split, 20, seed=0, modalities=["y"], dtype=torch.float32, keep_held_out=True
     )
     assert how["kind"] == "held-out sequences" and how["calibration"] == [1]
     assert how["windows"] == val.data.batch_size == 3  # 40 steps, 10 apart, in 60

@@ -248,8 +248,8 @@ def test_one_fold_is_a_train_test_split_and_short_trials_are_reported(tmp_path: 
     split = details["splits"][0]
     assert sorted(split["fit"] + split["val"] + split["test"]) == list(range(10))
     assert details["lengths"] == [40] * 9 + [3]
-    # Only training sequences are cut into windows; a held-out one is calibrated on whole.
-    assert details["skipped_short_sequences"] == [[9] if 9 in split["fit"] else []]
+    if 9 in split["fit"] + split["val"]:
+        assert details["skipped_short_sequences"] == [[9]]
     assert "one train/test split, 2 test sequences" in table.to_markdown()
 
 
@@ -570,3 +570,30 @@ def test_every_learned_filter_beats_holding_the_start_on_a_generated_soft_robot_
     hold = rows["hold-start"]["position_error_cm"]
     tracked = {name: rows[name]["position_error_cm"] for name in filters}
     assert all(error < hold for error in tracked.values()), (hold, tracked)
+
+
+def test_a_held_out_calibration_fits_the_scale_on_whole_untrained_sequences(
+    tmp_path: Path,
+) -> None:
+    """``calibration='held-out'``: a fifth of each fold's training side stays whole, is never
+    cut into training windows and is what the covariance scale is fitted on (every step of it)."""
+    records = [_robot_log(60, seed=s) for s in range(10)]
+    path = _save(tmp_path / "trials.h5", records)
+    protocol = ProtocolConfig(train_steps=2, train_seconds=None, pretrain_seconds=None)
+    table = compare_dataset(path, ["dekf"], folds=2, protocol=protocol, calibration="held-out")
+    details = table.details
+    assert details["calibration"] == "held-out"
+    for split, how, records_ in zip(
+        details["splits"], details["validation_per_fold"], details["training_per_fold"]
+    ):
+        assert len(split["val"]) == 1 and how["calibration"] == split["val"]  # round(0.2 * 5)
+        assert how["sequences"] == sorted(split["fit"])
+        assert records_["dekf"]["calibrated_on"]["windows"] == 1
+        assert records_["dekf"]["calibrated_on"]["window_steps"] == 60
+    assert "Covariance scale fitted on held-out whole sequences" in table.to_markdown()
+    default = compare_dataset(path, ["dekf"], folds=2, protocol=protocol)
+    assert default.details["calibration"] == "windows"
+    assert all(h["calibration"] is None for h in default.details["validation_per_fold"])
+    assert [len(s["val"]) for s in default.details["splits"]] == [1, 1]  # round(0.1 * 5), >= 1
+    with pytest.raises(ValueError, match="calibration: expected one of"):
+        compare_dataset(path, ["dekf"], folds=2, protocol=protocol, calibration="test")

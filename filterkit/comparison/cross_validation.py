@@ -16,7 +16,10 @@ from ..registry import FILTERS
 from ..sequences import Sequences
 from .fold_runs import REFERENCES, _DatasetRun, _run_folds
 from .folds import (
+    CALIBRATION_FRACTION,
+    CALIBRATIONS,
     DATASET_INITIAL_STD,
+    VALIDATION_FRACTION,
     dataset_splits,
 )
 from .scoring import _flag_references, _primary, aggregate_dataset
@@ -129,6 +132,7 @@ def _dataset_run(dataset, layout, embedding, names, filters, *, options: dict) -
         scored_from=latent_config.window if latent_config is not None else 1,
         learned=learned,
         latent=latent,
+        calibration=options["calibration"],
         seed=options["seed"],
         dtype=options["dtype"],
         say=options["progress"] or (lambda line: None),
@@ -147,6 +151,7 @@ def compare_dataset(
     particles: int | None = None,
     trial_window: int | None = None,
     trial_stride: int | None = None,
+    calibration: str = "windows",
     progress=None,
     dtype: torch.dtype = torch.float32,
 ) -> Comparison:
@@ -162,13 +167,19 @@ def compare_dataset(
     is trained under ``protocol`` on windows of the training sequences (a sequence shorter than
     the window trains nothing and is reported in ``details``) and run on the whole test
     sequences, padded to the longest and scored on their own steps only, from their first true
-    state. A fifth of each fold's training sequences is held out whole and never trained on
-    (:data:`~filterkit.comparison.folds.HELD_OUT_FRACTION`): each learned filter's covariance
-    scale is fitted on them, run as the test runs (whole, from the first true state). Model
-    selection uses validation windows two training windows long, from those held-out sequences
-    or, when they are too few, an inner split by windows of the training sequences
-    (:func:`validation_windows`; ``details['validation_per_fold']`` says which and lists the
-    calibration sequences, ``details['kept_step_per_fold']`` the step each fold kept). Scores are in the file's units, by the state layout the file declares
+    state. A tenth of each fold's training sequences (a fifth with ``calibration='held-out'``)
+    is held out; model selection uses
+    validation windows two training windows long, from those held-out sequences or, when they
+    are too few, an inner split by windows of the training sequences (:func:`validation_windows`;
+    ``details['validation_per_fold']`` says which, ``details['kept_step_per_fold']`` the step
+    each fold kept). ``calibration`` says where each learned filter's covariance scale is fitted:
+    'windows' on the validation windows; 'held-out' on a fifth of each fold's training sequences
+    held out whole and never trained on, run as the test runs (whole, from the first true
+    state; :data:`~filterkit.comparison.folds.CALIBRATION_FRACTION`; the inner split then uses
+    the other training sequences only, and ``details['validation_per_fold']`` lists the
+    calibration sequences): windows of the training sequences show a smaller error than new
+    sequences, so the scale fitted on them is too small, while holding sequences out trains on
+    fewer (docs/results.md, issue 23). Scores are in the file's units, by the state layout the file declares
     (:func:`~filterkit.data.layout_errors`), from step 1 (step N of the latent window when a
     latent filter takes part, for every row alike). Two reference rows (:data:`REFERENCES`) come
     first; a filter that does not beat both on the primary score (position error, else
@@ -179,6 +190,8 @@ def compare_dataset(
     from ..data import Dataset
 
     _check_dataset_filters(filters)
+    if calibration not in CALIBRATIONS:
+        raise ValueError(f"calibration: expected one of {CALIBRATIONS}, got {calibration!r}")
     dataset, recordings, layout, embedding, names = _load_for_comparison(
         path, modalities, trial_window, trial_stride
     )
@@ -189,9 +202,11 @@ def compare_dataset(
         seed=seed,
         dtype=dtype,
         progress=progress,
+        calibration=calibration,
     )
     run = _dataset_run(dataset, layout, embedding, names, filters, options=options)
-    splits = dataset_splits(len(run.dataset), folds, seed=seed)
+    fraction = CALIBRATION_FRACTION if calibration == "held-out" else VALIDATION_FRACTION
+    splits = dataset_splits(len(run.dataset), folds, seed=seed, held_out_fraction=fraction)
     per_row, training, skipped, validation = _run_folds(run, splits, filters)
     rows = [aggregate_dataset(per_row[name]) for name in (*REFERENCES, *filters)]
     _flag_references(rows)
@@ -200,6 +215,7 @@ def compare_dataset(
         recordings=recordings,
         trial_window=trial_window,
         trial_stride=trial_stride if trial_window is None else (trial_stride or trial_window),
+        calibration=calibration,
     )
     summary = protocol_summary(run.protocol, run.setup)
     if run.latent_config is not None:

@@ -31,7 +31,8 @@ sequence, and the mean state of the training split."""
 class _DatasetRun:
     """What every fold of one :func:`compare_dataset` call shares: the embedded dataset, its
     layout and angle embedding, the modalities, the learned setup and latent configuration, the
-    protocol with its training window, the first scored step and the filters by kind."""
+    protocol with its training window, the first scored step, the filters by kind and where the
+    covariance scale is fitted (:data:`~filterkit.comparison.folds.CALIBRATIONS`)."""
 
     dataset: object
     layout: object
@@ -44,6 +45,7 @@ class _DatasetRun:
     scored_from: int
     learned: list[str]
     latent: list[str]
+    calibration: str
     seed: int
     dtype: torch.dtype
     say: Callable[[str], None]
@@ -52,8 +54,8 @@ class _DatasetRun:
 @dataclass
 class _Fold:
     """One fold's data: its training statistics (raw and with the angle fix), training and
-    validation windows, the held-out sequences the covariance scale is fitted on (padded, whole),
-    the padded test sequences, their true states and valid steps from the first scored step, and
+    validation windows, the held-out sequences the covariance scale is fitted on (padded, whole;
+    None where it is fitted on the validation windows), the padded test sequences, their true states and valid steps from the first scored step, and
     its protocol and label."""
 
     computed: object
@@ -83,10 +85,13 @@ def _make_fold(run: _DatasetRun, fold: int, split: DatasetSplit, count: int) -> 
         seed=run.seed + fold,
         modalities=run.modalities,
         dtype=run.dtype,
+        keep_held_out=run.calibration == "held-out",
     )
     test = padded_sequences(run.dataset, split.test, modalities=run.modalities, dtype=run.dtype)
-    calibration = padded_sequences(
-        run.dataset, split.val, modalities=run.modalities, dtype=run.dtype
+    calibration = (
+        padded_sequences(run.dataset, split.val, modalities=run.modalities, dtype=run.dtype)
+        if run.calibration == "held-out"
+        else None
     )
     truth = run.embedding.restore(test.data.states[:, run.scored_from :])
     valid = test.valid[:, run.scored_from :]
@@ -158,8 +163,8 @@ def _learned_rows(run: _DatasetRun, fold: _Fold, records: dict) -> dict[str, Com
         fold.val.data,
         fold.protocol,
         records=records,
-        calibration=fold.calibration.data,
-        calibration_valid=fold.calibration.valid,
+        calibration=None if fold.calibration is None else fold.calibration.data,
+        calibration_valid=None if fold.calibration is None else fold.calibration.valid,
     )
     rows = {}
     offset = run.scored_from - 1

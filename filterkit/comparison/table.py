@@ -166,11 +166,14 @@ class Comparison:
                 + "; ".join(f"{n} {'/'.join(str(k.get(n)) for k in kept)}" for n in names)
                 + f". Validation: {how[0]['kind']}, "
                 + "/".join(str(v["windows"]) for v in how)
-                + f" windows of {how[0]['val_window']} steps per fold. Covariance scale fitted "
-                "on held-out whole sequences (never trained on), "
-                + "/".join(str(len(v["calibration"])) for v in how)
-                + " per fold.",
+                + f" windows of {how[0]['val_window']} steps per fold.",
             ]
+            if how[0].get("calibration") is not None:
+                lines[-1] += (
+                    " Covariance scale fitted on held-out whole sequences (never trained on), "
+                    + "/".join(str(len(v["calibration"])) for v in how)
+                    + " per fold."
+                )
         skipped = sorted({i for fold in d["skipped_short_sequences"] for i in fold})
         if skipped:
             lines += [
