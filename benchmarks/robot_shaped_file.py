@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""The "robot-shaped file" of issue 23: one long simulated recording shaped like the issue's real one.
+"""Issue 23's "robot-shaped file": one simulated recording shaped like the issue's real one.
 
     python benchmarks/robot_shaped_file.py --out robot_shaped.h5
     filterkit compare --data robot_shaped.h5 --filters dekf,dpf,dpf-m-lrn,denkf --modalities imu \\

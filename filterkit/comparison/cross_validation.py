@@ -179,9 +179,9 @@ def compare_dataset(
     the other training sequences only, and ``details['validation_per_fold']`` lists the
     calibration sequences): windows of the training sequences show a smaller error than new
     sequences, so the scale fitted on them is too small, while holding sequences out trains on
-    fewer (docs/results.md, issue 23). Scores are in the file's units, by the state layout the file declares
-    (:func:`~filterkit.data.layout_errors`), from step 1 (step N of the latent window when a
-    latent filter takes part, for every row alike). Two reference rows (:data:`REFERENCES`) come
+    fewer (docs/results.md, issue 23). Scores are in the file's units, by the state layout the
+    file declares (:func:`~filterkit.data.layout_errors`), from step 1 (step N of the latent
+    window when a latent filter takes part, for every row alike). Two reference rows (:data:`REFERENCES`) come
     first; a filter that does not beat both on the primary score (position error, else
     orientation error, else RMSE) is flagged. ``ensemble_size`` sets the ensemble of dEnKF,
     dattn and the latent filters, ``particles`` the particle filters' count at evaluation.

@@ -55,8 +55,8 @@ class _DatasetRun:
 class _Fold:
     """One fold's data: its training statistics (raw and with the angle fix), training and
     validation windows, the held-out sequences the covariance scale is fitted on (padded, whole;
-    None where it is fitted on the validation windows), the padded test sequences, their true states and valid steps from the first scored step, and
-    its protocol and label."""
+    None where it is fitted on the validation windows), the padded test sequences, their true
+    states and valid steps from the first scored step, and its protocol and label."""
 
     computed: object
     stats: object
