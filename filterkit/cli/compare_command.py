@@ -40,6 +40,7 @@ def run_compare(args: argparse.Namespace) -> int:
             particles=args.particles,
             trial_window=args.trial_window,
             trial_stride=args.trial_stride,
+            calibration=args.calibration,
             progress=progress_printer(args),
         )
         print(table.to_markdown())

@@ -11,6 +11,7 @@ from ..comparison import (
     ALL_FILTER_NAMES,
     DATASET_FILTERS,
 )
+from ..comparison.folds import CALIBRATIONS
 from ..differentiable import LEARNED_FILTERS
 from ..protocol import PROTOCOLS, ProtocolConfig
 from ..tasks import TASKS
@@ -243,6 +244,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(cmp, batch=32, steps=200)
     _add_training_options(cmp)
     _add_trial_options(cmp)
+    cmp.add_argument(
+        "--calibration",
+        choices=CALIBRATIONS,
+        default="windows",
+        help="with --data: fit each learned filter's covariance scale on the validation windows "
+        "(default) or on a fifth of each fold's training sequences held out whole (held-out: "
+        "closer to the test's error, fewer sequences to train on)",
+    )
 
     train = sub.add_parser("train", help="train one learned filter and save its checkpoint")
     source = train.add_mutually_exclusive_group(required=True)
