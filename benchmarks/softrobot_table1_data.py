@@ -298,6 +298,9 @@ def main(argv: list[str] | None = None) -> int:
         log(f"data {path}")
         begin = time.perf_counter()
         compared, compare_argv = run_compare(args, path, folder)
+        temporary = {str(folder / "compare.json"): "OUT.json"}
+        if args.data is None:
+            temporary[str(path)] = "FILE"
         compare_s = time.perf_counter() - begin
         log(f"compare --data done in {compare_s:.0f} s")
         begin = time.perf_counter()
@@ -316,7 +319,8 @@ def main(argv: list[str] | None = None) -> int:
         }
     payload = {
         "command": " ".join([COMMAND, *argv]),
-        "compare_command": compare_argv,
+        # The temporary folder is gone after the run: the command names its files generically.
+        "compare_command": [temporary.get(a, a) for a in compare_argv],
         "settings": {
             name: getattr(args, name)
             for name in ("folds", "seed", "train_steps", "batch_size", "particles", "threads")
