@@ -150,6 +150,12 @@ def _steps(row: dict) -> str:
     return "-" if row["kind"] != "learned" else f"{row['train_steps']} (best {row['best_step']})"
 
 
+def _nees(row: dict) -> str:
+    """The row's mean NEES, or '-' for a filter that reports no covariance (KalmanNet's preset)."""
+    value = row.get("nees")
+    return "-" if value is None or value != value else f"{value:.2f}"
+
+
 def markdown(linear, pendulum, threads, previous=None) -> str:
     cfg = linear["training"]["protocol"]
     oracle = next(r["rmse"] for r in linear["rows"] if r["filter"] == "kf")
@@ -177,7 +183,7 @@ def markdown(linear, pendulum, threads, previous=None) -> str:
             "-" if bar is None else (f"<= {bar:.2f} met" if gap <= bar else f"<= {bar:.2f} MISSED")
         )
         lines.append(
-            f"| {r['filter']} | {_steps(r)} | {_rmse(r)} | {gap:.3f} | {verdict} | {r['nees']:.2f} "
+            f"| {r['filter']} | {_steps(r)} | {_rmse(r)} | {gap:.3f} | {verdict} | {_nees(r)} "
             f"| {r['step_ms']:.2f} |"
         )
     lines += [
@@ -202,7 +208,7 @@ def markdown(linear, pendulum, threads, previous=None) -> str:
         lines.append(
             f"| {r['filter']}{mark} | {_steps(r)} | {_rmse(r)} | {r['component_rmse'][0]:.4f} | {r['component_rmse'][1]:.4f} | "
             f"{r['mae']:.4f} | {r['sequence_rmse_median']:.4f} | "
-            f"{r['sequence_rmse_max']:.4f} | {r['nees']:.2f} | {r['step_ms']:.2f} |"
+            f"{r['sequence_rmse_max']:.4f} | {_nees(r)} | {r['step_ms']:.2f} |"
         )
     beaten = [r["filter"] for r in learned if r["rmse"] < wrong]
     verdict = "met" if len(beaten) == len(learned) else "NOT met"
