@@ -229,6 +229,15 @@ def test_folds_are_by_sequence_and_say_their_true_sizes(recording: Path) -> None
     reference = table.results[1]
     assert reference.filter == "mean-train-state"
     assert reference.scores["position_error"] == pytest.approx(np.mean(errors), rel=1e-5)
+    # Each fold's scores are kept beside their mean: the reference's are the errors above.
+    per_fold = [fold["position_error"] for fold in details["scores_per_fold"]["mean-train-state"]]
+    assert per_fold == pytest.approx(errors, rel=1e-5)
+    for row in table.results:
+        folds = details["scores_per_fold"][row.filter]
+        assert len(folds) == 3
+        assert np.mean([f["position_error"] for f in folds]) == pytest.approx(
+            row.scores["position_error"], rel=1e-12
+        )
 
 
 def test_classical_filters_are_refused_on_a_dataset_with_the_reason(

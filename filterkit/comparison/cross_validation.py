@@ -172,7 +172,7 @@ def compare_dataset(
     validation windows two training windows long, from those held-out sequences or, when they
     are too few, an inner split by windows of the training sequences (:func:`validation_windows`;
     ``details['validation_per_fold']`` says which, ``details['kept_step_per_fold']`` the step
-    each fold kept). ``calibration`` says where each learned filter's covariance scale is fitted:
+    each fold kept; ``details['scores_per_fold']`` every row's scores in each fold). ``calibration`` says where each learned filter's covariance scale is fitted:
     'windows' on the validation windows; 'held-out' on a fifth of each fold's training sequences
     held out whole and never trained on, run as the test runs (whole, from the first true
     state; :data:`~filterkit.comparison.folds.CALIBRATION_FRACTION`; the inner split then uses
@@ -212,6 +212,10 @@ def compare_dataset(
     _flag_references(rows)
     details = _dataset_details(run, splits, rows, training, skipped, validation)
     details.update(
+        # Each fold's scores beside the mean and standard error: one fold far off shows here.
+        scores_per_fold={
+            name: [row.scores for row in per_row[name]] for name in (*REFERENCES, *filters)
+        },
         recordings=recordings,
         trial_window=trial_window,
         trial_stride=trial_stride if trial_window is None else (trial_stride or trial_window),
