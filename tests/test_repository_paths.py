@@ -10,9 +10,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-# A path under a home, a scratch or a temporary folder of one machine ('/work/', '/root/',
-# '/home/<user>/', '/Users/<user>/', '/tmp/<name>'); URLs are not paths.
-MACHINE_PATH = re.compile(r"(?<![\w:/.~])/(?:work|root|home/[\w.-]+|Users/[\w.-]+|tmp/[\w.-]+)/")
+# A path under one machine's home, scratch or temporary folders (the top folder, then a name);
+# URLs and '~' paths are not machine paths.
+MACHINE_FOLDERS = ("work", "root", r"home/[\w.-]+", r"Users/[\w.-]+", r"tmp/[\w.-]+")
+MACHINE_PATH = re.compile(r"(?<![\w:/.~])/(?:" + "|".join(MACHINE_FOLDERS) + r")/")
 
 
 def _tracked_files() -> list[Path]:
