@@ -181,6 +181,15 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_demo_parser(sub)
+    _add_compare_parser(sub)
+    _add_train_parser(sub)
+    _add_generate_parser(sub)
+    return parser
+
+
+def _add_demo_parser(sub) -> None:
+    """``filterkit demo``: the classical table and the gain swap on the pendulum."""
     demo = sub.add_parser(
         "demo", help="compare filters on the nonlinear pendulum; print a table, write a plot"
     )
@@ -204,6 +213,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.set_defaults(plot="results/demo.png", json="results/demo.json")
 
+
+def _add_compare_parser(sub) -> None:
+    """``filterkit compare``: named filters on a built-in task or a dataset file."""
     cmp = sub.add_parser(
         "compare",
         help="compare named filters on a built-in task or a dataset file",
@@ -253,6 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
         "closer to the test's error, fewer sequences to train on)",
     )
 
+
+def _add_train_parser(sub) -> None:
+    """``filterkit train``: one learned filter, saved for reuse."""
     train = sub.add_parser("train", help="train one learned filter and save its checkpoint")
     source = train.add_mutually_exclusive_group(required=True)
     source.add_argument("--task", choices=sorted(TASKS))
@@ -284,6 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_training_options(train)
     _add_trial_options(train)
 
+
+def _add_generate_parser(sub) -> None:
+    """``filterkit generate softrobot ...``: the generator's own options follow its name."""
     gen = sub.add_parser(
         "generate",
         help="generate a simulated dataset (softrobot; needs pip install 'filterkit[softrobot]')",
@@ -294,4 +312,3 @@ def build_parser() -> argparse.ArgumentParser:
         nargs=argparse.REMAINDER,
         help="options of the generator (see --help after the name)",
     )
-    return parser
