@@ -262,29 +262,7 @@ def train_learned_filters(
             setup.state_dim,
         )
     dtype = dtype or train.states.dtype
-    torch.manual_seed(cfg.seed)
-    process, sensors = make_shared_parts(setup)
-    if process_model is not None:
-        if not isinstance(process_model, ProcessModel):
-            raise TypeError(
-                f"process_model: expected a ProcessModel, got {type(process_model).__name__}"
-            )
-        process = process_model
-    process.to(dtype)
-    for sensor in sensors.values():
-        sensor.to(dtype)
-    if cfg.protocol == "frozen-process" and process_model is not None:
-        process.requires_grad_(False)
-    elif cfg.protocol == "frozen-process":
-        # The filters run their process model on normalised states when the setup has state
-        # statistics (DifferentiableFilter), so it is fitted on the same normalised data.
-        stats = NormalizationStats.from_dict(setup.normalization) if setup.normalization else None
-        normalized = (lambda b: b) if stats is None else stats.normalize_sequences
-        record = pretrain_process_model(process, normalized(train), normalized(val), cfg)
-        if records is not None:
-            records["process_model"] = record
-        process.requires_grad_(False)
-        process.zero_grad(set_to_none=True)  # no stale gradient from the pre-training
+    process, sensors = _shared_parts(setup, train, val, cfg, dtype, process_model, records)
     trained: dict[str, DifferentiableFilter] = {}
     for index, name in enumerate(names):
         torch.manual_seed(cfg.seed + 1 + index)  # the filter-specific parts (likelihoods, noise)
@@ -324,6 +302,45 @@ def train_learned_filters(
             }
         trained[name] = model
     return trained
+
+
+def _shared_parts(
+    setup: LearnedSetup,
+    train: Sequences,
+    val: Sequences,
+    cfg: ProtocolConfig,
+    dtype: torch.dtype,
+    process_model: ProcessModel | None,
+    records: dict | None,
+) -> tuple[ProcessModel, dict]:
+    """The process model and sensors every filter of :func:`train_learned_filters` shares, in
+    ``dtype``: the given ``process_model`` (frozen under 'frozen-process') or the learned one,
+    pre-trained by one-step prediction and frozen under 'frozen-process' (its record in
+    ``records['process_model']``). Seeded by ``cfg.seed`` before anything is drawn."""
+    torch.manual_seed(cfg.seed)
+    process, sensors = make_shared_parts(setup)
+    if process_model is not None:
+        if not isinstance(process_model, ProcessModel):
+            raise TypeError(
+                f"process_model: expected a ProcessModel, got {type(process_model).__name__}"
+            )
+        process = process_model
+    process.to(dtype)
+    for sensor in sensors.values():
+        sensor.to(dtype)
+    if cfg.protocol == "frozen-process" and process_model is not None:
+        process.requires_grad_(False)
+    elif cfg.protocol == "frozen-process":
+        # The filters run their process model on normalised states when the setup has state
+        # statistics (DifferentiableFilter), so it is fitted on the same normalised data.
+        stats = NormalizationStats.from_dict(setup.normalization) if setup.normalization else None
+        normalized = (lambda b: b) if stats is None else stats.normalize_sequences
+        record = pretrain_process_model(process, normalized(train), normalized(val), cfg)
+        if records is not None:
+            records["process_model"] = record
+        process.requires_grad_(False)
+        process.zero_grad(set_to_none=True)  # no stale gradient from the pre-training
+    return process, sensors
 
 
 def calibrate_on(
