@@ -75,6 +75,10 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS_DIR = ROOT / "benchmarks" / "results"
 PAGE = ROOT / "docs" / "learned-gains.md"
 AMDF_BATCH = 8
+DIVERGED_MSE = 1e4
+"""A test sequence whose MSE passes this has diverged: the attractor lies within |x| < 50, so
+an estimate this far off has left it (the mismatched model's Taylor series then grows without
+bound)."""
 """α-MDF's batch (the latent protocol's CPU batch of ``amdf_pendulum.py``): one optimiser step
 at batch 30 of full sequences took 1.8 s on this machine, 300 of them 9 minutes a level."""
 
@@ -148,6 +152,11 @@ SPHERICAL = Variant(
             "ukf",
             {"observation": "spherical", "rotation_deg": 0.0, "taylor_order": 2},
             "F with J = 2 (sigma-point azimuths taken within pi of the centre's)",
+        ),
+        "enkf": (
+            "enkf",
+            {"observation": "spherical", "rotation_deg": 0.0, "taylor_order": 2},
+            "F with J = 2, 200 members (their azimuths taken within pi of their circular mean)",
         ),
         "pf": (
             "pf",
@@ -226,7 +235,17 @@ def _config(
 def _scores(means: Tensor, covariances: Tensor | None, states: Tensor, suffix: str) -> dict:
     """MSE in dB of ``means`` [B, T, 3] against ``states`` (mean over the test sequences, the
     paper's spread, the standard error of the mean in dB) and the NEES mean where there is a
-    covariance [B, T, 3, 3]; every key ends in ``suffix``."""
+    covariance [B, T, 3, 3]; every key ends in ``suffix``. Sequences that diverged
+    (:data:`DIVERGED_MSE`) are counted (``diverged``) and left out of every score: one of them
+    would make the mean infinite and say nothing about the others."""
+    error = (means - states).square().mean(dim=(1, 2))
+    kept = torch.isfinite(error) & (error <= DIVERGED_MSE)
+    diverged = int((~kept).sum())
+    if diverged:
+        if diverged == len(kept):
+            return {f"diverged{suffix}": diverged}
+        means, states = means[kept], states[kept]
+        covariances = None if covariances is None else covariances[kept]
     mean_db, spread_db, per_sequence = mse_db(means, states)
     _, se = mean_and_standard_error(per_sequence.tolist())
     row = {
@@ -236,6 +255,8 @@ def _scores(means: Tensor, covariances: Tensor | None, states: Tensor, suffix: s
     }
     if covariances is not None:
         row[f"nees{suffix}"] = float(nees(states, means, covariances).mean())
+    if diverged:
+        row[f"diverged{suffix}"] = diverged
     return row
 
 
@@ -465,9 +486,11 @@ def _targets(result: dict) -> tuple[str, str]:
 
 def _cell(row: dict, key: str) -> str:
     """``mse ± se`` of ``key`` ('' for all steps, '_from' for steps N..), '-' where not scored."""
+    diverged = row.get(f"diverged{key}", 0)
     if f"mse_db{key}" not in row:
-        return "-"
-    return f"{row[f'mse_db{key}']:.2f} ± {row[f'se_db{key}']:.2f}"
+        return f"every sequence diverged ({diverged})" if diverged else "-"
+    note = f" ({diverged} sequences diverged, left out)" if diverged else ""
+    return f"{row[f'mse_db{key}']:.2f} ± {row[f'se_db{key}']:.2f}{note}"
 
 
 def _seed_summary(level: dict) -> list[str]:

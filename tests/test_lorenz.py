@@ -310,3 +310,28 @@ def test_benchmark_refuses_a_study_file_it_cannot_keep_apart(
     with pytest.raises(SystemExit):
         script.main()
     assert message in capsys.readouterr().err
+
+
+def test_benchmark_scores_leave_diverged_sequences_out_and_count_them(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """One diverged sequence would make the mean MSE infinite (or overflow its standard error):
+    it is counted and the scores are those of the other sequences, exactly."""
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    script = importlib.import_module("lorenz_kalmannet")
+    gen = torch.Generator().manual_seed(0)
+    states = torch.randn(5, 7, 3, generator=gen, dtype=torch.float64)
+    means = states + 0.1 * torch.randn(5, 7, 3, generator=gen, dtype=torch.float64)
+    covariances = 0.02 * torch.eye(3, dtype=torch.float64).expand(5, 7, 3, 3)
+    clean = script._scores(means[[0, 1, 3]], covariances[[0, 1, 3]], states[[0, 1, 3]], "")
+    broken = means.clone()
+    broken[2] = 1e200  # overflows a squared deviation in float64
+    broken[4, 3] = float("nan")
+    scores = script._scores(broken, covariances, states, "")
+    assert scores.pop("diverged") == 2
+    assert scores == clean and "diverged" not in clean
+    assert script._cell({**clean, "diverged": 2}, "").endswith("(2 sequences diverged, left out)")
+    assert script._scores(broken[[2, 4]], covariances[:2], states[:2], "_from") == {
+        "diverged_from": 2
+    }
+    assert script._cell({"diverged": 5}, "") == "every sequence diverged (5)"
