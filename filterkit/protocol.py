@@ -239,6 +239,7 @@ def train_learned_filters(
     process_model: ProcessModel | None = None,
     calibration: Sequences | None = None,
     calibration_valid: Tensor | None = None,
+    covariance_scales: dict[str, float | None] | None = None,
 ) -> dict[str, DifferentiableFilter]:
     """Train every learned filter in ``names`` under the protocol; returns them by name.
 
@@ -248,7 +249,10 @@ def train_learned_filters(
     their steps when they are padded to the longest); else on the validation windows ``val``.
     Windows of the training sequences measure a smaller error than new sequences show (a
     learned sensor fits its own trials): on a simulated-arm file, 0.53 against 1.1 normalised
-    units, a scale four times too small (docs/results.md, issue 23).
+    units, a scale four times too small (docs/results.md, issue 23). ``covariance_scales``, when
+    given, sets each filter's scale to its entry instead of fitting one (a scale another run of
+    the same filter fitted on sequences held out from it; ``compare_dataset``'s
+    ``calibration='refit'``); it excludes ``calibration``.
 
     ``process_model``, when given, is the shared model instead of the learned one: a known or
     deliberately wrong analytic model, used as is (not pre-trained; frozen under
@@ -271,6 +275,15 @@ def train_learned_filters(
             preset_ensemble_size(name, setup),
             setup.state_dim,
         )
+    if covariance_scales is not None:
+        if calibration is not None:
+            raise ValueError(
+                "covariance_scales: a scale is either given or fitted on calibration "
+                "sequences, got both"
+            )
+        missing = [name for name in names if name not in covariance_scales]
+        if missing:
+            raise ValueError(f"covariance_scales: expected a scale for {missing}, got none")
     dtype = dtype or train.states.dtype
     process, sensors = _shared_parts(setup, train, val, cfg, dtype, process_model, records)
     trained: dict[str, DifferentiableFilter] = {}
@@ -293,22 +306,29 @@ def train_learned_filters(
             data_fingerprint=sequences_fingerprint(train),
         )
         trainer.fit(train, val, resume=resume and directory is not None)
-        held_out = val if calibration is None else calibration
-        valid = None if calibration is None else calibration_valid
-        scale = calibrate_on(model, held_out, cfg, valid=valid)
+        if covariance_scales is None:
+            held_out = val if calibration is None else calibration
+            valid = None if calibration is None else calibration_valid
+            scale = calibrate_on(model, held_out, cfg, valid=valid)
+            fitted_on = calibration_record(held_out, cfg)
+        else:
+            scale = covariance_scales[name]
+            if scale is not None:
+                model.covariance_scale.fill_(scale)
+            fitted_on = {"given": True}
         if directory is not None and scale is not None and trainer.context.is_main:
             # The trainer's last checkpoint predates the fit: without this, a loaded filter
             # would report its covariances unscaled.
             replace_best_model(
                 directory,
                 model.state_dict(),
-                record={"covariance_scale": scale, **calibration_record(held_out, cfg)},
+                record={"covariance_scale": scale, **fitted_on},
             )
         if records is not None:
             records[name] = {
                 **training_record(trainer),
                 "covariance_scale": scale,
-                "calibrated_on": calibration_record(held_out, cfg),
+                "calibrated_on": fitted_on,
             }
         trained[name] = model
     return trained

@@ -606,3 +606,38 @@ def test_a_held_out_calibration_fits_the_scale_on_whole_untrained_sequences(
     assert [len(s["val"]) for s in default.details["splits"]] == [1, 1]  # round(0.1 * 5), >= 1
     with pytest.raises(ValueError, match="calibration: expected one of"):
         compare_dataset(path, ["dekf"], folds=2, protocol=protocol, calibration="test")
+
+
+def test_a_refit_calibration_keeps_the_windows_estimates_with_the_held_out_scale(
+    tmp_path: Path,
+) -> None:
+    """``calibration='refit'``: the rows are the 'windows' run's estimates exactly, each learned
+    filter's covariance scaled by what the 'held-out' run of the same fold fitted (so its NEES is
+    the windows run's times the ratio of the two scales, fold by fold)."""
+    records = [_robot_log(60, seed=s) for s in range(10)]
+    path = _save(tmp_path / "trials.h5", records)
+    protocol = ProtocolConfig(train_steps=3, train_seconds=None, pretrain_seconds=None)
+    filters = ["dekf", "dpf"]
+    runs = {
+        how: compare_dataset(
+            path, filters, folds=2, protocol=protocol, calibration=how, particles=50
+        ).details
+        for how in ("windows", "held-out", "refit")
+    }
+    windows, held_out, refit = runs["windows"], runs["held-out"], runs["refit"]
+    assert refit["calibration"] == "refit" and "calibration_runs" not in windows
+    assert refit["scores_per_fold"] == windows["scores_per_fold"]
+    assert refit["splits"] == windows["splits"]
+    assert refit["validation_per_fold"] == windows["validation_per_fold"]
+    for fold, scale_run in enumerate(refit["calibration_runs"]):
+        assert scale_run["validation"] == held_out["validation_per_fold"][fold]
+        assert scale_run["scores"] == {n: held_out["scores_per_fold"][n][fold] for n in filters}
+        for name in filters:
+            given = refit["training_per_fold"][fold][name]
+            fitted = held_out["training_per_fold"][fold][name]["covariance_scale"]
+            assert given["covariance_scale"] == scale_run["scales"][name] == fitted
+            assert given["calibrated_on"] == {"given": True}
+            own = windows["training_per_fold"][fold][name]["covariance_scale"]
+            assert refit["nees_per_fold"][name][fold] == pytest.approx(
+                windows["nees_per_fold"][name][fold] * own / fitted, rel=1e-5
+            )

@@ -262,7 +262,8 @@ def _add_compare_parser(sub) -> None:
         default="windows",
         help="with --data: fit each learned filter's covariance scale on the validation windows "
         "(default) or on a fifth of each fold's training sequences held out whole (held-out: "
-        "closer to the test's error, fewer sequences to train on)",
+        "closer to the test's error, fewer sequences to train on); refit: the held-out run's "
+        "scale carried to a filter trained on every sequence (two trainings per fold)",
     )
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, replace
 
 import torch
@@ -179,7 +180,11 @@ def compare_dataset(
     the other training sequences only, and ``details['validation_per_fold']`` lists the
     calibration sequences): windows of the training sequences show a smaller error than new
     sequences, so the scale fitted on them is too small, while holding sequences out trains on
-    fewer (docs/results.md, issue 23). Scores are in the file's units, by the state layout the
+    fewer (docs/results.md, issue 23); 'refit' trains each learned filter twice per fold, once
+    as 'held-out' does, to fit its scale, and once as 'windows' does, on every training sequence:
+    the rows are the second run's (its estimates exactly those of 'windows') with the first run's
+    scale (``details['calibration_runs']``: per fold the first run's scales, training records,
+    validation and test scores). Scores are in the file's units, by the state layout the
     file declares (:func:`~filterkit.data.layout_errors`), from step 1 (step N of the latent
     window when a latent filter takes part, for every row alike). Two reference rows (:data:`REFERENCES`) come
     first; a filter that does not beat both on the primary score (position error, else
@@ -207,7 +212,15 @@ def compare_dataset(
     run = _dataset_run(dataset, layout, embedding, names, filters, options=options)
     fraction = CALIBRATION_FRACTION if calibration == "held-out" else VALIDATION_FRACTION
     splits = dataset_splits(len(run.dataset), folds, seed=seed, held_out_fraction=fraction)
-    per_row, training, skipped, validation = _run_folds(run, splits, filters)
+    # The same test sequences per fold either way (the held-out fraction splits the rest).
+    scale_splits = (
+        dataset_splits(len(run.dataset), folds, seed=seed, held_out_fraction=CALIBRATION_FRACTION)
+        if calibration == "refit"
+        else None
+    )
+    per_row, training, skipped, validation, scale_runs = _run_folds(
+        run, splits, filters, scale_splits=scale_splits
+    )
     rows = [aggregate_dataset(per_row[name]) for name in (*REFERENCES, *filters)]
     _flag_references(rows)
     details = _dataset_details(run, splits, rows, training, skipped, validation)
@@ -216,11 +229,18 @@ def compare_dataset(
         scores_per_fold={
             name: [row.scores for row in per_row[name]] for name in (*REFERENCES, *filters)
         },
+        # Mean NEES per fold (None without a covariance): a scale fitted per fold shows here.
+        nees_per_fold={
+            name: [None if math.isnan(row.nees) else row.nees for row in per_row[name]]
+            for name in filters
+        },
         recordings=recordings,
         trial_window=trial_window,
         trial_stride=trial_stride if trial_window is None else (trial_stride or trial_window),
         calibration=calibration,
     )
+    if scale_splits is not None:
+        details["calibration_runs"] = scale_runs
     summary = protocol_summary(run.protocol, run.setup)
     if run.latent_config is not None:
         summary["latent_config"] = run.latent_config.to_dict()

@@ -72,8 +72,11 @@ class _Fold:
     fit_sequences: int
 
 
-def _make_fold(run: _DatasetRun, fold: int, split: DatasetSplit, count: int) -> tuple[_Fold, dict]:
-    """A fold's data and the record of how its validation windows were made."""
+def _make_fold(
+    run: _DatasetRun, fold: int, split: DatasetSplit, count: int, *, held_out: bool
+) -> tuple[_Fold, dict]:
+    """A fold's data and the record of how its validation windows were made; ``held_out``
+    keeps the split's held-out sequences whole and untrained, to fit the covariance scale on."""
     from ..data import NormalizationStats, padded_sequences
 
     keys = ["state", "action", *(f"obs/{m}" for m in run.modalities)]
@@ -85,12 +88,12 @@ def _make_fold(run: _DatasetRun, fold: int, split: DatasetSplit, count: int) -> 
         seed=run.seed + fold,
         modalities=run.modalities,
         dtype=run.dtype,
-        keep_held_out=run.calibration == "held-out",
+        keep_held_out=held_out,
     )
     test = padded_sequences(run.dataset, split.test, modalities=run.modalities, dtype=run.dtype)
     calibration = (
         padded_sequences(run.dataset, split.val, modalities=run.modalities, dtype=run.dtype)
-        if run.calibration == "held-out"
+        if held_out
         else None
     )
     truth = run.embedding.restore(test.data.states[:, run.scored_from :])
@@ -149,8 +152,11 @@ def _scored(run: _DatasetRun, fold: _Fold, name: str, means, covariances, step_s
     )
 
 
-def _learned_rows(run: _DatasetRun, fold: _Fold, records: dict) -> dict[str, ComparisonRow]:
-    """Train the learned filters on the fold's windows and score them on its test sequences."""
+def _learned_rows(
+    run: _DatasetRun, fold: _Fold, records: dict, *, covariance_scales: dict | None = None
+) -> dict[str, ComparisonRow]:
+    """Train the learned filters on the fold's windows and score them on its test sequences
+    (with the given ``covariance_scales`` by name instead of fitted ones)."""
     run.say(
         f"{fold.label}: training {', '.join(run.learned)} on {fold.fit.data.batch_size} "
         f"windows of {run.window} steps ({fold.fit_sequences} sequences)"
@@ -165,6 +171,7 @@ def _learned_rows(run: _DatasetRun, fold: _Fold, records: dict) -> dict[str, Com
         records=records,
         calibration=None if fold.calibration is None else fold.calibration.data,
         calibration_valid=None if fold.calibration is None else fold.calibration.valid,
+        covariance_scales=covariance_scales,
     )
     rows = {}
     offset = run.scored_from - 1
@@ -208,25 +215,56 @@ def _latent_rows(run: _DatasetRun, fold: _Fold, records: dict) -> dict[str, Comp
     return rows
 
 
-def _run_folds(run: _DatasetRun, splits: list[DatasetSplit], filters: list[str]) -> tuple:
+def _held_out_scales(run: _DatasetRun, index: int, split: DatasetSplit, count: int) -> dict:
+    """The 'held-out' run of one fold under ``calibration='refit'``: its learned filters trained
+    without the split's held-out sequences, their scales fitted on those, and its record
+    (validation, training records and test scores, for the JSON)."""
+    fold, how = _make_fold(run, index, split, count, held_out=True)
+    fold.label += " (held-out run, for the covariance scales)"
+    records: dict[str, dict] = {}
+    rows = _learned_rows(run, fold, records)
+    return {
+        "scales": {name: records[name]["covariance_scale"] for name in rows},
+        "validation": how,
+        "training": records,
+        "scores": {name: row.scores for name, row in rows.items()},
+    }
+
+
+def _run_folds(
+    run: _DatasetRun,
+    splits: list[DatasetSplit],
+    filters: list[str],
+    *,
+    scale_splits: list[DatasetSplit] | None = None,
+) -> tuple:
     """Every fold's rows by filter (references first), and per fold its training records, the
-    sequences too short to train on and how its validation windows were made."""
+    sequences too short to train on, how its validation windows were made and (with
+    ``scale_splits``, the folds' splits of a held-out calibration: ``calibration='refit'``)
+    the held-out run that fitted the learned filters' covariance scales."""
     per_row: dict[str, list[ComparisonRow]] = {name: [] for name in (*REFERENCES, *filters)}
     training: list[dict] = []
     skipped: list[list[int]] = []
     validation: list[dict] = []
+    scale_runs: list[dict] = []
     for index, split in enumerate(splits):
-        fold, how = _make_fold(run, index, split, len(splits))
+        scales = None
+        if scale_splits is not None and run.learned:
+            scale_runs.append(_held_out_scales(run, index, scale_splits[index], len(splits)))
+            scales = scale_runs[-1]["scales"]
+        fold, how = _make_fold(
+            run, index, split, len(splits), held_out=run.calibration == "held-out"
+        )
         validation.append(how)
         skipped.append(sorted(set(fold.fit.skipped + fold.val.skipped)))
         for row in _reference_rows(run, fold):
             per_row[row.filter].append(row)
         records: dict[str, dict] = {}
         scored = {
-            **(_learned_rows(run, fold, records) if run.learned else {}),
+            **(_learned_rows(run, fold, records, covariance_scales=scales) if run.learned else {}),
             **(_latent_rows(run, fold, records) if run.latent else {}),
         }
         for name, row in scored.items():
             per_row[name].append(row)
         training.append(records)
-    return per_row, training, skipped, validation
+    return per_row, training, skipped, validation, scale_runs

@@ -168,6 +168,12 @@ class Comparison:
                 + "/".join(str(v["windows"]) for v in how)
                 + f" windows of {how[0]['val_window']} steps per fold.",
             ]
+            if d.get("calibration") == "refit":
+                lines[-1] += (
+                    " Covariance scale of each learned filter: the one a second run of it "
+                    "fitted on held-out whole sequences (a fifth of the fold's training "
+                    "sequences, never trained on), carried to this run, trained on all of them."
+                )
             if how[0].get("calibration") is not None:
                 lines[-1] += (
                     " Covariance scale fitted on held-out whole sequences (never trained on), "
