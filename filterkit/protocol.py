@@ -266,24 +266,7 @@ def train_learned_filters(
     given, receives a :func:`training_record` per name (and ``'process_model'`` for the
     pre-training).
     """
-    for name in names:
-        check_choice("filters", name, LEARNED_FILTERS)
-        # Before the pre-training: a filter that cannot be built should not cost its minutes.
-        check_ensemble_loss(
-            name,
-            cfg.loss or LEARNED_PRESETS[name].loss,
-            preset_ensemble_size(name, setup),
-            setup.state_dim,
-        )
-    if covariance_scales is not None:
-        if calibration is not None:
-            raise ValueError(
-                "covariance_scales: a scale is either given or fitted on calibration "
-                "sequences, got both"
-            )
-        missing = [name for name in names if name not in covariance_scales]
-        if missing:
-            raise ValueError(f"covariance_scales: expected a scale for {missing}, got none")
+    _check_learned_request(names, setup, cfg, calibration, covariance_scales)
     dtype = dtype or train.states.dtype
     process, sensors = _shared_parts(setup, train, val, cfg, dtype, process_model, records)
     trained: dict[str, DifferentiableFilter] = {}
@@ -312,10 +295,9 @@ def train_learned_filters(
             scale = calibrate_on(model, held_out, cfg, valid=valid)
             fitted_on = calibration_record(held_out, cfg)
         else:
-            scale = covariance_scales[name]
+            scale, fitted_on = covariance_scales[name], {"given": True}
             if scale is not None:
                 model.covariance_scale.fill_(scale)
-            fitted_on = {"given": True}
         if directory is not None and scale is not None and trainer.context.is_main:
             # The trainer's last checkpoint predates the fit: without this, a loaded filter
             # would report its covariances unscaled.
@@ -332,6 +314,35 @@ def train_learned_filters(
             }
         trained[name] = model
     return trained
+
+
+def _check_learned_request(
+    names: list[str],
+    setup: LearnedSetup,
+    cfg: ProtocolConfig,
+    calibration: Sequences | None,
+    covariance_scales: dict[str, float | None] | None,
+) -> None:
+    """Refuse, before any pre-training, what :func:`train_learned_filters` could not finish: a
+    filter that cannot be built, or a scale both given and to be fitted, or missing."""
+    for name in names:
+        check_choice("filters", name, LEARNED_FILTERS)
+        # Before the pre-training: a filter that cannot be built should not cost its minutes.
+        check_ensemble_loss(
+            name,
+            cfg.loss or LEARNED_PRESETS[name].loss,
+            preset_ensemble_size(name, setup),
+            setup.state_dim,
+        )
+    if covariance_scales is not None:
+        if calibration is not None:
+            raise ValueError(
+                "covariance_scales: a scale is either given or fitted on calibration "
+                "sequences, got both"
+            )
+        missing = [name for name in names if name not in covariance_scales]
+        if missing:
+            raise ValueError(f"covariance_scales: expected a scale for {missing}, got none")
 
 
 def _shared_parts(

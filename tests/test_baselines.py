@@ -260,6 +260,41 @@ def test_the_protocol_calibrates_on_the_held_out_sequences_when_given(tmp_path):
     assert model.calibrate(val) != pytest.approx(scale, rel=1e-3)
 
 
+def test_the_protocol_sets_a_given_scale_and_saves_it_with_the_checkpoint(tmp_path, monkeypatch):
+    """``covariance_scales`` (compare_dataset's 'refit'): the given scale, not a fitted one, in
+    the model, its record and its checkpoint; refused with a calibration or with a name missing,
+    before any training."""
+    setup = _setup(num_particles=16)
+    budget = dict(train_steps=2, pretrain_steps=2, train_seconds=None, pretrain_seconds=None)
+    cfg = ProtocolConfig(**budget, batch_size=4, window=5, eval_particles=16)
+    train, val = _windows(8, 12, seed=1), _windows(3, 10, seed=2)
+    records: dict = {}
+    model = train_learned_filters(
+        ["dekf"],
+        setup,
+        train,
+        val,
+        cfg,
+        records=records,
+        checkpoint_root=tmp_path,
+        covariance_scales={"dekf": 7.25},
+    )["dekf"]
+    assert float(model.covariance_scale) == 7.25
+    assert records["dekf"]["covariance_scale"] == 7.25
+    assert records["dekf"]["calibrated_on"] == {"given": True}
+    saved = json.loads((tmp_path / "dekf" / "config.json").read_text())["after_training"]
+    assert saved == {"covariance_scale": 7.25, "given": True}
+    monkeypatch.setattr(
+        "filterkit.protocol._shared_parts", lambda *a: pytest.fail("pre-trained before the check")
+    )
+    for options, message in (
+        ({"covariance_scales": {"dekf": 2.0}, "calibration": val}, "either given or fitted"),
+        ({"covariance_scales": {"dpf": 2.0}}, r"expected a scale for \['dekf'\]"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            train_learned_filters(["dekf"], setup, train, val, cfg, records=None, **options)
+
+
 def _rebuild(options: dict) -> DifferentiableFilter:
     """An untrained filter of a checkpoint's kind, from config.json's "model" entry."""
     saved = {k: tuple(v) if isinstance(v, list) else v for k, v in options["setup"].items()}
