@@ -489,7 +489,8 @@ def _cell(row: dict, key: str) -> str:
     diverged = row.get(f"diverged{key}", 0)
     if f"mse_db{key}" not in row:
         return f"every sequence diverged ({diverged})" if diverged else "-"
-    note = f" ({diverged} sequences diverged, left out)" if diverged else ""
+    plural = "s" if diverged > 1 else ""
+    note = f" ({diverged} sequence{plural} diverged, left out)" if diverged else ""
     return f"{row[f'mse_db{key}']:.2f} ± {row[f'se_db{key}']:.2f}{note}"
 
 

@@ -331,6 +331,7 @@ def test_benchmark_scores_leave_diverged_sequences_out_and_count_them(
     assert scores.pop("diverged") == 2
     assert scores == clean and "diverged" not in clean
     assert script._cell({**clean, "diverged": 2}, "").endswith("(2 sequences diverged, left out)")
+    assert script._cell({**clean, "diverged": 1}, "").endswith("(1 sequence diverged, left out)")
     assert script._scores(broken[[2, 4]], covariances[:2], states[:2], "_from") == {
         "diverged_from": 2
     }
