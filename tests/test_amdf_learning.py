@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from filterkit.amdf import AlphaMDFConfig, make_latent_filter
-from filterkit.amdf.latent import ensemble_nll
+from filterkit.amdf.latent_losses import ensemble_nll
 from filterkit.draws import draw
 from filterkit.sequences import Sequences
 
