@@ -43,7 +43,8 @@ from dataclasses import asdict, replace
 import torch
 from amdf_learning_report import LATENT, ROOT, SEED, STATE_SPACE, write_docs
 
-import filterkit.protocol as protocol_module
+import filterkit.protocol.latent as latent_protocol
+import filterkit.protocol.learned as learned_protocol
 from filterkit.atomic import write_json_atomic
 from filterkit.comparison import latent_config_for, learned_setup_for
 from filterkit.metrics import chi2_bounds, nees_summary, rmse
@@ -60,7 +61,7 @@ from filterkit.tasks import get_task
 RESULTS = ROOT / "benchmarks" / "results" / "amdf_learning_curves.json"
 
 
-class RecordingTrainer(protocol_module.Trainer):
+class RecordingTrainer(learned_protocol.Trainer):
     """The protocol's trainer, unchanged, keeping each run's history and its best-so-far
     weights at every new best validation (``snapshots``: [(step, state_dict)]) for the study."""
 
@@ -84,14 +85,17 @@ class RecordingTrainer(protocol_module.Trainer):
 @contextmanager
 def recorded_histories():
     """Within the block the protocol trains with :class:`RecordingTrainer`; yields its histories."""
-    original = protocol_module.Trainer
+    modules = (learned_protocol, latent_protocol)  # the protocol's modules that train
+    originals = [module.Trainer for module in modules]
     RecordingTrainer.histories = []
     RecordingTrainer.snapshots = []
-    protocol_module.Trainer = RecordingTrainer
+    for module in modules:
+        module.Trainer = RecordingTrainer
     try:
         yield RecordingTrainer.histories
     finally:
-        protocol_module.Trainer = original
+        for module, original in zip(modules, originals):
+            module.Trainer = original
 
 
 def datasets(task, seed=SEED):
