@@ -35,7 +35,7 @@ from filterkit.protocol import ProtocolConfig, train_learned_filters
 from filterkit.sequences import Sequences
 from filterkit.training import load_checkpoint
 from filterkit.updates import ParticleUpdate
-from filterkit.updates.base import gaussian_log_density, shared_log_density
+from filterkit.updates.densities import gaussian_log_density, shared_log_density
 
 
 def _setup(**overrides) -> LearnedSetup:

@@ -20,7 +20,7 @@ from torch import Tensor, nn
 
 from .._checks import check_positive_int, check_tensor
 from ..models.base import MeasurementModel
-from ..updates.base import gaussian_log_density
+from ..updates.densities import gaussian_log_density
 from .layers import mlp
 
 

@@ -12,7 +12,8 @@ from ..beliefs import Ensemble, symmetrize
 from ..circular import about_circular_mean
 from ..models.base import MeasurementModel
 from ..rowwise import apply_rowwise
-from .base import EnsembleRule, UpdateOutput, gaussian_log_density, step_noise
+from .base import EnsembleRule, UpdateOutput, step_noise
+from .densities import gaussian_log_density
 
 LOCALIZATIONS = ("none", "diagonal")
 """Covariance localisations of :func:`ensemble_kalman_correction`."""

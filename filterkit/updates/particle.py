@@ -12,7 +12,8 @@ from ..beliefs import Gaussian, Particles
 from ..models.base import MeasurementModel
 from ..prediction import SamplePrediction
 from ..rowwise import apply_rowwise
-from .base import UpdateOutput, UpdateRule, shared_log_density, step_noise
+from .base import UpdateOutput, UpdateRule, step_noise
+from .densities import shared_log_density
 from .regularization import optimal_bandwidth, regularize, unique_ancestors
 from .resampling import (
     RESAMPLING_METHODS,
