@@ -43,8 +43,8 @@ from dataclasses import asdict, replace
 import torch
 from amdf_learning_report import LATENT, ROOT, SEED, STATE_SPACE, write_docs
 
-import filterkit.protocol.latent as latent_protocol
-import filterkit.protocol.learned as learned_protocol
+import filterkit.protocol.latent_protocol as latent_protocol
+import filterkit.protocol.learned_protocol as learned_protocol
 from filterkit.atomic import write_json_atomic
 from filterkit.comparison import latent_config_for, learned_setup_for
 from filterkit.metrics import chi2_bounds, nees_summary, rmse

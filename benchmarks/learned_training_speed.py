@@ -94,7 +94,7 @@ def compare_setting(path: Path, *, seed: int) -> tuple:
 
 def make_trainers(setup, protocol: ProtocolConfig, *, seed: int) -> dict[str, Trainer]:
     """One trainer per filter, over one frozen shared process model, with the protocol's options."""
-    from filterkit.protocol.config import _train_config, own_parts_seed
+    from filterkit.protocol.protocol_config import _train_config, own_parts_seed
 
     torch.manual_seed(seed)
     process, sensors = make_shared_parts(setup)

@@ -285,7 +285,7 @@ def test_the_protocol_sets_a_given_scale_and_saves_it_with_the_checkpoint(tmp_pa
     saved = json.loads((tmp_path / "dekf" / "config.json").read_text())["after_training"]
     assert saved == {"covariance_scale": 7.25, "given": True}
     monkeypatch.setattr(
-        "filterkit.protocol.learned._shared_parts",
+        "filterkit.protocol.learned_protocol._shared_parts",
         lambda *a: pytest.fail("pre-trained before the check"),
     )
     for options, message in (

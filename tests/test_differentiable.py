@@ -227,7 +227,9 @@ def test_an_nll_loss_on_too_few_ensemble_members_is_refused_before_training(
     def no_pretraining(*args, **kwargs):
         raise AssertionError("pre-training started before the filters were checked")
 
-    monkeypatch.setattr("filterkit.protocol.learned.pretrain_process_model", no_pretraining)
+    monkeypatch.setattr(
+        "filterkit.protocol.learned_protocol.pretrain_process_model", no_pretraining
+    )
     with pytest.raises(ValueError, match="ensemble_size"):
         train_learned_filters(["dekf", "denkf"], setup, train, val, cfg)
 

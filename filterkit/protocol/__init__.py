@@ -8,14 +8,16 @@ Two ways, chosen by one option (``ProtocolConfig.protocol``):
 * ``'end-to-end'`` -- train every filter end to end, each from an exact copy of the same
   initialised process model and sensors, with the same seed, data splits and step budget.
 
-One module each: ``config`` (:class:`ProtocolConfig`, the budgets and seeds it resolves to),
-``learned`` (the process model's pre-training and :func:`train_learned_filters`),
+One module each: ``protocol_config`` (:class:`ProtocolConfig`, the budgets and seeds it resolves to),
+``learned_protocol`` (the process model's pre-training and :func:`train_learned_filters`),
 ``calibration`` (the covariance scale, the filter as evaluated), ``summaries`` (what results
-files say) and ``latent`` (:func:`train_latent_filters`, :func:`run_latent_filter`).
+files say) and ``latent_protocol`` (:func:`train_latent_filters`, :func:`run_latent_filter`).
 """
 
 from .calibration import calibrate_on, calibration_record, evaluation_view
-from .config import (
+from .latent_protocol import run_latent_filter, train_latent_filters
+from .learned_protocol import OneStepObjective, pretrain_process_model, train_learned_filters
+from .protocol_config import (
     DEFAULT_PRETRAIN_SECONDS,
     DEFAULT_TRAIN_SECONDS,
     PROTOCOLS,
@@ -24,8 +26,6 @@ from .config import (
     learned_train_config,
     own_parts_seed,
 )
-from .latent import run_latent_filter, train_latent_filters
-from .learned import OneStepObjective, pretrain_process_model, train_learned_filters
 from .summaries import mean_and_standard_error, protocol_summary, training_record
 
 __all__ = [

@@ -8,7 +8,7 @@ from torch import Tensor
 
 from ..differentiable import DifferentiableFilter
 from ..sequences import Sequences
-from .config import ProtocolConfig
+from .protocol_config import ProtocolConfig
 
 
 def calibrate_on(

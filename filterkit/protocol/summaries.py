@@ -8,7 +8,7 @@ from dataclasses import asdict
 
 from ..differentiable import LearnedSetup
 from ..training import Trainer
-from .config import ProtocolConfig
+from .protocol_config import ProtocolConfig
 
 
 def training_record(trainer: Trainer) -> dict:

@@ -29,7 +29,7 @@ from ..training import Trainer
 from ..training.checkpoint import replace_best_model
 from ..training.losses import gaussian_nll_loss
 from .calibration import calibrate_on, calibration_record
-from .config import ProtocolConfig, _train_config, learned_train_config, own_parts_seed
+from .protocol_config import ProtocolConfig, _train_config, learned_train_config, own_parts_seed
 from .summaries import training_record
 
 

@@ -14,7 +14,7 @@ from .._checks import check_choice
 from ..data.fingerprints import sequences_fingerprint
 from ..sequences import Sequences
 from ..training import Trainer
-from .config import ProtocolConfig, _train_config, own_parts_seed
+from .protocol_config import ProtocolConfig, _train_config, own_parts_seed
 from .summaries import training_record
 
 
