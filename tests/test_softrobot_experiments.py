@@ -419,6 +419,29 @@ def test_a_seeded_step_budget_repeats_the_harness_bitwise(imu_file):
     assert runs[0] == runs[1] and len(runs[0]) == 5
 
 
+def test_every_imu_model_is_scored_with_its_nees_in_its_own_state_space(imu_file):
+    """score_on_fold adds the mean NEES and the collapsed steps of each filter's covariances on
+    the scored steps (N..), against the normalised true states the covariances describe; the
+    means it reads there are exactly the estimate the errors are scored on."""
+    from filterkit.apps.softrobot.experiments import run_filter
+    from filterkit.apps.softrobot.experiments.session import only_modalities
+    from filterkit.metrics import nees
+
+    session = ExperimentSession(ExperimentConfig(data=str(imu_file), **STEPS_ONLY), progress=False)
+    models = {**session.models("imu-learned", 1), **session.models("imu-latent", 1)}
+    window = session.latent_window
+    data = only_modalities(session.sequences(1, "test"), ("imu",))
+    truth = data.states[:, window:]
+    for name, model in models.items():
+        scores = score_on_fold(session, model, 1, modalities=("imu",))
+        estimate, result = run_filter(model, data, window=window, seed=session.config.seed + 1)
+        steps = truth.shape[1]
+        assert torch.equal(result.means[:, -steps:], estimate), name
+        values = nees(truth, estimate, result.covariances[:, -steps:])
+        assert scores["nees"] == pytest.approx(float(values.mean()), rel=1e-9), name
+        assert 0 <= scores["nees_collapsed"] <= values.numel() and scores["nees"] > 0
+
+
 def _yaw_file(path: Path) -> Path:
     """A planar robot: position x (m), yaw (rad, wrapped, crossing +-pi), v; an 'imu' of 3 values."""
     rng = np.random.default_rng(0)

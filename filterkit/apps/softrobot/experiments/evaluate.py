@@ -14,6 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from ....differentiable import DifferentiableFilter
+from ....metrics import nees_summary
 from ....protocol import mean_and_standard_error, run_latent_filter
 from ....result import FilterResult
 from ....sequences import Sequences
@@ -63,9 +64,22 @@ def score_on_fold(
     """
     window = session.latent_window
     data = hide(only_modalities(session.sequences(fold, "test", raw=raw), modalities), hidden)
-    estimate, _ = run_filter(model, data, window=window, seed=session.config.seed + fold)
+    estimate, result = run_filter(model, data, window=window, seed=session.config.seed + fold)
     truth = session.sequences(fold, "test", raw=raw, normalized=False).states[:, window:]
-    return session.scores(session.states(estimate, fold=fold), session.states(truth))
+    scores = session.scores(session.states(estimate, fold=fold), session.states(truth))
+    return {**scores, **consistency(result, data.states[:, window:])}
+
+
+def consistency(result: FilterResult, truth: Tensor) -> dict[str, float]:
+    """``nees`` (mean) and ``nees_collapsed`` (steps) of ``result``'s last T covariances against
+    ``truth`` [B, T, D], both in the filter's own state space (normalised, angles as (sin, cos)):
+    the NEES does not change under the affine map to the file's units, and the (sin, cos) pairs
+    are what the covariance describes. Empty for a filter that reports no covariances."""
+    if result.covariances is None:
+        return {}
+    steps = truth.shape[1]
+    summary = nees_summary(truth, result.means[:, -steps:], result.covariances[:, -steps:])
+    return {"nees": summary["mean"], "nees_collapsed": float(summary["collapsed"])}
 
 
 def over_folds(per_fold: Sequence[dict[str, float]]) -> dict:

@@ -73,6 +73,10 @@ def _header(key: str, unit: str | None) -> str:
         return f"position error ({unit or 'file units'})"
     if key == "rmse":
         return "RMSE (other columns)"
+    if key == "nees":
+        return "NEES mean"
+    if key == "nees_collapsed":
+        return "collapsed steps per fold"
     return f"RMSE {key.partition('/')[2]} (rad, wrapped)"  # angle_rmse/<name>
 
 
