@@ -118,6 +118,7 @@ LINEAR = Variant(
             "H = I, F(x) as Jacobian",
         ),
         "ukf": ("ukf", {"rotation_deg": 0.0}, "H = I"),
+        "enkf": ("enkf", {"rotation_deg": 0.0}, "H = I, 200 members"),
         "pf": ("pf", {"rotation_deg": 0.0}, "H = I"),
     },
     learned={
@@ -382,6 +383,59 @@ def speed(name: str, level: float, seed: int, train, task, *, variant: Variant) 
     return out
 
 
+def classical_rows(
+    level: float,
+    *,
+    variant: Variant,
+    seed: int,
+    particles: int,
+    names: tuple[str, ...] | None = None,
+) -> list[dict]:
+    """The classical rows ``names`` (default: all of the variant's, in its order) at
+    ``1/r^2 = level`` dB on the test split of ``seed``."""
+    task = lorenz(inverse_r2_db=level, **variant.truth)
+    test = lorenz_splits(task, seed=seed).test
+    start = amdf_config(task).window
+    rows = []
+    for row, (kind, options, label) in variant.classical.items():
+        if names is not None and row not in names:
+            continue
+        model = lorenz(inverse_r2_db=level, **options)
+        flt = make_filter(kind, model, FilterOptions(num_particles=particles, seed=seed))
+        rows.append(
+            {
+                "filter": row,
+                "kind": "classical",
+                "model": label,
+                **evaluate(flt, task, test, seed, start=start),
+            }
+        )
+    return rows
+
+
+def add_classical_rows(saved: dict, names: tuple[str, ...], *, variant: Variant) -> None:
+    """Compute the classical rows ``names`` for every saved level and seed (with the particle
+    count each run used) and put them in place, in the variant's order: a reference row added
+    to the tables without training the learned rows again (the classical rows are deterministic
+    given the seed, so a row computed again is its saved self but for ms / step)."""
+    order = list(variant.classical)
+    for level in saved["levels"].values():
+        for run in level["seeds"].values():
+            new = classical_rows(
+                run["inverse_r2_db"],
+                variant=variant,
+                seed=run["seed"],
+                particles=run["particles"],
+                names=names,
+            )
+            kept = [r for r in run["rows"] if r["filter"] not in names]
+            classical = sorted(
+                [r for r in kept if r["kind"] == "classical"] + new,
+                key=lambda r: order.index(r["filter"]),
+            )
+            run["rows"] = classical + [r for r in kept if r["kind"] != "classical"]
+
+
 def run_level(
     level: float,
     *,
@@ -397,18 +451,7 @@ def run_level(
     task = lorenz(inverse_r2_db=level, **variant.truth)
     splits = lorenz_splits(task, seed=seed)
     start = amdf_config(task).window  # the latent filters' first scored step
-    rows = []
-    for row, (kind, options, label) in variant.classical.items():
-        model = lorenz(inverse_r2_db=level, **options)
-        flt = make_filter(kind, model, FilterOptions(num_particles=particles, seed=seed))
-        rows.append(
-            {
-                "filter": row,
-                "kind": "classical",
-                "model": label,
-                **evaluate(flt, task, splits.test, seed, start=start),
-            }
-        )
+    rows = classical_rows(level, variant=variant, seed=seed, particles=particles)
     speeds = {}
     for name in learned:
         if name == "amdf":
@@ -688,6 +731,12 @@ def main() -> None:
     parser.add_argument("--write-docs", action="store_true")
     parser.add_argument("--docs-only", action="store_true")
     parser.add_argument(
+        "--add-rows",
+        default=None,
+        help="classical rows to compute for every saved level and seed and add to the saved "
+        "results (nothing is trained)",
+    )
+    parser.add_argument(
         "--results",
         type=Path,
         default=None,
@@ -709,7 +758,11 @@ def main() -> None:
         parser.error(f"--results: folder {str(args.results.parent)!r} does not exist")
     results = args.results or variant.results
     saved = load(results)
-    if not args.docs_only:
+    if args.add_rows is not None:
+        added = _names(args.add_rows, allowed=tuple(variant.classical), option="--add-rows")
+        add_classical_rows(saved, added, variant=variant)
+        write_json_atomic(results, saved)
+    elif not args.docs_only:
         for level in (float(v) for v in args.levels.split(",")):
             for seed in (int(v) for v in args.seeds.split(",")):
                 result = run_level(

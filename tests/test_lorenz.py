@@ -336,3 +336,23 @@ def test_benchmark_scores_leave_diverged_sequences_out_and_count_them(
         "diverged_from": 2
     }
     assert script._cell({"diverged": 5}, "") == "every sequence diverged (5)"
+
+
+def test_benchmark_adds_classical_rows_to_saved_runs_in_the_variants_order(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """--add-rows computes classical rows for every saved run and puts them in the variant's
+    order before the learned rows; a row computed again is its saved self but for ms / step."""
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    script = importlib.import_module("lorenz_kalmannet")
+    variant = script.LINEAR
+    rows = script.classical_rows(10.0, variant=variant, seed=0, particles=10, names=("ekf-F",))
+    run = {"inverse_r2_db": 10.0, "seed": 0, "particles": 10}
+    run["rows"] = [*rows, {"filter": "kalmannet", "kind": "learned", "mse_db": -19.0}]
+    saved = {"levels": {"10": {"seeds": {"0": run}}}}
+    script.add_classical_rows(saved, ("ekf-F", "ekf"), variant=variant)
+    got = saved["levels"]["10"]["seeds"]["0"]["rows"]
+    assert [r["filter"] for r in got] == ["ekf", "ekf-F", "kalmannet"]
+    again = {k: v for k, v in got[1].items() if k != "step_ms"}
+    assert again == {k: v for k, v in rows[0].items() if k != "step_ms"}
+    assert got[0]["mse_db"] < got[1]["mse_db"]  # the exact Jacobian beats F(x) at 10 dB
