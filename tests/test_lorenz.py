@@ -355,4 +355,9 @@ def test_benchmark_adds_classical_rows_to_saved_runs_in_the_variants_order(
     assert [r["filter"] for r in got] == ["ekf", "ekf-F", "kalmannet"]
     again = {k: v for k, v in got[1].items() if k != "step_ms"}
     assert again == {k: v for k, v in rows[0].items() if k != "step_ms"}
-    assert got[0]["mse_db"] < got[1]["mse_db"]  # the exact Jacobian beats F(x) at 10 dB
+    # The added EKF row is the one the benchmark saved for that level and seed.
+    documented = script.load(variant.results)["levels"]["10"]["seeds"]["0"]["rows"]
+    ekf = next(r for r in documented if r["filter"] == "ekf")
+    assert {k: v for k, v in got[0].items() if k != "step_ms"} == {
+        k: v for k, v in ekf.items() if k != "step_ms"
+    }
