@@ -218,6 +218,14 @@ def _score_table(rows: list[dict], paper: dict[str, float], unit: str | None) ->
             reference = paper.get(row["filter"])
             cells.append("-" if reference is None else f"{reference:.2f}")
         lines.append(f"| {_label(row['filter'])} | " + " | ".join(cells) + " |")
+    if "nees" in keys:
+        lines += [
+            "",
+            "NEES: the mean over each fold's scored test steps of the filter's covariance against "
+            "its error, in the filter's own state space (normalised, angles as (sin, cos)); a "
+            "consistent filter's mean is its number of state columns. Collapsed: steps whose NEES "
+            "passes the chi-square quantile 1 - 1e-6, or whose covariance is not positive definite.",
+        ]
     return lines
 
 
