@@ -41,11 +41,11 @@ from filterkit.apps.broad import ATTRIBUTION, NoiseParameters
 from filterkit.apps.broad.benchmark import (
     DEFAULT_TRAIN,
     FILTERS,
-    LABELS,
     markdown_tables,
     run_broad_benchmark,
     summarize,
 )
+from filterkit.apps.broad.benchmark_tables import LABELS
 from filterkit.apps.broad.location import broad_data_dir
 from filterkit.apps.broad.training import LEARNED, TRAIN_STEPS
 from filterkit.atomic import write_json_atomic

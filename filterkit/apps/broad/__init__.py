@@ -22,7 +22,9 @@ not part of filterkit; every function takes the path of a local copy.
   per-axis weighting), both one :class:`~filterkit.Filter` over a manifold ensemble.
 * :mod:`.training` -- :func:`train_learned_filter` and :func:`build_learned`.
 * :mod:`.vqf_peer` -- VQF (PyPI ``vqf``) on the same trials.
-* :mod:`.benchmark` -- :func:`run_broad_benchmark` and the command line.
+* :mod:`.benchmark` -- :func:`run_broad_benchmark` and the command line; its parts
+  :mod:`.benchmark_rows` (the trials of a run, the scored rows), :mod:`.benchmark_runs` (each
+  kind of filter run and scored) and :mod:`.benchmark_tables` (the summary and its tables).
 """
 
 from .imu_disturbances import disturbance_features
