@@ -5,8 +5,10 @@ A. Cereatti and T. Seel, "BROAD - A Benchmark for Robust Inertial Orientation Es
 Data 6(7), 2021, doi:10.3390/data6070072, github.com/dlaidig/broad (CC BY 4.0). The data are
 not part of filterkit; every function takes the path of a local copy.
 
-* :mod:`.loader` -- :func:`load_broad`, :func:`to_sequences` (state = quaternion, action = gyroscope,
-  observations ``acc`` and ``mag``).
+* :mod:`.reader` -- :func:`load_broad`, :func:`to_sequences` (state = quaternion, action = gyroscope,
+  observations ``acc`` and ``mag``); its parts :mod:`.broad_records` (:class:`BroadTrial`,
+  :class:`BroadSequences`), :mod:`.trial_resampling` (:func:`resample_trial`) and
+  :mod:`.trial_batches` (:func:`to_sequences`).
 * :mod:`.location` -- :func:`broad_data_dir`: ``$FILTERKIT_BROAD``, else ``../shared/data/broad``
   beside the repository, where the tests, notebooks and benchmarks look for the data.
 * :mod:`filterkit.quaternion` -- the small torch quaternion toolbox (w, x, y, z) it uses.

@@ -10,17 +10,9 @@ Each trial file ``NN_name.hdf5`` holds ``imu_gyr`` [T, 3] (rad/s), ``imu_acc`` [
 lost), ``opt_pos`` [T, 3] (m) and ``movement`` [T] (bool), recorded at the rate in the file
 attribute ``sampling_rate`` (285.71 Hz). ``trials.json`` next to the files gives the groups.
 
-Resampling (``rate_hz``) puts every signal on the grid ``t_k = k / rate_hz`` (``t_0`` = first sample):
-
-* gyroscope: the *mean rate over each new interval* ``(t_{k-1}, t_k]``, from the exact integral of
-  the original samples (each held constant over the interval that ends at it). This is a box
-  anti-aliasing filter that conserves the integrated rotation angle, and it matches the process
-  model's timing (``actions[:, k]`` drives the state from ``t_{k-1}`` to ``t_k``).
-* accelerometer, magnetometer: a zero-phase low-pass (4th-order Butterworth, forward-backward, cut
-  at 0.4 x the new rate) when downsampling, then linear interpolation at ``t_k``.
-* ground-truth quaternions: normalised linear interpolation between the two neighbouring samples
-  (after making the sequence's signs continuous); ``valid`` only where both neighbours are valid.
-* ``movement``: the value of the nearest original sample.
+Resampling (``rate_hz``) is :func:`resample_trial` (:mod:`.trial_resampling`, whose docstring gives
+each signal's rule); the record types are in :mod:`.broad_records`, :func:`to_sequences` in
+:mod:`.trial_batches`.
 """
 
 from __future__ import annotations
@@ -29,14 +21,13 @@ import json
 import os
 import re
 from collections.abc import Sequence as SequenceType
-from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-import torch
-from torch import Tensor
 
-from ...sequences import Sequences
+from .broad_records import GROUP_AXES, BroadSequences, BroadTrial
+from .trial_batches import to_sequences
+from .trial_resampling import resample_trial
 
 ATTRIBUTION = (
     "Data: BROAD (Laidig, Caruso, Cereatti, Seel, Data 6(7) 2021, doi:10.3390/data6070072, "
@@ -46,19 +37,6 @@ DOWNLOAD_HINT = (
     "download BROAD from github.com/dlaidig/broad (the data_hdf5 folder and trials.json)"
 )
 DATASETS = ("imu_gyr", "imu_acc", "imu_mag", "opt_quat", "opt_pos", "movement")
-GROUP_AXES = {
-    "disturbance_class": ("undisturbed", "disturbed"),
-    "motion": ("rotation", "translation", "combined"),
-    "speed": ("slow", "fast"),
-    "disturbance": (
-        "tapping",
-        "vibration",
-        "stationary_magnet",
-        "attached_magnet",
-        "office_environment",
-        "mixed",
-    ),
-}
 
 __all__ = [
     "BroadTrial",
@@ -69,146 +47,6 @@ __all__ = [
     "ATTRIBUTION",
     "resample_trial",
 ]
-
-
-@dataclass
-class BroadTrial:
-    """One BROAD trial as numpy arrays, all on one time grid of ``T`` samples.
-
-    ``groups`` are the trial's labels from ``trials.json`` (e.g. ``("undisturbed", "rotation",
-    "slow", "no_breaks")``, ``("disturbed", "tapping")``); the properties give them by axis.
-    ``valid`` is true where the ground truth has no NaN. ``gyr_bias`` (with ``with_bias=True``) is
-    a reference gyroscope bias: the mean gyroscope reading over the rest phases (movement == 0),
-    where the true angular rate is zero.
-    """
-
-    name: str
-    description: str
-    groups: tuple[str, ...]
-    rate_hz: float
-    time: np.ndarray  # [T] s, starting at 0
-    gyr: np.ndarray  # [T, 3] rad/s
-    acc: np.ndarray  # [T, 3] m/s^2
-    mag: np.ndarray  # [T, 3] uT
-    quat: np.ndarray  # [T, 4] w, x, y, z (sensor to ENU); NaN where not valid
-    pos: np.ndarray  # [T, 3] m; NaN where not valid
-    movement: np.ndarray  # [T] bool
-    valid: np.ndarray  # [T] bool
-    source_rate_hz: float
-    path: str
-    gyr_bias: np.ndarray | None = None  # [3] rad/s, with with_bias=True
-
-    @property
-    def steps(self) -> int:
-        """Number of samples ``T`` on the trial's time grid."""
-        return int(self.time.shape[0])
-
-    @property
-    def duration_s(self) -> float:
-        """Length of the trial in seconds, ``steps / rate_hz``."""
-        return self.steps / self.rate_hz
-
-    @property
-    def disturbed(self) -> bool:
-        """Whether the trial is labelled ``"disturbed"`` in ``groups``."""
-        return "disturbed" in self.groups
-
-    @property
-    def disturbance_class(self) -> str:
-        """``"disturbed"`` or ``"undisturbed"``."""
-        return "disturbed" if self.disturbed else "undisturbed"
-
-    def _axis(self, axis: str) -> str | None:
-        hits = [g for g in self.groups if g in GROUP_AXES[axis]]
-        return hits[0] if hits else None
-
-    @property
-    def motion(self) -> str | None:
-        """``rotation`` / ``translation`` / ``combined`` (undisturbed trials), else None."""
-        return self._axis("motion")
-
-    @property
-    def speed(self) -> str | None:
-        """``slow`` / ``fast`` (undisturbed trials), else None."""
-        return self._axis("speed")
-
-    @property
-    def disturbance(self) -> str | None:
-        """``tapping`` / ``vibration`` / ``stationary_magnet`` / ``attached_magnet`` / ... or None."""
-        return self._axis("disturbance")
-
-
-@dataclass
-class BroadSequences(Sequences):
-    """:class:`~filterkit.Sequences` of BROAD trials plus what the error metric needs.
-
-    * ``states`` [B, T, 4] (or [B, T, 7] with the reference gyroscope bias appended): ground-truth
-      orientation (NaN where not valid -- check ``valid`` before using it in a loss).
-    * ``actions`` [B, T, 3]: gyroscope (rad/s); ``observations`` {"acc": [B, T, 3], "mag": [B, T, 3]}.
-    * ``valid`` [B, T]: ground truth present; ``movement`` [B, T]: movement phase (what BROAD scores);
-      ``lengths`` [B]: real samples per trial (the rest is padding, masked out everywhere).
-    """
-
-    valid: Tensor | None = None
-    movement: Tensor | None = None
-    lengths: Tensor | None = None
-    names: tuple[str, ...] = ()
-    groups: tuple[tuple[str, ...], ...] = ()
-    rate_hz: float = 0.0
-
-    @property
-    def dt(self) -> float:
-        """Time step in seconds, ``1 / rate_hz``."""
-        return 1.0 / self.rate_hz
-
-    @property
-    def score_mask(self) -> Tensor:
-        """[B, T] samples that enter BROAD's RMSE: movement phase with valid ground truth."""
-        return self.valid & self.movement
-
-    def select(self, index: Tensor | slice) -> BroadSequences:
-        """The sub-batch ``index`` (a slice or index tensor over the batch axis).
-
-        Keeps ``valid``, ``movement``, ``lengths``, ``names`` and ``groups`` of the selected trials
-        and the ``rate_hz``.
-        """
-        base = super().select(index)
-        positions = np.arange(self.batch_size)[
-            index.cpu().numpy() if isinstance(index, Tensor) else index
-        ]
-        positions = np.atleast_1d(positions)
-        return BroadSequences(
-            states=base.states,
-            observations=base.observations,
-            actions=base.actions,
-            masks=base.masks,
-            valid=self.valid[index],
-            movement=self.movement[index],
-            lengths=self.lengths[index],
-            names=tuple(self.names[i] for i in positions),
-            groups=tuple(self.groups[i] for i in positions),
-            rate_hz=self.rate_hz,
-        )
-
-    def window(self, start: int, stop: int) -> BroadSequences:
-        """Time steps ``start:stop`` of every trial, ``valid`` and ``movement`` included.
-
-        ``lengths`` become the real samples inside the window, ``lengths - start`` clamped to
-        ``[0, window length]``.
-        """
-        base = super().window(start, stop)
-        return BroadSequences(
-            states=base.states,
-            observations=base.observations,
-            actions=base.actions,
-            masks=base.masks,
-            valid=self.valid[:, start:stop],
-            movement=self.movement[:, start:stop],
-            lengths=(self.lengths - start).clamp(0, base.states.shape[1]),
-            names=self.names,
-            groups=self.groups,
-            rate_hz=self.rate_hz,
-        )
 
 
 def _data_dir(path: str | os.PathLike[str]) -> Path:
@@ -303,80 +141,6 @@ def _read_file(file: Path) -> tuple[float, dict[str, np.ndarray]]:
     return rate, data
 
 
-def _lowpass(signal: np.ndarray, source_rate: float, target_rate: float) -> np.ndarray:
-    from scipy.signal import butter, sosfiltfilt
-
-    cutoff = 0.4 * target_rate
-    if cutoff >= 0.5 * source_rate * 0.98:
-        return signal
-    sos = butter(4, cutoff, btype="low", fs=source_rate, output="sos")
-    return sosfiltfilt(sos, signal, axis=0)
-
-
-def resample_trial(trial: BroadTrial, rate_hz: float) -> BroadTrial:
-    """``trial`` on the grid ``t_k = k / rate_hz`` (see the module docstring for each signal's rule)."""
-    rate_hz = float(rate_hz)
-    if not rate_hz > 0:
-        raise ValueError(f"rate_hz: expected a positive rate, got {rate_hz!r}")
-    src = trial.rate_hz
-    t_old = trial.time
-    t_new = np.arange(0.0, t_old[-1] + 1e-9, 1.0 / rate_hz)
-    # Gyroscope: differences of the exact integral, sample i held over (t_{i-1}, t_i].
-    integral = np.concatenate([np.zeros((1, 3)), np.cumsum(trial.gyr[1:] / src, axis=0)], axis=0)
-    at_new = np.stack([np.interp(t_new, t_old, integral[:, k]) for k in range(3)], axis=1)
-    gyr = np.empty_like(at_new)
-    gyr[0] = trial.gyr[0]
-    gyr[1:] = np.diff(at_new, axis=0) * rate_hz
-    downsampling = rate_hz < src
-
-    def smooth_interp(x: np.ndarray) -> np.ndarray:
-        y = _lowpass(x, src, rate_hz) if downsampling else x
-        return np.stack([np.interp(t_new, t_old, y[:, k]) for k in range(y.shape[1])], axis=1)
-
-    acc, mag = smooth_interp(trial.acc), smooth_interp(trial.mag)
-    # Ground truth: nlerp between neighbours i0 = floor, i1 = i0 + 1.
-    position = t_new * src
-    i0 = np.clip(np.floor(position + 1e-9).astype(int), 0, len(t_old) - 1)
-    i1 = np.clip(i0 + 1, 0, len(t_old) - 1)
-    frac = np.clip(position - i0, 0.0, 1.0)
-    quat_old = _continuous_signs(trial.quat)
-    q0, q1 = quat_old[i0], quat_old[i1]
-    q1 = np.where(np.sum(q0 * q1, axis=1, keepdims=True) < 0, -q1, q1)
-    quat = (1 - frac)[:, None] * q0 + frac[:, None] * q1
-    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
-    valid = trial.valid[i0] & (trial.valid[i1] | (frac < 1e-9))
-    quat[~valid] = np.nan
-    pos = (1 - frac)[:, None] * trial.pos[i0] + frac[:, None] * trial.pos[i1]
-    pos[~valid] = np.nan
-    nearest = np.clip(np.rint(position).astype(int), 0, len(t_old) - 1)
-    return replace(
-        trial,
-        rate_hz=rate_hz,
-        time=t_new,
-        gyr=gyr,
-        acc=acc,
-        mag=mag,
-        quat=quat,
-        pos=pos,
-        movement=trial.movement[nearest].copy(),
-        valid=valid,
-    )
-
-
-def _continuous_signs(quat: np.ndarray) -> np.ndarray:
-    """Flip signs so that consecutive valid quaternions have positive dot products (NaN rows kept)."""
-    out = quat.copy()
-    ok = ~np.isnan(quat).any(axis=1)
-    idx = np.flatnonzero(ok)
-    if len(idx) < 2:
-        return out
-    good = quat[idx]
-    dots = np.sum(good[1:] * good[:-1], axis=1)
-    sign = np.concatenate([[1.0], np.cumprod(np.where(dots < 0, -1.0, 1.0))])
-    out[idx] = good * sign[:, None]
-    return out
-
-
 def load_broad(
     path: str | os.PathLike[str],
     *,
@@ -455,91 +219,3 @@ def _groups_from_name(name: str) -> list[str]:
     if "magnet" in words and "stationary" in words:
         groups.append("stationary_magnet")
     return list(dict.fromkeys(groups))
-
-
-def to_sequences(
-    records: SequenceType[BroadTrial],
-    *,
-    crop: tuple[float, float] | None = None,
-    pad: bool = False,
-    with_bias: bool | None = None,
-    dtype: torch.dtype = torch.float64,
-    device: torch.device | str | None = None,
-) -> BroadSequences:
-    """Stack trials into one batch of :class:`BroadSequences`.
-
-    Args:
-        records: trials from :func:`load_broad`, all at the same rate.
-        crop: ``(start_s, stop_s)``: keep the samples with ``start_s <= t < stop_s`` of every trial
-            (None keeps all).
-        pad: trials of different lengths are padded to the longest (gyroscope 0, observation masks
-            false, ``valid`` and ``movement`` false); without it they are cut to the shortest.
-        with_bias: append the reference gyroscope bias (``with_bias=True`` in :func:`load_broad`)
-            to the state, giving [B, T, 7]; default: when every record has one.
-
-    State: orientation quaternion (w, x, y, z) [B, T, 4]; action: gyroscope [B, T, 3];
-    observations ``{"acc": [B, T, 3], "mag": [B, T, 3]}``.
-    """
-    records = list(records)
-    if not records:
-        raise ValueError("records: expected at least one BROAD trial, got none")
-    rates = {round(r.rate_hz, 6) for r in records}
-    if len(rates) != 1:
-        raise ValueError(
-            f"records: expected one sampling rate, got {sorted(rates)}; pass rate_hz to load_broad"
-        )
-    rate = records[0].rate_hz
-    if with_bias is None:
-        with_bias = all(r.gyr_bias is not None for r in records)
-    if with_bias and any(r.gyr_bias is None for r in records):
-        raise ValueError(
-            "with_bias: the records carry no gyr_bias; load them with load_broad(..., with_bias=True)"
-        )
-    pieces = []
-    for r in records:
-        keep = slice(None)
-        if crop is not None:
-            start, stop = crop
-            lo = int(np.searchsorted(r.time, start - 1e-9))
-            hi = int(np.searchsorted(r.time, stop - 1e-9))
-            keep = slice(lo, hi)
-        pieces.append(
-            {k: getattr(r, k)[keep] for k in ("gyr", "acc", "mag", "quat", "movement", "valid")}
-        )
-    lengths = [len(p["gyr"]) for p in pieces]
-    if min(lengths) == 0:
-        raise ValueError(f"crop: {crop} leaves no samples of some trial")
-    steps = max(lengths) if pad else min(lengths)
-
-    def stack(key: str, fill) -> np.ndarray:
-        rows = []
-        for p in pieces:
-            x = p[key][:steps]
-            if len(x) < steps:
-                extra = np.full((steps - len(x),) + x.shape[1:], fill, dtype=x.dtype)
-                x = np.concatenate([x, extra], axis=0)
-            rows.append(x)
-        return np.stack(rows)
-
-    options = {"dtype": dtype, "device": device}
-    present = torch.as_tensor(
-        np.arange(steps)[None, :] < np.minimum(lengths, steps)[:, None], device=device
-    )
-    states = torch.as_tensor(stack("quat", np.nan), **options)
-    if with_bias:
-        bias = torch.as_tensor(np.stack([r.gyr_bias for r in records]), **options)
-        states = torch.cat([states, bias[:, None, :].expand(-1, steps, -1)], dim=-1)
-    acc = torch.as_tensor(stack("acc", 0.0), **options)
-    mag = torch.as_tensor(stack("mag", 0.0), **options)
-    return BroadSequences(
-        states=states,
-        observations={"acc": acc, "mag": mag},
-        actions=torch.as_tensor(stack("gyr", 0.0), **options),
-        masks={"acc": present.clone(), "mag": present.clone()},
-        valid=torch.as_tensor(stack("valid", False), device=device) & present,
-        movement=torch.as_tensor(stack("movement", False), device=device) & present,
-        lengths=torch.as_tensor(np.minimum(lengths, steps), device=device),
-        names=tuple(r.name for r in records),
-        groups=tuple(r.groups for r in records),
-        rate_hz=float(rate),
-    )
