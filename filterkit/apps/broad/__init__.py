@@ -14,7 +14,9 @@ not part of filterkit; every function takes the path of a local copy.
 * :mod:`filterkit.quaternion` -- the small torch quaternion toolbox (w, x, y, z) it uses.
 * :mod:`.metric` -- :func:`broad_errors`: total / heading / inclination RMSE (degrees).
 * :mod:`.imu_models` -- the quaternion process model, the accelerometer and magnetometer models,
-  :class:`NoiseParameters`, :func:`initial_orientation` and :func:`integrate_gyroscope`.
+  :class:`NoiseParameters`, :func:`initial_orientation` and :func:`integrate_gyroscope`; its parts
+  :mod:`.imu_process` (the process model), :mod:`.imu_sensors` (the sensor models),
+  :mod:`.imu_parameters` (:class:`NoiseParameters`) and :mod:`.imu_tensors` (their helpers).
 * :mod:`.orientation_filters` -- :class:`QuaternionEKF` and :class:`QuaternionUKF` (error-state filters).
 * :mod:`.tuning` -- :func:`tune_noise`: the noise parameters from training trials.
 * :mod:`.features` -- :func:`disturbance_features`: causal per-sample cues of disturbances.
