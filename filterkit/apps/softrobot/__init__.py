@@ -5,8 +5,11 @@ tendon pull proportional to it), 5 IMUs (accelerometer + gyroscope: 30 values), 
 (RGB and depth, 64x64 or 224x224), and the hand tip's pose [x, y, z, qx, qy, qz, qw] as ground
 truth, at 30 Hz, in trials from one equilibrium posture to the next. See ``docs/softrobot.md``.
 
-* :func:`generate` / :func:`main_generate` -- write a dataset in the filterkit HDF5 format.
-* :func:`default_dataset` -- a small dataset, generated once and cached by its parameters.
+* :func:`generate` / :func:`main_generate` -- write a dataset in the filterkit HDF5 format
+  (:mod:`.generation`, its chains simulated by :mod:`.chain_simulation`; the command line
+  :mod:`.softrobot_cli`).
+* :func:`default_dataset` -- a small dataset, generated once and cached by its parameters
+  (:mod:`.dataset_cache`).
 * :class:`SoftArmSimulator` -- the arm itself, trial by trial; :class:`ArmConfig`,
   :class:`NoiseConfig` -- its constants and sensor noise.
 * :func:`gl_backend_info` -- which offscreen OpenGL backend MuJoCo uses, and why.
@@ -37,14 +40,8 @@ from .arm_model import (  # noqa: E402
     imu_names,
     imu_units,
 )
-from .generation import (  # noqa: E402
-    PRESETS,
-    dataset_metadata,
-    default_cache_dir,
-    default_dataset,
-    generate,
-    main_generate,
-)
+from .dataset_cache import default_cache_dir, default_dataset  # noqa: E402
+from .generation import PRESETS, dataset_metadata, generate  # noqa: E402
 from .rendering import (  # noqa: E402
     ArmRenderer,
     GLBackendInfo,
@@ -55,6 +52,7 @@ from .rendering import (  # noqa: E402
     wall_image,
 )
 from .simulator import NoiseConfig, SoftArmSimulator, Trial, quaternion_xyzw  # noqa: E402
+from .softrobot_cli import main_generate  # noqa: E402
 
 __all__ = [
     "FRAME_RATE_HZ",

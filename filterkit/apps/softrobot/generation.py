@@ -1,31 +1,27 @@
-"""Generating soft-arm datasets in the filterkit HDF5 format, a cached default one, and the CLI.
+"""Generating soft-arm datasets in the filterkit HDF5 format.
 
 Trials are grouped in *chains* of ``trials_per_chain``: a chain starts from the equilibrium of
 random pressures and runs its trials one after the other, each starting where the previous one
 came to rest. Each chain draws from its own generator, ``SeedSequence(seed, spawn_key=(chain,))``,
 so chains can run in parallel processes (``workers``) and the file is the same whatever the
 number of workers; the first ``n`` trials are also the same whatever the total number of trials.
+
+This module holds :func:`generate` and the sizes it checks; the chains are simulated by
+:mod:`.chain_simulation`, the cached default dataset is :mod:`.dataset_cache`, the command line
+:mod:`.softrobot_cli`.
 """
 
 from __future__ import annotations
 
-import argparse
-import hashlib
-import json
-import multiprocessing
 import os
-import sys
-import time
-from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import mujoco
 import numpy as np
 from tqdm.auto import tqdm
 
 from ...atomic import check_writable
-from ...data import ModalityInfo, SequenceRecord, save_dataset
+from ...data import ModalityInfo, save_dataset
 from .arm_model import (
     FRAME_RATE_HZ,
     STATE_NAMES,
@@ -35,8 +31,9 @@ from .arm_model import (
     imu_names,
     imu_units,
 )
+from .chain_simulation import _ChainJob, _parallel_records, _serial_records
 from .rendering import check_blend, gl_backend_info
-from .simulator import NoiseConfig, SoftArmSimulator
+from .simulator import NoiseConfig
 
 GENERATOR_VERSION = 1
 """Bumped whenever a change alters generated data (it is part of the cache key)."""
@@ -80,79 +77,6 @@ def dataset_metadata(config: ArmConfig = ArmConfig(), *, images: bool = True) ->
         state_quaternion=STATE_NAMES[3:],
         state_quaternion_order="xyzw",
     )
-
-
-@dataclass(frozen=True)
-class _ChainJob:
-    seed: int
-    chain: int
-    trials: int
-    steps: int
-    image_size: int
-    images: bool
-    background_blend: float
-    background_seed: int
-    noise: NoiseConfig
-    config: ArmConfig
-
-    def simulator_key(self) -> tuple:
-        return (
-            self.image_size,
-            self.images,
-            self.background_blend,
-            self.background_seed,
-            self.noise,
-            self.config,
-        )
-
-
-_WORKER_SIMULATOR: tuple[tuple, SoftArmSimulator] | None = None
-
-
-def _simulator_for(job: _ChainJob) -> SoftArmSimulator:
-    """One simulator per process, reused across chains with the same settings (a GL context is
-    the slow part of building one)."""
-    global _WORKER_SIMULATOR
-    if _WORKER_SIMULATOR is not None and _WORKER_SIMULATOR[0] == job.simulator_key():
-        return _WORKER_SIMULATOR[1]
-    if _WORKER_SIMULATOR is not None:
-        _WORKER_SIMULATOR[1].close()
-    simulator = SoftArmSimulator(
-        job.config,
-        image_size=job.image_size,
-        render=job.images,
-        noise=job.noise,
-        background_blend=job.background_blend,
-        background_seed=job.background_seed,
-    )
-    _WORKER_SIMULATOR = (job.simulator_key(), simulator)
-    return simulator
-
-
-def _chain_records(job: _ChainJob) -> Iterator[SequenceRecord]:
-    simulator = _simulator_for(job)
-    rng = np.random.default_rng(np.random.SeedSequence(job.seed, spawn_key=(job.chain,)))
-    simulator.reset(simulator.sample_pressures(rng))
-    for _ in range(job.trials):
-        yield simulator.run_trial(rng, job.steps).to_record()
-
-
-def _run_chain(job: _ChainJob) -> list[SequenceRecord]:
-    return list(_chain_records(job))
-
-
-def _release_simulator() -> None:
-    global _WORKER_SIMULATOR
-    if _WORKER_SIMULATOR is not None:
-        _WORKER_SIMULATOR[1].close()
-        _WORKER_SIMULATOR = None
-
-
-def _worker_init(render_threads: int | None) -> None:
-    # Mesa's CPU rasteriser starts one thread per core in every process; with one process per
-    # core that oversubscribes the machine, so workers get ``render_threads`` each.
-    if render_threads is not None and "LP_NUM_THREADS" not in os.environ:
-        os.environ["LP_NUM_THREADS"] = str(render_threads)
 
 
 def _positive_int(name: str, value: object, minimum: int = 1) -> int:
@@ -224,34 +148,6 @@ def _chain_jobs(
     ]
 
 
-def _serial_records(jobs: Sequence[_ChainJob], bar: tqdm) -> Iterator[SequenceRecord]:
-    """The chains' records simulated in this process, chain after chain, counted on ``bar``;
-    the simulator is released when they end (or the consumer stops)."""
-    try:
-        for job in jobs:
-            for record in _chain_records(job):
-                bar.update(record.steps)
-                yield record
-    finally:
-        _release_simulator()
-
-
-def _parallel_records(
-    jobs: Sequence[_ChainJob], workers: int, bar: tqdm
-) -> Iterator[SequenceRecord]:
-    """The chains' records simulated in up to ``workers`` processes, in chain order, counted on
-    ``bar``."""
-    # 'spawn': children import mujoco afresh; MUJOCO_GL, chosen here, reaches them by the
-    # environment. A forked copy of a process that holds OpenGL state is not safe.
-    processes = min(workers, len(jobs))
-    threads = max(1, (os.cpu_count() or 1) // processes)
-    with multiprocessing.get_context("spawn").Pool(processes, _worker_init, (threads,)) as pool:
-        for chain in pool.imap(_run_chain, jobs):
-            for record in chain:
-                bar.update(record.steps)
-                yield record
-
-
 def generate(
     trials: int,
     size: int | None = None,
@@ -313,146 +209,3 @@ def generate(
     finally:
         bar.close()
     return path
-
-
-# ----------------------------------------------------------------------------- cached default
-
-
-def default_cache_dir() -> Path:
-    """``$FILTERKIT_CACHE/softrobot`` if the variable is set, else ``~/.cache/filterkit/softrobot``."""
-    root = os.environ.get("FILTERKIT_CACHE")
-    return (Path(root) if root else Path.home() / ".cache" / "filterkit") / "softrobot"
-
-
-def dataset_key(**parameters: object) -> str:
-    """The cache key: a hash of the generation parameters, the generator version, mujoco's version."""
-    text = json.dumps(
-        {"generator": GENERATOR_VERSION, "mujoco": mujoco.__version__, **parameters},
-        sort_keys=True,
-        default=lambda value: value.to_dict() if hasattr(value, "to_dict") else repr(value),
-    )
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def default_dataset(
-    cache_dir: str | os.PathLike[str] | None = None,
-    *,
-    trials: int = DEFAULT_TRIALS,
-    size: int = 64,
-    seed: int = 0,
-    steps_per_trial: int = 90,
-    background_blend: float = 0.0,
-    background_seed: int = 1,
-    workers: int = 1,
-    progress: bool = True,
-) -> Path:
-    """The path of a small soft-arm dataset, generated on first use and cached by its parameters.
-
-    The file is ``<cache_dir>/softrobot-<key>.h5`` (``cache_dir`` defaults to
-    :func:`default_cache_dir`); a file already there under the same key is returned as it is.
-    ``workers`` (see :func:`generate`) does not change the data.
-    """
-    parameters = dict(
-        trials=trials,
-        size=size,
-        seed=seed,
-        steps_per_trial=steps_per_trial,
-        background_blend=background_blend,
-        background_seed=background_seed,
-        trials_per_chain=10,
-        noise=NoiseConfig(),
-        config=ArmConfig(),
-    )
-    folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    path = folder / f"softrobot-{dataset_key(**parameters)}.h5"
-    if path.exists():
-        return path
-    folder.mkdir(parents=True, exist_ok=True)
-    return generate(
-        trials,
-        size,
-        seed,
-        path,
-        steps_per_trial=steps_per_trial,
-        background_blend=background_blend,
-        background_seed=background_seed,
-        workers=workers,
-        progress=progress,
-        overwrite=True,
-    )
-
-
-# ----------------------------------------------------------------------------- command line
-
-
-def build_parser(prog: str = "filterkit generate softrobot") -> argparse.ArgumentParser:
-    """The argument parser of ``filterkit generate softrobot``."""
-    parser = argparse.ArgumentParser(
-        prog=prog,
-        description="Simulate the five-segment soft arm (40 pressures, 5 IMUs, front camera) and write a filterkit dataset.",
-    )
-    parser.add_argument(
-        "--trials", type=int, required=True, help="number of trials (one sequence each)"
-    )
-    parser.add_argument(
-        "--size",
-        type=int,
-        default=None,
-        help="image side in pixels (default: the preset's, 64 or 224)",
-    )
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", required=True, help="output HDF5 path")
-    parser.add_argument(
-        "--steps", type=int, default=None, help="frames per trial at 30 Hz (default 90)"
-    )
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
-    parser.add_argument(
-        "--background-blend",
-        type=float,
-        default=0.0,
-        help="0..1: mix of the alternative background",
-    )
-    parser.add_argument(
-        "--background-seed", type=int, default=1, help="seed of the alternative background picture"
-    )
-    parser.add_argument("--no-images", action="store_true", help="leave out obs/rgb and obs/depth")
-    parser.add_argument(
-        "--workers", type=int, default=1, help="processes simulating chains in parallel"
-    )
-    parser.add_argument("--trials-per-chain", type=int, default=10)
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing file")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    return parser
-
-
-def main_generate(argv: Sequence[str] | None = None) -> int:
-    """``filterkit generate softrobot --trials N --size 64 --seed S --out PATH``; exit status."""
-    args = build_parser().parse_args(argv)
-    start = time.perf_counter()
-    try:
-        path = generate(
-            args.trials,
-            args.size,
-            args.seed,
-            args.out,
-            steps_per_trial=args.steps,
-            preset=args.preset,
-            background_blend=args.background_blend,
-            background_seed=args.background_seed,
-            images=not args.no_images,
-            trials_per_chain=args.trials_per_chain,
-            workers=args.workers,
-            progress=not args.quiet,
-            overwrite=args.overwrite,
-        )
-    except (ValueError, FileExistsError, RuntimeError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    elapsed = time.perf_counter() - start
-    steps = args.steps or PRESETS[args.preset].steps_per_trial
-    frames = args.trials * steps
-    backend = gl_backend_info().describe() if not args.no_images else "no images"
-    print(
-        f"wrote {path}: {args.trials} trials x {steps} frames in {elapsed:.1f} s ({frames / elapsed:.0f} frames/s); {backend}"
-    )
-    return 0

@@ -39,7 +39,7 @@ from ....protocol import (
     train_learned_filters,
 )
 from ....sequences import Sequences
-from ..generation import default_dataset
+from ..dataset_cache import default_dataset
 from .experiment_config import MIN_TRIAL_STEPS, MODALITIES, ExperimentConfig
 from .scores import POSE_LAYOUT, layout_scores
 
