@@ -7,7 +7,8 @@
   subsets), the mask ablation, concept drift, wall-clock per step.
 * :func:`end_effector_error_cm`, :func:`orientation_error_deg`, :func:`pose_scores`,
   :func:`layout_scores` -- the scores (the arm's pose; any file's declared layout).
-* :func:`markdown`, :func:`plot_concept_drift`, :data:`SECTIONS` -- the docs/results.md sections.
+* :func:`markdown`, :func:`plot_concept_drift`, :data:`SECTIONS` -- the docs/results.md sections
+  (:mod:`.report`; its parts :mod:`.report_sections`, :mod:`.report_setup`, :mod:`.report_cells`).
 """
 
 from .evaluate import over_folds, run_filter, score_on_fold
