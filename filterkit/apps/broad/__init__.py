@@ -5,14 +5,18 @@ A. Cereatti and T. Seel, "BROAD - A Benchmark for Robust Inertial Orientation Es
 Data 6(7), 2021, doi:10.3390/data6070072, github.com/dlaidig/broad (CC BY 4.0). The data are
 not part of filterkit; every function takes the path of a local copy.
 
-* :mod:`.loader` -- :func:`load_broad`, :func:`to_sequences` (state = quaternion, action = gyroscope,
-  observations ``acc`` and ``mag``).
+* :mod:`.reader` -- :func:`load_broad`, :func:`to_sequences` (state = quaternion, action = gyroscope,
+  observations ``acc`` and ``mag``); its parts :mod:`.broad_records` (:class:`BroadTrial`,
+  :class:`BroadSequences`), :mod:`.trial_resampling` (:func:`resample_trial`) and
+  :mod:`.trial_batches` (:func:`to_sequences`).
 * :mod:`.location` -- :func:`broad_data_dir`: ``$FILTERKIT_BROAD``, else ``../shared/data/broad``
   beside the repository, where the tests, notebooks and benchmarks look for the data.
 * :mod:`filterkit.quaternion` -- the small torch quaternion toolbox (w, x, y, z) it uses.
 * :mod:`.metric` -- :func:`broad_errors`: total / heading / inclination RMSE (degrees).
 * :mod:`.imu_models` -- the quaternion process model, the accelerometer and magnetometer models,
-  :class:`NoiseParameters`, :func:`initial_orientation` and :func:`integrate_gyroscope`.
+  :class:`NoiseParameters`, :func:`initial_orientation` and :func:`integrate_gyroscope`; its parts
+  :mod:`.imu_process` (the process model), :mod:`.imu_sensors` (the sensor models),
+  :mod:`.imu_parameters` (:class:`NoiseParameters`) and :mod:`.imu_tensors` (their helpers).
 * :mod:`.orientation_filters` -- :class:`QuaternionEKF` and :class:`QuaternionUKF` (error-state filters).
 * :mod:`.tuning` -- :func:`tune_noise`: the noise parameters from training trials.
 * :mod:`.features` -- :func:`disturbance_features`: causal per-sample cues of disturbances.
@@ -22,7 +26,9 @@ not part of filterkit; every function takes the path of a local copy.
   per-axis weighting), both one :class:`~filterkit.Filter` over a manifold ensemble.
 * :mod:`.training` -- :func:`train_learned_filter` and :func:`build_learned`.
 * :mod:`.vqf_peer` -- VQF (PyPI ``vqf``) on the same trials.
-* :mod:`.benchmark` -- :func:`run_broad_benchmark` and the command line.
+* :mod:`.benchmark` -- :func:`run_broad_benchmark` and the command line; its parts
+  :mod:`.benchmark_rows` (the trials of a run, the scored rows), :mod:`.benchmark_runs` (each
+  kind of filter run and scored) and :mod:`.benchmark_tables` (the summary and its tables).
 """
 
 from .imu_disturbances import disturbance_features
