@@ -257,12 +257,12 @@ def test_benchmark_docs_render_from_the_saved_json(
 ) -> None:
     root = Path(__file__).resolve().parents[1]
     monkeypatch.syspath_prepend(str(root / "benchmarks"))
-    script = importlib.import_module("lorenz_kalmannet")
-    variant = script.VARIANTS[observation]
-    saved = script.load(variant.results)
+    tables = importlib.import_module("lorenz_tables")
+    variant = importlib.import_module("lorenz_variants").VARIANTS[observation]
+    saved = tables.load(variant.results)
     page = (root / "docs" / "learned-gains.md").read_text()
     begin, end = f"<!-- BEGIN {variant.section} -->\n", f"\n<!-- END {variant.section} -->"
-    assert page.split(begin, 1)[1].split(end, 1)[0] == script.markdown(saved, variant).strip()
+    assert page.split(begin, 1)[1].split(end, 1)[0] == tables.markdown(saved, variant).strip()
     for level in saved["levels"].values():
         for seed, run in level["seeds"].items():
             assert run["seed"] == int(seed) and run["train_steps"] == 300
@@ -273,20 +273,20 @@ def test_benchmark_reads_results_saved_before_the_seeds_option(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    script = importlib.import_module("lorenz_kalmannet")
+    tables = importlib.import_module("lorenz_tables")
     path = tmp_path / "old.json"
     path.write_text(json.dumps({"levels": {"10": {"seed": 2, "rows": []}}, "torch": "x"}))
-    assert script.load(path) == {
+    assert tables.load(path) == {
         "levels": {"10": {"seeds": {"2": {"seed": 2, "rows": []}}}},
         "torch": "x",
     }
-    assert script.load(tmp_path / "absent.json") == {"levels": {}}
+    assert tables.load(tmp_path / "absent.json") == {"levels": {}}
     rows = [
         {"filter": "oracle-ekf", "mse_db": -20.0},
         {"filter": "ekf", "mse_db": -16.0},
         {"filter": "kalmannet", "mse_db": -19.0},
     ]
-    assert script.gap_closed({"rows": rows}) == 0.75
+    assert tables.gap_closed({"rows": rows}) == 0.75
 
 
 @pytest.mark.parametrize(
@@ -318,24 +318,25 @@ def test_benchmark_scores_leave_diverged_sequences_out_and_count_them(
     """One diverged sequence would make the mean MSE infinite (or overflow its standard error):
     it is counted and the scores are those of the other sequences, exactly."""
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    script = importlib.import_module("lorenz_kalmannet")
+    scoring = importlib.import_module("lorenz_scores")
+    tables = importlib.import_module("lorenz_tables")
     gen = torch.Generator().manual_seed(0)
     states = torch.randn(5, 7, 3, generator=gen, dtype=torch.float64)
     means = states + 0.1 * torch.randn(5, 7, 3, generator=gen, dtype=torch.float64)
     covariances = 0.02 * torch.eye(3, dtype=torch.float64).expand(5, 7, 3, 3)
-    clean = script._scores(means[[0, 1, 3]], covariances[[0, 1, 3]], states[[0, 1, 3]], "")
+    clean = scoring.scores(means[[0, 1, 3]], covariances[[0, 1, 3]], states[[0, 1, 3]], "")
     broken = means.clone()
     broken[2] = 1e200  # overflows a squared deviation in float64
     broken[4, 3] = float("nan")
-    scores = script._scores(broken, covariances, states, "")
+    scores = scoring.scores(broken, covariances, states, "")
     assert scores.pop("diverged") == 2
     assert scores == clean and "diverged" not in clean
-    assert script._cell({**clean, "diverged": 2}, "").endswith("(2 sequences diverged, left out)")
-    assert script._cell({**clean, "diverged": 1}, "").endswith("(1 sequence diverged, left out)")
-    assert script._scores(broken[[2, 4]], covariances[:2], states[:2], "_from") == {
+    assert tables._cell({**clean, "diverged": 2}, "").endswith("(2 sequences diverged, left out)")
+    assert tables._cell({**clean, "diverged": 1}, "").endswith("(1 sequence diverged, left out)")
+    assert scoring.scores(broken[[2, 4]], covariances[:2], states[:2], "_from") == {
         "diverged_from": 2
     }
-    assert script._cell({"diverged": 5}, "") == "every sequence diverged (5)"
+    assert tables._cell({"diverged": 5}, "") == "every sequence diverged (5)"
 
 
 def test_benchmark_adds_classical_rows_to_saved_runs_in_the_variants_order(
@@ -345,7 +346,9 @@ def test_benchmark_adds_classical_rows_to_saved_runs_in_the_variants_order(
     order before the learned rows; a row computed again is its saved self but for ms / step."""
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
     script = importlib.import_module("lorenz_kalmannet")
-    variant = script.LINEAR
+    variants = importlib.import_module("lorenz_variants")
+    tables = importlib.import_module("lorenz_tables")
+    variant = variants.LINEAR
     rows = script.classical_rows(10.0, variant=variant, seed=0, particles=10, names=("ekf-F",))
     run = {"inverse_r2_db": 10.0, "seed": 0, "particles": 10}
     run["rows"] = [*rows, {"filter": "kalmannet", "kind": "learned", "mse_db": -19.0}]
@@ -356,7 +359,7 @@ def test_benchmark_adds_classical_rows_to_saved_runs_in_the_variants_order(
     again = {k: v for k, v in got[1].items() if k != "step_ms"}
     assert again == {k: v for k, v in rows[0].items() if k != "step_ms"}
     # The added EKF row is the one the benchmark saved for that level and seed.
-    documented = script.load(variant.results)["levels"]["10"]["seeds"]["0"]["rows"]
+    documented = tables.load(variant.results)["levels"]["10"]["seeds"]["0"]["rows"]
     ekf = next(r for r in documented if r["filter"] == "ekf")
     assert {k: v for k, v in got[0].items() if k != "step_ms"} == {
         k: v for k, v in ekf.items() if k != "step_ms"

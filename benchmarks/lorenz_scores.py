@@ -1,0 +1,67 @@
+"""The Lorenz benchmark's scores of one filter on the test sequences: MSE in dB (mean, the
+KalmanNet paper's spread, standard error), NEES, and the steps N.. the latent filters are scored
+on; a diverged sequence is counted and left out."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from filterkit.metrics import nees
+from filterkit.protocol import mean_and_standard_error
+from filterkit.tasks import mse_db
+
+DIVERGED_MSE = 1e4
+"""A test sequence whose MSE passes this has diverged: the attractor lies within |x| < 50, so
+an estimate this far off has left it (the mismatched model's Taylor series then grows without
+bound)."""
+
+
+def scores(means: Tensor, covariances: Tensor | None, states: Tensor, suffix: str) -> dict:
+    """MSE in dB of ``means`` [B, T, 3] against ``states`` (mean over the test sequences, the
+    paper's spread, the standard error of the mean in dB) and the NEES mean where there is a
+    covariance [B, T, 3, 3]; every key ends in ``suffix``. Sequences that diverged
+    (:data:`DIVERGED_MSE`) are counted (``diverged``) and left out of every score: one of them
+    would make the mean infinite and say nothing about the others."""
+    error = (means - states).square().mean(dim=(1, 2))
+    kept = torch.isfinite(error) & (error <= DIVERGED_MSE)
+    diverged = int((~kept).sum())
+    if diverged:
+        if diverged == len(kept):
+            return {f"diverged{suffix}": diverged}
+        means, states = means[kept], states[kept]
+        covariances = None if covariances is None else covariances[kept]
+    mean_db, spread_db, per_sequence = mse_db(means, states)
+    _, se = mean_and_standard_error(per_sequence.tolist())
+    row = {
+        f"mse_db{suffix}": mean_db,
+        f"spread_db{suffix}": spread_db,
+        f"se_db{suffix}": 10.0 / math.log(10.0) * se / float(per_sequence.mean()),
+    }
+    if covariances is not None:
+        row[f"nees{suffix}"] = float(nees(states, means, covariances).mean())
+    if diverged:
+        row[f"diverged{suffix}"] = diverged
+    return row
+
+
+def evaluate(flt, task, test, seed: int, *, start: int) -> dict:
+    """The scores (:func:`scores`) over all steps and over steps ``start``.. (keys ``*_from``:
+    the steps the latent filters are scored on), and ms per step."""
+    with torch.no_grad():
+        out = flt(
+            test.observations, initial=task.initial, generator=torch.Generator().manual_seed(seed)
+        )
+    covariances = out.covariances
+    return {
+        **scores(out.means, covariances, test.states, ""),
+        **scores(
+            out.means[:, start:],
+            None if covariances is None else covariances[:, start:],
+            test.states[:, start:],
+            "_from",
+        ),
+        "step_ms": out.step_time_s * 1e3,
+    }
