@@ -61,36 +61,27 @@ LINEAR = Variant(
     data="observed through a rotation by 1 degree about each axis; q^2 = r^2 / 100. Every row "
     "but the oracles assumes H = I",
 )
+_SPHERICAL_TRUTH = {"observation": "spherical", "rotation_deg": 0.0}
+_SPHERICAL_J2 = {**_SPHERICAL_TRUTH, "taylor_order": 2}
+"""The spherical variant's mismatched model: the filters' F the 2nd-order Taylor series."""
 SPHERICAL = Variant(
     name="spherical",
-    truth={"observation": "spherical", "rotation_deg": 0.0},
-    wrong={"observation": "spherical", "rotation_deg": 0.0, "taylor_order": 2},
+    truth=_SPHERICAL_TRUTH,
+    wrong=_SPHERICAL_J2,
     classical={
-        "oracle-ekf": (
-            "ekf",
-            {"observation": "spherical", "rotation_deg": 0.0},
-            "true F (J = 5), exact Jacobian",
-        ),
-        "ekf": (
-            "ekf",
-            {"observation": "spherical", "rotation_deg": 0.0, "taylor_order": 2},
-            "F with J = 2, exact Jacobian",
-        ),
+        "oracle-ekf": ("ekf", _SPHERICAL_TRUTH, "true F (J = 5), exact Jacobian"),
+        "ekf": ("ekf", _SPHERICAL_J2, "F with J = 2, exact Jacobian"),
         "ukf": (
             "ukf",
-            {"observation": "spherical", "rotation_deg": 0.0, "taylor_order": 2},
+            _SPHERICAL_J2,
             "F with J = 2 (sigma-point azimuths taken within pi of the centre's)",
         ),
         "enkf": (
             "enkf",
-            {"observation": "spherical", "rotation_deg": 0.0, "taylor_order": 2},
+            _SPHERICAL_J2,
             "F with J = 2, 200 members (their azimuths taken within pi of their circular mean)",
         ),
-        "pf": (
-            "pf",
-            {"observation": "spherical", "rotation_deg": 0.0, "taylor_order": 2},
-            "F with J = 2 (wrapped azimuth residuals)",
-        ),
+        "pf": ("pf", _SPHERICAL_J2, "F with J = 2 (wrapped azimuth residuals)"),
     },
     learned={
         "kalmannet": "F with J = 2 (its exact Jacobian only in the covariance)",
