@@ -210,14 +210,7 @@ def compare_dataset(
         calibration=calibration,
     )
     run = _dataset_run(dataset, layout, embedding, names, filters, options=options)
-    fraction = CALIBRATION_FRACTION if calibration == "held-out" else VALIDATION_FRACTION
-    splits = dataset_splits(len(run.dataset), folds, seed=seed, held_out_fraction=fraction)
-    # The same test sequences per fold either way (the held-out fraction splits the rest).
-    scale_splits = (
-        dataset_splits(len(run.dataset), folds, seed=seed, held_out_fraction=CALIBRATION_FRACTION)
-        if calibration == "refit"
-        else None
-    )
+    splits, scale_splits = _fold_splits(len(run.dataset), folds, seed, calibration)
     per_row, training, skipped, validation, scale_runs = _run_folds(
         run, splits, filters, scale_splits=scale_splits
     )
@@ -225,15 +218,7 @@ def compare_dataset(
     _flag_references(rows)
     details = _dataset_details(run, splits, rows, training, skipped, validation)
     details.update(
-        # Each fold's scores beside the mean and standard error: one fold far off shows here.
-        scores_per_fold={
-            name: [row.scores for row in per_row[name]] for name in (*REFERENCES, *filters)
-        },
-        # Mean NEES per fold (None without a covariance): a scale fitted per fold shows here.
-        nees_per_fold={
-            name: [None if math.isnan(row.nees) else row.nees for row in per_row[name]]
-            for name in filters
-        },
+        **_per_fold_details(per_row, filters),
         recordings=recordings,
         trial_window=trial_window,
         trial_stride=trial_stride if trial_window is None else (trial_stride or trial_window),
@@ -254,6 +239,32 @@ def compare_dataset(
         training=summary,
         details=details,
     )
+
+
+def _fold_splits(count: int, folds: int, seed: int, calibration: str) -> tuple:
+    """``(splits, scale_splits)``: the folds of the comparison, and under 'refit' those of its
+    held-out runs (None otherwise): the same test sequences per fold either way, the held-out
+    fraction splitting the rest."""
+    fraction = CALIBRATION_FRACTION if calibration == "held-out" else VALIDATION_FRACTION
+    splits = dataset_splits(count, folds, seed=seed, held_out_fraction=fraction)
+    if calibration != "refit":
+        return splits, None
+    return splits, dataset_splits(count, folds, seed=seed, held_out_fraction=CALIBRATION_FRACTION)
+
+
+def _per_fold_details(per_row: dict, filters: list[str]) -> dict:
+    """Each fold's scores (every row) and mean NEES (the filters; None without a covariance)
+    beside the means and standard errors: one fold far off, or a scale fitted per fold that
+    misses, shows here."""
+    return {
+        "scores_per_fold": {
+            name: [row.scores for row in per_row[name]] for name in (*REFERENCES, *filters)
+        },
+        "nees_per_fold": {
+            name: [None if math.isnan(row.nees) else row.nees for row in per_row[name]]
+            for name in filters
+        },
+    }
 
 
 def _dataset_details(run: _DatasetRun, splits, rows, training, skipped, validation) -> dict:
