@@ -589,7 +589,9 @@ def test_a_held_out_calibration_fits_the_scale_on_whole_untrained_sequences(
     records = [_robot_log(60, seed=s) for s in range(10)]
     path = _save(tmp_path / "trials.h5", records)
     protocol = ProtocolConfig(train_steps=2, train_seconds=None, pretrain_seconds=None)
-    table = compare_dataset(path, ["dekf"], folds=2, protocol=protocol, calibration="held-out")
+    table = compare_dataset(
+        path, ["dekf", "amdf"], folds=2, protocol=protocol, calibration="held-out", ensemble_size=8
+    )
     details = table.details
     assert details["calibration"] == "held-out"
     for split, how, records_ in zip(
@@ -597,8 +599,10 @@ def test_a_held_out_calibration_fits_the_scale_on_whole_untrained_sequences(
     ):
         assert len(split["val"]) == 1 and how["calibration"] == split["val"]  # round(0.2 * 5)
         assert how["sequences"] == sorted(split["fit"])
-        assert records_["dekf"]["calibrated_on"]["windows"] == 1
-        assert records_["dekf"]["calibrated_on"]["window_steps"] == 60
+        for name in ("dekf", "amdf"):  # the latent filter's scale fitted where dEKF's is
+            assert records_[name]["calibrated_on"]["windows"] == 1
+            assert records_[name]["calibrated_on"]["window_steps"] == 60
+            assert records_[name]["covariance_scale"] > 0
     assert "Covariance scale fitted on held-out whole sequences" in table.to_markdown()
     default = compare_dataset(path, ["dekf"], folds=2, protocol=protocol)
     assert default.details["calibration"] == "windows"
@@ -612,15 +616,24 @@ def test_a_refit_calibration_keeps_the_windows_estimates_with_the_held_out_scale
     tmp_path: Path,
 ) -> None:
     """``calibration='refit'``: the rows are the 'windows' run's estimates exactly, each learned
-    filter's covariance scaled by what the 'held-out' run of the same fold fitted (so its NEES is
-    the windows run's times the ratio of the two scales, fold by fold)."""
+    and latent filter's covariance scaled by what the 'held-out' run of the same fold fitted (so
+    its NEES is the windows run's times the ratio of the two scales, fold by fold)."""
     records = [_robot_log(60, seed=s) for s in range(10)]
     path = _save(tmp_path / "trials.h5", records)
     protocol = ProtocolConfig(train_steps=3, train_seconds=None, pretrain_seconds=None)
-    filters = ["dekf", "dpf"]
+    filters = ["dekf", "dpf", "amdf"]
     runs = {
         how: compare_dataset(
-            path, filters, folds=2, protocol=protocol, calibration=how, particles=50
+            path,
+            filters,
+            folds=2,
+            protocol=protocol,
+            calibration=how,
+            particles=50,
+            ensemble_size=8,
+            # An untrained latent ensemble is nearly degenerate: its NEES in float32 is
+            # rounding, not the ratio of the scales.
+            dtype=torch.float64,
         ).details
         for how in ("windows", "held-out", "refit")
     }

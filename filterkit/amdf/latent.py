@@ -44,12 +44,14 @@ from ..circular import (
     members_about_circular_mean,
     unwrap_over_time,
 )
+from ..covariance_scaling import fit_covariance_scale
 from ..draws import draw
 from ..filter import Filter
 from ..learned.decoder import AuxiliaryEncoder, Decoder
 from ..learned.layers import sampling_generator
 from ..prediction import WindowedPrediction
 from ..result import FilterResult
+from ..sequences import Sequences
 from ..updates.base import UpdateRule
 from .config import INITS, AlphaMDFConfig
 from .latent_sensors import Encoded, LatentIdentitySensor
@@ -118,6 +120,9 @@ class LatentEnsembleFilter(LatentTraining, nn.Module):
         self.auxiliary = auxiliary or AuxiliaryEncoder(
             config.embedded_state_dim, d, hidden=config.auxiliary_hidden, stochastic=stochastic
         )
+        # Multiplies every reported covariance (not the members); 1 until :meth:`calibrate`
+        # fits it on held-out windows. Training never reads it: the loss runs its own unroll.
+        self.register_buffer("covariance_scale", torch.ones(()))
 
     @property
     def process_model(self) -> TransformerProcessModel:
@@ -259,6 +264,61 @@ class LatentEnsembleFilter(LatentTraining, nn.Module):
             )
         return WindowedEnsemble.repeat(total / count, self.cfg.window)
 
+    def run_from_states(
+        self, data: Sequences, *, generator: torch.Generator | None = None
+    ) -> tuple[FilterResult, Sequences]:
+        """Filter ``data`` [B, T, ...] from its first N true states (lifted by the auxiliary
+        model, as the authors' code does); returns the result for steps N.. and the matching
+        window of ``data``."""
+        n = self.cfg.window
+        rest = data.window(n, data.steps)
+        result = self(
+            rest.observations,
+            actions=rest.actions,
+            masks=rest.masks,
+            initial_states=data.states[:, :n],
+            generator=generator,
+        )
+        return result, rest
+
+    def calibrate(
+        self,
+        windows: Sequences,
+        *,
+        valid: Tensor | None = None,
+        batch_size: int = 32,
+        generator: torch.Generator | None = None,
+    ) -> float:
+        """Fit :attr:`covariance_scale` on held-out ``windows`` [N, W, ...] (W > N) and return it.
+
+        Every window is filtered as a test runs it (:meth:`run_from_states`) with the scale at
+        1; the scale is the mean NEES of the decoded posterior over its steps N.. divided by the
+        state dimension, the maximum-likelihood factor of ``N(truth; mean, s P)``
+        (:func:`~filterkit.covariance_scaling.fit_covariance_scale`; ``valid`` [N, W] marks the
+        steps that count in padded sequences). The training loss's calibration term fits the
+        spread on the training windows; the encoders' error on sequences they were not trained
+        on is larger, which held-out windows measure. The estimates do not change.
+        """
+        if windows.steps <= self.cfg.window:
+            raise ValueError(
+                f"windows: expected more than N = {self.cfg.window} steps (the first N start the "
+                f"filter), got {windows.steps}"
+            )
+        return fit_covariance_scale(
+            self,
+            windows,
+            lambda chunk: _with_states(self.run_from_states(chunk, generator=generator)),
+            scale=self.covariance_scale,
+            first_step=self.cfg.window,
+            valid=valid,
+            batch_size=batch_size,
+        )
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Checkpoints written before the covariance scale existed load with the scale at 1.
+        state_dict.setdefault(prefix + "covariance_scale", torch.ones(()))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     def step(
         self,
         window: WindowedEnsemble,
@@ -304,7 +364,8 @@ class LatentEnsembleFilter(LatentTraining, nn.Module):
             keep_latent: also return the posterior latent members as ``diagnostics['latent']``.
 
         The result: ``means`` [B, T, D_s] (mean of the decoded members), ``covariances`` (their
-        sample covariance), ``members`` [B, T, E, D_s] (decoded members; declared state angles
+        sample covariance times :attr:`covariance_scale`), ``members`` [B, T, E, D_s] (decoded
+        members as filtered, not rescaled; declared state angles
         unwrapped along the sequence from the last initial state's winding, see
         :mod:`filterkit.circular`), ``diagnostics`` (the gain's, stacked over time: ``attention`` [B, T, d, M+1] and ``attention_accumulated``
         [B, T, M+1] for the attention gain), ``step_time_s`` (encoding, filtering and decoding,
@@ -357,7 +418,7 @@ class LatentEnsembleFilter(LatentTraining, nn.Module):
                 members[..., angles] += unwrap_over_time(circular, start_angles).unsqueeze(2)
             elapsed = time.perf_counter() - start
             means = members.mean(dim=2)
-            covariances = sample_covariance(members)
+            covariances = sample_covariance(members) * self.covariance_scale.to(members.dtype)
             diagnostics = dict(filtered.diagnostics)
             if keep_latent:
                 diagnostics["latent"] = latent
@@ -369,3 +430,8 @@ class LatentEnsembleFilter(LatentTraining, nn.Module):
                 diagnostics=diagnostics,
                 masks=full,
             )
+
+
+def _with_states(run: tuple[FilterResult, Sequences]) -> tuple[FilterResult, Tensor]:
+    result, rest = run
+    return result, rest.states

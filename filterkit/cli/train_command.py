@@ -241,6 +241,13 @@ def _train_one(args, setup: LearnedSetup, train, val, protocol, staging: Path, *
         (staging / args.filter).mkdir(parents=True, exist_ok=True)
         write_json_atomic(staging / args.filter / NORMALIZATION_FILE, setup.normalization)
     model = train_latent_filters(
-        [args.filter], config, train, val, protocol, checkpoint_root=staging, resume=args.resume
+        [args.filter],
+        config,
+        train,
+        val,
+        protocol,
+        checkpoint_root=staging,
+        resume=args.resume,
+        calibration=val,  # the validation windows, as the learned filters' scale
     )[args.filter]
     return model, val

@@ -188,17 +188,30 @@ def _learned_rows(
     return rows
 
 
-def _latent_rows(run: _DatasetRun, fold: _Fold, records: dict) -> dict[str, ComparisonRow]:
-    """Train the latent filters on the fold's normalised windows and score them."""
+def _latent_rows(
+    run: _DatasetRun, fold: _Fold, records: dict, *, covariance_scales: dict | None = None
+) -> dict[str, ComparisonRow]:
+    """Train the latent filters on the fold's normalised windows and score them; each one's
+    covariance scale fitted where the learned filters' is (the validation windows, or the
+    held-out sequences) unless ``covariance_scales`` gives it."""
     run.say(f"{fold.label}: training {', '.join(run.latent)} on {fold.fit.data.batch_size} windows")
     normalized = fold.stats.normalize_sequences
+    val = normalized(fold.val.data)
+    calibration, valid = val, None
+    if covariance_scales is not None:
+        calibration = None
+    elif fold.calibration is not None:
+        calibration, valid = normalized(fold.calibration.data), fold.calibration.valid
     models = train_latent_filters(
         run.latent,
         run.latent_config,
         normalized(fold.fit.data),
-        normalized(fold.val.data),
+        val,
         fold.protocol,
         records=records,
+        calibration=calibration,
+        calibration_valid=valid,
+        covariance_scales=covariance_scales,
     )
     rows = {}
     for name, model in models.items():
@@ -216,13 +229,16 @@ def _latent_rows(run: _DatasetRun, fold: _Fold, records: dict) -> dict[str, Comp
 
 
 def _held_out_scales(run: _DatasetRun, index: int, split: DatasetSplit, count: int) -> dict:
-    """The 'held-out' run of one fold under ``calibration='refit'``: its learned filters trained
-    without the split's held-out sequences, their scales fitted on those, and its record
-    (validation, training records and test scores, for the JSON)."""
+    """The 'held-out' run of one fold under ``calibration='refit'``: its learned and latent
+    filters trained without the split's held-out sequences, their scales fitted on those, and
+    its record (validation, training records and test scores, for the JSON)."""
     fold, how = _make_fold(run, index, split, count, held_out=True)
     fold.label += " (held-out run, for the covariance scales)"
     records: dict[str, dict] = {}
-    rows = _learned_rows(run, fold, records)
+    rows = {
+        **(_learned_rows(run, fold, records) if run.learned else {}),
+        **(_latent_rows(run, fold, records) if run.latent else {}),
+    }
     return {
         "scales": {name: records[name]["covariance_scale"] for name in rows},
         "validation": how,
@@ -249,7 +265,7 @@ def _run_folds(
     scale_runs: list[dict] = []
     for index, split in enumerate(splits):
         scales = None
-        if scale_splits is not None and run.learned:
+        if scale_splits is not None and (run.learned or run.latent):
             scale_runs.append(_held_out_scales(run, index, scale_splits[index], len(splits)))
             scales = scale_runs[-1]["scales"]
         fold, how = _make_fold(
@@ -261,10 +277,23 @@ def _run_folds(
             per_row[row.filter].append(row)
         records: dict[str, dict] = {}
         scored = {
-            **(_learned_rows(run, fold, records, covariance_scales=scales) if run.learned else {}),
-            **(_latent_rows(run, fold, records) if run.latent else {}),
+            **(
+                _learned_rows(run, fold, records, covariance_scales=_of(scales, run.learned))
+                if run.learned
+                else {}
+            ),
+            **(
+                _latent_rows(run, fold, records, covariance_scales=_of(scales, run.latent))
+                if run.latent
+                else {}
+            ),
         }
         for name, row in scored.items():
             per_row[name].append(row)
         training.append(records)
     return per_row, training, skipped, validation, scale_runs
+
+
+def _of(scales: dict | None, names: list[str]) -> dict | None:
+    """The given scales of ``names`` (None: none given)."""
+    return None if scales is None else {name: scales[name] for name in names}

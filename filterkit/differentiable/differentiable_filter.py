@@ -12,8 +12,9 @@ from dataclasses import asdict
 import torch
 from torch import Tensor, nn
 
-from .._checks import check_choice, check_positive_int
+from .._checks import check_choice
 from ..beliefs import Gaussian
+from ..covariance_scaling import fit_covariance_scale
 from ..data.normalization import NormalizationStats
 from ..filter import Filter
 from ..learned import MixtureBandwidth, mixture_nll
@@ -196,39 +197,15 @@ class DifferentiableFilter(nn.Module):
         scale stays 1 and None is returned. Raises ValueError for an empty ``windows`` or a
         ``valid`` of another shape.
         """
-        from ..metrics import nees_or_inf
-
-        if windows.batch_size == 0:
-            raise ValueError("windows: expected at least one held-out window, got none")
-        if valid is not None and (
-            valid.dtype != torch.bool or tuple(valid.shape) != (windows.batch_size, windows.steps)
-        ):
-            raise ValueError(
-                f"valid: expected a bool [N, W] = {[windows.batch_size, windows.steps]} mask of "
-                f"the windows' steps, got {valid.dtype} of shape {list(valid.shape)}"
-            )
-        check_positive_int("batch_size", batch_size)
-        self.covariance_scale.fill_(1.0)
-        total, count = 0.0, 0
-        was_training = self.training
-        self.eval()
-        with torch.no_grad():
-            for start in range(0, windows.batch_size, batch_size):
-                chunk = windows.select(slice(start, start + batch_size))
-                result, truth = self._run_window_normalized(chunk, generator=generator)
-                if result.covariances is None:
-                    self.train(was_training)
-                    return None
-                values = nees_or_inf(truth, result.means, result.covariances).double()
-                if valid is not None:
-                    # Step 0 is the start the filter is given; padding is not data.
-                    values = values[valid[start : start + batch_size, 1:].to(values.device)]
-                finite = values[torch.isfinite(values)]
-                total, count = total + float(finite.sum()), count + finite.numel()
-        self.train(was_training)
-        scale = total / (count * truth.shape[-1]) if count else 1.0
-        self.covariance_scale.fill_(scale)
-        return scale
+        return fit_covariance_scale(
+            self,
+            windows,
+            lambda chunk: self._run_window_normalized(chunk, generator=generator),
+            scale=self.covariance_scale,
+            first_step=1,
+            valid=valid,
+            batch_size=batch_size,
+        )
 
     def run_window(
         self, batch: Sequences, *, generator: torch.Generator | None = None

@@ -8,12 +8,13 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from .._checks import check_choice
 from ..data.fingerprints import sequences_fingerprint
 from ..sequences import Sequences
 from ..training import Trainer
+from .calibration import check_scale_request, settle_scale
 from .protocol_config import ProtocolConfig, _train_config, own_parts_seed
 from .summaries import training_record
 
@@ -28,6 +29,9 @@ def train_latent_filters(
     checkpoint_root: str | Path | None = None,
     records: dict | None = None,
     resume: bool = False,
+    calibration: Sequences | None = None,
+    calibration_valid: Tensor | None = None,
+    covariance_scales: dict[str, float | None] | None = None,
 ) -> dict[str, nn.Module]:
     """Train latent filters (α-MDF, its ablations and the fusion baselines) from one initialisation.
 
@@ -39,12 +43,24 @@ def train_latent_filters(
     comparison, where only the gain or the fusion differs, with the same seed, data and budget. The
     latent pipeline is trained end to end with α-MDF's loss under either protocol (it has no
     state-space process model to pre-train). ``records``, when given, receives a
-    :func:`training_record` per name.
+    :func:`training_record` per name, with the covariance scale.
+
+    After training, each filter's covariance scale is fitted on ``calibration`` [N, T, ...]
+    when given (:meth:`~filterkit.amdf.LatentEnsembleFilter.calibrate`; ``calibration_valid``
+    [N, T] marks the steps of padded sequences), or set to its entry of ``covariance_scales``
+    (which excludes ``calibration``); with neither it stays 1. Unlike the learned filters'
+    (:func:`~filterkit.protocol.train_learned_filters`, which fit on the validation windows by
+    default), the latent filters' loss has a calibration term of its own, which on a built-in
+    task, where validation and test come from the training distribution, calibrates them
+    (docs/results.md, "α-MDF learning curves"); on a recording the encoders' error on new
+    sequences is larger, and the data comparisons pass what they fit the learned filters' scale
+    on.
     """
     from ..amdf import LATENT_FILTERS, make_latent_filter
 
     for name in names:
         check_choice("filters", name, LATENT_FILTERS)
+    check_scale_request(names, calibration, covariance_scales)
     torch.manual_seed(cfg.seed)
     reference = make_latent_filter("amdf", config).to(train.states.dtype)
     window = max(cfg.window, config.window + 2)  # the two-step unroll needs N + 2 steps
@@ -69,8 +85,18 @@ def train_latent_filters(
             data_fingerprint=sequences_fingerprint(train),
         )
         trainer.fit(train, val, resume=resume and directory is not None)
+        scaled = settle_scale(
+            name,
+            model,
+            trainer,
+            cfg,
+            held_out=calibration,
+            valid=calibration_valid,
+            covariance_scales=covariance_scales,
+            directory=directory,
+        )
         if records is not None:
-            records[name] = training_record(trainer)
+            records[name] = {**training_record(trainer), **scaled}
         trained[name] = model
     return trained
 
@@ -79,14 +105,6 @@ def run_latent_filter(
     model: nn.Module, data: Sequences, *, generator: torch.Generator | None = None
 ):
     """Filter ``data`` started from its first N true states (lifted by the auxiliary model, as the
-    authors' code does); returns the result for steps N.. and the matching truth window."""
-    n = model.cfg.window
-    rest = data.window(n, data.steps)
-    result = model(
-        rest.observations,
-        actions=rest.actions,
-        masks=rest.masks,
-        initial_states=data.states[:, :n],
-        generator=generator,
-    )
-    return result, rest
+    authors' code does); returns the result for steps N.. and the matching truth window
+    (:meth:`~filterkit.amdf.LatentEnsembleFilter.run_from_states`)."""
+    return model.run_from_states(data, generator=generator)

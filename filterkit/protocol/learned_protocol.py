@@ -26,9 +26,8 @@ from ..differentiable import (
 from ..models.base import ProcessModel
 from ..sequences import Sequences
 from ..training import Trainer
-from ..training.checkpoint import replace_best_model
 from ..training.losses import gaussian_nll_loss
-from .calibration import calibrate_on, calibration_record
+from .calibration import check_scale_request, settle_scale
 from .protocol_config import ProtocolConfig, _train_config, learned_train_config, own_parts_seed
 from .summaries import training_record
 
@@ -138,29 +137,18 @@ def train_learned_filters(
             data_fingerprint=sequences_fingerprint(train),
         )
         trainer.fit(train, val, resume=resume and directory is not None)
-        if covariance_scales is None:
-            held_out = val if calibration is None else calibration
-            valid = None if calibration is None else calibration_valid
-            scale = calibrate_on(model, held_out, cfg, valid=valid)
-            fitted_on = calibration_record(held_out, cfg)
-        else:
-            scale, fitted_on = covariance_scales[name], {"given": True}
-            if scale is not None:
-                model.covariance_scale.fill_(scale)
-        if directory is not None and scale is not None and trainer.context.is_main:
-            # The trainer's last checkpoint predates the fit: without this, a loaded filter
-            # would report its covariances unscaled.
-            replace_best_model(
-                directory,
-                model.state_dict(),
-                record={"covariance_scale": scale, **fitted_on},
-            )
+        scaled = settle_scale(
+            name,
+            model,
+            trainer,
+            cfg,
+            held_out=val if calibration is None else calibration,
+            valid=None if calibration is None else calibration_valid,
+            covariance_scales=covariance_scales,
+            directory=directory,
+        )
         if records is not None:
-            records[name] = {
-                **training_record(trainer),
-                "covariance_scale": scale,
-                "calibrated_on": fitted_on,
-            }
+            records[name] = {**training_record(trainer), **scaled}
         trained[name] = model
     return trained
 
@@ -183,15 +171,7 @@ def _check_learned_request(
             preset_ensemble_size(name, setup),
             setup.state_dim,
         )
-    if covariance_scales is not None:
-        if calibration is not None:
-            raise ValueError(
-                "covariance_scales: a scale is either given or fitted on calibration "
-                "sequences, got both"
-            )
-        missing = [name for name in names if name not in covariance_scales]
-        if missing:
-            raise ValueError(f"covariance_scales: expected a scale for {missing}, got none")
+    check_scale_request(names, calibration, covariance_scales)
 
 
 def _shared_parts(

@@ -338,7 +338,11 @@ class ExperimentSession:
                 seconds=cfg.latent_imu_seconds if imu_only else cfg.latent_seconds,
             )
             config = self.latent_config(modalities)
-            models = dict(train_latent_filters(names, config, fit, val, protocol, records=records))
+            # The covariance scale is fitted on the validation trials, as the learned filters'.
+            trained = train_latent_filters(
+                names, config, fit, val, protocol, records=records, calibration=val
+            )
+            models = dict(trained)
         elapsed = time.perf_counter() - start
         for name, record in records.items():
             self.training_runs[f"{group}/fold{fold}/{name}"] = record
