@@ -163,33 +163,25 @@ def compare_dataset(
     (:func:`~filterkit.data.cut_trials`). Folds: see :func:`dataset_splits`. In each fold,
     states, actions and observations are normalised with the training split's statistics (saved
     in each learned filter's setup; the latent filters see normalised data too), every declared
-    angle is filtered as its (sin, cos) pair (:class:`~filterkit.data.AngleEmbedding`: the loss
-    and the scores wrap it; ``details['filtered_state']`` names the columns), every filter
-    is trained under ``protocol`` on windows of the training sequences (a sequence shorter than
-    the window trains nothing and is reported in ``details``) and run on the whole test
-    sequences, padded to the longest and scored on their own steps only, from their first true
-    state. A tenth of each fold's training sequences (a fifth with ``calibration='held-out'``)
-    is held out; model selection uses
-    validation windows two training windows long, from those held-out sequences or, when they
-    are too few, an inner split by windows of the training sequences (:func:`validation_windows`;
-    ``details['validation_per_fold']`` says which, ``details['kept_step_per_fold']`` the step
-    each fold kept; ``details['scores_per_fold']`` every row's scores in each fold). ``calibration`` says where each learned filter's covariance scale is fitted:
-    'windows' on the validation windows; 'held-out' on a fifth of each fold's training sequences
-    held out whole and never trained on, run as the test runs (whole, from the first true
-    state; :data:`~filterkit.comparison.folds.CALIBRATION_FRACTION`; the inner split then uses
-    the other training sequences only, and ``details['validation_per_fold']`` lists the
-    calibration sequences): windows of the training sequences show a smaller error than new
-    sequences, so the scale fitted on them is too small, while holding sequences out trains on
-    fewer (docs/results.md, issue 23); 'refit' trains each learned filter twice per fold, once
-    as 'held-out' does, to fit its scale, and once as 'windows' does, on every training sequence:
-    the rows are the second run's (its estimates exactly those of 'windows') with the first run's
-    scale (``details['calibration_runs']``: per fold the first run's scales, training records,
-    validation and test scores). Scores are in the file's units, by the state layout the
-    file declares (:func:`~filterkit.data.layout_errors`), from step 1 (step N of the latent
-    window when a latent filter takes part, for every row alike). Two reference rows (:data:`REFERENCES`) come
-    first; a filter that does not beat both on the primary score (position error, else
+    angle is filtered as its (sin, cos) pair (:class:`~filterkit.data.AngleEmbedding`; the
+    columns in ``details['filtered_state']``), every filter is trained under ``protocol`` on
+    windows of the training sequences (a sequence shorter than the window trains nothing, and
+    ``details`` says so) and run on the whole test sequences, padded to the longest and scored
+    on their own steps, from their first true state. A tenth of each fold's training sequences
+    is held out; model selection uses validation windows two training windows long, from those
+    sequences or, when they are too few, an inner split by windows of the training sequences
+    (:func:`validation_windows`; ``details['validation_per_fold']`` says which,
+    ``details['kept_step_per_fold']`` the step each fold kept, ``details['scores_per_fold']``
+    every row's scores). ``calibration`` says where each learned and latent filter's
+    covariance scale is fitted (:data:`~filterkit.comparison.folds.CALIBRATIONS`): 'held-out'
+    holds a fifth out whole and runs it as the test runs; 'refit' trains each filter twice per
+    fold (``details['calibration_runs']``: the held-out run's scales, training records,
+    validation and test scores). Scores are in the file's units, by its declared state layout
+    (:func:`~filterkit.data.layout_errors`), from step 1 (step N of the latent window when a
+    latent filter takes part, for every row alike). Two reference rows (:data:`REFERENCES`)
+    come first; a filter that does not beat both on the primary score (position error, else
     orientation error, else RMSE) is flagged. ``ensemble_size`` sets the ensemble of dEnKF,
-    dattn and the latent filters, ``particles`` the particle filters' count at evaluation.
+    dattn and the latent filters, ``particles`` the particle filters' count at evaluation,
     ``progress`` is called with one line per filter and fold (e.g. ``print``).
     """
     from ..data import Dataset
@@ -200,15 +192,8 @@ def compare_dataset(
     dataset, recordings, layout, embedding, names = _load_for_comparison(
         path, modalities, trial_window, trial_stride
     )
-    options = dict(
-        ensemble_size=ensemble_size,
-        particles=particles,
-        protocol=protocol,
-        seed=seed,
-        dtype=dtype,
-        progress=progress,
-        calibration=calibration,
-    )
+    options = dict(ensemble_size=ensemble_size, particles=particles, protocol=protocol)
+    options.update(seed=seed, dtype=dtype, progress=progress, calibration=calibration)
     run = _dataset_run(dataset, layout, embedding, names, filters, options=options)
     splits, scale_splits = _fold_splits(len(run.dataset), folds, seed, calibration)
     per_row, training, skipped, validation, scale_runs = _run_folds(
@@ -217,18 +202,11 @@ def compare_dataset(
     rows = [aggregate_dataset(per_row[name]) for name in (*REFERENCES, *filters)]
     _flag_references(rows)
     details = _dataset_details(run, splits, rows, training, skipped, validation)
-    details.update(
-        **_per_fold_details(per_row, filters),
-        recordings=recordings,
-        trial_window=trial_window,
-        trial_stride=trial_stride if trial_window is None else (trial_stride or trial_window),
-        calibration=calibration,
-    )
+    stride = trial_stride if trial_window is None else (trial_stride or trial_window)
+    details.update(**_per_fold_details(per_row, filters), recordings=recordings)
+    details.update(trial_window=trial_window, trial_stride=stride, calibration=calibration)
     if scale_splits is not None:
         details["calibration_runs"] = scale_runs
-    summary = protocol_summary(run.protocol, run.setup)
-    if run.latent_config is not None:
-        summary["latent_config"] = run.latent_config.to_dict()
     return Comparison(
         str(path) if not isinstance(path, Dataset) else "dataset",
         sum(len(split.test) for split in splits),
@@ -236,9 +214,18 @@ def compare_dataset(
         seed,
         rows,
         folds=folds,
-        training=summary,
+        training=_training_summary(run),
         details=details,
     )
+
+
+def _training_summary(run: _DatasetRun) -> dict:
+    """The protocol and learned setup of the comparison, and the latent configuration when a
+    latent filter takes part."""
+    summary = protocol_summary(run.protocol, run.setup)
+    if run.latent_config is not None:
+        summary["latent_config"] = run.latent_config.to_dict()
+    return summary
 
 
 def _fold_splits(count: int, folds: int, seed: int, calibration: str) -> tuple:

@@ -29,8 +29,8 @@ in the training data): a particle set started at 0.1 stayed too narrow to hold t
 90-step trial (dPF-M-lrn on a simulated-arm fold: 8.54 cm at 0.1, 5.92 cm at 0.3; docs/results.md)."""
 
 CALIBRATIONS = ("windows", "held-out", "refit")
-"""Where :func:`~filterkit.comparison.compare_dataset` fits each learned filter's covariance
-scale: on the validation windows ('windows', the default), or on sequences held out whole from
+"""Where :func:`~filterkit.comparison.compare_dataset` fits each learned and latent filter's
+covariance scale: on the validation windows ('windows', the default), or on sequences held out whole from
 training ('held-out'); or 'refit': the scale a 'held-out' run of the fold fitted, carried to the
 filter of a 'windows' run, which trains on every training sequence (two trainings per filter and
 fold: the 'windows' run's estimates with a scale measured on sequences its twin never saw)."""

@@ -137,11 +137,7 @@ def compare(
     """
     task = get_task(task) if isinstance(task, str) else task
     options = options or FilterOptions(seed=seed)
-    unknown = [f for f in filters if f not in ALL_FILTER_NAMES]
-    if unknown:
-        raise ValueError(
-            f"filters: expected names among {', '.join(ALL_FILTER_NAMES)}, got {unknown}"
-        )
+    _check_filter_names(filters)
     learned = [f for f in filters if f in LEARNED_FILTERS]
     latent = [f for f in filters if f in LATENT_FILTERS]
     protocol = protocol or ProtocolConfig(seed=seed)
@@ -179,18 +175,22 @@ def compare(
             say(f"{label}: {name} rmse {per_filter[name][-1].rmse:.4g}")
     names = [n for name in filters for n in (name, smoothed_names.get(name)) if n is not None]
     rows = [aggregate(per_filter[name]) for name in names]
-    training = None
-    if learned or latent:
-        # Steps and seconds each filter trained, per fold: what a step budget makes repeatable.
-        training = {
-            **protocol_summary(protocol, learned_setup_for(task)),
-            "per_fold": records_per_fold,
-        }
-    return (
-        Comparison(task.name, batch_size, steps, seed, rows, folds=folds, training=training),
-        data,
-        outputs,
+    # Steps and seconds each filter trained, per fold: what a step budget makes repeatable.
+    training = (
+        {**protocol_summary(protocol, learned_setup_for(task)), "per_fold": records_per_fold}
+        if learned or latent
+        else None
     )
+    table = Comparison(task.name, batch_size, steps, seed, rows, folds=folds, training=training)
+    return table, data, outputs
+
+
+def _check_filter_names(filters: list[str]) -> None:
+    unknown = [f for f in filters if f not in ALL_FILTER_NAMES]
+    if unknown:
+        raise ValueError(
+            f"filters: expected names among {', '.join(ALL_FILTER_NAMES)}, got {unknown}"
+        )
 
 
 def _train_fold(task, learned, latent, protocol, records, *, seed: int, sizes) -> dict:
