@@ -217,6 +217,9 @@ def test_train_accepts_every_filter_compare_trains(tmp_path: Path) -> None:
             config["model"]["name"] == name
             and json.loads((target / "history.json").read_text())["step"][-1] == 2
         )
+        # The covariance scale fitted on the validation windows, as for the learned filters.
+        after = config["after_training"]
+        assert after["covariance_scale"] > 0 and after["windows"] >= 1
 
 
 def test_compare_on_a_dataset_file_with_folds(tmp_path: Path) -> None:
