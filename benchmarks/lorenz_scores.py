@@ -9,6 +9,7 @@ import math
 import torch
 from torch import Tensor
 
+from filterkit import FilterNumericalError
 from filterkit.metrics import nees
 from filterkit.protocol import mean_and_standard_error
 from filterkit.tasks import mse_db
@@ -50,18 +51,54 @@ def scores(means: Tensor, covariances: Tensor | None, states: Tensor, suffix: st
 def evaluate(flt, task, test, seed: int, *, start: int) -> dict:
     """The scores (:func:`scores`) over all steps and over steps ``start``.. (keys ``*_from``:
     the steps the latent filters are scored on), and ms per step."""
-    with torch.no_grad():
-        out = flt(
-            test.observations, initial=task.initial, generator=torch.Generator().manual_seed(seed)
-        )
-    covariances = out.covariances
+    means, covariances, step_s = _run(flt, task, test, seed)
     return {
-        **scores(out.means, covariances, test.states, ""),
+        **scores(means, covariances, test.states, ""),
         **scores(
-            out.means[:, start:],
+            means[:, start:],
             None if covariances is None else covariances[:, start:],
             test.states[:, start:],
             "_from",
         ),
-        "step_ms": out.step_time_s * 1e3,
+        "step_ms": step_s * 1e3,
     }
+
+
+def _run(flt, task, test, seed: int) -> tuple[Tensor, Tensor | None, float]:
+    """Means, covariances and seconds per step of ``flt`` on every test sequence at once; where
+    that run stops on a numerical error (the EnKF's members leaving the attractor near the x3
+    axis of the spherical variant), every sequence is run alone (same seed) and those that stop
+    get NaN estimates, which :func:`scores` counts as diverged."""
+    try:
+        return _filtered(flt, task, test, seed)
+    except FilterNumericalError:
+        runs = []
+        for index in range(test.batch_size):
+            one = test.select(slice(index, index + 1))
+            try:
+                runs.append(_filtered(flt, task, one, seed))
+            except FilterNumericalError:
+                runs.append(None)
+    done = [run for run in runs if run is not None]
+    dim = test.states.shape[-1]
+    with_covariances = any(run[1] is not None for run in done)
+    failed = (
+        torch.full_like(test.states[:1], math.nan),
+        torch.full(test.states[:1].shape + (dim,), math.nan, dtype=test.states.dtype)
+        if with_covariances
+        else None,
+    )
+    filled = [failed if run is None else run[:2] for run in runs]
+    return (
+        torch.cat([run[0] for run in filled]),
+        torch.cat([run[1] for run in filled]) if with_covariances else None,
+        sum(run[2] for run in done) / len(done) if done else math.nan,
+    )
+
+
+def _filtered(flt, task, test, seed: int) -> tuple[Tensor, Tensor | None, float]:
+    with torch.no_grad():
+        out = flt(
+            test.observations, initial=task.initial, generator=torch.Generator().manual_seed(seed)
+        )
+    return out.means, out.covariances, out.step_time_s

@@ -364,3 +364,40 @@ def test_benchmark_adds_classical_rows_to_saved_runs_in_the_variants_order(
     assert {k: v for k, v in got[0].items() if k != "step_ms"} == {
         k: v for k, v in ekf.items() if k != "step_ms"
     }
+
+
+def test_a_run_that_stops_on_a_numerical_error_scores_the_other_sequences_alone(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Where the batched run raises FilterNumericalError (one sequence's estimate left the
+    attractor), each sequence runs alone: the one that raises counts as diverged, the others
+    score as a clean run of them (a Kalman filter: the same estimates alone or batched)."""
+    from filterkit import FilterNumericalError, get_task, make_filter
+    from filterkit.sequences import Sequences
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    scoring = importlib.import_module("lorenz_scores")
+    task = get_task("linear", state_dim=3, obs_dim=3)
+    test = task.sample(4, 6, seed=1)
+    kf = make_filter("kf", task)
+
+    def flt(observations, **options):
+        # Stands in for the EnKF stopping on sequence 2, marked by an observation of 1e6.
+        if bool((observations["y"].abs() > 1e5).any()):
+            raise FilterNumericalError(
+                "non-finite innovation",
+                filter="kf",
+                step=3,
+                sequence=2,
+                modality="y",
+                quantity="innovation",
+            )
+        return kf(observations, **options)
+
+    marked = test.observations["y"].clone()
+    marked[2, 3] = 1e6
+    row = scoring.evaluate(flt, task, Sequences(test.states, {"y": marked}), 0, start=2)
+    assert row["diverged"] == 1 and row["diverged_from"] == 1
+    clean = scoring.evaluate(flt, task, test.select([0, 1, 3]), 0, start=2)
+    for key in ("mse_db", "se_db", "nees", "mse_db_from", "nees_from"):
+        assert row[key] == pytest.approx(clean[key], rel=1e-6), key
