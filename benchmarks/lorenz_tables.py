@@ -166,7 +166,6 @@ def _level_lines(level: dict, variant: Variant) -> list[str]:
     """One level's section: its table of rows, the targets, the summary over seeds and the
     speed runs."""
     result = _primary(level)
-    half, one = _targets(result)
     n = result.get("scored_from", 0)
     lines = [
         "",
@@ -186,14 +185,7 @@ def _level_lines(level: dict, variant: Variant) -> list[str]:
             f"| {r['filter']} | {r['model']} | {steps} | {_cell(r, '')} | {spread} "
             f"| {nees_cell} | {_cell(r, '_from')} | {nees_from} | {r['step_ms']:.2f} |"
         )
-    at_ten = "" if one == "-" else f"; within 1 dB of the oracle at 10 dB: {one}"
-    # The issue set its targets on the rotated case; elsewhere they are a yardstick only.
-    title = "Targets" if variant is LINEAR else "The rotated case's targets, applied here"
-    lines += [
-        "",
-        f"{title}: KalmanNet closes at least half of the gap between the mismatched EKF and "
-        f"the oracle EKF: {half}{at_ten}.",
-    ]
+    lines += _target_lines(result, variant)
     lines += _seed_summary(level)
     if result["speed"]:
         lines += [
@@ -217,6 +209,22 @@ def _level_lines(level: dict, variant: Variant) -> list[str]:
                 "steps each, on a shared machine.",
             ]
     return lines
+
+
+def _target_lines(result: dict, variant: Variant) -> list[str]:
+    """The targets' verdict on one run; none for a run without a KalmanNet row (a study of
+    another learned row alone, ``--learned amdf``)."""
+    if "kalmannet" not in {r["filter"] for r in result["rows"]}:
+        return []
+    half, one = _targets(result)
+    at_ten = "" if one == "-" else f"; within 1 dB of the oracle at 10 dB: {one}"
+    # The issue set its targets on the rotated case; elsewhere they are a yardstick only.
+    title = "Targets" if variant is LINEAR else "The rotated case's targets, applied here"
+    return [
+        "",
+        f"{title}: KalmanNet closes at least half of the gap between the mismatched EKF and "
+        f"the oracle EKF: {half}{at_ten}.",
+    ]
 
 
 def _primary(level: dict) -> dict:

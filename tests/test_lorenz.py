@@ -401,3 +401,34 @@ def test_a_run_that_stops_on_a_numerical_error_scores_the_other_sequences_alone(
     clean = scoring.evaluate(flt, task, test.select([0, 1, 3]), 0, start=2)
     for key in ("mse_db", "se_db", "nees", "mse_db_from", "nees_from"):
         assert row[key] == pytest.approx(clean[key], rel=1e-6), key
+
+
+def test_a_run_without_kalmannet_renders_its_table_without_the_targets(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``--learned amdf`` (a budget study of another row) has no KalmanNet row: its table is
+    rendered and no target verdict is made up."""
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    tables = importlib.import_module("lorenz_tables")
+    variants = importlib.import_module("lorenz_variants")
+
+    def row(name, mse, **extra):
+        return {"filter": name, "model": "m", "mse_db": mse, "se_db": 0.1, "step_ms": 1.0, **extra}
+
+    run = {
+        "inverse_r2_db": 10,
+        "seed": 0,
+        "scored_from": 3,
+        "speed": {},
+        "rows": [
+            row("oracle-ekf", -20.0),
+            row("ekf", -14.0),
+            row("amdf", -12.0, training={"steps": 1000, "seconds": 437.0}),
+        ],
+    }
+    lines = tables._level_lines({"seeds": {"0": run}}, variants.LINEAR)
+    assert any(line.startswith("| amdf | m | 1000 (437) | -12.00 ± 0.10") for line in lines)
+    assert not any("Targets" in line for line in lines)
+    run["rows"].append(row("kalmannet", -19.0))
+    lines = tables._level_lines({"seeds": {"0": run}}, variants.LINEAR)
+    assert any("KalmanNet closes 83% of it (met)" in line for line in lines)
