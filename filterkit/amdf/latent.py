@@ -13,7 +13,8 @@ on the latent space: observations are latent ensembles). Subclasses decide what 
 produce (:meth:`LatentEnsembleFilter.encode`); the decoding and the start live here and the
 training loss (the paper's loss with modality dropout, unrolled over the whole window or, as in
 the paper, over two steps) in its base class :class:`~filterkit.amdf.latent_training.LatentTraining`,
-so every variant is trained and evaluated the same way. What the sensors give the gain
+so every variant is trained and evaluated the same way; the covariance scale fitted after
+training in :class:`~filterkit.amdf.latent_calibration.LatentCalibration`. What the sensors give the gain
 (:class:`~filterkit.amdf.Encoded`) and the identity sensors are in :mod:`.latent_sensors`; the
 loss's parts that need no filter (the unrolled stretch of each window,
 :func:`~filterkit.amdf.latent_losses.ensemble_nll`) in :mod:`.latent_losses`.
@@ -44,22 +45,21 @@ from ..circular import (
     members_about_circular_mean,
     unwrap_over_time,
 )
-from ..covariance_scaling import fit_covariance_scale
 from ..draws import draw
 from ..filter import Filter
 from ..learned.decoder import AuxiliaryEncoder, Decoder
 from ..learned.layers import sampling_generator
 from ..prediction import WindowedPrediction
 from ..result import FilterResult
-from ..sequences import Sequences
 from ..updates.base import UpdateRule
 from .config import INITS, AlphaMDFConfig
+from .latent_calibration import LatentCalibration
 from .latent_sensors import Encoded, LatentIdentitySensor
 from .latent_training import LatentTraining
 from .transformer import TransformerProcessModel
 
 
-class LatentEnsembleFilter(LatentTraining, nn.Module):
+class LatentEnsembleFilter(LatentTraining, LatentCalibration, nn.Module):
     """Base of the latent ensemble filters (see the module docstring).
 
     Args:
@@ -264,61 +264,6 @@ class LatentEnsembleFilter(LatentTraining, nn.Module):
             )
         return WindowedEnsemble.repeat(total / count, self.cfg.window)
 
-    def run_from_states(
-        self, data: Sequences, *, generator: torch.Generator | None = None
-    ) -> tuple[FilterResult, Sequences]:
-        """Filter ``data`` [B, T, ...] from its first N true states (lifted by the auxiliary
-        model, as the authors' code does); returns the result for steps N.. and the matching
-        window of ``data``."""
-        n = self.cfg.window
-        rest = data.window(n, data.steps)
-        result = self(
-            rest.observations,
-            actions=rest.actions,
-            masks=rest.masks,
-            initial_states=data.states[:, :n],
-            generator=generator,
-        )
-        return result, rest
-
-    def calibrate(
-        self,
-        windows: Sequences,
-        *,
-        valid: Tensor | None = None,
-        batch_size: int = 32,
-        generator: torch.Generator | None = None,
-    ) -> float:
-        """Fit :attr:`covariance_scale` on held-out ``windows`` [N, W, ...] (W > N) and return it.
-
-        Every window is filtered as a test runs it (:meth:`run_from_states`) with the scale at
-        1; the scale is the mean NEES of the decoded posterior over its steps N.. divided by the
-        state dimension, the maximum-likelihood factor of ``N(truth; mean, s P)``
-        (:func:`~filterkit.covariance_scaling.fit_covariance_scale`; ``valid`` [N, W] marks the
-        steps that count in padded sequences). The training loss's calibration term fits the
-        spread on the training windows; the encoders' error on sequences they were not trained
-        on is larger, which held-out windows measure. The estimates do not change.
-        """
-        if windows.steps <= self.cfg.window:
-            raise ValueError(
-                f"windows: expected more than N = {self.cfg.window} steps (the first N start the "
-                f"filter), got {windows.steps}"
-            )
-        return fit_covariance_scale(
-            self,
-            windows,
-            lambda chunk: _with_states(self.run_from_states(chunk, generator=generator)),
-            scale=self.covariance_scale,
-            first_step=self.cfg.window,
-            valid=valid,
-            batch_size=batch_size,
-        )
-
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        # Checkpoints written before the covariance scale existed load with the scale at 1.
-        state_dict.setdefault(prefix + "covariance_scale", torch.ones(()))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-
     def step(
         self,
         window: WindowedEnsemble,
@@ -430,8 +375,3 @@ class LatentEnsembleFilter(LatentTraining, nn.Module):
                 diagnostics=diagnostics,
                 masks=full,
             )
-
-
-def _with_states(run: tuple[FilterResult, Sequences]) -> tuple[FilterResult, Tensor]:
-    result, rest = run
-    return result, rest.states
