@@ -4,7 +4,7 @@ fit behind :meth:`~filterkit.DifferentiableFilter.calibrate` and the latent filt
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 
 import torch
 from torch import Tensor, nn
@@ -42,6 +42,43 @@ def fit_covariance_scale(
     None, the scale left at 1, when the filter reports no covariances. Raises ValueError for an
     empty ``windows`` or a ``valid`` of another shape, before anything changes.
     """
+    runs = held_out_runs(model, windows, run, first_step, valid, batch_size)
+    total, count, dim = 0.0, 0, 0
+    previous = scale.clone()
+    scale.fill_(1.0)
+    try:
+        for result, truth, counted in runs:
+            if result.covariances is None:
+                return None
+            values = nees_or_inf(truth, result.means, result.covariances).double()
+            if counted is not None:
+                values = values[counted]
+            finite = values[torch.isfinite(values)]
+            total, count = total + float(finite.sum()), count + finite.numel()
+            dim = truth.shape[-1]
+    except BaseException:
+        scale.copy_(previous)  # an interrupted fit leaves the filter as it was
+        raise
+    finally:
+        runs.close()  # the model's mode restored, also where the loop stopped early
+    fitted = total / (count * dim) if count else 1.0
+    scale.fill_(fitted)
+    return fitted
+
+
+def held_out_runs(
+    model: nn.Module,
+    windows: Sequences,
+    run: WindowRun,
+    first_step: int,
+    valid: Tensor | None,
+    batch_size: int,
+) -> Generator[tuple[FilterResult, Tensor, Tensor | None], None, None]:
+    """``run`` over ``windows`` [N, W, ...], ``batch_size`` at a time, with ``model`` in eval
+    mode and no gradient (its mode restored when the iterator is exhausted or closed): per
+    chunk its result, its truth and the steps that count, ``valid`` [n, W - first_step] of the
+    chunk (None: every step). Raises ValueError for an empty ``windows`` or a ``valid`` of
+    another shape here, before any run."""
     if windows.batch_size == 0:
         raise ValueError("windows: expected at least one held-out window, got none")
     if valid is not None and (
@@ -52,29 +89,19 @@ def fit_covariance_scale(
             f"the windows' steps, got {valid.dtype} of shape {list(valid.shape)}"
         )
     check_positive_int("batch_size", batch_size)
-    total, count, dim = 0.0, 0, 0
-    previous = scale.clone()
-    scale.fill_(1.0)
-    was_training = model.training
-    model.eval()
-    try:
-        with torch.no_grad():
+
+    @torch.no_grad()  # on a generator torch turns gradients off around each step, not the caller's
+    def chunks() -> Generator[tuple[FilterResult, Tensor, Tensor | None], None, None]:
+        was_training = model.training
+        model.eval()
+        try:
             for start in range(0, windows.batch_size, batch_size):
                 result, truth = run(windows.select(slice(start, start + batch_size)))
-                if result.covariances is None:
-                    return None
-                values = nees_or_inf(truth, result.means, result.covariances).double()
+                counted = None
                 if valid is not None:
-                    chunk = valid[start : start + batch_size, first_step:]
-                    values = values[chunk.to(values.device)]
-                finite = values[torch.isfinite(values)]
-                total, count = total + float(finite.sum()), count + finite.numel()
-                dim = truth.shape[-1]
-    except BaseException:
-        scale.copy_(previous)  # an interrupted fit leaves the filter as it was
-        raise
-    finally:
-        model.train(was_training)
-    fitted = total / (count * dim) if count else 1.0
-    scale.fill_(fitted)
-    return fitted
+                    counted = valid[start : start + batch_size, first_step:].to(truth.device)
+                yield result, truth, counted
+        finally:
+            model.train(was_training)
+
+    return chunks()

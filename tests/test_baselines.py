@@ -251,10 +251,11 @@ def test_the_protocol_calibrates_on_the_held_out_sequences_when_given(tmp_path):
         calibration_valid=valid,
     )["dekf"]
     scale = records["dekf"]["covariance_scale"]
-    on = {"windows": 2, "window_steps": 14, "eval_particles": 16}
+    on = {"windows": 2, "window_steps": 14, "eval_particles": 16, "match_innovations": False}
     assert records["dekf"]["calibrated_on"] == on
+    assert records["dekf"]["innovation_reference"] is None
     saved = json.loads((tmp_path / "dekf" / "config.json").read_text())["after_training"]
-    assert saved == {"covariance_scale": scale, **on}
+    assert saved == {"covariance_scale": scale, "innovation_reference": None, **on}
     # The same fit again, from scale 1: the held-out sequences' masked steps gave it.
     assert model.calibrate(held_out, valid=valid) == pytest.approx(scale, rel=1e-12)
     assert model.calibrate(val) != pytest.approx(scale, rel=1e-3)
@@ -278,12 +279,17 @@ def test_the_protocol_sets_a_given_scale_and_saves_it_with_the_checkpoint(tmp_pa
         records=records,
         checkpoint_root=tmp_path,
         covariance_scales={"dekf": 7.25},
+        innovation_references={"dekf": 1.5},
     )["dekf"]
     assert float(model.covariance_scale) == 7.25
+    assert float(model.innovation_reference) == 1.5
     assert records["dekf"]["covariance_scale"] == 7.25
+    assert records["dekf"]["innovation_reference"] == 1.5
     assert records["dekf"]["calibrated_on"] == {"given": True}
     saved = json.loads((tmp_path / "dekf" / "config.json").read_text())["after_training"]
-    assert saved == {"covariance_scale": 7.25, "given": True}
+    assert saved == {"covariance_scale": 7.25, "innovation_reference": 1.5, "given": True}
+    kept = torch.load(tmp_path / "dekf" / "checkpoint.pt", weights_only=True)["best_model"]
+    assert float(kept["innovation_reference"]) == 1.5
     monkeypatch.setattr(
         "filterkit.protocol.learned_protocol._shared_parts",
         lambda *a: pytest.fail("pre-trained before the check"),
@@ -291,6 +297,7 @@ def test_the_protocol_sets_a_given_scale_and_saves_it_with_the_checkpoint(tmp_pa
     for options, message in (
         ({"covariance_scales": {"dekf": 2.0}, "calibration": val}, "either given or fitted"),
         ({"covariance_scales": {"dpf": 2.0}}, r"expected a scale for \['dekf'\]"),
+        ({"innovation_references": {"dekf": 2.0}}, "expected covariance_scales too"),
     ):
         with pytest.raises(ValueError, match=message):
             train_learned_filters(["dekf"], setup, train, val, cfg, records=None, **options)
@@ -320,9 +327,11 @@ def test_the_covariance_scale_is_saved_with_the_checkpoint_and_restored(name, tm
     saved = json.loads((tmp_path / name / "config.json").read_text())["after_training"]
     assert saved == {
         "covariance_scale": scale,
+        "innovation_reference": None,
         "windows": 3,
         "window_steps": 10,
         "eval_particles": 16,
+        "match_innovations": False,
     }
     state = torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)
     assert float(state["model"]["covariance_scale"]) == 1.0

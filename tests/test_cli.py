@@ -316,3 +316,22 @@ def test_train_saves_the_covariance_scale_fitted_on_windows_twice_the_training_w
     state = torch.load(target / "checkpoint.pt", weights_only=True)
     kept = state["best_model"]["covariance_scale"]  # float32, as the file's data
     assert kept.dtype == torch.float32 and float(kept) == float(torch.tensor(scale).float())
+
+
+def test_train_matches_the_covariances_to_the_innovations_when_asked(tmp_path: Path, capsys):
+    """``--match-innovations``: the reference NIS is fitted with the scale, saved in
+    config.json and the kept weights, and printed."""
+    import torch
+
+    task = get_task("linear", state_dim=2, obs_dim=1)
+    data = tmp_path / "data.h5"
+    save_dataset(data, task.sample(6, 30, seed=0), rate_hz=10.0, state_names=["a", "b"])
+    target = tmp_path / "dekf"
+    args = ["train", "--data", str(data), "--filter", "dekf", "--train-steps", "2"]
+    assert main([*args, "--window", "8", "--match-innovations", "--out", str(target)]) == 0
+    calibration = json.loads((target / "config.json").read_text())["after_training"]
+    reference = calibration["innovation_reference"]
+    assert reference > 0 and calibration["match_innovations"] is True
+    assert f"reference NIS per dimension {reference:.4g}" in capsys.readouterr().out
+    kept = torch.load(target / "checkpoint.pt", weights_only=True)["best_model"]
+    assert float(kept["innovation_reference"]) == pytest.approx(reference, rel=1e-6)

@@ -612,6 +612,38 @@ def test_a_held_out_calibration_fits_the_scale_on_whole_untrained_sequences(
         compare_dataset(path, ["dekf"], folds=2, protocol=protocol, calibration="test")
 
 
+def test_a_refit_calibration_carries_the_held_out_innovation_reference(tmp_path: Path) -> None:
+    """``match_innovations`` under 'refit': each scored filter gets its held-out twin's scale and
+    reference NIS (recorded per fold); under 'windows' a reference is fitted on the validation
+    windows; the estimates are those of the unmatched run, bitwise; a learned likelihood (DPF)
+    keeps the scale alone."""
+    records = [_robot_log(60, seed=s) for s in range(10)]
+    path = _save(tmp_path / "trials.h5", records)
+    budget = dict(train_steps=3, train_seconds=None, pretrain_seconds=None)
+    runs = {
+        (how, match): compare_dataset(
+            path,
+            ["dekf", "dpf"],
+            folds=2,
+            protocol=ProtocolConfig(**budget, match_innovations=match),
+            calibration=how,
+            particles=50,
+        ).details
+        for how, match in (("windows", False), ("windows", True), ("refit", True))
+    }
+    plain, windows, refit = runs["windows", False], runs["windows", True], runs["refit", True]
+    assert windows["scores_per_fold"] == plain["scores_per_fold"] == refit["scores_per_fold"]
+    assert windows["nees_per_fold"]["dpf"] == plain["nees_per_fold"]["dpf"]
+    assert windows["nees_per_fold"]["dekf"] != plain["nees_per_fold"]["dekf"]
+    for fold in range(2):
+        assert windows["training_per_fold"][fold]["dekf"]["innovation_reference"] > 0
+        assert windows["training_per_fold"][fold]["dpf"]["innovation_reference"] is None
+        given = refit["calibration_runs"][fold]["innovation_references"]
+        assert given["dekf"] > 0 and given["dpf"] is None
+        assert refit["training_per_fold"][fold]["dekf"]["innovation_reference"] == given["dekf"]
+        assert refit["training_per_fold"][fold]["dpf"]["innovation_reference"] is None
+
+
 def test_a_refit_calibration_keeps_the_windows_estimates_with_the_held_out_scale(
     tmp_path: Path,
 ) -> None:

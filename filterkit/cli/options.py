@@ -129,6 +129,13 @@ def _add_training_options(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="show training progress bars (a line per filter and fold is shown on a terminal anyway)",
     )
+    parser.add_argument(
+        "--match-innovations",
+        action="store_true",
+        help="after training, also match each calibrated learned filter's covariances to its "
+        "innovations: inflated where its mean NIS so far exceeds the held-out windows' "
+        "(Kalman-form rules and Gaussian-likelihood particle filters; the others keep the scale)",
+    )
 
 
 def _add_trial_options(parser: argparse.ArgumentParser) -> None:
@@ -159,6 +166,7 @@ def protocol_config(args: argparse.Namespace) -> ProtocolConfig:
         window=args.window,
         seed=args.seed,
         progress=args.progress,
+        match_innovations=args.match_innovations,
     )
 
 

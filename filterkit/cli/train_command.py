@@ -197,6 +197,11 @@ def run_train(args: argparse.Namespace) -> int:
         else f"; covariance scale {calibration['covariance_scale']:.4g} (fitted on "
         f"{calibration['windows']} validation windows of {calibration['window_steps']} steps)"
     )
+    if calibration is not None and calibration.get("innovation_reference") is not None:
+        scale += (
+            f", matched to the innovations (reference NIS per dimension "
+            f"{calibration['innovation_reference']:.4g})"
+        )
     print(
         f"trained {args.filter} on {source}; validation loss {with_val:.4f}{which}{scale}; "
         f"checkpoint in {out}"

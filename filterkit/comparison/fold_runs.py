@@ -153,10 +153,16 @@ def _scored(run: _DatasetRun, fold: _Fold, name: str, means, covariances, step_s
 
 
 def _learned_rows(
-    run: _DatasetRun, fold: _Fold, records: dict, *, covariance_scales: dict | None = None
+    run: _DatasetRun,
+    fold: _Fold,
+    records: dict,
+    *,
+    covariance_scales: dict | None = None,
+    innovation_references: dict | None = None,
 ) -> dict[str, ComparisonRow]:
     """Train the learned filters on the fold's windows and score them on its test sequences
-    (with the given ``covariance_scales`` by name instead of fitted ones)."""
+    (with the given ``covariance_scales`` and ``innovation_references`` by name instead of
+    fitted ones)."""
     run.say(
         f"{fold.label}: training {', '.join(run.learned)} on {fold.fit.data.batch_size} "
         f"windows of {run.window} steps ({fold.fit_sequences} sequences)"
@@ -172,6 +178,7 @@ def _learned_rows(
         calibration=None if fold.calibration is None else fold.calibration.data,
         calibration_valid=None if fold.calibration is None else fold.calibration.valid,
         covariance_scales=covariance_scales,
+        innovation_references=innovation_references,
     )
     rows = {}
     offset = run.scored_from - 1
@@ -241,6 +248,7 @@ def _held_out_scales(run: _DatasetRun, index: int, split: DatasetSplit, count: i
     }
     return {
         "scales": {name: records[name]["covariance_scale"] for name in rows},
+        "innovation_references": {name: records[name]["innovation_reference"] for name in rows},
         "validation": how,
         "training": records,
         "scores": {name: row.scores for name, row in rows.items()},
@@ -264,10 +272,11 @@ def _run_folds(
     validation: list[dict] = []
     scale_runs: list[dict] = []
     for index, split in enumerate(splits):
-        scales = None
+        scales = references = None
         if scale_splits is not None and (run.learned or run.latent):
             scale_runs.append(_held_out_scales(run, index, scale_splits[index], len(splits)))
             scales = scale_runs[-1]["scales"]
+            references = scale_runs[-1]["innovation_references"]
         fold, how = _make_fold(
             run, index, split, len(splits), held_out=run.calibration == "held-out"
         )
@@ -278,7 +287,13 @@ def _run_folds(
         records: dict[str, dict] = {}
         scored = {
             **(
-                _learned_rows(run, fold, records, covariance_scales=_of(scales, run.learned))
+                _learned_rows(
+                    run,
+                    fold,
+                    records,
+                    covariance_scales=_of(scales, run.learned),
+                    innovation_references=_of(references, run.learned),
+                )
                 if run.learned
                 else {}
             ),
@@ -294,6 +309,6 @@ def _run_folds(
     return per_row, training, skipped, validation, scale_runs
 
 
-def _of(scales: dict | None, names: list[str]) -> dict | None:
-    """The given scales of ``names`` (None: none given)."""
-    return None if scales is None else {name: scales[name] for name in names}
+def _of(given: dict | None, names: list[str]) -> dict | None:
+    """The given scales (or references) of ``names`` (None: none given)."""
+    return None if given is None else {name: given[name] for name in names}

@@ -17,6 +17,7 @@ from ..beliefs import Gaussian
 from ..covariance_scaling import fit_covariance_scale
 from ..data.normalization import NormalizationStats
 from ..filter import Filter
+from ..innovation_matching import fit_innovation_reference, innovation_statistics, matched_factors
 from ..learned import MixtureBandwidth, mixture_nll
 from ..learned.layers import sampling_generator
 from ..learned.likelihood import contrastive_likelihood_loss
@@ -72,6 +73,9 @@ class DifferentiableFilter(nn.Module):
         # windows. For the Kalman rules it is exactly Q, R and the initial covariance scaled
         # together (the gains and the means do not change).
         self.register_buffer("covariance_scale", torch.ones(()))
+        # The held-out windows' mean NIS per observed dimension when :meth:`calibrate` matched
+        # the covariances to the innovations (:mod:`filterkit.innovation_matching`); 0: off.
+        self.register_buffer("innovation_reference", torch.zeros(()))
 
     @property
     def process_model(self) -> ProcessModel:
@@ -174,6 +178,11 @@ class DifferentiableFilter(nn.Module):
                 covariances.dtype
             )
         scale = self.covariance_scale.to(covariances.dtype)
+        if self.innovation_reference > 0:
+            statistics = innovation_statistics(result)
+            if statistics is not None:
+                factors = matched_factors(statistics, self.innovation_reference)
+                scale = scale * factors.to(covariances.dtype)[..., None, None]
         return dataclasses.replace(result, covariances=covariances * scale)
 
     def calibrate(
@@ -183,6 +192,7 @@ class DifferentiableFilter(nn.Module):
         valid: Tensor | None = None,
         batch_size: int = 32,
         generator: torch.Generator | None = None,
+        match_innovations: bool = False,
     ) -> float | None:
         """Fit :attr:`covariance_scale` on held-out ``windows`` [N, W, ...] and return it.
 
@@ -196,16 +206,52 @@ class DifferentiableFilter(nn.Module):
         not change. An update rule that reports no covariances has nothing to calibrate: the
         scale stays 1 and None is returned. Raises ValueError for an empty ``windows`` or a
         ``valid`` of another shape.
+
+        ``match_innovations=True`` first fits :attr:`innovation_reference`, the windows' mean
+        NIS per observed dimension (:func:`~filterkit.innovation_matching.fit_innovation_reference`),
+        and from then on every reported covariance is also multiplied by
+        ``max(1, m_t / reference)``, ``m_t`` the run's mean NIS per dimension up to step t; the
+        scale is then the maximum-likelihood factor of those matched covariances. A rule without
+        innovation covariances leaves the reference at 0 (no matching). False turns matching off.
         """
-        return fit_covariance_scale(
-            self,
-            windows,
-            lambda chunk: self._run_window_normalized(chunk, generator=generator),
-            scale=self.covariance_scale,
-            first_step=1,
-            valid=valid,
-            batch_size=batch_size,
-        )
+
+        def run(chunk: Sequences) -> tuple[FilterResult, Tensor]:
+            return self._run_window_normalized(chunk, generator=generator)
+
+        previous = self.innovation_reference.clone()
+        try:
+            self.innovation_reference.zero_()
+            if match_innovations:
+                # Both fits see the same draws (ensemble members, particles, start errors).
+                state = None if generator is None else generator.get_state()
+                fit_innovation_reference(
+                    self,
+                    windows,
+                    run,
+                    reference=self.innovation_reference,
+                    first_step=1,
+                    valid=valid,
+                    batch_size=batch_size,
+                )
+                if state is not None:
+                    generator.set_state(state)
+            return fit_covariance_scale(
+                self,
+                windows,
+                run,
+                scale=self.covariance_scale,
+                first_step=1,
+                valid=valid,
+                batch_size=batch_size,
+            )
+        except BaseException:
+            self.innovation_reference.copy_(previous)  # a failed fit leaves the filter as it was
+            raise
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Checkpoints written before covariance matching existed load with it off.
+        state_dict.setdefault(prefix + "innovation_reference", torch.zeros(()))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def run_window(
         self, batch: Sequences, *, generator: torch.Generator | None = None

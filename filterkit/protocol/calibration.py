@@ -24,8 +24,9 @@ def calibrate_on(
 ) -> float | None:
     """Fit the kept model's covariance scale on ``held_out`` windows or sequences [N, T, ...]
     (their ``valid`` [N, T] steps; with the evaluation's particle count; seeded by ``cfg.seed``)
-    and return it (``model.calibrate``: :meth:`DifferentiableFilter.calibrate` or a latent
-    filter's :meth:`~filterkit.amdf.LatentEnsembleFilter.calibrate`; None for a rule without
+    and return it (``model.calibrate``: :meth:`DifferentiableFilter.calibrate`, matched to the
+    innovations with ``cfg.match_innovations``, or a latent filter's
+    :meth:`~filterkit.amdf.LatentEnsembleFilter.calibrate`; None for a rule without
     covariances)."""
     update = model.filter.update
     count = getattr(update, "num_particles", None)
@@ -33,8 +34,11 @@ def calibrate_on(
         update.num_particles = cfg.eval_particles
     try:
         generator = torch.Generator().manual_seed(cfg.seed + 2000)
+        matching = {}
+        if isinstance(model, DifferentiableFilter):
+            matching["match_innovations"] = cfg.match_innovations
         return model.calibrate(
-            held_out, valid=valid, batch_size=cfg.batch_size, generator=generator
+            held_out, valid=valid, batch_size=cfg.batch_size, generator=generator, **matching
         )
     finally:
         if count is not None:
@@ -43,11 +47,13 @@ def calibrate_on(
 
 def calibration_record(held_out: Sequences, cfg: ProtocolConfig) -> dict:
     """What :func:`calibrate_on` fitted the scale on: the held-out windows (or sequences), their
-    length and the particle count (the evaluation's; it applies to particle filters only)."""
+    length, the particle count (the evaluation's; it applies to particle filters only) and
+    whether the covariances were to be matched to the innovations."""
     return {
         "windows": held_out.batch_size,
         "window_steps": held_out.steps,
         "eval_particles": cfg.eval_particles,
+        "match_innovations": cfg.match_innovations,
     }
 
 
@@ -60,11 +66,27 @@ def evaluation_view(model: DifferentiableFilter, cfg: ProtocolConfig) -> Differe
     return model
 
 
+def innovation_reference(model: nn.Module) -> float | None:
+    """The model's fitted :attr:`~filterkit.DifferentiableFilter.innovation_reference` (None:
+    its covariances are not matched to the innovations)."""
+    reference = getattr(model, "innovation_reference", None)
+    return None if reference is None or not reference > 0 else float(reference)
+
+
 def check_scale_request(
-    names: list[str], calibration: Sequences | None, covariance_scales: dict | None
+    names: list[str],
+    calibration: Sequences | None,
+    covariance_scales: dict | None,
+    innovation_references: dict | None = None,
 ) -> None:
     """Refuse a scale both given (``covariance_scales``) and to be fitted on ``calibration``
-    sequences, or given for some of ``names`` only: before any training."""
+    sequences, or given for some of ``names`` only, or innovation references given without
+    the scales they were fitted with: before any training."""
+    if innovation_references is not None and covariance_scales is None:
+        raise ValueError(
+            "innovation_references: given with the scales they were fitted with, expected "
+            "covariance_scales too, got None"
+        )
     if covariance_scales is None:
         return
     if calibration is not None:
@@ -87,24 +109,36 @@ def settle_scale(
     valid: Tensor | None,
     covariance_scales: dict[str, float | None] | None,
     directory: Path | None,
+    innovation_references: dict[str, float | None] | None = None,
 ) -> dict:
     """Give the trained ``model`` its covariance scale: ``covariance_scales[name]`` when that
-    is given, else fitted on ``held_out`` (:func:`calibrate_on`); with neither it stays 1.
+    is given (and its innovation reference, ``innovation_references[name]``, when those are
+    given), else fitted on ``held_out`` (:func:`calibrate_on`); with neither it stays 1.
     A scale is written into the checkpoint's kept model in ``directory`` (the trainer's last
     write predates it: without this a loaded filter would report its covariances unscaled).
-    Returns the training record's ``covariance_scale`` and ``calibrated_on`` (None, None when
-    nothing was done)."""
+    Returns the training record's ``covariance_scale``, ``innovation_reference`` (None: not
+    matched) and ``calibrated_on`` (all None when nothing was done)."""
     if covariance_scales is not None:
         scale, fitted_on = covariance_scales[name], {"given": True}
         if scale is not None:
             model.covariance_scale.fill_(scale)
+        reference = (innovation_references or {}).get(name)
+        if reference is not None and hasattr(model, "innovation_reference"):
+            model.innovation_reference.fill_(reference)
     elif held_out is not None:
         scale = calibrate_on(model, held_out, cfg, valid=valid)
         fitted_on = calibration_record(held_out, cfg)
     else:
-        return {"covariance_scale": None, "calibrated_on": None}
+        return {"covariance_scale": None, "innovation_reference": None, "calibrated_on": None}
+    reference = innovation_reference(model)
     if directory is not None and scale is not None and trainer.context.is_main:
         replace_best_model(
-            directory, model.state_dict(), record={"covariance_scale": scale, **fitted_on}
+            directory,
+            model.state_dict(),
+            record={"covariance_scale": scale, "innovation_reference": reference, **fitted_on},
         )
-    return {"covariance_scale": scale, "calibrated_on": fitted_on}
+    return {
+        "covariance_scale": scale,
+        "innovation_reference": reference,
+        "calibrated_on": fitted_on,
+    }

@@ -88,6 +88,7 @@ def train_learned_filters(
     calibration: Sequences | None = None,
     calibration_valid: Tensor | None = None,
     covariance_scales: dict[str, float | None] | None = None,
+    innovation_references: dict[str, float | None] | None = None,
 ) -> dict[str, DifferentiableFilter]:
     """Train every learned filter in ``names`` under the protocol; returns them by name.
 
@@ -100,7 +101,9 @@ def train_learned_filters(
     units, a scale four times too small (docs/results.md, issue 23). ``covariance_scales``, when
     given, sets each filter's scale to its entry instead of fitting one (a scale another run of
     the same filter fitted on sequences held out from it; ``compare_dataset``'s
-    ``calibration='refit'``); it excludes ``calibration``.
+    ``calibration='refit'``); it excludes ``calibration``. ``innovation_references``, given
+    with them, sets each filter's reference NIS of covariance matching to its entry (None: not
+    matched; see ``cfg.match_innovations``).
 
     ``process_model``, when given, is the shared model instead of the learned one: a known or
     deliberately wrong analytic model, used as is (not pre-trained; frozen under
@@ -114,7 +117,7 @@ def train_learned_filters(
     given, receives a :func:`training_record` per name (and ``'process_model'`` for the
     pre-training).
     """
-    _check_learned_request(names, setup, cfg, calibration, covariance_scales)
+    _check_learned_request(names, setup, cfg, calibration, covariance_scales, innovation_references)
     dtype = dtype or train.states.dtype
     process, sensors = _shared_parts(setup, train, val, cfg, dtype, process_model, records)
     trained: dict[str, DifferentiableFilter] = {}
@@ -146,6 +149,7 @@ def train_learned_filters(
             valid=None if calibration is None else calibration_valid,
             covariance_scales=covariance_scales,
             directory=directory,
+            innovation_references=innovation_references,
         )
         if records is not None:
             records[name] = {**training_record(trainer), **scaled}
@@ -159,9 +163,11 @@ def _check_learned_request(
     cfg: ProtocolConfig,
     calibration: Sequences | None,
     covariance_scales: dict[str, float | None] | None,
+    innovation_references: dict[str, float | None] | None,
 ) -> None:
     """Refuse, before any pre-training, what :func:`train_learned_filters` could not finish: a
-    filter that cannot be built, or a scale both given and to be fitted, or missing."""
+    filter that cannot be built, or a scale both given and to be fitted, or missing, or
+    innovation references without scales."""
     for name in names:
         check_choice("filters", name, LEARNED_FILTERS)
         # Before the pre-training: a filter that cannot be built should not cost its minutes.
@@ -171,7 +177,7 @@ def _check_learned_request(
             preset_ensemble_size(name, setup),
             setup.state_dim,
         )
-    check_scale_request(names, calibration, covariance_scales)
+    check_scale_request(names, calibration, covariance_scales, innovation_references)
 
 
 def _shared_parts(

@@ -41,6 +41,10 @@ class ProtocolConfig:
     preset (None keeps each preset's):
     ``loss='mse', learned_process_noise=False, warmup_steps=0`` holds the loss, the process model
     and the schedule fixed, so that the filters of a comparison differ in the update rule only.
+    ``match_innovations`` matches every calibrated learned filter's covariances to its
+    innovations (:meth:`~filterkit.DifferentiableFilter.calibrate`); rules without innovation
+    covariances (learned likelihoods, the attention and KalmanNet gains) and the latent filters
+    keep the scale alone.
     """
 
     protocol: str = "frozen-process"
@@ -58,6 +62,7 @@ class ProtocolConfig:
     checkpoint_every: int | None = None
     pretrain_steps: int | None = None
     warmup_steps: int | None = None
+    match_innovations: bool = False
 
     @property
     def step_budget(self) -> int:
@@ -92,6 +97,10 @@ class ProtocolConfig:
             check_non_negative_int("warmup_steps", self.warmup_steps)
         if self.loss is not None:
             check_choice("loss", self.loss, LOSSES)
+        if not isinstance(self.match_innovations, bool):
+            raise ValueError(
+                f"match_innovations: expected True or False, got {self.match_innovations!r}"
+            )
 
 
 def _train_config(

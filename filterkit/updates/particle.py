@@ -104,8 +104,13 @@ class ParticleUpdate(UpdateRule):
 
         The likelihood is the modality's learned one if the rule has it, else the sensor's Gaussian.
         Returns the renormalised particles and log p(z), the log of the weighted mean likelihood [B].
+        With the sensor's Gaussian the diagnostics also hold the measurement prediction of the
+        weighted prior particles: ``innovation`` [B, Dz], the observation's residual from
+        their mean h(x), and ``innovation_covariance`` [B, Dz, Dz], their weighted covariance of
+        h(x) plus R.
         """
         learned = self.likelihoods[modality] if modality in self.likelihoods else None
+        measurement: dict[str, Tensor] = {}
         if learned is not None:
             log_lik = learned.log_likelihood(observation, prior.states)  # [B, P]
         else:
@@ -114,13 +119,19 @@ class ParticleUpdate(UpdateRule):
             # One factorisation per batch element, shared by its particles.
             residual = sensor.innovation(observation.unsqueeze(1).expand_as(projected), projected)
             log_lik = shared_log_density(residual, noise)  # [B, P]
+            # The measurement prediction of the weighted prior particles, as a Gaussian rule's:
+            # what the innovations of covariance matching are measured against.
+            predicted = Particles(projected, prior.log_weights)
+            measurement["innovation"] = sensor.innovation(observation, predicted.mean)
+            measurement["innovation_covariance"] = predicted.covariance + noise
         joint = prior.log_weights + log_lik
         evidence = torch.logsumexp(joint, dim=1)
-        # Per modality, so that a non-finite likelihood can be traced to its sensor after the run.
+        # Per modality, so that a non-finite likelihood can be traced to its sensor after the
+        # run (named first: where the particles' h(x) is not finite, so are both).
         return UpdateOutput(
             Particles(prior.states, joint - evidence.unsqueeze(1)),
             evidence,
-            {"log_likelihood": evidence},
+            {"log_likelihood": evidence, **measurement},
         )
 
     def finish(
