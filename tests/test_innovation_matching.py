@@ -103,24 +103,27 @@ def test_a_rule_without_innovation_covariances_has_no_statistics():
 
 
 @pytest.mark.parametrize("name", ["dekf", "denkf", "dpf-gaussian"])
-def test_matched_calibration_fits_the_reference_and_the_scale_of_the_matched_covariances(name):
-    """calibrate(match_innovations=True): the reference is the held-out windows' NIS per
-    observed dimension (from a run with matching off), every reported covariance is
-    s * max(1, m_t / reference) * P_t with m_t from the same run's innovations, s is the
-    maximum-likelihood factor of those (mean NEES on the windows = D exactly), and the
-    estimates are those of the unmatched filter, bitwise."""
+def test_matched_calibration_keeps_the_scale_and_widens_by_the_running_nis(name):
+    """calibrate(match_innovations=True): the scale is the unmatched fit's (mean NEES = D on the
+    windows without matching), the reference is the windows' NIS per observed dimension (from
+    a run with matching off, the same draws), every reported covariance is
+    s * max(1, m_t / reference) * P_t with m_t from the same run's innovations, never below
+    the unmatched one, and the estimates are those of the unmatched filter, bitwise."""
     model = _model(name)
     windows = _windows(6, 10, seed=3)
     generator = lambda: torch.Generator().manual_seed(11)  # noqa: E731
     plain_scale = model.calibrate(windows, generator=generator())
     assert float(model.innovation_reference) == 0.0
     plain, truth = _run(model, windows, seed=11)
+    values = nees_or_inf(truth, plain.means, plain.covariances)
+    assert float(values.mean()) == pytest.approx(STATE_DIM, rel=1e-10)
     model.covariance_scale.fill_(1.0)
     unscaled, _ = _run(model, windows, seed=11)
     total, dims = innovation_statistics(unscaled)
     reference = float(total.sum() / dims.sum())
 
     scale = model.calibrate(windows, generator=generator(), match_innovations=True)
+    assert scale == pytest.approx(plain_scale, rel=1e-12)
     assert float(model.innovation_reference) == pytest.approx(reference, rel=1e-12)
     matched, _ = _run(model, windows, seed=11)
     assert torch.equal(matched.means, plain.means)
@@ -131,9 +134,6 @@ def test_matched_calibration_fits_the_reference_and_the_scale_of_the_matched_cov
         ratio.numpy(), np.broadcast_to((scale * factor)[..., None, None], ratio.shape), rtol=1e-10
     )
     assert (factor > 1).any() and (factor == 1).any()  # both sides of the max are exercised
-    values = nees_or_inf(truth, matched.means, matched.covariances)
-    assert float(values.mean()) == pytest.approx(STATE_DIM, rel=1e-10)
-    assert scale < plain_scale  # the matched covariances are larger where it counts
     # Calibrating without matching turns it off again.
     assert model.calibrate(windows, generator=generator()) == pytest.approx(plain_scale, rel=1e-12)
     assert float(model.innovation_reference) == 0.0

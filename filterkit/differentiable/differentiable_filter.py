@@ -207,23 +207,37 @@ class DifferentiableFilter(nn.Module):
         scale stays 1 and None is returned. Raises ValueError for an empty ``windows`` or a
         ``valid`` of another shape.
 
-        ``match_innovations=True`` first fits :attr:`innovation_reference`, the windows' mean
-        NIS per observed dimension (:func:`~filterkit.innovation_matching.fit_innovation_reference`),
-        and from then on every reported covariance is also multiplied by
-        ``max(1, m_t / reference)``, ``m_t`` the run's mean NIS per dimension up to step t; the
-        scale is then the maximum-likelihood factor of those matched covariances. A rule without
-        innovation covariances leaves the reference at 0 (no matching). False turns matching off.
+        ``match_innovations=True`` then also fits :attr:`innovation_reference`, the windows' mean
+        NIS per observed dimension (:func:`~filterkit.innovation_matching.fit_innovation_reference`,
+        on the same draws), and from then on every reported covariance is also multiplied by
+        ``max(1, m_t / reference)``, ``m_t`` the run's mean NIS per dimension up to step t: the
+        scale stays what it is without matching, and matching only ever widens the covariance,
+        where the innovations exceed those of the windows. (A scale fitted jointly with the
+        factors, smaller, left more test steps outside the covariance on the issue-23 files:
+        docs/results.md.) A rule without innovation covariances leaves the reference at 0 (no
+        matching). False turns matching off. A failed fit leaves scale and reference as they were.
         """
 
         def run(chunk: Sequences) -> tuple[FilterResult, Tensor]:
             return self._run_window_normalized(chunk, generator=generator)
 
-        previous = self.innovation_reference.clone()
+        previous = self.covariance_scale.clone(), self.innovation_reference.clone()
+        # Both fits see the same draws (ensemble members, particles, start errors).
+        state = None if generator is None else generator.get_state()
         try:
             self.innovation_reference.zero_()
-            if match_innovations:
-                # Both fits see the same draws (ensemble members, particles, start errors).
-                state = None if generator is None else generator.get_state()
+            scale = fit_covariance_scale(
+                self,
+                windows,
+                run,
+                scale=self.covariance_scale,
+                first_step=1,
+                valid=valid,
+                batch_size=batch_size,
+            )
+            if match_innovations and scale is not None:
+                if state is not None:
+                    generator.set_state(state)
                 fit_innovation_reference(
                     self,
                     windows,
@@ -233,20 +247,11 @@ class DifferentiableFilter(nn.Module):
                     valid=valid,
                     batch_size=batch_size,
                 )
-                if state is not None:
-                    generator.set_state(state)
-            return fit_covariance_scale(
-                self,
-                windows,
-                run,
-                scale=self.covariance_scale,
-                first_step=1,
-                valid=valid,
-                batch_size=batch_size,
-            )
         except BaseException:
-            self.innovation_reference.copy_(previous)  # a failed fit leaves the filter as it was
+            self.covariance_scale.copy_(previous[0])
+            self.innovation_reference.copy_(previous[1])
             raise
+        return scale
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # Checkpoints written before covariance matching existed load with it off.
