@@ -628,9 +628,13 @@ def test_a_refit_calibration_carries_the_held_out_innovation_reference(tmp_path:
             protocol=ProtocolConfig(**budget, match_innovations=match),
             calibration=how,
             particles=50,
-        ).details
+        )
         for how, match in (("windows", False), ("windows", True), ("refit", True))
     }
+    footnote = runs["windows", True].to_markdown().rsplit("Covariances matched", 1)
+    assert len(footnote) == 2 and " dekf " in footnote[1] and "dpf" not in footnote[1]
+    assert "Covariances matched" not in runs["windows", False].to_markdown()
+    runs = {key: table.details for key, table in runs.items()}
     plain, windows, refit = runs["windows", False], runs["windows", True], runs["refit", True]
     assert windows["scores_per_fold"] == plain["scores_per_fold"] == refit["scores_per_fold"]
     assert windows["nees_per_fold"]["dpf"] == plain["nees_per_fold"]["dpf"]

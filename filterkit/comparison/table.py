@@ -180,6 +180,12 @@ class Comparison:
                     + "/".join(str(len(v["calibration"])) for v in how)
                     + " per fold."
                 )
+            matched = _innovation_references(d.get("training_per_fold") or [], names)
+            if matched:
+                lines[-1] += (
+                    " Covariances matched to the innovations (reference NIS per observed "
+                    "dimension, per fold): " + "; ".join(matched) + "."
+                )
         skipped = sorted({i for fold in d["skipped_short_sequences"] for i in fold})
         if skipped:
             lines += [
@@ -189,6 +195,17 @@ class Comparison:
                 "train nothing.",
             ]
         return "\n".join(lines)
+
+
+def _innovation_references(training: list[dict], names: list[str]) -> list[str]:
+    """``'<name> r1/r2/...'`` for each filter of ``names`` whose covariances some fold
+    matched to the innovations (its records' ``innovation_reference``)."""
+    out = []
+    for name in names:
+        references = [fold.get(name, {}).get("innovation_reference") for fold in training]
+        if any(r is not None for r in references):
+            out.append(f"{name} " + "/".join("-" if r is None else f"{r:.3g}" for r in references))
+    return out
 
 
 def _score_header(key: str, unit: str | None) -> str:
