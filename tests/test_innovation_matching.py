@@ -240,3 +240,37 @@ def test_the_exact_kalman_filter_has_a_reference_of_one():
     total, dims = innovation_statistics(result)
     # 20,000 chi-square(1) draws' mean: standard error 0.01.
     assert float(total.sum() / dims.sum()) == pytest.approx(1.0, abs=0.03)
+
+
+def test_the_statistics_are_the_same_on_every_execution_path():
+    """torch rules, the host step and the shared-covariance path report the same innovations
+    and innovation covariances, masked steps included, so matching does not depend on which
+    path ran (1e-10)."""
+    gen = torch.Generator().manual_seed(12)
+    eye = torch.eye(2, dtype=torch.float64)
+    process = LinearProcessModel(
+        torch.tensor([[1.0, 0.1], [0.0, 0.95]], dtype=torch.float64),
+        noise_covariance=0.02 * eye,
+    )
+    sensors = {
+        "a": LinearMeasurementModel(eye[:1], noise_covariance=0.3 * eye[:1, :1]),
+        "b": LinearMeasurementModel(
+            torch.tensor([[0.5, 1.0]], dtype=torch.float64), noise_covariance=0.1 * eye[:1, :1]
+        ),
+    }
+    batch, steps = 3, 40
+    observations = {
+        k: torch.randn(batch, steps, 1, generator=gen, dtype=torch.float64) for k in "ab"
+    }
+    masks = {"b": (torch.arange(steps) % 4 != 2).expand(batch, steps)}  # one pattern: shared path
+    initial = Gaussian(torch.zeros(batch, 2, dtype=torch.float64), eye.expand(batch, 2, 2))
+    results = {}
+    for path in ("torch", "host", "shared"):
+        flt = Filter(process, sensors, update=KalmanUpdate(), path=path)
+        assert flt.path(observations, initial=initial, masks=masks) == path
+        with torch.no_grad():
+            results[path] = innovation_statistics(flt(observations, initial=initial, masks=masks))
+    for path in ("host", "shared"):
+        for got, expected in zip(results[path], results["torch"]):
+            torch.testing.assert_close(got, expected, rtol=1e-10, atol=1e-12)
+    assert set(results["torch"][1].unique().tolist()) == {1.0, 2.0}
