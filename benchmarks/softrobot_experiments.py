@@ -116,6 +116,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="re-render the sections from the saved JSON, run nothing",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--match-innovations",
+        action="store_true",
+        help="ExperimentConfig.match_innovations: the differentiable filters' covariances also "
+        "matched to their innovations",
+    )
     return parser
 
 
@@ -124,6 +130,8 @@ def config_from(args: argparse.Namespace) -> ExperimentConfig:
     changes = {
         name: getattr(args, name) for name, _ in OPTIONS.values() if getattr(args, name) is not None
     }
+    if args.match_innovations:
+        changes["match_innovations"] = True
     if args.modalities is not None:
         changes["modalities"] = tuple(m for m in args.modalities.split(",") if m)
     if args.blends is not None:

@@ -442,6 +442,34 @@ def test_every_imu_model_is_scored_with_its_nees_in_its_own_state_space(imu_file
         assert 0 <= scores["nees_collapsed"] <= values.numel() and scores["nees"] > 0
 
 
+def test_the_harness_matches_the_learned_filters_covariances_when_asked(imu_file):
+    """``match_innovations`` (``--match-innovations``): the protocol carries it, the Kalman-form
+    filters get a reference and the particle filters none; the estimates are those of the
+    unmatched harness, bitwise."""
+    runs = {}
+    for match in (False, True):
+        session = ExperimentSession(
+            ExperimentConfig(data=str(imu_file), match_innovations=match, **STEPS_ONLY),
+            progress=False,
+        )
+        assert session.protocol(1, steps=2, seconds=None).match_innovations is match
+        models = session.models("imu-learned", 1)
+        runs[match] = {
+            name: score_on_fold(session, model, 1, modalities=("imu",))
+            for name, model in models.items()
+        }
+        references = {name: float(m.innovation_reference) for name, m in models.items()}
+        if match:
+            assert references["dekf"] > 0 and references["denkf"] > 0
+            assert references["dpf"] == references["dpf-m-lrn"] == 0.0
+    for name, scores in runs[True].items():
+        for key, value in scores.items():
+            if "nees" not in key:
+                assert value == runs[False][name][key], (name, key)
+    args = script.build_parser().parse_args(["table1-imu", "--match-innovations"])
+    assert script.config_from(args).match_innovations is True
+
+
 def _yaw_file(path: Path) -> Path:
     """A planar robot: position x (m), yaw (rad, wrapped, crossing +-pi), v; an 'imu' of 3 values."""
     rng = np.random.default_rng(0)

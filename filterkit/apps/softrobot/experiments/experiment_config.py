@@ -66,7 +66,10 @@ class ExperimentConfig:
         (:class:`~filterkit.differentiable.LearnedSetup`); ``paper_latent_loss``: α-MDF and the
         fusion baselines train with the paper's two-step loss on the ensemble mean (the
         documented results), False for :meth:`AlphaMDFConfig.cpu <filterkit.amdf.AlphaMDFConfig.cpu>`'s
-        default (whole windows, spread calibration), as ``compare --data`` trains them.
+        default (whole windows, spread calibration), as ``compare --data`` trains them;
+        ``match_innovations``: the differentiable filters' covariances, scaled on the
+        validation trials, also matched to their innovations
+        (:class:`~filterkit.protocol.ProtocolConfig`; off for the documented results).
     Concept drift
         ``blends``: background blends of the re-rendered test trials (picture ``background_seed``).
     Wall-clock
@@ -97,6 +100,7 @@ class ExperimentConfig:
     eval_particles: int = 100
     initial_error_std: float = 0.5
     paper_latent_loss: bool = True
+    match_innovations: bool = False
     blends: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
     background_seed: int = 1
     timing_steps: int = 30

@@ -272,6 +272,7 @@ class ExperimentSession:
             seed=cfg.seed + fold,
             eval_particles=cfg.eval_particles,
             progress=self.progress,
+            match_innovations=cfg.match_innovations,
         )
 
     def sequences(
