@@ -157,6 +157,8 @@ def test_a_failed_matched_calibration_leaves_the_filter_as_it_was():
     empty = _windows(1, 6, seed=0).select(slice(0, 0))
     with pytest.raises(ValueError, match="windows: expected at least one"):
         model.calibrate(empty, match_innovations=True)
+    with pytest.raises(ValueError, match="match_innovations: expected True or False, got 'yes'"):
+        model.calibrate(_windows(2, 6, seed=0), match_innovations="yes")
     assert (float(model.covariance_scale), float(model.innovation_reference)) == (3.0, 2.0)
 
 

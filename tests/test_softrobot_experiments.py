@@ -134,6 +134,7 @@ def test_scores_name_the_bad_argument():
         ({"blends": (0.0, 2.0)}, "blends"),
         ({"image_encoder": "vgg"}, "image_encoder"),
         ({"steps_per_trial": 4}, "steps_per_trial"),
+        ({"match_innovations": "yes"}, "match_innovations"),
     ],
 )
 def test_bad_options_name_the_argument(changes, argument):

@@ -218,6 +218,11 @@ class DifferentiableFilter(nn.Module):
         matching). False turns matching off. A failed fit leaves scale and reference as they were.
         """
 
+        if not isinstance(match_innovations, bool):
+            raise ValueError(
+                f"match_innovations: expected True or False, got {match_innovations!r}"
+            )
+
         def run(chunk: Sequences) -> tuple[FilterResult, Tensor]:
             return self._run_window_normalized(chunk, generator=generator)
 

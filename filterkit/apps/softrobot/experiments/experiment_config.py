@@ -119,6 +119,10 @@ class ExperimentConfig:
             *STEP_BUDGETS,
         ):
             check_positive_int(name, getattr(self, name))
+        if not isinstance(self.match_innovations, bool):
+            raise ValueError(
+                f"match_innovations: expected True or False, got {self.match_innovations!r}"
+            )
         if self.folds < 2:
             raise ValueError(f"folds: expected at least 2 folds, got {self.folds}")
         if self.trials < 2 * self.folds:
