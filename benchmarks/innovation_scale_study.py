@@ -41,6 +41,8 @@ from filterkit.atomic import write_json_atomic
 from filterkit.protocol import evaluation_view
 
 FILTERS = ["dekf", "denkf"]
+WINDOWS = (1, 5, 10, 20)
+"""Sliding windows (steps) of the matching variants that respond faster than the running mean."""
 
 
 def _quadratic(error: torch.Tensor, covariance: torch.Tensor) -> torch.Tensor:
@@ -68,12 +70,24 @@ def _steps(model, data, valid: torch.Tensor, seed: int) -> dict[str, np.ndarray]
     # Padded steps (past a trial's end) come after its own steps: they never enter its mean.
     running = torch.cumsum(nis, 1) / torch.arange(1, nis.shape[1] + 1, dtype=nis.dtype)
     trial = torch.arange(valid.shape[0])[:, None].expand_as(valid)
+    step = torch.arange(valid.shape[1])[None, :].expand_as(valid)
     return {
         "nees": nees[valid].numpy(),
         "nis": nis[valid].numpy(),
         "running_nis": running[valid].numpy(),
+        **{f"window_nis_{w}": trailing_mean(nis, w)[valid].numpy() for w in WINDOWS},
         "trial": trial[valid].numpy(),
+        "step": step[valid].numpy(),
     }
+
+
+def trailing_mean(values: torch.Tensor, window: int) -> torch.Tensor:
+    """The mean of each row's last ``window`` values up to and including step t, [B, T] (fewer
+    at the start): what a matching over a sliding window has seen at t."""
+    total = torch.cumsum(values, 1)
+    before = torch.nn.functional.pad(total, (window, 0))[:, : values.shape[1]]
+    count = torch.arange(1, values.shape[1] + 1, dtype=values.dtype).clamp_max(window)
+    return (total - before) / count
 
 
 def matched_scale(scale: float, running_nis: np.ndarray, reference: float) -> np.ndarray:
@@ -127,6 +141,15 @@ def study(model, fold, seed: int, *, twin=None) -> dict:
         (test["nees"][test["trial"] == k].mean(), test["nis"][test["trial"] == k].mean())
         for k in trials
     ]
+    window_scores = {
+        f"window_{w}": _scores(
+            test["nees"], matched_scale(scale, test[f"window_nis_{w}"], reference), dim
+        )
+        for w in WINDOWS
+    }
+    # Both: the running mean's factor, raised where the last steps' innovations are larger still.
+    both = np.maximum(matched, matched_scale(scale, test["window_nis_5"], reference))
+    collapsed = test["nees"] / matched > chi2.isf(1e-6, dim)
     return {
         "fold": fold.index,
         "scale": scale,
@@ -138,6 +161,14 @@ def study(model, fold, seed: int, *, twin=None) -> dict:
         "trials": len(trials),
         "scalar": _scores(test["nees"], scale, dim),
         "innovation_matched": _scores(test["nees"], matched, dim),
+        **window_scores,
+        "running_or_window_5": _scores(test["nees"], both, dim),
+        # Where the matched filter's collapsed steps fall: their step in the trial and how their
+        # NIS ranks among all test steps (a percentile near 100: the innovation flagged them).
+        "matched_collapsed_steps": test["step"][collapsed].tolist(),
+        "matched_collapsed_nis_percentile": [
+            float((test["nis"] <= value).mean() * 100) for value in test["nis"][collapsed]
+        ],
     }
 
 

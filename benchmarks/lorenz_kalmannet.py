@@ -69,6 +69,10 @@ from filterkit.tasks import lorenz, lorenz_splits, noise_variances
 from filterkit.training import TrainConfig, Trainer
 from filterkit.training.train_config import SCHEDULES
 
+TRAIN_BATCH = 30
+"""Sequences per optimiser step of the learned gains (the protocol's; ``--batch-size`` studies
+another)."""
+
 PAGE = ROOT / "docs" / "learned-gains.md"
 
 
@@ -112,7 +116,7 @@ def _config(
     *,
     validate: bool = True,
     warmup_steps: int = 0,
-    batch_size: int = 30,
+    batch_size: int = TRAIN_BATCH,
     schedule: str = "constant",
 ) -> TrainConfig:
     return TrainConfig(
@@ -139,7 +143,7 @@ def speed(name: str, level: float, seed: int, train, task, *, variant: Variant) 
         model = make_latent_filter("amdf", amdf_config(task)).double()
         batch_size = AMDF_BATCH
     else:
-        model, batch_size = learned_filter(name, level, seed, variant=variant), 30
+        model, batch_size = learned_filter(name, level, seed, variant=variant), TRAIN_BATCH
     trainer = Trainer(model, _config(20, seed, validate=False, batch_size=batch_size))
     start = time.perf_counter()
     trainer.fit(train)
@@ -228,10 +232,12 @@ def run_level(
     learned: tuple[str, ...],
     timing: tuple[str, ...],
     schedule: str = "constant",
+    batch_size: int = TRAIN_BATCH,
 ) -> dict:
     """Every classical row and the ``learned`` rows at ``1/r^2 = level`` dB on the splits of
-    ``seed`` (training seed ``seed``); speed runs for the names in ``timing``. ``schedule`` is
-    the learning-rate schedule of the rows trained with the Trainer (not α-MDF's protocol)."""
+    ``seed`` (training seed ``seed``); speed runs for the names in ``timing``. ``schedule`` and
+    ``batch_size`` are the learning-rate schedule and the batch of the rows trained with the
+    Trainer (not α-MDF's protocol)."""
     task = lorenz(inverse_r2_db=level, **variant.truth)
     splits = lorenz_splits(task, seed=seed)
     start = amdf_config(task).window  # the latent filters' first scored step
@@ -253,7 +259,10 @@ def run_level(
             # 0 dB from another initialisation (model seed 3 on these data: loss 344 at the
             # first step, 2919 at the second, NaN at the third; -9.82 dB with it).
             warmup = LEARNED_PRESETS[name].warmup_steps
-            trainer = Trainer(model, _config(steps, seed, warmup_steps=warmup, schedule=schedule))
+            config = _config(
+                steps, seed, warmup_steps=warmup, schedule=schedule, batch_size=batch_size
+            )
+            trainer = Trainer(model, config)
             trainer.fit(splits.train, splits.validation)
             rows.append(
                 {
@@ -273,6 +282,7 @@ def run_level(
         "split_seeds": splits.seeds,
         "train_steps": steps,
         **({} if schedule == "constant" else {"schedule": schedule}),
+        **({} if batch_size == TRAIN_BATCH else {"batch_size": batch_size}),
         "particles": particles,
         "scored_from": start,
         "rows": rows,
@@ -307,6 +317,13 @@ def main() -> None:
         help="learning-rate schedule of the learned gains (not alpha-MDF); default constant, "
         "the protocol's; another is a study and goes to its own --results file",
     )
+    parser.add_argument(
+        "--batch-size",
+        type=int,
+        default=TRAIN_BATCH,
+        help=f"training batch of the learned gains (not alpha-MDF); default {TRAIN_BATCH}, the "
+        "protocol's; another is a study and goes to its own --results file",
+    )
     parser.add_argument("--no-timing", action="store_true", help="skip the speed runs")
     parser.add_argument("--write-docs", action="store_true")
     parser.add_argument("--docs-only", action="store_true")
@@ -334,6 +351,12 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     if args.schedule != "constant" and args.results is None:
         parser.error("--schedule: a study of another schedule needs its own --results file")
+    if args.batch_size != TRAIN_BATCH and args.results is None:
+        parser.error("--batch-size: a study of another batch needs its own --results file")
+    if not 1 <= args.batch_size <= 1000:
+        parser.error(
+            f"--batch-size: expected 1 to 1000 (the training sequences), got {args.batch_size}"
+        )
     if args.results is not None and args.write_docs:
         parser.error("--results: a study's own file is not the docs' table; drop --write-docs")
     if args.results is not None and not args.results.parent.is_dir():
@@ -356,6 +379,7 @@ def main() -> None:
                     learned=learned,
                     timing=timing,
                     schedule=args.schedule,
+                    batch_size=args.batch_size,
                 )
                 runs = saved["levels"].setdefault(f"{level:g}", {"seeds": {}})["seeds"]
                 # Speed runs not repeated now keep their earlier numbers.

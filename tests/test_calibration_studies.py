@@ -61,6 +61,21 @@ def test_steps_gives_nees_nis_and_an_online_running_mean(study):
     running = [nis[0, : t + 1].mean() for t in range(4)] + [nis[1, :1].mean(), nis[1, :2].mean()]
     np.testing.assert_allclose(out["running_nis"], torch.stack(running).numpy(), rtol=1e-12)
     np.testing.assert_array_equal(out["trial"], [0, 0, 0, 0, 1, 1])
+    np.testing.assert_array_equal(out["step"], [0, 1, 2, 3, 0, 1])
+    # The sliding-window means: the last w steps up to t, fewer at a trial's start.
+    window_5 = running  # 4 steps at most: the window has not filled
+    np.testing.assert_allclose(out["window_nis_5"], torch.stack(window_5).numpy(), rtol=1e-12)
+    np.testing.assert_allclose(out["window_nis_1"], nis[valid].numpy(), rtol=1e-12)
+
+
+def test_the_trailing_mean_reads_the_last_steps_only(study):
+    values = torch.tensor([[1.0, 2.0, 3.0, 4.0, 5.0]], dtype=torch.float64)
+    out = study.trailing_mean(values, 2)
+    torch.testing.assert_close(out, torch.tensor([[1.0, 1.5, 2.5, 3.5, 4.5]], dtype=torch.float64))
+    torch.testing.assert_close(
+        study.trailing_mean(values, 10),
+        torch.cumsum(values, 1) / torch.arange(1.0, 6.0, dtype=torch.float64),
+    )
 
 
 def test_a_run_without_innovations_is_refused(study):

@@ -297,6 +297,8 @@ def test_benchmark_reads_results_saved_before_the_seeds_option(
         (["--results", "/nonexistent-folder/x.json"], "does not exist"),
         (["--schedule", "cosine"], "--schedule: a study of another schedule needs its own"),
         (["--schedule", "linear", "--results", "RESULTS"], "invalid choice: 'linear'"),
+        (["--batch-size", "120"], "--batch-size: a study of another batch needs its own"),
+        (["--batch-size", "0", "--results", "RESULTS"], "expected 1 to 1000"),
     ],
 )
 def test_benchmark_refuses_a_study_file_it_cannot_keep_apart(
