@@ -194,24 +194,30 @@ def scored_filters(captured: list, *, refit: bool) -> list[tuple]:
 
 def table(runs: dict) -> str:
     """Markdown: per run and filter, the test trials' mean NEES (mean over folds) and collapsed
-    steps (summed) with the scalar and matched, and the per-step rank correlations by fold."""
+    steps (summed) with the scalar and matched (and, for runs that scored them, the sliding-window
+    variants), and the per-step rank correlations by fold."""
+    windows = all("window_5" in r for run in runs.values() for r in run["records"])
+    kinds = ["scalar", "innovation_matched"]
+    header = "| run | filter | scalar: NEES, collapsed | matched: NEES, collapsed "
+    if windows:
+        kinds += [f"window_{w}" for w in WINDOWS] + ["running_or_window_5"]
+        header += "".join(f"| window {w} " for w in WINDOWS) + "| running or window 5 "
     lines = [
-        "| run | filter | scalar: NEES, collapsed | matched: NEES, collapsed "
-        "| rank correlation NEES-NIS per step (per trial), by fold |",
-        "|---|---|---:|---:|---|",
+        header + "| rank correlation NEES-NIS per step (per trial), by fold |",
+        "|---|---|" + "---:|" * len(kinds) + "---|",
     ]
     for run_name, run in runs.items():
         for name in dict.fromkeys(r["filter"] for r in run["records"]):
             folds = [r for r in run["records"] if r["filter"] == name]
             cells = []
-            for kind in ("scalar", "innovation_matched"):
+            for kind in kinds:
                 nees = np.mean([r[kind]["mean_nees"] for r in folds])
                 cells.append(f"{nees:.1f}, {sum(r[kind]['collapsed'] for r in folds)}")
             correlations = " / ".join(
                 f"{r['rank_correlation_per_step']:.2f} ({r['rank_correlation_per_trial']:.2f})"
                 for r in folds
             )
-            lines.append(f"| {run_name} | {name} | {cells[0]} | {cells[1]} | {correlations} |")
+            lines.append(f"| {run_name} | {name} | {' | '.join(cells)} | {correlations} |")
     return "\n".join(lines)
 
 
