@@ -15,6 +15,7 @@ import torch
 from scipy.integrate import solve_ivp
 from scipy.spatial.transform import Rotation
 
+from filterkit.registry import make_filter
 from filterkit.tasks import TASKS, get_task
 from filterkit.tasks.lorenz_task import (
     BETA,
@@ -541,3 +542,30 @@ def test_paired_script_compares_saved_rows_and_refuses_what_it_cannot_pair(
             script.main([*argv, "--level", "-10", "--seed", "0"])
     with pytest.raises(SystemExit, match="no run at level 0 dB, seed 0"):
         script.main([f"{path}:x", f"{path}:y", "--level", "0", "--seed", "0"])
+
+
+def test_gain_study_replays_a_filter_from_its_gains(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The replay of a filter's own gains gives its estimates; the causal moving average and the
+    step-to-step change are what they say, on hand-made gains."""
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    study = importlib.import_module("lorenz_gain_study")
+    task = lorenz(inverse_r2_db=10.0, rotation_deg=0.0)
+    data = task.sample(3, 12, seed=4)
+    flt = make_filter("ekf", task)
+    with torch.no_grad():
+        out = flt(data.observations, initial=task.initial)
+    gains = out.diagnostics["gain/y"]
+    process, sensor = task.process_model, task.sensors["y"]
+    with torch.no_grad():
+        means = study.replay(process, sensor, data.observations["y"], gains, task.initial.mean[0])
+    torch.testing.assert_close(means, out.means, rtol=1e-12, atol=1e-12)
+    ramp = torch.arange(1.0, 7.0, dtype=torch.float64).reshape(1, 6, 1, 1).expand(2, 6, 2, 2)
+    averaged = study.moving_average(ramp, 3)
+    expected = torch.tensor([1.0, 1.5, 2.0, 3.0, 4.0, 5.0], dtype=torch.float64)
+    torch.testing.assert_close(averaged[1, :, 0, 1], expected)
+    # K_t = t I: ||K_t - K_{t-1}|| / ||K_t|| = 1 / t; the median over steps SETTLED..
+    steps = study.SETTLED + 5
+    grow = torch.arange(1.0, steps + 1, dtype=torch.float64)[None, :, None, None] * torch.eye(
+        3, dtype=torch.float64
+    )
+    assert study.step_change(grow) == pytest.approx(1.0 / (study.SETTLED + 3))
