@@ -36,12 +36,14 @@ from filterkit.protocol import ProtocolConfig, evaluation_view
 FILTERS = ["dekf", "dpf", "dpf-m-lrn", "denkf"]
 
 
-def _captured_training() -> list:
-    """Wrap the fold runner so that every fold's trained filters are kept with the fold."""
+def captured_training(kind: str = "learned") -> list:
+    """Wrap the fold runner so that every fold's trained filters of ``kind`` ('learned' or
+    'latent') are kept with the fold: ``[(fold, {name: model})]``, filled as the folds run."""
     captured, current = [], {}
-    rows, train = fold_runs._learned_rows, fold_runs.train_learned_filters
+    rows_name, train_name = f"_{kind}_rows", f"train_{kind}_filters"
+    rows, train = getattr(fold_runs, rows_name), getattr(fold_runs, train_name)
 
-    def learned_rows(run, fold, records, **options):
+    def fold_rows(run, fold, records, **options):
         current["fold"] = fold
         return rows(run, fold, records, **options)
 
@@ -50,19 +52,26 @@ def _captured_training() -> list:
         captured.append((current["fold"], models))
         return models
 
-    fold_runs._learned_rows, fold_runs.train_learned_filters = learned_rows, train_and_keep
+    setattr(fold_runs, rows_name, fold_rows)
+    setattr(fold_runs, train_name, train_and_keep)
     return captured
 
 
 def trained_folds(
-    args, filters: list[str], *, particles: int | None = None, calibration: str = "windows"
+    args,
+    filters: list[str],
+    *,
+    particles: int | None = None,
+    calibration: str = "windows",
+    kind: str = "learned",
 ):
     """The issue's comparison (IMU, 3 folds, ``calibration``) of ``filters`` on ``args.data``
     with ``args.seed`` and ``args.train_steps``, on one thread: the comparison and every
-    training's filters with its fold, ``[(fold, {name: model})]`` (two per fold under 'refit':
-    the held-out twin's, then the scored run's)."""
+    training's filters of ``kind`` ('learned' or 'latent') with its fold,
+    ``[(fold, {name: model})]`` (two per fold under 'refit': the held-out twin's, then the
+    scored run's)."""
     torch.set_num_threads(1)
-    captured = _captured_training()
+    captured = captured_training(kind)
     comparison = compare_dataset(
         args.data,
         filters,
@@ -136,17 +145,26 @@ def _nees(values, along, scale: float, floor: float) -> dict:
     }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def study_arguments(description: str, *, particles: bool = True) -> argparse.Namespace:
+    """The study scripts' command line: ``--data``, ``--trial-window``, ``--seed``,
+    ``--train-steps``, ``--particles`` (where the study has particle filters) and ``--out``,
+    whose folder is checked before any training."""
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--data", required=True)
     parser.add_argument("--trial-window", type=int, default=None)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--train-steps", type=int, default=300)
-    parser.add_argument("--particles", type=int, default=1000)
+    if particles:
+        parser.add_argument("--particles", type=int, default=1000)
     parser.add_argument("--out", required=True, type=Path)
     args = parser.parse_args()
     if not args.out.parent.is_dir():
         parser.error(f"--out: folder {args.out.parent} does not exist")
+    return args
+
+
+def main() -> None:
+    args = study_arguments(__doc__.splitlines()[0])
     start = time.perf_counter()
     table, captured = trained_folds(args, FILTERS, particles=args.particles)
     records = []

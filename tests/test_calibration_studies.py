@@ -16,10 +16,21 @@ BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
 
 
 @pytest.fixture(scope="module")
-def study():
+def benchmark_import():
+    """``importlib.import_module`` with the benchmark scripts on sys.path (restored afterwards)."""
     with pytest.MonkeyPatch.context() as patch:
         patch.syspath_prepend(str(BENCHMARKS))
-        yield importlib.import_module("innovation_scale_study")
+        yield importlib.import_module
+
+
+@pytest.fixture(scope="module")
+def study(benchmark_import):
+    return benchmark_import("innovation_scale_study")
+
+
+@pytest.fixture(scope="module")
+def shrinkage(benchmark_import):
+    return benchmark_import("latent_shrinkage_study")
 
 
 class _Run:
@@ -125,3 +136,38 @@ def test_refit_runs_pair_each_scored_filter_with_its_held_out_twin(study):
     ]
     windows = study.scored_filters([(run0, {"dekf": "dekf 0"})], refit=False)
     assert windows == [(run0, "dekf", "dekf 0", None)]
+
+
+def test_shrinkage_moves_the_covariance_towards_its_target(shrinkage):
+    covariance = torch.tensor([[[4.0, 1.0], [1.0, 2.0]]], dtype=torch.float64)
+    half = shrinkage.shrunk(covariance, 0.5, "identity")
+    torch.testing.assert_close(half, torch.tensor([[[3.5, 0.5], [0.5, 2.5]]], dtype=torch.float64))
+    diagonal = shrinkage.shrunk(covariance, 0.25, "diagonal")
+    torch.testing.assert_close(
+        diagonal, torch.tensor([[[4.0, 0.75], [0.75, 2.0]]], dtype=torch.float64)
+    )
+    with pytest.raises(ValueError, match="target: expected one of"):
+        shrinkage.shrunk(covariance, 0.5, "full")
+
+
+def test_shrinkage_scores_fit_the_scale_on_validation_and_count_collapsed_test_steps(shrinkage):
+    """Errors drawn from N(0, 4 I) against a covariance of I: the fitted scale is the mean NEES
+    over D (about 4), rho changes nothing for a multiple of the identity, and one test error far
+    outside its covariance is the one collapsed step."""
+    gen = torch.Generator().manual_seed(3)
+    eye = torch.eye(3, dtype=torch.float64)
+    val_error = 2.0 * torch.randn(4000, 3, generator=gen, dtype=torch.float64)
+    test_error = 2.0 * torch.randn(500, 3, generator=gen, dtype=torch.float64)
+    test_error[7] = 100.0
+    val = (val_error, eye.expand(4000, 3, 3))
+    test = (test_error, eye.expand(500, 3, 3))
+    out = shrinkage.evaluate(val, test)
+    variants = out["variants"]
+    scale = float(val_error.square().sum(-1).mean()) / 3
+    for row in variants.values():
+        assert row["scale"] == pytest.approx(scale, rel=1e-12)
+        expected = test_error.square().sum(-1) / scale
+        assert row["test_mean_nees"] == pytest.approx(float(expected.mean()), rel=1e-12)
+        assert row["test_collapsed"] == 1
+    assert scale == pytest.approx(4.0, rel=0.05)
+    assert out["chosen_by_validation_likelihood"] in variants
