@@ -66,6 +66,7 @@ from filterkit.protocol import (
 )
 from filterkit.registry import FilterOptions, make_filter
 from filterkit.tasks import lorenz, lorenz_splits, noise_variances
+from filterkit.tasks.lorenz_task import SPLITS
 from filterkit.training import TrainConfig, Trainer
 from filterkit.training.train_config import SCHEDULES
 
@@ -233,13 +234,15 @@ def run_level(
     timing: tuple[str, ...],
     schedule: str = "constant",
     batch_size: int = TRAIN_BATCH,
+    train_sequences: int = SPLITS["train"],
 ) -> dict:
     """Every classical row and the ``learned`` rows at ``1/r^2 = level`` dB on the splits of
     ``seed`` (training seed ``seed``); speed runs for the names in ``timing``. ``schedule`` and
     ``batch_size`` are the learning-rate schedule and the batch of the rows trained with the
-    Trainer (not α-MDF's protocol)."""
+    Trainer (not α-MDF's protocol); ``train_sequences`` the size of the training split (the
+    validation and test splits are the benchmark's whatever it is)."""
     task = lorenz(inverse_r2_db=level, **variant.truth)
-    splits = lorenz_splits(task, seed=seed)
+    splits = lorenz_splits(task, seed=seed, sizes={"train": train_sequences})
     start = amdf_config(task).window  # the latent filters' first scored step
     rows = classical_rows(level, variant=variant, seed=seed, particles=particles)
     speeds = {}
@@ -278,7 +281,7 @@ def run_level(
     return {
         "inverse_r2_db": level,
         "seed": seed,
-        "splits": {"train": 1000, "validation": 100, "test": 200, "steps": 100},
+        "splits": {**SPLITS, "train": train_sequences, "steps": 100},
         "split_seeds": splits.seeds,
         "train_steps": steps,
         **({} if schedule == "constant" else {"schedule": schedule}),
@@ -324,6 +327,13 @@ def main() -> None:
         help=f"training batch of the learned gains (not alpha-MDF); default {TRAIN_BATCH}, the "
         "protocol's; another is a study and goes to its own --results file",
     )
+    parser.add_argument(
+        "--train-sequences",
+        type=int,
+        default=SPLITS["train"],
+        help=f"training sequences (default {SPLITS['train']}, the benchmark's; another is a study "
+        "and goes to its own --results file; validation and test stay the benchmark's)",
+    )
     parser.add_argument("--no-timing", action="store_true", help="skip the speed runs")
     parser.add_argument("--write-docs", action="store_true")
     parser.add_argument("--docs-only", action="store_true")
@@ -353,9 +363,16 @@ def main() -> None:
         parser.error("--schedule: a study of another schedule needs its own --results file")
     if args.batch_size != TRAIN_BATCH and args.results is None:
         parser.error("--batch-size: a study of another batch needs its own --results file")
-    if not 1 <= args.batch_size <= 1000:
+    if args.train_sequences != SPLITS["train"] and args.results is None:
         parser.error(
-            f"--batch-size: expected 1 to 1000 (the training sequences), got {args.batch_size}"
+            "--train-sequences: a study of another training split needs its own --results file"
+        )
+    if args.train_sequences < 1:
+        parser.error(f"--train-sequences: expected at least 1, got {args.train_sequences}")
+    if not 1 <= args.batch_size <= args.train_sequences:
+        parser.error(
+            f"--batch-size: expected 1 to {args.train_sequences} (the training sequences), got "
+            f"{args.batch_size}"
         )
     if args.results is not None and args.write_docs:
         parser.error("--results: a study's own file is not the docs' table; drop --write-docs")
@@ -380,6 +397,7 @@ def main() -> None:
                     timing=timing,
                     schedule=args.schedule,
                     batch_size=args.batch_size,
+                    train_sequences=args.train_sequences,
                 )
                 runs = saved["levels"].setdefault(f"{level:g}", {"seeds": {}})["seeds"]
                 # Speed runs not repeated now keep their earlier numbers.

@@ -300,6 +300,12 @@ def test_benchmark_reads_results_saved_before_the_seeds_option(
         (["--schedule", "linear", "--results", "RESULTS"], "invalid choice: 'linear'"),
         (["--batch-size", "120"], "--batch-size: a study of another batch needs its own"),
         (["--batch-size", "0", "--results", "RESULTS"], "expected 1 to 1000"),
+        (["--train-sequences", "4000"], "--train-sequences: a study of another training split"),
+        (["--train-sequences", "0", "--results", "RESULTS"], "expected at least 1, got 0"),
+        (
+            ["--train-sequences", "20", "--batch-size", "30", "--results", "RESULTS"],
+            "expected 1 to 20 (the training sequences), got 30",
+        ),
     ],
 )
 def test_benchmark_refuses_a_study_file_it_cannot_keep_apart(
