@@ -33,7 +33,8 @@ import json
 from pathlib import Path
 
 import torch
-from lorenz_kalmannet import TRAIN_BATCH, _config, learned_filter
+from lorenz_arguments import TRAIN_BATCH
+from lorenz_kalmannet import _config, learned_filter
 from lorenz_scores import scores
 from lorenz_tables import paired_se_db
 from lorenz_variants import LINEAR

@@ -36,14 +36,13 @@ of docs/learned-gains.md.
 
 from __future__ import annotations
 
-import argparse
 import math
 import platform
 import time
-from pathlib import Path
 
 import torch
 from lorenz_amdf import AMDF_BATCH, amdf_config, run_amdf
+from lorenz_arguments import TRAIN_BATCH, arguments, names
 from lorenz_scores import evaluate
 from lorenz_tables import load, markdown
 from lorenz_variants import LINEAR, ROOT, VARIANTS, Variant
@@ -68,11 +67,6 @@ from filterkit.registry import FilterOptions, make_filter
 from filterkit.tasks import lorenz, lorenz_splits, noise_variances
 from filterkit.tasks.lorenz_task import SPLITS
 from filterkit.training import TrainConfig, Trainer
-from filterkit.training.train_config import SCHEDULES
-
-TRAIN_BATCH = 30
-"""Sequences per optimiser step of the learned gains (the protocol's; ``--batch-size`` studies
-another)."""
 
 PAGE = ROOT / "docs" / "learned-gains.md"
 
@@ -293,95 +287,15 @@ def run_level(
     }
 
 
-def _names(text: str, *, allowed: tuple[str, ...], option: str) -> tuple[str, ...]:
-    names = tuple(n for n in text.split(",") if n)
-    unknown = [n for n in names if n not in allowed]
-    if unknown:
-        raise SystemExit(f"{option}: expected names among {', '.join(allowed)}, got {unknown}")
-    return names
-
-
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--observation", choices=sorted(VARIANTS), default="linear")
-    parser.add_argument("--levels", default="10", help="1/r^2 in dB, comma-separated")
-    parser.add_argument("--seeds", default="0", help="data and training seeds, comma-separated")
-    parser.add_argument("--train-steps", type=int, default=300, help="per learned filter")
-    parser.add_argument("--particles", type=int, default=1000)
-    parser.add_argument("--learned", default=None, help="learned rows (default: all)")
-    parser.add_argument("--timing", default=None, help="learned rows to time (default: --learned)")
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument(
-        "--schedule",
-        choices=SCHEDULES,
-        default="constant",
-        help="learning-rate schedule of the learned gains (not alpha-MDF); default constant, "
-        "the protocol's; another is a study and goes to its own --results file",
-    )
-    parser.add_argument(
-        "--batch-size",
-        type=int,
-        default=TRAIN_BATCH,
-        help=f"training batch of the learned gains (not alpha-MDF); default {TRAIN_BATCH}, the "
-        "protocol's; another is a study and goes to its own --results file",
-    )
-    parser.add_argument(
-        "--train-sequences",
-        type=int,
-        default=SPLITS["train"],
-        help=f"training sequences (default {SPLITS['train']}, the benchmark's; another is a study "
-        "and goes to its own --results file; validation and test stay the benchmark's)",
-    )
-    parser.add_argument("--no-timing", action="store_true", help="skip the speed runs")
-    parser.add_argument("--write-docs", action="store_true")
-    parser.add_argument("--docs-only", action="store_true")
-    parser.add_argument(
-        "--add-rows",
-        default=None,
-        help="classical rows to compute for every saved level and seed and add to the saved "
-        "results (nothing is trained)",
-    )
-    parser.add_argument(
-        "--results",
-        type=Path,
-        default=None,
-        help="results JSON to add the runs to (default: the variant's, benchmarks/results/)",
-    )
-    args = parser.parse_args()
+    args = arguments(__doc__)
     variant = VARIANTS[args.observation]
-    allowed = tuple(variant.learned)
-    learned = _names(args.learned or ",".join(allowed), allowed=allowed, option="--learned")
-    timing = (
-        ()
-        if args.no_timing
-        else _names(args.timing or ",".join(learned), allowed=learned, option="--timing")
-    )
+    learned, timing = args.learned_rows, args.timing_rows
     torch.set_num_threads(args.threads)
-    if args.schedule != "constant" and args.results is None:
-        parser.error("--schedule: a study of another schedule needs its own --results file")
-    if args.batch_size != TRAIN_BATCH and args.results is None:
-        parser.error("--batch-size: a study of another batch needs its own --results file")
-    if args.train_sequences != SPLITS["train"] and args.results is None:
-        parser.error(
-            "--train-sequences: a study of another training split needs its own --results file"
-        )
-    if args.train_sequences < 1:
-        parser.error(f"--train-sequences: expected at least 1, got {args.train_sequences}")
-    if not 1 <= args.batch_size <= args.train_sequences:
-        parser.error(
-            f"--batch-size: expected 1 to {args.train_sequences} (the training sequences), got "
-            f"{args.batch_size}"
-        )
-    if args.results is not None and args.write_docs:
-        parser.error("--results: a study's own file is not the docs' table; drop --write-docs")
-    if args.results is not None and not args.results.parent.is_dir():
-        parser.error(f"--results: folder {str(args.results.parent)!r} does not exist")
     results = args.results or variant.results
     saved = load(results)
     if args.add_rows is not None:
-        added = _names(args.add_rows, allowed=tuple(variant.classical), option="--add-rows")
+        added = names(args.add_rows, allowed=tuple(variant.classical), option="--add-rows")
         add_classical_rows(saved, added, variant=variant)
         write_json_atomic(results, saved)
     elif not args.docs_only:
