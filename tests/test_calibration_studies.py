@@ -1,5 +1,6 @@
-"""The calibration study scripts' arithmetic (benchmarks/innovation_scale_study.py) on runs
-whose NEES and NIS are known by construction."""
+"""The issue-23 study scripts' arithmetic on runs whose results are known by construction: the
+calibration studies (benchmarks/innovation_scale_study.py, latent_shrinkage_study.py) and the
+model-selection study (benchmarks/selection_study.py)."""
 
 from __future__ import annotations
 
@@ -171,3 +172,100 @@ def test_shrinkage_scores_fit_the_scale_on_validation_and_count_collapsed_test_s
         assert row["test_collapsed"] == 1
     assert scale == pytest.approx(4.0, rel=0.05)
     assert out["chosen_by_validation_likelihood"] in variants
+
+
+@pytest.fixture(scope="module")
+def selection(benchmark_import):
+    return benchmark_import("selection_study")
+
+
+def test_the_smoothed_selection_keeps_the_least_moving_mean(selection):
+    # The single least loss (index 1) sits among large ones; the moving mean of three is least
+    # at index 4, in the middle of a low stretch (the ends average two).
+    losses = [5.0, 1.0, 5.0, 2.0, 2.0, 2.0, 6.0]
+    assert selection._smoothed_choice(losses) == 4
+    assert selection._smoothed_choice([3.0, 1.0]) == 0  # a tie of the two-point means: the first
+
+
+class _Weighted(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("w", torch.tensor(0.0))
+
+
+def test_a_fold_record_replays_each_validated_step_and_restores_the_model(selection, monkeypatch):
+    # The test error of a copy is its weight and its validation tip error the weight's
+    # distance from 6, so every selection's error is known in advance.
+    monkeypatch.setattr(selection, "_test_error", lambda run, fold, name, model: float(model.w))
+    monkeypatch.setattr(
+        selection, "_validation_tip_error", lambda run, fold, name, model: abs(float(model.w) - 6)
+    )
+    model = _Weighted()
+    model.w.fill_(9.0)
+    losses = [4.0, 3.0, 3.5, 1.0, 2.5, 2.0]
+    weights = [8.0, 6.0, 5.0, 7.0, 4.0, 6.5]
+    snapshots = [
+        (10 * (i + 1), loss, {"w": torch.tensor(w)})
+        for i, (loss, w) in enumerate(zip(losses, weights))
+    ]
+    fold = SimpleNamespace(index=2)
+    record = selection._fold_record(
+        None, fold, "dekf", model, snapshots, {"dekf": 7.0, "hold-start": 10.0}
+    )
+    assert [c["test_cm"] for c in record["curve"]] == weights
+    steps = {"kept": 40, "validation tip error": 20, "last": 60, "smoothed": 50, "best on test": 50}
+    assert record["steps"] == steps
+    errors = {"kept": 7.0, "validation tip error": 6.0, "last": 6.5, "smoothed": 4.0}
+    assert record["errors_cm"] == {**errors, "best on test": 4.0}
+    assert record["hold_start_cm"] == 10.0 and record["fold"] == 2
+    assert float(model.w) == 9.0  # the trained model is left as it was
+    with pytest.raises(RuntimeError, match="do not replay the run"):
+        selection._fold_record(
+            None, fold, "dekf", model, snapshots, {"dekf": 7.5, "hold-start": 1.0}
+        )
+
+
+def test_the_summary_gives_mean_and_standard_error_over_folds(selection):
+    def fold(kept, best, hold):
+        errors = dict.fromkeys(selection.SELECTIONS, kept)
+        errors["best on test"] = best
+        return {
+            "errors_cm": errors,
+            "hold_start_cm": hold,
+            "steps": dict.fromkeys(selection.SELECTIONS, 30),
+        }
+
+    folds = [fold(5.0, 4.0, 9.0), fold(7.0, 7.0, 10.0), fold(9.0, 7.0, 14.0)]
+    record = {
+        "data": "f.h5",
+        "seed": 0,
+        "train_steps": 300,
+        "schemes": [{"scheme": "windows", "folds": folds}],
+    }
+    table = selection.summary(record)
+    # errors 5, 7, 9: mean 7, s.e. 2 / sqrt(3) = 1.15; minus hold-start -4, -3, -5: -4 +- 0.58;
+    # minus the best on test 1, 0, 2: +1 +- 0.58
+    assert "| windows | kept | 7.00 ± 1.15 | -4.00 ± 0.58 | +1.00 ± 0.58 | 30/30/30 |" in table
+    assert "| windows | best on test | 6.00 ± 1.00 | -5.00 ± 1.15 | +0.00 ± 0.00 |" in table
+    assert table.count("| windows |") == len(selection.SELECTIONS)
+
+
+def test_the_pooled_table_averages_the_selection_cost_over_every_fold(selection):
+    def run(costs):
+        folds = []
+        for cost in costs:
+            errors = dict.fromkeys(selection.SELECTIONS, 5.0 + cost)
+            errors["best on test"] = 5.0
+            folds.append({"errors_cm": errors})
+        return {"folds": folds}
+
+    records = [
+        {"data": name, "seed": 0, "schemes": [run(costs), run([0.0, 0.0])]}
+        for name, costs in (("a.h5", [1.0, 2.0]), ("b.h5", [3.0, 6.0]))
+    ]
+    table = selection.pooled(records)
+    # costs 1, 2, 3, 6 over four folds: mean 3, s.d. sqrt(14 / 3), s.e. 1.08; the kept error's
+    # fold-to-fold s.e. is 0.50 in the first run and 1.50 in the second
+    assert "| held-out trials | kept | +3.00 ± 1.08 | 0.50 / 1.50 |" in table
+    assert "| windows | kept | +0.00 ± 0.00 | 0.00 / 0.00 |" in table
+    assert "a.h5 seed 0, b.h5 seed 0" in table
