@@ -36,8 +36,16 @@ from filterkit.data import fingerprint
 from filterkit.protocol import ProtocolConfig, evaluation_view
 from filterkit.training import Trainer
 
-SCHEMES = {"held-out trials": 0, "windows": folds.MIN_VALIDATION_WINDOWS}
-"""Each selection scheme and the MIN_VALIDATION_WINDOWS that gives it."""
+SCHEMES = {
+    "held-out trials": (0, folds.VALIDATION_WINDOW_FRACTION),
+    "windows": (folds.MIN_VALIDATION_WINDOWS, folds.VALIDATION_WINDOW_FRACTION),
+    "windows 2/5": (folds.MIN_VALIDATION_WINDOWS, 0.4),
+}
+"""Each validation scheme and the MIN_VALIDATION_WINDOWS and VALIDATION_WINDOW_FRACTION that
+give it: the held-out trials, the library's inner split (a fifth of the blocks) and one with
+twice the validation windows (two fifths of the blocks, fewer training windows)."""
+
+DEFAULT_SCHEMES = ("held-out trials", "windows")
 
 SELECTIONS = ("kept", "validation tip error", "last", "smoothed", "best on test")
 """``kept``: the least validation loss (the MSE of all normalised state columns, what the
@@ -172,7 +180,8 @@ def _fold_record(run, fold, name: str, model, snapshots: list, scores: dict) -> 
 
 
 def _run_scheme(args, scheme: str) -> dict:
-    folds.MIN_VALIDATION_WINDOWS = SCHEMES[scheme]
+    library = folds.MIN_VALIDATION_WINDOWS, folds.VALIDATION_WINDOW_FRACTION
+    folds.MIN_VALIDATION_WINDOWS, folds.VALIDATION_WINDOW_FRACTION = SCHEMES[scheme]
     start = time.perf_counter()
     try:
         with _snapshots() as kept, _captured_folds() as captured:
@@ -186,7 +195,7 @@ def _run_scheme(args, scheme: str) -> dict:
                 trial_window=args.trial_window,
             )
     finally:
-        folds.MIN_VALIDATION_WINDOWS = SCHEMES["windows"]
+        folds.MIN_VALIDATION_WINDOWS, folds.VALIDATION_WINDOW_FRACTION = library
     details = comparison.details
     per_fold = details["scores_per_fold"]
     records = []
@@ -255,8 +264,8 @@ def pooled(records: list[dict]) -> str:
         "| fold-to-fold s.e. of the tip error per run (cm) |",
         "|---|---|---:|---|",
     ]
-    for index, scheme in enumerate(SCHEMES):
-        runs = [r["schemes"][index] for r in records]
+    for scheme in [s["scheme"] for s in records[0]["schemes"]]:
+        runs = [s for r in records for s in r["schemes"] if s["scheme"] == scheme]
         for selection in SELECTIONS:
             cost = [
                 f["errors_cm"][selection] - f["errors_cm"]["best on test"]
@@ -294,13 +303,24 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--train-steps", type=int, default=300)
     parser.add_argument("--out", required=True, type=Path)
+    parser.add_argument(
+        "--schemes",
+        default=",".join(DEFAULT_SCHEMES),
+        help=f"validation schemes, comma-separated, of: {'; '.join(SCHEMES)}",
+    )
     args = parser.parse_args()
+    args.schemes = args.schemes.split(",")
+    unknown = [s for s in args.schemes if s not in SCHEMES]
+    if unknown:
+        parser.error(f"--schemes: expected names among {list(SCHEMES)}, got {unknown}")
     if not args.out.parent.is_dir():
         parser.error(f"--out: folder {args.out.parent} does not exist")
     if not args.data.is_file():
         parser.error(f"--data: no file {args.data}")
     torch.set_num_threads(1)
     options = f" --trial-window {args.trial_window}" if args.trial_window else ""
+    if args.schemes != list(DEFAULT_SCHEMES):
+        options += f" --schemes '{','.join(args.schemes)}'"
     record = {
         "command": f"python benchmarks/selection_study.py --data {_shown(args.data)}{options} "
         f"--seed {args.seed} --train-steps {args.train_steps} --out {_shown(args.out)}",
@@ -308,7 +328,7 @@ def main() -> None:
         "data_fingerprint": fingerprint(args.data),
         "seed": args.seed,
         "train_steps": args.train_steps,
-        "schemes": [_run_scheme(args, scheme) for scheme in SCHEMES],
+        "schemes": [_run_scheme(args, scheme) for scheme in args.schemes],
     }
     write_json_atomic(args.out, record)
     print(summary(record))

@@ -251,17 +251,26 @@ def test_the_summary_gives_mean_and_standard_error_over_folds(selection):
 
 
 def test_the_pooled_table_averages_the_selection_cost_over_every_fold(selection):
-    def run(costs):
+    def run(scheme, costs):
         folds = []
         for cost in costs:
             errors = dict.fromkeys(selection.SELECTIONS, 5.0 + cost)
             errors["best on test"] = 5.0
             folds.append({"errors_cm": errors})
-        return {"folds": folds}
+        return {"scheme": scheme, "folds": folds}
 
+    # The schemes are matched by name, whatever their order in each run.
     records = [
-        {"data": name, "seed": 0, "schemes": [run(costs), run([0.0, 0.0])]}
-        for name, costs in (("a.h5", [1.0, 2.0]), ("b.h5", [3.0, 6.0]))
+        {
+            "data": "a.h5",
+            "seed": 0,
+            "schemes": [run("held-out trials", [1.0, 2.0]), run("windows", [0.0, 0.0])],
+        },
+        {
+            "data": "b.h5",
+            "seed": 0,
+            "schemes": [run("windows", [0.0, 0.0]), run("held-out trials", [3.0, 6.0])],
+        },
     ]
     table = selection.pooled(records)
     # costs 1, 2, 3, 6 over four folds: mean 3, s.d. sqrt(14 / 3), s.e. 1.08; the kept error's
