@@ -203,8 +203,16 @@ def _run_scheme(args, scheme: str) -> dict:
         scores = {n: float(per_fold[n][index]["position_error_cm"]) for n in ("dekf", "hold-start")}
         model = models["dekf"]
         records.append(_fold_record(run, fold, "dekf", model, kept[id(model)], scores))
+    row = next(r for r in comparison.results if r.filter == "dekf")
     return {
         "scheme": scheme,
+        # The kept steps' calibrated covariances, as the comparison reports them.
+        "nees": {
+            "mean": row.nees,
+            "collapsed": row.nees_collapsed,
+            "bounds": [row.nees_low, row.nees_high],
+        },
+        "nees_per_fold": details["nees_per_fold"]["dekf"],
         "validation_per_fold": details["validation_per_fold"],
         "kept_step_per_fold": details["kept_step_per_fold"],
         "training_per_fold": [
