@@ -1,4 +1,5 @@
-"""The parts of the speed benchmarks (``benchmarks/classical_speed.py``, ``benchmarks/amdf_speed.py``).
+"""The parts of the speed benchmarks (``benchmarks/classical_speed.py``, ``benchmarks/amdf_speed.py``,
+``benchmarks/paired_speed.py``).
 
 The entry scripts parse the options and run the phases; the parts are:
 

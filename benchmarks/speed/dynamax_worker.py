@@ -11,24 +11,29 @@ first update (``m1.<filter>``, ``P1.<filter>``; shared [D] or per system [B, D])
 called once (compile and run, reported apart), then timed; its filtered moments on the first
 ``subset`` systems are written to ``out.npz``, with an untimed rerun without dynamax's
 ``psd_solve`` boost (1e-9 I added to every innovation covariance) beside them.
+
+    python dynamax_worker.py --serve spec.json data.npz
+
+serves single timed calls for an interleaved comparison (``benchmarks/paired_speed.py``): it
+prints ``ready`` once the spec's jobs are compiled, then answers each line ``<job> warm`` or
+``<job> cold <i>`` (the i-th new parameter values, as jit arguments) on stdin with the seconds
+of that one call and the minor page faults the process took during it, until stdin closes.
 """
 
 import functools
 import json
+import resource
 import sys
 import time
 
 import numpy as np
 
 
-def main(spec_path, data_path, out_json, out_npz):
+def setup(spec_path, data_path):
+    """(compiled, new_parameters, job_args, d): the jobs' compiled functions of :func:`main`."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import dynamax
-    import dynamax.linear_gaussian_ssm.inference as lgssm_inference
-    import dynamax.nonlinear_gaussian_ssm.inference_ekf as ekf_inference
-    import dynamax.nonlinear_gaussian_ssm.inference_ukf as ukf_inference
     import jax.numpy as jnp
     from dynamax.linear_gaussian_ssm import (
         ParamsLGSSM,
@@ -127,10 +132,43 @@ def main(spec_path, data_path, out_json, out_npz):
             jnp.asarray(base_damping + (0.001 * i if with_inputs else 0.0)),
         )
 
-    def timed(fn, args):
-        start = time.perf_counter()
-        post = jax.block_until_ready(fn(*args))
-        return time.perf_counter() - start, post
+    z = jnp.asarray(d["z"])
+    u = jnp.asarray(d["u"]) if with_inputs else None
+
+    def job_args(kind, batched):
+        """(m1, P1, z, u) of a job over the whole batch, or of the first system only."""
+        m1, P1 = jnp.asarray(d[f"m1.{kind}"]), jnp.asarray(d[f"P1.{kind}"])
+        if batched:
+            return m1, P1, z, u
+        shared = m1.ndim == 1
+        return (
+            m1 if shared else m1[0],
+            P1 if shared else P1[0],
+            z[0],
+            None if u is None else u[0],
+        )
+
+    return compiled, new_parameters, job_args, d
+
+
+def timed(fn, args):
+    """(seconds, result) of one call, the result ready."""
+    import jax
+
+    start = time.perf_counter()
+    post = jax.block_until_ready(fn(*args))
+    return time.perf_counter() - start, post
+
+
+def main(spec_path, data_path, out_json, out_npz):
+    import dynamax
+    import dynamax.linear_gaussian_ssm.inference as lgssm_inference
+    import dynamax.nonlinear_gaussian_ssm.inference_ekf as ekf_inference
+    import dynamax.nonlinear_gaussian_ssm.inference_ukf as ukf_inference
+    import jax
+
+    spec = json.load(open(spec_path))
+    compiled, new_parameters, job_args, d = setup(spec_path, data_path)
 
     def cold_job(kind, batched, shared_prior, data, subset):
         """New parameter values at every call, passed as jit arguments (made before each timed
@@ -152,22 +190,12 @@ def main(spec_path, data_path, out_json, out_npz):
             "post": post,
         }
 
-    z = jnp.asarray(d["z"])
-    u = jnp.asarray(d["u"]) if with_inputs else None
     out_arrays, jobs = {}, {}
     for job in spec["jobs"]:
         kind, batched, name = job["filter"], job["batched"], job["name"]
-        m1, P1 = jnp.asarray(d[f"m1.{kind}"]), jnp.asarray(d[f"P1.{kind}"])
-        shared_prior = m1.ndim == 1
-        if batched:
-            args = (m1, P1, z, u)
-        else:  # the first system, no vmap
-            args = (
-                m1 if shared_prior else m1[0],
-                P1 if shared_prior else P1[0],
-                z[0],
-                None if u is None else u[0],
-            )
+        shared_prior = np.ndim(d[f"m1.{kind}"]) == 1
+        args = job_args(kind, batched)
+        m1, P1, z, u = job_args(kind, True)
         fn = compiled(kind, batched, shared_prior)
         first_s, post = timed(fn, args)
         runs = []
@@ -232,5 +260,40 @@ def main(spec_path, data_path, out_json, out_npz):
     json.dump({"jobs": jobs, "versions": versions, "devices": devices}, open(out_json, "w"))
 
 
+def serve(spec_path, data_path):
+    """Answer single timed calls on stdin (see the module docs)."""
+    spec = json.load(open(spec_path))
+    compiled, new_parameters, job_args, d = setup(spec_path, data_path)
+    calls = {}
+    for job in spec["jobs"]:
+        kind, batched = job["filter"], job["batched"]
+        args = job_args(kind, batched)
+        shared = np.ndim(d[f"m1.{kind}"]) == 1
+        warm, cold = (
+            compiled(kind, batched, shared),
+            compiled(kind, batched, shared, parametric=True),
+        )
+        timed(warm, args)  # compile both before the first timed call
+        timed(cold, (*args, *new_parameters(1)))
+        calls[job["name"]] = (warm, cold, args)
+    print("ready", flush=True)
+    for line in sys.stdin:
+        name, mode, *index = line.split()
+        warm, cold, args = calls[name]
+        if mode == "warm":
+            fn = warm
+        else:
+            import jax
+
+            fn, args = cold, (*args, *jax.block_until_ready(new_parameters(int(index[0]))))
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        seconds = timed(fn, args)[0]
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults
+        print(repr(seconds), faults, flush=True)
+
+
 if __name__ == "__main__":
-    main(*sys.argv[1:5])
+    if sys.argv[1] == "--serve":
+        serve(*sys.argv[2:4])
+    else:
+        main(*sys.argv[1:5])
