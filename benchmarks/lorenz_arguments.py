@@ -61,6 +61,13 @@ def arguments(description: str) -> argparse.Namespace:
         help=f"training sequences (default {SPLITS['train']}, the benchmark's; another is a study "
         "and goes to its own --results file; validation and test stay the benchmark's)",
     )
+    parser.add_argument(
+        "--test-sequences",
+        type=int,
+        default=SPLITS["test"],
+        help=f"test sequences (default {SPLITS['test']}, the benchmark's; more resolve smaller "
+        "differences between rows: a study, to its own --results file)",
+    )
     parser.add_argument("--no-timing", action="store_true", help="skip the speed runs")
     parser.add_argument("--write-docs", action="store_true")
     parser.add_argument("--docs-only", action="store_true")
@@ -96,6 +103,10 @@ def arguments(description: str) -> argparse.Namespace:
         parser.error(
             "--train-sequences: a study of another training split needs its own --results file"
         )
+    if args.test_sequences != SPLITS["test"] and args.results is None:
+        parser.error("--test-sequences: a study of another test split needs its own --results file")
+    if args.test_sequences < 2:
+        parser.error(f"--test-sequences: expected at least 2, got {args.test_sequences}")
     if args.train_sequences < 1:
         parser.error(f"--train-sequences: expected at least 1, got {args.train_sequences}")
     if not 1 <= args.batch_size <= args.train_sequences:

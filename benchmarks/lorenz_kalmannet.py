@@ -162,11 +162,12 @@ def classical_rows(
     seed: int,
     particles: int,
     names: tuple[str, ...] | None = None,
+    test_sequences: int = SPLITS["test"],
 ) -> list[dict]:
     """The classical rows ``names`` (default: all of the variant's, in its order) at
-    ``1/r^2 = level`` dB on the test split of ``seed``."""
+    ``1/r^2 = level`` dB on the test split of ``seed`` (of ``test_sequences`` sequences)."""
     task = lorenz(inverse_r2_db=level, **variant.truth)
-    test = lorenz_splits(task, seed=seed).test
+    test = lorenz_splits(task, seed=seed, sizes={"test": test_sequences}).test
     start = amdf_config(task).window
     rows = []
     for row, (kind, options, label) in variant.classical.items():
@@ -202,6 +203,7 @@ def add_classical_rows(saved: dict, names: tuple[str, ...], *, variant: Variant)
                 seed=run["seed"],
                 particles=run["particles"],
                 names=names,
+                test_sequences=run["splits"]["test"],
             )
             saved_rows = {r["filter"]: r for r in run["rows"]}
             for row in new:
@@ -229,16 +231,20 @@ def run_level(
     schedule: str = "constant",
     batch_size: int = TRAIN_BATCH,
     train_sequences: int = SPLITS["train"],
+    test_sequences: int = SPLITS["test"],
 ) -> dict:
     """Every classical row and the ``learned`` rows at ``1/r^2 = level`` dB on the splits of
     ``seed`` (training seed ``seed``); speed runs for the names in ``timing``. ``schedule`` and
     ``batch_size`` are the learning-rate schedule and the batch of the rows trained with the
-    Trainer (not α-MDF's protocol); ``train_sequences`` the size of the training split (the
-    validation and test splits are the benchmark's whatever it is)."""
+    Trainer (not α-MDF's protocol); ``train_sequences`` and ``test_sequences`` the sizes of
+    the training and test splits (the validation split is the benchmark's whatever they are)."""
     task = lorenz(inverse_r2_db=level, **variant.truth)
-    splits = lorenz_splits(task, seed=seed, sizes={"train": train_sequences})
+    sizes = {"train": train_sequences, "test": test_sequences}
+    splits = lorenz_splits(task, seed=seed, sizes=sizes)
     start = amdf_config(task).window  # the latent filters' first scored step
-    rows = classical_rows(level, variant=variant, seed=seed, particles=particles)
+    rows = classical_rows(
+        level, variant=variant, seed=seed, particles=particles, test_sequences=test_sequences
+    )
     speeds = {}
     for name in learned:
         if name == "amdf":
@@ -275,7 +281,7 @@ def run_level(
     return {
         "inverse_r2_db": level,
         "seed": seed,
-        "splits": {**SPLITS, "train": train_sequences, "steps": 100},
+        "splits": {**SPLITS, **sizes, "steps": 100},
         "split_seeds": splits.seeds,
         "train_steps": steps,
         **({} if schedule == "constant" else {"schedule": schedule}),
@@ -312,6 +318,7 @@ def main() -> None:
                     schedule=args.schedule,
                     batch_size=args.batch_size,
                     train_sequences=args.train_sequences,
+                    test_sequences=args.test_sequences,
                 )
                 runs = saved["levels"].setdefault(f"{level:g}", {"seeds": {}})["seeds"]
                 # Speed runs not repeated now keep their earlier numbers.

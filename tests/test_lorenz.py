@@ -302,6 +302,8 @@ def test_benchmark_reads_results_saved_before_the_seeds_option(
         (["--batch-size", "0", "--results", "RESULTS"], "expected 1 to 1000"),
         (["--train-sequences", "4000"], "--train-sequences: a study of another training split"),
         (["--train-sequences", "0", "--results", "RESULTS"], "expected at least 1, got 0"),
+        (["--test-sequences", "2000"], "--test-sequences: a study of another test split"),
+        (["--test-sequences", "1", "--results", "RESULTS"], "expected at least 2, got 1"),
         (
             ["--train-sequences", "20", "--batch-size", "30", "--results", "RESULTS"],
             "expected 1 to 20 (the training sequences), got 30",
@@ -375,7 +377,8 @@ def test_benchmark_adds_classical_rows_to_saved_runs_in_the_variants_order(
     tables = importlib.import_module("lorenz_tables")
     variant = variants.LINEAR
     rows = script.classical_rows(10.0, variant=variant, seed=0, particles=10, names=("ekf-F",))
-    run = {"inverse_r2_db": 10.0, "seed": 0, "particles": 10}
+    splits = {"train": 1000, "validation": 100, "test": 200, "steps": 100}
+    run = {"inverse_r2_db": 10.0, "seed": 0, "particles": 10, "splits": splits}
     timed_then = {**rows[0], "step_ms": 123.0}
     run["rows"] = [timed_then, {"filter": "kalmannet", "kind": "learned", "mse_db": -19.0}]
     saved = {"levels": {"10": {"seeds": {"0": run}}}}
@@ -395,6 +398,12 @@ def test_benchmark_adds_classical_rows_to_saved_runs_in_the_variants_order(
     shared = {k for k in ekf if k != "step_ms"}
     assert {k: got[0][k] for k in shared} == {k: ekf[k] for k in shared}
     assert len(got[0]["sequence_mse"]) == 200
+    # A study's run on another test split gets its rows on that split.
+    study = {**run, "splits": {**splits, "test": 5}, "rows": []}
+    script.add_classical_rows(
+        {"levels": {"10": {"seeds": {"0": study}}}}, ("ekf",), variant=variant
+    )
+    assert len(study["rows"][0]["sequence_mse"]) == 5
 
 
 def test_a_run_that_stops_on_a_numerical_error_scores_the_other_sequences_alone(
