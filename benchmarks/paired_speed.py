@@ -51,7 +51,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import math
 import os
 import resource
 import statistics
@@ -65,7 +64,6 @@ from pathlib import Path
 for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -81,13 +79,17 @@ from speed.classical_sections import (  # noqa: E402
     pendulum_task,
 )
 from speed.dynamax_env import (  # noqa: E402
-    WORKER,
+    DynamaxServer,
     add_dynamax_arguments,
     create_dynamax_env,
     has_dynamax,
 )
 from speed.filterkit_rows import on_device, run_filterkit  # noqa: E402
 from speed.machine import classical_machine_info  # noqa: E402
+from speed.paired_report import (  # noqa: E402
+    summarise,
+    table,
+)
 from speed.systems import OPTIONS, LinearSystem, PendulumSystem  # noqa: E402
 
 from filterkit import __version__  # noqa: E402
@@ -110,98 +112,6 @@ CASES = {
     "pendulum-ekf": ("pendulum", "ekf", "ekf"),
     "pendulum-ukf": ("pendulum", "ukf", "ukf"),
 }
-NAMES = {
-    "kf": "KF, constant velocity",
-    "ekf": "EKF, constant velocity",
-    "pendulum-ekf": "EKF, pendulum",
-    "pendulum-ukf": "UKF, pendulum",
-}
-
-
-def median_interval(values: list[float], level: float = 0.95) -> tuple[float, float]:
-    """The distribution-free confidence interval of the median of ``values``: the order
-    statistics (j, n + 1 - j) with the largest j whose binomial(n, 1/2) coverage is >= ``level``."""
-    ordered = sorted(values)
-    n = len(ordered)
-    below = 0.0  # P(Binomial(n, 1/2) < j)
-    j = 0
-    for k in range(n // 2 + 1):
-        tail = below + math.comb(n, k) / 2.0**n  # P(Bin <= k)
-        if 1.0 - 2.0 * tail < level:
-            break
-        below, j = tail, k + 1
-    if j == 0:
-        return ordered[0], ordered[-1]
-    return ordered[j - 1], ordered[n - j]
-
-
-def verdict(interval: tuple[float, float]) -> str:
-    """'met' (filterkit at least as fast, 95%), 'not met' or 'undecided', from the ratio's interval."""
-    low, high = interval
-    if high <= 1.0:
-        return "met"
-    if low > 1.0:
-        return "not met"
-    return "undecided"
-
-
-def summarise(filterkit_s: list[float], dynamax_s: list[float]) -> dict:
-    """The pairs' ratios (filterkit / dynamax), their median and its 95% interval, the share of
-    pairs filterkit won and each side's median (ms)."""
-    ratios = [a / b for a, b in zip(filterkit_s, dynamax_s)]
-    interval = median_interval(ratios)
-    return {
-        "pairs": len(ratios),
-        "median_ratio": statistics.median(ratios),
-        "median_ratio_95": list(interval),
-        "filterkit_faster_share": sum(r < 1.0 for r in ratios) / len(ratios),
-        "filterkit_median_ms": 1e3 * statistics.median(filterkit_s),
-        "dynamax_median_ms": 1e3 * statistics.median(dynamax_s),
-        "filterkit_best_ms": 1e3 * min(filterkit_s),
-        "dynamax_best_ms": 1e3 * min(dynamax_s),
-        "verdict": verdict(interval),
-    }
-
-
-class DynamaxServer:
-    """dynamax_worker.py --serve in dynamax's environment: one timed call per request."""
-
-    def __init__(
-        self,
-        python: Path,
-        spec: dict,
-        arrays: dict,
-        tmp: Path,
-        *,
-        worker: Path = WORKER,
-        cpus: set[int] | None = None,
-    ) -> None:
-        spec_path, data_path = tmp / f"{id(self)}.json", tmp / f"{id(self)}.npz"
-        spec_path.write_text(json.dumps(spec))
-        np.savez(data_path, **arrays)
-        self.proc = subprocess.Popen(
-            [str(python), str(worker), "--serve", str(spec_path), str(data_path)],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            text=True,
-            preexec_fn=None if cpus is None else lambda: os.sched_setaffinity(0, cpus),
-        )
-        ready = self.proc.stdout.readline().strip()
-        if ready != "ready":
-            self.proc.kill()
-            raise RuntimeError(f"dynamax server did not start (said {ready!r})")
-
-    def call(self, job: str, cold_index: int | None) -> tuple[float, int]:
-        """(seconds, minor page faults) of one call of ``job``, warm or with new parameters."""
-        mode = "warm" if cold_index is None else f"cold {cold_index}"
-        self.proc.stdin.write(f"{job} {mode}\n")
-        self.proc.stdin.flush()
-        seconds, faults = self.proc.stdout.readline().split()
-        return float(seconds), int(faults)
-
-    def close(self) -> None:
-        self.proc.stdin.close()
-        self.proc.wait(timeout=30)
 
 
 def git(arguments: list[str]) -> str:
@@ -293,34 +203,6 @@ def run_case(case: str, system, server: DynamaxServer, args, log) -> dict:
             f"page faults per call {s['filterkit_faults_median']:.0f} / {s['dynamax_faults_median']:.0f}"
         )
     return out
-
-
-def table(runs: list[dict]) -> str:
-    """The runs' rows as one markdown table (the run's label first)."""
-    lines = [
-        "| run | case (B = 1024, T = 200) | call | filterkit median (ms) | dynamax median (ms) | "
-        "median of pair ratios [95%] | filterkit faster | page faults per call | verdict (<= 1) |",
-        "|---|---|---|---:|---:|---:|---:|---:|---|",
-    ]
-    for run in runs:
-        lines += [f"| {run['label']} {row}" for row in _rows(run)]
-    return "\n".join(lines)
-
-
-def _rows(run: dict) -> list[str]:
-    lines = []
-    for case, result in run["cases"].items():
-        for mode in ("warm", "cold"):
-            s = result[mode]
-            low, high = s["median_ratio_95"]
-            lines.append(
-                f"| {NAMES[case]} | {mode} | {s['filterkit_median_ms']:.2f} | "
-                f"{s['dynamax_median_ms']:.2f} | {s['median_ratio']:.2f} [{low:.2f}, {high:.2f}] | "
-                f"{100 * s['filterkit_faster_share']:.0f}% of {s['pairs']} | "
-                f"{s['filterkit_faults_median']:.0f} / {s['dynamax_faults_median']:.0f} | "
-                f"{s['verdict']} |"
-            )
-    return lines
 
 
 def main() -> None:

@@ -36,36 +36,42 @@ def paired(request):
         yield importlib.import_module("paired_speed")
 
 
+@pytest.fixture(scope="module")
+def report(paired):
+    """The statistics and table (speed/paired_report.py), imported as the script does."""
+    return importlib.import_module("speed.paired_report")
+
+
 def _coverage(n: int, j: int) -> float:
     """P(j <= Binomial(n, 1/2) <= n - j): the coverage of the order statistics (j, n + 1 - j)."""
     return sum(math.comb(n, k) for k in range(j, n - j + 1)) / 2.0**n
 
 
 @pytest.mark.parametrize("n", [10, 11, 50, 200])
-def test_median_interval_is_the_tightest_order_statistics_with_95_percent(paired, n) -> None:
+def test_median_interval_is_the_tightest_order_statistics_with_95_percent(report, n) -> None:
     values = [float(v) for v in range(n, 0, -1)]  # unsorted on purpose: ranks are the values
-    low, high = paired.median_interval(values)
+    low, high = report.median_interval(values)
     j = int(low)
     assert high == n + 1 - j
     assert _coverage(n, j) >= 0.95 > _coverage(n, j + 1)
 
 
-def test_median_interval_of_few_values_is_their_range(paired) -> None:
-    assert paired.median_interval([3.0, 1.0, 2.0]) == (1.0, 3.0)  # no j reaches 95%
+def test_median_interval_of_few_values_is_their_range(report) -> None:
+    assert report.median_interval([3.0, 1.0, 2.0]) == (1.0, 3.0)  # no j reaches 95%
 
 
-def test_verdict_reads_the_interval_against_one(paired) -> None:
-    assert paired.verdict((0.8, 0.99)) == "met"
-    assert paired.verdict((0.8, 1.0)) == "met"  # "at least as fast"
-    assert paired.verdict((0.9, 1.1)) == "undecided"
-    assert paired.verdict((1.01, 1.2)) == "not met"
+def test_verdict_reads_the_interval_against_one(report) -> None:
+    assert report.verdict((0.8, 0.99)) == "met"
+    assert report.verdict((0.8, 1.0)) == "met"  # "at least as fast"
+    assert report.verdict((0.9, 1.1)) == "undecided"
+    assert report.verdict((1.01, 1.2)) == "not met"
 
 
-def test_summarise_takes_ratios_pair_by_pair(paired) -> None:
+def test_summarise_takes_ratios_pair_by_pair(report) -> None:
     # filterkit twice as slow in every pair, while the machine's speed drifts by 10x.
     dynamax = [0.001 * (1 + 9 * (i % 2)) for i in range(20)]
     filterkit = [2 * t for t in dynamax]
-    s = paired.summarise(filterkit, dynamax)
+    s = report.summarise(filterkit, dynamax)
     assert s["median_ratio"] == pytest.approx(2.0)
     assert s["median_ratio_95"] == pytest.approx([2.0, 2.0])
     assert s["filterkit_faster_share"] == 0.0 and s["verdict"] == "not met"

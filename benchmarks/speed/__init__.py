@@ -17,6 +17,8 @@ The entry scripts parse the options and run the phases; the parts are:
 * ``classical_targets.py``, ``classical_tables.py``, ``classical_report.py``,
   ``report_format.py``, ``templates/performance.md``: the targets and the text of
   docs/performance.md;
+* ``paired_report.py``: the statistics and table of ``benchmarks/paired_speed.py`` (its
+  dynamax server is ``dynamax_env.DynamaxServer``);
 * ``amdf_models.py``, ``amdf_phases.py``, ``amdf_profile.py``, ``amdf_report.py``,
   ``templates/performance-amdf.md``: the α-MDF speed benchmark and docs/performance-amdf.md.
 """

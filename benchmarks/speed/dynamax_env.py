@@ -1,4 +1,5 @@
-"""dynamax's own virtual environment, created on request, and the subprocess that runs in it.
+"""dynamax's own virtual environment, created on request, and the subprocess that runs in it
+(once per set of jobs, ``run_worker``, or as a server of single timed calls, ``DynamaxServer``).
 
 dynamax (JAX) is never a dependency of filterkit: the benchmarks run it in a separate virtual
 environment, by default ``build/dynvenv`` in the repository (``build/`` is ignored by git), fed
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -121,6 +123,47 @@ def run_worker(
             result["arrays"] = {key: out[key] for key in out.files}
     result["status"] = "ok"
     return result
+
+
+class DynamaxServer:
+    """dynamax_worker.py --serve in dynamax's environment: one timed call per request."""
+
+    def __init__(
+        self,
+        python: Path,
+        spec: dict,
+        arrays: dict,
+        tmp: Path,
+        *,
+        worker: Path = WORKER,
+        cpus: set[int] | None = None,
+    ) -> None:
+        spec_path, data_path = tmp / f"{id(self)}.json", tmp / f"{id(self)}.npz"
+        spec_path.write_text(json.dumps(spec))
+        np.savez(data_path, **arrays)
+        self.proc = subprocess.Popen(
+            [str(python), str(worker), "--serve", str(spec_path), str(data_path)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            preexec_fn=None if cpus is None else lambda: os.sched_setaffinity(0, cpus),
+        )
+        ready = self.proc.stdout.readline().strip()
+        if ready != "ready":
+            self.proc.kill()
+            raise RuntimeError(f"dynamax server did not start (said {ready!r})")
+
+    def call(self, job: str, cold_index: int | None) -> tuple[float, int]:
+        """(seconds, minor page faults) of one call of ``job``, warm or with new parameters."""
+        mode = "warm" if cold_index is None else f"cold {cold_index}"
+        self.proc.stdin.write(f"{job} {mode}\n")
+        self.proc.stdin.flush()
+        seconds, faults = self.proc.stdout.readline().split()
+        return float(seconds), int(faults)
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait(timeout=30)
 
 
 def main() -> None:
