@@ -28,9 +28,10 @@ its own). With glibc's default malloc a process that frees a call's results can 
 back to the system (the heap's top trimmed, large blocks unmapped), and the next call then
 faults its fresh pages in again, which on a virtual machine costs microseconds per 4 KiB page;
 how much a process pays depends on where its blocks happen to lie, so it changes from process
-to process. XLA keeps its buffers and takes none. ``MALLOC_TOP_PAD_=67108864`` (64 MiB kept
-at the heap's top; or ``GLIBC_TUNABLES=glibc.malloc.top_pad=67108864``) in the environment
-keeps the memory; both processes inherit it, and the JSON records which settings a run had.
+to process, for either library (docs/performance.md: in two of ten runs every dynamax call
+faulted its 26 MB of covariances in). glibc's malloc settings in the environment
+(``MALLOC_TOP_PAD_``, ``GLIBC_TUNABLES``, ...) change that; both processes inherit them, and
+the JSON records which a run had (the documented runs had none).
 
 Cases (the classical benchmark's systems and cold rows, B = 1024, T = 200, float64): the KF and
 the EKF on the constant-velocity task (dynamax ``lgssm_filter`` and ``extended_kalman_filter``),
