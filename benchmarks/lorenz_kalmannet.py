@@ -36,9 +36,11 @@ of docs/learned-gains.md.
 
 from __future__ import annotations
 
+import fcntl
 import math
 import platform
 import time
+from pathlib import Path
 
 import torch
 from lorenz_amdf import AMDF_BATCH, amdf_config, run_amdf
@@ -293,6 +295,27 @@ def run_level(
     }
 
 
+def save_run(results: Path, level: float, seed: int, result: dict) -> dict:
+    """Add one level and seed's run to the results file and return its whole content.
+
+    The file is read again under an exclusive lock just before the write, so runs of other
+    seeds started at the same time on the same file (one process per core) keep theirs."""
+    with open(results.with_name(f".{results.name}.lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        saved = load(results)
+        runs = saved["levels"].setdefault(f"{level:g}", {"seeds": {}})["seeds"]
+        # Speed runs not repeated now keep their earlier numbers.
+        result["speed"] = {**runs.get(str(seed), {}).get("speed", {}), **result["speed"]}
+        runs[str(seed)] = result
+        saved.update(
+            torch=torch.__version__,
+            threads=torch.get_num_threads(),
+            machine=platform.processor() or platform.machine(),
+        )
+        write_json_atomic(results, saved)
+    return saved
+
+
 def main() -> None:
     args = arguments(__doc__)
     variant = VARIANTS[args.observation]
@@ -320,16 +343,7 @@ def main() -> None:
                     train_sequences=args.train_sequences,
                     test_sequences=args.test_sequences,
                 )
-                runs = saved["levels"].setdefault(f"{level:g}", {"seeds": {}})["seeds"]
-                # Speed runs not repeated now keep their earlier numbers.
-                result["speed"] = {**runs.get(str(seed), {}).get("speed", {}), **result["speed"]}
-                runs[str(seed)] = result
-                saved.update(
-                    torch=torch.__version__,
-                    threads=torch.get_num_threads(),
-                    machine=platform.processor() or platform.machine(),
-                )
-                write_json_atomic(results, saved)  # a long sweep keeps its runs
+                saved = save_run(results, level, seed, result)  # a long sweep keeps its runs
     text = markdown(saved, variant)
     print(text)
     if args.write_docs:

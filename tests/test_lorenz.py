@@ -326,6 +326,29 @@ def test_benchmark_refuses_a_study_file_it_cannot_keep_apart(
     assert message in capsys.readouterr().err
 
 
+def test_benchmark_runs_of_two_seeds_in_parallel_keep_each_other(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each run is merged into the results file as it is at the time of the save (read under a
+    lock), not as it was when the run started: the seed saved meanwhile by another process
+    stays, and a seed run again keeps its earlier speed runs where it timed nothing."""
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    script = importlib.import_module("lorenz_kalmannet")
+    results = tmp_path / "study.json"
+    first = {"seed": 0, "rows": [{"filter": "ekf", "mse_db": -1.0}], "speed": {"kalmannet": 2.0}}
+    second = {"seed": 1, "rows": [{"filter": "ekf", "mse_db": -2.0}], "speed": {}}
+    script.save_run(results, -10.0, 0, first)
+    saved = script.save_run(results, -10.0, 1, second)
+    assert json.loads(results.read_text()) == saved
+    assert saved["levels"]["-10"]["seeds"]["0"]["rows"] == first["rows"]
+    assert saved["levels"]["-10"]["seeds"]["1"]["rows"] == second["rows"]
+    again = {"seed": 0, "rows": [{"filter": "ekf", "mse_db": -3.0}], "speed": {}}
+    saved = script.save_run(results, -10.0, 0, again)
+    assert saved["levels"]["-10"]["seeds"]["0"] == {**again, "speed": {"kalmannet": 2.0}}
+    assert saved["levels"]["-10"]["seeds"]["1"]["rows"] == second["rows"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".study.json.lock", "study.json"]
+
+
 def test_benchmark_scores_leave_diverged_sequences_out_and_count_them(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
