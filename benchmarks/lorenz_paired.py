@@ -68,15 +68,24 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--level", required=True, help="1/r^2 in dB, as saved (e.g. -10)")
     parser.add_argument("--seed", required=True)
     parser.add_argument("--leave-out", default="", help="test sequence indices, comma-separated")
+    parser.add_argument(
+        "--digits",
+        type=int,
+        choices=range(1, 7),
+        default=2,
+        metavar="N",
+        help="decimals of the printed dB values (default 2; 3 resolves a 2000-sequence test split)",
+    )
     args = parser.parse_args(argv)
     level = f"{float(args.level):g}"
     leave_out = {int(i) for i in args.leave_out.split(",") if i}
     result = compare(
         _row(args.first, level, args.seed), _row(args.second, level, args.seed), leave_out
     )
+    n = args.digits
     print(
-        f"{args.first}: {result['first_db']:.2f} dB; {args.second}: {result['second_db']:.2f} dB; "
-        f"difference {result['difference_db']:+.2f} ± {result['se_db']:.2f} dB (paired over "
+        f"{args.first}: {result['first_db']:.{n}f} dB; {args.second}: {result['second_db']:.{n}f} dB; "
+        f"difference {result['difference_db']:+.{n}f} ± {result['se_db']:.{n}f} dB (paired over "
         f"{result['sequences']} sequences{'; left out ' + args.leave_out if leave_out else ''})"
     )
 

@@ -570,6 +570,12 @@ def test_paired_script_compares_saved_rows_and_refuses_what_it_cannot_pair(
     assert (
         f"difference {got['difference_db']:+.2f} ± {got['se_db']:.2f} dB" in capsys.readouterr().out
     )
+    script.main([f"{path}:x", f"{path}:y", "--level", "-10", "--seed", "0", "--digits", "4"])
+    full = script.compare(rows[0], rows[1], set())
+    assert (
+        f"difference {full['difference_db']:+.4f} ± {full['se_db']:.4f} dB"
+        in capsys.readouterr().out
+    )
     for argv, message in [
         ([f"{path}:x", f"{path}:z"], "expected one of ['old', 'x', 'y']"),
         ([f"{path}:x", f"{path}:old"], "has no per-sequence errors"),
