@@ -18,7 +18,7 @@ from _kalman_reference import assert_rel_close
 from _problems import data
 
 from filterkit import Filter, Gaussian, KalmanUpdate, UnscentedUpdate
-from filterkit.fastpaths import riccati, shared_plan
+from filterkit.fastpaths import riccati, shared_covariance, shared_plan
 from filterkit.fastpaths.lifted import (
     LARGE_BATCH_CHUNK_STEPS,
     SMALL_BATCH_CHUNK_STEPS,
@@ -107,8 +107,8 @@ def test_recursion_reaches_the_riccati_steady_state():
 
 @pytest.mark.parametrize("controls", [0, 2])
 def test_recursion_step_maps_match_the_torch_step_maps(controls):
-    """The host recursion's mean maps, whitening factors and log-determinants are those the
-    torch step maps compute from the same records (two sensors, absent steps, actions)."""
+    """The host recursion's mean maps, precisions and log-determinants are those the torch step
+    maps compute from the same records (two sensors, absent steps, actions)."""
     base, initial = _random_system(5)
     rng = np.random.default_rng(7)
     control = rng.standard_normal((3, controls)) if controls else None
@@ -130,7 +130,7 @@ def test_recursion_step_maps_match_the_torch_step_maps(controls):
         None if control is None else torch.tensor(control),
         {n: torch.tensor(h) for n, h in zip(names, matrices.observation)},
     )
-    mean, inputs, readout_state, readout_input, log_dets, whitening = shared_plan._step_maps(
+    mean, inputs, readout_state, readout_input, log_dets, precisions = shared_plan._step_maps(
         maps, rec, {n: h.shape[0] for n, h in zip(names, matrices.observation)}
     )
     dim = 3
@@ -138,21 +138,53 @@ def test_recursion_step_maps_match_the_torch_step_maps(controls):
         "state maps": torch.cat([mean, inputs], -1),
         "readouts": torch.cat([readout_state, readout_input], -1),
         "log-determinants": log_dets,
-        **{f"whitening {n}": whitening[n] for n in names},
+        **{f"precision {n}": precisions[n] for n in names},
     }
     got = {
         "state maps": host.state_maps,
         "readouts": host.readouts,
         "log-determinants": host.log_dets,
-        **{f"whitening {n}": w for n, w in zip(names, host.whitening)},
+        **{f"precision {n}": w for n, w in zip(names, host.precisions)},
     }
     assert host.state_maps.shape == (40, dim, dim + 3 + controls)
     for what, value in want.items():
         assert_rel_close(torch.tensor(got[what]), value, 1e-12, what)
-    # Absent steps: no gain, no whitening, no log-determinant.
+    # Absent steps: no gain, no precision, no log-determinant.
     absent = np.array([not p[0] for p in pattern])
-    assert (host.whitening[0][absent] == 0).all() and (host.log_dets[absent, 0] == 0).all()
+    assert (host.precisions[0][absent] == 0).all() and (host.log_dets[absent, 0] == 0).all()
     assert (host.log_dets[~absent, 0] != 0).all()
+
+
+@pytest.mark.parametrize("library", ["numpy", "torch"])
+def test_mahalanobis_terms_match_a_dense_sum(library):
+    """The log-likelihood's sum_t e_t^T S_t^-1 e_t from the plan's weights against a dense einsum
+    over the block-diagonal precisions: sensors of 1, 3 and 2 dimensions, absent steps (zero
+    precision) and a run longer than the recorded steps (the last one repeats)."""
+    gen = torch.Generator().manual_seed(11)
+    dims = {"a": 1, "b": 3, "c": 2}
+    used, steps, batch = 7, 12, 5
+    precisions = {}
+    for name, z in dims.items():
+        root = torch.randn(used, z, z, generator=gen, dtype=torch.float64)
+        here = (torch.rand(used, generator=gen) < 0.7).to(torch.float64)
+        precisions[name] = (root @ root.mT + torch.eye(z, dtype=torch.float64)) * here[
+            :, None, None
+        ]
+    total = sum(dims.values())
+    joint = torch.zeros(steps, total, total, dtype=torch.float64)
+    column = 0
+    for name, z in dims.items():
+        block = torch.cat([precisions[name], precisions[name][-1:].expand(steps - used, -1, -1)])
+        joint[:, column : column + z, column : column + z] = block
+        column += z
+    innovations = torch.randn(batch, steps, total, generator=gen, dtype=torch.float64)
+    want = torch.einsum("btz,tzw,btw->b", innovations, joint, innovations)
+    given = precisions if library == "torch" else {n: p.numpy() for n, p in precisions.items()}
+    weights = shared_plan.quadratic_weights(given, dims, steps)
+    # Offsets beyond every sensor's own block carry no weight and are left out.
+    assert [offset for offset, _ in weights] == [0, 1, 2]
+    tensors = [(offset, torch.as_tensor(w)) for offset, w in weights]
+    assert_rel_close(shared_covariance._mahalanobis(innovations, tensors), want, 1e-13, "sum")
 
 
 def _linear_filter(matrices, update, dtype=torch.float64):
@@ -258,15 +290,7 @@ def _run(initial, inputs, A, G, F, E, constant_from, chunk):
     varying = -(-constant_from // chunk)
     count = varying + int(varying * chunk < steps)
     chunks = lift_chunks(*(chunked_maps(m, chunk, count) for m in (A, G, F, E)))
-    # The readouts in two groups (of one and the rest per step), as the Kalman path splits them,
-    # the second also as the sum of its squares over the steps.
-    rows = F.shape[1]
-    first, rest = chunks.readout_groups([1, rows - 1])
-    states, first, rest, squares = run_lifted(
-        initial, inputs, [chunks.states, first, rest], varying_chunks=varying, squares=rest
-    )
-    assert_rel_close(squares, rest.square().sum(dim=(1, 2)), 1e-12, "sum of squares")
-    return states, torch.cat([first, rest], dim=-1)
+    return run_lifted(initial, inputs, [chunks.states, chunks.readouts], varying_chunks=varying)
 
 
 @CHUNKS
@@ -300,7 +324,7 @@ def test_the_lifted_chunks_are_the_same_in_numpy_and_torch(steps, constant_from,
 
     def lifted(arrays):
         chunks = lift_chunks(*(chunked_maps(m, chunk, count) for m in arrays))
-        return [chunks.states, *chunks.readout_groups([1, 1])]
+        return [chunks.states, chunks.readouts]
 
     for got, want in zip(lifted([m.numpy() for m in maps]), lifted(maps)):
         assert isinstance(got, np.ndarray)

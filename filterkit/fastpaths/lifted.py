@@ -16,7 +16,7 @@ products instead of [B, D] x [D, D] ones, which is what makes it fast.
 Once the system stops changing (``constant_from``), all later chunks share one set of lifted
 matrices. This is what the shared-covariance Kalman filter runs once its gains are known
 (:mod:`filterkit.fastpaths.shared_covariance`); the state is the posterior mean and the readouts are the
-innovations and their whitened values.
+innovations.
 """
 
 from __future__ import annotations
@@ -55,17 +55,6 @@ class LiftedChunks:
 
     states: Array
     readouts: Array
-
-    def readout_groups(self, sizes: list[int]) -> list[Array]:
-        """The readout rows split into groups of ``sizes`` readouts per step ([C, K R_g, n]
-        each), so that each group fills its own contiguous result."""
-        count, rows, columns = self.readouts.shape
-        per_step = self.readouts.reshape(count, -1, sum(sizes), columns)
-        starts = [sum(sizes[:i]) for i in range(len(sizes))]
-        return [
-            per_step[:, :, start : start + size].reshape(count, -1, columns)
-            for start, size in zip(starts, sizes)
-        ]
 
 
 def lift_chunks(
@@ -121,20 +110,11 @@ def _join_halves(lifts: Array, inputs: int, rows: int, dim: int) -> Array:
 
 
 def run_lifted(
-    initial: Tensor,
-    inputs: Tensor,
-    maps: list[Tensor],
-    *,
-    varying_chunks: int,
-    squares: Tensor | None = None,
-    squares_chunks: int | None = None,
+    initial: Tensor, inputs: Tensor, maps: list[Tensor], *, varying_chunks: int
 ) -> list[Tensor]:
-    """States [B, T, D] and readouts [B, T, R_g] from ``initial`` x_{-1} [B, D] and ``inputs``
-    u [B, T, W]; ``maps`` are the lifted state matrices [C, K D, K W + D] (first) and those of
-    each readout group [C, K R_g, K W + D] (:meth:`LiftedChunks.readout_groups`). With
-    ``squares`` [C, K R_s, K W + D], also the sum over steps of the squares of that readout
-    group, [B], without keeping it (a chunk's worth at a time: the whitened innovations of the
-    log-likelihood), over the first ``squares_chunks`` chunks (default: all).
+    """States [B, T, D] and readouts [B, T, R] from ``initial`` x_{-1} [B, D] and ``inputs``
+    u [B, T, W]; ``maps`` are the lifted state matrices [C, K D, K W + D] (first) and then those
+    of the readouts [C, K R, K W + D] (:class:`LiftedChunks`).
 
     The maps hold the matrices of the first ``varying_chunks`` chunks and, if there are more
     chunks, after them those shared by every later chunk. Each chunk is one product per output,
@@ -146,17 +126,14 @@ def run_lifted(
     dim = initial.shape[-1]
     chunk = maps[0].shape[1] // dim
     sizes = [m.shape[1] // chunk for m in maps]
-    squared = [] if squares is None else [squares]
-    squares_chunks = len(range(0, steps, chunk)) if squares_chunks is None else squares_chunks
-    tracked = records_gradient(initial, inputs, *maps, *squared)
+    tracked = records_gradient(initial, inputs, *maps)
     # Every chunk's views made at once (one call each): per-chunk indexing is what a run of
     # small products pays for besides the products.
-    transposed = [m.mT.unbind(0) for m in (*maps, *squared)]
+    transposed = [m.mT.unbind(0) for m in maps]
     input_chunks = inputs.reshape(batch, steps * width).split(chunk * width, dim=1)
     results = [None if tracked else inputs.new_empty(batch, steps * n) for n in sizes]
     targets = None if tracked else [r.split(chunk * n, dim=1) for r, n in zip(results, sizes)]
     parts: list[list[Tensor]] = [[] for _ in maps]
-    sums: list[Tensor] = []
     before = initial
     for c, chunk_inputs in enumerate(input_chunks):
         k = chunk_inputs.shape[1] // width
@@ -165,14 +142,11 @@ def run_lifted(
             keep = torch.cat(
                 [torch.arange(k * width), torch.arange(chunk * width, chunk * width + dim)]
             ).to(inputs.device)
-            rows = [*sizes, *(m.shape[1] // chunk for m in squared)]
-            chunk_maps = [m[keep, : k * n] for m, n in zip(chunk_maps, rows)]
+            chunk_maps = [m[keep, : k * n] for m, n in zip(chunk_maps, sizes)]
         # One operand [u_s..u_{s+k-1}, x_{s-1}] per chunk: a single product per output, with
         # an inner size BLAS handles well (an extra [B, D] x [D, k D] product is slow).
         operand = torch.cat([chunk_inputs, before], dim=1)
-        if squared and c < squares_chunks:
-            sums.append((operand @ chunk_maps[-1]).square().sum(dim=1))
-        for i, m in enumerate(chunk_maps[: len(maps)]):
+        for i, m in enumerate(chunk_maps):
             if tracked:
                 parts[i].append(operand @ m)
             else:
@@ -181,11 +155,7 @@ def run_lifted(
         before = state[:, -dim:]
     if tracked:
         results = [torch.cat(p, dim=1) for p in parts]
-    outputs = [r.view(batch, steps, n) for r, n in zip(results, sizes)]
-    if squares is None:
-        return outputs
-    total = torch.stack(sums).sum(0) if sums else initial.new_zeros(batch)
-    return [*outputs, total]
+    return [r.view(batch, steps, n) for r, n in zip(results, sizes)]
 
 
 def chunked_maps(maps: Array, chunk: int, count: int) -> Array:

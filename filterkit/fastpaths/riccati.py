@@ -10,7 +10,7 @@ model's matrices, built once per set of sizes (a new model builds nothing) and e
 
 For small models each step also records what the shared path's mean recursion needs from it
 (the affine maps of the posterior mean and of the innovations, and the innovation covariances'
-whitening factors and log-determinants), so that a new model's plan is one evaluation per chunk
+inverses and log-determinants), so that a new model's plan is one evaluation per chunk
 rather than some hundred small numpy operations after it: on a cold call those were most of
 the plan's time. Their symbolic cost grows as D Z (D + W) per step, numpy's hardly at all, so
 larger models leave the maps to numpy (:data:`MAPS_MAX_DIM`).
@@ -78,10 +78,9 @@ class CovarianceRecursion:
     which every record is the same (the converged one), ``T`` if the last steps differ.
 
     For models within :data:`MAPS_MAX_DIM` (None otherwise), the mean maps, with input u_t = [y_t^1; ...; a_t] of width W: ``state_maps`` [T, D, D + W],
-    the posterior mean m_t as a matrix on [m_{t-1}; u_t]; ``readouts`` [T, 2 Z, D + W], every
-    sensor's innovation e_t, then every sensor's whitened innovation L^-1 e_t (S = L L^T; zero
-    where absent); ``whitening`` per sensor L^-1 [T, Dz, Dz] and ``log_dets`` [T, k], log det S
-    (both zero where absent). The same quantities as ``shared_plan``'s torch step maps.
+    the posterior mean m_t as a matrix on [m_{t-1}; u_t]; ``readouts`` [T, Z, D + W], every
+    sensor's innovation e_t; ``precisions`` per sensor S^-1 [T, Dz, Dz] and ``log_dets`` [T, k],
+    log det S (both zero where absent). The same quantities as ``shared_plan``'s torch step maps.
     """
 
     covariances: np.ndarray
@@ -90,7 +89,7 @@ class CovarianceRecursion:
     constant_from: int
     state_maps: np.ndarray | None = None
     readouts: np.ndarray | None = None
-    whitening: tuple[np.ndarray, ...] | None = None
+    precisions: tuple[np.ndarray, ...] | None = None
     log_dets: np.ndarray | None = None
 
 
@@ -114,8 +113,7 @@ def _record_sizes(dim: int, obs_dims: tuple[int, ...], controls: int) -> list[tu
     width = dim + sum(obs_dims) + controls
     sizes.append((dim, width))  # the mean map
     sizes += [(z, width) for z in obs_dims]  # innovation maps
-    sizes += [(z, width) for z in obs_dims]  # whitened innovation maps
-    sizes += [(z, z) for z in obs_dims]  # whitening factors
+    sizes += [(z, z) for z in obs_dims]  # precisions S^-1
     sizes.append((len(obs_dims), 1))  # log-determinants
     return sizes
 
@@ -157,7 +155,7 @@ def _chunk_function(dim: int, obs_dims: tuple[int, ...], controls: int, with_abs
     # The posterior mean as a matrix on [m_{t-1}; y_t^1; ...; a_t]: after the prediction
     # A m_{t-1} + B a_t, then each sensor's update adds K times its innovation.
     state = ca.horzcat(A, ca.SX.zeros(dim, total), *control)
-    packed, innovations, whitened, factors, log_dets = [], [], [], [], []
+    packed, innovations, precisions, log_dets = [], [], [], []
     column = dim
     for i, (H, R) in enumerate(zip(Hs, Rs)):
         z = H.shape[0]
@@ -178,14 +176,13 @@ def _chunk_function(dim: int, obs_dims: tuple[int, ...], controls: int, with_abs
         )
         innovation = select - ca.mtimes(H, state)
         factor = ca.chol(s).T  # lower: S = L L^T
-        inverse = where_present(i, ca.inv(factor))
+        inverse = ca.inv(factor)
         innovations.append(innovation)
-        whitened.append(ca.mtimes(inverse, innovation))
-        factors.append(inverse)
+        precisions.append(where_present(i, symmetric(ca.mtimes(inverse.T, inverse))))
         log_dets.append(where_present(i, 2.0 * ca.sum1(ca.log(ca.diag(factor)))))
         state = state + ca.mtimes(gain, innovation)
         column += z
-    maps = [state, *innovations, *whitened, *factors, ca.vertcat(*log_dets)] if with_maps else []
+    maps = [state, *innovations, *precisions, ca.vertcat(*log_dets)] if with_maps else []
     # Dense: the buffers below are read as full columns (the maps have structural zeros).
     record = ca.densify(ca.vertcat(ca.vec(cov), *(ca.vec(m) for m in packed + maps)))
     matrices = [A, Q, *Hs, *Rs, *control]
@@ -351,7 +348,7 @@ def kalman_covariance_recursion(
         innovation_covs,
         constant_from,
         state_maps=state_maps,
-        readouts=np.concatenate(maps[: 2 * k], axis=1),
-        whitening=tuple(maps[2 * k : 3 * k]),
-        log_dets=maps[3 * k][..., 0],
+        readouts=np.concatenate(maps[:k], axis=1),
+        precisions=tuple(maps[k : 2 * k]),
+        log_dets=maps[2 * k][..., 0],
     )

@@ -34,7 +34,7 @@ from ..updates.base import masked_observation
 from ..updates.kalman import KalmanUpdate
 from ..updates.unscented import UnscentedUpdate
 from . import lifted
-from .shared_plan import Plan, get_plan
+from .shared_plan import get_plan
 
 SHARED_RULES = ((KalmanUpdate, LinearizedPrediction), (UnscentedUpdate, UnscentedPrediction))
 
@@ -60,19 +60,19 @@ def can_share_covariance(filt, belief, masks: Mapping[str, Tensor]) -> bool:
     return all(bool((mask == mask[:1]).all()) for mask in masks.values())
 
 
-def _constant_tail_mahalanobis(plan: Plan, obs_dims: list[int], innovations: Tensor) -> Tensor:
-    """sum_t e_t^T S^-1 e_t [B] over the steps where every S is the converged one: the trace of
-    S^-1 with each sequence's Gram matrix of its innovations, one pass over them (cheaper than
-    whitening every step)."""
-    total = innovations.new_zeros(innovations.shape[0])
-    column = 0
-    for inverse, z in zip(plan.tail_inverses, obs_dims):
-        if inverse is not None:
-            tail = innovations[:, plan.tail_start :, column : column + z]
-            gram = torch.einsum("btz,btw->bzw", tail, tail)
-            total = total + (gram * inverse).sum(dim=(1, 2))
-        column += z
-    return total
+def _mahalanobis(innovations: Tensor, weights: list[tuple[int, Tensor]]) -> Tensor:
+    """sum_t e_t^T S_t^-1 e_t [B] of the stacked innovations [B, T, Z]: for each offset d, the
+    products e_t,i e_t,i+d of every step against their weights (the plan's, from
+    :func:`filterkit.fastpaths.shared_plan.quadratic_weights`), one product and one
+    matrix-vector product each. Cheaper than whitening every
+    step, and the same sum to round-off."""
+    batch, _, total = innovations.shape
+    squares = None
+    for offset, weight in weights:
+        products = innovations[..., : total - offset] * innovations[..., offset:]
+        term = products.reshape(batch, -1) @ weight
+        squares = term if squares is None else squares + term
+    return squares
 
 
 def run_shared(
@@ -96,27 +96,19 @@ def run_shared(
     start = time.perf_counter()
     plan = get_plan(filt, belief, names, pattern, actions, steps)
 
-    # The means, innovations and whitened innovations of every step are the states and readouts
-    # of one linear system driven by u_t = [y_t^1; ...; a_t], evaluated a chunk of steps per
-    # matrix product (filterkit.fastpaths.lifted).
+    # The means and innovations of every step are the states and readouts of one linear system
+    # driven by u_t = [y_t^1; ...; a_t], evaluated a chunk of steps per matrix product
+    # (filterkit.fastpaths.lifted).
     batch = belief.mean.shape[0]
     parts = [obs[name] for name in names]
     if plan.with_actions:
         parts.append(actions)
     inputs = parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
     obs_dims = [filt.sensors[name].obs_dim for name in names]
-    # The innovations fill their own contiguous result; of the whitened innovations only the sum
-    # of their squares is kept (the Mahalanobis terms), and only up to the converged steps.
-    means, innovations, squares = lifted.run_lifted(
-        belief.mean,
-        inputs,
-        plan.maps,
-        varying_chunks=plan.varying,
-        squares=plan.whitened_maps,
-        squares_chunks=plan.varying,
+    means, innovations = lifted.run_lifted(
+        belief.mean, inputs, plan.maps, varying_chunks=plan.varying
     )
-    squares = squares + _constant_tail_mahalanobis(plan, obs_dims, innovations)
-    log_lik = -0.5 * (squares + plan.constant)
+    log_lik = -0.5 * (_mahalanobis(innovations, plan.quadratic_weights) + plan.constant)
     diagnostics: dict[str, Tensor] = {}
     column = 0
     for name, z in zip(names, obs_dims):

@@ -62,11 +62,10 @@ def _step_maps(
     """Every step's affine maps for :mod:`filterkit.fastpaths.lifted`, with input u_t = [y_t^1; ...; a_t].
 
     Returns the mean map [T, D, D] and input map [T, D, W] of m_t = A_t m_{t-1} + G_t u_t, the
-    readout maps [T, R, D] and [T, R, W] of r_t = [e_t^1; ...; w_t^1; ...] (each sensor's
-    innovation, then its whitened innovation w = L^-1 e with S = L L^T, zero where the sensor is
-    absent), the log-determinants [T, k] of the innovation covariances (zero where absent) and
-    each sensor's whitening factors L^-1 [T, Z, Z] (zero where absent), in the library and
-    precision of the records ``rec`` (sensors in the order of ``obs_dims``).
+    readout maps [T, Z, D] and [T, Z, W] of the innovations e_t = [e_t^1; ...] (every sensor's,
+    stacked), the log-determinants [T, k] of the innovation covariances (zero where absent) and
+    each sensor's precision S^-1 [T, Z, Z] (zero where absent), in the library and precision of
+    the records ``rec`` (sensors in the order of ``obs_dims``).
 
     The state after the prediction is A m_{t-1} + B a_t; each sensor's innovation is its
     observation minus H times the state so far, and its update adds K times that innovation, so
@@ -83,7 +82,7 @@ def _step_maps(
     if control is not None:
         coefficients[:, dim + total_obs :] = control
     state = xp.broadcast_to(coefficients, (steps, dim, dim + width))
-    innovations, whitened, log_dets, whitening = [], [], [], {}
+    innovations, log_dets, precisions = [], [], {}
     column = dim
     for name, z in obs_dims.items():
         select = zeros(like, (z, dim + width))
@@ -92,21 +91,50 @@ def _step_maps(
         s = rec["innovation_covs"][name]
         here = ~xp.isnan(s[:, 0, 0])  # absent steps hold NaN innovation covariances
         factor = xp.linalg.cholesky(xp.where(here[:, None, None], s, eye(like, z)))
-        whitening[name] = xp.linalg.inv(factor) * here[:, None, None]
-        whitened.append(whitening[name] @ innovation)
+        inverse = xp.linalg.inv(factor)  # S^-1 = L^-T L^-1
+        precisions[name] = (inverse.mT @ inverse) * here[:, None, None]
         log_dets.append(2.0 * xp.log(xp.linalg.diagonal(factor)).sum(-1) * here)
         innovations.append(innovation)
         state = state + rec["gains"][name] @ innovation
         column += z
-    readout = xp.concat(innovations + whitened, 1)
+    readout = xp.concat(innovations, 1)
     return (
         state[..., :dim],
         state[..., dim:],
         readout[..., :dim],
         readout[..., dim:],
         xp.stack(log_dets, 1),
-        whitening,
+        precisions,
     )
+
+
+def quadratic_weights(
+    precisions: dict[str, Array], obs_dims: dict[str, int], steps: int
+) -> list[tuple[int, Array]]:
+    """The Mahalanobis terms' weights: sum_t e_t^T S_t^-1 e_t over a run of ``steps`` steps is
+    sum over offsets d of the products e_t,i e_t,i+d of the stacked innovations, weighted by the
+    d-th diagonal of the block-diagonal precision (twice for d > 0, S^-1 being symmetric).
+
+    Returns (d, weights [T (Z - d)]) for each offset with a nonzero weight (none across sensors),
+    from the per-step precisions [T_used, Z_s, Z_s]; steps past T_used repeat its last step.
+    """
+    blocks = list(precisions.values())
+    like = blocks[0]
+    xp = namespace(like)
+    used, total = like.shape[0], sum(obs_dims.values())
+    joint = zeros(like, (used, total, total))
+    column = 0
+    for name, z in obs_dims.items():
+        joint[:, column : column + z, column : column + z] = precisions[name]
+        column += z
+    if used < steps:
+        joint = xp.concat([joint, xp.broadcast_to(joint[-1:], (steps - used, total, total))], 0)
+    weights = []
+    for offset in range(max(obs_dims.values())):
+        diagonal = xp.linalg.diagonal(joint, offset=offset) * (2.0 if offset else 1.0)
+        if offset == 0 or bool((diagonal != 0).any()):
+            weights.append((offset, diagonal.reshape(-1)))
+    return weights
 
 
 @dataclass
@@ -114,21 +142,19 @@ class Plan:
     """The data-independent half of a run, in the data's dtype: every step's covariance [T, D, D]
     (and in the recursion's precision where that is higher),
     gain and innovation covariance per sensor [T, ...], the lifted chunk matrices of the means
-    and innovations (``maps``) and of the whitened innovations, whether the actions are an input
-    of the lifted system, the log-likelihood's data-independent term and the converged S^-1 per
-    sensor (None where absent) for the steps from ``tail_start`` on."""
+    and innovations (``maps``), whether the actions are an input of the lifted system, and the
+    log-likelihood's data-independent term and the weights of its Mahalanobis terms
+    (:func:`quadratic_weights`)."""
 
     covariances: Tensor
     precise_covariances: Tensor | None
     gains: dict[str, Tensor]
     innovation_covs: dict[str, Tensor]
     maps: list[Tensor]
-    whitened_maps: Tensor
     with_actions: bool
     varying: int
     constant: Tensor
-    tail_start: int
-    tail_inverses: list[Tensor | None]
+    quadratic_weights: list[tuple[int, Tensor]]
 
 
 # The last plans by content key, most recent last (see get_plan). Shared by all filters: a key
@@ -163,12 +189,12 @@ def _make_plan(filt, belief, names, pattern, actions, steps, recursion, matrices
         **{key: {n: a[:used] for n, a in rec[key].items()} for key in ("gains", "innovation_covs")},
     }
     if "step_maps" in rec:  # computed with the host recursion (small models; see riccati)
-        mean_maps, input_maps, readout_state, readout_input, log_dets, whitening = (
+        mean_maps, input_maps, readout_state, readout_input, log_dets, precisions = (
             *(a[:used] for a in rec["step_maps"][:5]),
             {n: a[:used] for n, a in rec["step_maps"][5].items()},
         )
     else:
-        mean_maps, input_maps, readout_state, readout_input, log_dets, whitening = _step_maps(
+        mean_maps, input_maps, readout_state, readout_input, log_dets, precisions = _step_maps(
             _linear_maps(recursion, arrays), head, obs_dims
         )
     chunks = lifted.lift_chunks(
@@ -177,18 +203,11 @@ def _make_plan(filt, belief, names, pattern, actions, steps, recursion, matrices
             for m in (mean_maps, input_maps, readout_state, readout_input)
         )
     )
-    innovation_maps, whitened_maps = chunks.readout_groups([sum(obs_dims.values())] * 2)
     # log det S + Z log 2 pi summed over the steps where each sensor updated.
     updates = sum(z * sum(flags) for z, flags in zip(obs_dims.values(), zip(*pattern)))
     constant = log_dets.sum() + (steps - used) * log_dets[-1].sum()
     constant = constant + updates * math.log(2.0 * math.pi)
-    tail_start = varying * chunk
-    tail_inverses: list[Array | None] = [None] * len(names)
-    if tail_start < steps:
-        for i, name in enumerate(names):
-            if pattern[tail_start][i]:
-                factor = whitening[name][tail_start]  # S^-1 = L^-T L^-1
-                tail_inverses[i] = factor.mT @ factor
+    weights = quadratic_weights(precisions, obs_dims, steps)
 
     # The recursion may run in more precision than the data (the rules' covariance_dtype): the
     # results come back in the data's dtype, as on the general path.
@@ -206,13 +225,11 @@ def _make_plan(filt, belief, names, pattern, actions, steps, recursion, matrices
         ),
         gains={n: tensor(rec["gains"][n]) for n in names},
         innovation_covs={n: tensor(rec["innovation_covs"][n]) for n in names},
-        maps=[tensor(chunks.states), tensor(innovation_maps)],
-        whitened_maps=tensor(whitened_maps),
+        maps=[tensor(chunks.states), tensor(chunks.readouts)],
         with_actions=actions is not None and recursion.control is not None,
         varying=varying,
         constant=tensor(constant),
-        tail_start=tail_start,
-        tail_inverses=[None if m is None else tensor(m) for m in tail_inverses],
+        quadratic_weights=[(offset, tensor(w)) for offset, w in weights],
     )
 
 

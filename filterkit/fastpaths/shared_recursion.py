@@ -191,6 +191,6 @@ def host_recursion(
             result.readouts[..., :dim],
             result.readouts[..., dim:],
             result.log_dets,
-            dict(zip(names, result.whitening)),
+            dict(zip(names, result.precisions)),
         )
     return out
