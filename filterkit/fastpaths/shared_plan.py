@@ -122,18 +122,23 @@ def quadratic_weights(
     like = blocks[0]
     xp = namespace(like)
     used, total = like.shape[0], sum(obs_dims.values())
-    joint = zeros(like, (used, total, total))
-    column = 0
-    for name, z in obs_dims.items():
-        joint[:, column : column + z, column : column + z] = precisions[name]
-        column += z
-    if used < steps:
-        joint = xp.concat([joint, xp.broadcast_to(joint[-1:], (steps - used, total, total))], 0)
+    if len(blocks) == 1:
+        joint = like
+    else:
+        joint = zeros(like, (used, total, total))
+        column = 0
+        for name, z in obs_dims.items():
+            joint[:, column : column + z, column : column + z] = precisions[name]
+            column += z
     weights = []
     for offset in range(max(obs_dims.values())):
-        diagonal = xp.linalg.diagonal(joint, offset=offset) * (2.0 if offset else 1.0)
-        if offset == 0 or bool((diagonal != 0).any()):
-            weights.append((offset, diagonal.reshape(-1)))
+        diagonal = xp.linalg.diagonal(joint, offset=offset)  # [T_used, Z - d]
+        if offset and not bool((diagonal != 0).any()):
+            continue
+        if used < steps:
+            tail = xp.broadcast_to(diagonal[-1:], (steps - used, diagonal.shape[1]))
+            diagonal = xp.concat([diagonal, tail], 0)
+        weights.append((offset, diagonal.reshape(-1) * (2.0 if offset else 1.0)))
     return weights
 
 
