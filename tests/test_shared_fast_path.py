@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 import torch
@@ -155,11 +157,17 @@ def test_recursion_step_maps_match_the_torch_step_maps(controls):
     assert (host.log_dets[~absent, 0] != 0).all()
 
 
+@pytest.mark.parametrize("scratch", [True, False], ids=["scratch", "fresh"])
 @pytest.mark.parametrize("library", ["numpy", "torch"])
-def test_mahalanobis_terms_match_a_dense_sum(library):
+def test_mahalanobis_terms_match_a_dense_sum(library, scratch, monkeypatch):
     """The log-likelihood's sum_t e_t^T S_t^-1 e_t from the plan's weights against a dense einsum
     over the block-diagonal precisions: sensors of 1, 3 and 2 dimensions, absent steps (zero
-    precision) and a run longer than the recorded steps (the last one repeats)."""
+    precision) and a run longer than the recorded steps (the last one repeats); the products in
+    the thread's scratch memory (after a larger run has grown it) or, beyond its size, fresh."""
+    if scratch:
+        shared_covariance._mahalanobis(torch.ones(9, 20, 6, dtype=torch.float64), [])
+    else:
+        monkeypatch.setattr(shared_covariance, "SCRATCH_BYTES", 0)
     gen = torch.Generator().manual_seed(11)
     dims = {"a": 1, "b": 3, "c": 2}
     used, steps, batch = 7, 12, 5
@@ -185,6 +193,27 @@ def test_mahalanobis_terms_match_a_dense_sum(library):
     assert [offset for offset, _ in weights] == [0, 1, 2]
     tensors = [(offset, torch.as_tensor(w)) for offset, w in weights]
     assert_rel_close(shared_covariance._mahalanobis(innovations, tensors), want, 1e-13, "sum")
+
+
+def test_mahalanobis_scratch_is_per_thread():
+    """Two threads summing at once each use their own scratch memory: the same sums as alone."""
+    gen = torch.Generator().manual_seed(3)
+    runs = [torch.randn(64, 50, 2, generator=gen, dtype=torch.float64) for _ in range(2)]
+    weights = [(0, torch.rand(100, dtype=torch.float64)), (1, torch.rand(50, dtype=torch.float64))]
+    alone = [shared_covariance._mahalanobis(e, weights) for e in runs]
+    results: dict[int, list[torch.Tensor]] = {0: [], 1: []}
+
+    def work(i):
+        for _ in range(200):
+            results[i].append(shared_covariance._mahalanobis(runs[i], weights))
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    for i in range(2):
+        assert all(torch.equal(r, alone[i]) for r in results[i])
 
 
 def _linear_filter(matrices, update, dtype=torch.float64):

@@ -21,12 +21,15 @@ transform is exact for linear models, so both rules' covariances are the Kalman 
 
 from __future__ import annotations
 
+import math
+import threading
 import time
 from collections.abc import Mapping
 
 import torch
 from torch import Tensor
 
+from .._checks import records_gradient
 from ..beliefs import Gaussian
 from ..prediction import LinearizedPrediction, UnscentedPrediction
 from ..result import FilterResult
@@ -60,16 +63,41 @@ def can_share_covariance(filt, belief, masks: Mapping[str, Tensor]) -> bool:
     return all(bool((mask == mask[:1]).all()) for mask in masks.values())
 
 
+# Each thread's scratch memory for the products of _mahalanobis, reused from call to call up to
+# this many bytes: a large batch's products are megabytes, and memory freed and taken afresh at
+# every call is what glibc may hand back to the system and fault in again (page faults cost more
+# than the arithmetic here). Per thread, because torch releases the GIL inside its operators.
+SCRATCH_BYTES = 16 * 2**20
+_scratch = threading.local()
+
+
+def _products(like: Tensor, shape: tuple[int, ...]) -> Tensor | None:
+    """A tensor of ``shape`` in this thread's scratch memory (``like``'s dtype and device), or
+    None when it would exceed :data:`SCRATCH_BYTES`."""
+    numel = math.prod(shape)
+    if numel * like.element_size() > SCRATCH_BYTES:
+        return None
+    buffers = _scratch.__dict__.setdefault("buffers", {})
+    key = (like.dtype, like.device)
+    buffer = buffers.get(key)
+    if buffer is None or buffer.numel() < numel:
+        buffer = buffers[key] = like.new_empty(numel)
+    return buffer[:numel].view(shape)
+
+
 def _mahalanobis(innovations: Tensor, weights: list[tuple[int, Tensor]]) -> Tensor:
     """sum_t e_t^T S_t^-1 e_t [B] of the stacked innovations [B, T, Z]: for each offset d, the
     products e_t,i e_t,i+d of every step against their weights (the plan's, from
     :func:`filterkit.fastpaths.shared_plan.quadratic_weights`), one product and one
-    matrix-vector product each. Cheaper than whitening every
-    step, and the same sum to round-off."""
-    batch, _, total = innovations.shape
+    matrix-vector product each. Cheaper than whitening every step, and the same sum to
+    round-off. Without autograd the products go to scratch memory (:func:`_products`)."""
+    batch, steps, total = innovations.shape
+    tracked = records_gradient(innovations, *(w for _, w in weights))
     squares = None
     for offset, weight in weights:
-        products = innovations[..., : total - offset] * innovations[..., offset:]
+        left, right = innovations[..., : total - offset], innovations[..., offset:]
+        out = None if tracked else _products(innovations, (batch, steps, total - offset))
+        products = left * right if out is None else torch.mul(left, right, out=out)
         term = products.reshape(batch, -1) @ weight
         squares = term if squares is None else squares + term
     return squares
